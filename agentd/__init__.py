@@ -1,0 +1,1 @@
+"""Distributed MPC formation control: the agent daemon and its brain."""

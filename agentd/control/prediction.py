@@ -1,0 +1,63 @@
+"""Prediction matrices of the single-integrator model x(k+1) = x(k) + T u(k) (4.1).
+
+The stacked predictions (2.36) are X(k+1) = P_X x(k) + P_U U(k). Because A = I and
+B = T I act on each axis alike, P_U = kron(M, I_3) with a scalar (Hp, Hu) matrix M.
+The core works with M and with U as an (Hu, 3) array, which is the same thing
+written without the Kronecker products.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def input_to_position(T: float, Hp: int, Hu: int) -> np.ndarray:
+    """Scalar prediction matrix M of shape (Hp, Hu).
+
+    Row t-1 (t = 1..Hp) gives x(k+t|k) - x(k) as a combination of u(k), ..., u(k+Hu-1):
+    T for every input applied before step t, and the last input u(k+Hu-1) is held after
+    the control horizon, so its column holds T * max(0, t - Hu + 1).
+    """
+    if T <= 0 or Hu < 1 or Hp < Hu:
+        raise ValueError(f"need T > 0 and 1 <= Hu <= Hp; got T={T}, Hp={Hp}, Hu={Hu}")
+    t = np.arange(1, Hp + 1)[:, None]  # (Hp, 1)
+    s = np.arange(Hu)[None, :]  # (1, Hu)
+    M = np.where(s <= t - 1, T, 0.0)
+    M[:, Hu - 1] = T * np.maximum(0, t[:, 0] - Hu + 1)
+    return M
+
+
+def stacked_matrices(T: float, Hp: int, Hu: int, dim: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The thesis's P_X (dim*Hp, dim) and P_U (dim*Hp, dim*Hu), step-major ordering.
+
+    Only for tests and documentation: the controller uses :func:`input_to_position`.
+    """
+    M = input_to_position(T, Hp, Hu)
+    eye = np.eye(dim)
+    return np.kron(np.ones((Hp, 1)), eye), np.kron(M, eye)
+
+
+def predict_positions(position_m: np.ndarray, M: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Predicted positions (Hp, 3) from x(k) (3,) and inputs U (Hu, 3)."""
+    return position_m[None, :] + M @ U
+
+
+def hold_plan(U: np.ndarray, Hu: int, shift: int) -> np.ndarray:
+    """Inputs from ``shift`` steps into a plan on, length Hu, last input held.
+
+    U: (L, 3) a plan whose row 0 was applied ``shift`` steps ago -> (Hu, 3).
+    """
+    L = U.shape[0]
+    idx = np.minimum(np.arange(shift, shift + Hu), L - 1)
+    return U[idx]
+
+
+def rollout_plan(position_m: np.ndarray, U: np.ndarray, T: float, age: int, Hp: int) -> np.ndarray:
+    """Positions of a neighbour at k, k+1, ..., k+Hp from its plan.
+
+    position_m (3,) was measured ``age`` ticks ago, when it started applying U (L, 3) (last
+    input held beyond the plan). Returns (Hp+1, 3): row 0 is the estimate at tick k.
+    """
+    steps = hold_plan(U, age + Hp, 0)  # inputs at k-age, ..., k+Hp-1
+    path = position_m[None, :] + T * np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+    return path[age:]

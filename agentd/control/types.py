@@ -1,0 +1,67 @@
+"""Inputs and results of one controller tick."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class NeighborInfo:
+    """What agent i knows of another agent j at this tick.
+
+    ``position_m`` (3,) is j's world-ENU position as j reported it ``age_ticks`` ticks ago
+    (1 when messages arrive one tick late). ``plan_u_m_s`` (L, 3) is the input sequence j
+    planned at that same tick, row 0 being the input it applied then; ``None`` when j sends
+    no plan (decentralized architecture, or an anchor). ``consensus`` marks graph
+    neighbours (j in N_i): they enter i's consensus reference and connectivity terms; all
+    neighbours given are avoided unless the avoidance settings say graph neighbours only.
+    """
+
+    id: str
+    position_m: np.ndarray
+    offset_m: np.ndarray
+    plan_u_m_s: np.ndarray | None = None
+    age_ticks: int = 1
+    consensus: bool = True
+
+
+class SolveStatus(enum.Enum):
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    FALLBACK = "fallback"  #: the solve failed or gave non-finite values: brake to zero
+    UNCONTROLLED = "uncontrolled"  #: an anchor: it never moves
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """Everything one tick of the controller produced.
+
+    command_m_s (3,) is u(k|k), the velocity to send now (world ENU, m/s). plan_u_m_s
+    (Hu, 3) and predicted_m (Hp, 3) are the optimal sequence and the positions it
+    predicts; on a fallback they are the brake plan (zeros) and the current position held.
+    """
+
+    command_m_s: np.ndarray
+    plan_u_m_s: np.ndarray
+    predicted_m: np.ndarray
+    status: SolveStatus
+    solver_status: str  #: OSQP's own status text, or why the solve was not used
+    iterations: int
+    solve_time_s: float  #: OSQP's own run time
+    tick_time_s: float  #: the whole tick: assemble + solve + checks
+    slack_max: float  #: largest slack used on a safety row (0 when all hard rows held)
+    beta: float  #: the tracking weight used this tick
+    consensus_error_m: float  #: ||z_i - q_i(k)|| (or ||z_i - r_i(k)|| on a predefined path)
+    neighbors_used: int  #: neighbours that entered the problem
+    neighbors_dropped: int = 0  #: neighbours left out because all avoidance slots were taken
+
+    @property
+    def fallback(self) -> bool:
+        return self.status is SolveStatus.FALLBACK
+
+    @property
+    def slack_active(self) -> bool:
+        return self.slack_max > 1e-3

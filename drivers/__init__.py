@@ -1,0 +1,1 @@
+"""Output drivers: one module per vehicle interface."""

@@ -1,0 +1,1 @@
+"""Plants, emulators and the batch simulator."""
