@@ -1,0 +1,63 @@
+"""`agentd bench`: per-tick controller latency measured in a live swap of N+1 agents.
+
+The scene is the thesis's polygon swap with N+1 agents (side 4D, each agent to the
+antipodal point), every agent running the real controller with Hp 15, Hu 10, "both"
+avoidance and the distributed cost, so the QP sees moving neighbours, changing
+linearisations and active constraints, not a frozen problem. Every controller tick of
+every agent is timed: the whole tick (assemble + solve + checks) and OSQP's own
+``run_time``.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+
+import numpy as np
+
+from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings
+from agentd.mission import AgentSpec, Mission, SimSettings
+
+
+def bench_mission(neighbors: int, ticks: int) -> Mission:
+    n = neighbors + 1
+    D = 0.5
+    side = 4 * D
+    R = side / (2 * math.sin(math.pi / n)) if n > 2 else side / 2
+    agents = []
+    for k in range(n):
+        ang = 2 * math.pi * k / n
+        start = (R * math.cos(ang), R * math.sin(ang), 1.0)
+        agents.append(AgentSpec(f"b{k:02d}", start, (-start[0], -start[1], 0.0), tuple(f"b{j:02d}" for j in range(n) if j != k), True))
+    mpc = MpcSettings(
+        controller=ControllerSettings(T=0.01, Hp=15, Hu=10, architecture="distributed", beta=100.0, gamma=0.3, u_min=(-5.0,) * 3, u_max=(5.0,) * 3),
+        avoidance=AvoidanceSettings(mode="both", D=D, k_d=10.0),
+    )
+    sim = SimSettings(max_steps=ticks, neighbor_noise_std_m=0.0, formation_tolerance_m=1e-9, seed=0)
+    return Mission("bench", "bench", "agentd bench scene", mpc, tuple(agents), sim, "<bench>")
+
+
+def run_bench(neighbors: int, ticks: int) -> dict:
+    from sim.batch import run_trial
+
+    mission = bench_mission(neighbors, ticks)
+    t0 = time.perf_counter()
+    r = run_trial(mission, seed=0)
+    wall = time.perf_counter() - t0
+    tick = r.tick_time_s.ravel() * 1e3
+    solve = r.solve_time_s.ravel() * 1e3
+    med_tick, med_solve = float(np.median(tick)), float(np.median(solve))
+    return {
+        "neighbors": neighbors,
+        "agents": neighbors + 1,
+        "ticks_per_agent": r.steps,
+        "samples": int(tick.size),
+        "tick_ms": {"median": med_tick, "p99": float(np.percentile(tick, 99)), "max": float(tick.max())},
+        "osqp_run_time_ms": {"median": med_solve, "p99": float(np.percentile(solve, 99))},
+        "tick_to_solve_ratio": med_tick / med_solve if med_solve > 0 else None,
+        "fallbacks": int(r.fallbacks.sum()),
+        "setup": {"Hp": 15, "Hu": 10, "avoidance": "both (average hard + soft)", "architecture": "distributed", "T_s": 0.01},
+        "wall_s": wall,
+        "machine": {"python": platform.python_version(), "processor": platform.machine(), "cpus": __import__("os").cpu_count()},
+    }
