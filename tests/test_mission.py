@@ -74,11 +74,12 @@ def test_chapter_4_missions_share_the_thesis_settings(path):
     c = m.mpc.controller
     assert (c.T, c.Hp, c.Hu, c.Hw) == (0.01, 15, 10, 1)
     assert (c.architecture, c.reference, c.neighbor_prediction) == ("distributed", "local_consensus", "shifted_plan")
-    assert (c.beta, c.gamma) == (1.0, 1e-4)
+    assert c.gamma / (c.beta * c.T**2) == pytest.approx(30.0)  # our tuning: ~50-70 iterations
     assert c.u_min == (-5.0, -5.0, -5.0) and c.u_max == (5.0, 5.0, 5.0)
     assert not c.adaptive_beta.enabled
     a = m.mpc.avoidance
     assert (a.mode, a.D, a.k_d) == ("both", 0.5, 10.0)
+    assert (a.hard_form, a.linearization, a.margin) == ("per_step", "shifted_plan", 0.1)
     assert m.sim == SimSettings(max_steps=m.sim.max_steps, neighbor_noise_std_m=0.02, formation_tolerance_m=0.05, seed=1)
     ids = m.ids
     for agent in m.agents:

@@ -26,6 +26,7 @@ import numpy as np
 from .consensus import ConsensusPath
 from .errors import InvalidSettings, InvalidState
 from .prediction import hold_plan, input_to_position, rollout_plan
+from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import OsqpQp, Pattern
 from .settings import MpcSettings
 from .types import ControlResult, NeighborInfo, SolveStatus
@@ -110,7 +111,7 @@ class AgentController:
         # ---- P: the U block, dense upper triangle when x-y coupling can appear
         P = Pattern(n, n)
         iu, ju = np.triu_indices(nU)
-        dense = av.quadratic or cn.soft
+        dense = av.quadratic or (cn.soft and cn.quadratic)
         if not dense:
             keep = (iu % 3) == (ju % 3)
             iu, ju = iu[keep], ju[keep]
@@ -252,20 +253,17 @@ class AgentController:
                 h2 = np.einsum("jtc,jtc->j", a, a) / Hp
                 Mta = np.einsum("ts,jtc->jsc", M, a)  # (J, Hu, 2): M' a per target
                 if av.soft and av.k_d > 0:
-                    h = np.sqrt(h2)
-                    h_eff = np.maximum(h, Ds + av.gain_eps)
-                    k_rho = np.minimum(2.0 * av.k_d / (Hp * h_eff * (h_eff - Ds) ** 3), av.gain_cap)
-                    f[:, _XY] -= np.einsum("j,jsc->sc", k_rho, Mta)
+                    pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap)
+                    f[:, _XY] += pen.grad
                     if av.quadratic:
-                        cq = k_rho / (Hp * h_eff) * (1.0 / h_eff + 3.0 / (h_eff - Ds))
                         for j in range(len(targets)):
                             g = np.zeros((Hu, 3))
-                            g[:, _XY] = Mta[j]
-                            quad_terms.append((float(cq[j]), g))
+                            g[:, _XY] = pen.Mta[j]
+                            quad_terms.append((float(pen.rank_one[j]), g))
                 if av.hard:
                     self._fill_avoidance_rows(a, Mta, h2, Ds, own, Ot, U0, slot)
-        elif self._n_av:
-            self._clear_rows(self._row_av, self._n_av)
+            elif self._n_av:
+                self._clear_rows(self._row_av, self._n_av)
 
         # ---- connectivity with graph neighbours (3D)
         cn = s.connectivity
@@ -277,14 +275,11 @@ class AgentController:
                 h2 = np.einsum("jtc,jtc->j", a, a) / Hp
                 Mta = np.einsum("ts,jtc->jsc", M, a)  # (J, Hu, 3)
                 if cn.soft and cn.k_c > 0:
-                    h = np.sqrt(h2)
-                    h_eff = np.clip(h, cn.gain_eps, cn.E - cn.gain_eps)
-                    k_tau = np.maximum(2.0 * cn.k_c / (Hp * h_eff * (h_eff - cn.E) ** 3), -cn.gain_cap)
-                    f -= np.einsum("j,jsc->sc", k_tau, Mta)
-                    cq = k_tau / (Hp * h_eff) * (1.0 / h_eff + 3.0 / (h_eff - cn.E))
-                    for j in range(len(cn_idx)):
-                        if cq[j] > 0:
-                            quad_terms.append((float(cq[j]), Mta[j]))
+                    pen = connectivity_penalty(M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap)
+                    f += pen.grad
+                    for j in range(len(cn_idx) if cn.quadratic else 0):
+                        if pen.rank_one[j] > 0:
+                            quad_terms.append((float(pen.rank_one[j]), pen.Mta[j]))
                 if cn.hard:
                     self._fill_connectivity_rows(Mta, h2, U0)
             elif cn.hard:

@@ -141,9 +141,9 @@ class AvoidanceSettings:
 
     mode: Mode = "both"  #: none | hard (linearised constraint) | soft (penalty) | both
     D: float = 0.5  #: safety distance (m) between agent centres; to an obstacle's surface
-    hard_form: HardForm = "average"  #: one row per target averaged over Hp (thesis) or one per step
+    hard_form: HardForm = "per_step"  #: one row per target and step, or one averaged over Hp (thesis)
     hard_shape: HardShape = "squared"  #: thesis's linearised squared distance, or tangent half-space
-    linearization: Linearization = "zero"  #: linearise at U = 0 (thesis) or the shifted previous plan
+    linearization: Linearization = "shifted_plan"  #: linearise at the shifted previous plan, or U = 0 (thesis)
     k_d: float = 10.0  #: soft penalty gain (thesis k_d)
     quadratic: bool = False  #: add the PSD rank-one part of the penalty's Hessian (4.14/4.34)
     gain_eps: float = 0.02  #: distance (m) below which d - D is clamped for the soft gain
@@ -179,6 +179,7 @@ class ConnectivitySettings:
     mode: Mode = "none"  #: none | hard | soft | both
     E: float = 2.25  #: maximum distance (m) between graph neighbours
     k_c: float = 1.0  #: soft penalty gain (thesis k_c)
+    quadratic: bool = False  #: add the PSD rank-one part of the penalty's Hessian (4.19/4.39)
     gain_eps: float = 0.02  #: distance (m) below which E - d is clamped for the soft gain
     gain_cap: float = 1e4  #: cap on |k_tau|
 

@@ -28,8 +28,8 @@ HEADER = """\
 # Values from the thesis: side = 4 D, reference = local consensus, hard + soft avoidance.
 # The thesis does not list the parameters of this run; we reuse those it gives for its
 # chapter 4 / 5.1 formation runs: T = 0.01, Hp = 15, Hu = 10, D = 0.5, k_d = 10, inputs in
-# (-5, 5); Hw = 1 as in its derivations. Our choices: the height, beta and gamma (TUNE), the
-# noise level (TUNE), the formation tolerance, the step budget (2000), the seed, neighbour
+# (-5, 5); Hw = 1 as in its derivations. Our choices: the height, beta and gamma, the
+# noise level, the formation tolerance, the step budget (2000), the seed, neighbour
 # prediction = shifted plan, the architecture (distributed; the thesis shows both).
 """
 
@@ -46,8 +46,8 @@ Hw = 1
 architecture = "distributed"
 reference = "local_consensus"
 neighbor_prediction = "shifted_plan"
-beta = 1.0      # TUNE
-gamma = 1e-4    # TUNE
+beta = 300.0    # our choice: gamma / (beta T^2) = 30 gives about the thesis's 50-70 iterations
+gamma = 0.9
 u_min = -5.0    # m/s, every axis
 u_max = 5.0
 
@@ -55,10 +55,13 @@ u_max = 5.0
 mode = "both"
 D = {D}
 k_d = 10.0
+hard_form = "per_step"          # measured: the thesis's "average" lets distributed agents collide
+linearization = "shifted_plan"  # measured: linearising at U = 0 fails against moving neighbours
+margin = 0.1                    # m kept beyond D inside the controller for noise and delay
 
 [sim]
 max_steps = 2000
-neighbor_noise_std_m = 0.02   # TUNE
+neighbor_noise_std_m = 0.02   # our choice (the thesis gives no level)
 formation_tolerance_m = 0.05
 seed = 1
 
