@@ -161,7 +161,7 @@ def test_bebop_mission_has_an_anchor_and_the_thesis_graph():
     assert [a.controlled for a in m.agents] == [True, True, False]
     assert [a.listens_to for a in m.agents] == [("a2", "a3"), ("a1", "a3"), ()]
     assert m.listens_to_indices == ((1, 2), (0, 2), ())
-    assert m.sim.neighbor_noise_std_m == 0.0 and m.sim.max_steps == 1500
+    assert m.sim.neighbor_noise_std_m == 0.0 and m.sim.max_steps == 2000
     for a in m.agents:  # everybody starts inside the room
         assert all(lo < v < hi for lo, v, hi in zip(ws.min_m, a.start_m, ws.max_m))
 
