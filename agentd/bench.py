@@ -57,7 +57,13 @@ def run_bench(neighbors: int, ticks: int) -> dict:
         "osqp_run_time_ms": {"median": med_solve, "p99": float(np.percentile(solve, 99))},
         "tick_to_solve_ratio": med_tick / med_solve if med_solve > 0 else None,
         "fallbacks": int(r.fallbacks.sum()),
-        "setup": {"Hp": 15, "Hu": 10, "avoidance": "both (average hard + soft)", "architecture": "distributed", "T_s": 0.01},
+        "setup": {
+            "Hp": 15,
+            "Hu": 10,
+            "architecture": "distributed",
+            "T_s": mission.mpc.controller.T,
+            "avoidance": {k: getattr(mission.mpc.avoidance, k) for k in ("mode", "hard_form", "hard_steps", "hard_shape", "linearization", "margin")},
+        },
         "wall_s": wall,
         "machine": {"python": platform.python_version(), "processor": platform.machine(), "cpus": __import__("os").cpu_count()},
     }

@@ -53,12 +53,27 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("--trials must be >= 1")
     if args.jobs is not None and args.jobs < 1:
         raise UsageError("--jobs must be >= 1")
+    if args.seed is not None and args.seed < 0:
+        raise UsageError("--seed must be >= 0")
+    if args.settle_steps < 0:
+        raise UsageError("--settle-steps must be >= 0")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out}: exists and is not a directory")
     mission = load_mission(args.mission, args.set or ())
     seed = mission.sim.seed if args.seed is None else args.seed
     t0 = time.perf_counter()
     result = None
     if args.trials == 1:
-        result = run_trial(mission, seed, settle_steps=args.settle_steps)
+        from tqdm import tqdm
+
+        with tqdm(total=mission.sim.max_steps, desc=mission.name, unit="step", file=sys.stderr, disable=args.quiet, leave=False) as bar:
+
+            def on_step(k: int, err: float) -> None:
+                bar.update()
+                if k % 20 == 0:
+                    bar.set_postfix(formation_error_m=f"{err:.3f}")
+
+            result = run_trial(mission, seed, settle_steps=args.settle_steps, on_step=on_step)
         summaries = [trial_summary(result, seed)]
     else:
         summaries = run_trials(mission, args.trials, seed, args.jobs, progress=not args.quiet)
@@ -135,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (MissionError, UsageError, ControlError) as e:
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an output path that cannot be written, a full disk
+        print(f"agentd {args.command}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"agentd {args.command}: interrupted", file=sys.stderr)

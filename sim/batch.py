@@ -10,6 +10,7 @@ the mission says graph neighbours only.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,9 +51,17 @@ class _Message:
     plan_u_m_s: np.ndarray | None
 
 
-def run_trial(mission: Mission, seed: int, *, settle_steps: int = 0, tau_s: float = 0.0) -> TrialResult:
+def run_trial(
+    mission: Mission,
+    seed: int,
+    *,
+    settle_steps: int = 0,
+    tau_s: float = 0.0,
+    on_step: Callable[[int, float], None] | None = None,
+) -> TrialResult:
     """Fly the mission once. Stops ``settle_steps`` after the formation is first reached,
-    or after ``mission.sim.max_steps`` steps."""
+    or after ``mission.sim.max_steps`` steps. ``on_step(k, formation_error_m)`` is called
+    after every step (for a progress bar)."""
     rng = np.random.default_rng(seed)
     agents = mission.agents
     n = len(agents)
@@ -119,7 +128,10 @@ def run_trial(mission: Mission, seed: int, *, settle_steps: int = 0, tau_s: floa
             pos[k + 1, i] = plants[i].position_m
         inbox, ages = outbox, 1
         k += 1
-        if reached is None and formation_errors(pos[k : k + 1], offsets)[0] <= tol:
+        err = formation_errors(pos[k : k + 1], offsets)[0]
+        if on_step is not None:
+            on_step(k, float(err))
+        if reached is None and err <= tol:
             reached = k
             stop_at = min(K, k + settle_steps)
 

@@ -32,13 +32,15 @@ from .settings import MpcSettings
 from .types import ControlResult, NeighborInfo, SolveStatus
 
 _XY = slice(0, 2)
+SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
+QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
 
 
 def _finite_vec(name: str, v, shape: tuple[int, ...]) -> np.ndarray:
     a = np.asarray(v, dtype=float)
     if a.shape != shape:
         raise InvalidState(f"{name} must have shape {shape}; got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not math.isfinite(a.sum()):  # NaN and inf propagate through the sum
         raise InvalidState(f"{name} must be finite; got {a.tolist()}")
     return a
 
@@ -70,6 +72,7 @@ class AgentController:
         self.path, self.agent_index = path, agent_index
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
         self.M = input_to_position(c.T, c.Hp, c.Hu)  # (Hp, Hu)
+        self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
         self.window = np.zeros(c.Hp)
         self.window[c.Hw - 1 :] = 1.0
         self.max_neighbors = max(0, int(max_neighbors))
@@ -86,7 +89,13 @@ class AgentController:
         nU = 3 * Hu
         av, cn, ws = s.avoidance, s.connectivity, s.workspace
         self._n_targets = self.max_neighbors + len(self.obstacles)
-        self._av_per = Hp if av.hard_form == "per_step" else 1
+        if av.hard_form == "per_step":
+            n = Hp if av.hard_steps == 0 else min(av.hard_steps, Hp)
+            # geometrically spaced steps, always including the first and the last
+            self._av_steps = np.unique(np.round(np.geomspace(1, Hp, n)).astype(int) - 1)
+        else:
+            self._av_steps = np.arange(Hp)
+        self._av_per = len(self._av_steps) if av.hard_form == "per_step" else 1
         self._n_av = self._n_targets * self._av_per if av.hard else 0
         self._n_cn = self.max_neighbors if cn.hard else 0
         # workspace rows: (step t, axis a, side +-1) for finite bounds
@@ -117,6 +126,10 @@ class AgentController:
             iu, ju = iu[keep], ju[keep]
         self._P_slice = P.add(iu, ju)
         self._P_idx = (iu, ju)
+        self._P_si, self._P_sj, self._P_same = iu // 3, ju // 3, ((iu % 3) == (ju % 3)).astype(float)
+        # a small quadratic on every slack: the exact L1 penalty stays in charge, and ADMM
+        # converges far better than on the bare linear (LP-like) slack cost
+        self._P_slack = P.add(nU + np.arange(n_slack), nU + np.arange(n_slack))
         self._P_pattern = P
 
         # ---- A
@@ -159,6 +172,7 @@ class AgentController:
         Av[self._A_ws] = ws_vals
         self._A_vals = Av
         self._P_vals = np.zeros(P.nnz)
+        self._P_vals[self._P_slack] = SLACK_QUADRATIC
         self._l = np.full(m, -np.inf)
         self._u = np.full(m, np.inf)
         self._l[:nU], self._u[:nU] = self._u_min, self._u_max
@@ -166,13 +180,34 @@ class AgentController:
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
-        self._last_P_key: tuple | None = None
+        self._scale = 1.0
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
         """Forget the previous plan (after a fallback, a restart or a formation change)."""
         self._prev_plan = np.zeros((self.Hu, 3))
         self._prev_x = None
+
+    def qp_matrices(self) -> dict[str, np.ndarray]:
+        """The last QP as dense arrays, for inspection and tests.
+
+        ``H`` (3Hu, 3Hu) and ``f`` (3Hu,) are the cost of U in the thesis's convention
+        (unnormalised); ``P``, ``q``, ``A``, ``l``, ``u`` are what OSQP was given (the
+        objective scaled by ``scale``), over x = [vec(U); slacks].
+        """
+        P_upper = self._P_pattern.matrix(self._P_vals).toarray()
+        P = P_upper + np.triu(P_upper, 1).T
+        nU = self.nU
+        return {
+            "H": P[:nU, :nU] / self._scale,
+            "f": self._q[:nU] / self._scale,
+            "P": P,
+            "q": self._q.copy(),
+            "A": self._A_pattern.matrix(self._A_vals).toarray(),
+            "l": self._l.copy(),
+            "u": self._u.copy(),
+            "scale": np.array(self._scale),
+        }
 
     def set_offset(self, offset_m: Sequence[float]) -> None:
         self.offset_m = _finite_vec("offset_m", offset_m, (3,))
@@ -250,8 +285,8 @@ class AgentController:
                 Ot = np.stack(targets)  # (J, Hp, 2)
                 Ds = np.asarray(safe)  # (J,)
                 a = own[None, :, _XY] - Ot  # (J, Hp, 2)
-                h2 = np.einsum("jtc,jtc->j", a, a) / Hp
-                Mta = np.einsum("ts,jtc->jsc", M, a)  # (J, Hu, 2): M' a per target
+                h2 = (a * a).sum(axis=(1, 2)) / Hp
+                Mta = self._Mt @ a  # (J, Hu, 2): M' a per target
                 if av.soft and av.k_d > 0:
                     pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap)
                     f[:, _XY] += pen.grad
@@ -272,8 +307,8 @@ class AgentController:
             if cn_idx:
                 Xj = np.stack([futures[i][1:] for i in cn_idx])  # (J, Hp, 3)
                 a = own[None] - Xj
-                h2 = np.einsum("jtc,jtc->j", a, a) / Hp
-                Mta = np.einsum("ts,jtc->jsc", M, a)  # (J, Hu, 3)
+                h2 = (a * a).sum(axis=(1, 2)) / Hp
+                Mta = self._Mt @ a  # (J, Hu, 3)
                 if cn.soft and cn.k_c > 0:
                     pen = connectivity_penalty(M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap)
                     f += pen.grad
@@ -301,17 +336,25 @@ class AgentController:
         H_full_needed = bool(quad_terms)
         if H_full_needed:
             H = np.kron(H_axis, np.eye(3))
+            # Each rank-one term is capped at QUAD_CAP times the tracking Hessian's mean
+            # diagonal: near D or E its coefficient diverges and would wreck OSQP's conditioning.
+            limit = QUAD_CAP * float(np.trace(H_axis)) / Hu
             for coef, g in quad_terms:
                 gv = g.ravel()
-                H += coef * np.outer(gv, gv)
+                g2 = float(gv @ gv)
+                if g2 > 0:
+                    H += min(coef, limit / g2) * np.outer(gv, gv)
             P_vals = H[iu, ju]
         else:
-            same_axis = (iu % 3) == (ju % 3)
-            P_vals = np.where(same_axis, H_axis[iu // 3, ju // 3], 0.0)
+            P_vals = H_axis[self._P_si, self._P_sj] * self._P_same
         # Normalise the objective so its Hessian has unit mean diagonal: OSQP converges
         # better, and the slack weight is then relative to the cost's own scale.
-        scale = 1.0 / max(float(np.mean(np.diag(H_axis))), 1e-12)
-        update_P = self._last_P_vals_differ(P_vals * scale)
+        scale = Hu / max(float(np.trace(H_axis)), 1e-12)
+        self._scale = scale
+        P_all = np.empty(self._P_pattern.nnz)
+        P_all[self._P_slice] = P_vals * scale
+        P_all[self._P_slack] = SLACK_QUADRATIC
+        update_P = self._last_P_vals_differ(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
         x0 = np.concatenate([hold_plan(self._prev_plan, Hu, 1).ravel(), np.zeros(self.n_slack)])
@@ -320,42 +363,48 @@ class AgentController:
 
     # ------------------------------------------------------------------ rows
     def _fill_avoidance_rows(self, a, Mta, h2, Ds, own, Ot, U0, slot) -> None:
-        """Linearised hard avoidance rows, written in place (see math-notes)."""
+        """Linearised hard avoidance rows for every target at once, written in place.
+
+        a (J, Hp, 2) = own predicted positions at U0 minus target positions; Mta (J, Hu, 2)
+        = M'a; h2 (J,) mean squared distance; Ds (J,) safety distance per target.
+        squared: h^2(U0) + grad h^2 (U - U0) >= D^2 (thesis 4.10 / 4.31; per step: 4.4 / 4.28)
+        tangent: n_t'(p_t(U) - o_t) >= D with n_t = a_t / ||a_t|| (math-notes), averaged or per step.
+        """
         av, Hp, Hu, M = self.settings.avoidance, self.Hp, self.Hu, self.M
-        per = self._av_per
-        vals = self._A_vals[self._A_av].reshape(self._n_av, 2 * Hu + 1)
-        vals[:, : 2 * Hu] = 0.0
-        vals[:, 2 * Hu] = 1.0
-        lo = np.full(self._n_av, -np.inf)
+        per, steps = self._av_per, self._av_steps
         U0xy = U0[:, _XY]
-        for j, sl in enumerate(slot):
-            rows = slice(sl * per, (sl + 1) * per)
-            if av.hard_shape == "squared":
-                if per == 1:
-                    G = (2.0 / Hp) * Mta[j]  # (Hu, 2)
-                    vals[rows, : 2 * Hu] = G.ravel()
-                    lo[rows] = Ds[j] ** 2 - h2[j] + np.sum(G * U0xy)
-                else:
-                    G = 2.0 * M[:, :, None] * a[j][:, None, :]  # (Hp, Hu, 2)
-                    vals[rows, : 2 * Hu] = G.reshape(Hp, -1)
-                    lo[rows] = Ds[j] ** 2 - np.einsum("tc,tc->t", a[j], a[j]) + np.einsum("tsc,sc->t", G, U0xy)
-            else:  # tangent half-spaces n_t'(p_t - o_t) >= D
-                norm = np.linalg.norm(a[j], axis=1, keepdims=True)
-                nvec = np.where(norm > 1e-9, a[j] / np.maximum(norm, 1e-9), np.array([1.0, 0.0]))  # (Hp, 2)
-                base = np.einsum("tc,tc->t", nvec, own[:, _XY] - Ot[j]) - np.einsum("tsc,sc->t", M[:, :, None] * nvec[:, None, :], U0xy)
-                G = M[:, :, None] * nvec[:, None, :]  # (Hp, Hu, 2)
-                if per == 1:
-                    vals[rows, : 2 * Hu] = G.mean(axis=0).ravel()
-                    lo[rows] = Ds[j] - base.mean()
-                else:
-                    vals[rows, : 2 * Hu] = G.reshape(Hp, -1)
-                    lo[rows] = Ds[j] - base
+        if av.hard_shape == "squared":
+            if per == 1 and av.hard_form == "average":
+                G = ((2.0 / Hp) * Mta)[:, None]  # (J, 1, Hu, 2)
+                lo = (Ds**2 - h2 + (G[:, 0] * U0xy).sum(axis=(1, 2)))[:, None]
+            else:
+                a_s = a[:, steps]  # (J, S, 2)
+                G = 2.0 * M[steps][None, :, :, None] * a_s[:, :, None, :]  # (J, S, Hu, 2)
+                lo = Ds[:, None] ** 2 - (a_s * a_s).sum(axis=2) + (G * U0xy).sum(axis=(2, 3))
+        else:
+            norm = np.linalg.norm(a, axis=2, keepdims=True)
+            nvec = np.where(norm > 1e-9, a / np.maximum(norm, 1e-9), np.array([1.0, 0.0]))  # (J, Hp, 2)
+            G_all = M[None, :, :, None] * nvec[:, :, None, :]  # (J, Hp, Hu, 2)
+            base = (nvec * (own[None, :, _XY] - Ot)).sum(axis=2) - (G_all * U0xy).sum(axis=(2, 3))
+            if per == 1 and av.hard_form == "average":
+                G = G_all.mean(axis=1, keepdims=True)
+                lo = Ds[:, None] - base.mean(axis=1, keepdims=True)
+            else:
+                G = G_all[:, steps]
+                lo = Ds[:, None] - base[:, steps]
+        G = G.reshape(G.shape[0], per, 2 * Hu)
         # Scale every row to a unit-norm gradient: the constraint is unchanged, and its
         # slack (and so the exact penalty's weight) is in comparable units on every row.
-        norms = np.linalg.norm(vals[:, : 2 * Hu], axis=1)
+        norms = np.linalg.norm(G, axis=2)
         inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
-        vals[:, : 2 * Hu] *= inv[:, None]
-        lo = lo * inv
+        vals = self._A_vals[self._A_av].reshape(self._n_targets, per, 2 * Hu + 1)
+        vals[:, :, : 2 * Hu] = 0.0
+        vals[:, :, 2 * Hu] = 1.0
+        lo_all = np.full((self._n_targets, per), -np.inf)
+        idx = np.asarray(slot)
+        vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
+        lo_all[idx] = lo * inv
+        lo = lo_all.ravel()
         self._A_vals[self._A_av] = vals.ravel()
         r0 = self._row_av
         self._l[r0 : r0 + self._n_av] = lo
@@ -400,7 +449,7 @@ class AgentController:
             plan = np.asarray(nb.plan_u_m_s, dtype=float)
             if plan.ndim != 2 or plan.shape[1] != 3 or plan.shape[0] < 1:
                 raise InvalidState(f"neighbour {nb.id} plan_u_m_s must have shape (L, 3); got {plan.shape}")
-            if not np.all(np.isfinite(plan)):
+            if not math.isfinite(plan.sum()):
                 raise InvalidState(f"neighbour {nb.id} plan_u_m_s must be finite")
         age = int(nb.age_ticks)
         if age < 0:
@@ -409,15 +458,15 @@ class AgentController:
 
     def _finish(self, sol, x, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller
-        ok = sol.x is not None and (sol.status_val == 1 or (sol.status_val == 2 and c.solver.accept_inaccurate))
+        ok = sol.x is not None and (sol.status_val != 2 or c.solver.accept_inaccurate)
         if ok:
             U = sol.x[: self.nU].reshape(self.Hu, 3)
-            U = np.clip(U, np.asarray(c.u_min), np.asarray(c.u_max))
+            U = np.minimum(np.maximum(U, self._u_min[:3]), self._u_max[:3])
             slack = sol.x[self.nU :]
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             self._prev_plan = U
-            reason = sol.status
+            reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
         else:
             U = np.zeros((self.Hu, 3))
             U = np.clip(U, np.asarray(c.u_min), np.asarray(c.u_max))

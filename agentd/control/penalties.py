@@ -34,15 +34,15 @@ def _terms(M: np.ndarray, a: np.ndarray, h_eff: np.ndarray, limit: np.ndarray, k
     Hp = M.shape[0]
     gain = 2.0 * k / (Hp * h_eff * (h_eff - limit) ** 3)
     gain = np.clip(gain, -cap, cap)
-    Mta = np.einsum("ts,jtc->jsc", M, a)
-    grad = -np.einsum("j,jsc->sc", gain, Mta)
+    Mta = M.T @ a  # (J, Hu, C)
+    grad = -np.tensordot(gain, Mta, axes=1)
     coef = gain / (Hp * h_eff) * (1.0 / h_eff + 3.0 / (h_eff - limit))
     return PenaltyTerms(grad, gain, np.maximum(coef, 0.0), Mta)
 
 
 def mean_distance(a: np.ndarray) -> np.ndarray:
     """h = sqrt(||a_j||^2 / Hp) for a (J, Hp, C) -> (J,)."""
-    return np.sqrt(np.einsum("jtc,jtc->j", a, a) / a.shape[1])
+    return np.sqrt((a * a).sum(axis=(1, 2)) / a.shape[1])
 
 
 def avoidance_penalty(M: np.ndarray, a: np.ndarray, D: np.ndarray, k_d: float, eps: float, cap: float) -> PenaltyTerms:

@@ -73,9 +73,11 @@ class QpSolution:
     status: str
     iterations: int
     run_time_s: float
+    primal_residual: float = float("nan")
 
 
 _ACCEPTED = {1: "solved", 2: "solved inaccurate"}
+_LIMITS = {7: "maximum iterations reached", 8: "run time limit reached"}
 
 
 class OsqpQp:
@@ -122,6 +124,8 @@ class OsqpQp:
                 eps_rel=s.eps_rel,
                 max_iter=s.max_iter,
                 check_termination=s.check_termination,
+                rho=s.rho,
+                alpha=s.alpha,
                 time_limit=s.time_limit_s if s.time_limit_s > 0 else 1e10,
             )
         else:
@@ -135,7 +139,9 @@ class OsqpQp:
             self._solver.warm_start(x=x0)
         r = self._solver.solve(raise_error=False)
         status_val = int(r.info.status_val)
+        pri = float(r.info.prim_res)
         x = None
-        if status_val in _ACCEPTED and r.x is not None and np.all(np.isfinite(r.x)):
+        usable = status_val in _ACCEPTED or (status_val in _LIMITS and pri <= self._settings.accept_residual)
+        if usable and r.x is not None and np.all(np.isfinite(r.x)):
             x = np.array(r.x)
-        return QpSolution(x, status_val, str(r.info.status), int(r.info.iter), float(r.info.run_time))
+        return QpSolution(x, status_val, str(r.info.status), int(r.info.iter), float(r.info.run_time), pri)

@@ -80,9 +80,12 @@ class SolverSettings:
     eps_rel: float = 1e-4  #: OSQP relative tolerance
     max_iter: int = 4000  #: OSQP iteration limit per solve
     check_termination: int = 5  #: OSQP checks convergence every this many iterations
+    rho: float = 0.1  #: OSQP's initial ADMM step (adapted during the solve)
+    alpha: float = 1.6  #: OSQP's relaxation parameter, in (0, 2)
     time_limit_s: float = 0.0  #: OSQP wall-clock limit per solve (s); 0 = none
     slack_weight: float = 1e3  #: L1 penalty per unit of slack (rows and cost are normalised)
     accept_inaccurate: bool = True  #: use a "solved inaccurate" result instead of braking
+    accept_residual: float = 1e-2  #: use an iteration/time-limited iterate whose primal residual is below this (normalised rows, ~m); else brake
 
     def __post_init__(self) -> None:
         _positive("controller.solver.eps_abs", self.eps_abs)
@@ -91,8 +94,12 @@ class SolverSettings:
             raise InvalidSettings("controller.solver.max_iter", "must be >= 1")
         if self.check_termination < 1:
             raise InvalidSettings("controller.solver.check_termination", "must be >= 1")
+        _positive("controller.solver.rho", self.rho)
+        if not 0 < self.alpha < 2:
+            raise InvalidSettings("controller.solver.alpha", f"must be in (0, 2); got {self.alpha!r}")
         _positive("controller.solver.time_limit_s", self.time_limit_s, allow_zero=True)
         _positive("controller.solver.slack_weight", self.slack_weight)
+        _positive("controller.solver.accept_residual", self.accept_residual, allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -142,6 +149,7 @@ class AvoidanceSettings:
     mode: Mode = "both"  #: none | hard (linearised constraint) | soft (penalty) | both
     D: float = 0.5  #: safety distance (m) between agent centres; to an obstacle's surface
     hard_form: HardForm = "per_step"  #: one row per target and step, or one averaged over Hp (thesis)
+    hard_steps: int = 0  #: per_step only: rows at this many horizon steps (geometric spacing); 0 = all Hp
     hard_shape: HardShape = "squared"  #: thesis's linearised squared distance, or tangent half-space
     linearization: Linearization = "shifted_plan"  #: linearise at the shifted previous plan, or U = 0 (thesis)
     k_d: float = 10.0  #: soft penalty gain (thesis k_d)
@@ -155,6 +163,8 @@ class AvoidanceSettings:
         _choice("avoidance.mode", self.mode, ("none", "hard", "soft", "both"))
         _positive("avoidance.D", self.D)
         _choice("avoidance.hard_form", self.hard_form, ("average", "per_step"))
+        if not isinstance(self.hard_steps, int) or isinstance(self.hard_steps, bool) or self.hard_steps < 0:
+            raise InvalidSettings("avoidance.hard_steps", f"must be an integer >= 0; got {self.hard_steps!r}")
         _choice("avoidance.hard_shape", self.hard_shape, ("squared", "tangent"))
         _choice("avoidance.linearization", self.linearization, ("zero", "shifted_plan"))
         _positive("avoidance.k_d", self.k_d, allow_zero=True)

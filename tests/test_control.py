@@ -1,0 +1,431 @@
+"""The control core against known answers: brute-force rollouts, the thesis's closed
+forms, finite differences, and properties over random states."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agentd.control.consensus import ConsensusPath, euler_consensus_stable
+from agentd.control.errors import InvalidSettings, InvalidState
+from agentd.control.mpc import AgentController, uncontrolled_result
+from agentd.control.penalties import avoidance_penalty, connectivity_penalty
+from agentd.control.prediction import input_to_position, rollout_plan, stacked_matrices
+from agentd.control.settings import (
+    AdaptiveBeta,
+    AvoidanceSettings,
+    ConnectivitySettings,
+    ControllerSettings,
+    MpcSettings,
+    Obstacle,
+    SolverSettings,
+    Workspace,
+)
+from agentd.control.types import NeighborInfo, SolveStatus
+
+TIGHT = SolverSettings(eps_abs=1e-9, eps_rel=1e-9, max_iter=100_000, check_termination=1)
+
+
+def brute_force_PU(T: float, Hp: int, Hu: int) -> np.ndarray:
+    """P_U (3Hp, 3Hu) by simulating x(k+1) = x(k) + T u(k) for each unit input."""
+    cols = []
+    for s in range(Hu):
+        for a in range(3):
+            U = np.zeros((Hu, 3))
+            U[s, a] = 1.0
+            x, col = np.zeros(3), []
+            for t in range(Hp):
+                x = x + T * U[min(t, Hu - 1)]
+                col.append(x.copy())
+            cols.append(np.concatenate(col))
+    return np.array(cols).T
+
+
+# ---------------------------------------------------------------- prediction
+@pytest.mark.parametrize("T,Hp,Hu", [(0.1, 15, 10), (0.01, 5, 5), (0.2, 8, 1), (1.0, 3, 2)])
+def test_PU_matches_a_brute_force_rollout(T, Hp, Hu):
+    P_X, P_U = stacked_matrices(T, Hp, Hu)
+    np.testing.assert_allclose(P_U, brute_force_PU(T, Hp, Hu), atol=1e-12)
+    np.testing.assert_allclose(P_X, np.kron(np.ones((Hp, 1)), np.eye(3)))
+    M = input_to_position(T, Hp, Hu)
+    assert M.shape == (Hp, Hu)
+    # the last column holds the input after the control horizon: T * max(0, t - Hu + 1)
+    np.testing.assert_allclose(M[:, -1], T * np.maximum(0, np.arange(1, Hp + 1) - Hu + 1))
+
+
+def test_bad_horizons_are_rejected():
+    with pytest.raises(ValueError):
+        input_to_position(0.1, 5, 6)
+    with pytest.raises(InvalidSettings, match="controller.Hu"):
+        ControllerSettings(Hp=5, Hu=6)
+    with pytest.raises(InvalidSettings, match="controller.Hw"):
+        ControllerSettings(Hp=5, Hu=3, Hw=6)
+    with pytest.raises(InvalidSettings, match="controller.T"):
+        ControllerSettings(T=-0.1)
+
+
+def test_neighbour_rollout_shifts_its_plan_and_holds_the_last_input():
+    T = 0.1
+    plan = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])  # (L=3, 3)
+    p = np.array([0.0, 0.0, 0.0])
+    path = rollout_plan(p, plan, T, age=1, Hp=4)  # rows k..k+4, position was measured at k-1
+    expected = [[0.1, 0, 0], [0.1, 0.1, 0], [0.1, 0.1, 0.1], [0.1, 0.1, 0.2], [0.1, 0.1, 0.3]]
+    np.testing.assert_allclose(path, expected, atol=1e-12)
+    np.testing.assert_allclose(rollout_plan(p, plan, T, age=0, Hp=2), [[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0]])
+
+
+# ---------------------------------------------------------------- closed-form optimum
+def thesis_cost(s: MpcSettings, x, d, nbrs, *, distributed: bool):
+    """H and f of the thesis's formulas (2.40-2.45, 4.21-4.25), built from the stacked matrices."""
+    c = s.controller
+    P_U = brute_force_PU(c.T, c.Hp, c.Hu)
+    P_X = np.kron(np.ones((c.Hp, 1)), np.eye(3))
+    q_w = np.zeros(c.Hp)
+    q_w[c.Hw - 1 :] = c.beta
+    Q = np.kron(np.diag(q_w), np.eye(3))
+    C = c.gamma * np.eye(3 * c.Hu)
+    z = x - d
+    n = len(nbrs)
+    if distributed:
+        Zsum = np.zeros(3 * c.Hp)
+        for p, dj, u in nbrs:  # thesis (4.24): one communicated input held over the horizon
+            Zsum += P_X @ (p - dj) + P_U @ np.tile(u, c.Hu)
+        A = (Zsum + P_X @ z) / (n + 1)
+        B = P_U / (n + 1)
+        H = 2 * ((P_U - B).T @ Q @ (P_U - B) + C)
+        f = 2 * (P_U - B).T @ Q @ (P_X @ z - A)
+    else:
+        q = (z + sum(p - dj for p, dj, _ in nbrs)) / (n + 1)
+        H = 2 * (P_U.T @ Q @ P_U + C)
+        f = 2 * P_U.T @ Q @ (P_X @ z - np.tile(q, c.Hp))
+    return H, f
+
+
+@pytest.mark.parametrize("arch", ["decentralized", "distributed"])
+@pytest.mark.parametrize("Hw", [1, 4])
+def test_unconstrained_optimum_is_the_closed_form(arch, Hw):
+    rng = np.random.default_rng(3)
+    s = MpcSettings(
+        controller=ControllerSettings(
+            T=0.1, Hp=12, Hu=6, Hw=Hw, architecture=arch, neighbor_prediction="constant_input",
+            beta=2.0, gamma=0.5, u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT,
+        ),
+        avoidance=AvoidanceSettings(mode="none"),
+    )
+    x, d = rng.normal(size=3), rng.normal(size=3)
+    raw = [(rng.normal(size=3) * 3, rng.normal(size=3), rng.normal(size=3)) for _ in range(3)]
+    nbrs = [NeighborInfo(f"n{i}", p, dj, u[None, :], age_ticks=0) for i, (p, dj, u) in enumerate(raw)]
+    ctl = AgentController(s, "me", d, 3)
+    res = ctl.step(0, x, nbrs)
+    H, f = thesis_cost(s, x, d, raw, distributed=arch == "distributed")
+    qp = ctl.qp_matrices()
+    np.testing.assert_allclose(qp["H"], H, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(qp["f"], f, rtol=1e-9, atol=1e-12)
+    U_star = -np.linalg.solve(H, f)
+    assert res.status is SolveStatus.SOLVED
+    np.testing.assert_allclose(res.plan_u_m_s.ravel(), U_star, rtol=1e-5, atol=1e-6)
+
+
+def test_predefined_path_tracks_the_euler_consensus():
+    starts = np.array([[0.0, 0, 1], [2, 0, 1], [1, 2, 1]])
+    offsets = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0]])
+    graph = [[1], [2], [0]]  # a directed ring: has a spanning tree
+    path = ConsensusPath(0.1, starts, offsets, graph)
+    np.testing.assert_allclose(path.at(0), starts - offsets)
+    r = path.at(400)
+    np.testing.assert_allclose(r - r.mean(axis=0), 0.0, atol=1e-6)  # consensus reached
+    # one Euler step of (4.2) by hand
+    r0 = starts - offsets
+    np.testing.assert_allclose(path.at(1)[0], r0[0] + 0.1 * (r0[1] - r0[0]))
+    assert euler_consensus_stable(0.1, graph)[0]
+    with pytest.raises(InvalidSettings, match="controller.T"):
+        ConsensusPath(1.5, starts, offsets, [[1, 2], [0, 2], [0, 1]])  # T lambda_max = 4.5 > 2
+
+
+def test_predefined_path_cost_is_the_closed_form():
+    starts = np.array([[0.0, 0, 1], [2, 0, 1]])
+    offsets = np.array([[1.0, 0, 0], [-1, 0, 0]])
+    path = ConsensusPath(0.1, starts, offsets, [[1], [0]])
+    s = MpcSettings(
+        controller=ControllerSettings(T=0.1, Hp=8, Hu=4, reference="predefined_path", beta=1.0, gamma=0.1,
+                                      u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT),
+        avoidance=AvoidanceSettings(mode="none"),
+    )
+    ctl = AgentController(s, "a", offsets[0], 1, path=path, agent_index=0)
+    k, x = 3, np.array([0.2, 0.1, 1.0])
+    res = ctl.step(k, x, [NeighborInfo("b", starts[1], offsets[1])])
+    P_U = brute_force_PU(0.1, 8, 4)
+    R = np.concatenate([path.at(k + t)[0] for t in range(1, 9)])
+    H = 2 * (P_U.T @ P_U + 0.1 * np.eye(12))
+    f = 2 * P_U.T @ (np.tile(x - offsets[0], 8) - R)
+    np.testing.assert_allclose(res.plan_u_m_s.ravel(), -np.linalg.solve(H, f), rtol=1e-5, atol=1e-6)
+    with pytest.raises(InvalidSettings):
+        AgentController(s, "a", offsets[0], 1)  # predefined path needs the path
+
+
+def test_adaptive_beta_follows_5_1():
+    ab = AdaptiveBeta(enabled=True, beta_min=20, beta_max=100, e_r=3)
+    assert ab.beta(0.0) == 100
+    assert ab.beta(1.5) == pytest.approx(60)
+    assert ab.beta(3.0) == 20 and ab.beta(10.0) == 20
+    s = MpcSettings(controller=ControllerSettings(adaptive_beta=ab), avoidance=AvoidanceSettings(mode="none"))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    res = ctl.step(0, np.zeros(3), [NeighborInfo("b", np.array([1.5, 0, 0]), np.zeros(3))])
+    assert res.consensus_error_m == pytest.approx(0.75)  # q = mean of z: 0.75 away
+    assert res.beta == pytest.approx(100 - 80 * 0.75 / 3)
+
+
+# ---------------------------------------------------------------- soft penalties
+def _h(P_U_h, x_h, O, U):
+    a = x_h + (P_U_h @ U).reshape(-1, O.shape[1]) - O
+    return np.sqrt(np.sum(a * a) / O.shape[0])
+
+
+def _numeric_grad(fun, U, eps=1e-6):
+    g = np.zeros_like(U)
+    for i in range(U.size):
+        e = np.zeros_like(U)
+        e[i] = eps
+        g[i] = (fun(U + e) - fun(U - e)) / (2 * eps)
+    return g
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_soft_avoidance_gradient_and_hessian_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    T, Hp, Hu, D, k_d = 0.1, 6, 4, 0.5, 3.0
+    M = input_to_position(T, Hp, Hu)
+    P_U_h = np.kron(M, np.eye(2))  # horizontal rows and columns only
+    x_h = rng.normal(size=2)
+    O = np.repeat((x_h + rng.normal(size=2) * 0.5 + np.array([1.2, 0]))[None], Hp, axis=0)  # a static target
+    U0 = rng.normal(size=2 * Hu) * 0.3
+    rho = lambda U: k_d / (_h(P_U_h, x_h, O, U) - D) ** 2  # noqa: E731
+    a = x_h[None] + (P_U_h @ U0).reshape(Hp, 2) - O
+    assert _h(P_U_h, x_h, O, U0) > D + 0.05  # away from the clamp
+    pen = avoidance_penalty(M, a[None], np.array([D]), k_d, eps=0.02, cap=1e9)
+    np.testing.assert_allclose(pen.grad.ravel(), _numeric_grad(rho, U0), rtol=1e-5, atol=1e-8)
+    # (4.14): Hessian = k [c/(Hp h) g g' - P_U'P_U], c = 1/h + 3/(h - D), g = P_U'a
+    hess_num = np.array([_numeric_grad(lambda U: _numeric_grad(rho, U, 1e-5)[i], U0, 1e-5) for i in range(2 * Hu)])
+    g = pen.Mta[0].ravel()
+    hess_thesis = pen.rank_one[0] * np.outer(g, g) - pen.gain[0] * P_U_h.T @ P_U_h
+    np.testing.assert_allclose(hess_thesis, hess_num, rtol=1e-3, atol=1e-4 * np.abs(hess_num).max())
+    # math-notes: the -k P_U'P_U part is negative definite, the rank-one part we add is PSD
+    assert np.linalg.eigvalsh(-pen.gain[0] * P_U_h.T @ P_U_h).max() < 0
+    assert pen.rank_one[0] >= 0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_soft_connectivity_gradient_matches_finite_differences(seed):
+    rng = np.random.default_rng(10 + seed)
+    T, Hp, Hu, E, k_c = 0.1, 5, 3, 2.25, 1.0
+    M = input_to_position(T, Hp, Hu)
+    P_U = np.kron(M, np.eye(3))
+    x = rng.normal(size=3)
+    O = np.repeat((x + rng.normal(size=3) * 0.2 + np.array([1.5, 0, 0]))[None], Hp, axis=0)
+    U0 = rng.normal(size=3 * Hu) * 0.2
+    tau = lambda U: k_c / (_h(P_U, x, O, U) - E) ** 2  # noqa: E731
+    assert _h(P_U, x, O, U0) < E - 0.05
+    a = x[None] + (P_U @ U0).reshape(Hp, 3) - O
+    pen = connectivity_penalty(M, a[None], E, k_c, eps=0.02, cap=1e9)
+    np.testing.assert_allclose(pen.grad.ravel(), _numeric_grad(tau, U0), rtol=1e-5, atol=1e-8)
+    assert pen.gain[0] < 0  # k_tau is negative: the penalty pulls towards the neighbour
+    # moving towards the neighbour lowers tau: the gradient points away from it
+    assert np.dot(pen.grad[0], O[0] - x) < 0
+
+
+def test_soft_gain_is_clamped_and_capped_inside_D():
+    M = input_to_position(0.1, 5, 3)
+    a = np.full((1, 5, 2), 0.1)  # h = 0.14 < D
+    pen = avoidance_penalty(M, a, np.array([0.5]), k_d=10.0, eps=0.02, cap=500.0)
+    assert np.all(np.isfinite(pen.grad)) and 0 < pen.gain[0] <= 500.0
+
+
+# ---------------------------------------------------------------- QP properties
+def _scene(rng, n_nbrs=3, spread=2.0):
+    x = rng.normal(size=3) * spread
+    nbrs = [
+        NeighborInfo(f"n{i}", x + rng.normal(size=3) * spread, rng.normal(size=3), rng.uniform(-1, 1, (10, 3)), 1, bool(i % 2 == 0))
+        for i in range(n_nbrs)
+    ]
+    return x, nbrs
+
+
+OPTION_GRID = list(
+    itertools.product(
+        ["decentralized", "distributed"],
+        ["none", "hard", "soft", "both"],
+        [False, True],  # avoidance.quadratic
+        ["none", "hard", "soft", "both"],  # connectivity
+        [False, True],  # connectivity.quadratic
+    )
+)
+
+
+@pytest.mark.parametrize("arch,av,quad,cn,cquad", OPTION_GRID)
+def test_H_is_positive_semidefinite_in_every_option(arch, av, quad, cn, cquad):
+    rng = np.random.default_rng(OPTION_GRID.index((arch, av, quad, cn, cquad)))
+    s = MpcSettings(
+        controller=ControllerSettings(architecture=arch),
+        avoidance=AvoidanceSettings(mode=av, quadratic=quad),
+        connectivity=ConnectivitySettings(mode=cn, quadratic=cquad),
+        obstacles=(Obstacle((0.5, 0.5), 0.2),),
+    )
+    ctl = AgentController(s, "me", np.zeros(3), 3)
+    for k in range(4):
+        x, nbrs = _scene(rng, spread=0.8)  # close neighbours: large soft gains
+        res = ctl.step(k, x, nbrs)
+        H = ctl.qp_matrices()["H"]
+        np.testing.assert_allclose(H, H.T, atol=1e-12)
+        eig = np.linalg.eigvalsh(H)
+        assert eig.min() >= -1e-9 * max(1.0, eig.max()), (k, eig.min())
+        assert res.status is not SolveStatus.FALLBACK, res.solver_status
+
+
+def test_a_slack_keeps_an_agent_inside_D_feasible_and_it_backs_off():
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(mode="hard", D=0.5))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    x = np.array([0.0, 0.0, 1.0])
+    other = NeighborInfo("b", np.array([0.3, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+    res = ctl.step(0, x, [other])
+    assert res.status is SolveStatus.SOLVED, res.solver_status
+    assert res.slack_active and res.slack_max > 0.01
+    assert res.command_m_s[0] < -0.1  # it moves away from b (b is at +x)
+
+
+def test_a_failed_solve_brakes_and_is_reported_not_raised():
+    s = MpcSettings(
+        controller=ControllerSettings(solver=SolverSettings(max_iter=1, check_termination=1, accept_residual=0.0)),
+        avoidance=AvoidanceSettings(mode="both"),
+    )
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    res = ctl.step(0, np.array([0.0, 0, 1]), [NeighborInfo("b", np.array([3.0, 1, 1]), np.zeros(3))])
+    assert res.status is SolveStatus.FALLBACK and res.fallback
+    assert "fallback" in res.solver_status
+    np.testing.assert_array_equal(res.command_m_s, np.zeros(3))
+    np.testing.assert_allclose(res.predicted_m, np.repeat([[0.0, 0, 1]], 15, axis=0))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(position_m=[np.nan, 0, 0]),
+        dict(position_m=[0, 0]),
+        dict(nbr_pos=[0, np.inf, 0]),
+        dict(nbr_plan=np.full((10, 3), np.nan)),
+        dict(nbr_plan=np.zeros((10, 2))),
+        dict(nbr_off=[0, 0, np.nan]),
+    ],
+)
+def test_non_finite_or_malformed_states_are_rejected_clearly(bad):
+    ctl = AgentController(MpcSettings(), "a", np.zeros(3), 1)
+    nb = NeighborInfo("b", np.array(bad.get("nbr_pos", [1.0, 1, 1])), np.array(bad.get("nbr_off", [0.0, 0, 0])), bad.get("nbr_plan"))
+    with pytest.raises(InvalidState, match="position_m|plan_u_m_s|offset_m"):
+        ctl.step(0, bad.get("position_m", [0.0, 0, 0]), [nb])
+
+
+def test_one_problem_object_serves_every_tick_and_stale_rows_are_cleared():
+    """The sparsity pattern is fixed: neighbours come and go, OSQP is set up once, and the
+    persistent problem gives the same answer as a freshly built one."""
+    s = MpcSettings(
+        controller=ControllerSettings(solver=SolverSettings(eps_abs=1e-7, eps_rel=1e-7)),
+        avoidance=AvoidanceSettings(mode="both", linearization="zero"),
+        connectivity=ConnectivitySettings(mode="both", E=3.0),
+        obstacles=(Obstacle((1.0, 1.0), 0.1),),
+    )
+    rng = np.random.default_rng(7)
+    live = AgentController(s, "me", np.zeros(3), 4)
+    solver = None
+    for k, n in enumerate([4, 2, 0, 3, 1, 4]):
+        x, nbrs = _scene(rng, n_nbrs=n, spread=1.0)
+        got = live.step(k, x, nbrs)
+        if solver is None:
+            solver = live._qp._solver
+        assert live._qp._solver is solver  # never set up again
+        fresh = AgentController(s, "me", np.zeros(3), 4).step(k, x, nbrs)
+        np.testing.assert_allclose(got.command_m_s, fresh.command_m_s, atol=2e-3)
+
+
+def test_workspace_bounds_hold_on_every_predicted_position():
+    ws = Workspace((-1.0, -1.0, 0.5), (1.0, 1.0, 2.0))
+    s = MpcSettings(controller=ControllerSettings(u_min=(-2,) * 3, u_max=(2,) * 3), avoidance=AvoidanceSettings(mode="none"), workspace=ws)
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    # the consensus pulls it far outside the room (+x, -z)
+    res = ctl.step(0, np.array([0.9, 0.0, 0.6]), [NeighborInfo("b", np.array([6.0, 0.0, -3.0]), np.zeros(3))])
+    assert res.status is SolveStatus.SOLVED
+    assert res.predicted_m[:, 0].max() <= 1.0 + 1e-3 and res.predicted_m[:, 2].min() >= 0.5 - 1e-3
+    assert res.command_m_s[0] > 0  # it still moves towards the wall
+    # outside the room already: feasible thanks to the slack, and it heads back in
+    res = ctl.step(1, np.array([1.3, 0.0, 1.0]), [NeighborInfo("b", np.array([1.3, 0.0, 1.0]), np.zeros(3))])
+    assert res.status is SolveStatus.SOLVED and res.command_m_s[0] < 0
+
+
+def test_anchor_result_never_moves():
+    r = uncontrolled_result([1.0, 2.0, 3.0], Hu=4, Hp=6)
+    assert r.status is SolveStatus.UNCONTROLLED
+    np.testing.assert_array_equal(r.command_m_s, 0.0)
+    assert r.predicted_m.shape == (6, 3)
+
+
+# ---------------------------------------------------------------- properties
+finite = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
+vec3 = st.tuples(finite, finite, finite).map(np.array)
+
+
+@st.composite
+def problems(draw):
+    c = ControllerSettings(
+        T=draw(st.sampled_from([0.01, 0.05, 0.1])),
+        Hp=(Hp := draw(st.integers(1, 15))),
+        Hu=draw(st.integers(1, Hp)),
+        architecture=draw(st.sampled_from(["decentralized", "distributed"])),
+        neighbor_prediction=draw(st.sampled_from(["shifted_plan", "constant_input"])),
+        beta=draw(st.floats(0.1, 1e3)),
+        gamma=draw(st.floats(1e-3, 1e3)),
+        u_min=(-(um := draw(st.floats(0.05, 5.0))),) * 3,
+        u_max=(um,) * 3,
+    )
+    av = AvoidanceSettings(
+        mode=draw(st.sampled_from(["none", "hard", "soft", "both"])),
+        D=draw(st.floats(0.1, 1.0)),
+        hard_form=draw(st.sampled_from(["average", "per_step"])),
+        hard_shape=draw(st.sampled_from(["squared", "tangent"])),
+        linearization=draw(st.sampled_from(["zero", "shifted_plan"])),
+        k_d=draw(st.floats(0, 50)),
+        quadratic=draw(st.booleans()),
+    )
+    cn = ConnectivitySettings(mode=draw(st.sampled_from(["none", "hard", "soft", "both"])), E=av.D + draw(st.floats(0.1, 5.0)), quadratic=draw(st.booleans()))
+    obstacles = tuple(Obstacle((draw(finite), draw(finite)), draw(st.floats(0, 1))) for _ in range(draw(st.integers(0, 2))))
+    ws = draw(st.sampled_from([Workspace(), Workspace((-5, -5, 0), (5, 5, 3))]))
+    s = MpcSettings(c, av, cn, ws, obstacles)
+    n = draw(st.integers(0, 4))
+    nbrs = [
+        NeighborInfo(
+            f"n{i}",
+            draw(vec3),
+            draw(vec3) * 0.2,
+            draw(st.one_of(st.none(), st.integers(1, 12).map(lambda L: np.full((L, 3), 0.3)))),
+            draw(st.integers(0, 3)),
+            draw(st.booleans()),
+        )
+        for i in range(n)
+    ]
+    ticks = [(draw(vec3), nbrs) for _ in range(draw(st.integers(1, 3)))]
+    return s, draw(vec3) * 0.2, max(n, draw(st.integers(0, 4))), ticks
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(problems())
+def test_commands_are_finite_and_within_bounds_for_random_problems(problem):
+    s, offset, max_nbrs, ticks = problem
+    ctl = AgentController(s, "me", offset, max_nbrs)
+    lo, hi = np.array(s.controller.u_min), np.array(s.controller.u_max)
+    for k, (x, nbrs) in enumerate(ticks):
+        res = ctl.step(k, x, nbrs)
+        assert np.all(np.isfinite(res.command_m_s)) and np.all(np.isfinite(res.plan_u_m_s))
+        assert np.all(res.plan_u_m_s >= lo - 1e-9) and np.all(res.plan_u_m_s <= hi + 1e-9)
+        assert res.plan_u_m_s.shape == (s.controller.Hu, 3) and res.predicted_m.shape == (s.controller.Hp, 3)
+        assert res.neighbors_used + res.neighbors_dropped == len(nbrs)
