@@ -149,7 +149,7 @@ class AvoidanceSettings:
     mode: Mode = "both"  #: none | hard (linearised constraint) | soft (penalty) | both
     D: float = 0.5  #: safety distance (m) between agent centres; to an obstacle's surface
     hard_form: HardForm = "per_step"  #: one row per target and step, or one averaged over Hp (thesis)
-    hard_steps: int = 0  #: per_step only: rows at this many horizon steps (geometric spacing); 0 = all Hp
+    hard_steps: int = 3  #: per_step only: rows at this many horizon steps (geometric spacing); 0 = all Hp
     hard_shape: HardShape = "squared"  #: thesis's linearised squared distance, or tangent half-space
     linearization: Linearization = "shifted_plan"  #: linearise at the shifted previous plan, or U = 0 (thesis)
     k_d: float = 10.0  #: soft penalty gain (thesis k_d)
