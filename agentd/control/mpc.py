@@ -77,6 +77,8 @@ class AgentController:
         self.window[c.Hw - 1 :] = 1.0
         self.max_neighbors = max(0, int(max_neighbors))
         self.obstacles = settings.obstacles
+        # how far this agent can fly horizontally within the horizon, at its largest speed
+        self._reach_m = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2])) * c.T * c.Hp
         self._u_min = np.tile(np.asarray(c.u_min, float), c.Hu)
         self._u_max = np.tile(np.asarray(c.u_max, float), c.Hu)
         self._prev_plan = np.zeros((c.Hu, 3))
@@ -296,7 +298,12 @@ class AgentController:
                             g[:, _XY] = pen.Mta[j]
                             quad_terms.append((float(pen.rank_one[j]), g))
                 if av.hard:
-                    self._fill_avoidance_rows(a, Mta, h2, Ds, own, Ot, U0, slot)
+                    # Rows only for targets that can come within D during the horizon: beyond
+                    # reach (both at full speed, towards each other) a row can never bind.
+                    reach = Ds + self._reach_m + np.where(np.asarray(slot) < self.max_neighbors, self._reach_m, 0.0)
+                    near = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < reach
+                    idx = np.flatnonzero(near)
+                    self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
             elif self._n_av:
                 self._clear_rows(self._row_av, self._n_av)
 
@@ -401,7 +408,7 @@ class AgentController:
         vals[:, :, : 2 * Hu] = 0.0
         vals[:, :, 2 * Hu] = 1.0
         lo_all = np.full((self._n_targets, per), -np.inf)
-        idx = np.asarray(slot)
+        idx = np.asarray(slot, dtype=np.int64)
         vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
         lo_all[idx] = lo * inv
         lo = lo_all.ravel()
