@@ -4,7 +4,7 @@ A mission names the fleet, the MPC settings every agent shares (``[controller]``
 ``[avoidance]``, ``[connectivity]``, ``[workspace]``, ``[[obstacles]]``), the agents
 (``[[agents]]``: id, start, formation offset, whom it listens to, controlled or anchor)
 and the batch simulator's settings (``[sim]``). The file layout is documented for users
-in ``docs/mission-format.md``.
+in the README's "Mission files" section.
 
 Everything is checked before anything runs. Every problem is a :class:`MissionError`
 whose text names the file, the dotted key (``controller.Hu``, ``agents[2].listens_to``,
@@ -14,7 +14,7 @@ The keys of ``[controller]`` (with ``[controller.adaptive_beta]`` and
 ``[controller.solver]``), ``[avoidance]``, ``[connectivity]`` and ``[sim]`` are read
 from the fields of their dataclasses, so a field added to
 :mod:`agentd.control.settings` becomes a mission key without touching this module
-(it must then be documented in ``docs/mission-format.md``; a test checks that).
+(it must then be documented in the README's "Mission files" section; a test checks that).
 
 Public API: :class:`AgentSpec`, :class:`SimSettings`, :class:`Mission`,
 :class:`MissionError`, :func:`load_mission`, :func:`parse_mission`,

@@ -77,6 +77,10 @@ class AgentController:
         self.window[c.Hw - 1 :] = 1.0
         self.max_neighbors = max(0, int(max_neighbors))
         self.obstacles = settings.obstacles
+        # the soft repulsion from a target we close on, turned counter-clockwise by swirl_deg:
+        # everyone passes on the right
+        th = math.radians(settings.avoidance.swirl_deg)
+        self._swirl = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
         # how far this agent can fly horizontally within the horizon, at its largest speed
         self._reach_m = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2])) * c.T * c.Hp
         self._u_min = np.tile(np.asarray(c.u_min, float), c.Hu)
@@ -291,7 +295,14 @@ class AgentController:
                 Mta = self._Mt @ a  # (J, Hu, 2): M' a per target
                 if av.soft and av.k_d > 0:
                     pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap)
-                    f[:, _XY] += pen.grad
+                    if av.swirl_deg and err > av.D:
+                        # while still far from its reference (err > D), turn the repulsion of the
+                        # targets within reach; a formation that is reached is left untouched
+                        turn = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < Ds + 2.0 * self._reach_m
+                        g_j = -pen.gain[:, None, None] * pen.Mta  # (J, Hu, 2) per-target gradients
+                        f[:, _XY] += g_j[~turn].sum(axis=0) + g_j[turn].sum(axis=0) @ self._swirl.T
+                    else:
+                        f[:, _XY] += pen.grad
                     if av.quadratic:
                         for j in range(len(targets)):
                             g = np.zeros((Hu, 3))

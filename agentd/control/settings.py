@@ -154,6 +154,7 @@ class AvoidanceSettings:
     linearization: Linearization = "shifted_plan"  #: linearise at the shifted previous plan, or U = 0 (thesis)
     k_d: float = 10.0  #: soft penalty gain (thesis k_d)
     quadratic: bool = False  #: add the PSD rank-one part of the penalty's Hessian (4.14/4.34)
+    swirl_deg: float = 0.0  #: turn the soft repulsion this many degrees counter-clockwise (pass on the right; breaks symmetric deadlocks)
     gain_eps: float = 0.02  #: distance (m) below which d - D is clamped for the soft gain
     gain_cap: float = 1e4  #: cap on the soft gain k_rho
     avoid: AvoidWhom = "heard"  #: avoid every agent heard on the bus, or graph neighbours only
@@ -168,6 +169,8 @@ class AvoidanceSettings:
         _choice("avoidance.hard_shape", self.hard_shape, ("squared", "tangent"))
         _choice("avoidance.linearization", self.linearization, ("zero", "shifted_plan"))
         _positive("avoidance.k_d", self.k_d, allow_zero=True)
+        if not (math.isfinite(self.swirl_deg) and -90.0 < self.swirl_deg < 90.0):
+            raise InvalidSettings("avoidance.swirl_deg", f"must be in (-90, 90) degrees; got {self.swirl_deg!r}")
         _positive("avoidance.gain_eps", self.gain_eps)
         _positive("avoidance.gain_cap", self.gain_cap)
         _choice("avoidance.avoid", self.avoid, ("heard", "neighbors"))
