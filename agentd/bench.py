@@ -20,7 +20,7 @@ from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSe
 from agentd.mission import AgentSpec, Mission, SimSettings
 
 
-def bench_mission(neighbors: int, ticks: int) -> Mission:
+def bench_mission(neighbors: int, ticks: int, hard_form: str = "per_step") -> Mission:
     n = neighbors + 1
     D = 0.5
     side = 4 * D
@@ -31,17 +31,17 @@ def bench_mission(neighbors: int, ticks: int) -> Mission:
         start = (R * math.cos(ang), R * math.sin(ang), 1.0)
         agents.append(AgentSpec(f"b{k:02d}", start, (-start[0], -start[1], 0.0), tuple(f"b{j:02d}" for j in range(n) if j != k), True))
     mpc = MpcSettings(
-        controller=ControllerSettings(T=0.01, Hp=15, Hu=10, architecture="distributed", beta=100.0, gamma=0.3, u_min=(-5.0,) * 3, u_max=(5.0,) * 3),
-        avoidance=AvoidanceSettings(mode="both", D=D, k_d=10.0),
+        controller=ControllerSettings(T=0.01, Hp=15, Hu=10, architecture="distributed", beta=300.0, gamma=0.9, u_min=(-5.0,) * 3, u_max=(5.0,) * 3),
+        avoidance=AvoidanceSettings(mode="both", D=D, k_d=10.0, hard_form=hard_form, margin=0.1, swirl_deg=20.0),
     )
     sim = SimSettings(max_steps=ticks, neighbor_noise_std_m=0.0, formation_tolerance_m=1e-9, seed=0)
     return Mission("bench", "bench", "agentd bench scene", mpc, tuple(agents), sim, "<bench>")
 
 
-def run_bench(neighbors: int, ticks: int) -> dict:
+def run_bench(neighbors: int, ticks: int, hard_form: str = "per_step") -> dict:
     from sim.batch import run_trial
 
-    mission = bench_mission(neighbors, ticks)
+    mission = bench_mission(neighbors, ticks, hard_form)
     t0 = time.perf_counter()
     r = run_trial(mission, seed=0)
     wall = time.perf_counter() - t0
@@ -62,7 +62,7 @@ def run_bench(neighbors: int, ticks: int) -> dict:
             "Hu": 10,
             "architecture": "distributed",
             "T_s": mission.mpc.controller.T,
-            "avoidance": {k: getattr(mission.mpc.avoidance, k) for k in ("mode", "hard_form", "hard_steps", "hard_shape", "linearization", "margin")},
+            "avoidance": {k: getattr(mission.mpc.avoidance, k) for k in ("mode", "hard_form", "hard_steps", "hard_shape", "linearization", "margin", "swirl_deg")},
         },
         "wall_s": wall,
         "machine": {"python": platform.python_version(), "processor": platform.machine(), "cpus": __import__("os").cpu_count()},

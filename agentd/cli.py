@@ -115,7 +115,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UsageError("--neighbors must be >= 1")
     if args.ticks < 1:
         raise UsageError("--ticks must be >= 1")
-    print(_dump(run_bench(args.neighbors, args.ticks)))
+    print(_dump(run_bench(args.neighbors, args.ticks, args.hard_form)))
     return 0
 
 
@@ -137,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="per-tick controller latency in a live swap of N+1 agents")
     b.add_argument("--neighbors", type=int, default=3, help="neighbours per agent (default 3)")
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
+    b.add_argument("--hard-form", choices=("per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the mission default)")
     b.set_defaults(func=cmd_bench)
     return p
 
