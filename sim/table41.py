@@ -5,8 +5,8 @@
 
 Each cell is swap-square-{2,3,4} x {decentralized, distributed} x {hard, soft, both}.
 ``--formulation thesis`` flies the thesis's own avoidance rows (one averaged hard row per
-neighbour, linearised at U = 0, no margin beyond D); ``ours`` flies the mission files as
-they are (per-step rows linearised about the shifted plan, 0.1 m margin). Writes
+neighbour, linearised at U = 0, no margin beyond D, no swirl); ``ours`` flies the mission files as
+they are (per-step rows linearised about the shifted plan, 0.1 m margin, the soft repulsion turned by swirl_deg). Writes
 ``table41-<formulation>.json`` (every cell's aggregate) and prints a markdown table.
 """
 
@@ -33,7 +33,7 @@ THESIS = {  # table 4.1, success %: (n agents, architecture, mode)
 }
 FORMULATIONS = {
     "ours": [],
-    "thesis": ["avoidance.hard_form=average", "avoidance.linearization=zero", "avoidance.margin=0.0"],
+    "thesis": ["avoidance.hard_form=average", "avoidance.linearization=zero", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0"],
 }
 
 

@@ -429,3 +429,23 @@ def test_commands_are_finite_and_within_bounds_for_random_problems(problem):
         assert np.all(res.plan_u_m_s >= lo - 1e-9) and np.all(res.plan_u_m_s <= hi + 1e-9)
         assert res.plan_u_m_s.shape == (s.controller.Hu, 3) and res.predicted_m.shape == (s.controller.Hp, 3)
         assert res.neighbors_used + res.neighbors_dropped == len(nbrs)
+
+
+def test_swirl_turns_the_repulsion_so_agents_pass_on_the_right():
+    """Head-on towards a neighbour (east), the turned repulsion sends the agent south: its right."""
+
+    def command(swirl):
+        s = MpcSettings(
+            controller=ControllerSettings(T=0.1, architecture="decentralized"),
+            avoidance=AvoidanceSettings(mode="soft", D=0.5, k_d=5.0, swirl_deg=swirl),
+        )
+        ctl = AgentController(s, "a", np.array([2.0, 0.0, 0.0]), 1)
+        # its consensus target x* = q + d = (1.5, 0, 1) lies beyond the neighbour, straight east
+        other = NeighborInfo("b", np.array([1.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0]), None, age_ticks=0)
+        return ctl.step(0, np.array([0.0, 0.0, 1.0]), [other]).command_m_s
+
+    straight, turned = command(0.0), command(20.0)
+    assert abs(straight[1]) < 1e-6  # symmetric: no lateral command
+    assert turned[1] < -1e-3  # south, the agent's right
+    with pytest.raises(InvalidSettings, match="swirl_deg"):
+        AvoidanceSettings(swirl_deg=95.0)
