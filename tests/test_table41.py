@@ -21,5 +21,5 @@ def test_table_runner_fills_every_cell_and_writes_json(tmp_path, capsys):
         assert c["trials"] == 1 and 0.0 <= c["success_rate"] <= 1.0
         assert "avoidance.hard_form=average" in c["overrides"] and c["thesis_success_percent"] == table41.THESIS[(c["agents"], c["architecture"], c["mode"])]
     out = capsys.readouterr().out
-    assert out.count("\n| ") >= 7  # header, rule and six rows of the markdown table
+    assert out.startswith("| agents") and "\n|---" in out and out.count("\n| ") == 6  # header, rule, six rows
     assert "18 cells x 1 trials" in out
