@@ -57,7 +57,8 @@ D = {D}
 k_d = 10.0
 hard_form = "per_step"          # measured: the thesis's "average" lets distributed agents collide
 linearization = "shifted_plan"  # measured: linearising at U = 0 fails against moving neighbours
-margin = 0.1                    # m kept beyond D inside the controller for noise and delay
+margin = 0.15                   # m kept beyond D inside the controller: measured, 0.1 is not enough in the crowd
+hard_steps = 0                  # rows at every step: measured, 3 or 8 steps let the crowd cross D
 
 [sim]
 max_steps = 2000
