@@ -86,7 +86,6 @@ class AgentController:
         self._u_min = np.tile(np.asarray(c.u_min, float), c.Hu)
         self._u_max = np.tile(np.asarray(c.u_max, float), c.Hu)
         self._prev_plan = np.zeros((c.Hu, 3))
-        self._prev_x: np.ndarray | None = None
         self._build_pattern()
 
     # ------------------------------------------------------------------ layout
@@ -192,7 +191,6 @@ class AgentController:
     def reset(self) -> None:
         """Forget the previous plan (after a fallback, a restart or a formation change)."""
         self._prev_plan = np.zeros((self.Hu, 3))
-        self._prev_x = None
 
     def qp_matrices(self) -> dict[str, np.ndarray]:
         """The last QP as dense arrays, for inspection and tests.
@@ -278,8 +276,7 @@ class AgentController:
             dropped = len(avoid_idx) - self.max_neighbors
             avoid_idx = [avoid_idx[j] for j in order[: self.max_neighbors]]
         quad_terms: list[tuple[float, np.ndarray]] = []  # (coef, g (Hu, 3)) -> coef * g g'
-        av_mode = av.mode != "none"
-        if av_mode:
+        if av.mode != "none":
             targets = [futures[i][1:, :2] for i in avoid_idx]
             safe = [av.D + av.margin] * len(avoid_idx)
             slot = list(range(len(avoid_idx)))
@@ -351,8 +348,7 @@ class AgentController:
 
         # ---- P values
         iu, ju = self._P_idx
-        H_full_needed = bool(quad_terms)
-        if H_full_needed:
+        if quad_terms:
             H = np.kron(H_axis, np.eye(3))
             # Each rank-one term is capped at QUAD_CAP times the tracking Hessian's mean
             # diagonal: near D or E its coefficient diverges and would wreck OSQP's conditioning.
@@ -453,7 +449,7 @@ class AgentController:
         self._u[row0 : row0 + n] = np.inf
 
     def _last_P_vals_differ(self, P_vals: np.ndarray) -> bool:
-        if self._qp._solver is not None and np.array_equal(P_vals, self._P_vals):
+        if self._qp.is_set_up and np.array_equal(P_vals, self._P_vals):
             return False
         self._P_vals = P_vals
         return True

@@ -91,6 +91,11 @@ class OsqpQp:
         self._settings = settings
         self._solver: osqp.OSQP | None = None
 
+    @property
+    def is_set_up(self) -> bool:
+        """True once OSQP holds the problem (after the first solve)."""
+        return self._solver is not None
+
     def solve(
         self,
         P_vals: np.ndarray,
