@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -36,13 +37,25 @@ SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _
 QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
 
 
-def _finite_vec(name: str, v, shape: tuple[int, ...]) -> np.ndarray:
+def _finite_vec(v, shape: tuple[int, ...], who: str, field: str) -> np.ndarray:
+    """``v`` as a float array of ``shape``; the error names ``who`` and ``field`` (built only on failure)."""
     a = np.asarray(v, dtype=float)
     if a.shape != shape:
-        raise InvalidState(f"{name} must have shape {shape}; got {a.shape}")
+        raise InvalidState(f"{who} {field} must have shape {shape}; got {a.shape}")
     if not math.isfinite(a.sum()):  # NaN and inf propagate through the sum
-        raise InvalidState(f"{name} must be finite; got {a.tolist()}")
+        raise InvalidState(f"{who} {field} must be finite; got {a.tolist()}")
     return a
+
+
+class _Neighbor(NamedTuple):
+    """A validated :class:`NeighborInfo` (cheaper to build on the hot path than the dataclass)."""
+
+    id: str
+    position_m: np.ndarray  # (3,)
+    offset_m: np.ndarray  # (3,)
+    plan_u_m_s: np.ndarray | None  # (L, 3)
+    age_ticks: int
+    consensus: bool
 
 
 class AgentController:
@@ -65,7 +78,7 @@ class AgentController:
     ):
         self.settings = settings
         self.id = agent_id
-        self.offset_m = _finite_vec("offset_m", offset_m, (3,))
+        self.offset_m = _finite_vec(offset_m, (3,), f"agent {agent_id}", "offset_m")
         c = settings.controller
         if c.reference == "predefined_path" and path is None:
             raise InvalidSettings("controller.reference", "predefined_path needs the mission's consensus path")
@@ -214,12 +227,12 @@ class AgentController:
         }
 
     def set_offset(self, offset_m: Sequence[float]) -> None:
-        self.offset_m = _finite_vec("offset_m", offset_m, (3,))
+        self.offset_m = _finite_vec(offset_m, (3,), f"agent {self.id}", "offset_m")
 
     def step(self, k: int, position_m: Sequence[float], neighbors: Sequence[NeighborInfo]) -> ControlResult:
         """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k)."""
         t0 = time.perf_counter()
-        x = _finite_vec(f"agent {self.id} position_m", position_m, (3,))
+        x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
         Hp, Hu, M, T = self.Hp, self.Hu, self.M, self.T
@@ -227,15 +240,7 @@ class AgentController:
 
         # ---- neighbour predictions: (Hp+1, 3) rows k..k+Hp
         distributed = c.architecture == "distributed"
-        futures = []
-        for nb in nbrs:
-            if distributed and nb.plan_u_m_s is not None:
-                plan = nb.plan_u_m_s
-                if c.neighbor_prediction == "constant_input":
-                    plan = plan[:1]
-                futures.append(rollout_plan(nb.position_m, plan, T, nb.age_ticks, Hp))
-            else:
-                futures.append(np.repeat(nb.position_m[None, :], Hp + 1, axis=0))
+        futures = self._neighbor_futures(nbrs, distributed)
         cons = [i for i, nb in enumerate(nbrs) if nb.consensus]
 
         # ---- tracking reference
@@ -454,10 +459,42 @@ class AgentController:
         self._P_vals = P_vals
         return True
 
+    def _neighbor_futures(self, nbrs: list[_Neighbor], distributed: bool) -> list[np.ndarray]:
+        """Each neighbour's positions at k, ..., k+Hp: (Hp+1, 3) per neighbour.
+
+        Distributed: rolled out from its plan (the whole shifted plan, or its first input
+        held); otherwise, or without a plan, static at its last reported position. Plans of
+        one length and age (the usual case) are rolled out together, exactly as
+        :func:`rollout_plan` does one at a time.
+        """
+        Hp, T = self.Hp, self.T
+        constant = self.settings.controller.neighbor_prediction == "constant_input"
+        out: list[np.ndarray | None] = [None] * len(nbrs)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, nb in enumerate(nbrs):
+            if distributed and nb.plan_u_m_s is not None:
+                L = 1 if constant else nb.plan_u_m_s.shape[0]
+                groups.setdefault((L, nb.age_ticks), []).append(i)
+            else:
+                out[i] = np.repeat(nb.position_m[None, :], Hp + 1, axis=0)
+        for (L, age), members in groups.items():
+            if len(members) == 1:
+                nb = nbrs[members[0]]
+                out[members[0]] = rollout_plan(nb.position_m, nb.plan_u_m_s[:L], T, age, Hp)
+                continue
+            plans = np.stack([nbrs[i].plan_u_m_s[:L] for i in members])  # (G, L, 3)
+            steps = plans[:, np.minimum(np.arange(age + Hp), L - 1)]  # inputs at k-age .. k+Hp-1
+            start = np.stack([nbrs[i].position_m for i in members])[:, None, :]  # (G, 1, 3)
+            zero = np.zeros((len(members), 1, 3))
+            paths = start + T * np.concatenate([zero, np.cumsum(steps, axis=1)], axis=1)
+            for g, i in enumerate(members):
+                out[i] = paths[g, age:]
+        return out  # type: ignore[return-value]
+
     # ------------------------------------------------------------------ checks
-    def _check_neighbor(self, nb: NeighborInfo) -> NeighborInfo:
-        pos = _finite_vec(f"neighbour {nb.id} position_m", nb.position_m, (3,))
-        off = _finite_vec(f"neighbour {nb.id} offset_m", nb.offset_m, (3,))
+    def _check_neighbor(self, nb: NeighborInfo) -> _Neighbor:
+        pos = _finite_vec(nb.position_m, (3,), f"neighbour {nb.id}", "position_m")
+        off = _finite_vec(nb.offset_m, (3,), f"neighbour {nb.id}", "offset_m")
         plan = None
         if nb.plan_u_m_s is not None:
             plan = np.asarray(nb.plan_u_m_s, dtype=float)
@@ -468,7 +505,7 @@ class AgentController:
         age = int(nb.age_ticks)
         if age < 0:
             raise InvalidState(f"neighbour {nb.id} age_ticks must be >= 0; got {age}")
-        return NeighborInfo(nb.id, pos, off, plan, age, bool(nb.consensus))
+        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus))
 
     def _finish(self, sol, x, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller
