@@ -296,7 +296,7 @@ class AgentController:
                 h2 = (a * a).sum(axis=(1, 2)) / Hp
                 Mta = self._Mt @ a  # (J, Hu, 2): M' a per target
                 if av.soft and av.k_d > 0:
-                    pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap)
+                    pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap, Mta)
                     if av.swirl_deg and err > av.D:
                         # while still far from its reference (err > D), turn the repulsion of the
                         # targets within reach; a formation that is reached is left untouched
@@ -330,7 +330,7 @@ class AgentController:
                 h2 = (a * a).sum(axis=(1, 2)) / Hp
                 Mta = self._Mt @ a  # (J, Hu, 3)
                 if cn.soft and cn.k_c > 0:
-                    pen = connectivity_penalty(M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap)
+                    pen = connectivity_penalty(M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap, Mta)
                     f += pen.grad
                     for j in range(len(cn_idx) if cn.quadratic else 0):
                         if pen.rank_one[j] > 0:

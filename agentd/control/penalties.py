@@ -30,11 +30,12 @@ class PenaltyTerms:
     Mta: np.ndarray  #: (J, Hu, C) M'a_j
 
 
-def _terms(M: np.ndarray, a: np.ndarray, h_eff: np.ndarray, limit: np.ndarray, k: float, cap: float) -> PenaltyTerms:
+def _terms(M, a, h_eff, limit, k: float, cap: float, Mta: np.ndarray | None) -> PenaltyTerms:
     Hp = M.shape[0]
     gain = 2.0 * k / (Hp * h_eff * (h_eff - limit) ** 3)
     gain = np.clip(gain, -cap, cap)
-    Mta = M.T @ a  # (J, Hu, C)
+    if Mta is None:
+        Mta = M.T @ a  # (J, Hu, C)
     grad = -np.tensordot(gain, Mta, axes=1)
     coef = gain / (Hp * h_eff) * (1.0 / h_eff + 3.0 / (h_eff - limit))
     return PenaltyTerms(grad, gain, np.maximum(coef, 0.0), Mta)
@@ -45,13 +46,19 @@ def mean_distance(a: np.ndarray) -> np.ndarray:
     return np.sqrt((a * a).sum(axis=(1, 2)) / a.shape[1])
 
 
-def avoidance_penalty(M: np.ndarray, a: np.ndarray, D: np.ndarray, k_d: float, eps: float, cap: float) -> PenaltyTerms:
-    """rho = k_d / (h - D)^2 per target; ``D`` (J,) may differ per target (obstacle radii)."""
+def avoidance_penalty(
+    M: np.ndarray, a: np.ndarray, D: np.ndarray, k_d: float, eps: float, cap: float, Mta: np.ndarray | None = None
+) -> PenaltyTerms:
+    """rho = k_d / (h - D)^2 per target; ``D`` (J,) may differ per target (obstacle radii).
+
+    ``Mta`` (J, Hu, C), if the caller has it already, is M'a."""
     h_eff = np.maximum(mean_distance(a), D + eps)
-    return _terms(M, a, h_eff, D, k_d, cap)
+    return _terms(M, a, h_eff, D, k_d, cap, Mta)
 
 
-def connectivity_penalty(M: np.ndarray, a: np.ndarray, E: float, k_c: float, eps: float, cap: float) -> PenaltyTerms:
+def connectivity_penalty(
+    M: np.ndarray, a: np.ndarray, E: float, k_c: float, eps: float, cap: float, Mta: np.ndarray | None = None
+) -> PenaltyTerms:
     """tau = k_c / (h - E)^2 per graph neighbour; pulls towards the neighbour as h -> E."""
     h_eff = np.clip(mean_distance(a), eps, E - eps)
-    return _terms(M, a, h_eff, np.full(a.shape[0], E), k_c, cap)
+    return _terms(M, a, h_eff, np.full(a.shape[0], E), k_c, cap, Mta)
