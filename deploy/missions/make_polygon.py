@@ -7,7 +7,7 @@ antipodal point, and since the goals' centroid is the origin its offset is the g
 Coordinates are rounded to 6 decimals.
 
     python deploy/missions/make_polygon.py            # rewrites swap-polygon-30.toml here
-    python deploy/missions/make_polygon.py --n 12 --out /tmp/poly12.toml
+    python deploy/missions/make_polygon.py --n 12 --out poly12.toml
 """
 
 from __future__ import annotations
