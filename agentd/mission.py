@@ -66,7 +66,12 @@ __all__ = [
 Vec3 = tuple[float, float, float]
 
 #: Agent ids and fleet names become Zenoh key chunks (``dmpc/<fleet>/agent/<id>/state``).
-_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")  # use with fullmatch: "$" would let a trailing newline in
+
+
+def is_valid_name(name: object) -> bool:
+    """Whether ``name`` may be an agent id or fleet name (it becomes a Zenoh key chunk)."""
+    return isinstance(name, str) and _NAME_RE.fullmatch(name) is not None
 _NAME_RULE = "1 to 64 characters out of letters, digits, '_', '-', '.', not starting with '-' or '.'"
 
 
@@ -118,7 +123,7 @@ class AgentSpec:
     controlled: bool = True  #: False = anchor: publishes its state, never moves
 
     def __post_init__(self) -> None:
-        if not isinstance(self.id, str) or not _NAME_RE.match(self.id):
+        if not isinstance(self.id, str) or not _NAME_RE.fullmatch(self.id):
             raise InvalidSettings("agents.id", f"must be {_NAME_RULE}; got {self.id!r}")
         _check_vec("agents.start", self.start_m, 3)
         _check_vec("agents.offset", self.offset_m, 3)
@@ -171,7 +176,7 @@ class Mission:
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise InvalidSettings("mission.name", f"must be a non-empty string; got {self.name!r}")
-        if not isinstance(self.fleet, str) or not _NAME_RE.match(self.fleet):
+        if not isinstance(self.fleet, str) or not _NAME_RE.fullmatch(self.fleet):
             raise InvalidSettings("mission.fleet", f"must be {_NAME_RULE} (it is a Zenoh key chunk); got {self.fleet!r}")
         if not self.agents:
             raise InvalidSettings("agents", "at least one agent is required")
@@ -489,7 +494,7 @@ def _convert(v: Any, k: _Key, src: str, where: str) -> Any:
             raise MissionError(src, where, f"expected a string, {_found(v)}")
         if kind == "str" and k.required and not v:
             raise MissionError(src, where, "expected a non-empty string, found an empty one")
-        if kind == "name" and not _NAME_RE.match(v):
+        if kind == "name" and not _NAME_RE.fullmatch(v):
             raise MissionError(src, where, f"expected {_NAME_RULE}, found {_show(v)}")
         if kind == "choice" and v not in k.choices:
             allowed = ", ".join(repr(c) for c in k.choices)
@@ -614,7 +619,7 @@ def _build(data: Mapping[str, Any], src: str) -> Mission:
     fleet = mkw.get("fleet")
     if fleet is None:
         fleet = name
-        if not _NAME_RE.match(fleet):
+        if not _NAME_RE.fullmatch(fleet):
             raise MissionError(
                 src, "mission.fleet", f"defaults to mission.name {name!r}, which is not a valid fleet name ({_NAME_RULE}); set fleet"
             )

@@ -577,3 +577,13 @@ def test_random_overrides_give_a_mission_or_a_mission_error(ovs):
         parse_mission(RAW["bebop-3-anchor"], "fuzz.toml", ovs)
     except MissionError as e:
         assert str(e).startswith("fuzz.toml")
+
+
+def test_an_id_with_a_trailing_newline_is_rejected():
+    data = {
+        "mission": {"name": "x"},
+        "controller": {"T": 0.1, "Hp": 5, "Hu": 3},
+        "agents": [{"id": "a1\n", "start": [0, 0, 1], "offset": [0, 0, 0]}],
+    }
+    with pytest.raises(MissionError, match=r"agents\[0\]\.id"):
+        parse_mission(data, "<memory>")
