@@ -11,6 +11,7 @@ every agent is timed: the whole tick (assemble + solve + checks) and OSQP's own
 from __future__ import annotations
 
 import math
+import os
 import platform
 import time
 
@@ -65,5 +66,5 @@ def run_bench(neighbors: int, ticks: int, hard_form: str = "per_step") -> dict:
             "avoidance": {k: getattr(mission.mpc.avoidance, k) for k in ("mode", "hard_form", "hard_steps", "hard_shape", "linearization", "margin", "swirl_deg")},
         },
         "wall_s": wall,
-        "machine": {"python": platform.python_version(), "processor": platform.machine(), "cpus": __import__("os").cpu_count()},
+        "machine": {"python": platform.python_version(), "processor": platform.machine(), "cpus": os.cpu_count()},
     }

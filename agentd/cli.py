@@ -83,9 +83,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if result is not None:
         import numpy as np
 
+        ticks_ms = result.tick_time_s[:, list(result.controlled)] * 1e3  # (K, controlled agents)
         out["tick_ms"] = {
-            "median": float(np.median(result.tick_time_s[:, list(result.controlled)]) * 1e3) if result.steps else None,
-            "p99": float(np.percentile(result.tick_time_s[:, list(result.controlled)], 99) * 1e3) if result.steps else None,
+            "median": float(np.median(ticks_ms)) if ticks_ms.size else None,
+            "p99": float(np.percentile(ticks_ms, 99)) if ticks_ms.size else None,
         }
         out["steps"] = result.steps
     out["parameters"] = mission_to_dict(mission)

@@ -235,7 +235,7 @@ class AgentController:
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
-        Hp, Hu, M, T = self.Hp, self.Hu, self.M, self.T
+        Hp, Hu, M = self.Hp, self.Hu, self.M
         z = x - self.offset_m
 
         # ---- neighbour predictions: (Hp+1, 3) rows k..k+Hp
@@ -268,7 +268,8 @@ class AgentController:
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
 
         # ---- linearisation point
-        U0 = hold_plan(self._prev_plan, Hu, 1) if s.avoidance.linearization == "shifted_plan" else np.zeros((Hu, 3))
+        shifted = hold_plan(self._prev_plan, Hu, 1)  # (Hu, 3): warm start, and U0 when linearising there
+        U0 = shifted if s.avoidance.linearization == "shifted_plan" else np.zeros((Hu, 3))
         own = x[None, :] + M @ U0  # (Hp, 3) predicted own positions at U0
 
         # ---- avoidance targets: neighbours (all heard, or graph neighbours) and obstacles
@@ -373,10 +374,10 @@ class AgentController:
         P_all = np.empty(self._P_pattern.nnz)
         P_all[self._P_slice] = P_vals * scale
         P_all[self._P_slack] = SLACK_QUADRATIC
-        update_P = self._last_P_vals_differ(P_all)
+        update_P = self._store_P_vals(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
-        x0 = np.concatenate([hold_plan(self._prev_plan, Hu, 1).ravel(), np.zeros(self.n_slack)])
+        x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
         return self._finish(sol, x, t0, beta, err, len(nbrs), dropped)
 
@@ -416,7 +417,7 @@ class AgentController:
         # slack (and so the exact penalty's weight) is in comparable units on every row.
         norms = np.linalg.norm(G, axis=2)
         inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
-        vals = self._A_vals[self._A_av].reshape(self._n_targets, per, 2 * Hu + 1)
+        vals = self._A_vals[self._A_av].reshape(self._n_targets, per, 2 * Hu + 1)  # a view: written in place
         vals[:, :, : 2 * Hu] = 0.0
         vals[:, :, 2 * Hu] = 1.0
         lo_all = np.full((self._n_targets, per), -np.inf)
@@ -424,7 +425,6 @@ class AgentController:
         vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
         lo_all[idx] = lo * inv
         lo = lo_all.ravel()
-        self._A_vals[self._A_av] = vals.ravel()
         r0 = self._row_av
         self._l[r0 : r0 + self._n_av] = lo
         self._u[r0 : r0 + self._n_av] = np.inf
@@ -432,7 +432,7 @@ class AgentController:
     def _fill_connectivity_rows(self, Mta, h2, U0) -> None:
         """Linearised hard connectivity rows: (2/Hp) a'M U - s <= E^2 - h^2 + (2/Hp) a'M U0."""
         E, Hp, Hu = self.settings.connectivity.E, self.Hp, self.Hu
-        vals = self._A_vals[self._A_cn].reshape(self._n_cn, 3 * Hu + 1)
+        vals = self._A_vals[self._A_cn].reshape(self._n_cn, 3 * Hu + 1)  # a view: written in place
         vals[:, : 3 * Hu] = 0.0
         vals[:, 3 * Hu] = -1.0
         hi = np.full(self._n_cn, np.inf)
@@ -444,7 +444,6 @@ class AgentController:
         inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
         vals[:, : 3 * Hu] *= inv[:, None]
         hi = hi * inv
-        self._A_vals[self._A_cn] = vals.ravel()
         r0 = self._row_cn
         self._u[r0 : r0 + self._n_cn] = hi
         self._l[r0 : r0 + self._n_cn] = -np.inf
@@ -453,7 +452,8 @@ class AgentController:
         self._l[row0 : row0 + n] = -np.inf
         self._u[row0 : row0 + n] = np.inf
 
-    def _last_P_vals_differ(self, P_vals: np.ndarray) -> bool:
+    def _store_P_vals(self, P_vals: np.ndarray) -> bool:
+        """Keep P's new values; True when OSQP must be given them (changed, or not set up yet)."""
         if self._qp.is_set_up and np.array_equal(P_vals, self._P_vals):
             return False
         self._P_vals = P_vals
@@ -509,7 +509,7 @@ class AgentController:
 
     def _finish(self, sol, x, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller
-        ok = sol.x is not None and (sol.status_val != 2 or c.solver.accept_inaccurate)
+        ok = sol.x is not None
         if ok:
             U = sol.x[: self.nU].reshape(self.Hu, 3)
             U = np.minimum(np.maximum(U, self._u_min[:3]), self._u_max[:3])

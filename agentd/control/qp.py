@@ -68,7 +68,7 @@ class Pattern:
 
 @dataclass(frozen=True)
 class QpSolution:
-    x: np.ndarray | None  #: primal solution, None when OSQP returned nothing usable
+    x: np.ndarray | None  #: primal solution, None when it must not be used (the caller brakes)
     status_val: int  #: OSQP status code (1 solved, 2 solved inaccurate, ...)
     status: str
     iterations: int
@@ -76,7 +76,6 @@ class QpSolution:
     primal_residual: float = float("nan")
 
 
-_ACCEPTED = {1: "solved", 2: "solved inaccurate"}
 _LIMITS = {7: "maximum iterations reached", 8: "run time limit reached"}
 
 
@@ -146,7 +145,13 @@ class OsqpQp:
         status_val = int(r.info.status_val)
         pri = float(r.info.prim_res)
         x = None
-        usable = status_val in _ACCEPTED or (status_val in _LIMITS and pri <= self._settings.accept_residual)
+        s = self._settings
+        # the one place that decides whether an answer may be flown; None means brake
+        usable = (
+            status_val == 1
+            or (status_val == 2 and s.accept_inaccurate)
+            or (status_val in _LIMITS and pri <= s.accept_residual)
+        )
         if usable and r.x is not None and np.all(np.isfinite(r.x)):
             x = np.array(r.x)
         return QpSolution(x, status_val, str(r.info.status), int(r.info.iter), float(r.info.run_time), pri)
