@@ -8,6 +8,9 @@ A payload is a msgpack map with short string keys::
     state: {"type": "state", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl"}
     plan:  {"type": "plan",  "v", "from", "seq", "tick", "t", "u", "pred", "st", "solve", "it"}
     cmd:   {"type": "cmd",   "v", "from", "seq", "t", "cmd", "offs"}
+    status: {"type": "status", "v", "from", "seq", "t", "mode", "drv", "drv_ok", "ticks",
+             "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive"}
+    config: {"type": "config", "v", "from", "seq", "t", "drv", "mission"}
 
 Arrays are nested lists of floats. ``decode`` validates strictly and raises
 :class:`WireError` with a short ``reason`` (see :data:`REASONS`); a receiver drops the
@@ -40,12 +43,15 @@ __all__ = [
     "REASONS",
     "SCHEMA_VERSION",
     "CmdMsg",
+    "ConfigMsg",
     "DropCounter",
     "PlanMsg",
     "StateMsg",
+    "StatusMsg",
     "WireError",
     "alive_key",
     "cmd_key",
+    "config_key",
     "decode",
     "encode",
     "is_valid_name",
@@ -53,6 +59,7 @@ __all__ = [
     "parse_agent_key",
     "plan_key",
     "state_key",
+    "status_key",
 ]
 
 SCHEMA_VERSION = 1
@@ -116,6 +123,14 @@ def plan_key(fleet: str, agent_id: str) -> str:
     return _agent_key(fleet, agent_id, "plan")
 
 
+def status_key(fleet: str, agent_id: str) -> str:
+    return _agent_key(fleet, agent_id, "status")
+
+
+def config_key(fleet: str, agent_id: str) -> str:
+    return _agent_key(fleet, agent_id, "config")
+
+
 def alive_key(fleet: str, agent_id: str) -> str:
     return _agent_key(fleet, agent_id, "alive")
 
@@ -128,12 +143,12 @@ def mocap_key(fleet: str, agent_id: str) -> str:
     return f"dmpc/{_name('fleet', fleet)}/mocap/{_name('agent id', agent_id)}"
 
 
-_AGENT_KINDS = ("state", "plan", "alive")
+_AGENT_KINDS = ("state", "plan", "status", "config", "alive")
 
 
 def parse_agent_key(key: Any) -> tuple[str, str, str] | None:
     """``"dmpc/<fleet>/agent/<id>/<kind>"`` -> ``(fleet, id, kind)`` for kind in state, plan,
-    alive; ``"dmpc/<fleet>/mocap/<id>"`` -> ``(fleet, id, "mocap")``; anything else -> None."""
+    status, config, alive; ``"dmpc/<fleet>/mocap/<id>"`` -> ``(fleet, id, "mocap")``; anything else -> None."""
     if not isinstance(key, str):
         return None
     parts = key.split("/")
@@ -365,7 +380,100 @@ class CmdMsg(_Msg):
         _set(self, "offsets", types.MappingProxyType(out))
 
 
-Msg = StateMsg | PlanMsg | CmdMsg
+def _id_map(name: str, v: Any) -> dict[str, Any]:
+    if not isinstance(v, Mapping):
+        raise WireError("bad_field", f"{name}: expected a map, found {type(v).__name__}", name)
+    if len(v) > MAX_AGENTS:
+        raise WireError("too_large", f"{name}: {len(v)} entries, at most {MAX_AGENTS}", name)
+    for k in v:
+        if not is_valid_name(k):
+            raise WireError("bad_field", f"{name}: not a valid id or reason: {k!r:.40}", name)
+    return dict(v)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class StatusMsg(_Msg):
+    """An agent's health and counters, about once a second
+    (``dmpc/<fleet>/agent/<id>/status``). Counters run from the daemon's start.
+
+    ``links`` maps each neighbour heard to ``(received, first_seq, last_seq)`` of its
+    valid state messages, so the loss on the link j -> i is
+    ``last_seq - first_seq + 1 - received`` from i's status alone. ``drops`` counts the
+    messages i rejected, by :data:`REASONS`. The lag and age figures cover the last
+    (about a thousand) ticks: ``lag99_s`` is the p99 of tick start minus its grid time,
+    ``age*_s`` the median and p99 of a neighbour state's age when a tick used it
+    (the time of use minus its sender's stamp). ``alive`` lists the neighbours whose
+    liveliness token is present."""
+
+    v: int = SCHEMA_VERSION
+    sender: str
+    seq: int
+    stamp_s: float
+    mode: str  #: one of MODES
+    driver: str  #: driver name
+    driver_healthy: bool
+    ticks: int  #: ticks run
+    deadline_misses: int  #: ticks whose work overran the next grid time
+    fallbacks: int  #: ticks that flew the brake fallback
+    lag99_s: float
+    age50_s: float
+    age99_s: float
+    links: Mapping[str, tuple[int, int, int]] = field(default_factory=dict)
+    drops: Mapping[str, int] = field(default_factory=dict)
+    alive: tuple[str, ...] = ()
+
+    TYPE = "status"
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        _choice("mode", self.mode, MODES)
+        if not is_valid_name(self.driver):
+            raise WireError("bad_field", f"driver: not a valid name: {self.driver!r:.40}", "driver")
+        _set(self, "driver_healthy", _bool("driver_healthy", self.driver_healthy))
+        for name in ("ticks", "deadline_misses", "fallbacks"):
+            _set(self, name, _int(name, getattr(self, name)))
+        for name in ("lag99_s", "age50_s", "age99_s"):
+            _set(self, name, _float(name, getattr(self, name), nonneg=True))
+        links: dict[str, tuple[int, int, int]] = {}
+        for k, val in _id_map("links", self.links).items():
+            if not isinstance(val, (list, tuple)) or len(val) != 3:
+                raise WireError("bad_field", f"links[{k}]: expected [received, first_seq, last_seq]", "links")
+            links[k] = tuple(_int(f"links[{k}]", x) for x in val)  # type: ignore[assignment]
+        _set(self, "links", types.MappingProxyType(links))
+        drops = {k: _int(f"drops[{k}]", x) for k, x in _id_map("drops", self.drops).items()}
+        _set(self, "drops", types.MappingProxyType(drops))
+        al = self.alive
+        if not isinstance(al, (list, tuple)) or len(al) > MAX_AGENTS or not all(is_valid_name(a) for a in al):
+            raise WireError("bad_field", "alive: expected a list of agent ids", "alive")
+        _set(self, "alive", tuple(al))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ConfigMsg(_Msg):
+    """What a daemon flies, published at start and every few seconds
+    (``dmpc/<fleet>/agent/<id>/config``), so that a recording alone holds the mission.
+    ``mission`` is :func:`agentd.mission.mission_to_dict` of the daemon's mission; only
+    its shape (a map) is checked here, :func:`agentd.mission.parse_mission` checks the rest."""
+
+    v: int = SCHEMA_VERSION
+    sender: str
+    seq: int
+    stamp_s: float
+    driver: str
+    mission: Mapping[str, Any] = field(default_factory=dict)
+
+    TYPE = "config"
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        if not is_valid_name(self.driver):
+            raise WireError("bad_field", f"driver: not a valid name: {self.driver!r:.40}", "driver")
+        m = self.mission
+        if not isinstance(m, Mapping) or not m or not all(isinstance(k, str) for k in m):
+            raise WireError("bad_field", "mission: expected a non-empty map with string keys", "mission")
+
+
+Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg
 
 # dataclass field -> wire key, per message type (the header first)
 _HEADER = (("v", "v"), ("sender", "from"), ("seq", "seq"))
@@ -383,6 +491,15 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
            ("status", "st"), ("solve_time_s", "solve"), ("iterations", "it")),
     ),
     "cmd": (CmdMsg, _HEADER + (("stamp_s", "t"), ("command", "cmd"), ("offsets", "offs"))),
+    "status": (
+        StatusMsg,
+        _HEADER
+        + (("stamp_s", "t"), ("mode", "mode"), ("driver", "drv"), ("driver_healthy", "drv_ok"),
+           ("ticks", "ticks"), ("deadline_misses", "miss"), ("fallbacks", "fb"), ("lag99_s", "lag99"),
+           ("age50_s", "age50"), ("age99_s", "age99"), ("links", "links"), ("drops", "drops"),
+           ("alive", "alive")),
+    ),
+    "config": (ConfigMsg, _HEADER + (("stamp_s", "t"), ("driver", "drv"), ("mission", "mission"))),
 }
 
 
@@ -394,6 +511,8 @@ def _plain(v: Any) -> Any:
         return v.tolist()  # float64 -> nested lists of Python floats
     if isinstance(v, Mapping):
         return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
     return v
 
 
@@ -403,7 +522,7 @@ def encode(msg: Msg) -> bytes:
         if type(msg) is cls:
             break
     else:
-        raise TypeError(f"encode: expected StateMsg, PlanMsg or CmdMsg, found {type(msg).__name__}")
+        raise TypeError(f"encode: expected StateMsg, PlanMsg, CmdMsg, StatusMsg or ConfigMsg, found {type(msg).__name__}")
     d: dict[str, Any] = {"type": name}
     for attr, key in spec:
         d[key] = _plain(getattr(msg, attr))
@@ -437,8 +556,8 @@ def _unpack(payload: Any) -> Any:
 
 
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:
-    """msgpack bytes -> StateMsg / PlanMsg / CmdMsg (``expected_type`` "state" / "plan" /
-    "cmd"), validated. ``key_sender``: the id in the key the message arrived on; the
+    """msgpack bytes -> StateMsg / PlanMsg / CmdMsg / StatusMsg / ConfigMsg
+    (``expected_type`` "state" / "plan" / "cmd" / "status" / "config"), validated. ``key_sender``: the id in the key the message arrived on; the
     message's sender must equal it. Raises WireError on anything wrong, nothing else."""
     if expected_type not in _WIRE:
         raise ValueError(f"expected_type must be one of {', '.join(_WIRE)}, not {expected_type!r}")

@@ -56,6 +56,7 @@ class _Neighbor(NamedTuple):
     plan_u_m_s: np.ndarray | None  # (L, 3)
     age_ticks: int
     consensus: bool
+    clearance_m: float
 
 
 class AgentController:
@@ -284,7 +285,7 @@ class AgentController:
         quad_terms: list[tuple[float, np.ndarray]] = []  # (coef, g (Hu, 3)) -> coef * g g'
         if av.mode != "none":
             targets = [futures[i][1:, :2] for i in avoid_idx]
-            safe = [av.D + av.margin] * len(avoid_idx)
+            safe = [av.D + av.margin + nbrs[i].clearance_m for i in avoid_idx]
             slot = list(range(len(avoid_idx)))
             for o_i, ob in enumerate(self.obstacles):
                 targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
@@ -505,7 +506,10 @@ class AgentController:
         age = int(nb.age_ticks)
         if age < 0:
             raise InvalidState(f"neighbour {nb.id} age_ticks must be >= 0; got {age}")
-        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus))
+        clear = float(nb.clearance_m)
+        if not (math.isfinite(clear) and clear >= 0.0):
+            raise InvalidState(f"neighbour {nb.id} clearance_m must be finite and >= 0; got {nb.clearance_m}")
+        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear)
 
     def _finish(self, sol, x, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller

@@ -26,6 +26,7 @@ class NeighborInfo:
     plan_u_m_s: np.ndarray | None = None
     age_ticks: int = 1
     consensus: bool = True
+    clearance_m: float = 0.0  #: added to D for this neighbour (m, >= 0): a stale or lost neighbour is kept clear of by more
 
 
 class SolveStatus(enum.Enum):

@@ -1,0 +1,169 @@
+"""Settings of one daemon's machine file (the per-drone TOML file), as frozen dataclasses.
+
+A machine file names the agent this machine flies, its driver and the driver's settings,
+how its Zenoh session finds the others, the daemon's policies and its logging, and
+includes the fleet's mission file. :mod:`agentd.machine` reads a file into
+:class:`MachineConfig`; the README's "Machine files" section documents every key.
+
+Each class validates itself when built and raises
+:class:`agentd.control.errors.InvalidSettings` naming the dotted key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from agentd.control.errors import InvalidSettings
+
+__all__ = [
+    "DaemonSettings",
+    "KinematicDriverSettings",
+    "LogSettings",
+    "MachineConfig",
+    "ZenohSettings",
+]
+
+#: Zenoh endpoint forms the daemon accepts: ``tcp/HOST:PORT``, ``udp/HOST:PORT``,
+#: ``tls/HOST:PORT``, ``quic/HOST:PORT`` (HOST a name, an IPv4 address or [IPv6]).
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic")
+
+
+def check_endpoint(name: str, ep: Any) -> None:
+    """``ep`` must look like ``proto/host:port`` with a known protocol and a port 0-65535."""
+    ok = isinstance(ep, str) and "/" in ep
+    if ok:
+        proto, _, rest = ep.partition("/")
+        host, sep, port = rest.rpartition(":")
+        ok = proto in ENDPOINT_PROTOCOLS and bool(sep) and bool(host) and port.isdigit() and 0 <= int(port) <= 65535
+    if not ok:
+        raise InvalidSettings(name, f"expected an endpoint like \"tcp/127.0.0.1:7447\" (protocols: {', '.join(ENDPOINT_PROTOCOLS)}); got {ep!r}")
+
+
+def _finite(name: str, v: Any, low: float, *, strict: bool = False) -> None:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (v > low if strict else v >= low)
+    if not ok:
+        raise InvalidSettings(name, f"must be a finite number {'>' if strict else '>='} {low}; got {v!r}")
+
+
+def _int(name: str, v: Any, low: int) -> None:
+    if not isinstance(v, int) or isinstance(v, bool) or v < low:
+        raise InvalidSettings(name, f"must be an integer >= {low}; got {v!r}")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """Table ``[zenoh]``: how this daemon's Zenoh session meets the others.
+
+    On one machine no extra service is needed: give each daemon a ``listen`` endpoint and
+    let it ``connect`` to the others (or to one ``agentd router``). Multicast scouting is
+    off by default so nothing leaves the endpoints you name."""
+
+    mode: Literal["peer", "client"] = "peer"  #: "client" needs a router in connect
+    listen: tuple[str, ...] = ()  #: endpoints to listen on, e.g. ("tcp/127.0.0.1:7451",)
+    connect: tuple[str, ...] = ()  #: endpoints of other daemons or of a router
+    multicast_scouting: bool = False  #: find peers by UDP multicast on the LAN
+    gossip: bool = True  #: peers tell each other of the peers they know
+    lease_s: float = 3.0  #: a frozen peer is declared gone after this (s); a killed one at once
+    connect_timeout_s: float = 10.0  #: give up on the connect endpoints after this (s)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client"):
+            raise InvalidSettings("zenoh.mode", f"must be \"peer\" or \"client\"; got {self.mode!r}")
+        for key in ("listen", "connect"):
+            eps = getattr(self, key)
+            if not isinstance(eps, tuple):
+                raise InvalidSettings(f"zenoh.{key}", f"must be a list of endpoints; got {eps!r}")
+            for ep in eps:
+                check_endpoint(f"zenoh.{key}", ep)
+        if self.mode == "client" and not self.connect:
+            raise InvalidSettings("zenoh.connect", "mode \"client\" needs at least one router endpoint to connect to")
+        for key in ("multicast_scouting", "gossip"):
+            if not isinstance(getattr(self, key), bool):
+                raise InvalidSettings(f"zenoh.{key}", f"must be true or false; got {getattr(self, key)!r}")
+        _finite("zenoh.lease_s", self.lease_s, 0.1, strict=False)
+        _finite("zenoh.connect_timeout_s", self.connect_timeout_s, 0.0, strict=True)
+
+
+@dataclass(frozen=True)
+class KinematicDriverSettings:
+    """Table ``[driver.kinematic]``: the simulated first-order plant inside the daemon."""
+
+    tau_s: float = 0.0  #: velocity time constant (s); 0 = ideal velocity tracking (the thesis's model)
+    start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
+    state_file: str = ""  #: if set, the plant's position is saved here and resumed from it on restart
+
+    def __post_init__(self) -> None:
+        _finite("driver.kinematic.tau_s", self.tau_s, 0.0)
+        if self.start_m is not None:
+            ok = isinstance(self.start_m, tuple) and len(self.start_m) == 3
+            ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in self.start_m)
+            if not ok:
+                raise InvalidSettings("driver.kinematic.start_m", f"must be 3 finite numbers; got {self.start_m!r}")
+        if not isinstance(self.state_file, str):
+            raise InvalidSettings("driver.kinematic.state_file", f"must be a path string; got {self.state_file!r}")
+
+
+STALE_POLICIES = ("obstacle", "hold")
+LOST_POLICIES = ("obstacle", "hold", "land")
+UNHEALTHY_POLICIES = ("hold", "land")
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """Table ``[daemon]``: the tick, start-up and the safety policies."""
+
+    start: Literal["command", "now"] = "command"  #: "command": idle until `agentd cmd start`; "now": fly at once
+    stale_limit_ticks: int = 5  #: a neighbour whose newest state is older than this many ticks is stale
+    stale_policy: Literal["obstacle", "hold"] = "obstacle"  #: stale neighbour: keep clear of its last position, or hover
+    stale_clearance_m: float = 0.2  #: extra distance (m) kept from a stale or lost neighbour, on top of D
+    lost_policy: Literal["obstacle", "hold", "land"] = "obstacle"  #: a neighbour whose liveliness token vanished
+    unhealthy_policy: Literal["hold", "land"] = "land"  #: the driver reports unhealthy
+    status_period_s: float = 1.0  #: period of the status message (s)
+    tick_offset_s: float = 0.0  #: phase of this daemon's ticks within the period (s, 0 <= offset < T)
+
+    def __post_init__(self) -> None:
+        if self.start not in ("command", "now"):
+            raise InvalidSettings("daemon.start", f"must be \"command\" or \"now\"; got {self.start!r}")
+        _int("daemon.stale_limit_ticks", self.stale_limit_ticks, 1)
+        for key, options in (("stale_policy", STALE_POLICIES), ("lost_policy", LOST_POLICIES), ("unhealthy_policy", UNHEALTHY_POLICIES)):
+            if getattr(self, key) not in options:
+                raise InvalidSettings(f"daemon.{key}", f"must be one of {', '.join(options)}; got {getattr(self, key)!r}")
+        _finite("daemon.stale_clearance_m", self.stale_clearance_m, 0.0)
+        _finite("daemon.status_period_s", self.status_period_s, 0.0, strict=True)
+        _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
+
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    """Table ``[log]``: the daemon's text log (the bus traffic is recorded by `agentd record`)."""
+
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    file: str = ""  #: also append the log to this file
+    record: str = ""  #: if set, this daemon records the whole fleet's bus traffic to this MCAP file
+
+    def __post_init__(self) -> None:
+        if self.level not in LOG_LEVELS:
+            raise InvalidSettings("log.level", f"must be one of {', '.join(LOG_LEVELS)}; got {self.level!r}")
+        for key in ("file", "record"):
+            if not isinstance(getattr(self, key), str):
+                raise InvalidSettings(f"log.{key}", f"must be a path string; got {getattr(self, key)!r}")
+
+
+@dataclass(frozen=True)
+class MachineConfig:
+    """A resolved machine file: the agent, its driver, transport, policies, log and mission."""
+
+    agent_id: str  #: key ``agent.id``: must be an id of the mission
+    mission: Any  #: the included :class:`agentd.mission.Mission`
+    driver: str = "kinematic"  #: key ``driver.name``
+    driver_settings: dict[str, Any] = field(default_factory=dict)  #: name -> settings object of each ``[driver.<name>]`` table given
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    daemon: DaemonSettings = field(default_factory=DaemonSettings)
+    log: LogSettings = field(default_factory=LogSettings)
+    source: str = "<memory>"
