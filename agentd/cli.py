@@ -1,4 +1,5 @@
-"""The `agentd` command line: sim, bench (and, later, the daemon's commands).
+"""The `agentd` command line: the daemon (run), its tools (router, cmd, record, replay,
+recover, launch) and the offline commands (sim, bench).
 
 User mistakes (a bad mission file, a bad flag value) end with one clear line on
 stderr and exit status 2, never a traceback.
@@ -120,6 +121,101 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def setup_logging(level: str, name: str, file: str = "") -> None:
+    import logging
+
+    fmt = logging.Formatter(f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(name)s: %(message)s", "%H:%M:%S")
+    root = logging.getLogger()
+    root.handlers.clear()
+    root.setLevel(level.upper())
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(fmt)
+    root.addHandler(h)
+    if file:
+        fh = logging.FileHandler(file)
+        fh.setFormatter(fmt)
+        root.addHandler(fh)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from agentd.daemon import run_daemon
+    from agentd.machine import load_machine, machine_to_dict
+
+    cfg = load_machine(args.config, agent_id=args.id, driver=args.driver, overrides=args.set or (),
+                       mission_overrides=args.mission_set or ())
+    if args.print_config:
+        print(_dump(machine_to_dict(cfg)))
+        return 0
+    setup_logging(cfg.log.level, f"agentd[{cfg.agent_id}]", cfg.log.file)
+    if args.ticks is not None and args.ticks < 1:
+        raise UsageError("--ticks must be >= 1")
+    summary = run_daemon(cfg, stats_path=str(args.stats) if args.stats else None, max_ticks=args.ticks)
+    if args.stats is None:
+        print(_dump(summary))
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from agentd.fleetcmd import run_router
+
+    setup_logging("info", "agentd-router")
+    run_router(args.listen or ["tcp/127.0.0.1:7447"], args.connect or (), ready_file=args.ready_file)
+    return 0
+
+
+def cmd_cmd(args: argparse.Namespace) -> int:
+    from agentd.fleetcmd import load_offsets, send_command
+
+    offsets = None
+    if args.command_name == "formation":
+        if args.offsets is None:
+            raise UsageError("formation needs an offsets file: agentd cmd --fleet NAME formation OFFSETS.toml")
+        offsets = load_offsets(str(args.offsets))
+    elif args.offsets is not None:
+        raise UsageError(f"{args.command_name} takes no offsets file")
+    out = send_command(args.fleet, args.command_name, args.connect or ["tcp/127.0.0.1:7447"], offsets=offsets,
+                       wait_s=args.wait)
+    print(_dump(out))
+    if not out["subscribers_matched"]:
+        print(f"agentd cmd: warning: no daemon of fleet {args.fleet!r} was subscribed within {args.wait} s; "
+              "the command was sent to nobody", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from agentd.launch import LaunchOptions, launch
+    from agentd.mission import load_mission
+
+    mission = load_mission(args.mission, args.set or ())
+    if args.timeout <= 0:
+        raise UsageError("--timeout must be > 0")
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("--duration must be > 0")
+    if args.report and not args.record:
+        raise UsageError("--report needs --record FILE.mcap (the report is made from the recording)")
+    if args.record:
+        out = Path(args.record)
+        if out.parent and not out.parent.exists():
+            raise UsageError(f"--record {out}: directory {out.parent} does not exist")
+    from drivers.base import known_drivers
+
+    if args.driver not in known_drivers():
+        raise UsageError(f"--driver {args.driver!r}: unknown driver; known drivers: {', '.join(known_drivers())}")
+    opt = LaunchOptions(
+        mission_path=str(args.mission), mission_overrides=tuple(args.set or ()), driver=args.driver,
+        record=str(args.record) if args.record else None, report=str(args.report) if args.report else None,
+        until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
+        workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
+        machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
+    )
+    status, summary = launch(opt, mission)
+    print(_dump(summary))
+    for p in summary.get("problems", []):
+        print(f"agentd launch: {p}", file=sys.stderr)
+    return status
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="agentd", description="Distributed MPC formation control for quadrotor fleets.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -140,19 +236,86 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
     b.add_argument("--hard-form", choices=("per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the mission default)")
     b.set_defaults(func=cmd_bench)
+
+    r = sub.add_parser("run", help="run one agent daemon (one per quadrotor) from its machine file")
+    r.add_argument("--config", required=True, type=Path, metavar="MACHINE.toml", help="the machine file (it includes the mission)")
+    r.add_argument("--id", default=None, help="agent id (overrides agent.id of the machine file)")
+    r.add_argument("--driver", default=None, help="driver name (overrides driver.name), e.g. kinematic")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a machine key, e.g. daemon.start=now (repeatable)")
+    r.add_argument("--mission-set", action="append", metavar="KEY=VALUE", help="override a key of the included mission (repeatable)")
+    r.add_argument("--stats", type=Path, default=None, help="write the run's figures to this JSON file on exit (else print them)")
+    r.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGTERM/SIGINT)")
+    r.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+    r.set_defaults(func=cmd_run)
+
+    ro = sub.add_parser("router", help="a Zenoh router session for larger or multi-machine fleets")
+    ro.add_argument("--listen", action="append", metavar="EP", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    ro.add_argument("--connect", action="append", metavar="EP", help="another router to connect to (repeatable)")
+    ro.add_argument("--ready-file", default=None, help="write this file once listening")
+    ro.set_defaults(func=cmd_router)
+
+    c = sub.add_parser("cmd", help="send a fleet command: start, hold, land, or formation OFFSETS.toml")
+    c.add_argument("--fleet", required=True, help="fleet name (the mission's fleet)")
+    c.add_argument("--connect", action="append", metavar="EP", help="a router or daemon endpoint (repeatable; default tcp/127.0.0.1:7447)")
+    c.add_argument("--wait", type=float, default=3.0, help="seconds to wait for a daemon to subscribe (default 3)")
+    c.add_argument("command_name", choices=("start", "hold", "land", "formation"), metavar="start|hold|land|formation")
+    c.add_argument("offsets", nargs="?", type=Path, default=None, help="formation: TOML file with [offsets] id = [x, y, z]")
+    c.set_defaults(func=cmd_cmd)
+
+    la = sub.add_parser("launch", help="fly a mission with one daemon process per agent on this machine, and summarise")
+    la.add_argument("mission", type=Path, help="mission file (TOML)")
+    la.add_argument("--driver", default="kinematic", help="driver of every daemon (default kinematic)")
+    la.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record the whole bus to this MCAP file")
+    la.add_argument("--report", type=Path, default=None, metavar="DIR", help="with --record: write the replay report (metrics, plots) here")
+    la.add_argument("--until-formation", action="store_true", help="stop once the formation is reached (after --settle seconds)")
+    la.add_argument("--duration", type=float, default=None, help="fly this many seconds, then stop (success)")
+    la.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds of flight (exit 3; default 120)")
+    la.add_argument("--settle", type=float, default=1.0, help="with --until-formation: seconds to keep flying after reaching it (default 1)")
+    la.add_argument("--zenoh", choices=("router", "mesh"), default="router", help="router: all connect to one router (default); mesh: daemons connect to each other")
+    la.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key for every daemon (repeatable)")
+    la.add_argument("--machine-set", action="append", metavar="KEY=VALUE", help="override a machine key for every daemon (repeatable)")
+    la.add_argument("--workdir", type=Path, default=None, help="keep machine files, logs and stats here (default: a temporary directory)")
+    la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
+    la.add_argument("--quiet", action="store_true", help="no progress lines")
+    la.set_defaults(func=cmd_launch)
+    from agentd.cli_record import add_parsers; add_parsers(sub)  # noqa: E702
     return p
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """Error classes of modules that may not be importable yet (machine files, recordings)."""
+    out: list[type[Exception]] = []
+    try:
+        from agentd.machine import MachineError
+
+        out.append(MachineError)
+    except ImportError:
+        pass
+    try:
+        from agentd.recorder import RecordingError
+
+        out.append(RecordingError)
+    except ImportError:
+        pass
+    return tuple(out)
 
 
 def main(argv: list[str] | None = None) -> int:
     from agentd.control.errors import ControlError
+    from agentd.fleetcmd import OffsetsError
     from agentd.mission import MissionError
+    from agentd.transport import TransportError
+    from drivers.base import DriverError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (MissionError, UsageError, ControlError) as e:
+    except (MissionError, UsageError, ControlError, OffsetsError, *_user_errors()) as e:
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except (TransportError, DriverError) as e:  # nothing has flown: the session or the vehicle did not start
+        print(f"agentd {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except OSError as e:  # an output path that cannot be written, a full disk
         print(f"agentd {args.command}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2

@@ -5,8 +5,10 @@ turning Zenoh's errors into :class:`TransportError` (one clear line). Nothing he
 knows the controller; :mod:`agentd.bus` builds the daemon's view of the fleet on top.
 
 Peers find each other only through the endpoints given (multicast scouting is off unless
-asked for): on one machine, every daemon listens on its own port and connects to the
-others, or everyone connects to one ``agentd router``.
+asked for): on one machine, every daemon (mode "peer") listens on its own port and
+connects to the others, or every daemon connects to one ``agentd router`` in mode
+"client" (measured: peers without a listen endpoint that connect to a router receive
+nothing from each other; clients do).
 """
 
 from __future__ import annotations
@@ -63,13 +65,17 @@ def open_session(z: ZenohSettings, *, router: bool = False, what: str = "zenoh")
             eps.append("listen " + ", ".join(z.listen))
         if z.connect:
             eps.append("connect " + ", ".join(z.connect))
-        raise TransportError(f"{what}: cannot open the Zenoh session ({'; '.join(eps) or 'no endpoints'}): {e}") from None
+        reason = str(e).split(" at /")[0]  # drop the Rust source location
+        raise TransportError(f"cannot open the Zenoh session of {what} ({'; '.join(eps) or 'no endpoints'}): {reason}") from None
 
 
 def tool_settings(connect: tuple[str, ...] | list[str], listen: tuple[str, ...] | list[str] = ()) -> ZenohSettings:
-    """Settings for a command-line tool (record, replay, cmd): a peer that connects to the
-    given endpoints and relays nothing itself."""
-    return ZenohSettings(mode="peer", listen=tuple(listen), connect=tuple(connect), gossip=True)
+    """Settings for a command-line tool (record, replay, cmd): a client of the given
+    endpoints (a router, or any daemon of a mesh: a peer serves its clients), relaying
+    nothing itself. With only ``listen`` it is a peer the daemons connect to."""
+    if not connect:
+        return ZenohSettings(mode="peer", listen=tuple(listen))
+    return ZenohSettings(mode="client", listen=tuple(listen), connect=tuple(connect))
 
 
 def router_settings(listen: tuple[str, ...] | list[str], connect: tuple[str, ...] | list[str] = ()) -> ZenohSettings:

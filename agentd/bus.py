@@ -1,0 +1,278 @@
+"""The daemon's view of its fleet on Zenoh: what it publishes, and the latest of what it hears.
+
+Zenoh callbacks run on Zenoh's threads and stay small: decode and validate the payload
+(:func:`agentd.wire.decode`), keep the newest message per neighbour under a lock, count
+what is dropped. The control tick never waits on the network: it takes a
+:meth:`FleetBus.snapshot` of what has arrived.
+
+Membership comes from liveliness tokens (``dmpc/<fleet>/agent/<id>/alive``): a neighbour
+whose token vanishes (its process died, or its link lease expired) is *lost* until the
+token reappears.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from agentd import wire
+from agentd.wire import CmdMsg, DropCounter, PlanMsg, StateMsg, WireError
+
+__all__ = ["FleetBus", "Heard", "LinkStats"]
+
+log = logging.getLogger("agentd.bus")
+
+_KEEP_STATES = 4  #: states kept per neighbour, to pair a plan with the state of its tick
+
+
+@dataclass
+class LinkStats:
+    """Valid state messages received from one neighbour (for loss per link)."""
+
+    received: int = 0
+    first_seq: int = -1
+    last_seq: int = -1
+
+
+@dataclass
+class Heard:
+    """What this daemon holds of one neighbour. Messages are read-only; the lists are copies."""
+
+    states: list[StateMsg] = field(default_factory=list)  #: newest last, at most a few
+    plan: PlanMsg | None = None  #: the newest plan
+    state_rx_s: float = 0.0  #: wall time the newest state arrived
+    alive: bool = False  #: its liveliness token is present
+    lost_at_s: float | None = None  #: when its token vanished (None: never lost, or back)
+
+    @property
+    def state(self) -> StateMsg | None:
+        return self.states[-1] if self.states else None
+
+    def pair(self) -> tuple[StateMsg | None, PlanMsg | None]:
+        """The newest state and, if one was published with it, the plan of the same tick.
+
+        A plan of an older tick is paired with the state of that tick when it is still
+        held (the prediction then starts where the plan did); otherwise the newest state
+        comes without a plan."""
+        if not self.states:
+            return None, None
+        st = self.states[-1]
+        if self.plan is None:
+            return st, None
+        if self.plan.tick == st.tick:
+            return st, self.plan
+        for old in reversed(self.states[:-1]):
+            if old.tick == self.plan.tick:
+                return old, self.plan
+        return st, None
+
+
+class FleetBus:
+    """Publishers, subscribers and the liveliness token of one daemon.
+
+    ``peers``: the other agent ids of the mission; messages from any other id are dropped
+    (reason ``unknown_sender``), as are messages claiming this daemon's own id
+    (``own_id``). Use as a context manager, or call :meth:`open` and :meth:`close`."""
+
+    def __init__(self, session, fleet: str, me: str, peers, *, clock=time.time):
+        self.session = session
+        self.fleet = fleet
+        self.me = me
+        self.peers = frozenset(peers) - {me}
+        self.drops = DropCounter()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
+        self._links: dict[str, LinkStats] = {p: LinkStats() for p in self.peers}
+        self._cmds: deque[CmdMsg] = deque(maxlen=64)
+        self._cmd_seen: dict[str, int] = {}
+        self._entities: list = []
+        self._pubs: dict[str, object] = {}
+        self._token = None
+        self.published = {"state": 0, "plan": 0, "status": 0, "config": 0}
+
+    # ----------------------------------------------------------------- lifecycle
+    def open(self) -> "FleetBus":
+        import zenoh
+
+        s, f = self.session, self.fleet
+        cc = zenoh.CongestionControl.DROP  # the tick never blocks on a congested link
+        for kind, key in (
+            ("state", wire.state_key(f, self.me)),
+            ("plan", wire.plan_key(f, self.me)),
+            ("status", wire.status_key(f, self.me)),
+            ("config", wire.config_key(f, self.me)),
+        ):
+            self._pubs[kind] = s.declare_publisher(key, congestion_control=cc)
+        remote = zenoh.Locality.REMOTE
+        self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state, allowed_origin=remote))
+        self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/plan", self._on_plan, allowed_origin=remote))
+        self._entities.append(s.declare_subscriber(f"dmpc/{f}/cmd/**", self._on_cmd))
+        self._entities.append(s.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True))
+        self._token = s.liveliness().declare_token(wire.alive_key(f, self.me))
+        return self
+
+    def close(self) -> None:
+        for e in [self._token, *self._entities, *self._pubs.values()]:
+            if e is None:
+                continue
+            try:
+                e.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+        self._entities.clear()
+        self._pubs.clear()
+        self._token = None
+
+    def __enter__(self) -> "FleetBus":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- publish
+    def publish(self, msg) -> None:
+        """Put a validated message on its key (never blocks: congestion drops it)."""
+        kind = msg.TYPE
+        self._pubs[kind].put(wire.encode(msg))
+        self.published[kind] += 1
+
+    # ----------------------------------------------------------------- read
+    def snapshot(self) -> dict[str, Heard]:
+        """A consistent copy of what is known of every peer (all peers of the mission)."""
+        with self._lock:
+            return {
+                p: Heard(list(sl.states), sl.plan, sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
+            }
+
+    def links(self) -> dict[str, tuple[int, int, int]]:
+        with self._lock:
+            return {p: (ls.received, max(ls.first_seq, 0), max(ls.last_seq, 0)) for p, ls in self._links.items() if ls.received}
+
+    def take_commands(self) -> list[CmdMsg]:
+        out = []
+        while self._cmds:
+            try:
+                out.append(self._cmds.popleft())
+            except IndexError:
+                break
+        return out
+
+    # ----------------------------------------------------------------- callbacks
+    def _sender(self, sample, kind: str) -> str | None:
+        key = str(sample.key_expr)
+        parsed = wire.parse_agent_key(key)
+        if parsed is None or parsed[0] != self.fleet or parsed[2] != kind:
+            self.drops.add(key[:120], "bad_key")
+            return None
+        sender = parsed[1]
+        if sender == self.me:
+            self.drops.add(key, "own_id")
+            return None
+        if sender not in self.peers:
+            self.drops.add(key, "unknown_sender")
+            return None
+        return sender
+
+    def _on_state(self, sample) -> None:
+        try:
+            sender = self._sender(sample, "state")
+            if sender is None:
+                return
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "state", sender)
+            except WireError as e:
+                self.drops.add(str(sample.key_expr), e)
+                return
+            now = self._clock()
+            with self._lock:
+                sl = self._heard[sender]
+                if sl.states and msg.seq <= sl.states[-1].seq:
+                    if msg.tick <= sl.states[-1].tick:  # a lower seq at an older tick: a duplicate or reordered
+                        self.drops.add(str(sample.key_expr), "old_tick")
+                        return
+                    sl.states.clear()  # a lower seq at a newer tick: the sender restarted
+                sl.states.append(msg)
+                if len(sl.states) > _KEEP_STATES:
+                    del sl.states[0]
+                sl.state_rx_s = now
+                ls = self._links[sender]
+                if ls.received == 0 or msg.seq < ls.last_seq:
+                    if ls.received:  # a restart: count the new run from its first seq
+                        ls.received = 0
+                    ls.first_seq = msg.seq
+                ls.received += 1
+                ls.last_seq = msg.seq
+        except Exception:  # never let a bad sample kill Zenoh's callback thread
+            log.exception("state callback")
+
+    def _on_plan(self, sample) -> None:
+        try:
+            sender = self._sender(sample, "plan")
+            if sender is None:
+                return
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "plan", sender)
+            except WireError as e:
+                self.drops.add(str(sample.key_expr), e)
+                return
+            with self._lock:
+                sl = self._heard[sender]
+                if sl.plan is not None and msg.seq <= sl.plan.seq and msg.tick <= sl.plan.tick:
+                    self.drops.add(str(sample.key_expr), "old_tick")
+                    return
+                sl.plan = msg
+        except Exception:
+            log.exception("plan callback")
+
+    def _on_cmd(self, sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "cmd")
+            except WireError as e:
+                self.drops.add(key, e)
+                return
+            if key.rsplit("/", 1)[-1] != msg.command:
+                self.drops.add(key, "bad_key")
+                return
+            last = self._cmd_seen.get(msg.sender)
+            if last is not None and msg.seq == last:
+                return  # a repeat of the command just taken
+            self._cmd_seen[msg.sender] = msg.seq
+            self._cmds.append(msg)
+        except Exception:
+            log.exception("cmd callback")
+
+    def _on_alive(self, sample) -> None:
+        try:
+            import zenoh
+
+            parsed = wire.parse_agent_key(str(sample.key_expr))
+            if parsed is None or parsed[0] != self.fleet or parsed[2] != "alive" or parsed[1] not in self.peers:
+                return
+            pid = parsed[1]
+            now = self._clock()
+            with self._lock:
+                sl = self._heard[pid]
+                if sample.kind == zenoh.SampleKind.PUT:
+                    sl.alive = True
+                    sl.lost_at_s = None
+                else:
+                    sl.alive = False
+                    sl.lost_at_s = now
+            log.info("neighbour %s %s", pid, "is alive" if sample.kind == zenoh.SampleKind.PUT else "is LOST (token gone)")
+        except Exception:
+            log.exception("liveliness callback")
+
+
+@dataclass
+class _Slot:
+    states: deque = field(default_factory=deque)
+    plan: PlanMsg | None = None
+    state_rx_s: float = 0.0
+    alive: bool = False
+    lost_at_s: float | None = None

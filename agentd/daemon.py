@@ -1,0 +1,421 @@
+"""The agent daemon: one quadrotor's control loop on a fixed clock.
+
+Ticks are aligned to wall-clock multiples of T (plus ``daemon.tick_offset_s``), so that
+daemons on different machines with synchronised clocks tick together. One tick:
+
+1. read the vehicle state from the driver (the latest cached one; never blocks);
+2. take the fleet commands that arrived, and a snapshot of the neighbours' latest state
+   and plan; a neighbour older than ``stale_limit_ticks`` is stale, one whose liveliness
+   token vanished is lost, and each is handled by its configured policy;
+3. solve this agent's MPC (:class:`agentd.control.mpc.AgentController`), which falls
+   back to braking, and says so, when the solve cannot be flown;
+4. send u(k|k) to the driver, publish state and plan (and, now and then, status and config).
+
+A tick whose work ends after the next grid time is a deadline miss: it is counted and
+logged, and the next tick starts on the next grid time still ahead (no catch-up burst).
+Nothing in a tick waits on the network or the vehicle.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agentd import wire
+from agentd.bus import FleetBus, Heard
+from agentd.control.mpc import AgentController, uncontrolled_result
+from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
+from agentd.machine_settings import MachineConfig
+from agentd.mission import mission_to_dict
+from drivers.base import Driver, VehicleState
+
+__all__ = ["Daemon", "TickStats", "grid_after"]
+
+log = logging.getLogger("agentd.daemon")
+
+CONFIG_PERIOD_S = 5.0  #: how often the config message is repeated (late recorders still get it)
+WINDOW = 1000  #: ticks (and neighbour uses) the status message's percentiles cover
+_MISS_LOG_EVERY_S = 5.0
+
+
+def grid_after(t_s: float, T_s: float, offset_s: float = 0.0) -> float:
+    """The first grid time ``n T + offset`` strictly after ``t_s``."""
+    return (math.floor((t_s - offset_s) / T_s) + 1) * T_s + offset_s
+
+
+@dataclass
+class TickStats:
+    """Every tick's timing, kept for the whole run (a float per tick and per neighbour use)."""
+
+    lag_s: list[float] = field(default_factory=list)  #: tick start minus its grid time
+    work_s: list[float] = field(default_factory=list)  #: tick start to the end of its publishing
+    solve_s: list[float] = field(default_factory=list)  #: the controller's own tick time
+    age_s: list[float] = field(default_factory=list)  #: neighbour state age at use: use time - its publish stamp
+    ticks: int = 0
+    deadline_misses: int = 0
+    fallbacks: int = 0
+    slack_ticks: int = 0
+    skipped_ticks: int = 0  #: grid times passed over after misses
+
+    def percentiles(self, values: list[float], window: int | None = None) -> dict[str, float | None]:
+        v = np.asarray(values[-window:] if window else values, float)
+        if v.size == 0:
+            return {"median": None, "p99": None, "max": None}
+        return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+    def summary(self) -> dict:
+        ms = lambda d: {k: (None if x is None else round(x * 1e3, 4)) for k, x in d.items()}  # noqa: E731
+        return {
+            "ticks": self.ticks,
+            "deadline_misses": self.deadline_misses,
+            "skipped_ticks": self.skipped_ticks,
+            "fallbacks": self.fallbacks,
+            "slack_ticks": self.slack_ticks,
+            "tick_lag_ms": ms(self.percentiles(self.lag_s)),
+            "tick_work_ms": ms(self.percentiles(self.work_s)),
+            "controller_ms": ms(self.percentiles(self.solve_s)),
+            "state_age_ms": ms(self.percentiles(self.age_s)),
+        }
+
+
+class Daemon:
+    """One agent. ``run(stop)`` ticks until ``stop`` is set, then lands/holds and returns.
+
+    The bus and the driver are opened (and closed) by the caller; see :func:`run_daemon`."""
+
+    def __init__(self, cfg: MachineConfig, driver: Driver, bus: FleetBus, *, clock=time.time):
+        self.cfg = cfg
+        self.mission = m = cfg.mission
+        self.me = cfg.agent_id
+        self.spec = m.agents[m.index(self.me)]
+        self.T = m.mpc.controller.T
+        self.offset_s = cfg.daemon.tick_offset_s % self.T
+        self.driver = driver
+        self.bus = bus
+        self.clock = clock
+        self.distributed = m.mpc.controller.architecture == "distributed"
+        self.controller: AgentController | None = None
+        if self.spec.controlled:
+            from sim.batch import build_controllers
+
+            self.controller = build_controllers(m)[m.index(self.me)]
+        self.offset_m = np.asarray(self.spec.offset_m, float)
+        self.listens = frozenset(self.spec.listens_to)
+        self.peers = [a.id for a in m.agents if a.id != self.me]
+        self.mode = "flying" if cfg.daemon.start == "now" else "idle"
+        self.start_tick: int | None = None
+        self.stats = TickStats()
+        self._seq = {"state": 0, "plan": 0, "status": 0, "config": 0}
+        self._next_status_s = 0.0
+        self._next_config_s = 0.0
+        self._last_miss_log_s = -1e9
+        self._reasons: dict[str, str] = {}  # active hold/land reasons, for logging transitions
+        self._mission_dict = mission_to_dict(m)
+        self._driver_ok = True
+
+    # ----------------------------------------------------------------- loop
+    def run(self, stop: threading.Event, *, max_ticks: int | None = None) -> TickStats:
+        log.info(
+            "agent %s of fleet %s: T=%.3f s, driver %s, %s, start %s",
+            self.me, self.mission.fleet, self.T, self.driver.name,
+            "controlled" if self.controller else "anchor (never moves)", self.cfg.daemon.start,
+        )
+        grid = grid_after(self.clock(), self.T, self.offset_s)
+        while not stop.is_set():
+            wait = grid - self.clock()
+            if wait > 0 and stop.wait(wait):
+                break
+            t0 = self.clock()
+            tick = int(round((grid - self.offset_s) / self.T))
+            self.stats.lag_s.append(t0 - grid)
+            try:
+                self._tick(tick, t0)
+            except Exception:  # a bug in one tick must not take the vehicle down with it
+                log.exception("tick %d failed; holding", tick)
+                self._safe_hold()
+            t1 = self.clock()
+            self.stats.work_s.append(t1 - t0)
+            self.stats.ticks += 1
+            nxt = grid + self.T
+            if t1 > nxt:
+                self.stats.deadline_misses += 1
+                later = grid_after(t1, self.T, self.offset_s)
+                self.stats.skipped_ticks += int(round((later - nxt) / self.T))
+                if t1 - self._last_miss_log_s > _MISS_LOG_EVERY_S:
+                    log.warning(
+                        "deadline miss at tick %d: started %.2f ms late, worked %.2f ms (T = %.1f ms); %d misses so far",
+                        tick, (t0 - grid) * 1e3, (t1 - t0) * 1e3, self.T * 1e3, self.stats.deadline_misses,
+                    )
+                    self._last_miss_log_s = t1
+                nxt = later
+            grid = nxt
+            if max_ticks is not None and self.stats.ticks >= max_ticks:
+                break
+        self._shutdown()
+        return self.stats
+
+    # ----------------------------------------------------------------- one tick
+    def _tick(self, tick: int, t0: float) -> None:
+        vs = self.driver.state()
+        for cmd in self.bus.take_commands():
+            self._command(cmd, tick)
+        self._check_driver(vs)
+        snap = self.bus.snapshot()
+        now = self.clock()
+
+        holding: list[str] = []
+        result: ControlResult | None = None
+        mode = self.mode
+        if self.controller is None:  # an anchor publishes where it is and never moves
+            result = uncontrolled_result(vs.position_m, self.mission.mpc.controller.Hu, self.mission.mpc.controller.Hp)
+        elif self.mode == "flying" and not self._driver_ok:
+            mode = "hold"  # the unhealthy policy was applied when it happened
+        elif self.mode == "flying":
+            nbrs = self._neighbors(tick, now, snap, holding)
+            if self.mode != "flying":  # a neighbour policy landed us
+                mode = self.mode
+            elif holding:
+                self.driver.send_velocity(np.zeros(3))  # brake where we are, stay under our control
+                mode = "hold"
+            else:
+                if self.start_tick is None:
+                    self.start_tick = tick
+                result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs)
+                self.driver.send_velocity(result.command_m_s)
+                self.stats.solve_s.append(result.tick_time_s)
+                if result.fallback:
+                    self.stats.fallbacks += 1
+                    mode = "fallback"
+                if result.slack_active:
+                    self.stats.slack_ticks += 1
+        self._note_reasons(holding)
+        self._publish(tick, vs, mode, result)
+
+    def _neighbors(self, tick: int, now: float, snap: dict[str, Heard], holding: list[str]) -> list[NeighborInfo]:
+        d = self.cfg.daemon
+        out: list[NeighborInfo] = []
+        for pid in self.peers:
+            h = snap[pid]
+            st, plan = h.pair()
+            if st is None:
+                continue
+            age = max(0, tick - st.tick)
+            lost = h.lost_at_s is not None
+            stale = age > d.stale_limit_ticks
+            policy = d.lost_policy if lost else d.stale_policy if stale else None
+            if policy in ("hold", "land"):
+                holding.append(f"{pid} {'lost' if lost else 'stale'}: {policy}")
+                if policy == "land":
+                    self._set_mode("land", f"neighbour {pid} lost (lost_policy = land)")
+                continue
+            if policy is None:
+                self.stats.age_s.append(now - h.states[-1].stamp_s)
+            out.append(
+                NeighborInfo(
+                    id=pid,
+                    position_m=st.position_m,
+                    offset_m=st.offset_m,
+                    plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and policy is None) else None,
+                    age_ticks=age,
+                    consensus=pid in self.listens,
+                    clearance_m=d.stale_clearance_m if policy == "obstacle" else 0.0,
+                )
+            )
+        return out
+
+    # ----------------------------------------------------------------- commands and policies
+    def _command(self, cmd: wire.CmdMsg, tick: int) -> None:
+        c = cmd.command
+        if c == "start":
+            if self.mode in ("idle", "hold"):
+                if self.start_tick is None:
+                    # every daemon derives the same k = 0 from the command's stamp
+                    self.start_tick = int(math.ceil((cmd.stamp_s - self.offset_s) / self.T - 1e-9))
+                self._set_mode("flying", f"start from {cmd.sender}")
+            elif self.mode == "land":
+                log.warning("start from %s refused: landed or landing (restart the daemon to fly again)", cmd.sender)
+        elif c == "hold":
+            if self.mode in ("flying", "idle"):
+                self._set_mode("hold", f"hold from {cmd.sender}")
+                if self.controller is not None:
+                    self.controller.reset()  # the old plan is stale when we fly on
+        elif c == "land":
+            self._set_mode("land", f"land from {cmd.sender}")
+        elif c == "formation":
+            new = cmd.offsets.get(self.me)
+            if new is None:
+                log.info("formation change from %s does not name %s; keeping offset %s", cmd.sender, self.me, self.offset_m.tolist())
+                return
+            self.offset_m = np.array(new, float)
+            if self.controller is not None:
+                self.controller.set_offset(self.offset_m)
+                self.controller.reset()
+            log.info("formation change from %s: offset now %s", cmd.sender, np.round(self.offset_m, 3).tolist())
+
+    def _set_mode(self, mode: str, why: str) -> None:
+        if mode == self.mode:
+            return
+        log.info("mode %s -> %s (%s)", self.mode, mode, why)
+        self.mode = mode
+        if mode == "land":
+            self.driver.land()
+        elif mode == "hold":
+            self._safe_hold()
+
+    def _check_driver(self, vs: VehicleState) -> None:
+        ok = bool(vs.healthy)
+        if ok == self._driver_ok:
+            return
+        self._driver_ok = ok
+        if ok:
+            log.warning("driver %s healthy again", self.driver.name)
+            return
+        policy = self.cfg.daemon.unhealthy_policy
+        log.error("driver %s unhealthy (%s): %s", self.driver.name, vs.detail or "no detail", policy)
+        if policy == "land":
+            self._set_mode("land", "driver unhealthy (unhealthy_policy = land)")
+        else:
+            self._safe_hold()
+
+    def _note_reasons(self, holding: list[str]) -> None:
+        now = {r.split(":")[0]: r for r in holding}
+        for k, r in now.items():
+            if k not in self._reasons:
+                log.warning("holding: %s", r)
+        for k in self._reasons:
+            if k not in now:
+                log.info("no longer holding for %s", k)
+        self._reasons = now
+
+    def _safe_hold(self) -> None:
+        try:
+            self.driver.hold()
+        except Exception:
+            log.exception("driver hold failed")
+
+    # ----------------------------------------------------------------- publishing
+    def _next_seq(self, kind: str) -> int:
+        s = self._seq[kind]
+        self._seq[kind] = s + 1
+        return s
+
+    def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None) -> None:
+        c = self.mission.mpc.controller
+        if result is None:
+            result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
+        now = self.clock()
+        self.bus.publish(
+            wire.StateMsg(
+                sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
+                position_m=vs.position_m, velocity_m_s=vs.velocity_m_s, offset_m=self.offset_m,
+                mode=mode, controlled=self.controller is not None,
+            )
+        )
+        self.bus.publish(
+            wire.PlanMsg(
+                sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
+                plan_u_m_s=result.plan_u_m_s, predicted_m=result.predicted_m, status=result.status.value,
+                solve_time_s=max(0.0, result.solve_time_s), iterations=max(0, int(result.iterations)),
+            )
+        )
+        if now >= self._next_status_s:
+            self._next_status_s = now + self.cfg.daemon.status_period_s
+            self.bus.publish(self.status_msg(now, mode))
+        if now >= self._next_config_s:
+            self._next_config_s = now + CONFIG_PERIOD_S
+            self.bus.publish(
+                wire.ConfigMsg(sender=self.me, seq=self._next_seq("config"), stamp_s=now, driver=self.driver.name, mission=self._mission_dict)
+            )
+
+    def status_msg(self, now: float, mode: str) -> wire.StatusMsg:
+        st = self.stats
+        lag = st.percentiles(st.lag_s, WINDOW)["p99"] or 0.0
+        age = st.percentiles(st.age_s, WINDOW)
+        snap_alive = tuple(p for p, h in self.bus.snapshot().items() if h.alive)
+        drops = self.bus.drops.snapshot()["by_reason"]
+        return wire.StatusMsg(
+            sender=self.me, seq=self._next_seq("status"), stamp_s=now, mode=mode, driver=self.driver.name,
+            driver_healthy=self._driver_ok, ticks=st.ticks, deadline_misses=st.deadline_misses, fallbacks=st.fallbacks,
+            lag99_s=max(0.0, lag), age50_s=max(0.0, age["median"] or 0.0), age99_s=max(0.0, age["p99"] or 0.0),
+            links=self.bus.links(), drops=drops, alive=snap_alive,
+        )
+
+    def _shutdown(self) -> None:
+        """On stop: a flying vehicle is landed (a simulated one too), then the final
+        status goes out so that a recording holds the last counters."""
+        if self.mode != "land":
+            log.info("stopping: landing")
+            try:
+                self.driver.land()
+            except Exception:
+                log.exception("driver land failed")
+        try:
+            self.bus.publish(self.status_msg(self.clock(), "land"))
+        except Exception:
+            log.exception("final status not published")
+
+    def summary(self) -> dict:
+        """The run's figures (for ``--stats`` and the launcher)."""
+        out = {"agent": self.me, "fleet": self.mission.fleet, "driver": self.driver.name, "T_s": self.T, "mode": self.mode}
+        out.update(self.stats.summary())
+        out["published"] = dict(self.bus.published)
+        out["drops"] = self.bus.drops.snapshot()
+        out["links"] = {k: list(v) for k, v in self.bus.links().items()}
+        return out
+
+
+def write_json_atomic(path: str, data: dict) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats_path: str | None = None,
+               max_ticks: int | None = None) -> dict:
+    """Open the driver, the Zenoh session and the bus, tick until ``stop`` (or SIGTERM /
+    SIGINT when called from the main thread), close everything, return the summary.
+
+    Raises :class:`drivers.base.DriverError` or :class:`agentd.transport.TransportError`
+    when the driver or the session cannot start (nothing has flown then)."""
+    import signal
+
+    from agentd.transport import open_session
+    from drivers.base import driver_class
+
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    driver = driver_class(cfg.driver).from_config(cfg)
+    session = open_session(cfg.zenoh, what=f"agent {cfg.agent_id}")
+    try:
+        bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids).open()
+        try:
+            driver.start()
+            try:
+                daemon = Daemon(cfg, driver, bus)
+                daemon.run(stop, max_ticks=max_ticks)
+                summary = daemon.summary()
+            finally:
+                driver.close()
+        finally:
+            bus.close()
+    finally:
+        session.close()
+    if stats_path:
+        write_json_atomic(stats_path, summary)
+    st = summary
+    log.info(
+        "stopped after %d ticks: %d deadline misses, %d fallbacks, tick lag p99 %s ms, state age median %s ms",
+        st["ticks"], st["deadline_misses"], st["fallbacks"], st["tick_lag_ms"]["p99"], st["state_age_ms"]["median"],
+    )
+    return summary

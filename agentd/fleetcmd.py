@@ -1,0 +1,143 @@
+"""Operator tools on the bus: fleet commands (`agentd cmd`) and the router (`agentd router`)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping
+
+from agentd import wire
+from agentd.machine_settings import check_endpoint
+from agentd.control.errors import InvalidSettings
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["OffsetsError", "load_offsets", "run_router", "send_command"]
+
+log = logging.getLogger("agentd.cmd")
+
+
+class OffsetsError(ValueError):
+    """An offsets file for a formation change is wrong; the text names the file and key."""
+
+
+def load_offsets(path: str, known_ids: tuple[str, ...] | None = None) -> dict[str, tuple[float, float, float]]:
+    """Read a formation-change file::
+
+        [offsets]
+        a1 = [0.0, 0.0, 0.0]
+        a2 = [1.0, 0.0, 0.0]
+
+    Every value is 3 finite numbers (world ENU, m); ids must be valid names (and, when
+    ``known_ids`` is given, ids of the mission)."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise OffsetsError(f"{path}: no such offsets file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise OffsetsError(f"{path}: cannot read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise OffsetsError(f"{path}: TOML syntax error: {e}") from None
+    extra = sorted(set(data) - {"offsets"})
+    if extra:
+        raise OffsetsError(f"{path}: {extra[0]}: unknown key; the file holds one table [offsets] mapping agent id -> [x, y, z]")
+    offs = data.get("offsets")
+    if not isinstance(offs, Mapping) or not offs:
+        raise OffsetsError(f"{path}: offsets: required table [offsets] with at least one `id = [x, y, z]` line")
+    out: dict[str, tuple[float, float, float]] = {}
+    for k, v in offs.items():
+        if not wire.is_valid_name(k):
+            raise OffsetsError(f"{path}: offsets.{k}: not a valid agent id")
+        if known_ids is not None and k not in known_ids:
+            raise OffsetsError(f"{path}: offsets.{k}: not an agent of the mission (ids: {', '.join(known_ids)})")
+        ok = isinstance(v, list) and len(v) == 3 and all(
+            isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v
+        )
+        if not ok:
+            raise OffsetsError(f"{path}: offsets.{k}: expected [x, y, z], 3 finite numbers in metres; found {v!r}")
+        out[k] = (float(v[0]), float(v[1]), float(v[2]))
+    if len(out) > wire.MAX_AGENTS:
+        raise OffsetsError(f"{path}: offsets: at most {wire.MAX_AGENTS} agents")
+    return out
+
+
+def _endpoints(flag: str, eps) -> tuple[str, ...]:
+    for ep in eps:
+        try:
+            check_endpoint(flag, ep)
+        except InvalidSettings as e:
+            raise OffsetsError(f"{flag}: {e.message}") from None
+    return tuple(eps)
+
+
+def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: float = 3.0, sender: str = "operator") -> dict:
+    """Publish one fleet command and report which agents were alive to hear it.
+
+    Waits (at most ``wait_s``) until at least one daemon subscribes to the command key,
+    so that a command sent right after the fleet starts is not lost in the void."""
+    import zenoh
+
+    from agentd.transport import open_session, tool_settings
+
+    msg = wire.CmdMsg(sender=sender, seq=time.time_ns() & (2**62 - 1), stamp_s=time.time(), command=command,
+                      offsets=offsets or {})
+    session = open_session(tool_settings(_endpoints("--connect", connect)), what="agentd cmd")
+    try:
+        alive: set[str] = set()
+        lock = threading.Lock()
+
+        def on_alive(sample) -> None:
+            p = wire.parse_agent_key(str(sample.key_expr))
+            if p is not None and sample.kind == zenoh.SampleKind.PUT:
+                with lock:
+                    alive.add(p[1])
+
+        sub = session.liveliness().declare_subscriber(f"dmpc/{fleet}/agent/*/alive", on_alive, history=True)
+        pub = session.declare_publisher(wire.cmd_key(fleet, command), congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not pub.matching_status.matching:
+            time.sleep(0.02)
+        matched = pub.matching_status.matching
+        time.sleep(0.1)  # let the liveliness history arrive
+        pub.put(wire.encode(msg))
+        time.sleep(0.2)  # a put is asynchronous: give it time to leave before the session closes
+        with lock:
+            heard = sorted(alive)
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        session.close()
+    return {"fleet": fleet, "command": command, "subscribers_matched": bool(matched), "agents_alive": heard,
+            "offsets": {k: list(v) for k, v in (offsets or {}).items()}}
+
+
+def run_router(listen, connect=(), *, stop: threading.Event | None = None, ready_file: str | None = None) -> None:
+    """A Zenoh router session relaying between every daemon and tool that connects to it."""
+    from agentd.transport import open_session, router_settings
+
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    session = open_session(router_settings(_endpoints("--listen", listen), _endpoints("--connect", connect)), router=True,
+                           what="agentd router")
+    try:
+        log.info("router listening on %s", ", ".join(listen))
+        if ready_file:
+            tmp = ready_file + ".tmp"
+            with open(tmp, "w") as f:
+                f.write(str(os.getpid()) + "\n")
+            os.replace(tmp, ready_file)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()

@@ -1,0 +1,504 @@
+"""`agentd launch`: a whole fleet of real daemon processes on this machine.
+
+One ``agentd run`` process per agent of the mission (each with a machine file written
+into a work directory), optionally a Zenoh router and a recorder, all on 127.0.0.1 with
+free ports. The launcher watches the bus itself (:class:`FleetWatch`: every state
+message, tick by tick), sends ``start`` once every daemon's liveliness token is up,
+stops everything cleanly at the end and prints a JSON summary. It exits non-zero on a
+violation (a pair closer than D, an agent inside an obstacle), a crashed process, or the
+timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agentd import wire
+from agentd.mission import Mission
+
+__all__ = ["FleetWatch", "LaunchOptions", "free_port", "launch"]
+
+log = logging.getLogger("agentd.launch")
+
+EXIT_OK, EXIT_FAILED, EXIT_TIMEOUT = 0, 1, 3
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --------------------------------------------------------------------------- the watcher
+
+
+class FleetWatch:
+    """Follows a fleet on the bus, tick by tick, from its state messages.
+
+    A tick is *closed* once a state of a tick 3 or more ahead has arrived; a closed tick's
+    positions (the last known position for an agent whose message is missing) enter the
+    figures: minimum horizontal pair distance, minimum obstacle clearance, ticks below D,
+    formation error (largest pairwise ||z_i - z_j||, offsets as the agents publish them)."""
+
+    LAG = 3
+
+    def __init__(self, session, mission: Mission):
+        import zenoh
+
+        self.mission = mission
+        self.ids = mission.ids
+        self._index = {a: i for i, a in enumerate(self.ids)}
+        self.D = mission.mpc.avoidance.D
+        self.tol = mission.sim.formation_tolerance_m
+        self._obst = [(np.asarray(o.center_xy_m, float), o.radius_m) for o in mission.mpc.obstacles]
+        self._lock = threading.Lock()
+        self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
+        self._last: dict[str, wire.StateMsg] = {}
+        self.alive: set[str] = set()
+        self.ever_alive: set[str] = set()
+        self.lost_events: list[tuple[str, float]] = []
+        self.modes: dict[str, str] = {}
+        self.drops = wire.DropCounter()
+        self.closed_ticks = 0
+        self.first_tick: int | None = None
+        self.start_tick: int | None = None
+        self.min_distance_m = float("inf")
+        self.min_clearance_m = float("inf")
+        self.violation_ticks = 0
+        self.formation_error_m = float("inf")
+        self.reached_tick: int | None = None
+        self.reached_s: float | None = None
+        self.fallback_ticks = 0
+        self._newest = -1
+        self._closed_upto = -1
+        f = mission.fleet
+        self._subs = [
+            session.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state),
+            session.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True),
+        ]
+        self._zenoh = zenoh
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+
+    def _on_alive(self, sample) -> None:
+        p = wire.parse_agent_key(str(sample.key_expr))
+        if p is None or p[1] not in self._index:
+            return
+        with self._lock:
+            if sample.kind == self._zenoh.SampleKind.PUT:
+                self.alive.add(p[1])
+                self.ever_alive.add(p[1])
+            else:
+                self.alive.discard(p[1])
+                self.lost_events.append((p[1], time.time()))
+
+    def _on_state(self, sample) -> None:
+        key = str(sample.key_expr)
+        p = wire.parse_agent_key(key)
+        if p is None or p[1] not in self._index:
+            self.drops.add(key[:120], "unknown_sender")
+            return
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), "state", p[1])
+        except wire.WireError as e:
+            self.drops.add(key, e)
+            return
+        with self._lock:
+            self._by_tick.setdefault(msg.tick, {})[msg.sender] = msg
+            self.modes[msg.sender] = msg.mode
+            if msg.tick > self._newest:
+                self._newest = msg.tick
+            self._close_ticks()
+
+    def mark_start(self) -> None:
+        """From now on, ticks count toward the time to formation."""
+        with self._lock:
+            self.start_tick = self._newest + 1 if self._newest >= 0 else None
+
+    def _close_ticks(self) -> None:
+        limit = self._newest - self.LAG
+        for t in sorted(k for k in self._by_tick if k <= limit):
+            msgs = self._by_tick.pop(t)
+            self._last.update(msgs)
+            if t <= self._closed_upto:
+                continue
+            self._closed_upto = t
+            if len(self._last) < len(self.ids):
+                continue  # not every agent heard yet
+            self._close(t, msgs)
+
+    def _close(self, t: int, msgs: dict[str, wire.StateMsg]) -> None:
+        if self.first_tick is None:
+            self.first_tick = t
+        self.closed_ticks += 1
+        st = [self._last[a] for a in self.ids]
+        pos = np.array([m.position_m for m in st])
+        off = np.array([m.offset_m for m in st])
+        if any(m.mode == "fallback" for m in msgs.values()):
+            self.fallback_ticks += 1
+        xy = pos[:, :2]
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        iu = np.triu_indices(len(st), 1)
+        dmin = float(d[iu].min()) if iu[0].size else float("inf")
+        cmin = float("inf")
+        for c, r in self._obst:
+            cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
+        self.min_distance_m = min(self.min_distance_m, dmin)
+        self.min_clearance_m = min(self.min_clearance_m, cmin)
+        if dmin < self.D or cmin < self.D:
+            self.violation_ticks += 1
+        z = pos - off
+        err = float(np.linalg.norm(z[:, None] - z[None], axis=-1).max()) if len(st) > 1 else 0.0
+        self.formation_error_m = err
+        flying = self.start_tick is not None and t >= self.start_tick
+        if flying and self.reached_tick is None and err <= self.tol:
+            self.reached_tick = t - self.start_tick
+            self.reached_s = time.time()
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            T = self.mission.mpc.controller.T
+            return {
+                "formation_reached": self.reached_tick is not None,
+                "ticks_to_formation": self.reached_tick,
+                "time_to_formation_s": None if self.reached_tick is None else round(self.reached_tick * T, 3),
+                "formation_error_m": None if not np.isfinite(self.formation_error_m) else round(self.formation_error_m, 4),
+                "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(self.min_distance_m, 4),
+                "min_obstacle_clearance_m": None if not np.isfinite(self.min_clearance_m) else round(self.min_clearance_m, 4),
+                "violation_ticks": self.violation_ticks,
+                "fallback_ticks": self.fallback_ticks,
+                "ticks_watched": self.closed_ticks,
+                "agents_alive": sorted(self.alive),
+                "modes": dict(self.modes),
+                "lost_events": [a for a, _ in self.lost_events],
+                "watch_drops": self.drops.snapshot()["total"],
+            }
+
+
+# --------------------------------------------------------------------------- processes
+
+
+@dataclass
+class _Proc:
+    name: str
+    argv: list[str]
+    log_path: Path
+    popen: subprocess.Popen | None = None
+    cpu_s: float | None = None  #: CPU seconds since the last :meth:`mark_cpu`
+    cpu_mark_s: float = 0.0
+    rss_peak_mb: float | None = None
+    returncode: int | None = None
+    _termed: bool = False
+
+    def start(self, env: dict) -> None:
+        self._log = open(self.log_path, "wb")
+        self.popen = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                      stdin=subprocess.DEVNULL, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    def mark_cpu(self) -> None:
+        """Count CPU time from now on (start-up imports are not the flight's cost)."""
+        self.sample_usage()
+        self.cpu_mark_s = self.cpu_s or 0.0
+        self.cpu_s = 0.0
+
+    def sample_usage(self) -> None:
+        """CPU seconds and peak RSS from /proc (Linux); None elsewhere."""
+        if self.popen is None:
+            return
+        pid = self.popen.pid
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                parts = f.read().rsplit(")", 1)[1].split()
+            tck = os.sysconf("SC_CLK_TCK")
+            self.cpu_s = (int(parts[11]) + int(parts[12])) / tck - self.cpu_mark_s
+            with open(f"/proc/{pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        self.rss_peak_mb = int(line.split()[1]) / 1024.0
+        except (OSError, IndexError, ValueError):
+            pass
+
+    def terminate(self) -> None:
+        """SIGTERM once (a second one could land while Python is exiting, and kill it)."""
+        if self.popen is not None and self.popen.poll() is None and not self._termed:
+            self._termed = True
+            self.popen.send_signal(signal.SIGTERM)
+
+    def stop(self, timeout_s: float) -> None:
+        if self.popen is None:
+            return
+        if self.popen.poll() is None:
+            try:
+                self.terminate()
+                self.popen.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s of SIGTERM: killing it", self.name, timeout_s)
+                self.popen.kill()
+                self.popen.wait(timeout=5)
+        self.returncode = self.popen.returncode
+        self._log.close()
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+@dataclass
+class LaunchOptions:
+    mission_path: str
+    mission_overrides: tuple[str, ...] = ()
+    driver: str = "kinematic"
+    record: str | None = None
+    report: str | None = None
+    until_formation: bool = False
+    duration_s: float | None = None
+    timeout_s: float = 120.0
+    settle_s: float = 1.0
+    zenoh: str = "router"  #: "router": everyone connects to one router; "mesh": peers connect to each other
+    workdir: str | None = None
+    log_level: str = "warning"
+    startup_timeout_s: float = 60.0
+    machine_set: tuple[str, ...] = ()  #: machine-file overrides given to every daemon
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def _agentd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "agentd.cli", *args]
+
+
+def _wait_file(path: Path, procs: list[_Proc], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        for p in procs:
+            if not p.alive():
+                raise RuntimeError(f"{p.name} exited (status {p.popen.returncode}) before {what}:\n{p.tail()}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{what}: not ready within {timeout_s:.0f} s")
+        time.sleep(0.05)
+
+
+def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
+    """Run the fleet; returns (exit status, summary)."""
+    from agentd.fleetcmd import send_command  # noqa: F401  (the same path as the operator's)
+    from agentd.machine import write_machine_file
+    from agentd.transport import open_session, tool_settings
+
+    work = Path(opt.workdir) if opt.workdir else Path(tempfile.mkdtemp(prefix="agentd-launch-"))
+    work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    mission_abs = str(Path(opt.mission_path).resolve())
+    ids = mission.ids
+    procs: list[_Proc] = []
+    daemons: dict[str, _Proc] = {}
+    status = EXIT_OK
+    problems: list[str] = []
+    watch = None
+    session = None
+    t_start = time.time()
+    summary: dict = {"mission": mission.name, "fleet": mission.fleet, "agents": len(ids), "driver": opt.driver,
+                     "T_s": mission.mpc.controller.T, "zenoh": opt.zenoh, "workdir": str(work)}
+    try:
+        # ---- transport layout
+        ports = {a: free_port() for a in ids}
+        if opt.zenoh == "router":
+            router_ep = f"tcp/127.0.0.1:{free_port()}"
+            ready = work / "router.ready"
+            r = _Proc("router", _agentd("router", "--listen", router_ep, "--ready-file", str(ready)), work / "router.log")
+            r.start(env)
+            procs.append(r)
+            _wait_file(ready, [r], 20.0, "the router")
+            tool_eps = [router_ep]
+        else:
+            tool_eps = [f"tcp/127.0.0.1:{ports[a]}" for a in ids]
+
+        # ---- recorder
+        if opt.record:
+            ready = work / "recorder.ready"
+            argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet")
+            for ep in tool_eps:
+                argv += ["--connect", ep]
+            rec = _Proc("recorder", argv, work / "recorder.log")
+            rec.start(env)
+            procs.append(rec)
+            _wait_file(ready, [rec], 20.0, "the recorder")
+
+        # ---- daemons
+        for k, a in enumerate(ids):
+            cfg_path = work / f"{a}.toml"
+            if opt.zenoh == "router":
+                listen, connect, mode = (), tool_eps, "client"
+            else:
+                listen = (f"tcp/127.0.0.1:{ports[a]}",)
+                connect = tuple(f"tcp/127.0.0.1:{ports[b]}" for b in ids[:k])
+                mode = "peer"
+            write_machine_file(
+                cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
+                mode=mode, daemon={"start": "command"}, log={"level": opt.log_level},
+            )
+            argv = _agentd("run", "--config", str(cfg_path), "--stats", str(work / f"{a}.stats.json"))
+            for ov in opt.mission_overrides:
+                argv += ["--mission-set", ov]
+            for ov in opt.machine_set:
+                argv += ["--set", ov]
+            p = _Proc(a, argv, work / f"{a}.log")
+            p.start(env)
+            procs.append(p)
+            daemons[a] = p
+
+        # ---- watch, wait for everyone, start
+        session = open_session(tool_settings(tool_eps), what="agentd launch")
+        watch = FleetWatch(session, mission)
+        deadline = time.monotonic() + opt.startup_timeout_s
+        while set(ids) - watch.ever_alive:
+            dead = [p for p in procs if not p.alive()]
+            if dead:
+                raise RuntimeError(f"{dead[0].name} exited (status {dead[0].popen.returncode}) during start-up:\n{dead[0].tail()}")
+            if time.monotonic() > deadline:
+                missing = sorted(set(ids) - watch.ever_alive)
+                raise RuntimeError(f"daemons not up within {opt.startup_timeout_s:.0f} s: {', '.join(missing)}")
+            time.sleep(0.05)
+        time.sleep(max(0.3, 3 * mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
+        watch.mark_start()
+        for p in daemons.values():
+            p.mark_cpu()
+        _send(session, mission.fleet, "start")
+        t_fly = time.time()
+        summary["startup_s"] = round(t_fly - t_start, 3)
+        if opt.progress:
+            print(f"agentd launch: {len(ids)} daemons up in {t_fly - t_start:.1f} s; started", file=sys.stderr)
+
+        # ---- fly
+        reached_at = None
+        next_print = time.monotonic() + 2.0
+        while True:
+            now = time.time()
+            snap = watch.snapshot()
+            dead = [p for p in procs if not p.alive()]
+            if dead:
+                status = EXIT_FAILED
+                for p in dead:
+                    problems.append(f"{p.name} exited with status {p.popen.returncode} while flying:\n{p.tail()}")
+                break
+            if snap["formation_reached"] and reached_at is None:
+                reached_at = now
+            if opt.until_formation and reached_at is not None and now - reached_at >= opt.settle_s:
+                break
+            if opt.duration_s is not None and now - t_fly >= opt.duration_s:
+                break
+            if now - t_fly >= opt.timeout_s:
+                if opt.until_formation or opt.duration_s is None:
+                    status = EXIT_TIMEOUT
+                    problems.append(f"timeout after {opt.timeout_s:.0f} s" + ("" if snap["formation_reached"] else " without reaching the formation"))
+                break
+            if opt.progress and time.monotonic() >= next_print:
+                next_print += 2.0
+                print(f"agentd launch: t = {now - t_fly:5.1f} s, formation error {snap['formation_error_m']} m, "
+                      f"min distance {snap['min_distance_m']} m", file=sys.stderr)
+            time.sleep(0.05)
+        summary["flight_s"] = round(time.time() - t_fly, 3)
+    except RuntimeError as e:
+        status = EXIT_FAILED
+        problems.append(str(e))
+    finally:
+        for p in daemons.values():
+            p.sample_usage()
+        for p in daemons.values():  # SIGTERM to all at once, then wait
+            p.terminate()
+        for p in daemons.values():
+            p.stop(15.0)
+        time.sleep(0.3)  # the last status messages reach the recorder
+        for p in procs:
+            if p.name not in daemons:
+                p.stop(15.0)
+        if watch is not None:
+            summary.update(watch.snapshot())
+            watch.close()
+        if session is not None:
+            session.close()
+
+    # ---- figures from the daemons' own stats
+    per_agent = {}
+    for a, p in daemons.items():
+        st = None
+        try:
+            st = json.loads((work / f"{a}.stats.json").read_text())
+        except (OSError, ValueError):
+            problems.append(f"{a}: no stats file (exit status {p.returncode})")
+        per_agent[a] = {
+            "exit_status": p.returncode,
+            "cpu_s": p.cpu_s,
+            "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
+            **({k: st[k] for k in ("ticks", "deadline_misses", "fallbacks", "tick_lag_ms", "tick_work_ms", "state_age_ms", "drops")} if st else {}),
+        }
+        if p.returncode not in (0, None) and status == EXIT_OK:
+            status = EXIT_FAILED
+            problems.append(f"{a} exited with status {p.returncode}:\n{p.tail()}")
+    summary["per_agent"] = per_agent
+    summary.update(_fleet_figures(per_agent, summary.get("flight_s")))
+    if summary.get("violation_ticks"):
+        status = EXIT_FAILED
+        problems.append(f"{summary['violation_ticks']} ticks with a pair closer than D = {mission.mpc.avoidance.D} m or an agent within D of an obstacle")
+    if opt.record:
+        summary["record"] = str(opt.record)
+        if opt.report:
+            try:
+                from agentd.replay import load_recording, report
+
+                summary["report"] = {"dir": opt.report, "metrics": report(load_recording(opt.record), opt.report)["fleet"]}
+            except Exception as e:  # the flight's verdict stands; say why the report is missing
+                problems.append(f"replay report failed: {type(e).__name__}: {e}")
+    summary["problems"] = problems
+    summary["exit_status"] = status
+    return status, summary
+
+
+def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:
+    def vals(key, sub):
+        return [a[key][sub] for a in per_agent.values() if isinstance(a.get(key), dict) and a[key].get(sub) is not None]
+
+    cpu = [a["cpu_s"] for a in per_agent.values() if a.get("cpu_s") is not None]
+    rss = [a["rss_peak_mb"] for a in per_agent.values() if a.get("rss_peak_mb") is not None]
+    return {
+        "deadline_misses": sum(a.get("deadline_misses", 0) for a in per_agent.values()),
+        "fallbacks": sum(a.get("fallbacks", 0) for a in per_agent.values()),
+        "tick_lag_p99_ms_worst": max(vals("tick_lag_ms", "p99"), default=None),
+        "tick_lag_max_ms_worst": max(vals("tick_lag_ms", "max"), default=None),
+        "tick_work_p99_ms_worst": max(vals("tick_work_ms", "p99"), default=None),
+        "state_age_median_ms": float(np.median(vals("state_age_ms", "median"))) if vals("state_age_ms", "median") else None,
+        "state_age_p99_ms_worst": max(vals("state_age_ms", "p99"), default=None),
+        "rss_peak_mb_per_daemon": round(float(np.mean(rss)), 1) if rss else None,
+        "cpu_percent_per_daemon": round(100.0 * float(np.mean(cpu)) / flight_s, 1) if cpu and flight_s else None,
+        "cpu_s_total": round(float(np.sum(cpu)), 2) if cpu else None,
+    }
+
+
+def _send(session, fleet: str, command: str, offsets=None) -> None:
+    msg = wire.CmdMsg(sender="launcher", seq=time.time_ns() & (2**62 - 1), stamp_s=time.time(), command=command, offsets=offsets or {})
+    session.put(wire.cmd_key(fleet, command), wire.encode(msg))

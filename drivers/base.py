@@ -1,0 +1,106 @@
+"""The contract every output driver keeps, and the registry that picks one by name.
+
+A driver is the daemon's only door to a vehicle (real or simulated). Its methods are
+called from the control tick and must never block it: I/O runs on the driver's own
+thread or task, :meth:`Driver.state` returns the latest cached state. Everything that
+crosses this interface is world ENU, SI units; a driver converts to its vehicle's frames
+(MAVLink local NED, Bebop body frame) inside itself.
+
+Lifecycle: ``start()`` once (connect; arm and take off where the vehicle needs it), then
+``state()`` / ``send_velocity()`` every tick, ``hold()`` / ``land()`` as the daemon's
+policies decide, ``close()`` once (idempotent). A driver is a context manager.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+__all__ = ["DRIVERS", "Driver", "DriverError", "VehicleState", "driver_class", "known_drivers"]
+
+
+class DriverError(RuntimeError):
+    """A driver could not start or was used wrongly; the text says what and why."""
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The latest state a driver knows of its vehicle."""
+
+    position_m: np.ndarray  #: (3,) world ENU
+    velocity_m_s: np.ndarray  #: (3,) world ENU
+    yaw_rad: float  #: heading, counter-clockwise from east
+    stamp_s: float  #: wall time of the measurement (time.time())
+    healthy: bool  #: the link and the vehicle are fit to fly
+    flying: bool  #: airborne (or, for a simulated plant, started)
+    detail: str = ""  #: why it is unhealthy, or a short status
+
+
+class Driver(abc.ABC):
+    """One vehicle. Subclasses set ``name`` and implement every abstract method."""
+
+    name: ClassVar[str] = ""
+
+    @classmethod
+    @abc.abstractmethod
+    def from_config(cls, cfg: Any) -> "Driver":
+        """Build the driver of this machine (an :class:`agentd.machine_settings.MachineConfig`):
+        its ``driver_settings[name]`` and, for simulated plants, the mission's start."""
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Connect and make the vehicle ready to take velocity commands. Raises DriverError."""
+
+    @abc.abstractmethod
+    def state(self) -> VehicleState:
+        """The latest state; never blocks."""
+
+    @abc.abstractmethod
+    def send_velocity(self, velocity_world_m_s: np.ndarray, yaw_rate_rad_s: float = 0.0) -> None:
+        """Fly this world-ENU velocity (m/s) until the next command; never blocks."""
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Stop and hover in place."""
+
+    @abc.abstractmethod
+    def land(self) -> None:
+        """Land where it is (the vehicle stays landed until started again)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release every resource; safe to call twice."""
+
+    def __enter__(self) -> "Driver":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+#: name -> "module:Class". Modules are imported only when their driver is chosen, so a
+#: driver whose library is missing does not stop the others from working.
+DRIVERS: dict[str, str] = {
+    "kinematic": "drivers.kinematic:KinematicDriver",
+}
+
+
+def known_drivers() -> list[str]:
+    return sorted(DRIVERS)
+
+
+def driver_class(name: str) -> type[Driver]:
+    """The driver class registered under ``name``; DriverError listing the known names."""
+    if name not in DRIVERS:
+        raise DriverError(f"unknown driver {name!r}; known drivers: {', '.join(known_drivers())}")
+    module, _, cls = DRIVERS[name].partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:
+        raise DriverError(f"driver {name!r} needs a library that is not installed: {e}") from None
+    return getattr(mod, cls)
