@@ -278,7 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)
-    from agentd.cli_record import add_parsers; add_parsers(sub)  # noqa: E702
+    from agentd.cli_record import add_parsers
+
+    add_parsers(sub)
     return p
 
 
@@ -316,15 +318,15 @@ def main(argv: list[str] | None = None) -> int:
     except (TransportError, DriverError) as e:  # nothing has flown: the session or the vehicle did not start
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # `agentd ... | head`: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except OSError as e:  # an output path that cannot be written, a full disk
         print(f"agentd {args.command}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"agentd {args.command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
 
 
 if __name__ == "__main__":

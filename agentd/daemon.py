@@ -392,9 +392,18 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
     from drivers.base import driver_class
 
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
+    in_main = threading.current_thread() is threading.main_thread()
+
+    def on_signal(signum, _frame) -> None:
+        # The first SIGTERM/SIGINT stops the loop; later ones are ignored, so that the
+        # landing and the final status are not cut short (systemd escalates to SIGKILL).
+        stop.set()
         for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
+            signal.signal(sig, signal.SIG_IGN)
+
+    if in_main:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, on_signal)
     driver = driver_class(cfg.driver).from_config(cfg)
     session = open_session(cfg.zenoh, what=f"agent {cfg.agent_id}")
     try:

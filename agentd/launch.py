@@ -85,12 +85,12 @@ class FleetWatch:
         self.fallback_ticks = 0
         self._newest = -1
         self._closed_upto = -1
+        self._zenoh = zenoh  # before the subscribers: the liveliness history arrives at once
         f = mission.fleet
         self._subs = [
             session.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state),
             session.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True),
         ]
-        self._zenoh = zenoh
 
     def close(self) -> None:
         for s in self._subs:
@@ -180,6 +180,7 @@ class FleetWatch:
             return {
                 "formation_reached": self.reached_tick is not None,
                 "ticks_to_formation": self.reached_tick,
+                "formation_grid_tick": None if self.reached_tick is None else self.reached_tick + self.start_tick,
                 "time_to_formation_s": None if self.reached_tick is None else round(self.reached_tick * T, 3),
                 "formation_error_m": None if not np.isfinite(self.formation_error_m) else round(self.formation_error_m, 4),
                 "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(self.min_distance_m, 4),

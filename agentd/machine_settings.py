@@ -36,13 +36,25 @@ def check_endpoint(name: str, ep: Any) -> None:
     if ok:
         proto, _, rest = ep.partition("/")
         host, sep, port = rest.rpartition(":")
-        ok = proto in ENDPOINT_PROTOCOLS and bool(sep) and bool(host) and port.isdigit() and 0 <= int(port) <= 65535
+        # ASCII digits only: str.isdigit() accepts "²", which int() then rejects with a ValueError
+        ok = proto in ENDPOINT_PROTOCOLS and bool(sep) and bool(host) and not any(c.isspace() for c in host)
+        ok = ok and port.isascii() and port.isdigit() and 0 <= int(port) <= 65535
     if not ok:
         raise InvalidSettings(name, f"expected an endpoint like \"tcp/127.0.0.1:7447\" (protocols: {', '.join(ENDPOINT_PROTOCOLS)}); got {ep!r}")
 
 
+def _is_finite_number(v: Any) -> bool:
+    """An int or float (not bool) that is finite; an int too large for a float is not."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # math.isfinite(10**400)
+        return False
+
+
 def _finite(name: str, v: Any, low: float, *, strict: bool = False) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = _is_finite_number(v)
     ok = ok and (v > low if strict else v >= low)
     if not ok:
         raise InvalidSettings(name, f"must be a finite number {'>' if strict else '>='} {low}; got {v!r}")
@@ -99,7 +111,7 @@ class KinematicDriverSettings:
         _finite("driver.kinematic.tau_s", self.tau_s, 0.0)
         if self.start_m is not None:
             ok = isinstance(self.start_m, tuple) and len(self.start_m) == 3
-            ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in self.start_m)
+            ok = ok and all(_is_finite_number(c) for c in self.start_m)
             if not ok:
                 raise InvalidSettings("driver.kinematic.start_m", f"must be 3 finite numbers; got {self.start_m!r}")
         if not isinstance(self.state_file, str):

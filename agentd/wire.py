@@ -19,6 +19,7 @@ message and counts it in a :class:`DropCounter`. Nothing else ever escapes ``dec
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import types
@@ -471,6 +472,7 @@ class ConfigMsg(_Msg):
         m = self.mission
         if not isinstance(m, Mapping) or not m or not all(isinstance(k, str) for k in m):
             raise WireError("bad_field", "mission: expected a non-empty map with string keys", "mission")
+        _set(self, "mission", types.MappingProxyType(copy.deepcopy(dict(m))))  # the caller's dict may change later
 
 
 Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg
@@ -533,7 +535,7 @@ def encode(msg: Msg) -> bytes:
 
 
 _UNPACK_LIMITS = dict(
-    max_str_len=1024,
+    max_str_len=MAX_PAYLOAD_BYTES,  # the payload limit bounds every string anyway
     max_bin_len=0,
     max_array_len=MAX_PREDICTED_LEN,
     max_map_len=MAX_AGENTS,

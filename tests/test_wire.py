@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 import threading
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -12,17 +13,23 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from agentd.mission import load_mission, mission_to_dict
 from agentd.wire import (
+    MAX_AGENTS,
     MAX_PAYLOAD_BYTES,
+    MODES,
     REASONS,
     SCHEMA_VERSION,
     CmdMsg,
+    ConfigMsg,
     DropCounter,
     PlanMsg,
     StateMsg,
+    StatusMsg,
     WireError,
     alive_key,
     cmd_key,
+    config_key,
     decode,
     encode,
     is_valid_name,
@@ -30,6 +37,7 @@ from agentd.wire import (
     parse_agent_key,
     plan_key,
     state_key,
+    status_key,
 )
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -54,6 +62,28 @@ def make_cmd(**kw) -> CmdMsg:
              offsets={"cf1": [1.0, 0.0, 0.0], "cf2": [-1.0, 0.0, 0.0]})
     d.update(kw)
     return CmdMsg(**d)
+
+
+def make_status(**kw) -> StatusMsg:
+    d = dict(sender="cf1", seq=5, stamp_s=1713.0, mode="flying", driver="kinematic", driver_healthy=True,
+             ticks=1200, deadline_misses=2, fallbacks=1, lag99_s=0.0004, age50_s=0.011, age99_s=0.02,
+             links={"cf2": (1190, 3, 1195), "cf3": (0, 0, 0)}, drops={"bad_field": 2, "non_finite": 1},
+             alive=("cf2", "cf3"))
+    d.update(kw)
+    return StatusMsg(**d)
+
+
+MISSION_DIR = Path(__file__).resolve().parents[1] / "deploy" / "missions"
+MISSION_DICT = mission_to_dict(load_mission(MISSION_DIR / "formation-4-post.toml"))
+
+
+def make_config(**kw) -> ConfigMsg:
+    d = dict(sender="cf1", seq=0, stamp_s=1713.0, driver="kinematic", mission=MISSION_DICT)
+    d.update(kw)
+    return ConfigMsg(**d)
+
+
+MAKERS = {"state": make_state, "plan": make_plan, "cmd": make_cmd, "status": make_status, "config": make_config}
 
 
 def raw(msg) -> dict:
@@ -234,7 +264,8 @@ def test_too_large():
     assert reason_of(b"\x00" * (MAX_PAYLOAD_BYTES + 1)) == "too_large"
     assert reason_of(pack({**raw(make_plan()), "u": [[0.0, 0.0, 0.0]] * 65}), "plan") == "too_large"
     assert reason_of(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257}), "plan") == "too_large"  # unpack limit
-    assert reason_of(pack({**raw(make_state()), "from": "a" * 5000})) == "too_large"  # max_str_len
+    assert reason_of(pack({**raw(make_state()), "from": "a" * 5000})) == "bad_field"  # a string within limits, not an id
+    assert reason_of(pack({**raw(make_state()), "mode": "a" * (MAX_PAYLOAD_BYTES + 1)})) == "too_large"
     assert reason_of(pack({**raw(make_state()), "p": b"\x00" * 24})) == "too_large"  # no bin allowed
     offs = {f"a{i}": [0.0, 0.0, 0.0] for i in range(300)}
     assert reason_of(pack({**raw(make_cmd()), "offs": offs}), "cmd") == "too_large"
@@ -293,7 +324,7 @@ def test_drop_counter_threads():
 
 
 def _decode_any(payload: bytes) -> None:
-    for kind in ("state", "plan", "cmd"):
+    for kind in MAKERS:
         try:
             decode(payload, kind, "cf1")
         except WireError as e:
@@ -313,7 +344,8 @@ _leaf = st.one_of(
 _tree = st.recursive(_leaf, lambda ch: st.lists(ch, max_size=5) | st.dictionaries(st.text(max_size=5), ch, max_size=5),
                      max_leaves=20)
 _WIRE_KEYS = ["type", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl", "u", "pred", "st",
-              "solve", "it", "cmd", "offs"]
+              "solve", "it", "cmd", "offs", "drv", "drv_ok", "ticks", "miss", "fb", "lag99", "age50", "age99",
+              "links", "drops", "alive", "mission"]
 
 
 @FUZZ
@@ -323,7 +355,7 @@ def test_fuzz_random_structures(obj):
 
 
 @FUZZ
-@given(st.sampled_from([make_state, make_plan, make_cmd]), st.sampled_from(_WIRE_KEYS), _tree, st.booleans())
+@given(st.sampled_from(list(MAKERS.values())), st.sampled_from(_WIRE_KEYS), _tree, st.booleans())
 def test_fuzz_mutated_messages(make, key, value, drop):
     d = raw(make())
     if drop:
@@ -363,3 +395,203 @@ def test_fuzz_plan_round_trip(L, P, data):
 def test_fuzz_cmd_round_trip(offsets, t):
     m = make_cmd(offsets=offsets, stamp_s=t)
     assert decode(encode(m), "cmd") == m
+
+
+# --------------------------------------------------------------------------- status and config
+
+
+def test_status_and_config_keys():
+    assert status_key("f1", "cf1") == "dmpc/f1/agent/cf1/status"
+    assert config_key("f1", "cf1") == "dmpc/f1/agent/cf1/config"
+    for kind, fn in [("status", status_key), ("config", config_key)]:
+        assert parse_agent_key(fn("fleet.A", "cf-9")) == ("fleet.A", "cf-9", kind)
+    for bad in ["", "-a", "a/b", 3]:
+        with pytest.raises(ValueError):
+            status_key("f1", bad)
+        with pytest.raises(ValueError):
+            config_key(bad, "cf1")
+
+
+@pytest.mark.parametrize("msg", [
+    make_status(),
+    make_status(mode="idle", driver_healthy=False, ticks=0, deadline_misses=0, fallbacks=0, lag99_s=0, age50_s=0,
+                age99_s=0, links={}, drops={}, alive=()),
+    make_status(links={f"a{i}": (i, 0, i) for i in range(MAX_AGENTS)}, alive=tuple(f"a{i}" for i in range(MAX_AGENTS)),
+                drops={r: 1 for r in REASONS}),
+    make_config(),
+    make_config(mission={"anything": [1, "two", {"three": 3.0}]}, driver="mavlink_2"),
+], ids=lambda m: f"{type(m).__name__}-{len(getattr(m, 'links', ())) or len(getattr(m, 'mission', ()))}")
+def test_status_and_config_round_trip(msg):
+    payload = encode(msg)
+    d = msgpack.unpackb(payload, raw=False)
+    assert d["type"] == type(msg).TYPE and d["v"] == SCHEMA_VERSION and d["from"] == msg.sender
+    back = decode(payload, type(msg).TYPE, msg.sender)
+    assert back == msg and type(back) is type(msg)
+    if isinstance(msg, StatusMsg):
+        assert dict(back.links) == dict(msg.links) and all(type(v) is tuple for v in back.links.values())
+        assert dict(back.drops) == dict(msg.drops) and back.alive == msg.alive and type(back.alive) is tuple
+        assert isinstance(d["links"], dict) and all(isinstance(v, list) for v in d["links"].values())
+
+
+def test_status_fields_are_normalised_and_read_only():
+    m = make_status(links={"cf2": [1, 2, 3]}, alive=["cf2"], ticks=np.int64(7), lag99_s=np.float32(0.5))
+    assert m.links["cf2"] == (1, 2, 3) and m.alive == ("cf2",)
+    assert type(m.ticks) is int and type(m.lag99_s) is float
+    with pytest.raises(TypeError):
+        m.links["cf9"] = (0, 0, 0)  # type: ignore[index]
+    with pytest.raises(TypeError):
+        m.drops["x"] = 1  # type: ignore[index]
+    with pytest.raises(AttributeError):
+        m.ticks = 3  # type: ignore[misc]
+    assert m != make_status() and make_status() == make_status()
+
+
+@pytest.mark.parametrize("path", sorted(MISSION_DIR.glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_mission_fits_in_a_config_message(path):
+    m = make_config(mission=mission_to_dict(load_mission(path)))
+    back = decode(encode(m), "config", "cf1")
+    assert back == m and back.mission["mission"]["name"] == path.stem
+
+
+STATUS_BAD = [
+    ("mode", "dancing"), ("mode", None),
+    ("drv", "-bad"), ("drv", 5), ("drv", ""), ("drv", "a/b"),
+    ("drv_ok", 1), ("drv_ok", "true"), ("drv_ok", None),
+    ("ticks", -1), ("ticks", 1.5), ("ticks", True), ("ticks", "3"), ("ticks", 2**63),
+    ("miss", -1), ("miss", 2.0), ("fb", -3), ("fb", False),
+    ("lag99", -0.1), ("lag99", "0.1"), ("lag99", True), ("age50", -1e-9), ("age99", [0.1]),
+    ("links", []), ("links", "cf2"), ("links", {"a b": [1, 1, 1]}), ("links", {"": [1, 1, 1]}),
+    ("links", {5: [1, 1, 1]}), ("links", {"cf2": [1, 2]}), ("links", {"cf2": [1, 2, 3, 4]}),
+    ("links", {"cf2": [1, -2, 3]}), ("links", {"cf2": [1, 2.0, 3]}), ("links", {"cf2": [True, 1, 1]}),
+    ("links", {"cf2": "abc"}), ("links", {"cf2": 3}), ("links", {"cf2": {"a": 1}}),
+    ("drops", []), ("drops", {"bad_field": -1}), ("drops", {"x y": 1}), ("drops", {"bad_field": 1.5}),
+    ("drops", {"bad_field": None}), ("drops", {7: 1}),
+    ("alive", "cf2"), ("alive", ["a b"]), ("alive", [5]), ("alive", {"cf2": 1}), ("alive", [None]),
+    ("from", "-x"), ("from", 3), ("seq", -1),
+]
+
+
+@pytest.mark.parametrize("field,value", STATUS_BAD, ids=repr)
+def test_status_bad_field(field, value):
+    assert reason_of(pack({**raw(make_status()), field: value}), "status") == "bad_field"
+
+
+CONFIG_BAD = [
+    ("drv", "-bad"), ("drv", 5), ("drv", None), ("drv", "x" * 65),
+    ("mission", {}), ("mission", []), ("mission", "formation-4-post"), ("mission", None), ("mission", {5: 1}),
+    ("mission", [["a", 1]]), ("from", ".x"), ("seq", 1.0),
+]
+
+
+@pytest.mark.parametrize("field,value", CONFIG_BAD, ids=repr)
+def test_config_bad_field(field, value):
+    assert reason_of(pack({**raw(make_config()), field: value}), "config") == "bad_field"
+
+
+def test_config_checks_only_the_shape_of_the_mission():
+    m = make_config(mission={"mission": {"name": float("nan")}, "x": [None, True]})
+    assert decode(encode(m), "config", "cf1").mission["x"] == [None, True]
+
+
+@pytest.mark.parametrize("field,value", [
+    ("t", float("nan")), ("t", float("inf")), ("lag99", float("nan")), ("age50", float("inf")),
+    ("age99", float("-inf")),
+])
+def test_status_non_finite(field, value):
+    assert reason_of(pack({**raw(make_status()), field: value}), "status") == "non_finite"
+
+
+def test_config_non_finite_stamp():
+    assert reason_of(pack({**raw(make_config()), "t": float("nan")}), "config") == "non_finite"
+
+
+@pytest.mark.parametrize("kind", ["status", "config"])
+def test_status_and_config_header_checks(kind):
+    d = raw(MAKERS[kind]())
+    for v in [2, "1", True, None]:
+        assert reason_of(pack({**d, "v": v}), kind) == "bad_version"
+    assert reason_of(encode(make_state()), kind) == "wrong_type"
+    assert reason_of(encode(MAKERS[kind]()), "state") == "wrong_type"
+    assert reason_of(pack({**d, "extra": 1}), kind) == "unknown_field"
+    for key in d:
+        if key not in ("type", "v"):
+            short = dict(d)
+            del short[key]
+            assert reason_of(pack(short), kind) == "missing_field", key
+
+
+def test_status_too_large():
+    many = {f"a{i}": [1, 0, 0] for i in range(MAX_AGENTS + 1)}
+    assert reason_of(pack({**raw(make_status()), "links": many}), "status") == "too_large"
+    assert reason_of(pack({**raw(make_status()), "drops": {f"r{i}": 1 for i in range(MAX_AGENTS + 1)}}), "status") == "too_large"
+    assert reason_of(pack({**raw(make_status()), "alive": [f"a{i}" for i in range(MAX_AGENTS + 1)]}), "status") == "too_large"
+    with pytest.raises(WireError) as e:
+        make_status(links={k: tuple(v) for k, v in many.items()})
+    assert (e.value.reason, e.value.field) == ("too_large", "links")
+    with pytest.raises(WireError) as e:
+        make_status(drops={f"r{i}": 1 for i in range(MAX_AGENTS + 1)})
+    assert (e.value.reason, e.value.field) == ("too_large", "drops")
+    with pytest.raises(WireError) as e:  # the constructor says bad_field here, decode too_large (unpack limit)
+        make_status(alive=tuple(f"a{i}" for i in range(MAX_AGENTS + 1)))
+    assert e.value.field == "alive"
+
+
+def test_config_too_large():
+    big = {"mission": {"description": "x" * 1000}, **{f"k{i}": "y" * 1000 for i in range(70)}}
+    with pytest.raises(WireError) as e:
+        encode(make_config(mission=big))
+    assert e.value.reason == "too_large"
+
+
+@pytest.mark.parametrize("kind", ["status", "config"])
+def test_status_and_config_sender_mismatch(kind):
+    payload = encode(MAKERS[kind](sender="cf1"))
+    assert reason_of(payload, kind, key_sender="cf2") == "sender_mismatch"
+    assert decode(payload, kind, key_sender="cf1").sender == "cf1"
+
+
+def test_status_and_config_constructors_validate():
+    with pytest.raises(WireError, match="bad_field"):
+        make_status(ticks=-1)
+    with pytest.raises(WireError, match="non_finite"):
+        make_status(age99_s=float("nan"))
+    with pytest.raises(WireError, match="bad_version"):
+        make_status(v=0)
+    with pytest.raises(WireError, match="bad_field"):
+        make_status(links={"cf2": (1, 2)})
+    with pytest.raises(WireError, match="bad_field"):
+        make_config(mission={})
+    with pytest.raises(WireError, match="bad_field"):
+        make_config(driver="no such/driver")
+    with pytest.raises(WireError, match="bad_field"):
+        make_config(sender="")
+
+
+_reasons = st.sampled_from(REASONS)
+
+
+@FUZZ
+@given(_ids, _u64, _fin, st.sampled_from(MODES), _ids, st.booleans(), _u64, _u64, _u64,
+       st.lists(st.floats(0, 1e9), min_size=3, max_size=3),
+       st.dictionaries(_ids, st.tuples(_u64, _u64, _u64), max_size=10),
+       st.dictionaries(_reasons, _u64, max_size=len(REASONS)),
+       st.lists(_ids, max_size=10))
+def test_fuzz_status_round_trip(sender, seq, t, mode, drv, ok, ticks, miss, fb, times, links, drops, alive):
+    m = StatusMsg(sender=sender, seq=seq, stamp_s=t, mode=mode, driver=drv, driver_healthy=ok, ticks=ticks,
+                  deadline_misses=miss, fallbacks=fb, lag99_s=times[0], age50_s=times[1], age99_s=times[2],
+                  links=links, drops=drops, alive=tuple(alive))
+    assert decode(encode(m), "status", sender) == m
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | _fin | st.text(max_size=20),
+    lambda ch: st.lists(ch, max_size=5) | st.dictionaries(st.text(max_size=8), ch, max_size=5),
+    max_leaves=30,
+)
+
+
+@FUZZ
+@given(_ids, _ids, st.dictionaries(st.text(max_size=8), _json, min_size=1, max_size=6))
+def test_fuzz_config_round_trip(sender, drv, mission):
+    m = make_config(sender=sender, driver=drv, mission=mission)
+    assert decode(encode(m), "config", sender) == m

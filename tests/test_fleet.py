@@ -1,0 +1,288 @@
+"""Multi-process integration tests: real daemons, a real router and recorder, real Zenoh on
+127.0.0.1 with free ports, real MCAP files. Each test bounds every wait and stops every
+process it started (see tests/fleetlib.py)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import time
+from datetime import datetime
+
+import msgpack
+import numpy as np
+import pytest
+
+from agentd import wire
+from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+
+# The square swap, slowed down so that a flight lasts several seconds: time to kill,
+# inject and restart while it flies.
+SWAP = MISSIONS / "swap-square-4.toml"
+SWAP_SLOW = ("controller.T=0.05", "controller.u_min=-0.6", "controller.u_max=0.6", "sim.formation_tolerance_m=0.08")
+POST = MISSIONS / "formation-4-post.toml"
+
+
+@pytest.fixture
+def fleets(tmp_path):
+    made: list[LocalFleet] = []
+
+    def make(mission, **kw) -> LocalFleet:
+        f = LocalFleet(tmp_path, mission, **kw)
+        made.append(f)
+        return f.start()
+
+    yield make
+    for f in made:
+        f.close()
+
+
+def _run(argv, timeout_s=180):
+    return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+
+
+def _stats(tmp_path, agent_id) -> dict:
+    return json.loads((tmp_path / f"{agent_id}.stats.json").read_text())
+
+
+def _log_time(line: str) -> float:
+    """Wall time of a daemon log line (``HH:MM:SS.mmm`` of today)."""
+    hms = line.split()[0]
+    today = datetime.now().strftime("%Y-%m-%d")
+    return datetime.strptime(f"{today} {hms}", "%Y-%m-%d %H:%M:%S.%f").timestamp()
+
+
+# --------------------------------------------------------------------------- launch
+
+
+def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
+    """`agentd launch` flies formation-4-post as 4 daemons through a router, records the
+    bus, and the replay report made from the recording alone agrees with the live summary;
+    every message a daemon published is in the recording."""
+    rec = tmp_path / "post.mcap"
+    report = tmp_path / "report"
+    work = tmp_path / "work"
+    r = _run(agentd_argv("launch", str(POST), "--record", str(rec), "--report", str(report), "--until-formation",
+                         "--timeout", "60", "--workdir", str(work), "--quiet"))
+    assert r.returncode == 0, r.stderr[-4000:]
+    live = json.loads(r.stdout)
+    assert live["formation_reached"] and live["violation_ticks"] == 0
+    assert live["min_distance_m"] >= 0.5  # D of the mission
+    assert live["min_obstacle_clearance_m"] >= 0.5
+    assert live["problems"] == []
+    assert all(a["exit_status"] == 0 for a in live["per_agent"].values())
+
+    metrics = json.loads((report / "metrics.json").read_text())
+    fleet = metrics["fleet"]
+    assert fleet["reached"] is True
+    assert fleet["steps_below_D"] == 0
+    assert fleet["reached_tick"] == live["formation_grid_tick"]
+    assert fleet["min_distance_m"] == pytest.approx(live["min_distance_m"], abs=2e-4)
+    assert abs(fleet["final_formation_error_m"] - live["formation_error_m"]) < 0.02
+    assert fleet["deadline_misses"] == live["deadline_misses"]
+    assert sorted(p.name for p in report.glob("*.png"))
+
+    # every published message is in the recording, key by key
+    from mcap.reader import make_reader
+
+    with open(rec, "rb") as f:
+        counts: dict[str, int] = {}
+        for _schema, channel, _msg in make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    for a in ("a1", "a2", "a3", "a4"):
+        st = json.loads((work / f"{a}.stats.json").read_text())
+        for kind, n in st["published"].items():
+            key = f"dmpc/{live['fleet']}/agent/{a}/{kind}"
+            assert counts.get(key, 0) == n, f"{key}: {counts.get(key, 0)} recorded, {n} published"
+        assert n > 0
+
+
+def test_launch_mesh_needs_no_router(tmp_path):
+    """Peers find each other through explicit endpoints only (each daemon listens on its
+    own port and connects to those before it): no router, no multicast."""
+    r = _run(agentd_argv("launch", str(POST), "--zenoh", "mesh", "--until-formation", "--timeout", "60",
+                         "--workdir", str(tmp_path), "--quiet"))
+    assert r.returncode == 0, r.stderr[-4000:]
+    live = json.loads(r.stdout)
+    assert live["formation_reached"] and live["violation_ticks"] == 0
+    text = (tmp_path / "a3.toml").read_text()
+    assert "multicast_scouting" not in text or "multicast_scouting = false" in text
+    assert not (tmp_path / "router.log").exists()
+
+
+def test_launch_reports_a_timeout(tmp_path):
+    """A formation that cannot be reached in time: exit status 3, and the summary says so."""
+    r = _run(agentd_argv("launch", str(SWAP), "--until-formation", "--timeout", "1", "--quiet",
+                         *sum((["--set", s] for s in SWAP_SLOW), [])))
+    assert r.returncode == 3, r.stderr[-3000:]
+    live = json.loads(r.stdout)
+    assert not live["formation_reached"]
+    assert any("timeout" in p for p in live["problems"])
+
+
+# --------------------------------------------------------------------------- faults
+
+
+def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
+    f = fleets(SWAP, mission_set=SWAP_SLOW, state_files=True, daemon={"lost_policy": "obstacle", "stale_clearance_m": 0.1})
+    f.fly()
+    time.sleep(1.5)
+    f.assert_running()
+    victim = "a2"
+    last = f.watch._last[victim].position_m.copy()
+    t_kill = time.time()
+    f.kill(victim)
+
+    others = [a for a in f.ids if a != victim]
+
+    def lost_lines():
+        out = {}
+        for a in others:
+            m = [ln for ln in f.daemons[a].text().splitlines() if f"neighbour {victim} is LOST" in ln]
+            if m:
+                out[a] = _log_time(m[-1])
+        return out if len(out) == len(others) else None
+
+    seen = wait_for(lost_lines, 5.0, f"every daemon to see {victim}'s token vanish")
+    for a, t in seen.items():
+        assert t - t_kill < 1.0, f"{a} saw {victim} vanish {t - t_kill:.3f} s after the kill"
+
+    # the fleet flies on around the dead agent's last position, which nobody comes within D of
+    time.sleep(3.0)
+    f.assert_running()
+    D = f.mission.mpc.avoidance.D
+    for a in others:
+        p = f.watch._last[a].position_m
+        assert np.linalg.norm(p[:2] - last[:2]) >= D
+    assert f.watch.violation_ticks == 0, f.watch.snapshot()
+
+    # restart: it resumes where its plant was, its token comes back, it flies again
+    f.start_daemon(victim, start="now")
+    wait_for(lambda: victim in f.watch.alive, 30.0, f"{victim}'s token to come back")
+
+    def rejoined():
+        return all(
+            any(f"neighbour {victim} is alive" in ln and _log_time(ln) > t_kill for ln in f.daemons[a].text().splitlines())
+            for a in others
+        )
+
+    wait_for(rejoined, 10.0, f"every daemon to see {victim} again")
+    wait_for(lambda: f.watch.modes.get(victim) == "flying", 10.0, f"{victim} flying again")
+    p0 = f.watch._last[victim].position_m
+    assert np.linalg.norm(p0 - last) < 0.3, "the restarted plant resumed far from where it was"
+
+    def reformed():
+        s = f.watch.snapshot()
+        return s["formation_error_m"] is not None and s["formation_error_m"] <= 0.08
+
+    wait_for(reformed, 60.0, "the formation with the restarted agent")
+    assert f.watch.violation_ticks == 0, f.watch.snapshot()
+    codes = f.stop_daemons()
+    assert all(c == 0 for c in codes.values()), codes
+    links = _stats(tmp_path, "a1")["links"]
+    assert victim in links
+
+
+def _garbage(fleet: str) -> list[tuple[str, bytes]]:
+    now = time.time()
+    good = dict(type="state", v=1, seq=10**6, tick=1, t=now, p=[0.0, 0.0, 1.0], vel=[0.0, 0.0, 0.0], off=[0.0, 0.0, 0.0],
+                mode="flying", ctl=True)
+    k2 = wire.state_key(fleet, "a2")
+    plan = wire.plan_key(fleet, "a3")
+    out = [
+        (k2, b"\xff\x00garbage\x93"),
+        (k2, b""),
+        (k2, msgpack.packb([1, 2, 3])),
+        (k2, msgpack.packb({**good, "from": "a2", "p": "north"})),
+        (k2, msgpack.packb({**good, "from": "a2", "p": [float("nan"), 0.0, 1.0]})),
+        (k2, msgpack.packb({**good, "from": "a2", "vel": [1e400 if False else float("inf"), 0, 0]})),
+        (k2, msgpack.packb({**good, "from": "a3"})),  # the id does not match the key
+        (k2, msgpack.packb({**good, "from": "a2", "v": 99})),
+        (k2, b"\x00" * (wire.MAX_PAYLOAD_BYTES + 10)),
+        (plan, msgpack.packb(dict(type="plan", v=1, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0, 0.0]] * 5000,
+                                  pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
+        (plan, msgpack.packb(dict(type="plan", v=1, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0]],
+                                  pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
+        (wire.state_key(fleet, "zz"), msgpack.packb({**good, "from": "zz"})),  # not an agent of the mission
+        (wire.cmd_key(fleet, "land"), b"\x01\x02"),  # a broken command must not land anybody
+        (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=1, seq=1, t=now, cmd="start", offs={}, **{"from": "x"}))),
+    ]
+    return out
+
+
+def test_malformed_payloads_are_dropped_and_counted(fleets, tmp_path):
+    f = fleets(SWAP, mission_set=SWAP_SLOW)
+    junk = _garbage(f.fleet)
+    time.sleep(0.5)  # the daemons' subscriptions have reached the router
+    for key, payload in junk:  # before the start ...
+        f.session.put(key, payload)
+    f.fly()
+    for _ in range(5):  # ... and while flying
+        time.sleep(0.3)
+        for key, payload in junk:
+            f.session.put(key, payload)
+    snap = f.wait_formation(60.0)
+    assert snap["violation_ticks"] == 0
+    assert set(snap["modes"].values()) <= {"flying"}, snap["modes"]  # nobody landed on a broken command
+    f.stop_daemons()
+    reasons = {}
+    for a in f.ids:
+        st = _stats(tmp_path, a)
+        for r, n in st["drops"]["by_reason"].items():
+            reasons[r] = reasons.get(r, 0) + n
+    # every daemon but a2 sees the a2 garbage; every one sees the rest
+    for r in ("not_msgpack", "not_a_map", "bad_field", "non_finite", "sender_mismatch", "bad_version", "too_large",
+              "unknown_sender", "bad_key"):
+        assert reasons.get(r, 0) > 0, (r, reasons)
+    a1 = _stats(tmp_path, "a1")["drops"]["by_reason"]
+    assert a1["sender_mismatch"] == 6  # once before the start and five times in flight
+
+
+def test_formation_change_command_reforms_the_fleet(fleets, tmp_path):
+    f = fleets(POST)
+    f.fly()
+    f.wait_formation(30.0)
+    new = {"a1": [0.0, 0.0, 0.0], "a2": [1.2, 0.0, 0.0], "a3": [2.4, 0.0, 0.0], "a4": [3.6, 0.0, 0.0]}  # a line
+    offs = tmp_path / "line.toml"
+    offs.write_text("[offsets]\n" + "".join(f"{k} = {v}\n" for k, v in new.items()))
+    r = _run(agentd_argv("cmd", "--fleet", f.fleet, "--connect", f.endpoint, "formation", str(offs)), 30)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["subscribers_matched"] and sorted(out["agents_alive"]) == sorted(f.ids)
+
+    def reformed():
+        f.assert_running()
+        last = f.watch._last
+        if not all(np.allclose(last[a].offset_m, new[a]) for a in f.ids):
+            return False
+        z = np.array([last[a].position_m - last[a].offset_m for a in f.ids])
+        return float(np.linalg.norm(z[:, None] - z[None], axis=-1).max()) <= f.mission.sim.formation_tolerance_m
+
+    wait_for(reformed, 60.0, "the line formation")
+    assert f.watch.violation_ticks == 0
+    codes = f.stop_daemons()
+    assert all(c == 0 for c in codes.values()), codes
+
+
+def test_hold_and_land_commands(fleets, tmp_path):
+    f = fleets(SWAP, mission_set=SWAP_SLOW)
+    f.fly()
+    time.sleep(1.0)
+    f.command("hold")
+    wait_for(lambda: set(f.watch.modes.values()) == {"hold"}, 5.0, "every daemon in hold")
+    time.sleep(0.5)  # the watcher's positions lag a few ticks behind the modes
+    p0 = {a: f.watch._last[a].position_m.copy() for a in f.ids}
+    time.sleep(0.5)
+    for a in f.ids:
+        assert np.linalg.norm(f.watch._last[a].position_m - p0[a]) < 1e-9, f"{a} moved while holding"
+    f.command("land")
+    wait_for(lambda: set(f.watch.modes.values()) == {"land"}, 5.0, "every daemon landing")
+    wait_for(lambda: all(f.watch._last[a].position_m[2] <= 1e-9 for a in f.ids), 10.0, "every vehicle on the ground")
+    f.command("start")  # refused once landed
+    time.sleep(0.5)
+    assert set(f.watch.modes.values()) == {"land"}
+    assert all(c == 0 for c in f.stop_daemons().values())
+    assert re.search(r"start from test refused", f.daemons["a1"].text())
