@@ -41,8 +41,7 @@ def _dump(obj) -> str:
     return json.dumps(_clean(obj), indent=2, default=_json_default)
 
 
-class UsageError(Exception):
-    """A mistake on the command line; printed as one line, exit status 2."""
+from agentd.errors import UsageError  # noqa: E402  (one class object under python -m too)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -208,6 +207,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
+        stagger=not args.no_stagger,
     )
     status, summary = launch(opt, mission)
     print(_dump(summary))
@@ -276,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--machine-set", action="append", metavar="KEY=VALUE", help="override a machine key for every daemon (repeatable)")
     la.add_argument("--workdir", type=Path, default=None, help="keep machine files, logs and stats here (default: a temporary directory)")
     la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
+    la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)
     from agentd.cli_record import add_parsers

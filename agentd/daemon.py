@@ -406,7 +406,13 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
             signal.signal(sig, on_signal)
     driver = driver_class(cfg.driver).from_config(cfg)
     session = open_session(cfg.zenoh, what=f"agent {cfg.agent_id}")
+    rec = rec_subs = None
     try:
+        if cfg.log.record:  # this machine keeps its own copy of the fleet's traffic
+            from agentd.recorder import McapRecorder, subscribe_fleet
+
+            rec = McapRecorder(cfg.log.record, metadata={"fleet": cfg.mission.fleet, "tool": f"agentd run {cfg.agent_id}"})
+            rec_subs = subscribe_fleet(session, cfg.mission.fleet, rec)
         bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids).open()
         try:
             driver.start()
@@ -418,6 +424,10 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
                 driver.close()
         finally:
             bus.close()
+            for sub in rec_subs or ():
+                sub.undeclare()
+            if rec is not None:
+                rec.close()
     finally:
         session.close()
     if stats_path:

@@ -281,6 +281,7 @@ class LaunchOptions:
     timeout_s: float = 120.0
     settle_s: float = 1.0
     zenoh: str = "router"  #: "router": everyone connects to one router; "mesh": peers connect to each other
+    stagger: bool = True  #: spread the daemons' tick phases over the period (they share this machine's cores)
     workdir: str | None = None
     log_level: str = "warning"
     startup_timeout_s: float = 60.0
@@ -337,7 +338,11 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             _wait_file(ready, [r], 20.0, "the router")
             tool_eps = [router_ep]
         else:
-            tool_eps = [f"tcp/127.0.0.1:{ports[a]}" for a in ids]
+            # mesh: the daemons do not exist yet, so the tools listen and every daemon
+            # connects to them (and to the daemons started before it)
+            tool_eps = []
+        rec_listen = f"tcp/127.0.0.1:{free_port()}"
+        watch_listen = f"tcp/127.0.0.1:{free_port()}"
 
         # ---- recorder
         if opt.record:
@@ -345,10 +350,19 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet")
             for ep in tool_eps:
                 argv += ["--connect", ep]
+            if opt.zenoh == "mesh":
+                argv += ["--listen", rec_listen]
             rec = _Proc("recorder", argv, work / "recorder.log")
             rec.start(env)
             procs.append(rec)
             _wait_file(ready, [rec], 20.0, "the recorder")
+
+        # ---- the launcher's own session (watching, and sending start)
+        if opt.zenoh == "router":
+            session = open_session(tool_settings(tool_eps), what="agentd launch")
+        else:
+            session = open_session(tool_settings((), listen=[watch_listen]), what="agentd launch")
+        watch = FleetWatch(session, mission)
 
         # ---- daemons
         for k, a in enumerate(ids):
@@ -357,11 +371,14 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 listen, connect, mode = (), tool_eps, "client"
             else:
                 listen = (f"tcp/127.0.0.1:{ports[a]}",)
-                connect = tuple(f"tcp/127.0.0.1:{ports[b]}" for b in ids[:k])
+                connect = tuple(f"tcp/127.0.0.1:{ports[b]}" for b in ids[:k]) + (watch_listen,)
+                if opt.record:
+                    connect += (rec_listen,)
                 mode = "peer"
             write_machine_file(
                 cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
-                mode=mode, daemon={"start": "command"}, log={"level": opt.log_level},
+                mode=mode, daemon={"start": "command", "tick_offset_s": _phase(k, len(ids), mission.mpc.controller.T, opt.stagger)},
+                log={"level": opt.log_level},
             )
             argv = _agentd("run", "--config", str(cfg_path), "--stats", str(work / f"{a}.stats.json"))
             for ov in opt.mission_overrides:
@@ -373,9 +390,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             procs.append(p)
             daemons[a] = p
 
-        # ---- watch, wait for everyone, start
-        session = open_session(tool_settings(tool_eps), what="agentd launch")
-        watch = FleetWatch(session, mission)
+        # ---- wait for everyone, start
         deadline = time.monotonic() + opt.startup_timeout_s
         while set(ids) - watch.ever_alive:
             dead = [p for p in procs if not p.alive()]
@@ -478,6 +493,12 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     summary["problems"] = problems
     summary["exit_status"] = status
     return status, summary
+
+
+def _phase(k: int, n: int, T_s: float, stagger: bool) -> float:
+    """Tick phase of the k-th of n daemons: spread evenly over the period when they share
+    one machine, so they do not all wake at once and queue for the cores."""
+    return round(k * T_s / n, 6) if stagger and n > 1 else 0.0
 
 
 def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:

@@ -103,14 +103,19 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
 def test_launch_mesh_needs_no_router(tmp_path):
     """Peers find each other through explicit endpoints only (each daemon listens on its
     own port and connects to those before it): no router, no multicast."""
+    rec = tmp_path / "mesh.mcap"
     r = _run(agentd_argv("launch", str(POST), "--zenoh", "mesh", "--until-formation", "--timeout", "60",
-                         "--workdir", str(tmp_path), "--quiet"))
+                         "--workdir", str(tmp_path), "--record", str(rec), "--quiet"))
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
     text = (tmp_path / "a3.toml").read_text()
     assert "multicast_scouting" not in text or "multicast_scouting = false" in text
     assert not (tmp_path / "router.log").exists()
+    from agentd.replay import load_recording
+
+    counts = load_recording(str(rec)).message_counts
+    assert all(counts.get(f"dmpc/{live['fleet']}/agent/{a}/state", 0) > 0 for a in ("a1", "a2", "a3", "a4")), counts
 
 
 def test_launch_reports_a_timeout(tmp_path):
