@@ -105,7 +105,7 @@ class Daemon:
         if self.spec.controlled:
             from sim.batch import build_controllers
 
-            self.controller = build_controllers(m)[m.index(self.me)]
+            self.controller = build_controllers(_with_time_limit(m, cfg.daemon.solve_budget))[m.index(self.me)]
         self.offset_m = np.asarray(self.spec.offset_m, float)
         self.listens = frozenset(self.spec.listens_to)
         self.peers = [a.id for a in m.agents if a.id != self.me]
@@ -369,6 +369,21 @@ class Daemon:
         out["drops"] = self.bus.drops.snapshot()
         out["links"] = {k: list(v) for k, v in self.bus.links().items()}
         return out
+
+
+def _with_time_limit(mission, budget: float):
+    """The mission with OSQP's time limit set to ``budget`` T (or the mission's own limit
+    when that is smaller): a real-time daemon cannot wait for a slow solve."""
+    from dataclasses import replace
+
+    if budget <= 0:
+        return mission
+    c = mission.mpc.controller
+    limit = budget * c.T
+    if 0 < c.solver.time_limit_s < limit:
+        return mission
+    solver = replace(c.solver, time_limit_s=limit)
+    return replace(mission, mpc=replace(mission.mpc, controller=replace(c, solver=solver)))
 
 
 def write_json_atomic(path: str, data: dict) -> None:

@@ -290,6 +290,36 @@ class LaunchOptions:
     extra: dict = field(default_factory=dict)
 
 
+class HostProbe:
+    """Measures this machine's scheduling stalls while the fleet flies: a thread that
+    sleeps 5 ms at a time and records every wake-up more than ``threshold_s`` late. A
+    stall seen here too is the host's (other load, the hypervisor), not a daemon's."""
+
+    def __init__(self, threshold_s: float = 0.010):
+        self.threshold_s = threshold_s
+        self.stalls: list[tuple[float, float]] = []  # (wall time, lateness s)
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, name="host-probe", daemon=True)
+
+    def start(self) -> "HostProbe":
+        self._t.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            time.sleep(0.005)
+            late = time.monotonic() - t0 - 0.005
+            if late > self.threshold_s:
+                self.stalls.append((time.time(), late))
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._t.join(timeout=1.0)
+        return {"host_stalls_over_10ms": len(self.stalls),
+                "host_stall_max_ms": round(max((s for _, s in self.stalls), default=0.0) * 1e3, 2)}
+
+
 def _agentd(*args: str) -> list[str]:
     return [sys.executable, "-m", "agentd.cli", *args]
 
@@ -406,6 +436,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             p.mark_cpu()
         _send(session, mission.fleet, "start")
         t_fly = time.time()
+        probe = HostProbe().start()
         summary["startup_s"] = round(t_fly - t_start, 3)
         if opt.progress:
             print(f"agentd launch: {len(ids)} daemons up in {t_fly - t_start:.1f} s; started", file=sys.stderr)
@@ -439,6 +470,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                       f"min distance {snap['min_distance_m']} m", file=sys.stderr)
             time.sleep(0.05)
         summary["flight_s"] = round(time.time() - t_fly, 3)
+        summary.update(probe.stop())
     except RuntimeError as e:
         status = EXIT_FAILED
         problems.append(str(e))

@@ -106,9 +106,11 @@ class KinematicDriverSettings:
     tau_s: float = 0.0  #: velocity time constant (s); 0 = ideal velocity tracking (the thesis's model)
     start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
     state_file: str = ""  #: if set, the plant's position is saved here and resumed from it on restart
+    command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
 
     def __post_init__(self) -> None:
         _finite("driver.kinematic.tau_s", self.tau_s, 0.0)
+        _finite("driver.kinematic.command_timeout_s", self.command_timeout_s, 0.0)
         if self.start_m is not None:
             ok = isinstance(self.start_m, tuple) and len(self.start_m) == 3
             ok = ok and all(_is_finite_number(c) for c in self.start_m)
@@ -135,6 +137,7 @@ class DaemonSettings:
     unhealthy_policy: Literal["hold", "land"] = "land"  #: the driver reports unhealthy
     status_period_s: float = 1.0  #: period of the status message (s)
     tick_offset_s: float = 0.0  #: phase of this daemon's ticks within the period (s, 0 <= offset < T)
+    solve_budget: float = 0.5  #: fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit
 
     def __post_init__(self) -> None:
         if self.start not in ("command", "now"):
@@ -146,6 +149,9 @@ class DaemonSettings:
         _finite("daemon.stale_clearance_m", self.stale_clearance_m, 0.0)
         _finite("daemon.status_period_s", self.status_period_s, 0.0, strict=True)
         _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
+        _finite("daemon.solve_budget", self.solve_budget, 0.0)
+        if self.solve_budget > 1.0:
+            raise InvalidSettings("daemon.solve_budget", f"must be at most 1 (a fraction of T); got {self.solve_budget!r}")
 
 
 LOG_LEVELS = ("debug", "info", "warning", "error")

@@ -20,6 +20,7 @@ message and counts it in a :class:`DropCounter`. Nothing else ever escapes ``dec
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import threading
 import types
@@ -218,6 +219,11 @@ def _freeze(a: np.ndarray) -> np.ndarray:
     return a
 
 
+_PLAIN_NUMBERS = frozenset((float, int))
+_SEQUENCES = frozenset((list, tuple))
+_THREE = frozenset((3,))
+
+
 def _array(name: str, v: Any, rows: int | None, max_rows: int = 0) -> np.ndarray:
     """A (3,) vector (rows None) or an (L, 3) array with 1 <= L <= max_rows, finite float64.
 
@@ -227,22 +233,25 @@ def _array(name: str, v: Any, rows: int | None, max_rows: int = 0) -> np.ndarray
         if v.dtype.kind not in "iuf":
             raise WireError("bad_field", f"{name}: array dtype {v.dtype} is not numeric", name)
         a = v.astype(np.float64)
+        fresh = True
     elif isinstance(v, (list, tuple)):
         if rows is None:
             items: list[Any] = list(v)
         else:
             if len(v) > max_rows:
                 raise WireError("too_large", f"{name}: {len(v)} rows, at most {max_rows}", name)
-            if not all(isinstance(r, (list, tuple)) and len(r) == 3 for r in v):
+            if not (set(map(type, v)) <= _SEQUENCES and set(map(len, v)) <= _THREE):
                 raise WireError("bad_field", f"{name}: expected rows of 3 numbers", name)
-            items = [x for r in v for x in r]
-        for x in items:
-            if not _is_real(x):
-                raise WireError("bad_field", f"{name}: expected numbers, found {type(x).__name__}", name)
+            items = list(itertools.chain.from_iterable(v))
+        if not set(map(type, items)) <= _PLAIN_NUMBERS:  # the fast check; msgpack gives float and int
+            for x in items:
+                if not _is_real(x):
+                    raise WireError("bad_field", f"{name}: expected numbers, found {type(x).__name__}", name)
         try:
             a = np.array(v, dtype=np.float64)
         except (OverflowError, ValueError):
             raise WireError("non_finite", f"{name}: value out of float range", name) from None
+        fresh = True
     else:
         raise WireError("bad_field", f"{name}: expected an array, found {type(v).__name__}", name)
     if rows is None:
@@ -253,8 +262,11 @@ def _array(name: str, v: Any, rows: int | None, max_rows: int = 0) -> np.ndarray
             raise WireError("bad_field", f"{name}: expected shape (L, 3) with L >= 1, found {a.shape}", name)
         if a.shape[0] > max_rows:
             raise WireError("too_large", f"{name}: {a.shape[0]} rows, at most {max_rows}", name)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise WireError("non_finite", f"{name}: NaN or inf", name)
+    if fresh:  # built here: nobody else holds it
+        a.setflags(write=False)
+        return a
     return _freeze(a)
 
 

@@ -43,6 +43,8 @@ class KinematicDriver(Driver):
         start = np.asarray(settings.start_m if settings.start_m is not None else start_m, float)
         self._plant = KinematicPlant.at(start, settings.tau_s)
         self._command = np.zeros(3)
+        self._command_t: float | None = None  # wall time of the last send_velocity
+        self.timeouts = 0  #: commands that expired (the plant braked)
         self._landing = False
         self._landed = False
         self._lock = threading.Lock()
@@ -98,6 +100,7 @@ class KinematicDriver(Driver):
             if self._landing or self._landed:
                 return  # landed stays landed; start() again to fly
             self._command = u.copy()
+            self._command_t = self._t
 
     def hold(self) -> None:
         with self._lock:
@@ -131,9 +134,25 @@ class KinematicDriver(Driver):
                 else:
                     self._plant.step(self._command, dt)
             elif not self._landed:
-                self._plant.step(self._command, dt)
+                self._fly(dt, now)
             self._t = now
         return now
+
+    def _fly(self, dt: float, now: float) -> None:
+        """Advance by dt with the command held until it expires, then zero (the watchdog)."""
+        timeout = self.settings.command_timeout_s
+        if timeout > 0 and self._command_t is not None and np.any(self._command):
+            expires = self._command_t + timeout
+            if now > expires:
+                held = max(0.0, expires - self._t)
+                if held > 0:
+                    self._plant.step(self._command, held)
+                self._plant.step(np.zeros(3), dt - held)
+                self._command = np.zeros(3)
+                self.timeouts += 1
+                log.warning("no velocity command for %.2f s: braking", timeout)
+                return
+        self._plant.step(self._command, dt)
 
     def _position(self) -> list[float]:
         with self._lock:

@@ -8,6 +8,12 @@ Coordinates are rounded to 6 decimals.
 
     python deploy/missions/make_polygon.py            # rewrites swap-polygon-30.toml here
     python deploy/missions/make_polygon.py --n 12 --out poly12.toml
+    python deploy/missions/make_polygon.py --period 0.1   # swap-polygon-30-t100.toml
+
+``--period T`` writes the same problem on a slower clock: the inputs are scaled by
+0.01 / T and gamma by (T / 0.01)^2, so that the displacement per tick, the cost in
+displacement units and therefore every tick of the flight are those of T = 0.01, only
+T / 0.01 times slower in real time (a fleet of daemons on one small machine).
 """
 
 from __future__ import annotations
@@ -38,8 +44,8 @@ BODY = """
 name = "{name}"
 description = "{n} agents on a regular polygon of side 4 D go to the antipodal points (thesis 4.4, figure 4.18)"
 
-[controller]
-T = 0.01
+[controller]{scaled}
+T = {T}
 Hp = 15
 Hu = 10
 Hw = 1
@@ -47,9 +53,9 @@ architecture = "distributed"
 reference = "local_consensus"
 neighbor_prediction = "shifted_plan"
 beta = 300.0    # our choice: gamma / (beta T^2) = 30 gives about the thesis's 50-70 iterations
-gamma = 0.9
-u_min = -5.0    # m/s, every axis
-u_max = 5.0
+gamma = {gamma}
+u_min = -{u}    # m/s, every axis
+u_max = {u}
 
 [avoidance]
 mode = "both"
@@ -74,9 +80,18 @@ def _r(v: float) -> float:
     return round(v, 6) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
-def render(n: int = 30, side: float = 4 * D, z: float = 1.0) -> str:
+T_THESIS = 0.01
+
+
+def render(n: int = 30, side: float = 4 * D, z: float = 1.0, period: float = T_THESIS) -> str:
     R = side / (2 * math.sin(math.pi / n))
-    out = [HEADER.format(n=n, side=side, R=R), BODY.format(name=f"swap-polygon-{n}", n=n, D=D)]
+    scale = period / T_THESIS
+    name = f"swap-polygon-{n}" if period == T_THESIS else f"swap-polygon-{n}-t{round(period * 1000)}"
+    scaled = "" if period == T_THESIS else (
+        f"\n# The T = 0.01 problem on a {period:g} s clock: inputs x {1 / scale:g}, gamma x {scale ** 2:g} (see make_polygon.py)"
+    )
+    out = [HEADER.format(n=n, side=side, R=R),
+           BODY.format(name=name, n=n, D=D, T=period, gamma=_r(0.9 * scale**2), u=_r(5.0 / scale), scaled=scaled)]
     width = max(2, len(str(n)))
     for k in range(1, n + 1):
         a = 2 * math.pi * k / n
@@ -93,10 +108,15 @@ def render(n: int = 30, side: float = 4 * D, z: float = 1.0) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=30, help="number of agents (default 30)")
-    p.add_argument("--out", type=Path, default=None, help="output file (default swap-polygon-<n>.toml next to this script)")
+    p.add_argument("--period", type=float, default=T_THESIS, help="control period T in s (default 0.01; others scale inputs and gamma)")
+    p.add_argument("--out", type=Path, default=None, help="output file (default <mission name>.toml next to this script)")
     args = p.parse_args()
-    out = args.out or Path(__file__).with_name(f"swap-polygon-{args.n}.toml")
-    out.write_text(render(args.n))
+    if not (0 < args.period <= 1.0):
+        p.error("--period must be in (0, 1] s")
+    text = render(args.n, period=args.period)
+    name = text.split('name = "', 1)[1].split('"', 1)[0]
+    out = args.out or Path(__file__).with_name(f"{name}.toml")
+    out.write_text(text)
     print(out)
 
 
