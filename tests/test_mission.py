@@ -10,6 +10,8 @@ import pickle
 import re
 import runpy
 import tomllib
+
+import numpy as np
 from pathlib import Path
 
 import pytest
@@ -68,7 +70,25 @@ def test_every_mission_file_loads_and_round_trips_through_json(path):
     assert again == m
 
 
-@pytest.mark.parametrize("path", [p for p in MISSIONS if p.stem != "bebop-3-anchor"], ids=lambda p: p.name)
+def test_the_slow_clock_polygon_is_the_same_problem_per_tick():
+    """swap-polygon-30-t100 = swap-polygon-30 on a 0.1 s clock: u x 0.1, gamma x 100, so the
+    displacement per tick and the cost in displacement units (gamma / T^2) are unchanged."""
+    from dataclasses import replace
+
+    fast = load_mission(MISSIONS_DIR / "swap-polygon-30.toml")
+    slow = load_mission(MISSIONS_DIR / "swap-polygon-30-t100.toml")
+    cf, cs = fast.mpc.controller, slow.mpc.controller
+    assert cs.T == pytest.approx(10 * cf.T)
+    assert np.allclose(np.array(cs.u_max) * cs.T, np.array(cf.u_max) * cf.T)
+    assert np.allclose(np.array(cs.u_min) * cs.T, np.array(cf.u_min) * cf.T)
+    assert cs.gamma / cs.T**2 == pytest.approx(cf.gamma / cf.T**2)
+    assert cs.beta == cf.beta
+    same = replace(cs, T=cf.T, gamma=cf.gamma, u_min=cf.u_min, u_max=cf.u_max)
+    assert same == cf
+    assert slow.mpc.avoidance == fast.mpc.avoidance and slow.agents == fast.agents and slow.sim == fast.sim
+
+
+@pytest.mark.parametrize("path", [p for p in MISSIONS if p.stem not in ("bebop-3-anchor", "swap-polygon-30-t100")], ids=lambda p: p.name)
 def test_chapter_4_missions_share_the_thesis_settings(path):
     m = load_mission(path)
     c = m.mpc.controller
