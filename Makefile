@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench table plots clean
+.PHONY: demo test bench fleet-bench table plots clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,8 +12,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# 4 daemon processes fly formation-4-post on localhost through a Zenoh router, the bus is
+# recorded to MCAP, and the replay report (metrics.json, plots) is made from the recording
 demo: $(STAMP)
-	$(BIN)/agentd sim deploy/missions/formation-4-post.toml --out out/formation-4-post
+	mkdir -p out/formation-4-post
+	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --until-formation --timeout 60 \
+	  --record out/formation-4-post/fleet.mcap --report out/formation-4-post/report
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -21,6 +25,13 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/agentd bench --neighbors 3
 	$(BIN)/agentd bench --neighbors 29
+
+# the daemon timing figures of the README: 4 daemons at T = 0.1 and 0.02 for 60 s each,
+# then 30 daemons at T = 0.1 (about 5 minutes in all)
+fleet-bench: $(STAMP)
+	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --set controller.T=0.1 --duration 60 --quiet
+	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --set controller.T=0.02 --duration 60 --quiet
+	$(BIN)/agentd launch deploy/missions/swap-polygon-30-t100.toml --until-formation --timeout 120 --quiet
 
 # table 4.1 of the thesis, 18 cells x 200 trials, in both formulations (about 10 min each on 2 cores)
 table: $(STAMP)

@@ -77,13 +77,14 @@ class FleetBus:
     (reason ``unknown_sender``), as are messages claiming this daemon's own id
     (``own_id``). Use as a context manager, or call :meth:`open` and :meth:`close`."""
 
-    def __init__(self, session, fleet: str, me: str, peers, *, clock=time.time):
+    def __init__(self, session, fleet: str, me: str, peers, *, plans: bool = True, clock=time.time):
         self.session = session
         self.fleet = fleet
         self.me = me
         self.peers = frozenset(peers) - {me}
         self.drops = DropCounter()
         self._clock = clock
+        self._want_plans = plans  # the decentralized architecture never uses them
         self._lock = threading.Lock()
         self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
         self._links: dict[str, LinkStats] = {p: LinkStats() for p in self.peers}
@@ -109,7 +110,8 @@ class FleetBus:
             self._pubs[kind] = s.declare_publisher(key, congestion_control=cc)
         remote = zenoh.Locality.REMOTE
         self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state, allowed_origin=remote))
-        self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/plan", self._on_plan, allowed_origin=remote))
+        if self._want_plans:
+            self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/plan", self._on_plan, allowed_origin=remote))
         self._entities.append(s.declare_subscriber(f"dmpc/{f}/cmd/**", self._on_cmd))
         self._entities.append(s.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True))
         self._token = s.liveliness().declare_token(wire.alive_key(f, self.me))

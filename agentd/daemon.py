@@ -428,7 +428,8 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
 
             rec = McapRecorder(cfg.log.record, metadata={"fleet": cfg.mission.fleet, "tool": f"agentd run {cfg.agent_id}"})
             rec_subs = subscribe_fleet(session, cfg.mission.fleet, rec)
-        bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids).open()
+        distributed = cfg.mission.mpc.controller.architecture == "distributed"
+        bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids, plans=distributed).open()
         try:
             driver.start()
             try:

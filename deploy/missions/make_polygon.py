@@ -9,11 +9,15 @@ Coordinates are rounded to 6 decimals.
     python deploy/missions/make_polygon.py            # rewrites swap-polygon-30.toml here
     python deploy/missions/make_polygon.py --n 12 --out poly12.toml
     python deploy/missions/make_polygon.py --period 0.1   # swap-polygon-30-t100.toml
+    python deploy/missions/make_polygon.py --n 16 --period 0.1 --keep-station --out station.toml
 
 ``--period T`` writes the same problem on a slower clock: the inputs are scaled by
 0.01 / T and gamma by (T / 0.01)^2, so that the displacement per tick, the cost in
 displacement units and therefore every tick of the flight are those of T = 0.01, only
 T / 0.01 times slower in real time (a fleet of daemons on one small machine).
+
+``--keep-station`` makes the offsets the start positions: the fleet starts in formation
+and holds it (the steady load of a fleet on station, where the swap is the worst case).
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ HEADER = """\
 BODY = """
 [mission]
 name = "{name}"
-description = "{n} agents on a regular polygon of side 4 D go to the antipodal points (thesis 4.4, figure 4.18)"
+description = "{description}"
 
 [controller]{scaled}
 T = {T}
@@ -83,20 +87,24 @@ def _r(v: float) -> float:
 T_THESIS = 0.01
 
 
-def render(n: int = 30, side: float = 4 * D, z: float = 1.0, period: float = T_THESIS) -> str:
+def render(n: int = 30, side: float = 4 * D, z: float = 1.0, period: float = T_THESIS, keep_station: bool = False) -> str:
     R = side / (2 * math.sin(math.pi / n))
     scale = period / T_THESIS
-    name = f"swap-polygon-{n}" if period == T_THESIS else f"swap-polygon-{n}-t{round(period * 1000)}"
+    name = f"{'station' if keep_station else 'swap'}-polygon-{n}"
+    if period != T_THESIS:
+        name += f"-t{round(period * 1000)}"
     scaled = "" if period == T_THESIS else (
         f"\n# The T = 0.01 problem on a {period:g} s clock: inputs x {1 / scale:g}, gamma x {scale ** 2:g} (see make_polygon.py)"
     )
     out = [HEADER.format(n=n, side=side, R=R),
-           BODY.format(name=name, n=n, D=D, T=period, gamma=_r(0.9 * scale**2), u=_r(5.0 / scale), scaled=scaled)]
+           BODY.format(name=name, n=n, D=D, description=(
+               f"{n} agents on a regular polygon of side 4 D hold it (station keeping)" if keep_station else
+               f"{n} agents on a regular polygon of side 4 D go to the antipodal points (thesis 4.4, figure 4.18)"), T=period, gamma=_r(0.9 * scale**2), u=_r(5.0 / scale), scaled=scaled)]
     width = max(2, len(str(n)))
     for k in range(1, n + 1):
         a = 2 * math.pi * k / n
         x, y = _r(R * math.cos(a)), _r(R * math.sin(a))
-        gx, gy = _r(-x), _r(-y)
+        gx, gy = (x, y) if keep_station else (_r(-x), _r(-y))
         out.append(
             f"[[agents]]\nid = \"a{k:0{width}d}\"\n"
             f"start = [{x}, {y}, {z}]\n"
@@ -109,11 +117,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=30, help="number of agents (default 30)")
     p.add_argument("--period", type=float, default=T_THESIS, help="control period T in s (default 0.01; others scale inputs and gamma)")
+    p.add_argument("--keep-station", action="store_true", help="offsets = starts: the fleet starts in formation and holds it")
     p.add_argument("--out", type=Path, default=None, help="output file (default <mission name>.toml next to this script)")
     args = p.parse_args()
     if not (0 < args.period <= 1.0):
         p.error("--period must be in (0, 1] s")
-    text = render(args.n, period=args.period)
+    text = render(args.n, period=args.period, keep_station=args.keep_station)
     name = text.split('name = "', 1)[1].split('"', 1)[0]
     out = args.out or Path(__file__).with_name(f"{name}.toml")
     out.write_text(text)
