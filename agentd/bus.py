@@ -25,7 +25,7 @@ __all__ = ["FleetBus", "Heard", "LinkStats"]
 
 log = logging.getLogger("agentd.bus")
 
-_KEEP_STATES = 4  #: states kept per neighbour, to pair a plan with the state of its tick
+_KEEP_STATES = 4  #: states (and plans) kept per neighbour, to pair a plan with the state of its tick
 
 
 @dataclass
@@ -42,7 +42,7 @@ class Heard:
     """What this daemon holds of one neighbour. Messages are read-only; the lists are copies."""
 
     states: list[StateMsg] = field(default_factory=list)  #: newest last, at most a few
-    plan: PlanMsg | None = None  #: the newest plan
+    plans: list[PlanMsg] = field(default_factory=list)  #: newest last, at most a few
     state_rx_s: float = 0.0  #: wall time the newest state arrived
     alive: bool = False  #: its liveliness token is present
     lost_at_s: float | None = None  #: when its token vanished (None: never lost, or back)
@@ -51,22 +51,21 @@ class Heard:
     def state(self) -> StateMsg | None:
         return self.states[-1] if self.states else None
 
-    def pair(self) -> tuple[StateMsg | None, PlanMsg | None]:
-        """The newest state and, if one was published with it, the plan of the same tick.
+    @property
+    def plan(self) -> PlanMsg | None:
+        return self.plans[-1] if self.plans else None
 
-        A plan of an older tick is paired with the state of that tick when it is still
-        held (the prediction then starts where the plan did); otherwise the newest state
-        comes without a plan."""
-        if not self.states:
+    def pair(self, before_tick: int | None = None) -> tuple[StateMsg | None, PlanMsg | None]:
+        """The newest state (of a tick before ``before_tick``, when given) and the plan
+        published with it, if it arrived (else None: the neighbour is then predicted to
+        stay where it is)."""
+        states = self.states if before_tick is None else [m for m in self.states if m.tick < before_tick]
+        if not states:
             return None, None
-        st = self.states[-1]
-        if self.plan is None:
-            return st, None
-        if self.plan.tick == st.tick:
-            return st, self.plan
-        for old in reversed(self.states[:-1]):
-            if old.tick == self.plan.tick:
-                return old, self.plan
+        st = states[-1]
+        for pl in reversed(self.plans):
+            if pl.tick == st.tick:
+                return st, pl
         return st, None
 
 
@@ -147,7 +146,7 @@ class FleetBus:
         """A consistent copy of what is known of every peer (all peers of the mission)."""
         with self._lock:
             return {
-                p: Heard(list(sl.states), sl.plan, sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
+                p: Heard(list(sl.states), list(sl.plans), sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
             }
 
     def links(self) -> dict[str, tuple[int, int, int]]:
@@ -223,10 +222,14 @@ class FleetBus:
                 return
             with self._lock:
                 sl = self._heard[sender]
-                if sl.plan is not None and msg.seq <= sl.plan.seq and msg.tick <= sl.plan.tick:
-                    self.drops.add(str(sample.key_expr), "old_tick")
-                    return
-                sl.plan = msg
+                if sl.plans and msg.seq <= sl.plans[-1].seq:
+                    if msg.tick <= sl.plans[-1].tick:
+                        self.drops.add(str(sample.key_expr), "old_tick")
+                        return
+                    sl.plans.clear()  # the sender restarted
+                sl.plans.append(msg)
+                if len(sl.plans) > _KEEP_STATES:
+                    del sl.plans[0]
         except Exception:
             log.exception("plan callback")
 
@@ -274,7 +277,7 @@ class FleetBus:
 @dataclass
 class _Slot:
     states: deque = field(default_factory=deque)
-    plan: PlanMsg | None = None
+    plans: deque = field(default_factory=deque)
     state_rx_s: float = 0.0
     alive: bool = False
     lost_at_s: float | None = None

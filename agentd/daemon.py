@@ -203,7 +203,7 @@ class Daemon:
         out: list[NeighborInfo] = []
         for pid in self.peers:
             h = snap[pid]
-            st, plan = h.pair()
+            st, plan = h.pair(None if d.same_tick else tick)
             if st is None:
                 continue
             age = max(0, tick - st.tick)
@@ -216,7 +216,7 @@ class Daemon:
                     self._set_mode("land", f"neighbour {pid} lost (lost_policy = land)")
                 continue
             if policy is None:
-                self.stats.age_s.append(now - h.states[-1].stamp_s)
+                self.stats.age_s.append(now - st.stamp_s)
             out.append(
                 NeighborInfo(
                     id=pid,

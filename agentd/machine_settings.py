@@ -138,6 +138,7 @@ class DaemonSettings:
     status_period_s: float = 1.0  #: period of the status message (s)
     tick_offset_s: float = 0.0  #: phase of this daemon's ticks within the period (s, 0 <= offset < T)
     solve_budget: float = 0.5  #: fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit
+    same_tick: bool = False  #: also use a neighbour's message of the current tick (fresher, but its age then varies)
 
     def __post_init__(self) -> None:
         if self.start not in ("command", "now"):
@@ -150,6 +151,8 @@ class DaemonSettings:
         _finite("daemon.status_period_s", self.status_period_s, 0.0, strict=True)
         _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
         _finite("daemon.solve_budget", self.solve_budget, 0.0)
+        if not isinstance(self.same_tick, bool):
+            raise InvalidSettings("daemon.same_tick", f"must be true or false; got {self.same_tick!r}")
         if self.solve_budget > 1.0:
             raise InvalidSettings("daemon.solve_budget", f"must be at most 1 (a fraction of T); got {self.solve_budget!r}")
 
