@@ -92,7 +92,10 @@ class KinematicDriver(Driver):
         return VehicleState(p, v, 0.0, now, True, not landed, "landed" if landed else "")
 
     def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
-        u = np.asarray(velocity_world_m_s, float)
+        try:
+            u = np.asarray(velocity_world_m_s, float)
+        except (TypeError, ValueError):
+            u = np.full(1, np.nan)
         if u.shape != (3,) or not np.all(np.isfinite(u)):
             raise DriverError(f"kinematic: velocity must be 3 finite numbers, got {velocity_world_m_s!r}")
         with self._lock:

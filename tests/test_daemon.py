@@ -1,0 +1,191 @@
+"""The daemon's parts in one process: the tick grid, the kinematic driver, the driver
+registry, the pairing of neighbour messages, and the tick loop itself on a real Zenoh
+session (loopback, a free port)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agentd import wire
+from agentd.bus import FleetBus, Heard
+from agentd.daemon import Daemon, grid_after
+from agentd.launch import free_port
+from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.mission import load_mission
+from agentd.transport import open_session
+from drivers.base import DriverError, VehicleState, driver_class, known_drivers
+from drivers.kinematic import LAND_SPEED_M_S, KinematicDriver
+from fleetlib import MISSIONS
+
+
+class Clock:
+    """A settable wall clock for the driver (the plant integrates real elapsed time)."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+# --------------------------------------------------------------------------- grid
+
+
+@pytest.mark.parametrize("T", [0.01, 0.02, 0.1, 0.25])
+@pytest.mark.parametrize("offset", [0.0, 0.003, 0.009])
+def test_grid_after_is_the_next_grid_time(T, offset):
+    rng = np.random.default_rng(1)
+    for t in rng.uniform(1.7e9, 1.8e9, 200):
+        g = grid_after(t, T, offset)
+        assert g > t and g - t <= T + 1e-6
+        n = (g - offset) / T
+        assert abs(n - round(n)) < 1e-4  # on the grid (float rounding at 1.7e9 s)
+
+
+# --------------------------------------------------------------------------- kinematic driver
+
+
+def test_kinematic_driver_follows_commands_and_brakes_without_them():
+    clk = Clock()
+    d = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.5), (1.0, 2.0, 1.0), clock=clk)
+    d.start()
+    d.send_velocity(np.array([1.0, -0.5, 0.0]))
+    clk.t += 0.2
+    s = d.state()
+    assert np.allclose(s.position_m, [1.2, 1.9, 1.0]) and s.healthy and s.flying
+    clk.t += 1.0  # the command expires 0.5 s after it was given: 0.3 s more of it, then zero
+    s = d.state()
+    assert np.allclose(s.position_m, [1.5, 1.75, 1.0])
+    assert np.allclose(s.velocity_m_s, 0.0) and d.timeouts == 1
+    clk.t += 1.0
+    assert np.allclose(d.state().position_m, [1.5, 1.75, 1.0])
+    d.close()
+
+
+def test_kinematic_driver_lands_and_stays_landed():
+    clk = Clock()
+    d = KinematicDriver(KinematicDriverSettings(), (0.0, 0.0, 1.0), clock=clk)
+    d.start()
+    d.land()
+    clk.t += 1.0
+    assert d.state().position_m[2] == pytest.approx(1.0 - LAND_SPEED_M_S)
+    clk.t += 5.0
+    s = d.state()
+    assert s.position_m[2] == 0.0 and not s.flying
+    d.send_velocity(np.array([1.0, 0.0, 0.0]))  # ignored once landed
+    clk.t += 1.0
+    assert np.allclose(d.state().position_m, [0.0, 0.0, 0.0])
+
+
+def test_kinematic_driver_resumes_from_its_state_file(tmp_path):
+    path = tmp_path / "plant.json"
+    clk = Clock()
+    d = KinematicDriver(KinematicDriverSettings(state_file=str(path), command_timeout_s=0.0), (0.0, 0.0, 1.0), clock=clk)
+    d.start()
+    d.send_velocity(np.array([0.0, 1.0, 0.0]))
+    clk.t += 2.0
+    d.state()
+    d.close()  # saves
+    assert json.loads(path.read_text())["position_m"] == pytest.approx([0.0, 2.0, 1.0])
+    again = KinematicDriver(KinematicDriverSettings(state_file=str(path)), (0.0, 0.0, 1.0), clock=clk)
+    again.start()
+    assert np.allclose(again.state().position_m, [0.0, 2.0, 1.0])
+    again.close()
+    path.write_text("{not json")
+    third = KinematicDriver(KinematicDriverSettings(state_file=str(path)), (5.0, 5.0, 1.0), clock=clk)
+    third.start()  # an unreadable file: a warning, and the start position
+    assert np.allclose(third.state().position_m, [5.0, 5.0, 1.0])
+    third.close()
+
+
+def test_kinematic_driver_refuses_bad_commands_and_use_before_start():
+    d = KinematicDriver(KinematicDriverSettings(), (0.0, 0.0, 1.0))
+    with pytest.raises(DriverError, match="start"):
+        d.state()
+    d.start()
+    for bad in ([np.nan, 0, 0], [1.0, 2.0], "fast"):
+        with pytest.raises(DriverError):
+            d.send_velocity(bad)
+    d.close()
+    d.close()  # idempotent
+
+
+def test_driver_registry():
+    assert "kinematic" in known_drivers()
+    assert driver_class("kinematic") is KinematicDriver
+    with pytest.raises(DriverError, match="known drivers: kinematic"):
+        driver_class("crazyflie")
+
+
+# --------------------------------------------------------------------------- pairing
+
+
+def _state(tick: int, seq: int) -> wire.StateMsg:
+    return wire.StateMsg(sender="a2", seq=seq, tick=tick, stamp_s=float(tick), position_m=np.full(3, float(tick)),
+                         velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True)
+
+
+def _plan(tick: int, seq: int) -> wire.PlanMsg:
+    return wire.PlanMsg(sender="a2", seq=seq, tick=tick, stamp_s=float(tick), plan_u_m_s=np.zeros((2, 3)),
+                        predicted_m=np.zeros((3, 3)), status="solved", solve_time_s=0.0, iterations=1)
+
+
+def test_a_state_is_paired_with_the_plan_of_its_own_tick():
+    h = Heard(states=[_state(8, 0), _state(9, 1), _state(10, 2)], plans=[_plan(8, 0), _plan(9, 1)])
+    st, pl = h.pair()
+    assert st.tick == 10 and pl is None  # the tick-10 plan has not arrived
+    st, pl = h.pair(before_tick=10)
+    assert st.tick == 9 and pl.tick == 9
+    st, pl = h.pair(before_tick=9)
+    assert st.tick == 8 and pl.tick == 8
+    assert h.pair(before_tick=8) == (None, None)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+class SlowDriver(KinematicDriver):
+    """The kinematic plant, with a state() that takes ``stall_s`` on the given ticks: a
+    vehicle link that hangs. (A real driver never blocks; this one shows what the clock
+    does when something in a tick does.)"""
+
+    name = "slow"
+
+    def __init__(self, *a, stall_s: float, every: int, **kw):
+        super().__init__(*a, **kw)
+        self.stall_s, self.every, self.calls = stall_s, every, 0
+
+    def state(self) -> VehicleState:
+        self.calls += 1
+        if self.calls % self.every == 0:
+            time.sleep(self.stall_s)
+        return super().state()
+
+
+def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    T = mission.mpc.controller.T
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    cfg = MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="now"))
+    driver = SlowDriver(KinematicDriverSettings(), mission.agents[0].start_m, stall_s=1.5 * T, every=4)
+    session = open_session(z)
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            driver.start()
+            daemon = Daemon(cfg, driver, bus)
+            t0 = time.time()
+            stats = daemon.run(threading.Event(), max_ticks=20)
+            elapsed = time.time() - t0
+    finally:
+        session.close()
+    assert stats.ticks == 20
+    assert stats.deadline_misses == 5  # ticks 4, 8, 12, 16, 20
+    assert stats.skipped_ticks == 5  # each stall overran one grid time, which was skipped
+    assert len(stats.lag_s) == 20 and max(stats.lag_s) < 0.6 * T  # every tick started on its grid time
+    assert elapsed == pytest.approx((20 + 5) * T, abs=2.5 * T)
+    assert bus.published["state"] == 20 and bus.published["plan"] == 20 and bus.published["config"] == 1
