@@ -189,3 +189,67 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     assert len(stats.lag_s) == 20 and max(stats.lag_s) < 0.6 * T  # every tick started on its grid time
     assert elapsed == pytest.approx((20 + 5) * T, abs=2.5 * T)
     assert bus.published["state"] == 20 and bus.published["plan"] == 20 and bus.published["config"] == 1
+
+
+# --------------------------------------------------------------------------- bad input at the command line
+
+
+def _agentd(*args, timeout_s=60):
+    import subprocess
+
+    from fleetlib import ROOT, agentd_argv
+
+    return subprocess.run(agentd_argv(*args), cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+
+
+def test_run_with_an_unreachable_endpoint_says_so_in_one_line(tmp_path):
+    from agentd.machine import write_machine_file
+
+    cfg = tmp_path / "a1.toml"
+    write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1",
+                       connect=(f"tcp/127.0.0.1:{free_port()}",), mode="client", zenoh={"connect_timeout_s": 1.0})
+    r = _agentd("run", "--config", str(cfg))
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot open the Zenoh session" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_run_with_a_bad_machine_file_names_the_file_and_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'mission = "{MISSIONS / "formation-4-post.toml"}"\n[agent]\nid = "a9"\n')
+    r = _agentd("run", "--config", str(bad))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert str(bad) in r.stderr and "agent.id" in r.stderr
+    r = _agentd("run", "--config", str(bad), "--id", "a1", "--driver", "warp")
+    assert r.returncode == 2 and "driver.name" in r.stderr and "kinematic" in r.stderr
+
+
+def test_launch_rejects_an_unknown_driver_and_cmd_without_offsets():
+    r = _agentd("launch", str(MISSIONS / "formation-4-post.toml"), "--driver", "warp")
+    assert r.returncode == 2 and "known drivers: kinematic" in r.stderr and "Traceback" not in r.stderr
+    r = _agentd("cmd", "--fleet", "f", "formation")
+    assert r.returncode == 2 and "offsets file" in r.stderr
+
+
+def test_an_offsets_file_is_checked(tmp_path):
+    from agentd.fleetcmd import OffsetsError, load_offsets
+
+    good = tmp_path / "ok.toml"
+    good.write_text("[offsets]\na1 = [0, 0, 0]\na2 = [1.5, 0, 0]\n")
+    assert load_offsets(str(good)) == {"a1": (0.0, 0.0, 0.0), "a2": (1.5, 0.0, 0.0)}
+    for text, needle in [
+        ("[offsets]\na1 = [0, 0]\n", "offsets.a1"),
+        ("[offsets]\na1 = [0, 0, nan]\n", "offsets.a1"),
+        ("[offsets]\na1 = [0, true, 0]\n", "offsets.a1"),
+        ("[offset]\na1 = [0, 0, 0]\n", "offset"),
+        ("[offsets]\n", "offsets"),
+        ("[offsets\n", "TOML"),
+    ]:
+        p = tmp_path / "bad.toml"
+        p.write_text(text)
+        with pytest.raises(OffsetsError, match=needle):
+            load_offsets(str(p))
+    with pytest.raises(OffsetsError, match="not an agent of the mission"):
+        load_offsets(str(good), known_ids=("a1",))
+    with pytest.raises(OffsetsError, match="no such"):
+        load_offsets(str(tmp_path / "missing.toml"))
