@@ -201,13 +201,20 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     if args.driver not in known_drivers():
         raise UsageError(f"--driver {args.driver!r}: unknown driver; known drivers: {', '.join(known_drivers())}")
+    from agentd.launch import EMULATED
+
+    if args.emulate and args.driver not in EMULATED:
+        raise UsageError(f"--emulate: no emulator for driver {args.driver!r}; emulated drivers: {', '.join(sorted(EMULATED))}")
+    if args.driver in EMULATED and not args.emulate:
+        print(f"agentd launch: warning: --driver {args.driver} without --emulate flies the vehicles named in the machine "
+              "defaults; did you mean --emulate?", file=sys.stderr)
     opt = LaunchOptions(
         mission_path=str(args.mission), mission_overrides=tuple(args.set or ()), driver=args.driver,
         record=str(args.record) if args.record else None, report=str(args.report) if args.report else None,
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
-        stagger=not args.no_stagger,
+        stagger=not args.no_stagger, emulate=args.emulate,
     )
     status, summary = launch(opt, mission)
     print(_dump(summary))
@@ -276,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--machine-set", action="append", metavar="KEY=VALUE", help="override a machine key for every daemon (repeatable)")
     la.add_argument("--workdir", type=Path, default=None, help="keep machine files, logs and stats here (default: a temporary directory)")
     la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
+    la.add_argument("--emulate", action="store_true", help="start one vehicle emulator per agent (PX4-like for --driver mavlink|mavsdk)")
     la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)

@@ -286,6 +286,7 @@ class LaunchOptions:
     log_level: str = "warning"
     startup_timeout_s: float = 60.0
     machine_set: tuple[str, ...] = ()  #: machine-file overrides given to every daemon
+    emulate: bool = False  #: start one vehicle emulator per agent for the driver to fly
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -394,6 +395,11 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             session = open_session(tool_settings((), listen=[watch_listen]), what="agentd launch")
         watch = FleetWatch(session, mission)
 
+        # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle
+        tables: dict[str, dict] = {}
+        if opt.emulate:
+            tables = _start_emulators(opt, mission, work, env, procs)
+
         # ---- daemons
         for k, a in enumerate(ids):
             cfg_path = work / f"{a}.toml"
@@ -408,7 +414,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             write_machine_file(
                 cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
                 mode=mode, daemon={"start": "command", "tick_offset_s": _phase(k, len(ids), mission.mpc.controller.T, opt.stagger)},
-                log={"level": opt.log_level},
+                log={"level": opt.log_level}, driver_tables=tables.get(a),
             )
             argv = _agentd("run", "--config", str(cfg_path), "--stats", str(work / f"{a}.stats.json"))
             for ov in opt.mission_overrides:
@@ -422,12 +428,12 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
 
         # ---- wait for everyone, start
         deadline = time.monotonic() + opt.startup_timeout_s
-        while set(ids) - watch.ever_alive:
+        while set(ids) - set(watch.modes):  # every daemon ticking (its driver started)
             dead = [p for p in procs if not p.alive()]
             if dead:
                 raise RuntimeError(f"{dead[0].name} exited (status {dead[0].popen.returncode}) during start-up:\n{dead[0].tail()}")
             if time.monotonic() > deadline:
-                missing = sorted(set(ids) - watch.ever_alive)
+                missing = sorted(set(ids) - set(watch.modes))
                 raise RuntimeError(f"daemons not up within {opt.startup_timeout_s:.0f} s: {', '.join(missing)}")
             time.sleep(0.05)
         time.sleep(max(0.3, 3 * mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
@@ -525,6 +531,41 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     summary["problems"] = problems
     summary["exit_status"] = status
     return status, summary
+
+
+#: driver -> the emulator it flies (`agentd emulate KIND`)
+EMULATED = {"mavlink": "px4", "mavsdk": "px4"}
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list) -> dict[str, dict]:
+    """One emulator per agent, on the ground below the agent's start; returns each agent's
+    ``[driver.<name>]`` table pointing at its emulator."""
+    if opt.driver not in EMULATED:
+        raise RuntimeError(f"--emulate: no emulator for driver {opt.driver!r} (emulated: {', '.join(sorted(EMULATED))})")
+    tables: dict[str, dict] = {}
+    ready = []
+    for k, ag in enumerate(mission.agents):
+        port = free_udp_port()
+        x, y, _ = ag.start_m
+        sysid = k + 1
+        flag = work / f"{ag.id}.emulator.ready"
+        p = _Proc(f"emulator {ag.id}", _agentd("emulate", "px4", "--sysid", str(sysid), "--port", str(port),
+                                                "--start", f"{x},{y},0", "--ready-file", str(flag)), work / f"{ag.id}.emulator.log")
+        p.start(env)
+        procs.append(p)
+        ready.append((flag, p))
+        common = {"sysid": sysid, "origin_enu_m": [float(x), float(y), 0.0]}
+        tables[ag.id] = {"mavlink": {"url": f"udpin:127.0.0.1:{port}", **common},
+                         "mavsdk": {"url": f"udpin://127.0.0.1:{port}", **common}}
+    for flag, p in ready:
+        _wait_file(flag, [p], 30.0, p.name)
+    return tables
 
 
 def _phase(k: int, n: int, T_s: float, stagger: bool) -> float:

@@ -47,7 +47,15 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from .control.errors import InvalidSettings
-from .machine_settings import DaemonSettings, KinematicDriverSettings, LogSettings, MachineConfig, ZenohSettings
+from .machine_settings import (
+    DaemonSettings,
+    KinematicDriverSettings,
+    LogSettings,
+    MachineConfig,
+    MavlinkDriverSettings,
+    MavsdkDriverSettings,
+    ZenohSettings,
+)
 
 # the mission loader's message helpers, so both file kinds word their errors alike
 from .mission import (
@@ -74,6 +82,8 @@ __all__ = [
 #: Adding a driver is one line here (its name must be a valid name and not ``"name"``).
 DRIVER_SETTINGS: dict[str, type] = {
     "kinematic": KinematicDriverSettings,
+    "mavlink": MavlinkDriverSettings,
+    "mavsdk": MavsdkDriverSettings,
 }
 
 #: Plain tables of a machine file and their dataclasses (``[agent]`` and ``[driver]`` are special).

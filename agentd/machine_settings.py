@@ -120,6 +120,72 @@ class KinematicDriverSettings:
             raise InvalidSettings("driver.kinematic.state_file", f"must be a path string; got {self.state_file!r}")
 
 
+def _vec3(name: str, v: Any) -> None:
+    ok = isinstance(v, tuple) and len(v) == 3
+    ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)
+    if not ok:
+        raise InvalidSettings(name, f"must be 3 finite numbers; got {v!r}")
+
+
+@dataclass(frozen=True)
+class PX4DriverSettings:
+    """Common part of tables ``[driver.mavlink]`` and ``[driver.mavsdk]``: a PX4 vehicle in
+    offboard velocity control."""
+
+    url: str = "udpin:127.0.0.1:14540"  #: where the vehicle's offboard link is (see the README for the forms)
+    sysid: int = 1  #: the vehicle's MAVLink system id
+    compid: int = 1  #: the autopilot's component id
+    origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: the vehicle's local NED origin in world ENU (m)
+    takeoff_altitude_m: float = 0.0  #: climb to this world z at start (m); 0 = the agent's start z in the mission
+    climb_speed_m_s: float = 0.5  #: vertical speed of the take-off climb (m/s)
+    setpoint_rate_hz: float = 20.0  #: rate of the setpoint stream (Hz); PX4 needs >= 2
+    heartbeat_timeout_s: float = 1.0  #: no heartbeat for this long: the driver reports unhealthy (s)
+    connect_timeout_s: float = 15.0  #: wait this long for the first heartbeat (s)
+    command_timeout_s: float = 0.5  #: a velocity older than this is replaced by zero in the stream (s); 0 = never
+
+    def __post_init__(self) -> None:
+        t = f"driver.{getattr(self, 'TABLE', 'mavlink')}"
+        if not isinstance(self.url, str) or not self.url:
+            raise InvalidSettings(f"{t}.url", f"must be a connection string; got {self.url!r}")
+        for key in ("sysid", "compid"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 255:
+                raise InvalidSettings(f"{t}.{key}", f"must be an integer 1-255; got {v!r}")
+        _vec3(f"{t}.origin_enu_m", self.origin_enu_m)
+        _finite(f"{t}.takeoff_altitude_m", self.takeoff_altitude_m, 0.0)
+        _finite(f"{t}.climb_speed_m_s", self.climb_speed_m_s, 0.0, strict=True)
+        _finite(f"{t}.setpoint_rate_hz", self.setpoint_rate_hz, 2.0)
+        _finite(f"{t}.heartbeat_timeout_s", self.heartbeat_timeout_s, 0.0, strict=True)
+        _finite(f"{t}.connect_timeout_s", self.connect_timeout_s, 0.0, strict=True)
+        _finite(f"{t}.command_timeout_s", self.command_timeout_s, 0.0)
+
+
+@dataclass(frozen=True)
+class MavlinkDriverSettings(PX4DriverSettings):
+    """Table ``[driver.mavlink]``: PX4 through pymavlink. ``url`` is a pymavlink connection
+    string: ``udpin:HOST:PORT`` (listen; PX4 SITL's offboard link arrives on 14540),
+    ``udpout:HOST:PORT``, or a serial device ``/dev/ttyACM0`` with ``baud``."""
+
+    TABLE = "mavlink"
+    baud: int = 921600  #: serial links only
+    own_sysid: int = 191  #: this companion's MAVLink system id
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _int("driver.mavlink.baud", self.baud, 1)
+        if not isinstance(self.own_sysid, int) or isinstance(self.own_sysid, bool) or not 1 <= self.own_sysid <= 255:
+            raise InvalidSettings("driver.mavlink.own_sysid", f"must be an integer 1-255; got {self.own_sysid!r}")
+
+
+@dataclass(frozen=True)
+class MavsdkDriverSettings(PX4DriverSettings):
+    """Table ``[driver.mavsdk]``: PX4 through MAVSDK. ``url`` is a MAVSDK connection URL:
+    ``udpin://0.0.0.0:14540``, ``udpout://HOST:PORT``, ``serial:///dev/ttyACM0:921600``."""
+
+    TABLE = "mavsdk"
+    url: str = "udpin://127.0.0.1:14540"
+
+
 STALE_POLICIES = ("obstacle", "hold")
 LOST_POLICIES = ("obstacle", "hold", "land")
 UNHEALTHY_POLICIES = ("hold", "land")

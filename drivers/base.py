@@ -87,6 +87,8 @@ class Driver(abc.ABC):
 #: driver whose library is missing does not stop the others from working.
 DRIVERS: dict[str, str] = {
     "kinematic": "drivers.kinematic:KinematicDriver",
+    "mavlink": "drivers.mavlink:MavlinkDriver",
+    "mavsdk": "drivers.mavsdk_driver:MavsdkDriver",
 }
 
 

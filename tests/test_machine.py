@@ -341,7 +341,7 @@ def test_overrides_create_tables_and_replace_them(fleet):
 @pytest.mark.parametrize("override, key, word", [
     ("zenoh.listn=[]", "zenoh.listn", "'listen'"),
     ("zenho.listen=[]", "zenho.listen", "'zenoh'"),
-    ("driver.mavlink.port=3", "driver.mavlink.port", "known drivers: kinematic"),
+    ("driver.warp.port=3", "driver.warp.port", "known drivers: kinematic, mavlink, mavsdk"),
     ("driver.kinematic.tauu=1", "driver.kinematic.tauu", "'tau_s'"),
     ("zenoh.listen.x=1", "zenoh.listen.x", "not a table"),
     ("mission.name=x", "mission.name", "not a table"),
@@ -525,7 +525,8 @@ def _leaves(d, prefix=""):
 
 
 def test_machine_to_dict_covers_every_known_key(fleet, fake_driver):
-    cfg = load_machine(write(fleet, BASE + "[driver.fake]\n"))
+    tables = "".join(f"[driver.{n}]\n" for n in DRIVER_SETTINGS if n != "kinematic")
+    cfg = load_machine(write(fleet, BASE + tables))
     d = machine_to_dict(cfg)
     assert sorted(_leaves(d)) == sorted(known_machine_keys())
     assert d["mission"] == str(fleet / "missions" / "post.toml") and d["agent"] == {"id": "a1"}
@@ -790,7 +791,10 @@ def test_readme_example_loads_and_shows_the_defaults(fleet):
     cfg = load_machine(write(fleet, text), overrides=[f"mission={MISSION}"])
     assert cfg.agent_id == "a1" and cfg.driver == "kinematic"
     assert cfg.zenoh == ZenohSettings(listen=("tcp/127.0.0.1:7451",))
-    assert cfg.driver_settings == {"kinematic": KinematicDriverSettings(start_m=(0.0, 0.0, 1.0))}
+    assert cfg.driver_settings["kinematic"] == KinematicDriverSettings(start_m=(0.0, 0.0, 1.0))
+    for name, cls in DRIVER_SETTINGS.items():  # every other driver's table shows its defaults
+        if name != "kinematic":
+            assert cfg.driver_settings[name] == cls(), name
     assert cfg.daemon == DaemonSettings() and cfg.log == LogSettings()
     assert sorted(_leaves(tomllib.loads(text))) == sorted(known_machine_keys())  # every key is shown
 
