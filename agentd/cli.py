@@ -223,6 +223,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return status
 
 
+def cmd_bench_link(args: argparse.Namespace) -> int:
+    from agentd.bench_link import run_bench_link
+
+    if args.commands < 10:
+        raise UsageError("--commands must be >= 10")
+    if not 0.005 <= args.period <= 1.0:
+        raise UsageError("--period must be in [0.005, 1] s")
+    print(_dump(run_bench_link(args.driver, commands=args.commands, period_s=args.period, progress=not args.quiet)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="agentd", description="Distributed MPC formation control for quadrotor fleets.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -243,6 +254,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
     b.add_argument("--hard-form", choices=("per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the mission default)")
     b.set_defaults(func=cmd_bench)
+
+    bl = sub.add_parser("bench-link", help="latency from a driver command to the vehicle, against the emulator")
+    bl.add_argument("driver", choices=("mavlink", "mavsdk"), help="the driver to measure")
+    bl.add_argument("--commands", type=int, default=600, help="commands to send (default 600)")
+    bl.add_argument("--period", type=float, default=0.05, help="seconds between commands, like the daemon's T (default 0.05)")
+    bl.add_argument("--quiet", action="store_true", help="no progress lines")
+    bl.set_defaults(func=cmd_bench_link)
 
     r = sub.add_parser("run", help="run one agent daemon (one per quadrotor) from its machine file")
     r.add_argument("--config", required=True, type=Path, metavar="MACHINE.toml", help="the machine file (it includes the mission)")
@@ -290,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     from agentd.cli_record import add_parsers
 
     add_parsers(sub)
+    from sim.cli_emulate import add_parsers as add_emulate_parsers
+
+    add_emulate_parsers(sub)
     return p
 
 

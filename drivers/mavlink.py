@@ -52,6 +52,23 @@ ACK_RETRIES = 3
 _RESULTS = {int(k): v.name for k, v in mav.enums["MAV_RESULT"].items()}
 
 
+class _PinnedUdp:
+    """Sends through a listening pymavlink UDP link to one fixed address: the vehicle's.
+
+    pymavlink's ``udpin`` sends every message to every address it has ever heard from,
+    so anybody who sends one datagram to our port would get the setpoint stream; the
+    driver pins it to the address the target vehicle's heartbeats come from."""
+
+    def __init__(self, conn, addr):
+        self.conn, self.addr = conn, addr
+
+    def write(self, buf) -> None:
+        try:
+            self.conn.port.sendto(buf, self.addr)
+        except OSError:
+            pass
+
+
 def _result_name(code: int) -> str:
     name = _RESULTS.get(code, str(code))
     return name.replace("MAV_RESULT_", "")
@@ -279,6 +296,7 @@ class MavlinkDriver(Driver):
         if t == "HEARTBEAT":
             if msg.get_srcComponent() != self.s.compid or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
                 return
+            self._pin(self._conn)
             with self._lock:
                 self._hb_t = now
                 self._armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -306,6 +324,20 @@ class MavlinkDriver(Driver):
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             self._status_text = text.rstrip("\x00")
             log.info("vehicle: %s", self._status_text)
+
+    def _pin(self, conn) -> None:
+        """Send only to where the vehicle's heartbeat just came from (UDP listen links)."""
+        if not getattr(conn, "udp_server", False):
+            return
+        seen = getattr(conn, "clients_last_alive", None) or {}
+        addr = max(seen, key=seen.get) if seen else getattr(conn, "last_address", None)  # who sent last
+        if addr is None:
+            return
+        pinned = conn.mav.file
+        if isinstance(pinned, _PinnedUdp):
+            pinned.addr = addr
+        else:
+            conn.mav.file = _PinnedUdp(conn, addr)
 
     def _tx_loop(self) -> None:
         period = 1.0 / self.s.setpoint_rate_hz

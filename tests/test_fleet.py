@@ -291,3 +291,24 @@ def test_hold_and_land_commands(fleets, tmp_path):
     assert set(f.watch.modes.values()) == {"land"}
     assert all(c == 0 for c in f.stop_daemons().values())
     assert re.search(r"start from test refused", f.daemons["a1"].text())
+
+
+# --------------------------------------------------------------------------- PX4 over MAVLink
+
+
+@pytest.mark.parametrize("driver", ["mavlink"])
+def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
+    """4 daemons with the real MAVLink driver against 4 PX4-like emulators (one per agent,
+    UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D."""
+    work = tmp_path / "work"
+    r = _run(agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
+                         "--workdir", str(work), "--quiet", "--set", "controller.T=0.05"), 240)
+    assert r.returncode == 0, r.stderr[-4000:]
+    live = json.loads(r.stdout)
+    assert live["formation_reached"] and live["violation_ticks"] == 0
+    assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5
+    assert all(a["exit_status"] == 0 for a in live["per_agent"].values())
+    for a in ("a1", "a2", "a3", "a4"):
+        text = (work / f"{a}.emulator.log").read_text()
+        summary = json.loads(text.strip().splitlines()[-1])
+        assert summary["counters"]["setpoints"] > 0
