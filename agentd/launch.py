@@ -515,6 +515,19 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             status = EXIT_FAILED
             problems.append(f"{a} exited with status {p.returncode}:\n{p.tail()}")
     summary["per_agent"] = per_agent
+    emus = {}
+    for p in procs:
+        if p.name.startswith("emulator "):
+            try:
+                last = json.loads(p.log_path.read_text().strip().splitlines()[-1])
+                emus[p.name.split(" ", 1)[1]] = {
+                    "setpoints": last["counters"]["setpoints"], "failsafes": last["failsafes"],
+                    "max_setpoint_gap_s": last["max_setpoint_gap_s"],
+                }
+            except (OSError, ValueError, KeyError, IndexError):
+                problems.append(f"{p.name}: no summary in its log")
+    if emus:
+        summary["emulators"] = emus
     summary.update(_fleet_figures(per_agent, summary.get("flight_s")))
     if summary.get("violation_ticks"):
         status = EXIT_FAILED

@@ -12,6 +12,10 @@ Threads (both daemon threads, both stopped by :meth:`MavlinkDriver.close`):
   than ``command_timeout_s`` is streamed as zero. It also sends the companion's 1 Hz
   heartbeat.
 
+The link counts as alive while any message of the autopilot arrives (PX4 sends its
+heartbeat at 1 Hz, its telemetry much faster), so ``heartbeat_timeout_s`` = 1 s is not
+tripped by one late heartbeat.
+
 ``start()`` blocks (bounded by timeouts) for the heartbeat, arming, the switch to
 OFFBOARD and the climb to the mission altitude; every refusal raises
 :class:`~drivers.base.DriverError` with the vehicle's result and its last STATUSTEXT.
@@ -91,7 +95,8 @@ class MavlinkDriver(Driver):
         self._threads: list[threading.Thread] = []
         self._acks: dict[int, tuple[int, float]] = {}  # command -> (result, time)
         self._ack_cv = threading.Condition(self._lock)
-        self._hb_t: float | None = None
+        self._hb_t: float | None = None  # the last heartbeat of the autopilot
+        self._seen_t: float | None = None  # the last message of any kind from it (after a heartbeat)
         self._main_mode = self._sub_mode = 0
         self._armed = False
         self._landed_state = 0
@@ -160,13 +165,13 @@ class MavlinkDriver(Driver):
             pos_ned = self._pos_ned
             vel_ned = self._vel_ned.copy()
             yaw_ned = self._yaw_ned
-            hb_t = self._hb_t
+            hb_t = self._seen_t
             main, landed, armed = self._main_mode, self._landed_state, self._armed
             stamp = self._pos_t
         detail = ""
         healthy = True
         if hb_t is None or now - hb_t > self.s.heartbeat_timeout_s:
-            healthy, detail = False, f"no heartbeat for {now - (hb_t or now):.1f} s" if hb_t else "no heartbeat yet"
+            healthy, detail = (False, f"no heartbeat or telemetry from the vehicle for {now - hb_t:.1f} s") if hb_t else (False, "no heartbeat yet")
         elif self._offboard_expected and main != PX4_MAIN_OFFBOARD:
             healthy, detail = False, f"the vehicle left OFFBOARD (main mode {main}); its last words: {self._status_text!r}"
         elif pos_ned is None:
@@ -293,12 +298,15 @@ class MavlinkDriver(Driver):
             return
         self.counters["rx"] += 1
         now = self._clock()
+        if self._hb_t is not None and msg.get_srcComponent() == self.s.compid:
+            with self._lock:
+                self._seen_t = now  # any message of the autopilot shows the link alive
         if t == "HEARTBEAT":
             if msg.get_srcComponent() != self.s.compid or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
                 return
             self._pin(self._conn)
             with self._lock:
-                self._hb_t = now
+                self._hb_t = self._seen_t = now
                 self._armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 self._main_mode = (msg.custom_mode >> 16) & 0xFF
                 self._sub_mode = (msg.custom_mode >> 24) & 0xFF

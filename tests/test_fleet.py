@@ -24,6 +24,9 @@ pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 SWAP = MISSIONS / "swap-square-4.toml"
 SWAP_SLOW = ("controller.T=0.05", "controller.u_min=-0.6", "controller.u_max=0.6", "sim.formation_tolerance_m=0.08")
 POST = MISSIONS / "formation-4-post.toml"
+# The post mission on a 0.05 s clock: the T = 0.01 problem per tick (inputs x 1/5, gamma x 25;
+# a bare T = 0.05 with the T = 0.01 weights lets the fleet drift off after forming)
+POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1")
 
 
 @pytest.fixture
@@ -296,19 +299,19 @@ def test_hold_and_land_commands(fleets, tmp_path):
 # --------------------------------------------------------------------------- PX4 over MAVLink
 
 
-@pytest.mark.parametrize("driver", ["mavlink"])
+@pytest.mark.parametrize("driver", ["mavlink", "mavsdk"])
 def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
     """4 daemons with the real MAVLink driver against 4 PX4-like emulators (one per agent,
     UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D."""
     work = tmp_path / "work"
     r = _run(agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
-                         "--workdir", str(work), "--quiet", "--set", "controller.T=0.05"), 240)
+                         "--workdir", str(work), "--quiet", *sum((["--set", x] for x in POST_T50), [])), 240)
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
     assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5
     assert all(a["exit_status"] == 0 for a in live["per_agent"].values())
     for a in ("a1", "a2", "a3", "a4"):
-        text = (work / f"{a}.emulator.log").read_text()
-        summary = json.loads(text.strip().splitlines()[-1])
-        assert summary["counters"]["setpoints"] > 0
+        emu = live["emulators"][a]
+        assert emu["setpoints"] > 0 and emu["failsafes"] == 0
+        assert emu["max_setpoint_gap_s"] < 0.1  # never near PX4's offboard-loss timeout

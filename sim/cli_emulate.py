@@ -1,0 +1,114 @@
+"""The `agentd emulate px4` command: one PX4-like vehicle (:mod:`sim.px4`) until SIGTERM.
+
+:func:`add_parsers` registers it on the sub-parsers of :func:`agentd.cli.build_parser`.
+Bad flag values raise :class:`agentd.errors.UsageError` (one line on stderr, exit 2).
+The emulator module is imported only when the command runs, so building the parser
+stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import threading
+import time
+
+from agentd.errors import UsageError
+
+__all__ = ["add_parsers", "parse_floats"]
+
+
+def parse_floats(flag: str, text: str, n: int) -> tuple[float, ...]:
+    """``"1,2,3"`` -> (1.0, 2.0, 3.0): exactly ``n`` finite numbers, else UsageError."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(parts) != n or len(values) != n or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"{flag} {text!r}: expected {n} comma-separated finite numbers")
+    return values
+
+
+def _write_ready_file(path: str, info: dict) -> None:
+    """Write ``path`` atomically (a temporary file renamed over it)."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(info, f)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def cmd_emulate_px4(args: argparse.Namespace) -> int:
+    start = parse_floats("--start", args.start, 3)
+    rates = parse_floats("--rates", args.rates, 4) if args.rates else None
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError("--duration must be a number of seconds > 0")
+    if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
+        raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
+
+    from sim.px4 import EmulatorError, EmulatorSettings, PX4Emulator
+
+    kw = {}
+    if rates is not None:
+        kw = dict(zip(("position_rate_hz", "attitude_rate_hz", "ext_state_rate_hz", "heartbeat_rate_hz"), rates))
+    if args.loss_timeout is not None:
+        kw["offboard_loss_timeout_s"] = args.loss_timeout
+    try:
+        settings = EmulatorSettings(sysid=args.sysid, compid=args.compid, port=args.port, host=args.host,
+                                    start_enu_m=start, deny_arm=args.deny_arm, deny_offboard=args.deny_offboard, **kw)
+    except EmulatorError as e:
+        raise UsageError(str(e)) from None
+    halt = threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():  # signals can be caught there only
+        old = {sig: signal.signal(sig, lambda *_: halt.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    t0 = time.monotonic()
+    emu = PX4Emulator(settings)
+    try:
+        try:
+            emu.start()
+        except EmulatorError as e:  # e.g. --host is no address of this machine
+            raise UsageError(str(e)) from None
+        with emu:
+            if args.ready_file:
+                _write_ready_file(args.ready_file, {"pid": os.getpid(), "sysid": settings.sysid, "port": settings.port,
+                                                    "local_port": emu.local_port, "listening": True})
+            while not halt.is_set():
+                left_s = None if args.duration is None else args.duration - (time.monotonic() - t0)
+                if left_s is not None and left_s <= 0:
+                    break
+                halt.wait(0.2 if left_s is None else min(0.2, left_s))
+            snap = emu.snapshot()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    summary = {"emulator": "px4", "sysid": settings.sysid, "port": settings.port,
+               "duration_s": round(time.monotonic() - t0, 3), "failsafes": snap["failsafes"],
+               "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"]}
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """Register `emulate px4` on ``sub`` (the sub-parsers of `agentd`)."""
+    e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4)")
+    kinds = e.add_subparsers(dest="emulator", required=True, metavar="KIND")
+    p = kinds.add_parser("px4", help="a PX4-like vehicle speaking MAVLink 2 over UDP to an offboard companion")
+    p.add_argument("--sysid", type=int, required=True, help="the vehicle's MAVLink system id (1-255)")
+    p.add_argument("--port", type=int, required=True, help="the companion's UDP port on --host the vehicle sends to")
+    p.add_argument("--start", required=True, metavar="X,Y,Z", help="power-on position in world ENU (m), on the ground")
+    p.add_argument("--compid", type=int, default=1, help="the autopilot's component id (default 1)")
+    p.add_argument("--host", default="127.0.0.1", help="the companion's address (default 127.0.0.1)")
+    p.add_argument("--loss-timeout", type=float, default=None, metavar="S",
+                   help="offboard-loss timeout COM_OF_LOSS_T in seconds (default 1)")
+    p.add_argument("--deny-arm", action="store_true", help="refuse arming (COMMAND_ACK DENIED)")
+    p.add_argument("--deny-offboard", action="store_true", help="refuse OFFBOARD (COMMAND_ACK DENIED)")
+    p.add_argument("--rates", default=None, metavar="POS,ATT,EXT,HB",
+                   help="telemetry rates in Hz: LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE, HEARTBEAT (default 50,50,5,1)")
+    p.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
+    p.set_defaults(func=cmd_emulate_px4)
