@@ -21,6 +21,12 @@ from agentd.errors import UsageError
 __all__ = ["add_parsers", "parse_floats"]
 
 
+#: EmulatorSettings field -> the flag that sets it
+_FLAGS = {"sysid": "--sysid", "compid": "--compid", "port": "--port", "host": "--host", "velocity_tau_s": "--tau",
+          "offboard_loss_timeout_s": "--loss-timeout", "position_rate_hz": "--rates (pos)",
+          "attitude_rate_hz": "--rates (att)", "ext_state_rate_hz": "--rates (ext)", "heartbeat_rate_hz": "--rates (hb)"}
+
+
 def parse_floats(flag: str, text: str, n: int) -> tuple[float, ...]:
     """``"1,2,3"`` -> (1.0, 2.0, 3.0): exactly ``n`` finite numbers, else UsageError."""
     parts = text.split(",")
@@ -57,11 +63,14 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
         kw = dict(zip(("position_rate_hz", "attitude_rate_hz", "ext_state_rate_hz", "heartbeat_rate_hz"), rates))
     if args.loss_timeout is not None:
         kw["offboard_loss_timeout_s"] = args.loss_timeout
+    if args.tau is not None:
+        kw["velocity_tau_s"] = args.tau
     try:
         settings = EmulatorSettings(sysid=args.sysid, compid=args.compid, port=args.port, host=args.host,
                                     start_enu_m=start, deny_arm=args.deny_arm, deny_offboard=args.deny_offboard, **kw)
-    except EmulatorError as e:
-        raise UsageError(str(e)) from None
+    except EmulatorError as e:  # name the flag, not the settings field
+        field, _, why = str(e).partition(": ")
+        raise UsageError(f"{_FLAGS.get(field, field)}: {why}") from None
     halt = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():  # signals can be caught there only
@@ -109,6 +118,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--deny-offboard", action="store_true", help="refuse OFFBOARD (COMMAND_ACK DENIED)")
     p.add_argument("--rates", default=None, metavar="POS,ATT,EXT,HB",
                    help="telemetry rates in Hz: LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE, HEARTBEAT (default 50,50,5,1)")
+    p.add_argument("--tau", type=float, default=None, metavar="S",
+                   help="time constant of the plant's first-order velocity response in seconds (default 0.15)")
     p.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     p.set_defaults(func=cmd_emulate_px4)

@@ -253,3 +253,80 @@ def test_an_offsets_file_is_checked(tmp_path):
         load_offsets(str(good), known_ids=("a1",))
     with pytest.raises(OffsetsError, match="no such"):
         load_offsets(str(tmp_path / "missing.toml"))
+
+
+# --------------------------------------------------------------------------- PX4 vehicles
+
+
+def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
+    """The daemon with the real MAVLink driver and an emulated PX4: kill the vehicle, the
+    driver turns unhealthy within 1.5 s and the daemon applies unhealthy_policy = land,
+    still ticking and publishing."""
+    import socket as _socket
+
+    from agentd.machine_settings import MavlinkDriverSettings
+    from drivers.mavlink import MavlinkDriver
+    from sim.px4 import EmulatorSettings, PX4Emulator
+
+    with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05", "controller.gamma=75"])
+    start = mission.agents[0].start_m
+    emu = PX4Emulator(EmulatorSettings(port=port, start_enu_m=(start[0], start[1], 0.0)))
+    emu.start()
+    drv = MavlinkDriver(MavlinkDriverSettings(url=f"udpin:127.0.0.1:{port}", origin_enu_m=(start[0], start[1], 0.0)), start)
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    cfg = MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="now", unhealthy_policy="land"),
+                        driver="mavlink")
+    session = open_session(z)
+    stop = threading.Event()
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            drv.start()
+            daemon = Daemon(cfg, drv, bus)
+            runner = threading.Thread(target=daemon.run, args=(stop,), kwargs={"max_ticks": 200})
+            runner.start()
+            time.sleep(1.0)
+            assert daemon.mode == "flying" and daemon._driver_ok
+            ticks_before = daemon.stats.ticks
+            emu.close()
+            t0 = time.monotonic()
+            while daemon.mode != "land" and time.monotonic() - t0 < 3.0:
+                time.sleep(0.02)
+            assert daemon.mode == "land" and time.monotonic() - t0 <= 1.5 + 2 * mission.mpc.controller.T
+            time.sleep(0.5)
+            assert daemon.stats.ticks > ticks_before + 15  # it keeps ticking and publishing
+            assert not daemon._driver_ok
+            stop.set()
+            runner.join(timeout=5)
+            assert not runner.is_alive()
+    finally:
+        stop.set()
+        drv.close()
+        emu.close()
+        session.close()
+
+
+def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
+    """`agentd run` against an emulator that denies arming: exit 1, one line with the
+    vehicle's reason, and the vehicle never armed."""
+    import socket as _socket
+
+    from agentd.machine import write_machine_file
+    from sim.px4 import EmulatorSettings, PX4Emulator
+
+    with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = tmp_path / "a1.toml"
+    write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1", driver="mavlink",
+                       listen=(f"tcp/127.0.0.1:{free_port()}",), daemon={"start": "now"},
+                       driver_tables={"mavlink": {"url": f"udpin:127.0.0.1:{port}"}})
+    with PX4Emulator(EmulatorSettings(port=port, deny_arm=True)) as emu:
+        r = _agentd("run", "--config", str(cfg))
+        assert r.returncode == 1, r.stderr
+        err = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
+        assert len(err) == 1 and "arming refused" in err[0] and "the vehicle says" in err[0], r.stderr
+        assert "Traceback" not in r.stderr
+        assert not emu.snapshot()["armed"] and emu.snapshot()["counters"]["denied"] >= 1

@@ -26,7 +26,8 @@ SWAP_SLOW = ("controller.T=0.05", "controller.u_min=-0.6", "controller.u_max=0.6
 POST = MISSIONS / "formation-4-post.toml"
 # The post mission on a 0.05 s clock: the T = 0.01 problem per tick (inputs x 1/5, gamma x 25;
 # a bare T = 0.05 with the T = 0.01 weights lets the fleet drift off after forming)
-POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1")
+POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1",
+            "sim.formation_tolerance_m=0.08")  # the emulated vehicles' velocity lag leaves a wobble of a few cm
 
 
 @pytest.fixture
