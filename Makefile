@@ -25,6 +25,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/agentd bench --neighbors 3
 	$(BIN)/agentd bench --neighbors 29
+	$(BIN)/agentd bench-link mavlink --quiet
+	$(BIN)/agentd bench-link mavsdk --quiet
 
 # the daemon timing figures of the README: 4 daemons at T = 0.1 and 0.02 for 60 s each,
 # then 30 daemons at T = 0.1 (about 5 minutes in all)
