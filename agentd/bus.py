@@ -178,32 +178,46 @@ class FleetBus:
             return None
         return sender
 
+    def _decoded(self, sample, kind: str):
+        """(sender, message) of a valid sample from a peer, else None (counted)."""
+        sender = self._sender(sample, kind)
+        if sender is None:
+            return None
+        try:
+            return sender, wire.decode(sample.payload.to_bytes(), kind, sender)
+        except WireError as e:
+            self.drops.add(str(sample.key_expr), e)
+            return None
+
+    def _keep(self, history: deque, msg, key: str) -> bool:
+        """Append ``msg`` to a neighbour's short history (under the lock). A lower seq at
+        an older or equal tick is a duplicate or reordered message (dropped, "old_tick");
+        a lower seq at a newer tick means the sender restarted (the history starts anew)."""
+        if history and msg.seq <= history[-1].seq:
+            if msg.tick <= history[-1].tick:
+                self.drops.add(key, "old_tick")
+                return False
+            history.clear()
+        history.append(msg)
+        if len(history) > _KEEP_STATES:
+            history.popleft()
+        return True
+
     def _on_state(self, sample) -> None:
         try:
-            sender = self._sender(sample, "state")
-            if sender is None:
+            got = self._decoded(sample, "state")
+            if got is None:
                 return
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "state", sender)
-            except WireError as e:
-                self.drops.add(str(sample.key_expr), e)
-                return
+            sender, msg = got
             now = self._clock()
             with self._lock:
                 sl = self._heard[sender]
-                if sl.states and msg.seq <= sl.states[-1].seq:
-                    if msg.tick <= sl.states[-1].tick:  # a lower seq at an older tick: a duplicate or reordered
-                        self.drops.add(str(sample.key_expr), "old_tick")
-                        return
-                    sl.states.clear()  # a lower seq at a newer tick: the sender restarted
-                sl.states.append(msg)
-                if len(sl.states) > _KEEP_STATES:
-                    del sl.states[0]
+                if not self._keep(sl.states, msg, str(sample.key_expr)):
+                    return
                 sl.state_rx_s = now
                 ls = self._links[sender]
-                if ls.received == 0 or msg.seq < ls.last_seq:
-                    if ls.received:  # a restart: count the new run from its first seq
-                        ls.received = 0
+                if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
+                    ls.received = 0
                     ls.first_seq = msg.seq
                 ls.received += 1
                 ls.last_seq = msg.seq
@@ -212,24 +226,12 @@ class FleetBus:
 
     def _on_plan(self, sample) -> None:
         try:
-            sender = self._sender(sample, "plan")
-            if sender is None:
+            got = self._decoded(sample, "plan")
+            if got is None:
                 return
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "plan", sender)
-            except WireError as e:
-                self.drops.add(str(sample.key_expr), e)
-                return
+            sender, msg = got
             with self._lock:
-                sl = self._heard[sender]
-                if sl.plans and msg.seq <= sl.plans[-1].seq:
-                    if msg.tick <= sl.plans[-1].tick:
-                        self.drops.add(str(sample.key_expr), "old_tick")
-                        return
-                    sl.plans.clear()  # the sender restarted
-                sl.plans.append(msg)
-                if len(sl.plans) > _KEEP_STATES:
-                    del sl.plans[0]
+                self._keep(self._heard[sender].plans, msg, str(sample.key_expr))
         except Exception:
             log.exception("plan callback")
 
