@@ -31,7 +31,7 @@ import numpy as np
 from agentd import wire
 from agentd.bus import FleetBus, Heard
 from agentd.control.mpc import AgentController, uncontrolled_result
-from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
+from agentd.control.types import ControlResult, NeighborInfo
 from agentd.machine_settings import MachineConfig
 from agentd.mission import mission_to_dict
 from drivers.base import Driver, VehicleState

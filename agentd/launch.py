@@ -338,7 +338,6 @@ def _wait_file(path: Path, procs: list[_Proc], timeout_s: float, what: str) -> N
 
 def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     """Run the fleet; returns (exit status, summary)."""
-    from agentd.fleetcmd import send_command  # noqa: F401  (the same path as the operator's)
     from agentd.machine import write_machine_file
     from agentd.transport import open_session, tool_settings
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["DRIVERS", "Driver", "DriverError", "VehicleState", "driver_class", "known_drivers"]
+__all__ = ["DRIVERS", "Driver", "DriverError", "VehicleState", "driver_class", "finite_velocity", "known_drivers"]
 
 
 class DriverError(RuntimeError):
@@ -44,12 +44,17 @@ class Driver(abc.ABC):
     """One vehicle. Subclasses set ``name`` and implement every abstract method."""
 
     name: ClassVar[str] = ""
+    settings_class: ClassVar[type]  #: the dataclass of its ``[driver.<name>]`` table
 
     @classmethod
-    @abc.abstractmethod
     def from_config(cls, cfg: Any) -> "Driver":
-        """Build the driver of this machine (an :class:`agentd.machine_settings.MachineConfig`):
-        its ``driver_settings[name]`` and, for simulated plants, the mission's start."""
+        """Build the driver of this machine (an :class:`agentd.machine_settings.MachineConfig`)
+        from its ``driver_settings[name]`` (defaults when the table is absent) and the
+        agent's start in the mission (a simulated plant starts there; a vehicle climbs to its
+        altitude). Drivers that need more override this."""
+        settings = cfg.driver_settings.get(cls.name) or cls.settings_class()
+        spec = cfg.mission.agents[cfg.mission.index(cfg.agent_id)]
+        return cls(settings, spec.start_m)
 
     @abc.abstractmethod
     def start(self) -> None:
@@ -81,6 +86,21 @@ class Driver(abc.ABC):
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def finite_velocity(who: str, velocity_world_m_s: Any, yaw_rate_rad_s: Any = 0.0) -> tuple[np.ndarray, float]:
+    """A command checked at the driver's door: (3,) finite floats and a finite yaw rate,
+    else DriverError naming the driver."""
+    try:
+        u = np.asarray(velocity_world_m_s, float)
+        r = float(yaw_rate_rad_s)
+    except (TypeError, ValueError):
+        u, r = np.full(1, np.nan), float("nan")
+    if u.shape != (3,) or not np.all(np.isfinite(u)):
+        raise DriverError(f"{who}: velocity must be 3 finite numbers, got {velocity_world_m_s!r}")
+    if not np.isfinite(r):
+        raise DriverError(f"{who}: yaw rate must be a finite number, got {yaw_rate_rad_s!r}")
+    return u.copy(), r
 
 
 #: name -> "module:Class". Modules are imported only when their driver is chosen, so a

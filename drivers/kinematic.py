@@ -24,7 +24,7 @@ import numpy as np
 from agentd.machine_settings import KinematicDriverSettings
 from sim.kinematic import KinematicPlant
 
-from .base import Driver, DriverError, VehicleState
+from .base import Driver, DriverError, VehicleState, finite_velocity
 
 __all__ = ["KinematicDriver"]
 
@@ -36,6 +36,7 @@ GROUND_Z_M = 0.0
 
 class KinematicDriver(Driver):
     name = "kinematic"
+    settings_class = KinematicDriverSettings
 
     def __init__(self, settings: KinematicDriverSettings, start_m, *, clock=time.time):
         self.settings = settings
@@ -52,12 +53,6 @@ class KinematicDriver(Driver):
         self._stop = threading.Event()
         self._saver: threading.Thread | None = None
         self._closed = False
-
-    @classmethod
-    def from_config(cls, cfg) -> "KinematicDriver":
-        settings = cfg.driver_settings.get("kinematic") or KinematicDriverSettings()
-        spec = cfg.mission.agents[cfg.mission.index(cfg.agent_id)]
-        return cls(settings, spec.start_m)
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -92,12 +87,7 @@ class KinematicDriver(Driver):
         return VehicleState(p, v, 0.0, now, True, not landed, "landed" if landed else "")
 
     def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
-        try:
-            u = np.asarray(velocity_world_m_s, float)
-        except (TypeError, ValueError):
-            u = np.full(1, np.nan)
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
-            raise DriverError(f"kinematic: velocity must be 3 finite numbers, got {velocity_world_m_s!r}")
+        u, _ = finite_velocity("kinematic", velocity_world_m_s, yaw_rate_rad_s)
         with self._lock:
             self._advance()
             if self._landing or self._landed:

@@ -40,7 +40,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 
-from .base import Driver, DriverError, VehicleState  # noqa: E402
+from .base import Driver, DriverError, VehicleState, finite_velocity  # noqa: E402
 from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
 
 __all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "TYPE_MASK_VELOCITY_YAW_RATE"]
@@ -80,6 +80,7 @@ def _result_name(code: int) -> str:
 
 class MavlinkDriver(Driver):
     name = "mavlink"
+    settings_class = MavlinkDriverSettings
 
     def __init__(self, settings: MavlinkDriverSettings, start_m, *, clock=time.time):
         self.s = settings
@@ -112,12 +113,6 @@ class MavlinkDriver(Driver):
         self._offboard_expected = False
         self._closed = False
         self.counters = {"rx": 0, "foreign": 0, "bad": 0, "setpoints": 0}
-
-    @classmethod
-    def from_config(cls, cfg) -> "MavlinkDriver":
-        settings = cfg.driver_settings.get("mavlink") or MavlinkDriverSettings()
-        spec = cfg.mission.agents[cfg.mission.index(cfg.agent_id)]
-        return cls(settings, spec.start_m)
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -181,15 +176,10 @@ class MavlinkDriver(Driver):
         return VehicleState(p, vel_ned_to_enu(vel_ned), yaw_ned_to_enu(yaw_ned), stamp or now, healthy, flying, detail)
 
     def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
-        try:
-            u = np.asarray(velocity_world_m_s, float)
-        except (TypeError, ValueError):
-            u = np.full(1, np.nan)
-        if u.shape != (3,) or not np.all(np.isfinite(u)) or not math.isfinite(yaw_rate_rad_s):
-            raise DriverError(f"mavlink: velocity must be 3 finite numbers, got {velocity_world_m_s!r}")
+        u, yaw_rate = finite_velocity("mavlink", velocity_world_m_s, yaw_rate_rad_s)
         with self._lock:
-            self._cmd_enu = u.copy()
-            self._cmd_yaw_rate = float(yaw_rate_rad_s)
+            self._cmd_enu = u
+            self._cmd_yaw_rate = yaw_rate
             self._cmd_t = self._clock()
         self._wake.set()  # on the link now, not at the next period
 

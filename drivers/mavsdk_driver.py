@@ -54,13 +54,12 @@ import logging
 import math
 import threading
 import time
-from typing import Any
 
 import numpy as np
 
 from agentd.machine_settings import MavsdkDriverSettings
 
-from .base import Driver, DriverError, VehicleState
+from .base import Driver, DriverError, VehicleState, finite_velocity
 from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
 try:  # the registry reports a missing library as a DriverError naming it
@@ -116,16 +115,6 @@ def _route_mavsdk_log() -> None:
         _lib_log_installed = True
 
 
-def _finite_vec3(v: Any) -> np.ndarray | None:
-    try:
-        u = np.asarray(v, float)
-    except (TypeError, ValueError):
-        return None
-    if u.shape != (3,) or not np.all(np.isfinite(u)):
-        return None
-    return u
-
-
 class _Telemetry:
     """What the MAVSDK callbacks last told us (guarded by the driver's lock)."""
 
@@ -161,6 +150,7 @@ class MavsdkDriver(Driver):
     """One PX4 vehicle through MAVSDK; see the module docstring for the threads."""
 
     name = "mavsdk"
+    settings_class = MavsdkDriverSettings
 
     def __init__(self, settings: MavsdkDriverSettings, start_m, *, clock=time.time):
         """``start_m``: the agent's world-ENU start (m); its z is the take-off altitude when
@@ -202,12 +192,6 @@ class MavsdkDriver(Driver):
         self._next_land_mono = 0.0
         self._on_ground_mono: float | None = None  # since when the landing vehicle is on the ground
         self._disarm_sent = False
-
-    @classmethod
-    def from_config(cls, cfg) -> "MavsdkDriver":
-        settings = cfg.driver_settings.get("mavsdk") or MavsdkDriverSettings()
-        spec = cfg.mission.agents[cfg.mission.index(cfg.agent_id)]
-        return cls(settings, spec.start_m)
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -312,15 +296,7 @@ class MavsdkDriver(Driver):
 
     def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
         """Store a world-ENU velocity (m/s) and ENU yaw rate (rad/s) for the driver thread."""
-        u = _finite_vec3(velocity_world_m_s)
-        if u is None:
-            raise DriverError(f"mavsdk: velocity must be 3 finite numbers, got {velocity_world_m_s!r}")
-        try:
-            r = float(yaw_rate_rad_s)
-        except (TypeError, ValueError):
-            r = math.nan
-        if not math.isfinite(r):
-            raise DriverError(f"mavsdk: yaw rate must be a finite number, got {yaw_rate_rad_s!r}")
+        u, r = finite_velocity("mavsdk", velocity_world_m_s, yaw_rate_rad_s)
         with self._lock:
             if self._phase not in ("starting", "flying"):
                 return  # landing or landed stays so; start() again (a new driver) to fly
