@@ -431,6 +431,7 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
         distributed = cfg.mission.mpc.controller.architecture == "distributed"
         bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids, plans=distributed).open()
         try:
+            driver.attach(session, cfg.mission.fleet, cfg.agent_id)
             driver.start()
             try:
                 daemon = Daemon(cfg, driver, bus)

@@ -186,6 +186,38 @@ class MavsdkDriverSettings(PX4DriverSettings):
     url: str = "udpin://127.0.0.1:14540"
 
 
+@dataclass(frozen=True)
+class BebopDriverSettings:
+    """Table ``[driver.bebop]``: a Parrot Bebop 2 over its ARSDK3 Wi-Fi protocol, with its
+    position from a motion-capture pose on ``dmpc/<fleet>/mocap/<id>``."""
+
+    host: str = "192.168.42.1"  #: the drone's address (its own Wi-Fi); the emulator: 127.0.0.1
+    discovery_port: int = 44444  #: TCP port of the JSON handshake
+    d2c_port: int = 43210  #: UDP port this driver listens on for the drone (0 = any free port)
+    pcmd_rate_hz: float = 40.0  #: rate of the PCMD stream (Hz)
+    command_timeout_s: float = 0.2  #: a velocity older than this is sent as zeros (s)
+    max_tilt_deg: float = 10.0  #: MaxTilt set at start (degrees)
+    max_vertical_speed_m_s: float = 0.7  #: MaxVerticalSpeed set at start (m/s)
+    max_rotation_speed_deg_s: float = 60.0  #: MaxRotationSpeed set at start (deg/s)
+    velocity_gain: float = 1.5  #: velocity loop: commanded acceleration per m/s of velocity error (1/s)
+    mocap_timeout_s: float = 0.3  #: no motion-capture pose for this long: unhealthy (s)
+    link_timeout_s: float = 1.0  #: nothing from the drone for this long: unhealthy (s)
+    takeoff_altitude_m: float = 0.0  #: hover at this world z after take-off (m); 0 = the mission start z
+    connect_timeout_s: float = 10.0  #: handshake and first telemetry within this (s)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.host, str) or not self.host:
+            raise InvalidSettings("driver.bebop.host", f"must be a host name or address; got {self.host!r}")
+        for key, low in (("discovery_port", 1), ("d2c_port", 0)):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= 65535:
+                raise InvalidSettings(f"driver.bebop.{key}", f"must be a port {low}-65535; got {v!r}")
+        for key in ("pcmd_rate_hz", "command_timeout_s", "max_tilt_deg", "max_vertical_speed_m_s",
+                    "max_rotation_speed_deg_s", "velocity_gain", "mocap_timeout_s", "link_timeout_s", "connect_timeout_s"):
+            _finite(f"driver.bebop.{key}", getattr(self, key), 0.0, strict=True)
+        _finite("driver.bebop.takeoff_altitude_m", self.takeoff_altitude_m, 0.0)
+
+
 STALE_POLICIES = ("obstacle", "hold")
 LOST_POLICIES = ("obstacle", "hold", "land")
 UNHEALTHY_POLICIES = ("hold", "land")

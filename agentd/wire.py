@@ -11,6 +11,7 @@ A payload is a msgpack map with short string keys::
     status: {"type": "status", "v", "from", "seq", "t", "mode", "drv", "drv_ok", "ticks",
              "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive"}
     config: {"type": "config", "v", "from", "seq", "t", "drv", "mission"}
+    mocap: {"type": "mocap", "v", "from", "seq", "t", "p", "yaw"}
 
 Arrays are nested lists of floats. ``decode`` validates strictly and raises
 :class:`WireError` with a short ``reason`` (see :data:`REASONS`); a receiver drops the
@@ -46,6 +47,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "CmdMsg",
     "ConfigMsg",
+    "MocapMsg",
     "DropCounter",
     "PlanMsg",
     "StateMsg",
@@ -487,7 +489,28 @@ class ConfigMsg(_Msg):
         _set(self, "mission", types.MappingProxyType(copy.deepcopy(dict(m))))  # the caller's dict may change later
 
 
-Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MocapMsg(_Msg):
+    """An external pose of one body (``dmpc/<fleet>/mocap/<id>``): a motion-capture bridge
+    or an emulator. ``sender`` is the body's id (it must match the key); ``stamp_s`` is the
+    time of the measurement (wall clock)."""
+
+    v: int = SCHEMA_VERSION
+    sender: str
+    seq: int
+    stamp_s: float
+    position_m: np.ndarray  #: (3,) world ENU
+    yaw_rad: float  #: heading, counter-clockwise from east
+
+    TYPE = "mocap"
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        _set(self, "position_m", _array("position_m", self.position_m, None))
+        _set(self, "yaw_rad", _float("yaw_rad", self.yaw_rad))
+
+
+Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg | MocapMsg
 
 # dataclass field -> wire key, per message type (the header first)
 _HEADER = (("v", "v"), ("sender", "from"), ("seq", "seq"))
@@ -514,6 +537,7 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
            ("alive", "alive")),
     ),
     "config": (ConfigMsg, _HEADER + (("stamp_s", "t"), ("driver", "drv"), ("mission", "mission"))),
+    "mocap": (MocapMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("yaw_rad", "yaw"))),
 }
 
 
@@ -536,7 +560,7 @@ def encode(msg: Msg) -> bytes:
         if type(msg) is cls:
             break
     else:
-        raise TypeError(f"encode: expected StateMsg, PlanMsg, CmdMsg, StatusMsg or ConfigMsg, found {type(msg).__name__}")
+        raise TypeError(f"encode: expected StateMsg, PlanMsg, CmdMsg, StatusMsg, ConfigMsg or MocapMsg, found {type(msg).__name__}")
     d: dict[str, Any] = {"type": name}
     for attr, key in spec:
         d[key] = _plain(getattr(msg, attr))
@@ -570,8 +594,8 @@ def _unpack(payload: Any) -> Any:
 
 
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:
-    """msgpack bytes -> StateMsg / PlanMsg / CmdMsg / StatusMsg / ConfigMsg
-    (``expected_type`` "state" / "plan" / "cmd" / "status" / "config"), validated. ``key_sender``: the id in the key the message arrived on; the
+    """msgpack bytes -> StateMsg / PlanMsg / CmdMsg / StatusMsg / ConfigMsg / MocapMsg
+    (``expected_type`` "state" / "plan" / "cmd" / "status" / "config" / "mocap"), validated. ``key_sender``: the id in the key the message arrived on; the
     message's sender must equal it. Raises WireError on anything wrong, nothing else."""
     if expected_type not in _WIRE:
         raise ValueError(f"expected_type must be one of {', '.join(_WIRE)}, not {expected_type!r}")

@@ -56,6 +56,11 @@ class Driver(abc.ABC):
         spec = cfg.mission.agents[cfg.mission.index(cfg.agent_id)]
         return cls(settings, spec.start_m)
 
+    def attach(self, session: Any, fleet: str, agent_id: str) -> None:
+        """Called by the daemon before :meth:`start` with its open Zenoh session, for a
+        driver that reads the bus itself (a motion-capture pose on
+        ``dmpc/<fleet>/mocap/<id>``). Callbacks must stay tiny. Default: nothing."""
+
     @abc.abstractmethod
     def start(self) -> None:
         """Connect and make the vehicle ready to take velocity commands. Raises DriverError."""
