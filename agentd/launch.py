@@ -482,6 +482,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     finally:
         for p in daemons.values():
             p.sample_usage()
+        in_flight = watch.snapshot() if watch is not None else {}
         for p in daemons.values():  # SIGTERM to all at once, then wait
             p.terminate()
         for p in daemons.values():
@@ -491,7 +492,10 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             if p.name not in daemons:
                 p.stop(15.0)
         if watch is not None:
-            summary.update(watch.snapshot())
+            summary.update(watch.snapshot())  # the figures include the last ticks before the stop
+            summary["agents_alive"] = in_flight.get("agents_alive", [])  # at the end of the flight
+            summary["lost_events"] = in_flight.get("lost_events", [])  # tokens lost during the flight
+            summary["modes"] = in_flight.get("modes", {})
             watch.close()
         if session is not None:
             session.close()
