@@ -234,6 +234,16 @@ def cmd_bench_link(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_retime(args: argparse.Namespace) -> int:
+    from agentd.mission import load_mission, retime_overrides
+
+    if not (math.isfinite(args.period) and 0 < args.period <= 10):
+        raise UsageError("--period must be in (0, 10] s")
+    m = load_mission(args.mission, args.set or ())
+    print(" ".join(f"--set {ov}" for ov in retime_overrides(m, args.period)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="agentd", description="Distributed MPC formation control for quadrotor fleets.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -254,6 +264,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
     b.add_argument("--hard-form", choices=("per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the mission default)")
     b.set_defaults(func=cmd_bench)
+
+    rt = sub.add_parser("retime", help="print the --set overrides that fly a mission on another clock with the same per-tick problem")
+    rt.add_argument("mission", type=Path, help="mission file (TOML)")
+    rt.add_argument("--period", type=float, required=True, help="the new control period T in s")
+    rt.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key first (repeatable)")
+    rt.set_defaults(func=cmd_retime)
 
     bl = sub.add_parser("bench-link", help="latency from a driver command to the vehicle, against the emulator")
     bl.add_argument("driver", choices=("mavlink", "mavsdk"), help="the driver to measure")

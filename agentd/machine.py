@@ -48,6 +48,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 from .control.errors import InvalidSettings
 from .machine_settings import (
+    BebopDriverSettings,
     DaemonSettings,
     KinematicDriverSettings,
     LogSettings,
@@ -84,6 +85,7 @@ DRIVER_SETTINGS: dict[str, type] = {
     "kinematic": KinematicDriverSettings,
     "mavlink": MavlinkDriverSettings,
     "mavsdk": MavsdkDriverSettings,
+    "bebop": BebopDriverSettings,
 }
 
 #: Plain tables of a machine file and their dataclasses (``[agent]`` and ``[driver]`` are special).

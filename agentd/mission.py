@@ -890,3 +890,29 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
         "sim": _table_dict(m.sim, spec["sim"]),
         "agents": [_table_dict(a, spec["agents"]) for a in m.agents],
     }
+
+
+def retime_overrides(m: Mission, period_s: float) -> list[str]:
+    """The ``--set`` overrides that put mission ``m`` on a clock of ``period_s`` while
+    keeping every tick's problem: with V = T U the displacement per tick, the input
+    penalty gamma ||U||^2 is (gamma / T^2) ||V||^2, so gamma scales by (T' / T)^2 and the
+    input bounds by T / T'; the tracking and safety terms are in positions and do not
+    change. The flight then takes the same ticks, T' / T times longer in real time.
+    (Only ``controller.T`` changed instead makes a different problem; at T = 0.05 with
+    the T = 0.01 weights the formation-4-post fleet drifts off after forming.)"""
+    if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+        raise ValueError(f"period must be a finite number > 0 s, not {period_s!r}")
+    c = m.mpc.controller
+    r = period_s / c.T
+
+    def num(x: float) -> str:
+        return repr(round(float(x), 12))
+
+    def vec(v) -> str:
+        return "[" + ",".join(num(x / r) for x in v) + "]"  # no spaces: one shell word
+
+    out = [f"controller.T={num(period_s)}", f"controller.gamma={num(c.gamma * r * r)}",
+           f"controller.u_min={vec(c.u_min)}", f"controller.u_max={vec(c.u_max)}"]
+    if c.solver.time_limit_s > 0:
+        out.append(f"controller.solver.time_limit_s={num(c.solver.time_limit_s * r)}")
+    return out

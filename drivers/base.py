@@ -114,6 +114,7 @@ DRIVERS: dict[str, str] = {
     "kinematic": "drivers.kinematic:KinematicDriver",
     "mavlink": "drivers.mavlink:MavlinkDriver",
     "mavsdk": "drivers.mavsdk_driver:MavsdkDriver",
+    "bebop": "drivers.bebop:BebopDriver",
 }
 
 

@@ -189,3 +189,35 @@ def test_seed_does_not_matter_without_noise():
     a = run_trial(m, 11)
     b = run_trial(m, 12)
     assert np.array_equal(a.positions_m, b.positions_m)
+
+
+def test_retime_keeps_the_per_tick_problem_and_a_bare_T_change_does_not():
+    """`agentd retime`: formation-4-post on a 0.05 s clock with the scaled weights forms in
+    the same ticks and stays put; with only T changed the formed fleet drifts off."""
+    import numpy as np
+
+    from agentd.mission import load_mission, retime_overrides
+    from sim.batch import run_trial
+
+    path = ROOT / "deploy" / "missions" / "formation-4-post.toml"
+    base = load_mission(path)
+    scaled = load_mission(path, retime_overrides(base, 0.05) + ["sim.max_steps=400"])
+    bare = load_mission(path, ["controller.T=0.05", "sim.max_steps=400"])
+    r0 = run_trial(base, 1, settle_steps=0)
+    rs = run_trial(scaled, 1, settle_steps=200)
+    rb = run_trial(bare, 1, settle_steps=200)
+    assert rs.reached_step is not None and abs(rs.reached_step - r0.reached_step) <= 2
+    assert rs.violation_steps() == 0
+    drift_scaled = np.linalg.norm(rs.positions_m[-1].mean(axis=0) - rs.positions_m[rs.reached_step].mean(axis=0))
+    drift_bare = np.linalg.norm(rb.positions_m[-1].mean(axis=0) - rb.positions_m[rb.reached_step].mean(axis=0))
+    assert drift_scaled < 0.1
+    assert drift_bare > 1.0  # the reason retime exists
+
+
+def test_retime_reproduces_the_slow_clock_polygon_file():
+    from agentd.mission import load_mission, retime_overrides
+
+    fast = load_mission(ROOT / "deploy" / "missions" / "swap-polygon-30.toml")
+    slow = load_mission(ROOT / "deploy" / "missions" / "swap-polygon-30-t100.toml")
+    again = load_mission(ROOT / "deploy" / "missions" / "swap-polygon-30.toml", retime_overrides(fast, 0.1))
+    assert again.mpc == slow.mpc
