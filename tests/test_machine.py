@@ -166,7 +166,7 @@ BAD = [
     ("unknown agent key", edit('id = "a1"', 'id = "a1"\nname = "x"'), "agent.name", "unknown key"),
     ("driver setting in [driver]", edit('name = "kinematic"', 'name = "kinematic"\ntau_s = 0.1'), "driver.tau_s", "[driver.kinematic]"),
     ("unknown driver key", edit('name = "kinematic"', 'name = "kinematic"\nspeed = 2'), "driver.speed", "kinematic"),
-    ("unknown driver table", BASE + "[driver.mavlinkk]\nx = 1\n", "driver.mavlinkk", "known drivers: kinematic"),
+    ("unknown driver table", BASE + "[driver.mavlinkk]\nx = 1\n", "driver.mavlinkk", "known drivers: " + ", ".join(sorted(DRIVER_SETTINGS))),
     ("unknown driver name", edit('name = "kinematic"', 'name = "kinematc"'), "driver.name", "'kinematic'"),
     ("driver name not a string", edit('name = "kinematic"', "name = 3"), "driver.name", "string"),
     ("driver table not a table", edit("[driver.kinematic]\ntau_s = 0.0\n", "").replace('name = "kinematic"', 'name = "kinematic"\nkinematic = 3'),
@@ -341,7 +341,7 @@ def test_overrides_create_tables_and_replace_them(fleet):
 @pytest.mark.parametrize("override, key, word", [
     ("zenoh.listn=[]", "zenoh.listn", "'listen'"),
     ("zenho.listen=[]", "zenho.listen", "'zenoh'"),
-    ("driver.warp.port=3", "driver.warp.port", "known drivers: kinematic, mavlink, mavsdk"),
+    ("driver.warp.port=3", "driver.warp.port", "known drivers: " + ", ".join(sorted(DRIVER_SETTINGS))),
     ("driver.kinematic.tauu=1", "driver.kinematic.tauu", "'tau_s'"),
     ("zenoh.listen.x=1", "zenoh.listen.x", "not a table"),
     ("mission.name=x", "mission.name", "not a table"),
@@ -460,14 +460,14 @@ def test_a_table_of_another_driver_is_still_checked(fleet, fake_driver):
 def test_unknown_driver_lists_the_known_ones(fleet, fake_driver):
     path = write(fleet, BASE)
     with pytest.raises(MachineError) as info:
-        load_machine(path, driver="bebop")
+        load_machine(path, driver="warp")
     e = info.value
     assert e.key == "driver.name" and "(from --driver)" in e.message
-    assert f"known drivers: {', '.join(sorted(DRIVER_SETTINGS))}" in e.message and "fake, kinematic" in e.message
+    assert f"known drivers: {', '.join(sorted(DRIVER_SETTINGS))}" in e.message and "fake" in e.message
     with pytest.raises(MachineError, match=r"driver\.name: expected a driver name"):
         load_machine(path, driver=5)  # type: ignore[arg-type]
-    with pytest.raises(MachineError, match=r"driver\.bebop: unknown driver 'bebop'"):
-        load_machine(write(fleet, BASE + "[driver.bebop]\nx = 1\n"))
+    with pytest.raises(MachineError, match=r"driver\.warp: unknown driver 'warp'"):
+        load_machine(write(fleet, BASE + "[driver.warp]\nx = 1\n"))
 
 
 def test_registry_mistakes_are_programming_errors(monkeypatch):

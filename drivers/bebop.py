@@ -1,0 +1,621 @@
+"""The ``bebop`` driver: a Parrot Bebop 2 over its ARSDK3 Wi-Fi protocol, positioned by motion capture.
+
+Every byte goes through :mod:`drivers.bebop_proto` (see ``/work/shared/reference/protocols.md``,
+"Parrot Bebop 2, ARSDK3 over Wi-Fi").
+
+Start-up (:meth:`BebopDriver.start`, blocking, bounded by timeouts): bind the UDP socket
+the drone will send to (``d2c_port``, 0 = any free port; the real port goes into the
+handshake), the TCP JSON handshake to ``host:discovery_port`` (a refusal raises
+:class:`~drivers.base.DriverError` naming the status: busy, not ready, ...; a reply that
+is not JSON too), then UDP to the ``c2d_port`` of the reply. MaxTilt, MaxVerticalSpeed
+and MaxRotationSpeed are set (buffer 11, DATA_WITH_ACK, stop-and-wait: resent after
+150 ms, 5 retries), FlatTrim and AllStates are sent, TakeOff once the drone reports
+"landed", the driver waits for "hovering" and then climbs or descends with its own
+velocity loop to the take-off altitude (the mission start z when
+``takeoff_altitude_m`` is 0), bounded in time.
+
+Threads (daemon threads, stopped by :meth:`BebopDriver.close`):
+
+- *rx*: every datagram from the drone is split into frames; DATA_WITH_ACK frames are
+  acked every time (repeats too) and applied once (:class:`~drivers.bebop_proto.Dedup`);
+  pings (buffer 0) are answered by pongs (buffer 1, payload echoed); ACKs release the
+  buffer-11 sender; commands update the cached telemetry (flying state, SpeedChanged,
+  AttitudeChanged, AltitudeChanged, battery). Garbage, truncated frames, impossible
+  sizes and unknown commands are counted in :attr:`BebopDriver.counters` and ignored.
+- *pcmd*: every ``1 / pcmd_rate_hz`` (25 ms) one PCMD on buffer 10 (type DATA), on an
+  absolute schedule. It runs the velocity loop each period; a daemon command older than
+  ``command_timeout_s`` (the Bebop has no watchdog of its own), a landing, or no velocity
+  measurement give zeros.
+
+The velocity loop (conventions of protocols.md, "PCMD semantics"):
+
+- measured world-ENU velocity ``v``: the least-squares slope of the motion-capture
+  positions of the last :data:`VEL_WINDOW_S` (mocap is world-framed, fast and precise;
+  SpeedChanged comes at navdata rate, and its axes are flagged uncertain in the
+  reference: NED per the XML, bebop_autonomy negates y and z). SpeedChanged, read as
+  world NED, is only the fallback while the mocap pose is stale.
+- desired world acceleration ``a = velocity_gain * (v_cmd - v) + DRAG_FF_1_S * v_cmd``
+  plus a small integral of the error (:data:`INTEGRAL_GAIN_1_S2`, bounded), horizontally.
+- heading ``psi`` (ENU, counter-clockwise from east) from the mocap yaw, else the drone's
+  AttitudeChanged yaw (NED, clockwise from north) converted; body axes forward =
+  ``(cos psi, sin psi)``, right = ``(sin psi, -cos psi)``.
+- tilt = ``atan(a_body / g)``: pitch from the forward part (+ = nose down = forward),
+  roll from the right part (+ = right); percent = tilt / max_tilt * 100, clamped.
+- gaz percent = ``v_cmd_z / max_vertical_speed * 100`` (+ = up);
+  yaw percent = ``-yaw_rate / max_rotation_speed * 100`` (ENU yaw rate + = counter-clockwise,
+  Bebop yaw + = clockwise).
+
+:meth:`state` is unhealthy when the mocap pose is older than ``mocap_timeout_s`` (or
+none came yet), nothing came from the drone for ``link_timeout_s``, or the drone reports
+emergency, or landed while it should fly.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+
+from agentd.machine_settings import BebopDriverSettings
+
+from . import bebop_proto as bp
+from .base import Driver, DriverError, VehicleState, finite_velocity
+from .frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
+
+__all__ = ["BebopDriver", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
+
+log = logging.getLogger("agentd.driver.bebop")
+
+G_M_S2 = 9.81
+ACK_TIMEOUT_S = 0.150  #: buffer 11: resend after this without an ACK
+ACK_RETRIES = 5  #: ... this many times
+VEL_WINDOW_S = 0.06  #: mocap velocity: least-squares slope over the poses of this window
+POSE_HISTORY_S = 0.5
+DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of commanded velocity (the drone's drag)
+INTEGRAL_GAIN_1_S2 = 0.6  #: integral of the velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
+INTEGRAL_LIMIT_M_S2 = 0.5
+CLIMB_TOLERANCE_M = 0.05
+RX_BUFSIZE = 65535
+
+FS_LANDED, FS_TAKINGOFF, FS_HOVERING, FS_FLYING, FS_LANDING, FS_EMERGENCY = 0, 1, 2, 3, 4, 5
+FS_USERTAKEOFF, FS_MOTOR_RAMPING, FS_EMERGENCY_LANDING = 6, 7, 8
+_AIRBORNE = {FS_TAKINGOFF, FS_HOVERING, FS_FLYING, FS_LANDING, FS_USERTAKEOFF}
+_EMERGENCY = {FS_EMERGENCY, FS_EMERGENCY_LANDING}
+
+
+def _state_name(fs: int | None) -> str:
+    if fs is None:
+        return "unknown"
+    return bp.FLYING_STATES[fs] if 0 <= fs < len(bp.FLYING_STATES) else f"state {fs}"
+
+
+def velocity_to_pcmd(accel_world_xy, v_cmd_z: float, yaw_rate: float, yaw_enu: float,
+                     s: BebopDriverSettings) -> tuple[float, float, float, float]:
+    """(roll %, pitch %, yaw %, gaz %) of a desired horizontal world-ENU acceleration, a
+    vertical speed and an ENU yaw rate, with the heading ``yaw_enu`` (pure; see the module doc)."""
+    ae, an = float(accel_world_xy[0]), float(accel_world_xy[1])
+    c, sn = math.cos(yaw_enu), math.sin(yaw_enu)
+    a_fwd = ae * c + an * sn
+    a_right = ae * sn - an * c
+    max_tilt = math.radians(s.max_tilt_deg)
+    pitch = math.atan(a_fwd / G_M_S2) / max_tilt * 100.0
+    roll = math.atan(a_right / G_M_S2) / max_tilt * 100.0
+    gaz = v_cmd_z / s.max_vertical_speed_m_s * 100.0
+    yaw = -math.degrees(yaw_rate) / s.max_rotation_speed_deg_s * 100.0
+
+    def clamp(x: float) -> float:
+        return max(-100.0, min(100.0, x))
+
+    return clamp(roll), clamp(pitch), clamp(yaw), clamp(gaz)
+
+
+class BebopDriver(Driver):
+    name = "bebop"
+    settings_class = BebopDriverSettings
+
+    def __init__(self, settings: BebopDriverSettings, start_m, *, clock=time.time):
+        self.s = settings
+        self._clock = clock
+        start = np.asarray(start_m, float)
+        self.target_z_m = settings.takeoff_altitude_m if settings.takeoff_altitude_m > 0 else float(start[2])
+        self._lock = threading.Lock()  # telemetry, pose, command
+        self._send_lock = threading.Lock()  # one writer on the socket, and the seq counters
+        self._ack_cv = threading.Condition(threading.Lock())
+        self._ack11_lock = threading.Lock()  # stop-and-wait: one outstanding frame on buffer 11
+        self._acked: dict[int, int] = {}  # buffer -> last seq acked by the drone
+        self._ack_gen = 0
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._sock: socket.socket | None = None
+        self._drone_addr: tuple[str, int] | None = None
+        self._drone_ip: str | None = None
+        self._seqs = bp.SeqCounters()
+        self._dedup = bp.Dedup()
+        self.d2c_port: int | None = None
+        self.handshake: dict | None = None
+        # telemetry from the drone
+        self._rx_t: float | None = None
+        self._flying_state: int | None = None
+        self._speed_ned: np.ndarray | None = None
+        self._attitude: tuple[float, float, float] | None = None
+        self._altitude_m: float | None = None
+        self._battery: int | None = None
+        self._max_tilt_reported: float | None = None
+        # the motion-capture pose
+        self._poses: collections.deque = collections.deque()  # (stamp, position)
+        self._pose_yaw = 0.0
+        self._pose_t: float | None = None
+        self._mocap_sub = None
+        self._mocap_key = ""
+        # the command
+        self._cmd = np.zeros(3)
+        self._cmd_yaw_rate = 0.0
+        self._cmd_t: float | None = None
+        self._integral = np.zeros(2)
+        self._landing = False
+        self._expect_flying = False
+        self._closed = False
+        self.last_pcmd: tuple[int, int, int, int] = (0, 0, 0, 0)
+        self.counters = collections.Counter(
+            {k: 0 for k in ("rx_datagrams", "rx_frames", "garbage", "bad_commands", "unknown_commands",
+                            "foreign", "duplicates", "acks_sent", "acks_received", "pongs", "pcmd",
+                            "retries", "mocap", "bad_mocap", "send_errors", "loop_errors")})
+        self.last_garbage = ""
+
+    # ----------------------------------------------------------------- the pose
+    def attach(self, session, fleet: str, agent_id: str) -> None:
+        from agentd import wire  # the bus layer, only needed with a session
+
+        key = wire.mocap_key(fleet, agent_id)
+        self._mocap_key = key
+
+        def on_sample(sample) -> None:
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "mocap", agent_id)
+            except Exception:  # WireError, or a sample without a payload
+                self.counters["bad_mocap"] += 1
+                return
+            self.set_pose(msg.position_m, msg.yaw_rad, msg.stamp_s)
+
+        self._mocap_sub = session.declare_subscriber(key, on_sample)
+
+    def set_pose(self, position_enu_m, yaw_enu_rad: float, stamp_s: float) -> None:
+        """A world-ENU pose of the drone measured at ``stamp_s`` (wall clock); tiny, any thread.
+        Non-finite values and stamps that do not advance are counted and dropped."""
+        try:
+            p = np.asarray(position_enu_m, float).reshape(3)
+            yaw, t = float(yaw_enu_rad), float(stamp_s)
+        except (TypeError, ValueError):
+            self.counters["bad_mocap"] += 1
+            return
+        if not (np.all(np.isfinite(p)) and math.isfinite(yaw) and math.isfinite(t)):
+            self.counters["bad_mocap"] += 1
+            return
+        with self._lock:
+            if self._pose_t is not None and t <= self._pose_t:
+                self.counters["bad_mocap"] += 1
+                return
+            self._poses.append((t, p))
+            while self._poses and t - self._poses[0][0] > POSE_HISTORY_S:
+                self._poses.popleft()
+            self._pose_yaw = yaw
+            self._pose_t = t
+        self.counters["mocap"] += 1
+
+    def _mocap_velocity(self) -> np.ndarray | None:
+        """Least-squares slope of the positions of the last VEL_WINDOW_S (at least two poses)."""
+        with self._lock:
+            if not self._poses:
+                return None
+            t_last = self._poses[-1][0]
+            pts = [(t, p) for t, p in self._poses if t_last - t <= VEL_WINDOW_S + 1e-9]
+            if len(pts) < 2 and len(self._poses) >= 2:
+                pts = list(self._poses)[-2:]
+        if len(pts) < 2:
+            return None
+        ts = np.array([t for t, _ in pts])
+        ps = np.array([p for _, p in pts])
+        ts = ts - ts.mean()
+        den = float(ts @ ts)
+        if den <= 0:
+            return None
+        return (ts @ (ps - ps.mean(axis=0))) / den
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        s = self.s
+        if self._closed:
+            raise DriverError("bebop: the driver is closed")
+        try:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("", s.d2c_port))
+            sock.settimeout(0.1)
+        except OSError as e:
+            raise DriverError(f"bebop: cannot listen on UDP port {s.d2c_port}: {e}") from None
+        self._sock = sock
+        self.d2c_port = sock.getsockname()[1]
+        reply = self._handshake()
+        self.handshake = reply
+        try:
+            self._drone_ip = socket.gethostbyname(s.host)
+        except OSError as e:
+            raise DriverError(f"bebop: cannot resolve {s.host}: {e}") from None
+        self._drone_addr = (self._drone_ip, int(reply["c2d_port"]))
+        self._seqs.reset()
+        self._dedup.reset()
+        self._spawn(self._rx_loop, "bebop-rx")
+        self._spawn(self._pcmd_loop, "bebop-pcmd")
+        for name, value in (("PilotingSettings.MaxTilt", s.max_tilt_deg),
+                            ("SpeedSettings.MaxVerticalSpeed", s.max_vertical_speed_m_s),
+                            ("SpeedSettings.MaxRotationSpeed", s.max_rotation_speed_deg_s)):
+            self._command(name, float(value))
+        self._command("Piloting.FlatTrim")
+        self._command("Common.AllStates")
+        self._wait(lambda: self._flying_state is not None, s.connect_timeout_s,
+                   f"no flying state from the drone within {s.connect_timeout_s:g} s after AllStates")
+        self._wait(lambda: self._pose_t is not None, s.connect_timeout_s,
+                   f"no motion-capture pose{' on ' + self._mocap_key if self._mocap_key else ''} within {s.connect_timeout_s:g} s")
+        fs = self._flying_state
+        if fs in _EMERGENCY:
+            raise DriverError(f"bebop: the drone is in {_state_name(fs)}; it will not take off")
+        if fs not in (FS_HOVERING, FS_FLYING):
+            if fs == FS_LANDED:
+                self._command("Piloting.TakeOff")
+            self._wait(lambda: self._flying_state in (FS_HOVERING, FS_FLYING), s.connect_timeout_s,
+                       f"the drone is not hovering within {s.connect_timeout_s:g} s of TakeOff "
+                       f"(flying state {_state_name(self._flying_state)})")
+        self._expect_flying = True
+        self._climb()
+        log.info("hovering at z = %.2f m", self.state().position_m[2])
+
+    def _handshake(self) -> dict:
+        s = self.s
+        where = f"{s.host}:{s.discovery_port}"
+        try:
+            conn = socket.create_connection((s.host, s.discovery_port), timeout=s.connect_timeout_s)
+        except OSError as e:
+            raise DriverError(f"bebop: no handshake with {where}: {e}") from None
+        data = b""
+        try:
+            conn.sendall(bp.handshake_request(self.d2c_port, controller_name="agentd", controller_type="agentd"))
+            deadline = time.monotonic() + s.connect_timeout_s
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                conn.settimeout(min(left, 0.5) if data else left)  # once bytes came, a pause ends the reply
+                try:
+                    chunk = conn.recv(4096)
+                except socket.timeout:
+                    break
+                if not chunk:
+                    break
+                data += chunk
+                if len(data) > 65536:
+                    break
+                try:
+                    json.loads(data.rstrip(b"\0 \t\r\n").decode("utf-8"))
+                    break  # a complete JSON document
+                except (ValueError, UnicodeDecodeError):
+                    continue
+        except OSError as e:
+            raise DriverError(f"bebop: handshake with {where} failed: {e}") from None
+        finally:
+            conn.close()
+        if not data:
+            raise DriverError(f"bebop: no handshake reply from {where} within {s.connect_timeout_s:g} s")
+        try:
+            return bp.parse_handshake_reply(data)
+        except bp.ProtoError as e:
+            raise DriverError(f"bebop: {where}: {e.reason} (reply {data[:80]!r})") from None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with self._lock:
+            self._cmd = np.zeros(3)
+            self._cmd_t = None
+        if self._sock is not None and self._drone_addr is not None:
+            for _ in range(2):  # zeros, whatever the pcmd thread was doing
+                self._send_pcmd(0, 0, 0, 0)
+        self._stop.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+        if self._mocap_sub is not None:
+            try:
+                self._mocap_sub.undeclare()
+            except Exception:
+                pass
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+
+    # ----------------------------------------------------------------- the daemon's calls
+    def state(self) -> VehicleState:
+        now = self._clock()
+        v = self._mocap_velocity()
+        with self._lock:
+            pose_t = self._pose_t
+            p = self._poses[-1][1].copy() if self._poses else np.array([0.0, 0.0, 0.0])
+            yaw = self._pose_yaw
+            rx_t, fs = self._rx_t, self._flying_state
+            speed_ned, att = self._speed_ned, self._attitude
+        s = self.s
+        healthy, detail = True, _state_name(fs)
+        if v is None:
+            v = vel_ned_to_enu(speed_ned) if speed_ned is not None else np.zeros(3)
+        if pose_t is None:
+            healthy, detail = False, "no motion-capture pose yet"
+            if att is not None:
+                yaw = yaw_ned_to_enu(att[2])
+        elif now - pose_t > s.mocap_timeout_s:
+            healthy, detail = False, f"motion-capture pose is {now - pose_t:.2f} s old (limit {s.mocap_timeout_s:g} s)"
+        if rx_t is None:
+            healthy, detail = False, "nothing from the drone yet"
+        elif now - rx_t > s.link_timeout_s:
+            healthy, detail = False, f"nothing from the drone for {now - rx_t:.1f} s (limit {s.link_timeout_s:g} s)"
+        elif fs in _EMERGENCY:
+            healthy, detail = False, f"the drone reports {_state_name(fs)}"
+        elif self._expect_flying and not self._landing and fs == FS_LANDED:
+            healthy, detail = False, "the drone landed on its own"
+        flying = fs in _AIRBORNE
+        return VehicleState(p, np.asarray(v, float), float(yaw), pose_t or now, healthy, flying, detail)
+
+    def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
+        u, r = finite_velocity("bebop", velocity_world_m_s, yaw_rate_rad_s)
+        with self._lock:
+            self._cmd, self._cmd_yaw_rate, self._cmd_t = u, r, self._clock()
+
+    def hold(self) -> None:
+        self.send_velocity(np.zeros(3))
+
+    def land(self) -> None:
+        """Landing on buffer 11 (acked on a thread); the PCMD stream sends zeros from now on."""
+        with self._lock:
+            self._landing = True
+            self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
+        if self._sock is None or self._closed:
+            return
+
+        def ask() -> None:
+            try:
+                self._command("Piloting.Landing")
+            except DriverError as e:
+                log.error("%s", e)
+
+        self._spawn(ask, "bebop-land")
+
+    @property
+    def flying_state(self) -> str:
+        return _state_name(self._flying_state)
+
+    @property
+    def telemetry(self) -> dict:
+        """The latest values the drone reported (for status and tests)."""
+        with self._lock:
+            return {"flying_state": _state_name(self._flying_state), "speed_ned_m_s": self._speed_ned,
+                    "attitude_rad": self._attitude, "altitude_m": self._altitude_m, "battery_pct": self._battery,
+                    "max_tilt_deg": self._max_tilt_reported}
+
+    # ----------------------------------------------------------------- start-up helpers
+    def _spawn(self, fn, name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _wait(self, cond, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if self._stop.is_set():
+                raise DriverError(f"bebop: closed while waiting: {what}")
+            if time.monotonic() > deadline:
+                raise DriverError(f"bebop: {what}")
+            time.sleep(0.01)
+
+    def _command(self, name: str, *args) -> None:
+        """One command on buffer 11 (DATA_WITH_ACK), resent every 150 ms up to 5 times until acked."""
+        payload = bp.encode_command(name, *args)
+        with self._ack11_lock:
+            with self._send_lock:
+                seq = self._seqs.next(bp.BUF_C2D_ACK)
+            frame = bp.pack_frame(bp.Frame(bp.DATA_WITH_ACK, bp.BUF_C2D_ACK, seq, payload))
+            for attempt in range(1 + ACK_RETRIES):
+                if self._stop.is_set():
+                    raise DriverError(f"bebop: closed while sending {name}")
+                if attempt:
+                    self.counters["retries"] += 1
+                self._sendto(frame)
+                with self._ack_cv:
+                    if self._ack_cv.wait_for(lambda: self._acked.get(bp.BUF_C2D_ACK) == seq, ACK_TIMEOUT_S):
+                        return
+        raise DriverError(f"bebop: no ACK for {name} from {self.s.host} after {1 + ACK_RETRIES} tries")
+
+    def _climb(self) -> None:
+        """Climb or descend with the velocity loop to target_z_m; bounded in time."""
+        s = self.s
+        z0 = self.state().position_m[2]
+        speed = 0.8 * s.max_vertical_speed_m_s
+        budget = abs(self.target_z_m - z0) / speed + 5.0
+        deadline = time.monotonic() + budget
+        while True:
+            z = self.state().position_m[2]
+            err = self.target_z_m - z
+            if abs(err) <= CLIMB_TOLERANCE_M:
+                break
+            if time.monotonic() > deadline:
+                self.hold()
+                raise DriverError(f"bebop: the climb to z = {self.target_z_m:g} m is not done within {budget:.0f} s (z = {z:.2f} m)")
+            if self._stop.is_set():
+                raise DriverError("bebop: closed during the climb")
+            vz = math.copysign(min(speed, max(0.1, 1.5 * abs(err))), err)
+            self.send_velocity(np.array([0.0, 0.0, vz]))
+            time.sleep(0.02)
+        self.hold()
+
+    # ----------------------------------------------------------------- the socket
+    def _sendto(self, data: bytes) -> bool:
+        try:
+            self._sock.sendto(data, self._drone_addr)
+            return True
+        except (OSError, AttributeError, TypeError):
+            self.counters["send_errors"] += 1
+            return False
+
+    def _send_frame(self, ftype: int, buffer: int, payload: bytes) -> bool:
+        with self._send_lock:
+            seq = self._seqs.next(buffer)
+        return self._sendto(bp.pack_frame(bp.Frame(ftype, buffer, seq, payload)))
+
+    def _send_pcmd(self, roll: float, pitch: float, yaw: float, gaz: float) -> None:
+        with self._send_lock:
+            seq = self._seqs.next(bp.BUF_C2D_NONACK)
+        payload = bp.pcmd(roll, pitch, yaw, gaz, seq)
+        if self._sendto(bp.pack_frame(bp.Frame(bp.DATA, bp.BUF_C2D_NONACK, seq, payload))):
+            self.counters["pcmd"] += 1
+
+    # ----------------------------------------------------------------- threads
+    def _rx_loop(self) -> None:
+        sock = self._sock
+        while not self._stop.is_set():
+            try:
+                data, addr = sock.recvfrom(RX_BUFSIZE)
+            except socket.timeout:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    break
+                time.sleep(0.01)  # e.g. an ICMP port unreachable on some systems
+                continue
+            try:
+                self._on_datagram(data, addr)
+            except Exception:  # never let one datagram end the thread
+                self.counters["garbage"] += 1
+                log.debug("bad datagram from %s", addr, exc_info=True)
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        if addr[0] != self._drone_ip:
+            self.counters["foreign"] += 1
+            return
+        self.counters["rx_datagrams"] += 1
+        frames, errors = bp.unpack_datagram(data)
+        if errors:
+            self.counters["garbage"] += len(errors)
+            self.last_garbage = errors[0]
+        if frames:
+            with self._lock:
+                self._rx_t = self._clock()
+        for f in frames:
+            self.counters["rx_frames"] += 1
+            if f.type == bp.ACK:
+                if f.buffer >= 128 and len(f.payload) == 1:
+                    with self._ack_cv:
+                        self._acked[f.buffer - 128] = f.payload[0]
+                        self._ack_cv.notify_all()
+                    self.counters["acks_received"] += 1
+                else:
+                    self.counters["garbage"] += 1
+                continue
+            if f.buffer >= 128:
+                self.counters["garbage"] += 1  # data on an ack buffer: nothing to ack or apply
+                continue
+            if f.type == bp.DATA_WITH_ACK:
+                with self._send_lock:
+                    ack = bp.ack_for(f, self._seqs)
+                self._sendto(bp.pack_frame(ack))
+                self.counters["acks_sent"] += 1
+                if not self._dedup.is_new(f.buffer, f.seq):
+                    self.counters["duplicates"] += 1
+                    continue
+            if f.buffer == bp.BUF_PING:
+                self._send_frame(bp.DATA, bp.BUF_PONG, f.payload)
+                self.counters["pongs"] += 1
+                continue
+            self._apply(f.payload)
+
+    def _apply(self, payload: bytes) -> None:
+        try:
+            name, args = bp.decode_command(payload)
+        except bp.ProtoError as e:
+            key = "unknown_commands" if e.reason.startswith("unknown command") else "bad_commands"
+            self.counters[key] += 1
+            return
+        with self._lock:
+            if name == "PilotingState.FlyingStateChanged":
+                self._flying_state = int(args["state"])
+            elif name == "PilotingState.SpeedChanged":
+                v = np.array([args["speedX"], args["speedY"], args["speedZ"]], float)
+                if np.all(np.isfinite(v)):
+                    self._speed_ned = v
+            elif name == "PilotingState.AttitudeChanged":
+                a = (float(args["roll"]), float(args["pitch"]), float(args["yaw"]))
+                if all(math.isfinite(x) for x in a):
+                    self._attitude = a
+            elif name == "PilotingState.AltitudeChanged":
+                if math.isfinite(args["altitude"]):
+                    self._altitude_m = float(args["altitude"])
+            elif name == "CommonState.BatteryStateChanged":
+                self._battery = int(args["percent"])
+            elif name == "PilotingSettingsState.MaxTiltChanged":
+                self._max_tilt_reported = float(args["current"])
+
+    def _pcmd_loop(self) -> None:
+        period = 1.0 / self.s.pcmd_rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                roll, pitch, yaw, gaz = self._loop_step(period)
+                if not all(math.isfinite(x) for x in (roll, pitch, yaw, gaz)):
+                    raise ValueError(f"non-finite PCMD {(roll, pitch, yaw, gaz)}")
+            except Exception:  # a bug in the loop must not stop the stream: send zeros
+                self.counters["loop_errors"] += 1
+                log.debug("velocity loop failed", exc_info=True)
+                roll = pitch = yaw = gaz = 0.0
+                self._integral[:] = 0.0
+            try:
+                self._send_pcmd(roll, pitch, yaw, gaz)
+                self.last_pcmd = tuple(int(round(x)) for x in (roll, pitch, yaw, gaz))
+            except Exception:
+                self.counters["loop_errors"] += 1
+                log.debug("PCMD not sent", exc_info=True)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell far behind (a stall): restart the schedule
+                next_t = time.monotonic()
+            elif delay > 0:
+                self._stop.wait(delay)
+
+    def _loop_step(self, dt: float) -> tuple[float, float, float, float]:
+        """One period of the velocity loop: (roll %, pitch %, yaw %, gaz %)."""
+        now = self._clock()
+        s = self.s
+        with self._lock:
+            cmd, yaw_rate, cmd_t, landing = self._cmd.copy(), self._cmd_yaw_rate, self._cmd_t, self._landing
+            pose_t, yaw = self._pose_t, self._pose_yaw
+            speed_ned, att = self._speed_ned, self._attitude
+        if landing or cmd_t is None or now - cmd_t > s.command_timeout_s:
+            self._integral[:] = 0.0
+            return 0.0, 0.0, 0.0, 0.0
+        mocap_ok = pose_t is not None and now - pose_t <= s.mocap_timeout_s
+        v = self._mocap_velocity() if mocap_ok else None
+        if v is None and speed_ned is not None:
+            v = vel_ned_to_enu(speed_ned)  # the drone's own estimate, world NED per the XML
+        if not mocap_ok and att is not None:
+            yaw = yaw_ned_to_enu(att[2])
+        if v is None or (not mocap_ok and att is None):
+            self._integral[:] = 0.0
+            return 0.0, 0.0, 0.0, 0.0  # no measurement to close the loop on: hover
+        err = cmd[:2] - v[:2]
+        self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
+                                 -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
+        a = s.velocity_gain * err + DRAG_FF_1_S * cmd[:2] + self._integral
+        return velocity_to_pcmd(a, float(cmd[2]), yaw_rate, wrap_pi(yaw), s)
