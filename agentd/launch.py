@@ -397,7 +397,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle
         tables: dict[str, dict] = {}
         if opt.emulate:
-            tables = _start_emulators(opt, mission, work, env, procs)
+            tables = _start_emulators(opt, mission, work, env, procs, tool_eps if opt.zenoh == "router" else [watch_listen])
 
         # ---- daemons
         for k, a in enumerate(ids):
@@ -523,11 +523,12 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         if p.name.startswith("emulator "):
             try:
                 last = json.loads(p.log_path.read_text().strip().splitlines()[-1])
+                counters = last.get("counters", {})
                 emus[p.name.split(" ", 1)[1]] = {
-                    "setpoints": last["counters"]["setpoints"], "failsafes": last["failsafes"],
-                    "max_setpoint_gap_s": last["max_setpoint_gap_s"],
+                    "setpoints": counters.get("setpoints", counters.get("pcmd")),
+                    "failsafes": last.get("failsafes"), "max_setpoint_gap_s": last.get("max_setpoint_gap_s"),
                 }
-            except (OSError, ValueError, KeyError, IndexError):
+            except (OSError, ValueError, KeyError, IndexError, AttributeError):
                 problems.append(f"{p.name}: no summary in its log")
     if emus:
         summary["emulators"] = emus
@@ -550,7 +551,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
 
 
 #: driver -> the emulator it flies (`agentd emulate KIND`)
-EMULATED = {"mavlink": "px4", "mavsdk": "px4"}
+EMULATED = {"mavlink": "px4", "mavsdk": "px4", "bebop": "bebop"}
 
 
 def free_udp_port() -> int:
@@ -559,26 +560,36 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list) -> dict[str, dict]:
+def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
+                     bus_eps: list[str]) -> dict[str, dict]:
     """One emulator per agent, on the ground below the agent's start; returns each agent's
-    ``[driver.<name>]`` table pointing at its emulator."""
-    if opt.driver not in EMULATED:
+    ``[driver.<name>]`` table pointing at its emulator. A Bebop emulator also publishes
+    its true pose as the agent's motion-capture pose, through ``bus_eps``."""
+    kind = EMULATED.get(opt.driver)
+    if kind is None:
         raise RuntimeError(f"--emulate: no emulator for driver {opt.driver!r} (emulated: {', '.join(sorted(EMULATED))})")
     tables: dict[str, dict] = {}
     ready = []
     for k, ag in enumerate(mission.agents):
-        port = free_udp_port()
         x, y, _ = ag.start_m
-        sysid = k + 1
         flag = work / f"{ag.id}.emulator.ready"
-        p = _Proc(f"emulator {ag.id}", _agentd("emulate", "px4", "--sysid", str(sysid), "--port", str(port),
-                                                "--start", f"{x},{y},0", "--ready-file", str(flag)), work / f"{ag.id}.emulator.log")
+        if kind == "px4":
+            port = free_udp_port()
+            argv = _agentd("emulate", "px4", "--sysid", str(k + 1), "--port", str(port), f"--start={x},{y},0")
+            common = {"sysid": k + 1, "origin_enu_m": [float(x), float(y), 0.0]}
+            tables[ag.id] = {"mavlink": {"url": f"udpin:127.0.0.1:{port}", **common},
+                             "mavsdk": {"url": f"udpin://127.0.0.1:{port}", **common}}
+        else:
+            port = free_port()
+            argv = _agentd("emulate", "bebop", "--port", str(port), f"--start={x},{y},0",
+                           "--fleet", mission.fleet, "--id", ag.id)
+            for ep in bus_eps:
+                argv += ["--connect", ep]
+            tables[ag.id] = {"bebop": {"host": "127.0.0.1", "discovery_port": port, "d2c_port": 0}}
+        p = _Proc(f"emulator {ag.id}", argv + ["--ready-file", str(flag)], work / f"{ag.id}.emulator.log")
         p.start(env)
         procs.append(p)
         ready.append((flag, p))
-        common = {"sysid": sysid, "origin_enu_m": [float(x), float(y), 0.0]}
-        tables[ag.id] = {"mavlink": {"url": f"udpin:127.0.0.1:{port}", **common},
-                         "mavsdk": {"url": f"udpin://127.0.0.1:{port}", **common}}
     for flag, p in ready:
         _wait_file(flag, [p], 30.0, p.name)
     return tables

@@ -1,4 +1,5 @@
-"""The `agentd emulate px4` command: one PX4-like vehicle (:mod:`sim.px4`) until SIGTERM.
+"""The `agentd emulate px4|bebop` commands: one PX4-like vehicle (:mod:`sim.px4`) or one
+Parrot Bebop 2 (:mod:`sim.bebop`) until SIGTERM / SIGINT or ``--duration``.
 
 :func:`add_parsers` registers it on the sub-parsers of :func:`agentd.cli.build_parser`.
 Bad flag values raise :class:`agentd.errors.UsageError` (one line on stderr, exit 2).
@@ -102,9 +103,85 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_emulate_bebop(args: argparse.Namespace) -> int:
+    start = parse_floats("--start", args.start, 3)
+    if not math.isfinite(args.yaw):
+        raise UsageError("--yaw must be a finite number of radians")
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: must be a TCP port 0-65535 (0 = any free port)")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError("--duration must be a number of seconds > 0")
+    if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
+        raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
+    mocap = (args.fleet, args.id, args.connect)
+    if any(m is not None for m in mocap) and not all(m is not None for m in mocap):
+        raise UsageError("--fleet, --id and --connect go together (publish the mocap pose over Zenoh)")
+    from agentd.mission import is_valid_name
+
+    for flag, name in (("--fleet", args.fleet), ("--id", args.id)):
+        if name is not None and not is_valid_name(name):
+            raise UsageError(f"{flag} {name!r}: 1 to 64 characters of [A-Za-z0-9_.-], not starting with '-' or '.'")
+
+    from sim.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError, ZenohMocap
+
+    kw = {}
+    for field, value in (("takeoff_altitude_m", args.takeoff_altitude), ("link_timeout_s", args.link_timeout),
+                         ("navdata_rate_hz", args.navdata_rate)):
+        if value is not None:
+            kw[field] = value
+    try:
+        settings = BebopEmulatorSettings(host=args.host, discovery_port=args.port, start_enu_m=start,
+                                         start_yaw_enu_rad=args.yaw, **kw)
+    except EmulatorError as e:
+        field, _, why = str(e).partition(": ")
+        flags = {"takeoff_altitude_m": "--takeoff-altitude", "link_timeout_s": "--link-timeout",
+                 "navdata_rate_hz": "--navdata-rate", "host": "--host", "discovery_port": "--port"}
+        raise UsageError(f"{flags.get(field, field)}: {why}") from None
+    session = callback = None
+    if args.connect is not None:
+        from agentd.transport import open_session, tool_settings
+
+        session = open_session(tool_settings([args.connect]), what="agentd emulate bebop")  # TransportError: exit 1
+        callback = ZenohMocap(session, args.fleet, args.id)
+    halt = threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        old = {sig: signal.signal(sig, lambda *_: halt.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    t0 = time.monotonic()
+    emu = BebopEmulator(settings, pose_callback=callback)
+    try:
+        try:
+            emu.start()
+        except EmulatorError as e:  # the port in use, --host no address of this machine
+            raise UsageError(str(e)) from None
+        with emu:
+            if args.ready_file:
+                _write_ready_file(args.ready_file, {"pid": os.getpid(), "discovery_port": emu.discovery_port,
+                                                    "c2d_port": emu.c2d_port, "host": settings.host,
+                                                    "mocap": callback.key if callback else None, "listening": True})
+            while not halt.is_set():
+                left_s = None if args.duration is None else args.duration - (time.monotonic() - t0)
+                if left_s is not None and left_s <= 0:
+                    break
+                halt.wait(0.2 if left_s is None else min(0.2, left_s))
+            snap = emu.snapshot()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if callback is not None:
+            callback.close()
+        if session is not None:
+            session.close()
+    summary = {"emulator": "bebop", "discovery_port": emu.discovery_port or settings.discovery_port,
+               "duration_s": round(time.monotonic() - t0, 3), "flying_state": snap["flying_state"],
+               "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "counters": snap["counters"]}
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
 def add_parsers(sub) -> None:
-    """Register `emulate px4` on ``sub`` (the sub-parsers of `agentd`)."""
-    e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4)")
+    """Register `emulate px4` and `emulate bebop` on ``sub`` (the sub-parsers of `agentd`)."""
+    e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4, bebop)")
     kinds = e.add_subparsers(dest="emulator", required=True, metavar="KIND")
     p = kinds.add_parser("px4", help="a PX4-like vehicle speaking MAVLink 2 over UDP to an offboard companion")
     p.add_argument("--sysid", type=int, required=True, help="the vehicle's MAVLink system id (1-255)")
@@ -123,3 +200,19 @@ def add_parsers(sub) -> None:
     p.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     p.set_defaults(func=cmd_emulate_px4)
+
+    b = kinds.add_parser("bebop", help="a Parrot Bebop 2 speaking ARSDK3 (TCP handshake, then UDP) to a driver")
+    b.add_argument("--port", type=int, required=True, help="TCP port of the JSON handshake (the drone's 44444; 0 = any free port)")
+    b.add_argument("--start", required=True, metavar="X,Y,Z", help="power-on position in world ENU (m), on the ground")
+    b.add_argument("--yaw", type=float, default=0.0, metavar="RAD", help="power-on heading, ENU radians (default 0 = east)")
+    b.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    b.add_argument("--takeoff-altitude", type=float, default=None, metavar="M", help="hover height after TakeOff (default 1)")
+    b.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                   help="nothing received this long in the air: hover (default 5)")
+    b.add_argument("--navdata-rate", type=float, default=None, metavar="HZ", help="navdata and mocap rate (default 20)")
+    b.add_argument("--fleet", default=None, help="publish the true pose as mocap on dmpc/FLEET/mocap/ID (with --id, --connect)")
+    b.add_argument("--id", default=None, help="the agent id of the mocap pose")
+    b.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    b.add_argument("--ready-file", default=None, help="write this file (JSON) once the drone is up")
+    b.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
+    b.set_defaults(func=cmd_emulate_bebop)
