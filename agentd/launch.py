@@ -527,6 +527,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 emus[p.name.split(" ", 1)[1]] = {
                     "setpoints": counters.get("setpoints", counters.get("pcmd")),
                     "failsafes": last.get("failsafes"), "max_setpoint_gap_s": last.get("max_setpoint_gap_s"),
+                    "pcmd_period_ms": last.get("pcmd_period_ms"),
                 }
             except (OSError, ValueError, KeyError, IndexError, AttributeError):
                 problems.append(f"{p.name}: no summary in its log")

@@ -174,9 +174,21 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
             session.close()
     summary = {"emulator": "bebop", "discovery_port": emu.discovery_port or settings.discovery_port,
                "duration_s": round(time.monotonic() - t0, 3), "flying_state": snap["flying_state"],
-               "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "counters": snap["counters"]}
+               "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "counters": snap["counters"],
+               "pcmd_period_ms": _periods_ms([e[0] for e in snap["pcmd_log"]])}
     print(json.dumps(summary), flush=True)
     return 0
+
+
+def _periods_ms(arrivals_s: list[float]) -> dict | None:
+    """Median, p1, p99 and max of the intervals between PCMD arrivals (ms), or None."""
+    import numpy as np
+
+    if len(arrivals_s) < 3:
+        return None
+    d = np.diff(np.asarray(arrivals_s)) * 1e3
+    return {"count": int(d.size), "median": round(float(np.median(d)), 3), "p1": round(float(np.percentile(d, 1)), 3),
+            "p99": round(float(np.percentile(d, 99)), 3), "max": round(float(d.max()), 3)}
 
 
 def add_parsers(sub) -> None:

@@ -316,3 +316,27 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
         emu = live["emulators"][a]
         assert emu["setpoints"] > 0 and emu["failsafes"] == 0
         assert emu["max_setpoint_gap_s"] < 0.1  # never near PX4's offboard-loss timeout
+
+
+# --------------------------------------------------------------------------- Parrot Bebop 2 over ARSDK3
+
+
+@pytest.mark.timeout(400)
+def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
+    """The thesis's 3-Bebop experiment (one uncontrolled anchor, the directed graph, the
+    room bounds, T = 0.1 s) flown by 3 daemons with the real ARSDK3 driver against 3 Bebop
+    emulators, whose true poses come back over the bus as the motion-capture poses. About
+    130 s of flight: the formation, no tick below D, and the PCMD stream at 25 ms under
+    the daemons' load."""
+    work = tmp_path / "work"
+    mission = MISSIONS / "bebop-3-anchor.toml"
+    r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--until-formation", "--timeout", "240",
+                         "--workdir", str(work), "--quiet"), 330)
+    assert r.returncode == 0, r.stderr[-4000:]
+    live = json.loads(r.stdout)
+    assert live["formation_reached"] and live["violation_ticks"] == 0 and live["deadline_misses"] == 0
+    assert live["min_distance_m"] >= 0.5
+    for a, emu in live["emulators"].items():
+        per = emu["pcmd_period_ms"]
+        assert per is not None and per["count"] > 1000, (a, per)
+        assert 20.0 <= per["p1"] and per["p99"] <= 30.0, (a, per)  # 25 ms +- 5 ms
