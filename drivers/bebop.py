@@ -128,6 +128,7 @@ class BebopDriver(Driver):
         self._send_lock = threading.Lock()  # one writer on the socket, and the seq counters
         self._ack_cv = threading.Condition(threading.Lock())
         self._ack11_lock = threading.Lock()  # stop-and-wait: one outstanding frame on buffer 11
+        self._emergency_lock = threading.Lock()
         self._acked: dict[int, int] = {}  # buffer -> last seq acked by the drone
         self._ack_gen = 0
         self._stop = threading.Event()
@@ -422,23 +423,42 @@ class BebopDriver(Driver):
                 raise DriverError(f"bebop: {what}")
             time.sleep(0.01)
 
-    def _command(self, name: str, *args) -> None:
-        """One command on buffer 11 (DATA_WITH_ACK), resent every 150 ms up to 5 times until acked."""
+    def _command(self, name: str, *args, buffer: int = bp.BUF_C2D_ACK, retries: int = ACK_RETRIES) -> None:
+        """One command on an acked buffer (DATA_WITH_ACK), resent every 150 ms up to
+        ``retries`` times until acked."""
         payload = bp.encode_command(name, *args)
-        with self._ack11_lock:
+        with self._ack11_lock if buffer == bp.BUF_C2D_ACK else self._emergency_lock:
             with self._send_lock:
-                seq = self._seqs.next(bp.BUF_C2D_ACK)
-            frame = bp.pack_frame(bp.Frame(bp.DATA_WITH_ACK, bp.BUF_C2D_ACK, seq, payload))
-            for attempt in range(1 + ACK_RETRIES):
+                seq = self._seqs.next(buffer)
+            frame = bp.pack_frame(bp.Frame(bp.DATA_WITH_ACK, buffer, seq, payload))
+            for attempt in range(1 + retries):
                 if self._stop.is_set():
                     raise DriverError(f"bebop: closed while sending {name}")
                 if attempt:
                     self.counters["retries"] += 1
                 self._sendto(frame)
                 with self._ack_cv:
-                    if self._ack_cv.wait_for(lambda: self._acked.get(bp.BUF_C2D_ACK) == seq, ACK_TIMEOUT_S):
+                    if self._ack_cv.wait_for(lambda: self._acked.get(buffer) == seq, ACK_TIMEOUT_S):
                         return
-        raise DriverError(f"bebop: no ACK for {name} from {self.s.host} after {1 + ACK_RETRIES} tries")
+        raise DriverError(f"bebop: no ACK for {name} from {self.s.host} after {1 + retries} tries")
+
+    def emergency(self) -> None:
+        """Cut the motors now (Emergency on buffer 12, resent until acked: about 30 s at
+        most). The drone falls: only for a drone that is about to hurt someone."""
+        with self._lock:
+            self._landing = True
+            self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
+        if self._sock is None or self._closed:
+            return
+
+        def ask() -> None:
+            try:
+                self._command("Piloting.Emergency", buffer=bp.BUF_C2D_EMERGENCY, retries=200)
+                log.warning("emergency: motors cut")
+            except DriverError as e:
+                log.error("%s", e)
+
+        self._spawn(ask, "bebop-emergency")
 
     def _climb(self) -> None:
         """Climb or descend with the velocity loop to target_z_m; bounded in time."""

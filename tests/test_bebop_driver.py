@@ -162,6 +162,16 @@ def test_command_timeout_sends_zeros_and_land_lands(rig_factory):
     assert log[-1][1:] == (0, 0, 0, 0, 0)
 
 
+def test_emergency_cuts_the_motors(rig_factory):
+    r = rig_factory(mission_z=1.0)
+    r.drv.start()
+    r.drv.emergency()
+    wait_for(lambda: r.emu.snapshot()["flying_state"] in ("emergency", "landed"), 3.0, "the motors cut")
+    assert r.emu.snapshot()["position_enu_m"][2] == pytest.approx(0.0, abs=0.05)
+    wait_for(lambda: not r.drv.state().flying, 3.0, "the driver sees it down")
+    assert r.emu.snapshot()["pcmd_log"][-1][1:] == (0, 0, 0, 0, 0)
+
+
 def test_pcmd_period(rig_factory):
     r = rig_factory()
     r.drv.start()
