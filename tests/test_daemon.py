@@ -118,7 +118,7 @@ def test_kinematic_driver_refuses_bad_commands_and_use_before_start():
 def test_driver_registry():
     assert "kinematic" in known_drivers()
     assert driver_class("kinematic") is KinematicDriver
-    with pytest.raises(DriverError, match="known drivers: kinematic"):
+    with pytest.raises(DriverError, match="known drivers: " + ", ".join(known_drivers())):
         driver_class("crazyflie")
 
 
@@ -226,7 +226,7 @@ def test_run_with_a_bad_machine_file_names_the_file_and_key(tmp_path):
 
 def test_launch_rejects_an_unknown_driver_and_cmd_without_offsets():
     r = _agentd("launch", str(MISSIONS / "formation-4-post.toml"), "--driver", "warp")
-    assert r.returncode == 2 and "known drivers: kinematic" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "known drivers: bebop, kinematic, mavlink, mavsdk" in r.stderr and "Traceback" not in r.stderr
     r = _agentd("cmd", "--fleet", "f", "formation")
     assert r.returncode == 2 and "offsets file" in r.stderr
 
