@@ -382,19 +382,7 @@ class BebopDriver(Driver):
 
     def land(self) -> None:
         """Landing on buffer 11 (acked on a thread); the PCMD stream sends zeros from now on."""
-        with self._lock:
-            self._landing = True
-            self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
-        if self._sock is None or self._closed:
-            return
-
-        def ask() -> None:
-            try:
-                self._command("Piloting.Landing")
-            except DriverError as e:
-                log.error("%s", e)
-
-        self._spawn(ask, "bebop-land")
+        self._stop_and_send("Piloting.Landing")
 
     @property
     def flying_state(self) -> str:
@@ -445,6 +433,11 @@ class BebopDriver(Driver):
     def emergency(self) -> None:
         """Cut the motors now (Emergency on buffer 12, resent until acked: about 30 s at
         most). The drone falls: only for a drone that is about to hurt someone."""
+        self._stop_and_send("Piloting.Emergency", buffer=bp.BUF_C2D_EMERGENCY, retries=200)
+
+    def _stop_and_send(self, name: str, **kw) -> None:
+        """Zero the command for good (the PCMD stream sends zeros), then send ``name`` on an
+        acked buffer from a thread: the caller (the control tick) never waits for the ack."""
         with self._lock:
             self._landing = True
             self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
@@ -453,12 +446,12 @@ class BebopDriver(Driver):
 
         def ask() -> None:
             try:
-                self._command("Piloting.Emergency", buffer=bp.BUF_C2D_EMERGENCY, retries=200)
-                log.warning("emergency: motors cut")
+                self._command(name, **kw)
+                log.info("%s acknowledged", name)
             except DriverError as e:
                 log.error("%s", e)
 
-        self._spawn(ask, "bebop-emergency")
+        self._spawn(ask, f"bebop-{name.rsplit('.', 1)[-1].lower()}")
 
     def _climb(self) -> None:
         """Climb or descend with the velocity loop to target_z_m; bounded in time."""
