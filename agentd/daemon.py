@@ -18,12 +18,14 @@ Nothing in a tick waits on the network or the vehicle.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,22 +52,35 @@ def grid_after(t_s: float, T_s: float, offset_s: float = 0.0) -> float:
     return (math.floor((t_s - offset_s) / T_s) + 1) * T_s + offset_s
 
 
+#: samples kept per timing series: the summary's percentiles cover the newest ones, so a
+#: daemon that runs for days holds bounded memory (an hour at T = 0.02 is 180 000 ticks)
+KEEP_SAMPLES = 200_000
+
+
+def _series() -> deque:
+    return deque(maxlen=KEEP_SAMPLES)
+
+
 @dataclass
 class TickStats:
-    """Every tick's timing, kept for the whole run (a float per tick and per neighbour use)."""
+    """The ticks' timing (s): the newest :data:`KEEP_SAMPLES` values of each series; the
+    counters cover the whole run."""
 
-    lag_s: list[float] = field(default_factory=list)  #: tick start minus its grid time
-    work_s: list[float] = field(default_factory=list)  #: tick start to the end of its publishing
-    solve_s: list[float] = field(default_factory=list)  #: the controller's own tick time
-    age_s: list[float] = field(default_factory=list)  #: neighbour state age at use: use time - its publish stamp
+    lag_s: deque = field(default_factory=_series)  #: tick start minus its grid time
+    work_s: deque = field(default_factory=_series)  #: tick start to the end of its publishing
+    solve_s: deque = field(default_factory=_series)  #: the controller's own tick time
+    age_s: deque = field(default_factory=_series)  #: neighbour state age at use: use time - its publish stamp
     ticks: int = 0
     deadline_misses: int = 0
     fallbacks: int = 0
     slack_ticks: int = 0
     skipped_ticks: int = 0  #: grid times passed over after misses
 
-    def percentiles(self, values: list[float], window: int | None = None) -> dict[str, float | None]:
-        v = np.asarray(values[-window:] if window else values, float)
+    def percentiles(self, values, window: int | None = None) -> dict[str, float | None]:
+        """Median, p99 and max of the newest ``window`` values (all kept values if None)."""
+        if window and len(values) > window:
+            values = itertools.islice(reversed(values), window)  # the newest, without walking the rest
+        v = np.fromiter(values, float)
         if v.size == 0:
             return {"median": None, "p99": None, "max": None}
         return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
