@@ -1,5 +1,5 @@
 """The `agentd` command line: the daemon (run), its tools (router, cmd, record, replay,
-recover, launch) and the offline commands (sim, bench).
+recover, launch, certs) and the offline commands (sim, bench).
 
 User mistakes (a bad mission file, a bad flag value) end with one clear line on
 stderr and exit status 2, never a traceback.
@@ -61,6 +61,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     mission = load_mission(args.mission, args.set or ())
     seed = mission.sim.seed if args.seed is None else args.seed
+    plant = _plant_spec(args)
     t0 = time.perf_counter()
     result = None
     if args.trials == 1:
@@ -73,13 +74,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 if k % 20 == 0:
                     bar.set_postfix(formation_error_m=f"{err:.3f}")
 
-            result = run_trial(mission, seed, settle_steps=args.settle_steps, on_step=on_step)
+            result = run_trial(mission, seed, settle_steps=args.settle_steps, plant=plant, on_step=on_step)
         summaries = [trial_summary(result, seed)]
     else:
-        summaries = run_trials(mission, args.trials, seed, args.jobs, progress=not args.quiet)
-    out = {"mission": mission.name, "source": str(args.mission), "seed": seed}
+        summaries = run_trials(mission, args.trials, seed, args.jobs, progress=not args.quiet, plant=plant)
+    elapsed = time.perf_counter() - t0
+    out = {"mission": mission.name, "source": str(args.mission), "seed": seed,
+           "plant": {"kind": plant.kind} | ({"vehicle": plant.vehicle, "rate_hz": plant.rate_hz} if plant.kind == "dynamic"
+                                            else {"rate_hz": plant.rate_hz} if plant.kind == "rotorpy" else {})}
     out.update(aggregate(summaries))
-    out["elapsed_s"] = round(time.perf_counter() - t0, 3)
+    out["elapsed_s"] = round(elapsed, 3)
+    if result is not None and elapsed > 0:
+        # simulated time over wall time (the whole closed loop: controllers and plants)
+        out["real_time_factor"] = round(result.steps * mission.mpc.controller.T / elapsed, 2)
     if result is not None:
         import numpy as np
 
@@ -107,6 +114,26 @@ def cmd_sim(args: argparse.Namespace) -> int:
             print(f"wrote {d / 'summary.json'} and {d / 'trials.json'}", file=sys.stderr)
     print(text)
     return 0
+
+
+def _plant_spec(args: argparse.Namespace):
+    from agentd.control.errors import InvalidSettings
+    from sim.plant import PlantSpec
+
+    rate = args.plant_rate if args.plant_rate is not None else (1000.0 if args.plant == "dynamic" else 200.0)
+    if not (rate > 0):
+        raise UsageError("--plant-rate must be > 0")
+    try:
+        spec = PlantSpec(kind=args.plant, vehicle=args.vehicle, rate_hz=rate)
+        if spec.kind == "dynamic":
+            from sim.dynamic import DynamicPlant, vehicle_params
+
+            DynamicPlant(vehicle_params(spec.vehicle), rate_hz=rate)  # validates the vehicle and the rate
+        elif spec.kind == "rotorpy":
+            import sim.rotorpy_plant  # noqa: F401  (a clear error now when the extra is missing)
+    except InvalidSettings as e:
+        raise UsageError(f"--plant {args.plant}: {e}") from None
+    return spec
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -157,8 +184,44 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from agentd.fleetcmd import run_router
 
+    if args.tls_dir is None:
+        if args.fleet is not None:
+            raise UsageError("--fleet needs --tls-dir DIR (the certificates of that fleet, from `agentd certs`)")
+        setup_logging("info", "agentd-router")
+        run_router(args.listen or ["tcp/127.0.0.1:7447"], args.connect or (), ready_file=args.ready_file)
+        return 0
+    from agentd.acl import run_fleet_router
+    from agentd.certs import CertsError
+    from agentd.machine_settings import check_endpoint
+
+    listen = args.listen or ["tls/127.0.0.1:7447"]
+    for flag, eps in (("--listen", listen), ("--connect", args.connect or ())):
+        for ep in eps:
+            check_endpoint(flag, ep)
+            if not ep.startswith("tls/"):
+                raise UsageError(f"{flag} {ep}: a router with --tls-dir takes tls/HOST:PORT endpoints only")
     setup_logging("info", "agentd-router")
-    run_router(args.listen or ["tcp/127.0.0.1:7447"], args.connect or (), ready_file=args.ready_file)
+    try:
+        run_fleet_router(str(args.tls_dir), listen, args.connect or (), fleet=args.fleet, ready_file=args.ready_file)
+    except CertsError as e:
+        raise UsageError(str(e)) from None
+    return 0
+
+
+def _id_list(text: str) -> list[str]:
+    """``"a1,a2"`` -> ``["a1", "a2"]``; ``""`` -> ``[]`` (an empty entry stays, to be refused)."""
+    return [] if not text.strip() else [i.strip() for i in text.split(",")]
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from agentd.certs import CertsError, make_certs
+
+    try:
+        out = make_certs(args.out, args.fleet, _id_list(args.agents), _id_list(args.operators), _id_list(args.tools),
+                         _id_list(args.hosts), args.days, mocap=_id_list(args.mocap), force=args.force)
+    except CertsError as e:
+        raise UsageError(str(e)) from None
+    print(_dump(out))
     return 0
 
 
@@ -205,6 +268,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     if args.emulate and args.driver not in EMULATED:
         raise UsageError(f"--emulate: no emulator for driver {args.driver!r}; emulated drivers: {', '.join(sorted(EMULATED))}")
+    if args.emulate_plant != "simple" and not args.emulate:
+        raise UsageError("--emulate-plant needs --emulate (it picks the plant of the emulated vehicles)")
     if args.driver in EMULATED and not args.emulate:
         print(f"agentd launch: warning: --driver {args.driver} without --emulate flies the vehicles named in the machine "
               "defaults; did you mean --emulate?", file=sys.stderr)
@@ -215,6 +280,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
         stagger=not args.no_stagger, emulate=args.emulate,
+        emulate_plant=args.emulate_plant,
     )
     status, summary = launch(opt, mission)
     print(_dump(summary))
@@ -257,6 +323,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key, e.g. avoidance.mode=soft (repeatable)")
     s.add_argument("--settle-steps", type=int, default=50, help="single trial: steps to keep flying after the formation is reached (default 50)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--plant", choices=("kinematic", "dynamic", "rotorpy"), default="kinematic",
+                   help="what the agents fly: the thesis's point model (default), the 12-state quadrotor with its "
+                        "feedback-linearising velocity controller, or rotorpy's multirotor (extra [rotorpy])")
+    s.add_argument("--vehicle", choices=("generic_1kg", "bebop2"), default="generic_1kg",
+                   help="--plant dynamic: the parameter set (default generic_1kg)")
+    s.add_argument("--plant-rate", type=float, default=None, metavar="HZ",
+                   help="internal step rate of the dynamic plant (default 1000) or of rotorpy (default 200)")
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="per-tick controller latency in a live swap of N+1 agents")
@@ -293,7 +366,24 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--listen", action="append", metavar="EP", help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     ro.add_argument("--connect", action="append", metavar="EP", help="another router to connect to (repeatable)")
     ro.add_argument("--ready-file", default=None, help="write this file once listening")
+    ro.add_argument("--tls-dir", type=Path, default=None, metavar="DIR",
+                    help="certificates from `agentd certs`: TLS-only, mutual TLS and the fleet's access control "
+                         "(default listen tls/127.0.0.1:7447)")
+    ro.add_argument("--fleet", default=None, help="with --tls-dir: refuse to start unless the certificates are this fleet's")
     ro.set_defaults(func=cmd_router)
+
+    ce = sub.add_parser("certs", help="make a fleet CA and the certificates of its agents, operators and tools (mutual TLS)")
+    ce.add_argument("--fleet", required=True, help="fleet name (the mission's fleet)")
+    ce.add_argument("--out", required=True, type=Path, metavar="DIR", help="directory for the files (created if missing)")
+    ce.add_argument("--agents", required=True, metavar="ID,ID,...", help="agent ids, e.g. a1,a2,a3")
+    ce.add_argument("--operators", default="op", metavar="ID,...", help="operator ids: may send fleet commands (default op)")
+    ce.add_argument("--tools", default="", metavar="ID,...", help="tool ids, e.g. recorder: may only subscribe (default none)")
+    ce.add_argument("--mocap", default="", metavar="ID,...", help="motion-capture sources: may publish dmpc/FLEET/mocap/** (default none)")
+    ce.add_argument("--hosts", default="localhost,127.0.0.1", metavar="HOST,...",
+                    help="names and addresses the router is reached by, put in every certificate (default localhost,127.0.0.1)")
+    ce.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    ce.add_argument("--force", action="store_true", help="replace an existing CA in DIR")
+    ce.set_defaults(func=cmd_certs)
 
     c = sub.add_parser("cmd", help="send a fleet command: start, hold, land, or formation OFFSETS.toml")
     c.add_argument("--fleet", required=True, help="fleet name (the mission's fleet)")
@@ -318,6 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--workdir", type=Path, default=None, help="keep machine files, logs and stats here (default: a temporary directory)")
     la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
     la.add_argument("--emulate", action="store_true", help="start one vehicle emulator per agent (PX4-like for --driver mavlink|mavsdk)")
+    la.add_argument("--emulate-plant", choices=("simple", "dynamic"), default="simple",
+                    help="with --emulate: the emulators' own simple plant (default) or the 12-state quadrotor of sim.dynamic")
     la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)

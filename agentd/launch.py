@@ -287,6 +287,7 @@ class LaunchOptions:
     startup_timeout_s: float = 60.0
     machine_set: tuple[str, ...] = ()  #: machine-file overrides given to every daemon
     emulate: bool = False  #: start one vehicle emulator per agent for the driver to fly
+    emulate_plant: str = "simple"  #: "simple": each emulator's own plant; "dynamic": the 12-state quadrotor (sim.dynamic)
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -577,6 +578,8 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
         if kind == "px4":
             port = free_udp_port()
             argv = _agentd("emulate", "px4", "--sysid", str(k + 1), "--port", str(port), f"--start={x},{y},0")
+            if opt.emulate_plant == "dynamic":
+                argv += ["--plant", "dynamic"]
             common = {"sysid": k + 1, "origin_enu_m": [float(x), float(y), 0.0]}
             tables[ag.id] = {"mavlink": {"url": f"udpin:127.0.0.1:{port}", **common},
                              "mavsdk": {"url": f"udpin://127.0.0.1:{port}", **common}}
@@ -584,6 +587,8 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
             port = free_port()
             argv = _agentd("emulate", "bebop", "--port", str(port), f"--start={x},{y},0",
                            "--fleet", mission.fleet, "--id", ag.id)
+            if opt.emulate_plant == "dynamic":
+                argv += ["--plant", "dynamic"]
             for ep in bus_eps:
                 argv += ["--connect", ep]
             tables[ag.id] = {"bebop": {"host": "127.0.0.1", "discovery_port": port, "d2c_port": 0}}

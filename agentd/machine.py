@@ -18,8 +18,9 @@ their dataclasses in :mod:`agentd.machine_settings` (tuples are arrays in the fi
 field added there becomes a machine key without touching this module. Drivers are
 registered in :data:`DRIVER_SETTINGS`: one line ``"name": SettingsClass`` per driver.
 
-Relative paths in a file (``mission``, ``log.file``, ``log.record`` and every string field
-of a driver's settings whose name ends in ``_file``, ``_path`` or ``_dir``) are resolved
+Relative paths in a file (``mission``, ``log.file``, ``log.record``, the ``zenoh.tls_*_file``
+keys and every string field of a driver's settings whose name ends in ``_file``, ``_path``
+or ``_dir``) are resolved
 against the directory of the machine file and stored absolute; ``~`` is expanded.
 
 Public API: :data:`DRIVER_SETTINGS`, :class:`MachineError`, :func:`load_machine`,
@@ -50,11 +51,13 @@ from .control.errors import InvalidSettings
 from .machine_settings import (
     BebopDriverSettings,
     DaemonSettings,
+    DynamicDriverSettings,
     KinematicDriverSettings,
     LogSettings,
     MachineConfig,
     MavlinkDriverSettings,
     MavsdkDriverSettings,
+    RotorpyDriverSettings,
     ZenohSettings,
 )
 
@@ -83,6 +86,8 @@ __all__ = [
 #: Adding a driver is one line here (its name must be a valid name and not ``"name"``).
 DRIVER_SETTINGS: dict[str, type] = {
     "kinematic": KinematicDriverSettings,
+    "dynamic": DynamicDriverSettings,
+    "rotorpy": RotorpyDriverSettings,
     "mavlink": MavlinkDriverSettings,
     "mavsdk": MavsdkDriverSettings,
     "bebop": BebopDriverSettings,

@@ -19,9 +19,11 @@ from agentd.control.errors import InvalidSettings
 
 __all__ = [
     "DaemonSettings",
+    "DynamicDriverSettings",
     "KinematicDriverSettings",
     "LogSettings",
     "MachineConfig",
+    "RotorpyDriverSettings",
     "ZenohSettings",
 ]
 
@@ -80,6 +82,9 @@ class ZenohSettings:
     gossip: bool = True  #: peers tell each other of the peers they know
     lease_s: float = 3.0  #: a frozen peer is declared gone after this (s); a killed one at once
     connect_timeout_s: float = 10.0  #: give up on the connect endpoints after this (s)
+    tls_root_ca_file: str = ""  #: mutual TLS: the fleet CA's certificate (PEM); the three tls_* keys go together
+    tls_certificate_file: str = ""  #: mutual TLS: this daemon's certificate (PEM), signed by the fleet CA
+    tls_private_key_file: str = ""  #: mutual TLS: the private key of that certificate (PEM)
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client"):
@@ -97,6 +102,48 @@ class ZenohSettings:
                 raise InvalidSettings(f"zenoh.{key}", f"must be true or false; got {getattr(self, key)!r}")
         _finite("zenoh.lease_s", self.lease_s, 0.1, strict=False)
         _finite("zenoh.connect_timeout_s", self.connect_timeout_s, 0.0, strict=True)
+        self._check_tls()
+
+    @property
+    def tls(self) -> bool:
+        """Whether this session uses mutual TLS (the three tls_* files are set)."""
+        return bool(self.tls_root_ca_file)
+
+    def _check_tls(self) -> None:
+        keys = ("tls_root_ca_file", "tls_certificate_file", "tls_private_key_file")
+        for key in keys:
+            if not isinstance(getattr(self, key), str):
+                raise InvalidSettings(f"zenoh.{key}", f"must be a path string; got {getattr(self, key)!r}")
+        given = [k for k in keys if getattr(self, k)]
+        if not given:
+            return
+        for key in keys:
+            if key not in given:
+                raise InvalidSettings(f"zenoh.{key}", f"must be set too, since zenoh.{given[0]} is: mutual TLS needs the "
+                                      "fleet CA, this session's certificate and its private key")
+        for key, marker in zip(keys, (b"CERTIFICATE", b"CERTIFICATE", b"PRIVATE KEY")):
+            _check_pem(f"zenoh.{key}", getattr(self, key), marker)
+        for key in ("listen", "connect"):
+            for ep in getattr(self, key):
+                if not ep.startswith("tls/"):
+                    raise InvalidSettings(f"zenoh.{key}", "with mutual TLS (the zenoh.tls_* files, or AGENTD_TLS_DIR for "
+                                          f"a tool) every endpoint must be tls/HOST:PORT (nothing unencrypted); got {ep!r}")
+
+
+def _check_pem(name: str, path: str, marker: bytes) -> None:
+    """``path`` is a readable PEM file holding a ``-----BEGIN ...<marker>-----`` block."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except FileNotFoundError:
+        raise InvalidSettings(name, f"no such file: {path}") from None
+    except IsADirectoryError:
+        raise InvalidSettings(name, f"is a directory, not a PEM file: {path}") from None
+    except (OSError, ValueError) as e:
+        raise InvalidSettings(name, f"cannot read {path}: {getattr(e, 'strerror', None) or e}") from None
+    what = "private key" if marker == b"PRIVATE KEY" else "certificate"
+    if b"-----BEGIN " not in head or marker not in head:
+        raise InvalidSettings(name, f"{path} is not a PEM {what} file (no -----BEGIN ...{marker.decode()}----- line)")
 
 
 @dataclass(frozen=True)
@@ -118,6 +165,53 @@ class KinematicDriverSettings:
                 raise InvalidSettings("driver.kinematic.start_m", f"must be 3 finite numbers; got {self.start_m!r}")
         if not isinstance(self.state_file, str):
             raise InvalidSettings("driver.kinematic.state_file", f"must be a path string; got {self.state_file!r}")
+
+
+def _start(name: str, v: Any) -> None:
+    if v is not None:
+        ok = isinstance(v, tuple) and len(v) == 3 and all(_is_finite_number(c) for c in v)
+        if not ok:
+            raise InvalidSettings(name, f"must be 3 finite numbers; got {v!r}")
+
+
+@dataclass(frozen=True)
+class DynamicDriverSettings:
+    """Table ``[driver.dynamic]``: the 12-state quadrotor of the thesis (chapter 2.1) with
+    its feedback-linearising velocity controller (chapter 2.2), inside the daemon."""
+
+    vehicle: Literal["generic_1kg", "bebop2"] = "generic_1kg"  #: parameter set (sim/quadrotor.py)
+    rate_hz: float = 1000.0  #: internal rate of the controller and the RK4 integrator (Hz)
+    start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
+    state_file: str = ""  #: if set, the position is saved here and resumed from it on restart
+    command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
+
+    def __post_init__(self) -> None:
+        if self.vehicle not in ("generic_1kg", "bebop2"):
+            raise InvalidSettings("driver.dynamic.vehicle", f"must be \"generic_1kg\" or \"bebop2\"; got {self.vehicle!r}")
+        _finite("driver.dynamic.rate_hz", self.rate_hz, 50.0)
+        if self.rate_hz > 20000:
+            raise InvalidSettings("driver.dynamic.rate_hz", f"must be <= 20000 Hz; got {self.rate_hz!r}")
+        _finite("driver.dynamic.command_timeout_s", self.command_timeout_s, 0.0)
+        _start("driver.dynamic.start_m", self.start_m)
+        if not isinstance(self.state_file, str):
+            raise InvalidSettings("driver.dynamic.state_file", f"must be a path string; got {self.state_file!r}")
+
+
+@dataclass(frozen=True)
+class RotorpyDriverSettings:
+    """Table ``[driver.rotorpy]``: the rotorpy simulator's quadrotor in its velocity
+    abstraction (the optional extra ``[rotorpy]``), an independent physics model."""
+
+    rate_hz: float = 200.0  #: rotorpy integration steps per simulated second (Hz)
+    start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
+    command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
+
+    def __post_init__(self) -> None:
+        _finite("driver.rotorpy.rate_hz", self.rate_hz, 10.0)
+        if self.rate_hz > 5000:
+            raise InvalidSettings("driver.rotorpy.rate_hz", f"must be <= 5000 Hz; got {self.rate_hz!r}")
+        _finite("driver.rotorpy.command_timeout_s", self.command_timeout_s, 0.0)
+        _start("driver.rotorpy.start_m", self.start_m)
 
 
 def _vec3(name: str, v: Any) -> None:

@@ -400,7 +400,11 @@ def _show(v: Any, limit: int = 60) -> str:
     elif isinstance(v, float):
         s = "nan" if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else repr(v))
     elif isinstance(v, int):
-        s = str(v) if abs(v) < 10**30 else f"<{len(str(abs(v)))}-digit integer>"
+        if abs(v) < 10**30:
+            s = str(v)
+        else:  # str() refuses more than 4300 digits (a TOML hex literal can have them)
+            digits = len(str(abs(v))) if abs(v) < 10**4000 else math.floor(math.log10(abs(v))) + 1
+            s = f"<{digits}-digit integer>"
     elif isinstance(v, (list, tuple)):
         s = "[" + ", ".join(_show(c, 20) for c in v[:8]) + (", ..." if len(v) > 8 else "") + "]"
     elif isinstance(v, Mapping):
@@ -482,6 +486,8 @@ def _convert(v: Any, k: _Key, src: str, where: str) -> Any:
         raise MissionError(src, where, f"expected a boolean (true or false), {_found(v)}")
     if kind == "int":
         if isinstance(v, int) and not isinstance(v, bool):
+            if not -(2**63) <= v < 2**63:  # TOML integers are 64-bit; tomllib reads any size
+                raise MissionError(src, where, f"expected an integer in 64-bit range, {_found(v)}")
             return v
         hint = ""
         if isinstance(v, float) and v.is_integer():
@@ -529,7 +535,7 @@ def _check_unknown(t: Mapping[Any, Any], spec: _Table, src: str, prefix: str) ->
     allowed = spec.allowed
     for name in t:
         if name not in allowed:
-            where = f"{prefix}{name}"
+            where = f"{prefix}{name}" if name != "" else f'{prefix}""'  # an empty key would vanish from the text
             what = "table" if isinstance(t[name], Mapping) or (prefix == "" and isinstance(t[name], list)) else "key"
             known = ", ".join(allowed)
             hint = _suggest(name, allowed)
@@ -685,7 +691,7 @@ def _parse_override_value(text: str) -> Any:
     """A TOML value (``5``, ``1e-3``, ``true``, ``[1, 2, 3]``, ``"s"``), else the bare string."""
     try:
         parsed = tomllib.loads("v = " + text)
-    except tomllib.TOMLDecodeError:
+    except (ValueError, RecursionError):  # TOMLDecodeError, int()'s digit limit, deep nesting
         return text
     if set(parsed) != {"v"}:
         return text
@@ -754,7 +760,7 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str] | str, sou
         overrides = (overrides,)
     for ov in overrides:
         if not isinstance(ov, str) or "=" not in ov:
-            raise MissionError(src, str(ov), "override: expected dotted.key=value (like controller.Hp=20)")
+            raise MissionError(src, str(ov), f"override {ov!r}: expected dotted.key=value (like controller.Hp=20)")
         key, _, text = ov.partition("=")
         key = key.strip()
         path = _override_path(key, src, ov)
@@ -853,6 +859,10 @@ def load_mission(path: str | os.PathLike[str], overrides: Sequence[str] = ()) ->
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise MissionError(src, "", _syntax_message(e, text)) from None
+    except RecursionError:
+        raise MissionError(src, "", "TOML nested too deeply") from None
+    except ValueError as e:  # tomllib lets int()'s limit through: an integer of more than 4300 digits
+        raise MissionError(src, "", f"TOML value out of range: {str(e).split(';')[0]}") from None
     return parse_mission(data, src, overrides)
 
 

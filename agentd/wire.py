@@ -463,6 +463,20 @@ class StatusMsg(_Msg):
         _set(self, "alive", tuple(al))
 
 
+_MAX_MISSION_DEPTH = 32  #: nesting of ConfigMsg.mission (a mission_to_dict is 4 deep)
+
+
+def _deeper_than(obj: Any, limit: int) -> bool:
+    stack = [(obj, 0)]
+    while stack:
+        x, depth = stack.pop()
+        if isinstance(x, (Mapping, list, tuple)):
+            if depth >= limit:
+                return True
+            stack.extend((c, depth + 1) for c in (x.values() if isinstance(x, Mapping) else x))
+    return False
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class ConfigMsg(_Msg):
     """What a daemon flies, published at start and every few seconds
@@ -486,6 +500,8 @@ class ConfigMsg(_Msg):
         m = self.mission
         if not isinstance(m, Mapping) or not m or not all(isinstance(k, str) for k in m):
             raise WireError("bad_field", "mission: expected a non-empty map with string keys", "mission")
+        if _deeper_than(m, _MAX_MISSION_DEPTH):  # else deepcopy's recursion decides, by the caller's stack
+            raise WireError("bad_field", f"mission: nested deeper than {_MAX_MISSION_DEPTH} levels", "mission")
         _set(self, "mission", types.MappingProxyType(copy.deepcopy(dict(m))))  # the caller's dict may change later
 
 
@@ -589,8 +605,45 @@ def _unpack(payload: Any) -> Any:
         return msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False, use_list=True, **_UNPACK_LIMITS)
     except Exception as e:  # msgpack raises ValueError subclasses, TypeError, UnicodeDecodeError, ...
         if "exceeds max" in str(e):
-            raise WireError("too_large", str(e)[:80]) from None
+            raise _over_limit(bytes(payload), e) from None
         raise WireError("not_msgpack", f"{type(e).__name__}: {str(e)[:80]}") from None
+
+
+def _over(obj: Any) -> bool:
+    """Whether ``obj`` holds what the unpack limits refuse: bin, ext, a too long array or map."""
+    stack = [obj]
+    while stack:
+        x = stack.pop()
+        if isinstance(x, (bytes, msgpack.ExtType, msgpack.Timestamp)):
+            return True
+        if isinstance(x, list):
+            if len(x) > MAX_PREDICTED_LEN:
+                return True
+            stack.extend(x)
+        elif isinstance(x, dict):
+            if len(x) > MAX_AGENTS:
+                return True
+            stack.extend(x)
+            stack.extend(x.values())
+    return False
+
+
+def _over_limit(payload: bytes, err: Exception) -> WireError:
+    """The error of a payload that trips an unpack limit, naming the top-level key that holds
+    the oversized value (unpacked once more without the limits; the payload size bounds it),
+    or not_msgpack when the payload is no complete msgpack anyway (a length header that
+    promises more than there is)."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
+    except Exception as e:
+        return WireError("not_msgpack", f"{type(e).__name__}: {str(e)[:80]}")
+    where = "top level"
+    if isinstance(obj, dict) and len(obj) <= MAX_AGENTS:
+        for k, v in obj.items():
+            if _over(k) or _over(v):
+                where = k[:40] if isinstance(k, str) else f"map key {k!r:.40}"
+                break
+    return WireError("too_large", f"{where}: {str(err)[:80]}")
 
 
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:
@@ -616,7 +669,7 @@ def decode(payload: bytes, expected_type: str, key_sender: str | None = None) ->
     known = {key for _, key in spec} | {"type"}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise WireError("unknown_field", ", ".join(k[:40] for k in unknown[:5]))
+        raise WireError("unknown_field", ", ".join(k[:40] or '""' for k in unknown[:5]))
     missing = [key for _, key in spec if key not in d]
     if missing:
         raise WireError("missing_field", ", ".join(missing))

@@ -112,6 +112,8 @@ def finite_velocity(who: str, velocity_world_m_s: Any, yaw_rate_rad_s: Any = 0.0
 #: driver whose library is missing does not stop the others from working.
 DRIVERS: dict[str, str] = {
     "kinematic": "drivers.kinematic:KinematicDriver",
+    "dynamic": "drivers.dynamic:DynamicDriver",
+    "rotorpy": "drivers.rotorpy_driver:RotorpyDriver",
     "mavlink": "drivers.mavlink:MavlinkDriver",
     "mavsdk": "drivers.mavsdk_driver:MavsdkDriver",
     "bebop": "drivers.bebop:BebopDriver",

@@ -115,6 +115,8 @@ def unpack_datagram(data: bytes) -> tuple[list[Frame], list[str]]:
     """
     frames: list[Frame] = []
     errors: list[str] = []
+    if not isinstance(data, (bytes, bytearray, memoryview)):  # bytes(7) would be 7 zero bytes, bytes([..]) a datagram
+        return frames, [f"not bytes: {type(data).__name__}"]
     try:
         buf = bytes(data)
     except Exception as e:  # noqa: BLE001 - the contract is "never raises"
@@ -405,6 +407,8 @@ def parse_handshake_reply(data: bytes) -> dict:
         reply = json.loads(text)
     except (UnicodeDecodeError, ValueError, TypeError) as e:
         raise ProtoError(f"handshake reply is not JSON: {e}") from None
+    except RecursionError:  # json.loads of "[[[[..." recurses once per level
+        raise ProtoError("handshake reply is not JSON: nested too deeply") from None
     if not isinstance(reply, dict):
         raise ProtoError(f"handshake reply is not a JSON object but {type(reply).__name__}")
     status = reply.get("status")

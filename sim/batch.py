@@ -20,7 +20,7 @@ from agentd.control.mpc import AgentController, uncontrolled_result
 from agentd.control.types import NeighborInfo, SolveStatus
 from agentd.mission import Mission
 
-from .kinematic import KinematicPlant
+from .plant import PlantSpec, make_plant
 from .result import TrialResult, formation_errors
 
 
@@ -57,11 +57,13 @@ def run_trial(
     *,
     settle_steps: int = 0,
     tau_s: float = 0.0,
+    plant: PlantSpec | None = None,
     on_step: Callable[[int, float], None] | None = None,
 ) -> TrialResult:
     """Fly the mission once. Stops ``settle_steps`` after the formation is first reached,
     or after ``mission.sim.max_steps`` steps. ``on_step(k, formation_error_m)`` is called
-    after every step (for a progress bar)."""
+    after every step (for a progress bar). ``plant`` picks what the agents fly (default:
+    the kinematic point model with ``tau_s``); the controllers see only positions."""
     rng = np.random.default_rng(seed)
     agents = mission.agents
     n = len(agents)
@@ -70,13 +72,15 @@ def run_trial(
     listens = [tuple(index[j] for j in a.listens_to) for a in agents]
     offsets = np.array([a.offset_m for a in agents], float)
     controllers = build_controllers(mission)
-    plants = [KinematicPlant.at(a.start_m, tau_s) for a in agents]
+    spec = plant if plant is not None else PlantSpec(kind="kinematic", tau_s=tau_s)
+    plants = [make_plant(spec, a.start_m) for a in agents]
     distributed = c.architecture == "distributed"
     sigma = mission.sim.neighbor_noise_std_m
     tol = mission.sim.formation_tolerance_m
 
     K = mission.sim.max_steps
     pos = np.zeros((K + 1, n, 3))
+    vel = np.zeros((K + 1, n, 3))
     cmd = np.zeros((K, n, 3))
     fallbacks = np.zeros((K, n), bool)
     slack = np.zeros((K, n), bool)
@@ -126,6 +130,7 @@ def run_trial(
         for i in range(n):
             plants[i].step(cmd[k, i], c.T)
             pos[k + 1, i] = plants[i].position_m
+            vel[k + 1, i] = plants[i].velocity_m_s
         inbox, ages = outbox, 1
         k += 1
         err = formation_errors(pos[k : k + 1], offsets)[0]
@@ -142,6 +147,8 @@ def run_trial(
         T_s=c.T,
         positions_m=pos[: steps + 1],
         commands_m_s=cmd[:steps],
+        velocities_m_s=vel[: steps + 1],
+        plant=spec.kind,
         offsets_m=offsets,
         listens_to=tuple(listens),
         controlled=tuple(a.controlled for a in agents),

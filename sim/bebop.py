@@ -49,6 +49,9 @@ Flight, tilt-commanded as a real Bebop (not a velocity loop):
   ``yaw pct/100 * max rotation speed`` (+ = clockwise, so ENU yaw decreases); vertical
   speed follows ``gaz pct/100 * max vertical speed`` to first order with
   :data:`VERTICAL_TAU_S`. The floor stops a descent (it does not land by itself).
+  With ``plant="dynamic"`` the same targets (tilt, yaw rate, vertical speed) go to the
+  12-state quadrotor of :mod:`sim.dynamic` (bebop2 parameters, ``drag_1_s`` as its linear
+  drag) under a PD attitude loop, as the Bebop's own autopilot would fly them.
   'flying' while a command is non-zero or it moves faster than
   :data:`MOVING_SPEED_M_S`, else 'hovering'.
 - **No watchdog**: without PCMDs it keeps flying the last one, as the Bebop does; the
@@ -146,10 +149,14 @@ class BebopEmulatorSettings:
     handshake_garbage: bool = False  #: reply bytes that are not JSON
     ping_period_s: float = 0.5  #: pings on buffer 0 this often (s)
     link_timeout_s: float = 5.0  #: nothing received this long in the air: hover (s)
+    plant: str = "tilt"  #: "tilt" (first-order tilt, g tan(tilt), drag) or "dynamic" (the 12-state bebop2 of sim.dynamic with its own attitude loop)
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> InvalidEmulatorSettings:
             return InvalidEmulatorSettings(f"{name}: must be {what}; got {getattr(self, name)!r}")
+
+        if self.plant not in ("tilt", "dynamic"):
+            raise bad("plant", '"tilt" or "dynamic"')
 
         if not isinstance(self.host, str) or not self.host:
             raise bad("host", "a host name or address")
@@ -239,6 +246,12 @@ class BebopEmulator:
         self._settings = dict(_DEFAULTS)
         self._cmd = (0, 0, 0, 0, 0)  # flag, roll, pitch, yaw, gaz of the last PCMD (kept: no watchdog)
         self._last_pcmd: dict | None = None
+        self._dyn = None
+        if s.plant == "dynamic":
+            from sim.dynamic import DynamicPlant, vehicle_params
+
+            self._dyn = DynamicPlant.at(self._pos, vehicle_params("bebop2", linear_drag_1_s=s.drag_1_s),
+                                        yaw_rad=self._yaw_enu, ground_z_m=self._ground_z_m)
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> BebopEmulator:
@@ -607,6 +620,14 @@ class BebopEmulator:
         ]
         return b"".join(self._frame(bp.DATA, bp.BUF_D2C_NAV, bp.encode_command(n, *a)) for n, a in parts)
 
+    def _step_dynamic(self, roll_t: float, pitch_t: float, yaw_rate_cw: float, vz_t: float, dt: float) -> None:
+        """One step of the 12-state plant under its attitude loop (lock held)."""
+        d = self._dyn
+        d.step_attitude(roll_t, pitch_t, -yaw_rate_cw, vz_t, dt)  # + yaw = clockwise on the wire
+        self._pos, self._vel = d.position_m, d.velocity_m_s
+        self._roll, self._pitch_fwd, yaw = d.attitude_rad
+        self._yaw_enu = wrap_pi(yaw)
+
     def _step(self, now: float, dt: float) -> None:
         """Link check, flight-state machine, one integration step (lock held)."""
         s = self.settings
@@ -637,20 +658,23 @@ class BebopEmulator:
         else:  # taking off / landing: level, no yaw, the climb or descent of the manoeuvre
             roll_t = pitch_t = yaw_rate = 0.0
             vz_t = s.takeoff_altitude_m / TAKEOFF_DURATION_S if st == "takingoff" else -LANDING_SPEED_M_S
-        k = 1.0 - math.exp(-dt / s.tilt_tau_s) if s.tilt_tau_s > 0 else 1.0
-        self._roll += (roll_t - self._roll) * k
-        self._pitch_fwd += (pitch_t - self._pitch_fwd) * k
-        # body accelerations (forward, right) -> world ENU by the heading
-        fwd, right = GRAVITY_M_S2 * math.tan(self._pitch_fwd), GRAVITY_M_S2 * math.tan(self._roll)
-        c, sn = math.cos(self._yaw_enu), math.sin(self._yaw_enu)
-        ax = fwd * c + right * sn - s.drag_1_s * self._vel[0]
-        ay = fwd * sn - right * c - s.drag_1_s * self._vel[1]
-        self._vel[0] += ax * dt
-        self._vel[1] += ay * dt
-        kz = 1.0 - math.exp(-dt / VERTICAL_TAU_S)
-        self._vel[2] += (vz_t - self._vel[2]) * kz
-        self._pos += self._vel * dt
-        self._yaw_enu = wrap_pi(self._yaw_enu - yaw_rate * dt)  # + yaw = clockwise
+        if self._dyn is not None:
+            self._step_dynamic(roll_t, pitch_t, yaw_rate, vz_t, dt)
+        else:
+            k = 1.0 - math.exp(-dt / s.tilt_tau_s) if s.tilt_tau_s > 0 else 1.0
+            self._roll += (roll_t - self._roll) * k
+            self._pitch_fwd += (pitch_t - self._pitch_fwd) * k
+            # body accelerations (forward, right) -> world ENU by the heading
+            fwd, right = GRAVITY_M_S2 * math.tan(self._pitch_fwd), GRAVITY_M_S2 * math.tan(self._roll)
+            c, sn = math.cos(self._yaw_enu), math.sin(self._yaw_enu)
+            ax = fwd * c + right * sn - s.drag_1_s * self._vel[0]
+            ay = fwd * sn - right * c - s.drag_1_s * self._vel[1]
+            self._vel[0] += ax * dt
+            self._vel[1] += ay * dt
+            kz = 1.0 - math.exp(-dt / VERTICAL_TAU_S)
+            self._vel[2] += (vz_t - self._vel[2]) * kz
+            self._pos += self._vel * dt
+            self._yaw_enu = wrap_pi(self._yaw_enu - yaw_rate * dt)  # + yaw = clockwise
         if st == "takingoff" and self._pos[2] >= ground + s.takeoff_altitude_m:
             self._pos[2], self._vel[2] = ground + s.takeoff_altitude_m, 0.0
             self._set_state("hovering", now)
@@ -662,6 +686,8 @@ class BebopEmulator:
             self._set_state("landed", now)
         elif self._pos[2] < ground:  # the floor: a descent stops there, it does not land
             self._pos[2], self._vel[2] = ground, max(0.0, self._vel[2])
+        if self._dyn is not None:  # the floor and the take-off height above are the emulator's
+            self._dyn.position_m, self._dyn.velocity_m_s = self._pos, self._vel
         if st in ("hovering", "flying"):
             commanding = bool(flag and (roll_pct or pitch_pct)) or bool(yaw_pct or gaz_pct)
             moving = commanding or float(np.linalg.norm(self._vel)) > MOVING_SPEED_M_S

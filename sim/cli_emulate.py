@@ -68,7 +68,8 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
         kw["velocity_tau_s"] = args.tau
     try:
         settings = EmulatorSettings(sysid=args.sysid, compid=args.compid, port=args.port, host=args.host,
-                                    start_enu_m=start, deny_arm=args.deny_arm, deny_offboard=args.deny_offboard, **kw)
+                                    start_enu_m=start, deny_arm=args.deny_arm, deny_offboard=args.deny_offboard,
+                                    plant=args.plant, vehicle=args.vehicle, **kw)
     except EmulatorError as e:  # name the flag, not the settings field
         field, _, why = str(e).partition(": ")
         raise UsageError(f"{_FLAGS.get(field, field)}: {why}") from None
@@ -131,7 +132,7 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
             kw[field] = value
     try:
         settings = BebopEmulatorSettings(host=args.host, discovery_port=args.port, start_enu_m=start,
-                                         start_yaw_enu_rad=args.yaw, **kw)
+                                         start_yaw_enu_rad=args.yaw, plant=args.plant, **kw)
     except EmulatorError as e:
         field, _, why = str(e).partition(": ")
         flags = {"takeoff_altitude_m": "--takeoff-altitude", "link_timeout_s": "--link-timeout",
@@ -209,6 +210,11 @@ def add_parsers(sub) -> None:
                    help="telemetry rates in Hz: LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE, HEARTBEAT (default 50,50,5,1)")
     p.add_argument("--tau", type=float, default=None, metavar="S",
                    help="time constant of the plant's first-order velocity response in seconds (default 0.15)")
+    p.add_argument("--plant", choices=("kinematic", "dynamic"), default="kinematic",
+                   help="kinematic: a first-order velocity response (--tau); dynamic: the 12-state quadrotor with its "
+                        "feedback-linearising velocity controller (default kinematic)")
+    p.add_argument("--vehicle", choices=("generic_1kg", "bebop2"), default="generic_1kg",
+                   help="--plant dynamic: the parameter set (default generic_1kg)")
     p.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     p.set_defaults(func=cmd_emulate_px4)
@@ -225,6 +231,9 @@ def add_parsers(sub) -> None:
     b.add_argument("--fleet", default=None, help="publish the true pose as mocap on dmpc/FLEET/mocap/ID (with --id, --connect)")
     b.add_argument("--id", default=None, help="the agent id of the mocap pose")
     b.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    b.add_argument("--plant", choices=("tilt", "dynamic"), default="tilt",
+                   help="tilt: first-order tilt, g tan(tilt) and drag; dynamic: the 12-state bebop2 quadrotor under "
+                        "an attitude loop (default tilt)")
     b.add_argument("--ready-file", default=None, help="write this file (JSON) once the drone is up")
     b.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     b.set_defaults(func=cmd_emulate_bebop)

@@ -24,8 +24,9 @@ class KinematicPlant:
     def at(cls, position_m, tau_s: float = 0.0) -> "KinematicPlant":
         return cls(np.asarray(position_m, float).copy(), np.zeros(3), tau_s)
 
-    def step(self, command_m_s: np.ndarray, dt_s: float) -> None:
-        """Advance by dt_s with the velocity command held constant."""
+    def step(self, command_m_s: np.ndarray, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
+        """Advance by dt_s with the velocity command held constant (a point has no
+        heading: the yaw rate is ignored)."""
         u = np.asarray(command_m_s, float)
         if self.tau_s <= 0:
             self.position_m = self.position_m + dt_s * u

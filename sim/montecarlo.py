@@ -11,14 +11,16 @@ from collections.abc import Sequence
 from agentd.mission import Mission
 
 from .batch import run_trial, trial_summary
+from .plant import PlantSpec
 
 
-def _one(args: tuple[Mission, int]) -> dict:
-    mission, seed = args
-    return trial_summary(run_trial(mission, seed), seed)
+def _one(args: tuple[Mission, int, PlantSpec | None]) -> dict:
+    mission, seed, plant = args
+    return trial_summary(run_trial(mission, seed, plant=plant), seed)
 
 
-def run_trials(mission: Mission, trials: int, seed: int, jobs: int | None = None, *, progress: bool = True) -> list[dict]:
+def run_trials(mission: Mission, trials: int, seed: int, jobs: int | None = None, *, progress: bool = True,
+               plant: PlantSpec | None = None) -> list[dict]:
     """Run ``trials`` seeded trials (seeds seed, seed+1, ...) on ``jobs`` processes.
 
     Returns one summary dict per trial, in seed order. A progress bar goes to stderr.
@@ -26,7 +28,7 @@ def run_trials(mission: Mission, trials: int, seed: int, jobs: int | None = None
     from tqdm import tqdm
 
     jobs = max(1, min(jobs or os.cpu_count() or 1, trials))
-    work = [(mission, seed + t) for t in range(trials)]
+    work = [(mission, seed + t, plant) for t in range(trials)]
     bar = tqdm(total=trials, desc=mission.name, unit="trial", file=sys.stderr, disable=not progress, leave=False)
     out: list[dict] = []
     try:

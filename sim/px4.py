@@ -20,8 +20,9 @@ last sender, i.e. this socket. As PX4 does:
 Left out: RC, GPS, global position and home (NAV_TAKEOFF's param7 is metres above the
 power-on ground: home AMSL is 0 here), missions, parameters, pre-flight auto-disarm
 (COM_DISARM_PRFLT), link-loss failsafes, battery, position/attitude setpoints, signing.
-The plant (:class:`Plant`, default :class:`sim.kinematic.KinematicPlant`) lives in
-world ENU; NED (origin ``start_enu_m``, on the ground) exists only at the MAVLink edge.
+The plant (:class:`Plant`, default :class:`sim.kinematic.KinematicPlant`; with
+``plant="dynamic"`` the 12-state quadrotor of :mod:`sim.dynamic`, whose true roll and
+pitch are then reported in ATTITUDE) lives in world ENU; NED (origin ``start_enu_m``, on the ground) exists only at the MAVLink edge.
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from drivers.frames import enu_to_ned, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu  # noqa: E402
 from sim.kinematic import KinematicPlant  # noqa: E402
+from sim.plant import Plant  # noqa: E402  (what the emulator flies; it writes position/velocity back to keep it above the ground)
 
 __all__ = ["EmulatorError", "EmulatorSettings", "InvalidEmulatorSettings", "Plant", "PX4Emulator",
            "MODE_HOLD", "MODE_LAND", "MODE_OFFBOARD", "MODE_TAKEOFF", "VELOCITY_TYPE_MASKS"]
@@ -83,15 +84,6 @@ class InvalidEmulatorSettings(EmulatorError, ValueError):
     """A field of :class:`EmulatorSettings` is out of range."""
 
 
-class Plant(Protocol):
-    """What the emulator flies: a point following a velocity command in world ENU.
-    The emulator writes ``position_m``/``velocity_m_s`` back to keep it above the ground."""
-
-    position_m: np.ndarray  #: (3,) world ENU (m)
-    velocity_m_s: np.ndarray  #: (3,) world ENU (m/s)
-
-    def step(self, command_m_s: np.ndarray, dt_s: float) -> None: ...
-
 
 @dataclass(frozen=True)
 class EmulatorSettings:
@@ -118,10 +110,19 @@ class EmulatorSettings:
     takeoff_speed_m_s: float = 1.5  #: climb speed of TAKEOFF (MPC_TKO_SPEED, m/s)
     land_disarm_delay_s: float = 2.0  #: COM_DISARM_LAND: disarm this long after a touchdown (s)
     max_yaw_rate_rad_s: float = math.radians(200.0)  #: yaw rate limit (MC_YAWRATE_MAX, rad/s)
+    plant: str = "kinematic"  #: "kinematic" (first-order, velocity_tau_s) or "dynamic" (12-state quadrotor, sim.dynamic)
+    vehicle: str = "generic_1kg"  #: parameter set of the dynamic plant (sim.quadrotor.VEHICLES)
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> InvalidEmulatorSettings:
             return InvalidEmulatorSettings(f"{name}: must be {what}; got {getattr(self, name)!r}")
+
+        if self.plant not in ("kinematic", "dynamic"):
+            raise bad("plant", '"kinematic" or "dynamic"')
+        from sim.quadrotor import VEHICLES
+
+        if self.vehicle not in VEHICLES:
+            raise bad("vehicle", "one of " + ", ".join(sorted(VEHICLES)))
 
         for name, hi in (("sysid", 255), ("compid", 255), ("port", 65535)):
             v = getattr(self, name)
@@ -182,6 +183,10 @@ class PX4Emulator:
 
     def __init__(self, settings: EmulatorSettings, *, plant: Plant | None = None):
         self.settings = s = settings
+        if plant is None and s.plant == "dynamic":
+            from sim.dynamic import DynamicPlant
+
+            plant = DynamicPlant.at(s.start_enu_m, s.vehicle, yaw_rad=s.start_yaw_enu_rad, ground_z_m=s.start_enu_m[2])
         self._plant: Plant = plant if plant is not None else KinematicPlant.at(s.start_enu_m, tau_s=s.velocity_tau_s)
         self._origin_enu_m = np.asarray(s.start_enu_m, float)
         self._ground_z_m = float(s.start_enu_m[2])
@@ -599,7 +604,7 @@ class PX4Emulator:
             if grounded:  # no sliding or turning on the ground: only climbing moves it
                 cmd[:2], rate = 0.0, 0.0
             xy = np.asarray(self._plant.position_m, float)[:2].copy()
-            self._plant.step(cmd, dt)
+            self._plant.step(cmd, dt, -rate)  # the plant's yaw rate is ENU (counter-clockwise)
             pos = np.asarray(self._plant.position_m, float).copy()
             vel = np.asarray(self._plant.velocity_m_s, float).copy()
             if grounded:
@@ -628,5 +633,8 @@ class PX4Emulator:
         fwd, right = c * a_ned[0] + sn * a_ned[1], -sn * a_ned[0] + c * a_ned[1]
         roll = _clamp(math.atan2(right, GRAVITY_M_S2), MAX_TILT_RAD)
         pitch = _clamp(-math.atan2(fwd, GRAVITY_M_S2), MAX_TILT_RAD)
+        attitude = getattr(self._plant, "attitude_rad", None)
+        if attitude is not None:  # a plant with attitude (FLU roll, pitch + = nose down): report it, in FRD
+            roll, pitch = float(attitude[0]), -float(attitude[1])
         r0, p0 = self._roll_pitch_rad
         self._roll_pitch_rad, self._roll_pitch_rate_rad_s = (roll, pitch), ((roll - r0) / dt, (pitch - p0) / dt)

@@ -73,6 +73,8 @@ class TrialResult:
     slack_active: np.ndarray  #: (K, N) bool, some safety row needed its slack
     tick_time_s: np.ndarray  #: (K, N) controller time per tick (assemble + solve)
     solve_time_s: np.ndarray  #: (K, N) OSQP's own run time
+    velocities_m_s: np.ndarray | None = None  #: (K+1, N, 3) true velocities, world ENU
+    plant: str = "kinematic"  #: what the agents flew (sim.plant.PLANTS)
 
     @property
     def steps(self) -> int:

@@ -114,8 +114,10 @@ def test_set_pose_drops_bad_poses():
 
 
 # ------------------------------------------------------------------ against the emulator
-def test_start_hovers_at_the_mission_altitude_and_tracks_east_and_north(rig_factory):
-    r = rig_factory(start=(1.0, 2.0, 0.0), yaw=0.7, mission_z=1.4)
+@pytest.mark.parametrize("plant", ["tilt", "dynamic"])
+def test_start_hovers_at_the_mission_altitude_and_tracks_east_and_north(rig_factory, plant):
+    """Against both emulator plants: the simple tilt model and the 12-state quadrotor."""
+    r = rig_factory(start=(1.0, 2.0, 0.0), yaw=0.7, mission_z=1.4, plant=plant)
     t0 = time.monotonic()
     r.drv.start()
     print(f"\nstart took {time.monotonic() - t0:.2f} s")

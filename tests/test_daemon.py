@@ -227,7 +227,7 @@ def test_run_with_a_bad_machine_file_names_the_file_and_key(tmp_path):
 
 def test_launch_rejects_an_unknown_driver_and_cmd_without_offsets():
     r = _agentd("launch", str(MISSIONS / "formation-4-post.toml"), "--driver", "warp")
-    assert r.returncode == 2 and "known drivers: bebop, kinematic, mavlink, mavsdk" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "known drivers: bebop, dynamic, kinematic, mavlink, mavsdk, rotorpy" in r.stderr and "Traceback" not in r.stderr
     r = _agentd("cmd", "--fleet", "f", "formation")
     assert r.returncode == 2 and "offsets file" in r.stderr
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import pickle
@@ -793,8 +795,9 @@ def test_readme_example_loads_and_shows_the_defaults(fleet):
     assert cfg.zenoh == ZenohSettings(listen=("tcp/127.0.0.1:7451",))
     assert cfg.driver_settings["kinematic"] == KinematicDriverSettings(start_m=(0.0, 0.0, 1.0))
     for name, cls in DRIVER_SETTINGS.items():  # every other driver's table shows its defaults
-        if name != "kinematic":
-            assert cfg.driver_settings[name] == cls(), name
+        if name != "kinematic":  # (a simulated plant's start_m defaults to the mission's: the example shows one)
+            want = cls() if not hasattr(cls(), "start_m") else dataclasses.replace(cls(), start_m=(0.0, 0.0, 1.0))
+            assert cfg.driver_settings[name] == want, name
     assert cfg.daemon == DaemonSettings() and cfg.log == LogSettings()
     assert sorted(_leaves(tomllib.loads(text))) == sorted(known_machine_keys())  # every key is shown
 

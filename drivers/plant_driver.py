@@ -1,0 +1,189 @@
+"""The common part of the simulated-plant drivers (``kinematic``, ``dynamic``,
+``rotorpy``): a plant flown inside the daemon on wall-clock time.
+
+The plant is advanced to the present on every call with the last command held, using
+the wall-clock time elapsed since the previous call: the trajectory is what a vehicle
+following the commands would fly, however the ticks are spaced. No thread is needed for
+the dynamics. A subclass says which plant (:meth:`PlantDriver._new_plant`) and may
+replace the landing (:meth:`PlantDriver._land`).
+
+With ``state_file`` set, the position is saved there (atomically, at about 10 Hz, on the
+driver's own thread) and a new driver resumes from it: a daemon that crashes and is
+restarted finds its vehicle where it left it, as a real one would be.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+
+import numpy as np
+
+from typing import Any
+
+from .base import Driver, DriverError, VehicleState, finite_velocity
+
+__all__ = ["GROUND_Z_M", "LAND_SPEED_M_S", "PlantDriver"]
+
+LAND_SPEED_M_S = 0.5  #: descent speed of land()
+GROUND_Z_M = 0.0
+LANDED_HEIGHT_M = 0.02  #: a landing plant this close to the ground has landed
+
+
+class PlantDriver(Driver):
+    """A simulated plant inside the daemon. Settings need ``start_m``,
+    ``command_timeout_s`` and may have ``state_file``."""
+
+    def __init__(self, settings: Any, start_m, *, clock=time.time):
+        self.settings = settings
+        self._log = logging.getLogger(f"agentd.driver.{self.name}")
+        self._clock = clock
+        start = np.asarray(settings.start_m if settings.start_m is not None else start_m, float)
+        self._plant = self._new_plant(start)
+        self._yaw_rate = 0.0
+        self._command = np.zeros(3)
+        self._command_t: float | None = None  # wall time of the last send_velocity
+        self.timeouts = 0  #: commands that expired (the plant braked)
+        self._landing = False
+        self._landed = False
+        self._lock = threading.Lock()
+        self._t = None  # wall time the plant is at
+        self._stop = threading.Event()
+        self._saver: threading.Thread | None = None
+        self._closed = False
+
+    def _new_plant(self, start_m: np.ndarray):
+        """The plant, at rest (hovering) at ``start_m``: ``position_m``, ``velocity_m_s``
+        and ``step(command_m_s, dt_s, yaw_rate_rad_s)``; ``yaw_rad`` if it has a heading."""
+        raise NotImplementedError
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        path = getattr(self.settings, "state_file", "")
+        if path:
+            resumed = self._resume(path)
+            if resumed is not None:
+                self._plant = self._new_plant(resumed)
+                self._log.info("resumed at %s from %s", np.round(resumed, 3).tolist(), path)
+            self._save(path)
+            self._saver = threading.Thread(target=self._save_loop, args=(path,), name="kinematic-state", daemon=True)
+            self._saver.start()
+        self._t = self._clock()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._saver is not None:
+            self._saver.join(timeout=2.0)
+        if getattr(self.settings, "state_file", ""):
+            self._save(self.settings.state_file)
+
+    # ----------------------------------------------------------------- commands
+    def state(self) -> VehicleState:
+        with self._lock:
+            now = self._advance()
+            p = self._plant.position_m.copy()
+            v = self._plant.velocity_m_s.copy()
+            yaw = float(getattr(self._plant, "yaw_rad", 0.0))
+            landed = self._landed
+        return VehicleState(p, v, yaw, now, True, not landed, "landed" if landed else "")
+
+    def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
+        u, r = finite_velocity(self.name, velocity_world_m_s, yaw_rate_rad_s)
+        with self._lock:
+            self._advance()
+            if self._landing or self._landed:
+                return  # landed stays landed; start() again to fly
+            self._command = u.copy()
+            self._yaw_rate = r
+            self._command_t = self._t
+
+    def hold(self) -> None:
+        with self._lock:
+            self._advance()
+            if not (self._landing or self._landed):
+                self._command = np.zeros(3)
+                self._yaw_rate = 0.0
+
+    def land(self) -> None:
+        with self._lock:
+            self._advance()
+            if not self._landed:
+                self._landing = True
+                self._command = np.array([0.0, 0.0, -LAND_SPEED_M_S])
+                self._yaw_rate = 0.0
+
+    # ----------------------------------------------------------------- internals
+    def _advance(self) -> float:
+        now = self._clock()
+        if self._t is None:
+            raise DriverError("kinematic: start() was not called")
+        dt = now - self._t
+        if dt > 0:
+            if self._landing:
+                if self._land(dt):
+                    self._command = np.zeros(3)
+                    self._landing, self._landed = False, True
+            elif not self._landed:
+                self._fly(dt, now)
+            self._t = now
+        return now
+
+    def _land(self, dt: float) -> bool:
+        """Descend for ``dt`` at LAND_SPEED_M_S; True once on the ground."""
+        self._plant.step(self._command, dt, 0.0)
+        return float(self._plant.position_m[2]) <= GROUND_Z_M + LANDED_HEIGHT_M
+
+    def _fly(self, dt: float, now: float) -> None:
+        """Advance by dt with the command held until it expires, then zero (the watchdog)."""
+        timeout = self.settings.command_timeout_s
+        if timeout > 0 and self._command_t is not None and np.any(self._command):
+            expires = self._command_t + timeout
+            if now > expires:
+                held = max(0.0, expires - self._t)
+                if held > 0:
+                    self._plant.step(self._command, held, self._yaw_rate)
+                self._plant.step(np.zeros(3), dt - held, 0.0)
+                self._command = np.zeros(3)
+                self._yaw_rate = 0.0
+                self.timeouts += 1
+                self._log.warning("no velocity command for %.2f s: braking", timeout)
+                return
+        self._plant.step(self._command, dt, self._yaw_rate)
+
+    def _position(self) -> list[float]:
+        with self._lock:
+            return self._plant.position_m.tolist()
+
+    def _save(self, path: str) -> None:
+        tmp = f"{path}.tmp"
+        try:
+            with open(tmp, "w") as f:
+                json.dump({"position_m": self._position()}, f)
+            os.replace(tmp, path)
+        except OSError as e:
+            self._log.warning("cannot save the plant state to %s: %s", path, e.strerror or e)
+
+    def _save_loop(self, path: str) -> None:
+        while not self._stop.wait(0.1):
+            self._save(path)
+
+    def _resume(self, path: str):
+        try:
+            with open(path) as f:
+                data = json.load(f)
+            p = data["position_m"]
+            if isinstance(p, list) and len(p) == 3 and all(isinstance(c, (int, float)) and math.isfinite(c) for c in p):
+                return np.array(p, float)
+            self._log.warning("%s: position_m is not 3 finite numbers; starting at the start position", path)
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self._log.warning("%s: unreadable plant state (%s); starting at the start position", path, e)
+        return None

@@ -1,0 +1,59 @@
+"""The plants a simulated agent can fly, chosen by name, behind one small contract.
+
+``kinematic``: the thesis's point model (optionally with a first-order velocity lag);
+``dynamic``: the 12-state quadrotor with its feedback-linearising controller (chapter
+2.1-2.2); ``rotorpy``: the rotorpy simulator's multirotor in its velocity abstraction,
+an independent physics model (the optional extra ``[rotorpy]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from agentd.control.errors import InvalidSettings
+
+__all__ = ["PLANTS", "Plant", "PlantSpec", "make_plant"]
+
+PLANTS = ("kinematic", "dynamic", "rotorpy")
+
+
+class Plant(Protocol):
+    """What an agent flies: world ENU, SI units."""
+
+    position_m: np.ndarray  #: (3,)
+    velocity_m_s: np.ndarray  #: (3,)
+
+    def step(self, command_m_s: np.ndarray, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
+        """Advance by ``dt_s`` with the world-ENU velocity command (and yaw rate) held."""
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """Which plant, and its settings."""
+
+    kind: str = "kinematic"  #: one of PLANTS
+    tau_s: float = 0.0  #: kinematic: velocity time constant (s)
+    vehicle: str = "generic_1kg"  #: dynamic: parameter set of sim.quadrotor.VEHICLES
+    rate_hz: float = 1000.0  #: dynamic: internal rate (Hz); rotorpy: its step rate
+
+    def __post_init__(self) -> None:
+        if self.kind not in PLANTS:
+            raise InvalidSettings("plant", f"unknown plant {self.kind!r}; known: {', '.join(PLANTS)}")
+
+
+def make_plant(spec: PlantSpec, start_m) -> Plant:
+    """A plant at rest (hovering) at ``start_m``."""
+    if spec.kind == "kinematic":
+        from .kinematic import KinematicPlant
+
+        return KinematicPlant.at(start_m, spec.tau_s)
+    if spec.kind == "dynamic":
+        from .dynamic import DynamicPlant
+
+        return DynamicPlant.at(start_m, spec.vehicle, rate_hz=spec.rate_hz)
+    from .rotorpy_plant import RotorpyPlant  # raises InvalidSettings naming the extra when missing
+
+    return RotorpyPlant.at(start_m, rate_hz=spec.rate_hz)
