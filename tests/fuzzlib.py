@@ -722,7 +722,13 @@ def check_machine_file(case, wd: Path) -> str | None:
     try:
         cfg = load_machine(path)
     except MachineError as e:
-        _check_loader_error(e, path, data, _MACHINE_LOCATIONS, changed)
+        try:
+            _check_loader_error(e, path, data, _MACHINE_LOCATIONS, changed)
+        except Unclear as u:
+            doc = _parse_toml(data)
+            if not e.key and isinstance(doc, dict) and "" in doc and e.message.startswith("unknown"):  # reported
+                raise KnownBug(f"agentd.machine names an unknown empty key as no key: {e}") from u
+            raise
         return "MachineError"
     except ValueError as e:
         if type(e) is ValueError and "integer string conversion" in str(e):  # reported: agentd/machine.py

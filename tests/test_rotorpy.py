@@ -121,6 +121,23 @@ def test_the_remainder_is_carried_and_the_yaw_rate_ignored():
     assert abs(b.yaw_rad) < 1e-9  # rotorpy's velocity abstraction holds the heading at east
 
 
+def test_a_large_diagonal_step_saturates_the_rotors_then_recovers():
+    """rotorpy's velocity abstraction is an aggressive SE(3) loop: a step of 0.75 m/s or
+    more off the x/y axes drives rotor commands below zero (clipped), which unbalances the
+    yaw torque; the vehicle yaws and tilts far and climbs before it recovers. Steps of
+    0.5 m/s or less stay within 2 cm of the height, and an axis-aligned 1 m/s within 1.3 cm."""
+    a = math.radians(22.5)
+    command = np.array([math.cos(a), math.sin(a), 0.0])
+    t, v, p = step_response(RotorpyPlant.at(START), command)
+    dz = p[:, 2] - START[2]
+    # measured: a 0.34 m climb (yaw 0.8 rad, tilt 71 deg at worst), 0.21 m of it kept (a
+    # velocity loop has no height to return to), then the velocity tracked as on an axis
+    assert 0.2 < dz.max() < 0.5 and abs(dz[-1] - 0.21) < 0.05
+    assert np.allclose(v[-1], 0.956 * command, atol=0.02)
+    small = step_response(RotorpyPlant.at(START), 0.5 * command, duration_s=1.0)[2]
+    assert np.abs(small[:, 2] - START[2]).max() < 0.02  # measured 0.012 m
+
+
 def test_bad_rates_and_commands_are_refused():
     for rate in (0.0, 5.0, 6000.0, float("nan"), True):
         with pytest.raises(InvalidSettings, match="rate_hz"):
@@ -166,13 +183,14 @@ def test_the_driver_flies_and_lands_on_the_ground():
     assert d.settings.rate_hz == 200.0
     d.start()
     for _ in range(20):  # 1 s of ticks at 20 Hz, a command each
-        d.send_velocity(np.array([0.6, -0.3, 0.0]), yaw_rate_rad_s=0.5)
+        d.send_velocity(np.array([0.4, -0.2, 0.0]), yaw_rate_rad_s=0.5)
         clk.t += 0.05
     s = d.state()
     assert s.healthy and s.flying
-    assert s.position_m[0] > 0.35 and s.position_m[1] < -0.17 and abs(s.position_m[2] - 5.0) < 0.05
-    assert s.velocity_m_s[0] > 0.5 and s.velocity_m_s[1] < -0.25
-    assert abs(s.yaw_rad) < 1e-6  # the yaw rate is ignored
+    # measured: (0.341, -0.169) m from the start, the height within 1 cm
+    assert s.position_m[0] > 0.25 and s.position_m[1] < -0.12 and abs(s.position_m[2] - 5.0) < 0.02
+    assert s.velocity_m_s[0] > 0.33 and s.velocity_m_s[1] < -0.16
+    assert abs(s.yaw_rad) < 1e-3  # the 0.5 rad/s asked is ignored (measured 1.2e-4 rad of coupling)
     x_before = s.position_m[:2].copy()
     d.land()
     clk.t += 3.0  # 1.5 m of the 5 m: still descending
