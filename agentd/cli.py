@@ -136,6 +136,23 @@ def _plant_spec(args: argparse.Namespace):
     return spec
 
 
+def cmd_bench_plant(args: argparse.Namespace) -> int:
+    from sim.bench_plant import run_plant_bench
+
+    if args.agents < 1:
+        raise UsageError("--agents must be >= 1")
+    if not (args.seconds > 0 and args.period > 0 and args.period <= args.seconds):
+        raise UsageError("--seconds and --period must be > 0, with --period <= --seconds")
+    spec = _plant_spec(args)
+    from tqdm import tqdm
+
+    ticks = int(round(args.seconds / args.period))
+    with tqdm(total=ticks, desc=f"{args.plant} x{args.agents}", unit="tick", file=sys.stderr, disable=args.quiet, leave=False) as bar:
+        out = run_plant_bench(spec, args.agents, args.seconds, args.period, progress=lambda k: bar.update() if k % 50 == 0 or k == ticks else None)
+    print(_dump(out))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from agentd.bench import run_bench
 
@@ -343,6 +360,16 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--period", type=float, required=True, help="the new control period T in s")
     rt.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key first (repeatable)")
     rt.set_defaults(func=cmd_retime)
+
+    bp = sub.add_parser("bench-plant", help="how fast the simulated plants run (no controllers): the real-time factor of N plants")
+    bp.add_argument("--plant", choices=("kinematic", "dynamic", "rotorpy"), default="dynamic", help="which plant (default dynamic)")
+    bp.add_argument("--vehicle", choices=("generic_1kg", "bebop2"), default="generic_1kg", help="--plant dynamic: the parameter set")
+    bp.add_argument("--plant-rate", type=float, default=None, metavar="HZ", help="internal rate (default 1000 dynamic, 200 rotorpy)")
+    bp.add_argument("--agents", type=int, default=4, help="plants stepped together (default 4)")
+    bp.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (default 10)")
+    bp.add_argument("--period", type=float, default=0.01, help="the MPC period each step covers (s, default 0.01)")
+    bp.add_argument("--quiet", action="store_true", help="no progress bar")
+    bp.set_defaults(func=cmd_bench_plant)
 
     bl = sub.add_parser("bench-link", help="latency from a driver command to the vehicle, against the emulator")
     bl.add_argument("driver", choices=("mavlink", "mavsdk"), help="the driver to measure")

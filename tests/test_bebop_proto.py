@@ -377,3 +377,19 @@ def test_property_decode_command_raises_only_proto_error(data):
         return
     assert encode_command(name, *args.values()) == data or any(
         t == "float" and math.isnan(v) for (_, t), v in zip(COMMANDS[name][1], args.values()))
+
+
+# --- found by tests/test_fuzz.py ----------------------------------------------------------
+
+@pytest.mark.parametrize("data", [b"[" * 100_000, b'{"a":' * 50_000])
+def test_handshake_reply_nested_too_deeply_is_a_proto_error(data):
+    with pytest.raises(ProtoError, match="handshake reply is not JSON: nested too deeply"):
+        parse_handshake_reply(data)  # json.loads raised RecursionError
+
+
+@pytest.mark.parametrize("data", [[2, 127, 1, 7, 0, 0, 0], 7, (1, 2), "text", 1.5])
+def test_unpack_datagram_reports_non_bytes(data):
+    # bytes([2, 127, 1, 7, 0, 0, 0]) is a valid frame and bytes(7) seven zero bytes
+    assert unpack_datagram(data) == ([], [f"not bytes: {type(data).__name__}"])
+    good = bytes([2, 127, 1, 7, 0, 0, 0])
+    assert unpack_datagram(bytearray(good))[0] == unpack_datagram(memoryview(good))[0] == [Frame(2, 127, 1, b"")]

@@ -318,6 +318,24 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
         assert emu["max_setpoint_gap_s"] < 0.1  # never near PX4's offboard-loss timeout
 
 
+def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_path):
+    """The 12-state quadrotor with its feedback-linearising controller, twice: as the
+    daemons' own plant (`--driver dynamic`) and inside 4 PX4-like emulators flown over
+    MAVLink (`--emulate-plant dynamic`). Both reach the formation with no tick below D."""
+    for name, flags in (("dynamic", ["--driver", "dynamic"]),
+                        ("px4-dynamic", ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"])):
+        r = _run(agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
+                             "--workdir", str(tmp_path / name), "--quiet", *sum((["--set", x] for x in POST_T50), [])), 240)
+        assert r.returncode == 0, (name, r.stderr[-4000:])
+        live = json.loads(r.stdout)
+        assert live["formation_reached"] and live["violation_ticks"] == 0, name
+        assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5, name
+        if "emulators" in live:
+            assert all(e["failsafes"] == 0 and e["max_setpoint_gap_s"] < 0.1 for e in live["emulators"].values())
+    bad = _run(agentd_argv("launch", str(POST), "--emulate-plant", "dynamic"), 60)
+    assert bad.returncode == 2 and "--emulate-plant needs --emulate" in bad.stderr
+
+
 # --------------------------------------------------------------------------- Parrot Bebop 2 over ARSDK3
 
 

@@ -607,3 +607,46 @@ def test_an_id_with_a_trailing_newline_is_rejected():
     }
     with pytest.raises(MissionError, match=r"agents\[0\]\.id"):
         parse_mission(data, "<memory>")
+
+
+# --------------------------------------------------------------------------- found by tests/test_fuzz.py
+
+
+@pytest.mark.parametrize("value, word", [
+    ("9" * 5000, "TOML value out of range"),  # tomllib's int() raises a plain ValueError
+    ("[" * 3000 + "1" + "]" * 3000, "nested too deeply"),  # tomllib recurses once per level
+])
+def test_what_tomllib_raises_besides_syntax_errors_is_a_mission_error(tmp_path, value, word):
+    path = write(tmp_path, edit("T = 0.01", f"T = {value}"))
+    with pytest.raises(MissionError, match=word) as e:
+        load_mission(path)
+    assert e.value.source == str(path) and e.value.key == ""
+
+
+def test_an_integer_beyond_64_bits_is_refused_by_its_key(tmp_path):
+    # a hex literal has no digit limit in tomllib, and str() of it fails beyond 4300 digits
+    path = write(tmp_path, edit("Hp = 15", "Hp = 0x" + "f" * 4000))
+    with pytest.raises(MissionError, match=r"controller\.Hp: expected an integer in 64-bit range, found integer <4817-digit integer>"):
+        load_mission(path)
+    with pytest.raises(MissionError, match=r"controller\.T: .*<4817-digit integer>"):
+        load_mission(write(tmp_path, edit("T = 0.01", "T = 0x" + "f" * 4000)))
+    with pytest.raises(MissionError, match=r"sim\.seed: expected an integer in 64-bit range"):
+        load_mission(write(tmp_path, BASE + "[sim]\nseed = 18446744073709551616\n"))
+    assert load_mission(write(tmp_path, BASE + "[sim]\nseed = 9223372036854775807\n")).sim.seed == 2**63 - 1
+
+
+def test_override_values_that_tomllib_cannot_read_are_bare_strings(tmp_path):
+    path = write(tmp_path, BASE)
+    for value in ("9" * 5000, "[" * 2000):
+        with pytest.raises(MissionError, match=r"controller\.T: expected a number, found string") as e:
+            load_mission(path, [f"controller.T={value}"])
+        assert e.value.source == str(path)
+
+
+def test_an_empty_override_and_an_empty_key_are_named(tmp_path):
+    path = write(tmp_path, BASE)
+    with pytest.raises(MissionError, match=r"override '': expected dotted.key=value"):
+        load_mission(path, [""])
+    with pytest.raises(MissionError) as e:
+        load_mission(write(tmp_path, BASE + '[""]\nx = 1\n'))
+    assert e.value.key == '""' and str(e.value).startswith(f'{path}: "": unknown table')

@@ -595,3 +595,47 @@ _json = st.recursive(
 def test_fuzz_config_round_trip(sender, drv, mission):
     m = make_config(sender=sender, driver=drv, mission=mission)
     assert decode(encode(m), "config", sender) == m
+
+
+# --------------------------------------------------------------------------- found by tests/test_fuzz.py
+
+
+def test_an_unpack_limit_names_the_key_holding_the_value():
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257}), "plan")
+    assert (e.value.reason, e.value.detail.split(":")[0]) == ("too_large", "pred")
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_state()), "mode": b"flying"}), "state")
+    assert (e.value.reason, e.value.detail.split(":")[0]) == ("too_large", "mode")
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_state()), "extra": {f"k{i}": 0 for i in range(300)}}), "state")
+    assert (e.value.reason, e.value.detail.split(":")[0]) == ("too_large", "extra")
+    with pytest.raises(WireError) as e:
+        decode(pack([0] * 300), "state")
+    assert (e.value.reason, e.value.detail.split(":")[0]) == ("too_large", "top level")
+
+
+def test_a_length_header_promising_more_than_there_is_is_not_msgpack():
+    # b"\xdc\x01\x01": an array of 257 elements, then nothing: it was "too_large"
+    assert reason_of(b"\xdc\x01\x01") == "not_msgpack"
+    assert reason_of(b"\xde\x01\x01\xa1a") == "not_msgpack"
+
+
+def test_an_empty_unknown_key_is_shown():
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_state()), "": 1}), "state")
+    assert e.value.reason == "unknown_field" and str(e.value) == 'unknown_field: ""'
+
+
+def test_config_mission_nesting_is_limited_whatever_the_stack():
+    deep: list = [1]
+    for _ in range(40):
+        deep = [deep]
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_config()), "mission": {"x": deep}}), "config")
+    # it used to depend on the caller's stack: a RecursionError inside deepcopy, without a field
+    assert (e.value.reason, e.value.field) == ("bad_field", "mission") and "nested deeper than 32" in str(e.value)
+    ok: list = [1]
+    for _ in range(20):
+        ok = [ok]
+    assert decode(pack({**raw(make_config()), "mission": {"x": ok}}), "config").mission["x"] == ok
