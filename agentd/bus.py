@@ -12,6 +12,8 @@ token reappears.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import threading
 import time
@@ -93,6 +95,16 @@ class FleetBus:
         self._pubs: dict[str, object] = {}
         self._token = None
         self.published = {"state": 0, "plan": 0, "status": 0, "config": 0}
+        self._faults = None  # agentd.faults.LinkFaults, with the daemon's flight clock
+        self._flight_time = None
+        self._held: list = []  # delayed messages: (release wall time, n, kind, sender, msg, key)
+        self._held_n = itertools.count()
+
+    def inject(self, faults, flight_time) -> None:
+        """Apply the mission's network faults (:class:`agentd.faults.LinkFaults`) to the
+        neighbours' state and plan messages from now on; ``flight_time()`` is the seconds
+        since the fleet started (None before)."""
+        self._faults, self._flight_time = faults, flight_time
 
     # ----------------------------------------------------------------- lifecycle
     def open(self) -> "FleetBus":
@@ -145,6 +157,8 @@ class FleetBus:
     def snapshot(self) -> dict[str, Heard]:
         """A consistent copy of what is known of every peer (all peers of the mission)."""
         with self._lock:
+            if self._held:
+                self._release(self._clock())
             return {
                 p: Heard(list(sl.states), list(sl.plans), sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
             }
@@ -203,6 +217,42 @@ class FleetBus:
             history.popleft()
         return True
 
+    def _injected(self, kind: str, sender: str, msg, key: str, now: float) -> bool:
+        """Apply the injected network faults (lock held): True when the message was dropped
+        or held back for later."""
+        t = self._flight_time() if self._flight_time is not None else None
+        if t is None:
+            return False
+        verdict, x = self._faults.admit(sender, t)
+        if verdict == "drop":
+            self.drops.add(key, x)
+            return True
+        if x > 0:
+            heapq.heappush(self._held, (now + x, next(self._held_n), kind, sender, msg, key))
+            return True
+        return False
+
+    def _release(self, now: float) -> None:
+        """Deliver the held-back messages that are due (lock held)."""
+        while self._held and self._held[0][0] <= now:
+            t, _, kind, sender, msg, key = heapq.heappop(self._held)
+            if kind == "state":
+                self._accept_state(sender, msg, key, t)
+            else:
+                self._keep(self._heard[sender].plans, msg, key)
+
+    def _accept_state(self, sender: str, msg, key: str, now: float) -> None:
+        sl = self._heard[sender]
+        if not self._keep(sl.states, msg, key):
+            return
+        sl.state_rx_s = now
+        ls = self._links[sender]
+        if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
+            ls.received = 0
+            ls.first_seq = msg.seq
+        ls.received += 1
+        ls.last_seq = msg.seq
+
     def _on_state(self, sample) -> None:
         try:
             got = self._decoded(sample, "state")
@@ -210,17 +260,11 @@ class FleetBus:
                 return
             sender, msg = got
             now = self._clock()
+            key = str(sample.key_expr)
             with self._lock:
-                sl = self._heard[sender]
-                if not self._keep(sl.states, msg, str(sample.key_expr)):
+                if self._faults is not None and self._injected("state", sender, msg, key, now):
                     return
-                sl.state_rx_s = now
-                ls = self._links[sender]
-                if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
-                    ls.received = 0
-                    ls.first_seq = msg.seq
-                ls.received += 1
-                ls.last_seq = msg.seq
+                self._accept_state(sender, msg, key, now)
         except Exception:  # never let a bad sample kill Zenoh's callback thread
             log.exception("state callback")
 
@@ -230,8 +274,11 @@ class FleetBus:
             if got is None:
                 return
             sender, msg = got
+            key = str(sample.key_expr)
             with self._lock:
-                self._keep(self._heard[sender].plans, msg, str(sample.key_expr))
+                if self._faults is not None and self._injected("plan", sender, msg, key, self._clock()):
+                    return
+                self._keep(self._heard[sender].plans, msg, key)
         except Exception:
             log.exception("plan callback")
 

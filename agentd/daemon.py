@@ -134,6 +134,17 @@ class Daemon:
         self._reasons: dict[str, str] = {}  # active hold/land reasons, for logging transitions
         self._mission_dict = mission_to_dict(m)
         self._driver_ok = True
+        if m.faults.network:  # fault injection: this daemon's receiving side of the links
+            from agentd.faults import LinkFaults
+
+            bus.inject(LinkFaults(m.faults, self.me, m.index(self.me)), self.flight_time_s)
+            log.warning("fault injection on: %s", _describe_network_faults(m.faults))
+
+    def flight_time_s(self) -> float | None:
+        """Seconds since the fleet was started (grid time of k = 0), None before; the
+        clock of the mission's fault schedule."""
+        k0 = self.start_tick
+        return None if k0 is None else self.clock() - (k0 * self.T + self.offset_s)
 
     # ----------------------------------------------------------------- loop
     def run(self, stop: threading.Event, *, max_ticks: int | None = None) -> TickStats:
@@ -386,6 +397,18 @@ class Daemon:
         return out
 
 
+def _describe_network_faults(f) -> str:
+    parts = []
+    if f.drop_rate:
+        parts.append(f"{100 * f.drop_rate:g} % loss")
+    if f.delay_s:
+        parts.append(f"{1e3 * f.delay_s:g} +- {1e3 * f.jitter_s:g} ms delay")
+    if f.drop_rate or f.delay_s:
+        parts[-1] += f" from {f.start_s:g} s" + (f" for {f.duration_s:g} s" if f.duration_s else "")
+    parts += [f"link {p.a}-{p.b} cut from {p.start_s:g} s for {p.duration_s:g} s" for p in f.partitions]
+    return ", ".join(parts)
+
+
 def _with_time_limit(mission, budget: float):
     """The mission with OSQP's time limit set to ``budget`` T (or the mission's own limit
     when that is smaller): a real-time daemon cannot wait for a slow solve."""
@@ -435,6 +458,27 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, on_signal)
     driver = driver_class(cfg.driver).from_config(cfg)
+    faults = cfg.mission.faults
+    offset = faults.clock_offset_s(cfg.agent_id)
+    clock = time.time
+    if offset:  # fault injection: this daemon's clock runs ahead (or behind) of the others
+        log.warning("fault injection on: clock offset %+.3f s", offset)
+
+        def clock(off=offset):
+            return time.time() + off
+    if any(o.agent == cfg.agent_id for o in faults.crashes):
+        log.warning("faults.crashes is flown by the batch simulator only: a daemon is crashed from outside (SIGKILL)")
+    daemon_ref: list[Daemon] = []
+    if any(o.agent == cfg.agent_id for o in faults.driver_dropouts):
+        from drivers.faulty import FaultyDriver
+
+        def out() -> bool:
+            t = daemon_ref[0].flight_time_s() if daemon_ref else None
+            return t is not None and faults.driver_out(cfg.agent_id, t)
+
+        driver = FaultyDriver(driver, out)
+        log.warning("fault injection on: driver dropouts %s",
+                    ", ".join(f"from {o.start_s:g} s for {o.duration_s:g} s" for o in faults.driver_dropouts if o.agent == cfg.agent_id))
     session = open_session(cfg.zenoh, what=f"agent {cfg.agent_id}")
     rec = rec_subs = None
     try:
@@ -444,12 +488,13 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
             rec = McapRecorder(cfg.log.record, metadata={"fleet": cfg.mission.fleet, "tool": f"agentd run {cfg.agent_id}"})
             rec_subs = subscribe_fleet(session, cfg.mission.fleet, rec)
         distributed = cfg.mission.mpc.controller.architecture == "distributed"
-        bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids, plans=distributed).open()
+        bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids, plans=distributed, clock=clock).open()
         try:
             driver.attach(session, cfg.mission.fleet, cfg.agent_id)
             driver.start()
             try:
-                daemon = Daemon(cfg, driver, bus)
+                daemon = Daemon(cfg, driver, bus, clock=clock)
+                daemon_ref.append(daemon)
                 daemon.run(stop, max_ticks=max_ticks)
                 summary = daemon.summary()
             finally:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -83,6 +84,9 @@ class FleetWatch:
         self.reached_tick: int | None = None
         self.reached_s: float | None = None
         self.fallback_ticks = 0
+        # with a fault schedule, the formation counts only once its last timed fault is over
+        T = mission.mpc.controller.T
+        self.fault_end_ticks = int(math.ceil(mission.faults.last_end_s() / T - 1e-9))
         self._newest = -1
         self._closed_upto = -1
         self._zenoh = zenoh  # before the subscribers: the liveliness history arrives at once
@@ -170,7 +174,7 @@ class FleetWatch:
         err = float(np.linalg.norm(z[:, None] - z[None], axis=-1).max()) if len(st) > 1 else 0.0
         self.formation_error_m = err
         flying = self.start_tick is not None and t >= self.start_tick
-        if flying and self.reached_tick is None and err <= self.tol:
+        if flying and self.reached_tick is None and err <= self.tol and t - self.start_tick >= self.fault_end_ticks:
             self.reached_tick = t - self.start_tick
             self.reached_s = time.time()
 
@@ -182,6 +186,8 @@ class FleetWatch:
                 "ticks_to_formation": self.reached_tick,
                 "formation_grid_tick": None if self.reached_tick is None else self.reached_tick + self.start_tick,
                 "time_to_formation_s": None if self.reached_tick is None else round(self.reached_tick * T, 3),
+                "fault_end_s": round(self.fault_end_ticks * T, 3),
+                "time_to_reform_s": None if self.reached_tick is None else round((self.reached_tick - self.fault_end_ticks) * T, 3),
                 "formation_error_m": None if not np.isfinite(self.formation_error_m) else round(self.formation_error_m, 4),
                 "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(self.min_distance_m, 4),
                 "min_obstacle_clearance_m": None if not np.isfinite(self.min_clearance_m) else round(self.min_clearance_m, 4),

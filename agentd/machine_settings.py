@@ -323,7 +323,7 @@ class DaemonSettings:
 
     start: Literal["command", "now"] = "command"  #: "command": idle until `agentd cmd start`; "now": fly at once
     stale_limit_ticks: int = 5  #: a neighbour whose newest state is older than this many ticks is stale
-    stale_policy: Literal["obstacle", "hold"] = "obstacle"  #: stale neighbour: keep clear of its last position, or hover
+    stale_policy: Literal["obstacle", "hold"] = "hold"  #: stale neighbour: hover until it is fresh again, or keep clear of its last position
     stale_clearance_m: float = 0.2  #: extra distance (m) kept from a stale or lost neighbour, on top of D
     lost_policy: Literal["obstacle", "hold", "land"] = "obstacle"  #: a neighbour whose liveliness token vanished
     unhealthy_policy: Literal["hold", "land"] = "land"  #: the driver reports unhealthy

@@ -40,6 +40,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from .control.errors import InvalidSettings
+from .faults import ClockOffset, FaultSettings, Outage, Partition
 from .control.settings import (
     AdaptiveBeta,
     AvoidanceSettings,
@@ -172,6 +173,7 @@ class Mission:
     agents: tuple[AgentSpec, ...]
     sim: SimSettings = field(default_factory=SimSettings)
     source: str = "<memory>"  #: the file path as given
+    faults: FaultSettings = field(default_factory=FaultSettings)  #: fault injection (all off by default)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -193,6 +195,12 @@ class Mission:
                     raise InvalidSettings(
                         f"agents[{i}].listens_to", f"{j!r} is not an agent id of this mission (ids: {known}){hint}"
                     )
+            if a.controlled and not a.listens_to and len(self.agents) > 1:  # (checked below the faults)
+                pass
+        for key, aid in self.faults.agents_named():
+            if aid not in first:
+                raise InvalidSettings(key, f"{aid!r} is not an agent id of this mission (ids: {', '.join(first)}){_suggest(aid, first)}")
+        for i, a in enumerate(self.agents):
             if a.controlled and not a.listens_to and len(self.agents) > 1:
                 raise InvalidSettings(
                     f"agents[{i}].listens_to",
@@ -342,6 +350,19 @@ _ROOT = _Table(
             array=True,
         ),
         _settings_table("sim", SimSettings),
+        _Table(
+            "faults",
+            _keys_of(FaultSettings, skip=("partitions", "clock_offsets", "driver_dropouts", "crashes"))[0],
+            tables=(
+                _Table("partitions", (_Key("a", "name"), _Key("b", "name"), _Key("start_s", "float", 0.0),
+                                      _Key("duration_s", "float", 5.0)), array=True, attr="partitions"),
+                _Table("clock_offsets", (_Key("agent", "name"), _Key("offset_s", "float", 0.0)), array=True, attr="clock_offsets"),
+                _Table("driver_dropouts", (_Key("agent", "name"), _Key("start_s", "float", 0.0),
+                                           _Key("duration_s", "float", 1.0)), array=True, attr="driver_dropouts"),
+                _Table("crashes", (_Key("agent", "name"), _Key("start_s", "float", 0.0),
+                                   _Key("duration_s", "float", 1.0)), array=True, attr="crashes"),
+            ),
+        ),
         _Table(
             "agents",
             (
@@ -658,6 +679,7 @@ def _build(data: Mapping[str, Any], src: str) -> Mission:
         raise MissionError(src, e.field, e.message) from None
 
     sim = _settings(spec["sim"], SimSettings, data.get("sim", {}), src, "sim")
+    faults = _faults(spec["faults"], data.get("faults", {}), src)
 
     if "agents" not in data:
         raise MissionError(src, "agents", "required: at least one [[agents]] table")
@@ -679,7 +701,29 @@ def _build(data: Mapping[str, Any], src: str) -> Mission:
             raise MissionError(src, _rekey(e.field, "agents", i), e.message) from None
 
     try:
-        return Mission(name, fleet, description, mpc, tuple(agents), sim, src)
+        return Mission(name, fleet, description, mpc, tuple(agents), sim, src, faults)
+    except InvalidSettings as e:
+        raise MissionError(src, e.field, e.message) from None
+
+
+_FAULT_ENTRIES = {"partitions": Partition, "clock_offsets": ClockOffset, "driver_dropouts": Outage, "crashes": Outage}
+
+
+def _faults(spec: _Table, raw: Any, src: str) -> FaultSettings:
+    t = _as_table(raw, src, "faults")
+    kw = _leaves(t, spec, src, "faults.")
+    for sub in spec.tables:
+        entries = []
+        for i, item in enumerate(_array_of_tables(t.get(sub.name, []), src, f"faults.{sub.name}")):
+            where = f"faults.{sub.name}[{i}]"
+            try:
+                entries.append(_FAULT_ENTRIES[sub.name](**_leaves(_as_table(item, src, where), sub, src, where + ".")))
+            except InvalidSettings as e:  # an Outage names driver_dropouts: say which table it was
+                leaf = e.field.rsplit(".", 1)[-1]
+                raise MissionError(src, f"{where}.{leaf}", e.message) from None
+        kw[sub.attr] = tuple(entries)
+    try:
+        return FaultSettings(**kw)
     except InvalidSettings as e:
         raise MissionError(src, e.field, e.message) from None
 
@@ -898,6 +942,10 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
         "workspace": _table_dict(m.mpc.workspace, spec["workspace"]),
         "obstacles": [_table_dict(o, spec["obstacles"]) for o in m.mpc.obstacles],
         "sim": _table_dict(m.sim, spec["sim"]),
+        "faults": {
+            **{k.name: _jsonable(getattr(m.faults, k.field)) for k in spec["faults"].keys},
+            **{sub.name: [_table_dict(e, sub) for e in getattr(m.faults, sub.attr)] for sub in spec["faults"].tables},
+        },
         "agents": [_table_dict(a, spec["agents"]) for a in m.agents],
     }
 

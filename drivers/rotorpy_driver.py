@@ -23,6 +23,8 @@ from .plant_driver import PlantDriver  # its GROUND_Z_M is 0, where rotorpy's gr
 
 __all__ = ["RotorpyDriver"]
 
+LAND_CHUNK_S = 0.05  #: landing is integrated in pieces this long (s), to stop at the touchdown
+
 
 class RotorpyDriver(PlantDriver):
     name = "rotorpy"
@@ -34,6 +36,14 @@ class RotorpyDriver(PlantDriver):
     def _land(self, dt: float) -> bool:
         """Descend for ``dt``; True once rotorpy's ground plane holds the vehicle (z = 0,
         no vertical speed), not already at LANDED_HEIGHT_M above it with the descent
-        speed still reported as the vehicle's."""
-        self._plant.step(self._command, dt, 0.0)
-        return self._plant.on_ground
+        speed still reported as the vehicle's. Flown in pieces of LAND_CHUNK_S that stop at
+        the touchdown: resting on the ground costs rotorpy's solver 2.5 times as much per
+        step as flying, and nothing moves any more."""
+        plant, left = self._plant, dt
+        while left > 0.0:
+            piece = min(left, LAND_CHUNK_S)
+            plant.step(self._command, piece, 0.0)
+            left -= piece
+            if plant.on_ground:
+                return True
+        return False

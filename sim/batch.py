@@ -10,6 +10,7 @@ the mission says graph neighbours only.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -49,6 +50,77 @@ def build_controllers(mission: Mission) -> list[AgentController | None]:
 class _Message:
     position_m: np.ndarray
     plan_u_m_s: np.ndarray | None
+    tick: int = 0
+
+
+class _Links:
+    """Perfect links: at tick k every agent has every other's message of tick k-1 (at
+    tick 0, the initial states, age 0)."""
+
+    def __init__(self, first: list[_Message]):
+        self._last = first
+        self._next: list[_Message | None] = [None] * len(first)
+
+    def heard(self, i: int, j: int, k: int) -> tuple[_Message, int] | None:
+        m = self._last[j]
+        return (m, k - m.tick) if k > 0 else (m, 0)
+
+    def publish(self, j: int, msg: _Message) -> None:
+        self._next[j] = msg
+
+    def end_tick(self) -> None:
+        self._last = [m if m is not None else last for m, last in zip(self._next, self._last)]
+        self._next = [None] * len(self._last)
+
+
+class _FaultyLinks(_Links):
+    """The links of a mission's ``[faults]`` (agentd.faults): per receiver, loss, delay and
+    jitter, partitions, and the clock offsets, as the daemons apply them. A message of
+    tick n from j is usable by i from tick n + max(1, ceil((delay + offset_i - offset_j) / T)):
+    the tick at which it has arrived on i's clock; the newest usable one is taken."""
+
+    def __init__(self, first: list[_Message], mission: Mission):
+        super().__init__(first)
+        from agentd.faults import LinkFaults
+
+        f = mission.faults
+        self.T = mission.mpc.controller.T
+        self.ids = mission.ids
+        self.off = [f.clock_offset_s(a) for a in self.ids]
+        self.faults = [LinkFaults(f, a, i) for i, a in enumerate(self.ids)]
+        n = len(first)
+        self.best: list[list[_Message]] = [[first[j] for j in range(n)] for _ in range(n)]
+        self.pending: list[list[list[tuple[int, _Message]]]] = [[[] for _ in range(n)] for _ in range(n)]
+        self.sent = 0
+        self.dropped = 0
+
+    def heard(self, i: int, j: int, k: int) -> tuple[_Message, int] | None:
+        q = self.pending[i][j]
+        if q:
+            ready = [m for t, m in q if t <= k]
+            if ready:
+                newest = max(ready, key=lambda m: m.tick)
+                if newest.tick > self.best[i][j].tick or k == 0:
+                    self.best[i][j] = newest
+                self.pending[i][j] = [(t, m) for t, m in q if t > k]
+        m = self.best[i][j]
+        return m, (k - m.tick if k > 0 else 0)
+
+    def publish(self, j: int, msg: _Message) -> None:
+        t_s = msg.tick * self.T
+        for i in range(len(self.ids)):
+            if i == j:
+                continue
+            self.sent += 1
+            verdict, d = self.faults[i].admit(self.ids[j], t_s)
+            if verdict == "drop":
+                self.dropped += 1
+                continue
+            wait = max(1, math.ceil((d + self.off[i] - self.off[j]) / self.T - 1e-9))
+            self.pending[i][j].append((msg.tick + wait, msg))
+
+    def end_tick(self) -> None:
+        pass
 
 
 def run_trial(
@@ -58,12 +130,15 @@ def run_trial(
     settle_steps: int = 0,
     tau_s: float = 0.0,
     plant: PlantSpec | None = None,
+    daemon=None,
     on_step: Callable[[int, float], None] | None = None,
 ) -> TrialResult:
     """Fly the mission once. Stops ``settle_steps`` after the formation is first reached,
     or after ``mission.sim.max_steps`` steps. ``on_step(k, formation_error_m)`` is called
     after every step (for a progress bar). ``plant`` picks what the agents fly (default:
-    the kinematic point model with ``tau_s``); the controllers see only positions."""
+    the kinematic point model with ``tau_s``); the controllers see only positions.
+    ``daemon`` (an :class:`agentd.machine_settings.DaemonSettings`, default its defaults)
+    gives the stale-neighbour policy applied when the mission's faults make messages old."""
     rng = np.random.default_rng(seed)
     agents = mission.agents
     n = len(agents)
@@ -87,56 +162,89 @@ def run_trial(
     tick_t = np.zeros((K, n))
     solve_t = np.zeros((K, n))
     pos[0] = [p.position_m for p in plants]
+    vel[0] = [p.velocity_m_s for p in plants]
     # Before the first tick every agent has heard every other's initial state (age 0).
-    inbox = [_Message(pos[0, j].copy(), None) for j in range(n)]
-    ages = 0
+    first = [_Message(pos[0, j].copy(), None, 0) for j in range(n)]
+    faults = mission.faults
+    links = _FaultyLinks(first, mission) if faults.any else _Links(first)
+    ids = mission.ids
+    from agentd.machine_settings import DaemonSettings
+
+    daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's stale policy, mirrored
+    after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
     err0 = formation_errors(pos[:1], offsets)[0]
-    reached = 0 if err0 <= tol else None
+    reached = 0 if err0 <= tol and after == 0 else None
     stop_at = K if reached is None else min(K, settle_steps)
+    down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
     k = 0
     while k < stop_at:
-        outbox: list[_Message] = []
+        t_s = k * c.T
         for i in range(n):
             ctl = controllers[i]
             x_i = plants[i].position_m
+            crashed = faults.crashed(ids[i], t_s)
+            if crashed or faults.driver_out(ids[i], t_s):
+                # a crashed daemon's vehicle brakes on its own watchdog; a daemon whose
+                # driver is out holds (unhealthy_policy = hold); a crashed one publishes nothing
+                down[i] = down[i] or crashed
+                cmd[k, i] = 0.0
+                if not crashed:
+                    links.publish(i, _Message(x_i.copy(), None, k))
+                continue
+            if down[i]:  # restarted: a new daemon, no plan of its own yet
+                down[i] = False
+                if ctl is not None:
+                    ctl.reset()
             if ctl is None:
                 res = uncontrolled_result(x_i, c.Hu, c.Hp)
             else:
                 nbrs = []
+                hold = False
                 for j in range(n):
                     if j == i:
                         continue
-                    msg = inbox[j]
+                    msg, age = links.heard(i, j, k)
                     p = msg.position_m
                     if sigma > 0:
                         p = p + rng.normal(0.0, sigma, 3)
+                    # a crashed daemon's token vanishes at once: lost_policy; old data: stale_policy
+                    lost = faults.any and down[j]
+                    stale = lost or (faults.any and age > daemon.stale_limit_ticks)
+                    policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
+                    if policy in ("hold", "land"):
+                        hold = True  # the daemon hovers until every neighbour is fresh again
                     nbrs.append(
                         NeighborInfo(
                             id=agents[j].id,
                             position_m=p,
                             offset_m=offsets[j],
-                            plan_u_m_s=msg.plan_u_m_s if distributed else None,
-                            age_ticks=ages,
+                            plan_u_m_s=msg.plan_u_m_s if (distributed and not stale) else None,
+                            age_ticks=age,
                             consensus=j in listens[i],
+                            clearance_m=daemon.stale_clearance_m if stale else 0.0,
                         )
                     )
+                if hold:
+                    cmd[k, i] = 0.0
+                    links.publish(i, _Message(x_i.copy(), None, k))
+                    continue
                 res = ctl.step(k, x_i, nbrs)
             cmd[k, i] = res.command_m_s
             fallbacks[k, i] = res.status is SolveStatus.FALLBACK
             slack[k, i] = res.slack_active
             tick_t[k, i] = res.tick_time_s
             solve_t[k, i] = res.solve_time_s
-            outbox.append(_Message(x_i.copy(), res.plan_u_m_s if distributed else None))
+            links.publish(i, _Message(x_i.copy(), res.plan_u_m_s if distributed else None, k))
         for i in range(n):
             plants[i].step(cmd[k, i], c.T)
             pos[k + 1, i] = plants[i].position_m
             vel[k + 1, i] = plants[i].velocity_m_s
-        inbox, ages = outbox, 1
+        links.end_tick()
         k += 1
         err = formation_errors(pos[k : k + 1], offsets)[0]
         if on_step is not None:
             on_step(k, float(err))
-        if reached is None and err <= tol:
+        if reached is None and err <= tol and k >= after:
             reached = k
             stop_at = min(K, k + settle_steps)
 
@@ -149,6 +257,9 @@ def run_trial(
         commands_m_s=cmd[:steps],
         velocities_m_s=vel[: steps + 1],
         plant=spec.kind,
+        fault_end_step=after,
+        messages_sent=getattr(links, "sent", None),
+        messages_dropped=getattr(links, "dropped", None),
         offsets_m=offsets,
         listens_to=tuple(listens),
         controlled=tuple(a.controlled for a in agents),

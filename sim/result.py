@@ -75,6 +75,9 @@ class TrialResult:
     solve_time_s: np.ndarray  #: (K, N) OSQP's own run time
     velocities_m_s: np.ndarray | None = None  #: (K+1, N, 3) true velocities, world ENU
     plant: str = "kinematic"  #: what the agents flew (sim.plant.PLANTS)
+    fault_end_step: int = 0  #: the step the mission's last timed fault ends at; the formation counts from there
+    messages_sent: int | None = None  #: neighbour messages offered to the faulty links (None: no faults)
+    messages_dropped: int | None = None  #: of those, dropped by loss or partition
 
     @property
     def steps(self) -> int:

@@ -21,6 +21,16 @@ Heading: rotorpy's velocity abstraction has no yaw input and drives the body x a
 towards world x, so a yaw-rate command is ignored and :attr:`RotorpyPlant.yaw_rad`
 reports its heading (0 once settled).
 
+Error limits (ours, on by default): rotorpy's velocity loop is unsaturated, so a large
+velocity error asks for a tilt and a thrust the rotors cannot give; the rotor commands
+that fall below zero are clipped, which unbalances the yaw torque. A 1 m/s step off the
+x/y axes then yaws the vehicle by 0.8 rad, tilts it by 71 deg and climbs it by 0.34 m;
+the land command from a 0.45 m/s cruise threw it 1.3 m sideways. So, as our own
+controller does (:class:`sim.fbl.FblGains`: 30 deg, 4 m/s^2), the velocity error fed to
+rotorpy at each step is limited to what a 30 deg tilt and a 4 m/s^2 vertical acceleration
+give with its gain (0.57 m/s across, 0.4 m/s up or down): rotorpy is asked for
+``v + sat(command - v)``. With ``limit_errors=False`` it gets the command as it is.
+
 Like :class:`sim.dynamic.DynamicPlant`, ``step(command_m_s, dt_s)`` advances by exactly
 ``dt_s``: whole steps of ``1 / rate_hz`` are integrated and a remainder shorter than one
 step is carried to the next call. No floor by default (the batch simulator flies in free
@@ -35,7 +45,7 @@ import numpy as np
 
 from agentd.control.errors import InvalidSettings
 
-__all__ = ["MAX_RATE_HZ", "MIN_RATE_HZ", "RotorpyMissing", "RotorpyPlant", "VEHICLE"]
+__all__ = ["MAX_RATE_HZ", "MAX_TILT_RAD", "MAX_VERTICAL_ACCEL_M_S2", "MIN_RATE_HZ", "RotorpyMissing", "RotorpyPlant", "VEHICLE", "hover_rotor_speeds"]
 
 INSTALL_HINT = "pip install 'dmpc-agentd[rotorpy]' (from a checkout: pip install '.[rotorpy]')"
 
@@ -65,6 +75,10 @@ VEHICLE = "hummingbird"  #: the parameter set flown (rotorpy.vehicles.hummingbir
 #: step rates accepted (Hz): as the driver's settings allow
 MIN_RATE_HZ, MAX_RATE_HZ = 10.0, 5000.0
 
+#: the error limits (see the module docstring): the defaults of sim.fbl.FblGains
+MAX_TILT_RAD = math.radians(30.0)
+MAX_VERTICAL_ACCEL_M_S2 = 4.0
+
 
 def hover_rotor_speeds(params: dict, g: float = 9.81) -> np.ndarray:
     """The rotor speeds (rad/s) whose thrust k_eta w^2 carries the weight, all rotors alike."""
@@ -75,7 +89,8 @@ def hover_rotor_speeds(params: dict, g: float = 9.81) -> np.ndarray:
 class RotorpyPlant:
     """One rotorpy multirotor in its velocity abstraction (see the module docstring)."""
 
-    def __init__(self, position_m, rate_hz: float = 200.0, *, params: dict | None = None, ground: bool = False):
+    def __init__(self, position_m, rate_hz: float = 200.0, *, params: dict | None = None, ground: bool = False,
+                 limit_errors: bool = True):
         if not (isinstance(rate_hz, (int, float)) and not isinstance(rate_hz, bool) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
             raise InvalidSettings("rate_hz", f"must be in [{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] Hz; got {rate_hz!r}")
         p = np.asarray(position_m, float)
@@ -100,11 +115,15 @@ class RotorpyPlant:
                                   enable_ground=bool(ground))
         # the hover speeds must use the gravity rotorpy integrates with
         self._state["rotor_speeds"] = hover_rotor_speeds(self.params, self.vehicle.g)
+        k_v = float(self.vehicle.k_v)  # rotorpy's velocity gain (1/s)
+        self.limit_errors = bool(limit_errors)
+        self.max_error_xy_m_s = self.vehicle.g * math.tan(MAX_TILT_RAD) / k_v  #: limit of the horizontal error
+        self.max_error_z_m_s = MAX_VERTICAL_ACCEL_M_S2 / k_v  #: limit of the vertical error
 
     @classmethod
-    def at(cls, start_m, rate_hz: float = 200.0, *, ground: bool = False) -> "RotorpyPlant":
+    def at(cls, start_m, rate_hz: float = 200.0, *, ground: bool = False, limit_errors: bool = True) -> "RotorpyPlant":
         """Hovering at ``start_m`` (world ENU, m), heading east (yaw 0)."""
-        return cls(start_m, rate_hz, ground=ground)
+        return cls(start_m, rate_hz, ground=ground, limit_errors=limit_errors)
 
     # ------------------------------------------------------------------ state
     @property
@@ -151,14 +170,24 @@ class RotorpyPlant:
         return n
 
     def step(self, command_m_s, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
-        """Advance by ``dt_s`` following the world-ENU velocity command (held). The yaw
-        rate is ignored: rotorpy's velocity abstraction holds the heading at east."""
+        """Advance by ``dt_s`` following the world-ENU velocity command (held), through
+        the error limits unless they are off. The yaw rate is ignored: rotorpy's velocity
+        abstraction holds the heading at east."""
         u = np.array(command_m_s, float).reshape(3)
         if not np.all(np.isfinite(u)):
             raise ValueError(f"command_m_s must be 3 finite numbers; got {command_m_s!r}")
         control = {"cmd_v": u}
         s, h, vehicle = self._state, self._h, self.vehicle
+        exy, ez = self.max_error_xy_m_s, self.max_error_z_m_s
         for _ in range(self._n_steps(dt_s)):
+            if self.limit_errors:
+                v = s["v"]
+                ex, ey, ez_ = u[0] - v[0], u[1] - v[1], u[2] - v[2]
+                n = math.hypot(ex, ey)
+                if n > exy:
+                    ex, ey = ex * exy / n, ey * exy / n
+                ez_ = min(ez, max(-ez, ez_))
+                control = {"cmd_v": np.array([v[0] + ex, v[1] + ey, v[2] + ez_])}
             s = vehicle.step(s, control, h)
             self.steps += 1
         self._state = s

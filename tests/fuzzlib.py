@@ -50,7 +50,6 @@ from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 from agentd.mission import MissionError, known_keys, load_mission, mission_to_dict, parse_mission  # noqa: E402
 from agentd.wire import (  # noqa: E402
     COMMANDS as WIRE_COMMANDS,
-    MAX_AGENTS,
     MAX_PAYLOAD_BYTES,
     MAX_PLAN_LEN,
     MAX_PREDICTED_LEN,
@@ -86,8 +85,13 @@ class Unclear(AssertionError):
 
 
 class KnownBug(AssertionError):
-    """A crash in a module this suite may not fix, reported to its owner; the tests mark it
-    xfail while it lasts, the report counts it as a crash."""
+    """A crash (or, with ``unclear``, a rejection without a location) in a module this suite
+    may not fix, reported to its owner; the tests mark it xfail while it lasts, the report
+    counts it like any other."""
+
+    def __init__(self, message: str, *, unclear: bool = False):
+        super().__init__(message)
+        self.unclear = unclear
 
 
 @dataclass(frozen=True)
@@ -340,7 +344,6 @@ def check_wire_round_trip(msg, _wd: Path) -> str | None:
     return None
 
 
-_kinds = st.sampled_from(["state", "plan", "status", "config", "alive", "mocap", "cmd", "x", ""])
 wire_keys = st.one_of(
     st.tuples(st.just("build"), _ids | st.text(max_size=70) | st.sampled_from(_WORDS), _ids | st.text(max_size=70),
               st.sampled_from(["state", "plan", "status", "config", "alive", "mocap"])),
@@ -727,7 +730,7 @@ def check_machine_file(case, wd: Path) -> str | None:
         except Unclear as u:
             doc = _parse_toml(data)
             if not e.key and isinstance(doc, dict) and "" in doc and e.message.startswith("unknown"):  # reported
-                raise KnownBug(f"agentd.machine names an unknown empty key as no key: {e}") from u
+                raise KnownBug(f"agentd.machine names an unknown empty key as no key: {e}", unclear=True) from u
             raise
         return "MachineError"
     except ValueError as e:
@@ -1201,9 +1204,3 @@ TARGETS: tuple[Target, ...] = (
     Target("mavlink driver: datagrams", mavlink_datagrams(), check_driver_datagram),
 )
 
-#: the documented error type of each target, for the report
-ERROR_TYPES = {
-    "wire": "WireError", "bus": "drop counted", "mission": "MissionError", "machine": "MachineError",
-    "bebop: datagrams": "error string", "bebop: command payloads": "ProtoError", "bebop: handshake replies": "ProtoError",
-    "px4 emulator": "counted", "mavlink driver": "counted",
-}

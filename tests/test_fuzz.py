@@ -163,3 +163,15 @@ def test_a_running_px4_emulator_survives_garbage():
     finally:
         emu.close()
         companion.close()
+
+
+def test_a_wire_error_must_name_the_mutated_key():
+    from agentd.wire import WireError
+
+    e = WireError("bad_field", "seq: expected an int, found str", "seq")
+    assert fz._names(e, "seq", "state") and not fz._names(e, "p", "state")
+    e = WireError("bad_field", "offsets[cf1]: expected an array, found float", "offsets[cf1]")
+    assert fz._names(e, "offs", "cmd") and not fz._names(e, "cmd", "cmd")
+    assert fz._names(WireError("missing_field", "p, vel"), "vel", "state")
+    assert fz._names(WireError("unknown_field", "pad"), "pad", "state")
+    assert not fz._names(WireError("unknown_field", "pad"), "other", "state")

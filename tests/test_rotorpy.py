@@ -84,19 +84,23 @@ def test_hover_is_an_equilibrium():
 
 
 @pytest.mark.parametrize("rate_hz", [200.0, 1000.0])
-def test_a_velocity_step_east_is_tracked(rate_hz):
-    t, v, p = step_response(RotorpyPlant.at(START, rate_hz=rate_hz))
+@pytest.mark.parametrize("limit_errors", [True, False])
+def test_a_velocity_step_east_is_tracked(rate_hz, limit_errors):
+    plant = RotorpyPlant.at(START, rate_hz=rate_hz, limit_errors=limit_errors)
+    t, v, p = step_response(plant)
     f = figures(t, v[:, 0])
-    # measured (200 Hz and 1 kHz alike): rise 0.159-0.160 s, overshoot 10.9 %, error 0.044 m/s
-    # (rotorpy's velocity loop is a P loop, k_v = 10 1/s, against its rotor drag: it settles
-    # 4 % short of the command), peak at 0.35 s
-    assert 0.10 <= f["rise_s"] <= 0.25, f
-    assert 0.05 <= f["overshoot"] <= 0.16, f
+    # measured (200 Hz and 1 kHz alike), with the error limits: rise 0.193 s, overshoot 7.9 %,
+    # height within 6 mm; without (rotorpy as it is): rise 0.159 s, overshoot 10.9 %, height
+    # within 1.3 cm. Both settle 0.044 m/s short: rotorpy's velocity loop is a P loop
+    # (k_v = 10 1/s) against its rotor drag.
+    rise, overshoot = ((0.13, 0.27), (0.03, 0.13)) if limit_errors else ((0.10, 0.23), (0.06, 0.16))
+    assert rise[0] <= f["rise_s"] <= rise[1], f
+    assert overshoot[0] <= f["overshoot"] <= overshoot[1], f
     assert 0.0 < f["error_m_s"] <= 0.07, f
-    # only east: no sideways motion, the height held within 1.3 cm (measured), heading east
+    # only east: no sideways motion, the height held, heading east
     assert np.abs(v[:, 1]).max() < 1e-9
     assert np.abs(p[:, 2] - START[2]).max() < 0.03
-    assert abs(RotorpyPlant.at(START).yaw_rad) < 1e-12
+    assert abs(plant.yaw_rad) < 1e-9
 
 
 def test_frames_are_world_enu():
@@ -121,21 +125,29 @@ def test_the_remainder_is_carried_and_the_yaw_rate_ignored():
     assert abs(b.yaw_rad) < 1e-9  # rotorpy's velocity abstraction holds the heading at east
 
 
-def test_a_large_diagonal_step_saturates_the_rotors_then_recovers():
-    """rotorpy's velocity abstraction is an aggressive SE(3) loop: a step of 0.75 m/s or
-    more off the x/y axes drives rotor commands below zero (clipped), which unbalances the
-    yaw torque; the vehicle yaws and tilts far and climbs before it recovers. Steps of
-    0.5 m/s or less stay within 2 cm of the height, and an axis-aligned 1 m/s within 1.3 cm."""
+def test_the_error_limits_keep_a_large_diagonal_step_tame():
+    """rotorpy's velocity loop as it is: a step of 0.75 m/s or more off the x/y axes drives
+    rotor commands below zero (clipped), which unbalances the yaw torque; the vehicle yaws
+    and tilts far and climbs before it recovers. The error limits (the default) prevent it."""
     a = math.radians(22.5)
     command = np.array([math.cos(a), math.sin(a), 0.0])
-    t, v, p = step_response(RotorpyPlant.at(START), command)
+    _, v, p = step_response(RotorpyPlant.at(START, limit_errors=False), command)
     dz = p[:, 2] - START[2]
-    # measured: a 0.34 m climb (yaw 0.8 rad, tilt 71 deg at worst), 0.21 m of it kept (a
-    # velocity loop has no height to return to), then the velocity tracked as on an axis
+    # measured, raw: a 0.34 m climb (yaw 0.8 rad, tilt 71 deg at worst), 0.21 m of it kept
+    # (a velocity loop has no height to return to), then the velocity tracked
     assert 0.2 < dz.max() < 0.5 and abs(dz[-1] - 0.21) < 0.05
     assert np.allclose(v[-1], 0.956 * command, atol=0.02)
-    small = step_response(RotorpyPlant.at(START), 0.5 * command, duration_s=1.0)[2]
-    assert np.abs(small[:, 2] - START[2]).max() < 0.02  # measured 0.012 m
+    # measured, limited: the height within 2.3 cm, tilt 30 deg, yaw 0.12 rad at worst
+    plant = RotorpyPlant.at(START)
+    tilt = yaw = 0.0
+    z = []
+    for _ in range(300):
+        plant.step(command, 0.01)
+        tilt, yaw = max(tilt, plant.tilt_rad), max(yaw, abs(plant.yaw_rad))
+        z.append(plant.position_m[2])
+    assert np.abs(np.array(z) - START[2]).max() < 0.05
+    assert tilt < math.radians(33.0) and yaw < 0.2
+    assert np.allclose(plant.velocity_m_s, 0.956 * command, atol=0.02)
 
 
 def test_bad_rates_and_commands_are_refused():
@@ -164,13 +176,14 @@ def test_rotorpy_and_our_dynamic_plant_agree_on_a_step():
     # against its P loop)
     assert abs(ours["error_m_s"]) <= 0.02 and abs(rp["error_m_s"]) <= 0.07, (ours, rp)
     assert abs(v_ours[-1, 0] - 1.0) <= 0.02 and abs(v_rp[-1, 0] - 1.0) <= 0.07
-    # rotorpy is the quicker (measured rise 0.16 s against our 0.42 s with the velocity
+    # rotorpy is the quicker (measured rise 0.19 s against our 0.42 s with the velocity
     # poles at 10 rad/s, 0.70 s with them at 6 rad/s), ours does not overshoot
     assert rp["rise_s"] < ours["rise_s"] and ours["overshoot"] < 0.02
-    # positions after 3 s: measured 0.055 m apart (rotorpy ahead by its quicker rise, then
-    # falling behind at 0.956 m/s); 0.255 m with our poles at 6 rad/s. Bound: 0.35 m.
+    # positions after 3 s: measured 0.023 m apart (2.724 against 2.700 m: rotorpy ahead by
+    # its quicker rise, then falling behind at 0.956 m/s); 0.22 m with our poles at 6 rad/s.
+    # Bound: 0.3 m.
     gap = np.abs(p_rp[-1] - p_ours[-1])
-    assert gap[0] < 0.35 and np.all(gap[1:] < 0.03), gap
+    assert gap[0] < 0.3 and np.all(gap[1:] < 0.03), gap
 
 
 # --------------------------------------------------------------------------- the driver
@@ -193,14 +206,14 @@ def test_the_driver_flies_and_lands_on_the_ground():
     assert abs(s.yaw_rad) < 1e-3  # the 0.5 rad/s asked is ignored (measured 1.2e-4 rad of coupling)
     x_before = s.position_m[:2].copy()
     d.land()
-    clk.t += 3.0  # 1.5 m of the 5 m: still descending
+    clk.t += 3.0  # measured: 1.27 m down (at 0.46 m/s, rotorpy's drag), still descending
     s = d.state()
-    assert s.flying and 3.3 < s.position_m[2] < 3.8 and s.velocity_m_s[2] < -0.4
+    assert s.flying and 3.3 < s.position_m[2] < 3.9 and s.velocity_m_s[2] < -0.4
     clk.t += 60.0  # a long gap: the ground stops it, it does not sink through
     s = d.state()
     assert not s.flying and s.detail == "landed"
     assert s.position_m[2] == 0.0 and s.velocity_m_s[2] == 0.0
-    assert np.linalg.norm(s.position_m[:2] - x_before) < 0.1  # it came straight down
+    assert np.linalg.norm(s.position_m[:2] - x_before) < 0.1  # it braked and came down: 0.048 m (measured)
     d.send_velocity(np.array([1.0, 0.0, 0.0]))  # ignored once landed
     clk.t += 1.0
     assert d.state().position_m[2] == 0.0 and not d.state().flying
