@@ -136,6 +136,22 @@ def _plant_spec(args: argparse.Namespace):
     return spec
 
 
+def _parse_kill(text: str, mission) -> tuple[str, float, float]:
+    """``a2@1.5+2`` -> ("a2", 1.5, 2.0): SIGKILL a2's daemon 1.5 s into the flight, restart it 2 s later."""
+    import re
+
+    m = re.fullmatch(r"\s*([^@\s]+)\s*@\s*([0-9.]+)\s*\+\s*([0-9.]+)\s*", text)
+    try:
+        agent, at_s, down_s = m.group(1), float(m.group(2)), float(m.group(3))
+    except (AttributeError, ValueError):
+        raise UsageError(f"--kill {text!r}: expected AGENT@SECONDS+DOWN_SECONDS, like a2@1.5+2") from None
+    if agent not in mission.ids:
+        raise UsageError(f"--kill {text!r}: {agent!r} is not an agent of {mission.name} ({', '.join(mission.ids)})")
+    if not (math.isfinite(at_s) and math.isfinite(down_s) and down_s > 0):
+        raise UsageError(f"--kill {text!r}: the down time must be > 0")
+    return agent, at_s, down_s
+
+
 def cmd_bench_plant(args: argparse.Namespace) -> int:
     from sim.bench_plant import run_plant_bench
 
@@ -297,7 +313,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
         stagger=not args.no_stagger, emulate=args.emulate,
-        emulate_plant=args.emulate_plant,
+        emulate_plant=args.emulate_plant, kills=tuple(_parse_kill(k, mission) for k in args.kill or ()),
     )
     status, summary = launch(opt, mission)
     print(_dump(summary))
@@ -437,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--emulate", action="store_true", help="start one vehicle emulator per agent (PX4-like for --driver mavlink|mavsdk)")
     la.add_argument("--emulate-plant", choices=("simple", "dynamic"), default="simple",
                     help="with --emulate: the emulators' own simple plant (default) or the 12-state quadrotor of sim.dynamic")
+    la.add_argument("--kill", action="append", metavar="AGENT@S+DOWN",
+                    help="fault injection: SIGKILL AGENT's daemon S seconds into the flight and restart it DOWN seconds "
+                         "later (repeatable); the simulated plants resume where they were")
     la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)

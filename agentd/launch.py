@@ -247,6 +247,13 @@ class _Proc:
         except (OSError, IndexError, ValueError):
             pass
 
+    def kill(self) -> None:
+        """SIGKILL (a crash, for fault injection); the exit status is kept."""
+        if self.popen is not None and self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait(5.0)
+        self.returncode = self.popen.returncode if self.popen is not None else None
+
     def terminate(self) -> None:
         """SIGTERM once (a second one could land while Python is exiting, and kill it)."""
         if self.popen is not None and self.popen.poll() is None and not self._termed:
@@ -294,6 +301,7 @@ class LaunchOptions:
     machine_set: tuple[str, ...] = ()  #: machine-file overrides given to every daemon
     emulate: bool = False  #: start one vehicle emulator per agent for the driver to fly
     emulate_plant: str = "simple"  #: "simple": each emulator's own plant; "dynamic": the 12-state quadrotor (sim.dynamic)
+    kills: tuple[tuple[str, float, float], ...] = ()  #: (agent, flight time s, down s): SIGKILL its daemon, restart it later
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -400,6 +408,10 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         else:
             session = open_session(tool_settings((), listen=[watch_listen]), what="agentd launch")
         watch = FleetWatch(session, mission)
+        if opt.kills:  # a killed daemon's fault ends when it is restarted
+            T = mission.mpc.controller.T
+            last = max(at + d for _, at, d in opt.kills)
+            watch.fault_end_ticks = max(watch.fault_end_ticks, int(math.ceil(last / T - 1e-9)))
 
         # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle
         tables: dict[str, dict] = {}
@@ -417,10 +429,14 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 if opt.record:
                     connect += (rec_listen,)
                 mode = "peer"
+            dtables = tables.get(a)
+            if opt.kills and opt.driver in ("kinematic", "dynamic") and dtables is None:
+                # a SIGKILLed daemon's simulated vehicle is where it was when the new one starts
+                dtables = {opt.driver: {"state_file": str(work / f"{a}.plant.json")}}
             write_machine_file(
                 cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
                 mode=mode, daemon={"start": "command", "tick_offset_s": _phase(k, len(ids), mission.mpc.controller.T, opt.stagger)},
-                log={"level": opt.log_level}, driver_tables=tables.get(a),
+                log={"level": opt.log_level}, driver_tables=dtables,
             )
             argv = _agentd("run", "--config", str(cfg_path), "--stats", str(work / f"{a}.stats.json"))
             for ov in opt.mission_overrides:
@@ -456,10 +472,37 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         # ---- fly
         reached_at = None
         next_print = time.monotonic() + 2.0
+        kills = sorted(opt.kills, key=lambda x: x[1])
+        down: dict[str, tuple[_Proc, float]] = {}  # agent -> (killed process, restart at flight time)
+        restarted: list[tuple[str, float]] = []  # (agent, wall time), until its new daemon is started
+        summary["kills"] = []
         while True:
             now = time.time()
             snap = watch.snapshot()
-            dead = [p for p in procs if not p.alive()]
+            while kills and now - t_fly >= kills[0][1]:
+                a, at_s, down_s = kills.pop(0)
+                p = daemons[a]
+                p.sample_usage()
+                p.kill()
+                down[a] = (p, at_s + down_s)
+                summary["kills"].append({"agent": a, "at_s": round(now - t_fly, 3), "down_s": down_s})
+                if opt.progress:
+                    print(f"agentd launch: t = {now - t_fly:5.1f} s, SIGKILL {a} (restart in {down_s:g} s)", file=sys.stderr)
+            for a, (old, when) in list(down.items()):
+                if now - t_fly >= when:
+                    del down[a]
+                    p = _Proc(a, old.argv, work / f"{a}.restart.log")
+                    p.start(env)
+                    procs[procs.index(old)] = p
+                    daemons[a] = p
+                    restarted.append((a, now))
+            for a, since in list(restarted):  # a restarted daemon ticks idle until it gets a start
+                if watch.modes.get(a) == "idle":
+                    _send(session, mission.fleet, "start")  # the flying daemons ignore it
+                    restarted.remove((a, since))
+                elif now - since > opt.startup_timeout_s:
+                    raise RuntimeError(f"{a} restarted but not ticking within {opt.startup_timeout_s:.0f} s:\n{daemons[a].tail()}")
+            dead = [p for p in procs if not p.alive() and p.name not in down]
             if dead:
                 status = EXIT_FAILED
                 for p in dead:
