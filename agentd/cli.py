@@ -152,6 +152,32 @@ def _parse_kill(text: str, mission) -> tuple[str, float, float]:
     return agent, at_s, down_s
 
 
+def cmd_fault_matrix(args: argparse.Namespace) -> int:
+    from agentd.faultmatrix import CASES, MISSIONS, run_matrix, table
+
+    missions = list(MISSIONS) if not args.mission else args.mission
+    cases = list(CASES) if not args.case else args.case
+    for m in missions:
+        if m not in MISSIONS:
+            raise UsageError(f"--mission {m!r}: known missions: {', '.join(MISSIONS)}")
+    for c in cases:
+        if c not in CASES:
+            raise UsageError(f"--case {c!r}: known cases: {'; '.join(CASES)}")
+
+    def progress(r) -> None:
+        if not args.quiet:
+            print(f"agentd fault-matrix: {r.mission} / {r.case}: {'passed' if r.passed else 'FAILED'} "
+                  f"(closest pair {r.min_distance_m} m, re-formed after {r.time_to_reform_s} s, {r.wall_s:.0f} s)"
+                  + ("".join(f"\n  {p.splitlines()[0]}" for p in r.problems)), file=sys.stderr)
+
+    results = run_matrix(missions, cases, args.out, progress=progress)
+    print(table(results))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "matrix.json").write_text(_dump([r.__dict__ for r in results]) + "\n")
+    return 0 if all(r.passed for r in results) else 1
+
+
 def cmd_bench_plant(args: argparse.Namespace) -> int:
     from sim.bench_plant import run_plant_bench
 
@@ -376,6 +402,13 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--period", type=float, required=True, help="the new control period T in s")
     rt.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key first (repeatable)")
     rt.set_defaults(func=cmd_retime)
+
+    fm = sub.add_parser("fault-matrix", help="fly missions through injected faults with real daemons; print the table of what they survived")
+    fm.add_argument("--mission", action="append", metavar="NAME", help="post or swap (repeatable; default both)")
+    fm.add_argument("--case", action="append", metavar="NAME", help="one fault case by name (repeatable; default all six)")
+    fm.add_argument("--out", type=Path, default=None, help="keep every case's recording, logs and result.json under this directory")
+    fm.add_argument("--quiet", action="store_true", help="no progress lines")
+    fm.set_defaults(func=cmd_fault_matrix)
 
     bp = sub.add_parser("bench-plant", help="how fast the simulated plants run (no controllers): the real-time factor of N plants")
     bp.add_argument("--plant", choices=("kinematic", "dynamic", "rotorpy"), default="dynamic", help="which plant (default dynamic)")
