@@ -3,7 +3,7 @@ velocity controller (:class:`sim.dynamic.DynamicPlant`), flown inside the daemon
 
 Like ``kinematic`` (same watchdog, landing and ``state_file``,
 :class:`drivers.plant_driver.PlantDriver`), but the vehicle has mass, inertia, rotor
-limits and a heading: a velocity command is followed with a 0.7 s rise time, and the
+limits and a heading: a velocity command is followed with a 0.42 s rise time (10-90 %), and the
 yaw rate of the command is flown. The floor is at z = 0: a landing ends there.
 """
 

@@ -35,6 +35,12 @@ Like :class:`sim.dynamic.DynamicPlant`, ``step(command_m_s, dt_s)`` advances by 
 ``dt_s``: whole steps of ``1 / rate_hz`` are integrated and a remainder shorter than one
 step is carried to the next call. No floor by default (the batch simulator flies in free
 air); ``ground=True`` turns on rotorpy's ground plane at z = 0 (the daemon's driver).
+
+Cost: about 0.9 ms of CPU per step (8 evaluations of rotorpy's derivative in its adaptive
+solver), so 0.17 s per simulated second at 200 Hz. Each rotorpy step also draws 4 numbers
+from numpy's legacy global generator (its motor noise, zero here): code seeding
+``np.random`` globally would see its stream shift; the project's own code uses
+``np.random.default_rng``.
 """
 
 from __future__ import annotations
@@ -45,7 +51,8 @@ import numpy as np
 
 from agentd.control.errors import InvalidSettings
 
-__all__ = ["MAX_RATE_HZ", "MAX_TILT_RAD", "MAX_VERTICAL_ACCEL_M_S2", "MIN_RATE_HZ", "RotorpyMissing", "RotorpyPlant", "VEHICLE", "hover_rotor_speeds"]
+__all__ = ["MAX_RATE_HZ", "MAX_TILT_RAD", "MAX_VERTICAL_ACCEL_M_S2", "MIN_RATE_HZ", "RotorpyMissing", "RotorpyPlant",
+           "VEHICLE", "hover_rotor_speeds"]
 
 INSTALL_HINT = "pip install 'dmpc-agentd[rotorpy]' (from a checkout: pip install '.[rotorpy]')"
 
@@ -178,16 +185,16 @@ class RotorpyPlant:
             raise ValueError(f"command_m_s must be 3 finite numbers; got {command_m_s!r}")
         control = {"cmd_v": u}
         s, h, vehicle = self._state, self._h, self.vehicle
-        exy, ez = self.max_error_xy_m_s, self.max_error_z_m_s
+        lim_xy, lim_z = self.max_error_xy_m_s, self.max_error_z_m_s
         for _ in range(self._n_steps(dt_s)):
-            if self.limit_errors:
+            if self.limit_errors:  # rotorpy is asked for v + sat(u - v)
                 v = s["v"]
-                ex, ey, ez_ = u[0] - v[0], u[1] - v[1], u[2] - v[2]
+                ex, ey, ez = u[0] - v[0], u[1] - v[1], u[2] - v[2]
                 n = math.hypot(ex, ey)
-                if n > exy:
-                    ex, ey = ex * exy / n, ey * exy / n
-                ez_ = min(ez, max(-ez, ez_))
-                control = {"cmd_v": np.array([v[0] + ex, v[1] + ey, v[2] + ez_])}
+                if n > lim_xy:
+                    ex, ey = ex * lim_xy / n, ey * lim_xy / n
+                ez = min(lim_z, max(-lim_z, ez))
+                control = {"cmd_v": np.array([v[0] + ex, v[1] + ey, v[2] + ez])}
             s = vehicle.step(s, control, h)
             self.steps += 1
         self._state = s

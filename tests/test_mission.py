@@ -386,7 +386,10 @@ def test_parse_mission_rejects_non_tables():
 
 
 def test_mission_to_dict_covers_every_known_key():
-    d = mission_to_dict(by_name("bebop-3-anchor"))
+    m = by_name("bebop-3-anchor")
+    with_faults = [f'faults.{t}=[{{{e}}}]' for t, e in (("partitions", 'a="a1", b="a2"'), ("clock_offsets", 'agent="a1"'),
+                                                         ("driver_dropouts", 'agent="a1"'), ("crashes", 'agent="a1"'))]
+    d = mission_to_dict(parse_mission(apply_overrides(mission_to_dict(m), with_faults, m.source), m.source))
     found = []
 
     def walk(node, prefix):

@@ -1,0 +1,239 @@
+"""Fault injection: the [faults] mission table, the receiving side's loss/delay/partition
+(on a real Zenoh session), the driver dropout wrapper, the batch simulator's faulty links,
+and the fault matrix flown by real daemons (each case: no pair below D, re-formed after
+the fault, nothing missing from the recording)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from agentd import wire
+from agentd.bus import FleetBus
+from agentd.faultmatrix import CASES, MISSIONS, recording_gaps, run_case
+from agentd.faults import FaultSettings, LinkFaults, Partition
+from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, ZenohSettings
+from agentd.mission import MissionError, load_mission, mission_to_dict, parse_mission
+from agentd.transport import open_session
+from drivers.faulty import FaultyDriver
+from drivers.kinematic import KinematicDriver
+from fleetlib import MISSIONS as MISSION_DIR
+from fleetlib import wait_for
+from sim.batch import run_trial
+
+POST = MISSION_DIR / "formation-4-post.toml"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def test_faults_table_loads_roundtrips_and_names_bad_keys():
+    m = load_mission(POST, ["faults.drop_rate=0.2", "faults.delay_s=0.1", "faults.jitter_s=0.05",
+                            'faults.partitions=[{a="a1", b="a2", start_s=1.0, duration_s=2.0}]',
+                            'faults.clock_offsets=[{agent="a3", offset_s=-0.05}]',
+                            'faults.driver_dropouts=[{agent="a4", start_s=0.5}]'])
+    f = m.faults
+    assert f.network and f.any and f.partitioned("a2", "a1", 1.5) and not f.partitioned("a1", "a2", 3.0)
+    assert f.clock_offset_s("a3") == -0.05 and f.clock_offset_s("a1") == 0.0
+    assert f.driver_out("a4", 1.4) and not f.driver_out("a4", 1.5) and f.last_end_s() == 3.0
+    assert parse_mission(mission_to_dict(m), m.source) == m
+    assert not load_mission(POST).faults.any  # off by default
+    bad = {
+        "faults.drop_rate=1.5": "faults.drop_rate",
+        "faults.jitter_s=0.2": "faults.jitter_s",  # more than delay_s
+        'faults.partitions=[{a="a1", b="a9"}]': "faults.partitions[0].b",
+        'faults.partitions=[{a="a1", b="a1"}]': "faults.partitions[0].b",
+        'faults.crashes=[{agent="a1", duration_s=-1}]': "faults.crashes[0].duration_s",
+        'faults.clock_offsets=[{agent="a1"}, {agent="a1", offset_s=0.1}]': "faults.clock_offsets[1].agent",
+        "faults.loss=0.2": "faults.loss",
+    }
+    for ov, key in bad.items():
+        with pytest.raises(MissionError) as e:
+            load_mission(POST, [ov])
+        assert e.value.key == key and str(POST) in str(e.value), (ov, str(e.value))
+
+
+def test_link_faults_are_seeded_and_at_the_asked_rate():
+    f = FaultSettings(drop_rate=0.2, delay_s=0.1, jitter_s=0.05, seed=7)
+    a, b = LinkFaults(f, "a1", 0), LinkFaults(f, "a1", 0)
+    va = [a.admit("a2", 1.0) for _ in range(10000)]
+    assert va == [b.admit("a2", 1.0) for _ in range(10000)]  # the same stream every run
+    drops = sum(v == "drop" for v, _ in va)
+    assert 1800 < drops < 2200 and a.dropped["fault_loss"] == drops
+    delays = np.array([d for v, d in va if v == "deliver"])
+    assert delays.min() >= 0.05 - 1e-12 and delays.max() <= 0.15 + 1e-12 and abs(delays.mean() - 0.1) < 0.005
+    other = LinkFaults(f, "a2", 1)
+    assert [other.admit("a1", 1.0) for _ in range(50)] != va[:50]  # each receiver draws its own
+    windowed = LinkFaults(FaultSettings(drop_rate=1.0, start_s=2.0, duration_s=1.0), "a1")
+    assert windowed.admit("a2", 1.9) == ("deliver", 0.0) and windowed.admit("a2", 2.5)[0] == "drop"
+    assert windowed.admit("a2", 3.0) == ("deliver", 0.0)
+    cut = LinkFaults(FaultSettings(partitions=(Partition("a1", "a2", 0.0, 1.0),)), "a1")
+    assert cut.admit("a2", 0.5) == ("drop", "fault_partition") and cut.admit("a3", 0.5) == ("deliver", 0.0)
+
+
+# --------------------------------------------------------------------------- the daemon's side
+
+
+def test_bus_drops_delays_and_cuts_real_messages():
+    """A FleetBus with injected faults on a real Zenoh session, fed by a real peer."""
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    rx = open_session(ZenohSettings(listen=(ep,)), what="receiver")
+    tx = open_session(ZenohSettings(connect=(ep,)), what="sender")
+    flight = {"t": None}
+    faults = FaultSettings(drop_rate=0.5, delay_s=0.2, partitions=(Partition("a1", "a3", 0.0, 100.0),), seed=3)
+    bus = FleetBus(rx, "f", "a1", ["a1", "a2", "a3"]).open()
+    try:
+        bus.inject(LinkFaults(faults, "a1", 0), lambda: flight["t"])
+        pubs = {a: tx.declare_publisher(wire.state_key("f", a)) for a in ("a2", "a3")}
+        wait_for(lambda: pubs["a2"].matching_status.matching, 5.0, "a subscriber")
+
+        def put(a, seq):
+            pubs[a].put(wire.encode(wire.StateMsg(sender=a, seq=seq, tick=seq, stamp_s=time.time(), position_m=np.zeros(3),
+                                                  velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True)))
+
+        put("a2", 0)  # before the fleet is started: no faults
+        wait_for(lambda: bus.snapshot()["a2"].state is not None, 5.0, "the first state")
+        flight["t"] = 1.0
+        for k in range(1, 201):
+            put("a2", k)
+            put("a3", k)
+        time.sleep(0.1)
+        early = bus.snapshot()
+        assert early["a2"].state.seq == 0  # everything since is held back 0.2 s
+        wait_for(lambda: bus.snapshot()["a2"].state.seq > 150, 5.0, "the delayed states")
+        snap = bus.snapshot()
+        assert snap["a3"].state is None  # the cut link delivered nothing
+        by = bus.drops.snapshot()["by_reason"]
+        assert by["fault_partition"] == 200 and 70 < by["fault_loss"] < 130, by
+        received = bus.links()["a2"][0]
+        assert received + by["fault_loss"] + by.get("old_tick", 0) == 201, (received, by)
+    finally:
+        bus.close()
+        tx.close()
+        rx.close()
+
+
+def test_faulty_driver_drops_commands_and_reports_unhealthy():
+    out = {"v": False}
+    inner = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.3), (0.0, 0.0, 1.0))
+    d = FaultyDriver(inner, lambda: out["v"])
+    with d:
+        d.send_velocity(np.array([1.0, 0.0, 0.0]))
+        time.sleep(0.1)
+        before = d.state()
+        assert before.healthy and before.position_m[0] > 0.05
+        out["v"] = True
+        time.sleep(0.1)
+        during = d.state()
+        assert not during.healthy and "dropout" in during.detail
+        assert np.allclose(during.position_m, before.position_m)  # the last state from before, frozen
+        d.send_velocity(np.array([0.0, 1.0, 0.0]))
+        d.hold()
+        assert d.dropped_commands == 2
+        time.sleep(0.6)  # the vehicle's own watchdog braked meanwhile
+        out["v"] = False
+        after = d.state()
+        assert after.healthy and abs(after.velocity_m_s[0]) < 1e-9 and abs(after.position_m[1]) < 1e-9
+        d.land()
+        time.sleep(2.5)
+        assert not d.state().flying
+
+
+# --------------------------------------------------------------------------- the batch simulator
+
+
+@pytest.mark.parametrize("mission", sorted(MISSIONS))
+@pytest.mark.parametrize("case", [c for c in CASES if "SIGKILL" not in c])
+def test_batch_simulator_flies_the_faults(mission, case):
+    name, base = MISSIONS[mission]
+    c = CASES[case]
+    m = load_mission(MISSION_DIR / name, base + c.mission_set + ("sim.max_steps=600",))
+    daemon = DaemonSettings(unhealthy_policy="hold")
+    r = run_trial(m, 1, settle_steps=0, daemon=daemon)
+    assert r.violation_steps() == 0, (mission, case, r.min_pair_distance_m())
+    assert r.reached_step is not None and r.reached_step >= r.fault_end_step
+    if m.faults.network and (m.faults.drop_rate or m.faults.partitions):
+        assert r.messages_dropped > 0
+
+
+@pytest.mark.parametrize("mission", sorted(MISSIONS))
+def test_batch_simulator_flies_a_crash(mission):
+    """The simulator's stand-in for a SIGKILLed daemon: it publishes nothing, its vehicle
+    brakes, the others treat it as lost (lost_policy obstacle); then it comes back."""
+    name, base = MISSIONS[mission]
+    m = load_mission(MISSION_DIR / name, base + ('faults.crashes=[{agent="a2", start_s=0.5, duration_s=1.0}]', "sim.max_steps=600"))
+    r = run_trial(m, 1, settle_steps=0)
+    k0, k1 = int(0.5 / r.T_s), int(1.5 / r.T_s)
+    assert np.allclose(r.commands_m_s[k0:k1, 1], 0.0)  # braked while down
+    assert r.violation_steps() == 0 and r.reached_step is not None and r.reached_step >= k1
+
+
+def test_stale_policy_obstacle_lets_a_blind_pair_too_close_in_the_swap():
+    """Why stale_policy defaults to hold: with the link a1-a2 cut for 5 s in the square
+    swap, both still flying and each taking the other for a fixed obstacle, they came
+    closer than D in the batch simulator."""
+    name, base = MISSIONS["swap"]
+    m = load_mission(MISSION_DIR / name, base + CASES["link a1-a2 cut 5 s"].mission_set + ("sim.max_steps=300",))
+    obstacle = run_trial(m, 1, daemon=DaemonSettings(stale_policy="obstacle"))
+    hold = run_trial(m, 1, daemon=DaemonSettings(stale_policy="hold"))
+    assert obstacle.min_pair_distance_m() < m.mpc.avoidance.D <= hold.min_pair_distance_m()
+
+
+def test_no_faults_is_the_perfect_link():
+    m = load_mission(POST)
+    a = run_trial(m, 1)
+    b = run_trial(load_mission(POST, ["faults.seed=5"]), 1)  # a table with nothing on: the same flight
+    assert a.reached_step == b.reached_step == 40 and np.array_equal(a.positions_m, b.positions_m)
+
+
+# --------------------------------------------------------------------------- real daemons
+
+
+def test_recording_gaps_counts_missing_and_restarts(tmp_path):
+    from agentd.recorder import McapRecorder
+
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(str(path), metadata={"fleet": "f"})
+
+    def put(a, seq, t):
+        msg = wire.StateMsg(sender=a, seq=seq, tick=seq, stamp_s=t, position_m=np.zeros(3), velocity_m_s=np.zeros(3),
+                            offset_m=np.zeros(3), mode="flying", controlled=True)
+        rec.add(wire.state_key("f", a), wire.encode(msg), int(t * 1e9))
+
+    t = 1000.0
+    for s in (0, 1, 2, 4, 5):  # 3 is missing
+        put("a1", s, t := t + 0.1)
+    for s in (0, 1, 2, 0, 1):  # a restart: two runs, nothing missing
+        put("a2", s, t := t + 0.1)
+    rec.close()
+    total, missing, per = recording_gaps(path, ("a1", "a2"))
+    assert total == 10 and missing == 1 and per[wire.state_key("f", "a1")] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("mission", sorted(MISSIONS))
+@pytest.mark.parametrize("case", list(CASES))
+def test_fault_matrix(tmp_path, mission, case):
+    """One case of the matrix with real daemons, router and recorder on loopback."""
+    r = run_case(mission, CASES[case], tmp_path, timeout_s=60.0)
+    print(f"\n{mission} / {case}: closest pair {r.min_distance_m} m, re-formed {r.time_to_reform_s} s after the fault, "
+          f"{r.fault_drops} dropped by the fault, {r.recording_gaps} of {r.recorded} missing from the recording")
+    assert r.violation_ticks == 0 and r.min_distance_m >= 0.5, r.problems
+    assert r.min_obstacle_clearance_m is None or r.min_obstacle_clearance_m >= 0.5
+    assert r.formation_reached and r.time_to_reform_s is not None and r.time_to_reform_s >= 0, r.problems
+    assert r.recorded > 100 and r.recording_gaps == 0, r.problems
+    assert r.passed, r.problems
+    if "loss" in case or "cut" in case:
+        assert r.fault_drops > 0
