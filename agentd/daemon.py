@@ -75,6 +75,7 @@ class TickStats:
     fallbacks: int = 0
     slack_ticks: int = 0
     skipped_ticks: int = 0  #: grid times passed over after misses
+    ahead_uses: int = 0  #: neighbour uses whose every state was of this tick or later (a clock ahead)
 
     def percentiles(self, values, window: int | None = None) -> dict[str, float | None]:
         """Median, p99 and max of the newest ``window`` values (all kept values if None)."""
@@ -91,6 +92,7 @@ class TickStats:
             "ticks": self.ticks,
             "deadline_misses": self.deadline_misses,
             "skipped_ticks": self.skipped_ticks,
+            "ahead_uses": self.ahead_uses,
             "fallbacks": self.fallbacks,
             "slack_ticks": self.slack_ticks,
             "tick_lag_ms": ms(self.percentiles(self.lag_s)),
@@ -134,6 +136,7 @@ class Daemon:
         self._reasons: dict[str, str] = {}  # active hold/land reasons, for logging transitions
         self._mission_dict = mission_to_dict(m)
         self._driver_ok = True
+        self._ahead_warned: set[str] = set()
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.faults import LinkFaults
 
@@ -230,6 +233,16 @@ class Daemon:
         for pid in self.peers:
             h = snap[pid]
             st, plan = h.pair(None if d.same_tick else tick)
+            if st is None and h.state is not None:
+                # every state held is of this tick or later: its clock runs ahead of ours (or
+                # we are late). It must never vanish from avoidance: use its newest state, as
+                # of now, without its plan (whose steps are not aligned with ours).
+                st, plan = h.state, None
+                self.stats.ahead_uses += 1
+                if pid not in self._ahead_warned:
+                    self._ahead_warned.add(pid)
+                    log.warning("neighbour %s publishes tick %d while this daemon is at tick %d: its clock runs ahead "
+                                "(check the clock sync); using its newest position without its plan", pid, st.tick, tick)
             if st is None:
                 continue
             age = max(0, tick - st.tick)

@@ -146,6 +146,34 @@ def test_a_state_is_paired_with_the_plan_of_its_own_tick():
     assert h.pair(before_tick=8) == (None, None)
 
 
+def test_a_neighbour_whose_clock_runs_ahead_is_still_avoided():
+    """All the states held of a neighbour are of this tick or later (its clock is ahead by
+    more than the history): it must stay in the problem, at its newest position, without
+    its plan (found in a deployment review: it used to vanish from consensus and avoidance)."""
+    mission = load_mission(MISSIONS / "formation-4-post.toml")
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    cfg = MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="now"))
+    driver = KinematicDriver(KinematicDriverSettings(), mission.agents[0].start_m)
+    session = open_session(z)
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            driver.start()
+            daemon = Daemon(cfg, driver, bus)
+            ahead = Heard(states=[_state(t, t - 20) for t in (20, 21, 22, 23)], plans=[_plan(t, t - 20) for t in (20, 21, 22, 23)], alive=True)
+            fresh = Heard(states=[_state(9, 0)], plans=[_plan(9, 0)], alive=True)
+            snap = {"a2": ahead, "a3": fresh, "a4": Heard()}
+            nbrs = daemon._neighbors(10, time.time(), snap, [])
+            driver.close()
+    finally:
+        session.close()
+    by = {n.id: n for n in nbrs}
+    assert set(by) == {"a2", "a3"}  # a4 was never heard
+    assert by["a2"].plan_u_m_s is None and by["a2"].age_ticks == 0
+    assert np.array_equal(by["a2"].position_m, ahead.state.position_m)
+    assert by["a3"].plan_u_m_s is not None and by["a3"].age_ticks == 1
+    assert daemon.stats.ahead_uses == 1
+
+
 # --------------------------------------------------------------------------- the loop
 
 
