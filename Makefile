@@ -4,12 +4,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench fleet-bench table plots clean
+.PHONY: demo test bench fleet-bench faults dynamic table plots clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,rotorpy]'
 	touch $(STAMP)
 
 # 4 daemon processes fly formation-4-post on localhost through a Zenoh router, the bus is
@@ -27,6 +27,16 @@ bench: $(STAMP)
 	$(BIN)/agentd bench --neighbors 29
 	$(BIN)/agentd bench-link mavlink --quiet
 	$(BIN)/agentd bench-link mavsdk --quiet
+	$(BIN)/agentd bench-plant --quiet
+	$(BIN)/agentd bench-plant --quiet --agents 30
+
+# the fault matrix of the README: 2 missions x 6 faults, real daemons (about 2 minutes)
+faults: $(STAMP)
+	$(BIN)/agentd fault-matrix --out out/faults
+
+# the dynamic-plant table of the README: the post missions with every plant (about 3 minutes)
+dynamic: $(STAMP)
+	$(BIN)/python -m sim.dynamic_table --out out/dynamic
 
 # the daemon timing figures of the README: 4 daemons at T = 0.1 and 0.02 for 60 s each,
 # then 30 daemons at T = 0.1 (about 5 minutes in all)

@@ -532,9 +532,12 @@ def main(argv: list[str] | None = None) -> int:
     except (MissionError, UsageError, ControlError, OffsetsError, *_user_errors()) as e:
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (TransportError, DriverError) as e:  # nothing has flown: the session or the vehicle did not start
+    except DriverError as e:  # nothing has flown: the vehicle did not start (or refused): look before retrying
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except TransportError as e:  # nothing has flown: the bus could not be reached (safe to retry)
+        print(f"agentd {args.command}: error: {e}", file=sys.stderr)
+        return 4
     except BrokenPipeError:  # `agentd ... | head`: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1

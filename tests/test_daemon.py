@@ -238,7 +238,7 @@ def test_run_with_an_unreachable_endpoint_says_so_in_one_line(tmp_path):
     write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1",
                        connect=(f"tcp/127.0.0.1:{free_port()}",), mode="client", zenoh={"connect_timeout_s": 1.0})
     r = _agentd("run", "--config", str(cfg))
-    assert r.returncode == 1
+    assert r.returncode == 4  # the bus, not the vehicle: safe to retry
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot open the Zenoh session" in lines[0] and "Traceback" not in r.stderr
 

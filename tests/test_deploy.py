@@ -285,7 +285,9 @@ def test_units_run_real_subcommands_and_flags(units, lab):
             assert re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", helps[sub]), f"{name}: {flag} not in agentd {sub} --help"
         build_parser().parse_args(argv[1:])  # exits (SystemExit) on anything the CLI does not take
         # what every unit must say
-        assert s["User"] == ["agentd"] and s["Restart"] == ["on-failure"] and s["RestartPreventExitStatus"] == ["2"]
+        assert s["User"] == ["agentd"] and s["Restart"] == ["on-failure"]
+        # a mistake in a file is never retried; a daemon whose vehicle refused is not either
+        assert s["RestartPreventExitStatus"] == (["1 2"] if name == "agentd@.service" else ["2"])
         assert s["KillSignal"] == ["SIGTERM"] and s["StandardError"] == ["journal"]
         assert "network-online.target" in unit["Unit"]["Wants"][0] and "network-online.target" in unit["Unit"]["After"][0]
     run = units["agentd@.service"]
