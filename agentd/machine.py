@@ -298,6 +298,8 @@ def _convert(v: Any, f: _Field, src: str, where: str, base_dir: str) -> Any:
         raise MachineError(src, where, f"expected a boolean (true or false), {_found(v)}")
     if kind == "int":
         if isinstance(v, int) and not isinstance(v, bool):
+            if not -(2**63) <= v < 2**63:  # TOML integers are 64-bit; tomllib reads any size
+                raise MachineError(src, where, f"expected an integer in 64-bit range, found one of {len(str(abs(v))) if v.bit_length() < 14000 else 'thousands of'} digits")
             return v
         hint = f" (write {int(v)} without a decimal point)" if isinstance(v, float) and v.is_integer() else ""
         raise MachineError(src, where, f"expected an integer, {_found(v)}{hint}")
@@ -366,7 +368,7 @@ def _as_table(v: Any, src: str, where: str) -> Mapping[str, Any]:
 
 
 def _unknown(name: Any, allowed: list[str], src: str, prefix: str, value: Any, known_text: str = "") -> MachineError:
-    where = f"{prefix}{name}"
+    where = f"{prefix}{name}" if name != "" else f'{prefix}""'  # an empty key would vanish from the text
     what = "table" if isinstance(value, Mapping) else "key"
     hint = _suggest(name, allowed)
     elsewhere = _tables_with_key(name) if isinstance(name, str) else []
@@ -571,6 +573,8 @@ def _read(src: str) -> dict[str, Any]:
         raise MachineError(src, "", _syntax_message(e, text)) from None
     except RecursionError:
         raise MachineError(src, "", "TOML nested too deeply") from None
+    except ValueError as e:  # tomllib's own limits, e.g. an integer of more than 4300 digits
+        raise MachineError(src, "", f"not readable TOML: {e}") from None
 
 
 def load_machine(

@@ -303,7 +303,7 @@ class BebopDriver(Driver):
                 try:
                     json.loads(data.rstrip(b"\0 \t\r\n").decode("utf-8"))
                     break  # a complete JSON document
-                except (ValueError, UnicodeDecodeError):
+                except (ValueError, UnicodeDecodeError, RecursionError):  # not yet complete, or hostile nesting
                     continue
         except OSError as e:
             raise DriverError(f"bebop: handshake with {where} failed: {e}") from None

@@ -420,7 +420,7 @@ class BebopEmulator:
             data += chunk
             try:
                 request = json.loads(data.split(b"\0", 1)[0].decode("utf-8"))
-            except (UnicodeDecodeError, ValueError):
+            except (UnicodeDecodeError, ValueError, RecursionError):
                 if b"\0" in data:
                     break
         port = request.get("d2c_port") if isinstance(request, dict) else None

@@ -52,8 +52,6 @@ def run_target(target: fz.Target, examples: int, workdir: Path, derandomize: boo
             label = target.check(case, workdir)
         except fz.Unclear as e:
             t.unclear.append((str(e)[:400], fz._short(case)))
-        except fz.KnownBug as e:  # reported to the owner of the module, not fixed yet
-            (t.unclear if e.unclear else t.crashes).append((f"(reported) {str(e)[:400]}", fz._short(case)))
         except Exception as e:  # noqa: BLE001 - a crash is what we count
             where = traceback.extract_tb(e.__traceback__)[-1]
             t.crashes.append((f"{type(e).__name__}: {str(e)[:300]} (at {Path(where.filename).name}:{where.lineno})",

@@ -84,16 +84,6 @@ class Unclear(AssertionError):
     """A rejection of the documented type that does not name the field, key or file."""
 
 
-class KnownBug(AssertionError):
-    """A crash (or, with ``unclear``, a rejection without a location) in a module this suite
-    may not fix, reported to its owner; the tests mark it xfail while it lasts, the report
-    counts it like any other."""
-
-    def __init__(self, message: str, *, unclear: bool = False):
-        super().__init__(message)
-        self.unclear = unclear
-
-
 @dataclass(frozen=True)
 class Target:
     name: str  #: shown in the report and as the test id
@@ -725,18 +715,8 @@ def check_machine_file(case, wd: Path) -> str | None:
     try:
         cfg = load_machine(path)
     except MachineError as e:
-        try:
-            _check_loader_error(e, path, data, _MACHINE_LOCATIONS, changed)
-        except Unclear as u:
-            doc = _parse_toml(data)
-            if not e.key and isinstance(doc, dict) and "" in doc and e.message.startswith("unknown"):  # reported
-                raise KnownBug(f"agentd.machine names an unknown empty key as no key: {e}", unclear=True) from u
-            raise
+        _check_loader_error(e, path, data, _MACHINE_LOCATIONS, changed)
         return "MachineError"
-    except ValueError as e:
-        if type(e) is ValueError and "integer string conversion" in str(e):  # reported: agentd/machine.py
-            raise KnownBug(f"agentd.machine lets a ValueError through: {e}") from e
-        raise
     except MissionError as e:  # only when "mission" leads to some other file
         if e.source == str(wd / "missions" / MISSION_FILE.name) or not str(e).startswith(e.source + ": "):
             raise AssertionError(f"a MissionError from the machine loader: {e}") from None

@@ -425,3 +425,16 @@ def test_fake_drone_without_acks_gets_five_retries_then_an_error():
     finally:
         d.close()
         fake.close()
+
+
+def test_a_hostile_handshake_reply_is_a_driver_error():
+    """Found by fuzzing: a reply nested 5000 levels deep used to raise RecursionError out
+    of start()."""
+    fake = FakeDrone(reply=b"[" * 5000)
+    d = BebopDriver(settings(fake.port), (0.0, 0.0, 1.0))
+    try:
+        with pytest.raises(DriverError):
+            d.start()
+    finally:
+        d.close()
+        fake.close()

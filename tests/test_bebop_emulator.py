@@ -512,3 +512,16 @@ def test_cli_publishes_the_mocap_pose_over_zenoh(tmp_path):
             proc.communicate()
         sub.undeclare()
         session.close()
+
+
+def test_a_hostile_handshake_request_is_refused_quietly():
+    """Found by fuzzing: a request nested 5000 levels deep logged a traceback and got no
+    reply; now it is refused like any request without a d2c_port."""
+    emu = emulator()
+    try:
+        with socket.create_connection(("127.0.0.1", emu.discovery_port), timeout=3.0) as c:
+            c.sendall(b"[" * 5000 + b"\0")
+            with pytest.raises(bp.ProtoError, match="error"):
+                bp.parse_handshake_reply(c.recv(4096))
+    finally:
+        emu.close()

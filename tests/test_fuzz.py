@@ -42,19 +42,12 @@ def workdir(tmp_path_factory):
 
 @pytest.mark.parametrize("target", fz.TARGETS, ids=lambda t: t.name)
 def test_no_crash_and_every_rejection_says_where(target, workdir):
-    known: list[str] = []
-
     @FUZZ
     @given(target.strategy)
     def run(case):
-        try:
-            target.check(case, workdir)
-        except fz.KnownBug as e:  # reported to the module's owner; anything else still fails
-            known.append(str(e))
+        target.check(case, workdir)
 
     run()
-    if known:
-        pytest.xfail(f"{len(known)} inputs hit a reported bug, e.g. {known[0][:300]}")
 
 
 def test_the_targets_cover_every_message_type_and_loader():

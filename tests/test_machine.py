@@ -806,3 +806,21 @@ def test_every_driver_has_settings_and_every_settings_entry_a_driver():
     from drivers.base import DRIVERS
 
     assert sorted(DRIVER_SETTINGS) == sorted(DRIVERS)  # the two registries name the same drivers
+
+
+def test_fuzz_findings_are_clear_errors(fleet):
+    """Found by tests/test_fuzz.py: an integer beyond 64 bits, an unknown key named "",
+    and tomllib's own limit (integers of more than 4300 digits) all end in a MachineError
+    that says where."""
+    huge = "0x" + "f" * 4000
+    for text, key, words in (
+        (BASE + f"\n[driver.mavlink]\nsysid = {huge}\n", "driver.mavlink.sysid", "64-bit range"),
+        (BASE.replace('[agent]\nid = "a1"', '[agent]\nid = "a1"\n"" = 1'), 'agent.""', "unknown key"),
+    ):
+        with pytest.raises(MachineError) as e:
+            load_machine(write(fleet, text))
+        assert e.value.key == key and words in str(e.value), str(e.value)[:300]
+    p = write(fleet, BASE.replace('id = "a1"', 'id = "a1"\nn = ' + "9" * 5000))
+    with pytest.raises(MachineError) as e:
+        load_machine(p)
+    assert str(p) in str(e.value) and "not readable TOML" in str(e.value)
