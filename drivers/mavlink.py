@@ -95,6 +95,8 @@ class MavlinkDriver(Driver):
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
         self._acks: dict[int, tuple[int, float]] = {}  # command -> (result, time)
+        self._land_thread: threading.Thread | None = None
+        self.landing_accepted = False  #: the vehicle acknowledged the last land()
         self._ack_cv = threading.Condition(self._lock)
         self._hb_t: float | None = None  # the last heartbeat of the autopilot
         self._seen_t: float | None = None  # the last message of any kind from it (after a heartbeat)
@@ -142,6 +144,13 @@ class MavlinkDriver(Driver):
     def close(self) -> None:
         if self._closed:
             return
+        land = self._land_thread
+        if land is not None and land.is_alive():
+            # a landing asked for just before (SIGTERM lands, then closes): let its command
+            # be acknowledged before the link goes, within its own retry budget
+            land.join(timeout=ACK_RETRIES * ACK_TIMEOUT_S + 0.5)
+            if land.is_alive():
+                log.error("closing before the vehicle acknowledged the landing: PX4's offboard-loss failsafe takes over")
         self._closed = True
         self._stop.set()
         self._wake.set()
@@ -196,10 +205,13 @@ class MavlinkDriver(Driver):
         def ask() -> None:
             try:
                 self._command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"), what="landing")
+                self.landing_accepted = True
+                log.info("the vehicle accepted the landing")
             except DriverError as e:
                 log.error("%s", e)
 
         self._spawn(ask, "mavlink-land")
+        self._land_thread = self._threads[-1]
 
     # ----------------------------------------------------------------- start-up helpers
     def _spawn(self, fn, name: str) -> None:

@@ -19,7 +19,7 @@ from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 from drivers.base import DriverError  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
 from fleetlib import wait_for  # noqa: E402
-from sim.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
+from sim.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -210,3 +210,28 @@ def test_foreign_and_malformed_traffic_changes_nothing():
         finally:
             spoof.close()
             raw.close()
+
+
+def test_land_then_close_at_once_still_lands():
+    """SIGTERM lands and closes the driver right after. When the first NAV_LAND is lost on
+    the link, its retry must still go out and be acknowledged before the link closes
+    (found in a deployment review: the close used to cut the retries short)."""
+    with Rig() as r:
+        r.drv.start()
+        real = r.emu._on_command
+        lost = []
+
+        def lossy(m, command, p, now):  # the radio loses the first two NAV_LANDs
+            if command == mav.MAV_CMD_NAV_LAND and len(lost) < 2:
+                lost.append(now)
+                return
+            real(m, command, p, now)
+
+        r.emu._on_command = lossy
+        r.drv.land()
+        r.drv.close()  # no wait in between
+        assert len(lost) == 2, "the first NAV_LANDs did not arrive at all"
+        assert r.drv.landing_accepted  # the third try was acknowledged before the link closed
+        snap = r.emu.snapshot()
+        assert snap["mode"] == "Land" or snap["landed_state"] == 1, snap["mode"]
+        wait_for(lambda: r.emu.snapshot()["landed_state"] == 1, 15.0, "landed")
