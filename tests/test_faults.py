@@ -95,7 +95,10 @@ def test_bus_drops_delays_and_cuts_real_messages():
     bus = FleetBus(rx, "f", "a1", ["a1", "a2", "a3"]).open()
     try:
         bus.inject(LinkFaults(faults, "a1", 0), lambda: flight["t"])
-        pubs = {a: tx.declare_publisher(wire.state_key("f", a)) for a in ("a2", "a3")}
+        import zenoh
+
+        block = zenoh.CongestionControl.BLOCK  # the test's own sender loses nothing
+        pubs = {a: tx.declare_publisher(wire.state_key("f", a), congestion_control=block) for a in ("a2", "a3")}
         wait_for(lambda: pubs["a2"].matching_status.matching, 5.0, "a subscriber")
 
         def put(a, seq):
@@ -105,19 +108,26 @@ def test_bus_drops_delays_and_cuts_real_messages():
         put("a2", 0)  # before the fleet is started: no faults
         wait_for(lambda: bus.snapshot()["a2"].state is not None, 5.0, "the first state")
         flight["t"] = 1.0
-        for k in range(1, 201):
+        t_put = time.monotonic()
+        put("a2", 1)
+        wait_for(lambda: bus.snapshot()["a2"].state.seq == 1 or bus.drops.snapshot()["total"], 5.0, "the first state in flight")
+        if bus.links()["a2"][0] == 2:  # (unless the seeded draw dropped it)
+            assert time.monotonic() - t_put >= 0.19  # held back 0.2 s
+        for k in range(2, 201):
             put("a2", k)
             put("a3", k)
-        time.sleep(0.1)
-        early = bus.snapshot()
-        assert early["a2"].state.seq == 0  # everything since is held back 0.2 s
-        wait_for(lambda: bus.snapshot()["a2"].state.seq > 150, 5.0, "the delayed states")
+        def accounted() -> int:  # every message of a2: delivered (once released) or dropped
+            bus.snapshot()  # releases the held-back messages that are due
+            by = bus.drops.snapshot()["by_reason"]
+            return bus.links().get("a2", (0,))[0] + by.get("fault_loss", 0) + by.get("old_tick", 0)
+
+        wait_for(lambda: accounted() == 201 and bus.drops.snapshot()["by_reason"].get("fault_partition") == 199,
+                 5.0, "every state delivered or dropped")
         snap = bus.snapshot()
         assert snap["a3"].state is None  # the cut link delivered nothing
         by = bus.drops.snapshot()["by_reason"]
-        assert by["fault_partition"] == 200 and 70 < by["fault_loss"] < 130, by
-        received = bus.links()["a2"][0]
-        assert received + by["fault_loss"] + by.get("old_tick", 0) == 201, (received, by)
+        assert 70 < by["fault_loss"] < 130, by  # half of 200, seeded
+        assert snap["a2"].state.seq > 150
     finally:
         bus.close()
         tx.close()
