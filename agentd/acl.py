@@ -26,7 +26,6 @@ publisher on egress (without it a client never sends: it knows of no subscriber)
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import threading
 from collections.abc import Sequence
@@ -114,17 +113,9 @@ def run_fleet_router(tls_dir: str, listen: Sequence[str], connect: Sequence[str]
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
+    from agentd.fleetcmd import serve
+
     session = open_session(z, router=True, acl=acl, what="agentd router")
-    try:
-        log.info("router of fleet %s listening on %s (mutual TLS, access control: %d agents, %d operators, %d tools, "
-                 "%d mocap)", fc.fleet, ", ".join(z.listen), len(fc.agents), len(fc.operators), len(fc.tools),
-                 len(fc.mocap))
-        if ready_file:
-            tmp = ready_file + ".tmp"
-            with open(tmp, "w") as f:
-                f.write(str(os.getpid()) + "\n")
-            os.replace(tmp, ready_file)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        session.close()
+    serve(session, f"router of fleet {fc.fleet} listening on {', '.join(z.listen)} (mutual TLS, access control: "
+          f"{len(fc.agents)} agents, {len(fc.operators)} operators, {len(fc.tools)} tools, {len(fc.mocap)} mocap)",
+          stop, ready_file)

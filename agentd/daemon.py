@@ -410,6 +410,16 @@ class Daemon:
         return out
 
 
+class _OffsetClock:
+    """time.time() plus a fixed offset (fault injection: a clock that is off)."""
+
+    def __init__(self, offset_s: float):
+        self.offset_s = offset_s
+
+    def __call__(self) -> float:
+        return time.time() + self.offset_s
+
+
 def _describe_network_faults(f) -> str:
     parts = []
     if f.drop_rate:
@@ -476,9 +486,7 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
     clock = time.time
     if offset:  # fault injection: this daemon's clock runs ahead (or behind) of the others
         log.warning("fault injection on: clock offset %+.3f s", offset)
-
-        def clock(off=offset):
-            return time.time() + off
+        clock = _OffsetClock(offset)
     if any(o.agent == cfg.agent_id for o in faults.crashes):
         log.warning("faults.crashes is flown by the batch simulator only: a daemon is crashed from outside (SIGKILL)")
     daemon_ref: list[Daemon] = []

@@ -130,8 +130,14 @@ def run_router(listen, connect=(), *, stop: threading.Event | None = None, ready
             signal.signal(sig, lambda *_: stop.set())
     session = open_session(router_settings(_endpoints("--listen", listen), _endpoints("--connect", connect)), router=True,
                            what="agentd router")
+    serve(session, f"router listening on {', '.join(listen)}", stop, ready_file)
+
+
+def serve(session, what: str, stop: threading.Event, ready_file: str | None) -> None:
+    """Log ``what``, write the ready file (our pid, atomically), relay until ``stop``,
+    close the session (a router's life after its session is open)."""
     try:
-        log.info("router listening on %s", ", ".join(listen))
+        log.info("%s", what)
         if ready_file:
             tmp = ready_file + ".tmp"
             with open(tmp, "w") as f:

@@ -516,7 +516,7 @@ class BebopEmulator:
         except bp.ProtoError as e:
             self._counters["unknown_commands" if e.reason.startswith("unknown command") else "bad_commands"] += 1
             return []
-        s, st = self.settings, self._state
+        st = self._state
         if name == "Piloting.PCMD":
             self._counters["pcmd"] += 1
             cmd = (args["flag"], args["roll"], args["pitch"], args["yaw"], args["gaz"])

@@ -25,6 +25,7 @@ import numpy as np
 from agentd.control.errors import InvalidSettings
 
 from .fbl import FblGains, VelocityController, wrap_pi
+from .plant import FixedSteps
 from .quadrotor import VEHICLES, Mixer, QuadrotorParams, rk4_step
 
 __all__ = ["AttitudeGains", "DynamicPlant", "vehicle_params"]
@@ -70,7 +71,7 @@ class DynamicPlant:
         self._ctl = VelocityController(self.params, self.gains)
         self._s: tuple = (0.0,) * 12
         self._u = (self.params.mass_kg * self.params.gravity_m_s2, 0.0, 0.0, 0.0)  #: inputs of the last step
-        self._rest = 0.0  # time owed from earlier calls, < one internal step
+        self._clock = FixedSteps(self._h)
         self.steps = 0  #: internal steps integrated
         self.saturated_steps = 0  #: steps in which a rotor hit its speed limit
         self._ctl.reset(self._s)
@@ -141,12 +142,7 @@ class DynamicPlant:
 
     # ------------------------------------------------------------------ stepping
     def _n_steps(self, dt_s: float) -> int:
-        if not (dt_s >= 0 and math.isfinite(dt_s)):
-            raise ValueError(f"dt_s must be a finite number >= 0; got {dt_s!r}")
-        total = self._rest + dt_s
-        n = int(total / self._h + 1e-9)
-        self._rest = max(0.0, total - n * self._h)
-        return n
+        return self._clock.take(dt_s)
 
     def step(self, command_m_s, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
         """Advance by ``dt_s`` following the world-ENU velocity command (held)."""

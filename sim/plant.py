@@ -8,6 +8,7 @@ an independent physics model (the optional extra ``[rotorpy]``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from agentd.control.errors import InvalidSettings
 
-__all__ = ["PLANTS", "Plant", "PlantSpec", "make_plant"]
+__all__ = ["PLANTS", "FixedSteps", "Plant", "PlantSpec", "make_plant"]
 
 PLANTS = ("kinematic", "dynamic", "rotorpy")
 
@@ -28,6 +29,24 @@ class Plant(Protocol):
 
     def step(self, command_m_s: np.ndarray, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
         """Advance by ``dt_s`` with the world-ENU velocity command (and yaw rate) held."""
+
+
+class FixedSteps:
+    """A fixed-step integrator's clock: how many whole steps of ``h_s`` a call of
+    ``dt_s`` covers, the remainder carried to the next call (so the plant's time is exact
+    however the calls are spaced)."""
+
+    def __init__(self, h_s: float):
+        self.h_s = h_s
+        self._rest = 0.0  # time owed from earlier calls, < one step
+
+    def take(self, dt_s: float) -> int:
+        if not (dt_s >= 0 and math.isfinite(dt_s)):
+            raise ValueError(f"dt_s must be a finite number >= 0; got {dt_s!r}")
+        total = self._rest + dt_s
+        n = int(total / self.h_s + 1e-9)
+        self._rest = max(0.0, total - n * self.h_s)
+        return n
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,8 @@ import numpy as np
 
 from agentd.control.errors import InvalidSettings
 
+from .plant import FixedSteps
+
 __all__ = ["MAX_RATE_HZ", "MAX_TILT_RAD", "MAX_VERTICAL_ACCEL_M_S2", "MIN_RATE_HZ", "RotorpyMissing", "RotorpyPlant",
            "VEHICLE", "hover_rotor_speeds"]
 
@@ -106,7 +108,7 @@ class RotorpyPlant:
         self.params = dict(_HUMMINGBIRD if params is None else params)  # rotorpy's module dict stays untouched
         self.rate_hz = float(rate_hz)
         self._h = 1.0 / self.rate_hz
-        self._rest = 0.0  # time owed from earlier calls, < one step
+        self._clock = FixedSteps(self._h)
         self.steps = 0  #: rotorpy steps integrated
         # rotorpy's default initial rotor speeds (1788.53 rad/s) do not hover this vehicle
         # (the hummingbird hovers at about 469 rad/s): start from an exact hover instead
@@ -169,12 +171,7 @@ class RotorpyPlant:
 
     # ------------------------------------------------------------------ stepping
     def _n_steps(self, dt_s: float) -> int:
-        if not (dt_s >= 0 and math.isfinite(dt_s)):
-            raise ValueError(f"dt_s must be a finite number >= 0; got {dt_s!r}")
-        total = self._rest + dt_s
-        n = int(total / self._h + 1e-9)
-        self._rest = max(0.0, total - n * self._h)
-        return n
+        return self._clock.take(dt_s)
 
     def step(self, command_m_s, dt_s: float, yaw_rate_rad_s: float = 0.0) -> None:
         """Advance by ``dt_s`` following the world-ENU velocity command (held), through
