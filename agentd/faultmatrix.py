@@ -23,13 +23,13 @@ __all__ = ["CASES", "MISSIONS", "Case", "recording_gaps", "run_case", "run_matri
 _ROOT = Path(__file__).resolve().parent.parent
 MISSION_DIR = _ROOT / "deploy" / "missions"
 
-#: the two missions of the matrix on a 0.05 s clock (formation-4-post retimed as
-#: `agentd retime` prints; the square swap slowed so a flight lasts several seconds)
+#: the two missions of the matrix on a 0.05 s clock, retimed as `agentd retime --period
+#: 0.05` prints (the same per-tick problem as the committed T = 0.01)
 MISSIONS: dict[str, tuple[str, tuple[str, ...]]] = {
     "post": ("formation-4-post.toml", ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1",
                                        "controller.u_max=1", "sim.formation_tolerance_m=0.08")),
-    "swap": ("swap-square-4.toml", ("controller.T=0.05", "controller.u_min=-0.6", "controller.u_max=0.6",
-                                    "sim.formation_tolerance_m=0.08")),
+    "swap": ("swap-square-4.toml", ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1",
+                                    "controller.u_max=1", "sim.formation_tolerance_m=0.08")),
 }
 
 
