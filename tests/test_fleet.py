@@ -19,10 +19,13 @@ from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
-# The square swap, slowed down so that a flight lasts several seconds: time to kill,
-# inject and restart while it flies.
+# The square swap on a 0.05 s clock (`agentd retime --period 0.05`: the committed per-tick
+# problem), so that a flight lasts about 4 s: time to kill, inject and restart while it
+# flies. (An earlier bare T = 0.05 with the T = 0.01 gamma made the consensus 25 times
+# weaker per tick, and now and then left the fleet in a local minimum of the soft field.)
 SWAP = MISSIONS / "swap-square-4.toml"
-SWAP_SLOW = ("controller.T=0.05", "controller.u_min=-0.6", "controller.u_max=0.6", "sim.formation_tolerance_m=0.08")
+SWAP_SLOW = ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1", "controller.u_max=1",
+             "sim.formation_tolerance_m=0.08")
 POST = MISSIONS / "formation-4-post.toml"
 # The post mission on a 0.05 s clock: the T = 0.01 problem per tick (inputs x 1/5, gamma x 25;
 # a bare T = 0.05 with the T = 0.01 weights lets the fleet drift off after forming)
