@@ -498,7 +498,27 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.cli_emulate import add_parsers as add_emulate_parsers
 
     add_emulate_parsers(sub)
+    for name in ("cmd", "record", "replay"):  # the tools that open a session as one identity
+        t = sub.choices[name]
+        t.add_argument("--tls-dir", dest="tool_tls_dir", default=None, metavar="DIR",
+                       help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
+        t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",
+                       help="mutual TLS: whose certificate to present, e.g. op or recorder (default: $AGENTD_TLS_ID)")
     return p
+
+
+def _apply_tls_flags(args: argparse.Namespace) -> None:
+    """--tls-dir/--tls-id of a tool: the same as AGENTD_TLS_DIR/AGENTD_TLS_ID (they win)."""
+    from agentd.transport import TLS_DIR_ENV, TLS_ID_ENV
+
+    d, i = getattr(args, "tool_tls_dir", None), getattr(args, "tool_tls_id", None)
+    if d is None and i is None:
+        return
+    d = d if d is not None else os.environ.get(TLS_DIR_ENV)
+    i = i if i is not None else os.environ.get(TLS_ID_ENV)
+    if not d or not i:
+        raise UsageError("--tls-dir and --tls-id go together (or with AGENTD_TLS_DIR / AGENTD_TLS_ID)")
+    os.environ[TLS_DIR_ENV], os.environ[TLS_ID_ENV] = str(d), str(i)
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -528,6 +548,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        _apply_tls_flags(args)
         return args.func(args)
     except (MissionError, UsageError, ControlError, OffsetsError, *_user_errors()) as e:
         print(f"agentd {args.command}: error: {e}", file=sys.stderr)

@@ -368,6 +368,18 @@ def test_agentd_cmd_sends_with_the_operator_certificate_from_the_environment(rou
     assert p.returncode == 2 and "AGENTD_TLS_DIR: must be set too" in p.stderr
 
 
+def test_agentd_cmd_sends_with_the_operator_certificate_from_its_flags(router, certs, sessions):
+    a1 = sessions(tls_settings(certs, "a1", router))
+    cmds = Inbox(a1, f"dmpc/{FLEET}/cmd/**")
+    p = agentd("cmd", "--tls-dir", certs, "--tls-id", "op", "--fleet", FLEET, "--connect", f"tls/localhost:{router}",
+               "--wait", "3", "hold", env={"AGENTD_TLS_DIR": "", "AGENTD_TLS_ID": ""})
+    assert p.returncode == 0, p.stderr
+    wait_for(lambda: cmds.seen(), 5, "the hold command")
+    assert cmds.seen() == [wire.cmd_key(FLEET, "hold")]
+    p = agentd("cmd", "--tls-id", "op", "--fleet", FLEET, "start", env={"AGENTD_TLS_DIR": "", "AGENTD_TLS_ID": ""})
+    assert p.returncode == 2 and "--tls-dir and --tls-id go together" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_two_daemons_fly_through_the_router_with_their_certificates(router, certs, tmp_path):
     """The ACL lets through all a daemon needs: its publications, the neighbours' states and
     plans, the liveliness tokens (the machine files name the certificates, relative paths)."""
