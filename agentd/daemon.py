@@ -137,6 +137,8 @@ class Daemon:
         self._mission_dict = mission_to_dict(m)
         self._driver_ok = True
         self._ahead_warned: set[str] = set()
+        c = m.mpc.controller
+        self._aged_m_per_tick = self.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.faults import LinkFaults
 
@@ -264,7 +266,7 @@ class Daemon:
                     plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and policy is None) else None,
                     age_ticks=age,
                     consensus=pid in self.listens,
-                    clearance_m=d.stale_clearance_m if policy == "obstacle" else 0.0,
+                    clearance_m=d.stale_clearance_m if policy == "obstacle" else aged_clearance_m(age, self._aged_m_per_tick),
                 )
             )
         return out
@@ -408,6 +410,14 @@ class Daemon:
         out["drops"] = self.bus.drops.snapshot()
         out["links"] = {k: list(v) for k, v in self.bus.links().items()}
         return out
+
+
+def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
+    """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
+    one tick every message is, it may have left the plan it sent by up to one tick of the
+    largest horizontal input per tick (measured: with 20 % loss in the square swap a pair
+    came to 0.48 m < D without it)."""
+    return max(0, age_ticks - 1) * m_per_tick
 
 
 class _OffsetClock:

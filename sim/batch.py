@@ -172,6 +172,9 @@ def run_trial(
 
     daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's stale policy, mirrored
     after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
+    from agentd.daemon import aged_clearance_m
+
+    aged = c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
     err0 = formation_errors(pos[:1], offsets)[0]
     reached = 0 if err0 <= tol and after == 0 else None
     stop_at = K if reached is None else min(K, settle_steps)
@@ -221,7 +224,7 @@ def run_trial(
                             plan_u_m_s=msg.plan_u_m_s if (distributed and not stale) else None,
                             age_ticks=age,
                             consensus=j in listens[i],
-                            clearance_m=daemon.stale_clearance_m if stale else 0.0,
+                            clearance_m=daemon.stale_clearance_m if stale else (aged_clearance_m(age, aged) if faults.any else 0.0),
                         )
                     )
                 if hold:
