@@ -40,6 +40,15 @@ def parse_floats(flag: str, text: str, n: int) -> tuple[float, ...]:
     return values
 
 
+def _wait(halt: threading.Event, duration_s: float | None, t0_s: float) -> None:
+    """Until ``halt`` (a signal) or ``duration_s`` after the monotonic time ``t0_s``."""
+    while not halt.is_set():
+        left_s = None if duration_s is None else duration_s - (time.monotonic() - t0_s)
+        if left_s is not None and left_s <= 0:
+            return
+        halt.wait(0.2 if left_s is None else min(0.2, left_s))
+
+
 def _write_ready_file(path: str, info: dict) -> None:
     """Write ``path`` atomically (a temporary file renamed over it)."""
     tmp = f"{path}.{os.getpid()}.tmp"
@@ -88,11 +97,7 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
             if args.ready_file:
                 _write_ready_file(args.ready_file, {"pid": os.getpid(), "sysid": settings.sysid, "port": settings.port,
                                                     "local_port": emu.local_port, "listening": True})
-            while not halt.is_set():
-                left_s = None if args.duration is None else args.duration - (time.monotonic() - t0)
-                if left_s is not None and left_s <= 0:
-                    break
-                halt.wait(0.2 if left_s is None else min(0.2, left_s))
+            _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
         for sig, handler in old.items():
@@ -160,11 +165,7 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
                 _write_ready_file(args.ready_file, {"pid": os.getpid(), "discovery_port": emu.discovery_port,
                                                     "c2d_port": emu.c2d_port, "host": settings.host,
                                                     "mocap": callback.key if callback else None, "listening": True})
-            while not halt.is_set():
-                left_s = None if args.duration is None else args.duration - (time.monotonic() - t0)
-                if left_s is not None and left_s <= 0:
-                    break
-                halt.wait(0.2 if left_s is None else min(0.2, left_s))
+            _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
         for sig, handler in old.items():

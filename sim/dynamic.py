@@ -148,22 +148,17 @@ class DynamicPlant:
         """Advance by ``dt_s`` following the world-ENU velocity command (held)."""
         v_ref = [float(c) for c in np.asarray(command_m_s, float)]
         r = float(yaw_rate_rad_s)
-        h, p, ctl, mixer = self._h, self.params, self._ctl, self._mixer
+        h, ctl = self._h, self._ctl
         s = self._s
         for _ in range(self._n_steps(dt_s)):
-            u, sat = mixer.saturate(*ctl.update(s, v_ref, r, h))
-            if sat:
-                self.saturated_steps += 1
-            s = self._floor(rk4_step(s, u, h, p))
-            self._u = u
-            self.steps += 1
+            s = self._integrate(s, ctl.update(s, v_ref, r, h))
         self._s = s
 
     def step_attitude(self, roll_rad: float, pitch_rad: float, yaw_rate_rad_s: float, vz_m_s: float, dt_s: float,
                       gains: AttitudeGains = AttitudeGains()) -> None:
         """Advance by ``dt_s`` holding a roll (+ = right side down), a pitch (+ = nose down,
         forward), a yaw rate (+ = counter-clockwise) and a vertical speed (+ = up)."""
-        h, p, mixer = self._h, self.params, self._mixer
+        p = self.params
         ix, iy, iz = p.inertia_kg_m2
         kp, kd = gains.tilt_natural_rad_s**2, 2.0 * gains.tilt_damping * gains.tilt_natural_rad_s
         s = self._s
@@ -175,14 +170,18 @@ class DynamicPlant:
             tx = ix * (kp * (roll_rad - ph) - kd * wx)
             ty = iy * (kp * (pitch_rad - th) - kd * wy)
             tz = iz * gains.yaw_rate_gain_1_s * (yaw_rate_rad_s - wz)
-            u, sat = mixer.saturate(thrust, tx, ty, tz)
-            if sat:
-                self.saturated_steps += 1
-            s = self._floor(rk4_step(s, u, h, p))
-            self._u = u
-            self.steps += 1
+            s = self._integrate(s, (thrust, tx, ty, tz))
         self._s = s
         self._ctl.reset(s)  # a later velocity-mode step starts from here
+
+    def _integrate(self, s: tuple, wanted: tuple[float, float, float, float]) -> tuple:
+        """One internal step from ``s`` with the inputs (thrust N, torques N m) the rotors can
+        give of ``wanted``, then the floor; counts the step and any rotor at its limit."""
+        u, sat = self._mixer.saturate(*wanted)
+        self.saturated_steps += sat
+        self._u = u
+        self.steps += 1
+        return self._floor(rk4_step(s, u, self._h, self.params))
 
     def _floor(self, s: tuple) -> tuple:
         """The floor: the vehicle rests on it (no sinking, sliding or tumbling); heading kept."""
