@@ -139,6 +139,8 @@ class Daemon:
         self._ahead_warned: set[str] = set()
         c = m.mpc.controller
         self._aged_m_per_tick = self.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
+        self._published_stamp_s = -math.inf  # measurement time of the newest state published
+        self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.faults import LinkFaults
 
@@ -347,11 +349,39 @@ class Daemon:
         self._seq[kind] = s + 1
         return s
 
+    def _fresh(self, vs: VehicleState) -> bool:
+        """Is the vehicle's measurement fit to be published as this tick's state?
+
+        A driver that has lost its vehicle (a link down, a telemetry gap) keeps returning
+        its last measurement. Published under the current tick it would tell the
+        neighbours the vehicle is still there while it flies on, blind, on its last
+        setpoint. So a measurement that is no newer than the one published last and
+        older than ``state_max_age_s`` (or no newer at all while the driver is
+        unhealthy) is withheld with its plan: the neighbours then age the last one
+        (aged clearance, then ``stale_policy``) as they would after a lost message."""
+        newer = vs.stamp_s > self._published_stamp_s
+        age_s = time.time() - vs.stamp_s  # VehicleState.stamp_s is time.time(), whatever this daemon's clock
+        fresh = newer or (vs.healthy and age_s <= self.cfg.daemon.state_max_age_s)
+        if fresh == self._withheld:  # a change: say so
+            self._withheld = not fresh
+            if fresh:
+                log.warning("vehicle measurement fresh again: publishing its state")
+            else:
+                log.warning("vehicle measurement is %.2f s old (%s): withholding the state and plan, "
+                            "the neighbours age the last ones", age_s, vs.detail or "no new measurement")
+        return fresh
+
     def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None) -> None:
         c = self.mission.mpc.controller
         if result is None:
             result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
         now = self.clock()
+        if self._fresh(vs):
+            self._published_stamp_s = max(self._published_stamp_s, vs.stamp_s)
+            self._publish_state(tick, vs, mode, result, now)
+        self._publish_periodic(now, mode)
+
+    def _publish_state(self, tick: int, vs: VehicleState, mode: str, result: ControlResult, now: float) -> None:
         self.bus.publish(
             wire.StateMsg(
                 sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
@@ -366,6 +396,8 @@ class Daemon:
                 solve_time_s=max(0.0, result.solve_time_s), iterations=max(0, int(result.iterations)),
             )
         )
+
+    def _publish_periodic(self, now: float, mode: str) -> None:
         if now >= self._next_status_s:
             self._next_status_s = now + self.cfg.daemon.status_period_s
             self.bus.publish(self.status_msg(now, mode))
@@ -415,8 +447,10 @@ class Daemon:
 def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
     """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
     one tick every message is, it may have left the plan it sent by up to one tick of the
-    largest horizontal input per tick (measured: with 20 % loss in the square swap a pair
-    came to 0.48 m < D without it)."""
+    largest horizontal input component per tick (measured: with 20 % loss in the square
+    swap a pair came to 0.48 m < D without it). A margin, not a worst case: that would be
+    |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, and with even sqrt(2) |u|max (the
+    norm over x and y) the cut swap re-formed in 4 of 7 runs within 60 s instead of 7 of 8."""
     return max(0, age_ticks - 1) * m_per_tick
 
 

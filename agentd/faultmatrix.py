@@ -68,6 +68,7 @@ class CaseResult:
     recorded: int  #: state and plan messages in the recording
     recording_gaps: int  #: state and plan messages missing from the recording
     deadline_misses: int
+    pose_ticks: int = 0  #: agent-ticks the watcher placed by a true pose: a vehicle flying blind while its daemon withheld its state
     problems: list[str] = field(default_factory=list)
     wall_s: float = 0.0
 
@@ -149,7 +150,7 @@ def run_case(mission_key: str, case: Case, workdir: str | Path, *, timeout_s: fl
         violation_ticks=int(s.get("violation_ticks") or 0), formation_reached=bool(s.get("formation_reached")),
         fault_end_s=s.get("fault_end_s"), time_to_reform_s=s.get("time_to_reform_s"), fault_drops=drops,
         recorded=recorded, recording_gaps=gaps, deadline_misses=int(s.get("deadline_misses") or 0),
-        problems=problems, wall_s=round(time.monotonic() - t0, 1),
+        pose_ticks=int(s.get("pose_ticks") or 0), problems=problems, wall_s=round(time.monotonic() - t0, 1),
     )
     (work / "result.json").write_text(json.dumps(r.__dict__, indent=2) + "\n")
     return r

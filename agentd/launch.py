@@ -22,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,7 +54,13 @@ class FleetWatch:
     A tick is *closed* once a state of a tick 3 or more ahead has arrived; a closed tick's
     positions (the last known position for an agent whose message is missing) enter the
     figures: minimum horizontal pair distance, minimum obstacle clearance, ticks below D,
-    formation error (largest pairwise ||z_i - z_j||, offsets as the agents publish them)."""
+    formation error (largest pairwise ||z_i - z_j||, offsets as the agents publish them).
+
+    An agent that publishes no state for a tick is taken where a motion-capture pose
+    (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else at its last
+    published position. Poses come from the room's motion capture, or, in a simulated
+    driver dropout, from the fault injection (drivers/faulty.py): the daemons withhold
+    their state while their vehicle flies blind, and the referee must still see it."""
 
     LAG = 3
 
@@ -69,6 +76,8 @@ class FleetWatch:
         self._lock = threading.Lock()
         self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
         self._last: dict[str, wire.StateMsg] = {}
+        self._poses: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=64) for a in self.ids}
+        self.pose_ticks = 0  #: agent-ticks placed by a motion-capture pose instead of a state
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.lost_events: list[tuple[str, float]] = []
@@ -93,6 +102,7 @@ class FleetWatch:
         f = mission.fleet
         self._subs = [
             session.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state),
+            session.declare_subscriber(f"dmpc/{f}/mocap/*", self._on_pose),
             session.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True),
         ]
 
@@ -133,6 +143,35 @@ class FleetWatch:
                 self._newest = msg.tick
             self._close_ticks()
 
+    def _on_pose(self, sample) -> None:
+        key = str(sample.key_expr)
+        p = wire.parse_agent_key(key)
+        if p is None or p[1] not in self._index:
+            self.drops.add(key[:120], "unknown_sender")
+            return
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), "mocap", p[1])
+        except wire.WireError as e:
+            self.drops.add(key, e)
+            return
+        tick = int(math.floor(msg.stamp_s / self.mission.mpc.controller.T))  # the tick whose period holds the pose
+        with self._lock:
+            self._poses[msg.sender].append((tick, np.asarray(msg.position_m, float)))
+
+    def _position(self, agent: str, t: int) -> np.ndarray:
+        """Where ``agent`` was at closed tick ``t``: its state of that tick, else a newer
+        motion-capture pose than its last state (the newest up to tick t), else its last state."""
+        last = self._last[agent]
+        if last.tick < t:
+            best = None
+            for k, pos in self._poses[agent]:
+                if last.tick < k <= t:
+                    best = pos
+            if best is not None:
+                self.pose_ticks += 1
+                return best
+        return np.asarray(last.position_m, float)
+
     def mark_start(self) -> None:
         """From now on, ticks count toward the time to formation."""
         with self._lock:
@@ -155,7 +194,7 @@ class FleetWatch:
             self.first_tick = t
         self.closed_ticks += 1
         st = [self._last[a] for a in self.ids]
-        pos = np.array([m.position_m for m in st])
+        pos = np.array([self._position(a, t) for a in self.ids])
         off = np.array([m.offset_m for m in st])
         if any(m.mode == "fallback" for m in msgs.values()):
             self.fallback_ticks += 1
@@ -198,6 +237,7 @@ class FleetWatch:
                 "modes": dict(self.modes),
                 "lost_events": [a for a, _ in self.lost_events],
                 "watch_drops": self.drops.snapshot()["total"],
+                "pose_ticks": self.pose_ticks,
             }
 
 

@@ -331,6 +331,7 @@ class DaemonSettings:
     tick_offset_s: float = 0.0  #: phase of this daemon's ticks within the period (s, 0 <= offset < T)
     solve_budget: float = 0.5  #: fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit
     same_tick: bool = False  #: also use a neighbour's message of the current tick (fresher, but its age then varies)
+    state_max_age_s: float = 0.1  #: a vehicle measurement older than this (s) that is not newer than the last one published is not published again: the neighbours age it instead
 
     def __post_init__(self) -> None:
         if self.start not in ("command", "now"):
@@ -343,6 +344,7 @@ class DaemonSettings:
         _finite("daemon.status_period_s", self.status_period_s, 0.0, strict=True)
         _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
         _finite("daemon.solve_budget", self.solve_budget, 0.0)
+        _finite("daemon.state_max_age_s", self.state_max_age_s, 0.0)
         if not isinstance(self.same_tick, bool):
             raise InvalidSettings("daemon.same_tick", f"must be true or false; got {self.same_tick!r}")
         if self.solve_budget > 1.0:

@@ -6,6 +6,15 @@ and velocity and hold commands are not passed on, so the vehicle is left to its 
 setpoint timeout (the simulated plants brake after ``command_timeout_s``). ``land`` is
 still passed on: the injected fault must never stop a landing. The daemon's
 ``unhealthy_policy`` decides what happens meanwhile; afterwards everything flows again.
+Since the stale state is no newer than the last one published, the daemon withholds its
+state and plan for the dropout (see ``daemon.state_max_age_s``).
+
+A simulated plant keeps flying meanwhile, and nobody on the bus can see it: the daemon
+does not know where it is. So that a referee (``agentd launch``'s watcher, a recording)
+can judge the blind flight, the wrapper of a simulated plant publishes the plant's true
+pose during a dropout on ``dmpc/<fleet>/mocap/<id>``, as a motion-capture system in the
+room would. The daemons do not use it. (A real vehicle's driver is not given this: its
+pose may already be a motion-capture one, e.g. the Bebop's.)
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .base import Driver, VehicleState
+from .plant_driver import PlantDriver
 
 __all__ = ["FaultyDriver"]
 
@@ -31,6 +41,9 @@ class FaultyDriver(Driver):
         self._last: VehicleState | None = None
         self._was_out = False
         self.dropped_commands = 0
+        self._truth_pub = None  # the referee's mocap publisher (simulated plants only)
+        self._truth_key = ""
+        self._truth_seq = 0
 
     def _dropped(self) -> bool:
         out = bool(self._out())
@@ -41,12 +54,31 @@ class FaultyDriver(Driver):
 
     def attach(self, session: Any, fleet: str, agent_id: str) -> None:
         self.inner.attach(session, fleet, agent_id)
+        if isinstance(self.inner, PlantDriver) and session is not None:
+            from agentd import wire
+
+            self._truth_key = wire.mocap_key(fleet, agent_id)
+            self._truth_pub = session.declare_publisher(self._truth_key)
+            self._agent_id = agent_id
+
+    def _publish_truth(self, vs: VehicleState) -> None:
+        from agentd import wire
+
+        msg = wire.MocapMsg(sender=self._agent_id, seq=self._truth_seq, stamp_s=vs.stamp_s,
+                            position_m=vs.position_m, yaw_rad=vs.yaw_rad)
+        self._truth_seq += 1
+        try:
+            self._truth_pub.put(wire.encode(msg))
+        except Exception as e:  # the referee's view must never take the daemon down
+            log.debug("true pose not published: %s", e)
 
     def start(self) -> None:
         self.inner.start()
 
     def state(self) -> VehicleState:
         if self._dropped() and self._last is not None:
+            if self._truth_pub is not None:
+                self._publish_truth(self.inner.state())
             return dataclasses.replace(self._last, healthy=False, detail="driver dropout (fault injection)")
         self._last = self.inner.state()
         return self._last
@@ -67,4 +99,9 @@ class FaultyDriver(Driver):
         self.inner.land()
 
     def close(self) -> None:
+        if self._truth_pub is not None:
+            try:
+                self._truth_pub.undeclare()
+            except Exception:
+                pass
         self.inner.close()

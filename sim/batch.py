@@ -131,6 +131,7 @@ def run_trial(
     tau_s: float = 0.0,
     plant: PlantSpec | None = None,
     daemon=None,
+    vehicle_timeout_s: float | None = None,
     on_step: Callable[[int, float], None] | None = None,
 ) -> TrialResult:
     """Fly the mission once. Stops ``settle_steps`` after the formation is first reached,
@@ -138,7 +139,10 @@ def run_trial(
     after every step (for a progress bar). ``plant`` picks what the agents fly (default:
     the kinematic point model with ``tau_s``); the controllers see only positions.
     ``daemon`` (an :class:`agentd.machine_settings.DaemonSettings`, default its defaults)
-    gives the stale-neighbour policy applied when the mission's faults make messages old."""
+    gives the stale-neighbour policy applied when the mission's faults make messages old.
+    ``vehicle_timeout_s`` (default: the simulated drivers' ``command_timeout_s``) is how
+    long a vehicle whose daemon crashed or lost its driver flies on, blind, on its last
+    command before its own watchdog brakes it."""
     rng = np.random.default_rng(seed)
     agents = mission.agents
     n = len(agents)
@@ -179,6 +183,12 @@ def run_trial(
     reached = 0 if err0 <= tol and after == 0 else None
     stop_at = K if reached is None else min(K, settle_steps)
     down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
+    if vehicle_timeout_s is None:
+        from agentd.machine_settings import KinematicDriverSettings
+
+        vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
+    last_cmd = np.zeros((n, 3))  # what each vehicle was last told, and when (its watchdog's view)
+    last_cmd_k = [0] * n
     k = 0
     while k < stop_at:
         t_s = k * c.T
@@ -187,12 +197,13 @@ def run_trial(
             x_i = plants[i].position_m
             crashed = faults.crashed(ids[i], t_s)
             if crashed or faults.driver_out(ids[i], t_s):
-                # a crashed daemon's vehicle brakes on its own watchdog; a daemon whose
-                # driver is out holds (unhealthy_policy = hold); a crashed one publishes nothing
+                # Nobody commands the vehicle: it flies on its last command until its own
+                # watchdog brakes it. Nobody publishes where it is either: a crashed daemon
+                # is silent (its token vanishes: lost_policy); one whose driver is out
+                # withholds its state (the neighbours age the last one: stale_policy).
                 down[i] = down[i] or crashed
-                cmd[k, i] = 0.0
-                if not crashed:
-                    links.publish(i, _Message(x_i.copy(), None, k))
+                blind_s = (k - last_cmd_k[i]) * c.T
+                cmd[k, i] = last_cmd[i] if blind_s < vehicle_timeout_s - 1e-9 else 0.0
                 continue
             if down[i]:  # restarted: a new daemon, no plan of its own yet
                 down[i] = False
@@ -229,10 +240,12 @@ def run_trial(
                     )
                 if hold:
                     cmd[k, i] = 0.0
+                    last_cmd[i], last_cmd_k[i] = 0.0, k
                     links.publish(i, _Message(x_i.copy(), None, k))
                     continue
                 res = ctl.step(k, x_i, nbrs)
             cmd[k, i] = res.command_m_s
+            last_cmd[i], last_cmd_k[i] = res.command_m_s, k
             fallbacks[k, i] = res.status is SolveStatus.FALLBACK
             slack[k, i] = res.slack_active
             tick_t[k, i] = res.tick_time_s

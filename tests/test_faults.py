@@ -180,12 +180,17 @@ def test_batch_simulator_flies_the_faults(mission, case):
 @pytest.mark.parametrize("mission", sorted(MISSIONS))
 def test_batch_simulator_flies_a_crash(mission):
     """The simulator's stand-in for a SIGKILLed daemon: it publishes nothing, its vehicle
-    brakes, the others treat it as lost (lost_policy obstacle); then it comes back."""
+    flies on, blind, on its last command until its watchdog brakes it, the others treat it
+    as lost (lost_policy obstacle); then it comes back."""
     name, base = MISSIONS[mission]
     m = load_mission(MISSION_DIR / name, base + ('faults.crashes=[{agent="a2", start_s=0.5, duration_s=1.0}]', "sim.max_steps=600"))
-    r = run_trial(m, 1, settle_steps=0)
-    k0, k1 = int(0.5 / r.T_s), int(1.5 / r.T_s)
-    assert np.allclose(r.commands_m_s[k0:k1, 1], 0.0)  # braked while down
+    r = run_trial(m, 1, settle_steps=0, vehicle_timeout_s=0.25)
+    k0, k1 = int(round(0.5 / r.T_s)), int(round(1.5 / r.T_s))
+    kb = k0 - 1 + int(round(0.25 / r.T_s))  # its last command, of step k0 - 1, counts toward the 0.25 s
+    last = r.commands_m_s[k0 - 1, 1]
+    assert np.linalg.norm(last) > 0.05  # it was flying when it crashed
+    assert np.allclose(r.commands_m_s[k0:kb, 1], last)  # blind on its last command
+    assert np.allclose(r.commands_m_s[kb:k1, 1], 0.0)  # then braked by its own watchdog
     assert r.violation_steps() == 0 and r.reached_step is not None and r.reached_step >= k1
 
 
@@ -260,3 +265,27 @@ def test_fault_matrix(tmp_path, mission, case):
     assert r.passed, r.problems
     if "loss" in case or "cut" in case:
         assert r.fault_drops > 0
+    if "driver out" in case:
+        # a2's daemon withheld its state while its vehicle flew blind (never its stale
+        # position as if fresh), and the watcher judged the blind flight by the true pose
+        ticks, poses = _blind_flight(tmp_path / "fleet.mcap", "a2")
+        T = load_mission(MISSION_DIR / MISSIONS[mission][0], MISSIONS[mission][1]).mpc.controller.T
+        assert max(np.diff(ticks)) >= 0.8 / T, "a2 published states through its dropout"
+        assert poses >= 0.8 / T and r.pose_ticks >= 0.8 / T, (poses, r.pose_ticks)
+
+
+def _blind_flight(path, agent):
+    """(ticks of the agent's states, number of its true poses) in a recording."""
+    from mcap.reader import make_reader
+
+    ticks, poses = [], 0
+    with open(path, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            p = wire.parse_agent_key(ch.topic)
+            if p is None or p[1] != agent:
+                continue
+            if p[2] == "state":
+                ticks.append(wire.decode(msg.data, "state", agent).tick)
+            elif p[2] == "mocap":
+                poses += 1
+    return sorted(ticks), poses
