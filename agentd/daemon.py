@@ -268,7 +268,8 @@ class Daemon:
                     plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and policy is None) else None,
                     age_ticks=age,
                     consensus=pid in self.listens,
-                    clearance_m=d.stale_clearance_m if policy == "obstacle" else aged_clearance_m(age, self._aged_m_per_tick),
+                    clearance_m=(silent_clearance_m(age, self._aged_m_per_tick, d, self.T) if policy == "obstacle"
+                                 else aged_clearance_m(age, self._aged_m_per_tick)),
                 )
             )
         return out
@@ -452,6 +453,19 @@ def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
     |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, and with even sqrt(2) |u|max (the
     norm over x and y) the cut swap re-formed in 4 of 7 runs within 60 s instead of 7 of 8."""
     return max(0, age_ticks - 1) * m_per_tick
+
+
+def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T: float) -> float:
+    """Extra distance kept from a stale or lost neighbour taken for an obstacle at its last
+    position (``stale_policy``/``lost_policy`` = "obstacle"): ``stale_clearance_m``, plus
+    the aged clearance grown until its vehicle's blind flight is over. A daemon that died,
+    or lost its link, leaves its vehicle on its last setpoint until the vehicle's own
+    timeout (``blind_flight_s``) brakes it; until then it may be anywhere within
+    |u|max times that of where it was last heard of (measured in the batch simulator, the
+    square swap with a2 crashed at 0.5 s and a 0.5 s vehicle timeout: 0.39 m < D without
+    the growth, 0.52 m with it)."""
+    cap = int(math.ceil(daemon.blind_flight_s / T - 1e-9)) + 1
+    return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)
 
 
 class _OffsetClock:

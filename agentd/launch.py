@@ -125,16 +125,22 @@ class FleetWatch:
                 self.alive.discard(p[1])
                 self.lost_events.append((p[1], time.time()))
 
-    def _on_state(self, sample) -> None:
+    def _decode(self, sample, kind: str):
+        """The sample's message of ``kind`` from a mission agent, or None (counted as a drop)."""
         key = str(sample.key_expr)
         p = wire.parse_agent_key(key)
         if p is None or p[1] not in self._index:
             self.drops.add(key[:120], "unknown_sender")
-            return
+            return None
         try:
-            msg = wire.decode(sample.payload.to_bytes(), "state", p[1])
+            return wire.decode(sample.payload.to_bytes(), kind, p[1])
         except wire.WireError as e:
             self.drops.add(key, e)
+            return None
+
+    def _on_state(self, sample) -> None:
+        msg = self._decode(sample, "state")
+        if msg is None:
             return
         with self._lock:
             self._by_tick.setdefault(msg.tick, {})[msg.sender] = msg
@@ -144,15 +150,8 @@ class FleetWatch:
             self._close_ticks()
 
     def _on_pose(self, sample) -> None:
-        key = str(sample.key_expr)
-        p = wire.parse_agent_key(key)
-        if p is None or p[1] not in self._index:
-            self.drops.add(key[:120], "unknown_sender")
-            return
-        try:
-            msg = wire.decode(sample.payload.to_bytes(), "mocap", p[1])
-        except wire.WireError as e:
-            self.drops.add(key, e)
+        msg = self._decode(sample, "mocap")
+        if msg is None:
             return
         tick = int(math.floor(msg.stamp_s / self.mission.mpc.controller.T))  # the tick whose period holds the pose
         with self._lock:

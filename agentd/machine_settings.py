@@ -325,6 +325,7 @@ class DaemonSettings:
     stale_limit_ticks: int = 5  #: a neighbour whose newest state is older than this many ticks is stale
     stale_policy: Literal["obstacle", "hold"] = "hold"  #: stale neighbour: hover until it is fresh again, or keep clear of its last position
     stale_clearance_m: float = 0.2  #: extra distance (m) kept from a stale or lost neighbour, on top of D
+    blind_flight_s: float = 0.5  #: how long a silent neighbour's vehicle may fly on, blind, on its last setpoint (its own setpoint timeout, s)
     lost_policy: Literal["obstacle", "hold", "land"] = "obstacle"  #: a neighbour whose liveliness token vanished
     unhealthy_policy: Literal["hold", "land"] = "land"  #: the driver reports unhealthy
     status_period_s: float = 1.0  #: period of the status message (s)
@@ -341,6 +342,7 @@ class DaemonSettings:
             if getattr(self, key) not in options:
                 raise InvalidSettings(f"daemon.{key}", f"must be one of {', '.join(options)}; got {getattr(self, key)!r}")
         _finite("daemon.stale_clearance_m", self.stale_clearance_m, 0.0)
+        _finite("daemon.blind_flight_s", self.blind_flight_s, 0.0)
         _finite("daemon.status_period_s", self.status_period_s, 0.0, strict=True)
         _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
         _finite("daemon.solve_budget", self.solve_budget, 0.0)

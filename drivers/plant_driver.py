@@ -157,15 +157,18 @@ class PlantDriver(Driver):
                 return
         self._plant.step(self._command, dt, self._yaw_rate)
 
-    def _position(self) -> list[float]:
+    def _snapshot(self) -> dict:
+        """What a restarted daemon needs to know of the vehicle: where it was, when, and
+        the command it was flying (a vehicle flies on while no daemon commands it)."""
         with self._lock:
-            return self._plant.position_m.tolist()
+            return {"position_m": self._plant.position_m.tolist(), "t": self._t,
+                    "command_m_s": self._command.tolist(), "command_t": self._command_t}
 
     def _save(self, path: str) -> None:
         tmp = f"{path}.tmp"
         try:
             with open(tmp, "w") as f:
-                json.dump({"position_m": self._position()}, f)
+                json.dump(self._snapshot(), f)
             os.replace(tmp, path)
         except OSError as e:
             self._log.warning("cannot save the plant state to %s: %s", path, e.strerror or e)
@@ -180,10 +183,31 @@ class PlantDriver(Driver):
                 data = json.load(f)
             p = data["position_m"]
             if isinstance(p, list) and len(p) == 3 and all(isinstance(c, (int, float)) and math.isfinite(c) for c in p):
-                return np.array(p, float)
+                return self._blind_flight(np.array(p, float), data, path)
             self._log.warning("%s: position_m is not 3 finite numbers; starting at the start position", path)
         except FileNotFoundError:
             return None
         except (OSError, ValueError, KeyError, TypeError) as e:
             self._log.warning("%s: unreadable plant state (%s); starting at the start position", path, e)
         return None
+
+    def _blind_flight(self, p: np.ndarray, data: dict, path: str) -> np.ndarray:
+        """Where the vehicle is now: while no daemon ran, it flew on its last command until
+        its watchdog (``command_timeout_s``) braked it, as a real vehicle does on its own
+        setpoint timeout. A state file without that (an older one) resumes where it says."""
+        t, u, tc = data.get("t"), data.get("command_m_s"), data.get("command_t")
+        real = (int, float)
+        if not (isinstance(t, real) and isinstance(tc, real) and isinstance(u, list) and len(u) == 3
+                and all(isinstance(c, real) and math.isfinite(c) for c in (t, tc, *u))):
+            return p
+        timeout = self.settings.command_timeout_s
+        now = self._clock()
+        end = min(tc + timeout, now) if timeout > 0 else now
+        dt = max(0.0, end - t)
+        if dt <= 0 or not np.any(u):
+            return p
+        q = p + np.asarray(u, float) * dt
+        q[2] = max(q[2], GROUND_Z_M)
+        self._log.warning("%s: the vehicle flew on, blind, for %.2f s on its last command %s while no daemon "
+                          "commanded it (%.2f m)", path, dt, np.round(u, 3).tolist(), float(np.linalg.norm(q - p)))
+        return q

@@ -176,7 +176,7 @@ def run_trial(
 
     daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's stale policy, mirrored
     after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
-    from agentd.daemon import aged_clearance_m
+    from agentd.daemon import aged_clearance_m, silent_clearance_m
 
     aged = c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
     err0 = formation_errors(pos[:1], offsets)[0]
@@ -225,6 +225,10 @@ def run_trial(
                     lost = faults.any and down[j]
                     stale = lost or (faults.any and age > daemon.stale_limit_ticks)
                     policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
+                    if policy == "obstacle":
+                        clearance = silent_clearance_m(age, aged, daemon, c.T)
+                    else:
+                        clearance = aged_clearance_m(age, aged) if faults.any else 0.0
                     if policy in ("hold", "land"):
                         hold = True  # the daemon hovers until every neighbour is fresh again
                     nbrs.append(
@@ -235,7 +239,7 @@ def run_trial(
                             plan_u_m_s=msg.plan_u_m_s if (distributed and not stale) else None,
                             age_ticks=age,
                             consensus=j in listens[i],
-                            clearance_m=daemon.stale_clearance_m if stale else (aged_clearance_m(age, aged) if faults.any else 0.0),
+                            clearance_m=clearance,
                         )
                     )
                 if hold:

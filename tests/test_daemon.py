@@ -103,6 +103,30 @@ def test_kinematic_driver_resumes_from_its_state_file(tmp_path):
     third.close()
 
 
+def test_a_restarted_plant_resumes_after_its_blind_flight(tmp_path):
+    """While no daemon ran, the vehicle flew on its last command until its watchdog braked it."""
+    path = tmp_path / "plant.json"
+    clk = Clock()
+    d = KinematicDriver(KinematicDriverSettings(state_file=str(path), command_timeout_s=0.5), (0.0, 0.0, 1.0), clock=clk)
+    d.start()
+    d.send_velocity(np.array([1.0, -2.0, 0.0]))
+    clk.t += 0.1
+    d.state()
+    d.close()  # the daemon dies 0.1 s after its last command: 0.4 s of blind flight remain
+    assert json.loads(path.read_text())["position_m"] == pytest.approx([0.1, -0.2, 1.0])
+    clk.t += 3.0  # down for 3 s
+    again = KinematicDriver(KinematicDriverSettings(state_file=str(path), command_timeout_s=0.5), (0.0, 0.0, 1.0), clock=clk)
+    again.start()
+    assert np.allclose(again.state().position_m, [0.5, -1.0, 1.0])  # 0.5 s on the command in all
+    assert np.allclose(again.state().velocity_m_s, 0.0)  # and braked
+    again.close()
+    clk.t += 0.2  # a quick restart after the hold it was left in: no blind flight
+    third = KinematicDriver(KinematicDriverSettings(state_file=str(path), command_timeout_s=0.5), (0.0, 0.0, 1.0), clock=clk)
+    third.start()
+    assert np.allclose(third.state().position_m, [0.5, -1.0, 1.0])
+    third.close()
+
+
 def test_kinematic_driver_refuses_bad_commands_and_use_before_start():
     d = KinematicDriver(KinematicDriverSettings(), (0.0, 0.0, 1.0))
     with pytest.raises(DriverError, match="start"):

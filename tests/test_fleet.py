@@ -184,7 +184,12 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
     wait_for(rejoined, 10.0, f"every daemon to see {victim} again")
     wait_for(lambda: f.watch.modes.get(victim) == "flying", 10.0, f"{victim} flying again")
     p0 = f.watch._last[victim].position_m
-    assert np.linalg.norm(p0 - last) < 0.3, "the restarted plant resumed far from where it was"
+    # while it was dead its vehicle flew on, blind, on its last command until its watchdog
+    # braked it; the restarted plant resumes there, and says how far that was
+    blind = [ln for ln in f.daemons[victim].text().splitlines() if "flew on, blind" in ln]
+    flown = float(blind[-1].rsplit("(", 1)[1].split(" m)")[0]) if blind else 0.0
+    assert flown <= 2 ** 0.5 * 0.5 + 0.01, blind  # |u|max over x and y times the 0.5 s timeout (logged to 0.01 m)
+    assert np.linalg.norm(p0 - last) < flown + 0.3, ("the restarted plant resumed far from where it was", flown)
 
     def reformed():
         s = f.watch.snapshot()
