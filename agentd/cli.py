@@ -294,12 +294,20 @@ def cmd_cmd(args: argparse.Namespace) -> int:
         offsets = load_offsets(str(args.offsets))
     elif args.offsets is not None:
         raise UsageError(f"{args.command_name} takes no offsets file")
+    if not (args.confirm >= 0 and math.isfinite(args.confirm)):
+        raise UsageError(f"--confirm {args.confirm}: must be a number of seconds >= 0")
     out = send_command(args.fleet, args.command_name, args.connect or ["tcp/127.0.0.1:7447"], offsets=offsets,
-                       wait_s=args.wait)
+                       wait_s=args.wait, confirm_s=args.confirm)
     print(_dump(out))
     if not out["subscribers_matched"]:
         print(f"agentd cmd: warning: no daemon of fleet {args.fleet!r} was subscribed within {args.wait} s; "
               "the command was sent to nobody", file=sys.stderr)
+        return 1
+    if args.confirm > 0 and (out["agents_not_confirmed"] or not out["agents_confirmed"]):
+        missing = ", ".join(out["agents_not_confirmed"]) or "every agent"
+        print(f"agentd cmd: {args.command_name}: no sign within {args.confirm:g} s that {missing} acted on it. "
+              "A router denies a command from a certificate that is not an operator's without telling the sender; "
+              "a landed daemon refuses a start (see its log)", file=sys.stderr)
         return 1
     return 0
 
@@ -465,6 +473,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--fleet", required=True, help="fleet name (the mission's fleet)")
     c.add_argument("--connect", action="append", metavar="EP", help="a router or daemon endpoint (repeatable; default tcp/127.0.0.1:7447)")
     c.add_argument("--wait", type=float, default=3.0, help="seconds to wait for a daemon to subscribe (default 3)")
+    c.add_argument("--confirm", type=float, default=0.0, metavar="S",
+                   help="then wait up to S seconds for every agent alive to show it acted on the command (its mode, "
+                        "or its new offset); exit 1 if one does not (default 0: do not wait)")
     c.add_argument("command_name", choices=("start", "hold", "land", "formation"), metavar="start|hold|land|formation")
     c.add_argument("offsets", nargs="?", type=Path, default=None, help="formation: TOML file with [offsets] id = [x, y, z]")
     c.set_defaults(func=cmd_cmd)
@@ -497,9 +508,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_parsers(sub)
     from sim.cli_emulate import add_parsers as add_emulate_parsers
 
-    add_emulate_parsers(sub)
-    for name in ("cmd", "record", "replay"):  # the tools that open a session as one identity
-        t = sub.choices[name]
+    emulators = add_emulate_parsers(sub)
+    # the tools that open a session as one identity (the Bebop emulator publishes mocap poses)
+    for t in [sub.choices[name] for name in ("cmd", "record", "replay")] + [emulators["bebop"]]:
         t.add_argument("--tls-dir", dest="tool_tls_dir", default=None, metavar="DIR",
                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
         t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",

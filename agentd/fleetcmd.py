@@ -79,11 +79,53 @@ def _endpoints(flag: str, eps) -> tuple[str, ...]:
     return tuple(eps)
 
 
-def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: float = 3.0, sender: str = "operator") -> dict:
+#: the modes a daemon's state or status shows once it has acted on a command
+_ACTED = {"start": ("flying", "fallback"), "hold": ("hold",), "land": ("land",)}
+
+
+class _Confirmations:
+    """Which agents show, in a state or status sent after the command, that they acted on
+    it: the command's mode, or (a formation change) the new offset in their state."""
+
+    def __init__(self, command: str, offsets):
+        self.command = command
+        self.offsets = {k: tuple(v) for k, v in (offsets or {}).items()}
+        self.since = math.inf  # local time of the put; nothing before it counts
+        self.done: set[str] = set()
+        self.lock = threading.Lock()
+
+    def on_sample(self, sample) -> None:
+        p = wire.parse_agent_key(str(sample.key_expr))
+        if p is None or p[2] not in ("state", "status") or time.time() < self.since:
+            return
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), p[2], p[1])
+        except wire.WireError:
+            return  # a bad message on the bus is not ours to judge here
+        if self.command == "formation":
+            want = self.offsets.get(msg.sender)
+            ok = p[2] == "state" and want is not None and all(abs(a - b) < 1e-6 for a, b in zip(msg.offset_m, want))
+        else:
+            ok = msg.mode in _ACTED[self.command]
+        if ok:
+            with self.lock:
+                self.done.add(msg.sender)
+
+    def confirmed(self) -> set[str]:
+        with self.lock:
+            return set(self.done)
+
+
+def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: float = 3.0, sender: str = "operator",
+                 confirm_s: float = 0.0) -> dict:
     """Publish one fleet command and report which agents were alive to hear it.
 
     Waits (at most ``wait_s``) until at least one daemon subscribes to the command key,
-    so that a command sent right after the fleet starts is not lost in the void."""
+    so that a command sent right after the fleet starts is not lost in the void. With
+    ``confirm_s`` > 0 it then watches, for at most that long, the agents' states and
+    status for the sign that each acted on it (``agents_confirmed``): a router's access
+    control drops a command it denies without telling the sender, and a landed daemon
+    refuses a start; neither is visible otherwise."""
     import zenoh
 
     from agentd.transport import open_session, tool_settings
@@ -102,22 +144,42 @@ def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: flo
                     alive.add(p[1])
 
         sub = session.liveliness().declare_subscriber(f"dmpc/{fleet}/agent/*/alive", on_alive, history=True)
+        conf = _Confirmations(command, offsets)
+        watch = [session.declare_subscriber(f"dmpc/{fleet}/agent/*/{kind}", conf.on_sample)
+                 for kind in ("state", "status")] if confirm_s > 0 else []
         pub = session.declare_publisher(wire.cmd_key(fleet, command), congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline and not pub.matching_status.matching:
             time.sleep(0.02)
         matched = pub.matching_status.matching
         time.sleep(0.1)  # let the liveliness history arrive
+        conf.since = time.time()
         pub.put(wire.encode(msg))
         time.sleep(0.2)  # a put is asynchronous: give it time to leave before the session closes
+        if confirm_s > 0:
+            end = time.monotonic() + confirm_s
+            while time.monotonic() < end:
+                with lock:
+                    targets = set(conf.offsets) if command == "formation" else set(alive)
+                if targets and targets <= conf.confirmed():
+                    break
+                time.sleep(0.05)
         with lock:
             heard = sorted(alive)
         pub.undeclare()
         sub.undeclare()
+        for w in watch:
+            w.undeclare()
     finally:
         session.close()
-    return {"fleet": fleet, "command": command, "subscribers_matched": bool(matched), "agents_alive": heard,
-            "offsets": {k: list(v) for k, v in (offsets or {}).items()}}
+    out = {"fleet": fleet, "command": command, "subscribers_matched": bool(matched), "agents_alive": heard,
+           "offsets": {k: list(v) for k, v in (offsets or {}).items()}}
+    if confirm_s > 0:
+        targets = set(conf.offsets) if command == "formation" else set(heard)
+        done = conf.confirmed()
+        out["agents_confirmed"] = sorted(done & targets)
+        out["agents_not_confirmed"] = sorted(targets - done)
+    return out
 
 
 def run_router(listen, connect=(), *, stop: threading.Event | None = None, ready_file: str | None = None) -> None:

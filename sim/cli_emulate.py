@@ -193,8 +193,9 @@ def _periods_ms(arrivals_s: list[float]) -> dict | None:
             "p99": round(float(np.percentile(d, 99)), 3), "max": round(float(d.max()), 3)}
 
 
-def add_parsers(sub) -> None:
-    """Register `emulate px4` and `emulate bebop` on ``sub`` (the sub-parsers of `agentd`)."""
+def add_parsers(sub) -> dict:
+    """Register `emulate px4` and `emulate bebop` on ``sub`` (the sub-parsers of `agentd`);
+    returns the two parsers by name."""
     e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4, bebop)")
     kinds = e.add_subparsers(dest="emulator", required=True, metavar="KIND")
     p = kinds.add_parser("px4", help="a PX4-like vehicle speaking MAVLink 2 over UDP to an offboard companion")
@@ -238,3 +239,4 @@ def add_parsers(sub) -> None:
     b.add_argument("--ready-file", default=None, help="write this file (JSON) once the drone is up")
     b.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     b.set_defaults(func=cmd_emulate_bebop)
+    return {"px4": p, "bebop": b}

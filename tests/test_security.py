@@ -34,7 +34,7 @@ from agentd.transport import TransportError, open_session, zenoh_config
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "swap-square-2.toml"
 FLEET = "sec"
-IDS = ["a1", "a2", "op", "recorder"]
+IDS = ["a1", "a2", "op", "recorder", "mocap"]
 TLS_KEYS = ("tls_root_ca_file", "tls_certificate_file", "tls_private_key_file")
 GRACE_S = 0.2  # after the marker arrived: anything sent before it would have too
 
@@ -102,7 +102,7 @@ class Inbox:
 def certs(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("certs") / "fleet"
     p = agentd("certs", "--fleet", FLEET, "--out", d, "--agents", "a1,a2", "--operators", "op", "--tools", "recorder",
-               "--hosts", "localhost,127.0.0.1", "--days", "2")
+               "--mocap", "mocap", "--hosts", "localhost,127.0.0.1", "--days", "2")
     assert p.returncode == 0, p.stderr
     return d
 
@@ -174,7 +174,7 @@ def test_certs_makes_a_ca_and_one_certificate_per_id(certs):
         assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
         ca.public_key().verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm))
     fc = load_fleet_certs(certs)
-    assert (fc.fleet, fc.agents, fc.operators, fc.tools, fc.mocap) == (FLEET, ("a1", "a2"), ("op",), ("recorder",), ())
+    assert (fc.fleet, fc.agents, fc.operators, fc.tools, fc.mocap) == (FLEET, ("a1", "a2"), ("op",), ("recorder",), ("mocap",))
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -380,31 +380,88 @@ def test_agentd_cmd_sends_with_the_operator_certificate_from_its_flags(router, c
     assert p.returncode == 2 and "--tls-dir and --tls-id go together" in p.stderr and "Traceback" not in p.stderr
 
 
+def test_the_bebop_emulator_publishes_mocap_with_the_certificate_of_its_flags(router, certs, sessions):
+    a1 = sessions(tls_settings(certs, "a1", router))
+    poses = Inbox(a1, f"dmpc/{FLEET}/mocap/**")
+    p = agentd("emulate", "bebop", "--port", "0", "--start", "0,0,0", "--fleet", FLEET, "--id", "a1",
+               "--connect", f"tls/localhost:{router}", "--tls-dir", certs, "--tls-id", "mocap", "--duration", "2",
+               env={"AGENTD_TLS_DIR": "", "AGENTD_TLS_ID": ""})
+    assert p.returncode == 0, p.stderr
+    assert wire.mocap_key(FLEET, "a1") in poses.seen()
+    # an agent's certificate may not publish poses: the router drops them
+    poses2 = Inbox(a1, f"dmpc/{FLEET}/mocap/a2")
+    p = agentd("emulate", "bebop", "--port", "0", "--start", "0,0,0", "--fleet", FLEET, "--id", "a2",
+               "--connect", f"tls/localhost:{router}", "--tls-dir", certs, "--tls-id", "a2", "--duration", "2",
+               env={"AGENTD_TLS_DIR": "", "AGENTD_TLS_ID": ""})
+    assert p.returncode == 0, p.stderr
+    assert poses2.seen() == []
+
+
+def _start_daemons(tmp_path, router, certs, *, start: str, ticks: int) -> list[subprocess.Popen]:
+    """a1 and a2 as `agentd run` processes through the TLS router, with their certificates
+    named in their machine files (relative paths)."""
+    if not (tmp_path / "certs").exists():
+        os.symlink(certs, tmp_path / "certs")
+    procs = []
+    for a in ("a1", "a2"):
+        m = tmp_path / f"{a}.toml"
+        m.write_text(f'mission = "{MISSION}"\n[agent]\nid = "{a}"\n[zenoh]\nmode = "client"\n'
+                     f'connect = ["tls/localhost:{router}"]\ntls_root_ca_file = "certs/ca.pem"\n'
+                     f'tls_certificate_file = "certs/{a}.pem"\ntls_private_key_file = "certs/{a}.key"\n'
+                     f'[daemon]\nstart = "{start}"\n[log]\nlevel = "warning"\n')
+        argv = [sys.executable, "-m", "agentd.cli", "run", "--config", str(m), "--ticks", str(ticks),
+                "--mission-set", f"mission.fleet={FLEET}", "--stats", str(tmp_path / f"{a}.json")]
+        with open(tmp_path / f"{a}.log", "wb") as log:
+            procs.append(subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log, start_new_session=True))
+    return procs
+
+
+def _stop(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
 def test_two_daemons_fly_through_the_router_with_their_certificates(router, certs, tmp_path):
     """The ACL lets through all a daemon needs: its publications, the neighbours' states and
     plans, the liveliness tokens (the machine files name the certificates, relative paths)."""
-    os.symlink(certs, tmp_path / "certs")
-    procs = []
+    procs = _start_daemons(tmp_path, router, certs, start="now", ticks=300)
     try:
-        for a in ("a1", "a2"):
-            m = tmp_path / f"{a}.toml"
-            m.write_text(f'mission = "{MISSION}"\n[agent]\nid = "{a}"\n[zenoh]\nmode = "client"\n'
-                         f'connect = ["tls/localhost:{router}"]\ntls_root_ca_file = "certs/ca.pem"\n'
-                         f'tls_certificate_file = "certs/{a}.pem"\ntls_private_key_file = "certs/{a}.key"\n'
-                         '[daemon]\nstart = "now"\n[log]\nlevel = "warning"\n')
-            argv = [sys.executable, "-m", "agentd.cli", "run", "--config", str(m), "--ticks", "300",
-                    "--mission-set", f"mission.fleet={FLEET}", "--stats", str(tmp_path / f"{a}.json")]
-            with open(tmp_path / f"{a}.log", "wb") as log:
-                procs.append(subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log,
-                                              start_new_session=True))
         for p in procs:
             assert p.wait(30) == 0, [(tmp_path / f"{a}.log").read_text() for a in ("a1", "a2")]
     finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        _stop(procs)
     for me, other in (("a1", "a2"), ("a2", "a1")):
         stats = json.loads((tmp_path / f"{me}.json").read_text())
         assert stats["links"].get(other, [0])[0] > 0, json.dumps(stats)  # states received from the neighbour
         assert stats["drops"]["total"] == 0
+
+
+def test_agentd_cmd_confirm_tells_a_denied_command_from_an_obeyed_one(router, certs, tmp_path):
+    """The router drops a command from an agent's certificate without telling the sender;
+    --confirm watches the fleet for the effect and says so (exit 1), and confirms an
+    operator's command by the agents' modes."""
+    procs = _start_daemons(tmp_path, router, certs, start="command", ticks=100000)
+    tls = {"AGENTD_TLS_DIR": "", "AGENTD_TLS_ID": ""}
+    base = ["--fleet", FLEET, "--connect", f"tls/localhost:{router}", "--tls-dir", certs]
+    try:
+        def both_alive():
+            p = agentd("cmd", *base, "--tls-id", "op", "--wait", "2", "hold", env=tls)
+            return p.returncode == 0 and json.loads(p.stdout)["agents_alive"] == ["a1", "a2"]
+
+        wait_for(both_alive, 30, "both daemons' tokens through the router")
+        denied = agentd("cmd", *base, "--tls-id", "a1", "--confirm", "2", "start", env=tls)
+        assert denied.returncode == 1, denied.stdout + denied.stderr
+        assert json.loads(denied.stdout)["agents_confirmed"] == [] and "no sign within 2 s" in denied.stderr
+        obeyed = agentd("cmd", *base, "--tls-id", "op", "--confirm", "10", "start", env=tls)
+        assert obeyed.returncode == 0, obeyed.stdout + obeyed.stderr
+        assert json.loads(obeyed.stdout)["agents_confirmed"] == ["a1", "a2"]
+        landed = agentd("cmd", *base, "--tls-id", "op", "--confirm", "10", "land", env=tls)
+        assert landed.returncode == 0 and json.loads(landed.stdout)["agents_confirmed"] == ["a1", "a2"], landed.stderr
+        refused = agentd("cmd", *base, "--tls-id", "op", "--confirm", "1", "start", env=tls)  # landing is final
+        assert refused.returncode == 1 and json.loads(refused.stdout)["agents_not_confirmed"] == ["a1", "a2"]
+        bad = agentd("cmd", *base, "--tls-id", "op", "--confirm", "nan", "hold", env=tls)
+        assert bad.returncode == 2 and "--confirm" in bad.stderr and "Traceback" not in bad.stderr
+    finally:
+        _stop(procs)
