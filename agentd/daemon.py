@@ -36,7 +36,7 @@ from agentd.control.mpc import AgentController, uncontrolled_result
 from agentd.control.types import ControlResult, NeighborInfo
 from agentd.machine_settings import MachineConfig
 from agentd.mission import mission_to_dict
-from drivers.base import Driver, VehicleState
+from drivers.base import Driver, StartCancelled, VehicleState
 
 __all__ = ["Daemon", "TickStats", "grid_after"]
 
@@ -527,13 +527,17 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
 
     stop = stop or threading.Event()
     in_main = threading.current_thread() is threading.main_thread()
+    starting: list = []  # the driver, while its start() may still be running
 
     def on_signal(signum, _frame) -> None:
         # The first SIGTERM/SIGINT stops the loop; later ones are ignored, so that the
         # landing and the final status are not cut short (systemd escalates to SIGKILL).
+        # During the driver's start (arming, the climb) it cancels that: the vehicle lands.
         stop.set()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, signal.SIG_IGN)
+        for d in starting:
+            d.cancel_start()
 
     if in_main:
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -570,7 +574,14 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
         bus = FleetBus(session, cfg.mission.fleet, cfg.agent_id, cfg.mission.ids, plans=distributed, clock=clock).open()
         try:
             driver.attach(session, cfg.mission.fleet, cfg.agent_id)
-            driver.start()
+            starting.append(driver)
+            try:
+                driver.start()
+            except StartCancelled:
+                driver.close()  # waits for the landing's acknowledgement
+                raise
+            finally:
+                starting.clear()
             try:
                 daemon = Daemon(cfg, driver, bus, clock=clock)
                 daemon_ref.append(daemon)

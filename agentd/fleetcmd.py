@@ -152,7 +152,12 @@ def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: flo
         while time.monotonic() < deadline and not pub.matching_status.matching:
             time.sleep(0.02)
         matched = pub.matching_status.matching
-        time.sleep(0.1)  # let the liveliness history arrive
+        # the tokens alive now, asked for and answered (the subscriber's history may come late)
+        for reply in session.liveliness().get(f"dmpc/{fleet}/agent/*/alive", timeout=1.0):
+            p = wire.parse_agent_key(str(reply.ok.key_expr)) if reply.ok is not None else None
+            if p is not None:
+                with lock:
+                    alive.add(p[1])
         conf.since = time.time()
         pub.put(wire.encode(msg))
         time.sleep(0.2)  # a put is asynchronous: give it time to leave before the session closes

@@ -20,11 +20,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["DRIVERS", "Driver", "DriverError", "VehicleState", "driver_class", "finite_velocity", "known_drivers"]
+__all__ = ["DRIVERS", "Driver", "DriverError", "StartCancelled", "VehicleState", "driver_class", "finite_velocity",
+           "known_drivers"]
 
 
 class DriverError(RuntimeError):
     """A driver could not start or was used wrongly; the text says what and why."""
+
+
+class StartCancelled(DriverError):
+    """start() gave up because :meth:`Driver.cancel_start` was called (SIGTERM or SIGINT
+    during a take-off); the vehicle was left safe (landing, or disarmed on the ground)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,12 @@ class Driver(abc.ABC):
         """Called by the daemon before :meth:`start` with its open Zenoh session, for a
         driver that reads the bus itself (a motion-capture pose on
         ``dmpc/<fleet>/mocap/<id>``). Callbacks must stay tiny. Default: nothing."""
+
+    def cancel_start(self) -> None:
+        """Called from a signal handler while :meth:`start` may be running, so it only sets
+        a flag: a start() that arms and climbs should then stop soon, leave the vehicle
+        safe (land it if it left the ground) and raise :class:`StartCancelled`. Default:
+        nothing (start() runs to its end; the daemon then lands at once)."""
 
     @abc.abstractmethod
     def start(self) -> None:

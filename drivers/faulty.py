@@ -75,6 +75,9 @@ class FaultyDriver(Driver):
     def start(self) -> None:
         self.inner.start()
 
+    def cancel_start(self) -> None:
+        self.inner.cancel_start()
+
     def state(self) -> VehicleState:
         if self._dropped() and self._last is not None:
             if self._truth_pub is not None:

@@ -40,7 +40,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 
-from .base import Driver, DriverError, VehicleState, finite_velocity  # noqa: E402
+from .base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity  # noqa: E402
 from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
 
 __all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "TYPE_MASK_VELOCITY_YAW_RATE"]
@@ -93,6 +93,7 @@ class MavlinkDriver(Driver):
         self._send_lock = threading.Lock()  # one writer on the link at a time
         self._stop = threading.Event()
         self._wake = threading.Event()
+        self._cancel = threading.Event()  # cancel_start(): SIGTERM during the take-off
         self._threads: list[threading.Thread] = []
         self._acks: dict[int, tuple[int, float]] = {}  # command -> (result, time)
         self._land_thread: threading.Thread | None = None
@@ -131,15 +132,32 @@ class MavlinkDriver(Driver):
                    f"no heartbeat from system {s.sysid} on {s.url} within {s.connect_timeout_s:g} s")
         self._spawn(self._tx_loop, "mavlink-tx")
         self._streaming = True
-        time.sleep(1.0)  # PX4 takes OFFBOARD only after setpoints have streamed for a while
-        self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
-        self._wait(lambda: self._armed, 3.0, "the vehicle acknowledged arming but does not report armed")
-        self._command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
-                      what="the switch to OFFBOARD", retry_temporary=True)
-        self._wait(lambda: self._main_mode == PX4_MAIN_OFFBOARD, 3.0, "the vehicle does not report OFFBOARD")
-        self._offboard_expected = True
-        self._climb()
+        try:
+            self._check_cancel("before arming")
+            self._cancel.wait(1.0)  # PX4 takes OFFBOARD only after setpoints have streamed for a while
+            self._check_cancel("before arming")
+            self._command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, what="arming")
+            self._wait(lambda: self._armed, 3.0, "the vehicle acknowledged arming but does not report armed")
+            self._check_cancel("after arming")
+            self._command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
+                          what="the switch to OFFBOARD", retry_temporary=True)
+            self._wait(lambda: self._main_mode == PX4_MAIN_OFFBOARD, 3.0, "the vehicle does not report OFFBOARD")
+            self._offboard_expected = True
+            self._climb()
+        except StartCancelled:
+            if self._armed:  # it may be in the air: land it (close() waits for the acknowledgement)
+                log.warning("start cancelled with the vehicle armed: landing")
+                self.land()
+            raise
         log.info("armed, offboard, at z = %.2f m", self.state().position_m[2])
+
+    def cancel_start(self) -> None:
+        self._cancel.set()
+
+    def _check_cancel(self, when: str) -> None:
+        if self._cancel.is_set():
+            raise StartCancelled(f"mavlink: start cancelled (SIGTERM or SIGINT) {when}; "
+                                 f"the vehicle was {'landed' if self._armed else 'left on the ground, disarmed'}")
 
     def close(self) -> None:
         if self._closed:
@@ -222,6 +240,7 @@ class MavlinkDriver(Driver):
     def _wait(self, cond, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
         while not cond():
+            self._check_cancel(f"while waiting: {what}")
             if self._stop.is_set() or time.monotonic() > deadline:
                 raise DriverError(f"mavlink: {what}")
             time.sleep(0.02)
@@ -262,6 +281,7 @@ class MavlinkDriver(Driver):
         budget = (self.target_z_m - z0) / self.s.climb_speed_m_s + 10.0
         deadline = time.monotonic() + budget
         while True:
+            self._check_cancel("during the climb")
             z = self.state().position_m[2]
             err = self.target_z_m - z
             if err <= 0.02:

@@ -59,7 +59,7 @@ import numpy as np
 
 from agentd.machine_settings import MavsdkDriverSettings
 
-from .base import Driver, DriverError, VehicleState, finite_velocity
+from .base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
 from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
 try:  # the registry reports a missing library as a DriverError naming it
@@ -164,6 +164,7 @@ class MavsdkDriver(Driver):
         self._lock = threading.Lock()
         self._wake = threading.Event()  # a new command or request for the driver thread
         self._stop = threading.Event()
+        self._cancel = threading.Event()  # cancel_start(): SIGTERM during the take-off
         self._started = threading.Event()  # the start sequence finished (well or not)
         self._tel = _Telemetry()
         self._phase = "idle"
@@ -611,7 +612,13 @@ class MavsdkDriver(Driver):
             why = f"; the vehicle says: {' | '.join(texts)}" if texts else ""
             raise DriverError(f"mavsdk: {what} refused by vehicle {self.settings.sysid}: {e.result.name}{why}") from None
 
+    def cancel_start(self) -> None:
+        self._cancel.set()
+
     def _check_stop(self) -> None:
+        if self._cancel.is_set():  # the failed start then lands or disarms the vehicle
+            raise StartCancelled("mavsdk: start cancelled (SIGTERM or SIGINT); the vehicle was made safe "
+                                 "(landed if airborne, disarmed on the ground)")
         if self._stop.is_set():
             raise DriverError("mavsdk: closed during start-up")
         with self._lock:

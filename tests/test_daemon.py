@@ -383,3 +383,47 @@ def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
         assert len(err) == 1 and "arming refused" in err[0] and "the vehicle says" in err[0], r.stderr
         assert "Traceback" not in r.stderr
         assert not emu.snapshot()["armed"] and emu.snapshot()["counters"]["denied"] >= 1
+
+
+def test_sigterm_during_the_px4_take_off_cancels_it_and_lands(tmp_path):
+    """SIGTERM while the driver arms and climbs: the climb stops, the vehicle is told to
+    land (AUTO.LAND), `agentd run` exits 1 within seconds saying the start was cancelled."""
+    import os
+    import signal
+    import socket as _socket
+    import subprocess
+
+    from agentd.machine import write_machine_file
+    from fleetlib import ROOT, agentd_argv
+    from sim.px4 import EmulatorSettings, PX4Emulator
+
+    with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = tmp_path / "a1.toml"
+    write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1", driver="mavlink",
+                       listen=(f"tcp/127.0.0.1:{free_port()}",), daemon={"start": "now"},
+                       driver_tables={"mavlink": {"url": f"udpin:127.0.0.1:{port}", "takeoff_altitude_m": 3.0,
+                                                  "climb_speed_m_s": 0.3}})
+    with PX4Emulator(EmulatorSettings(port=port)) as emu:
+        proc = subprocess.Popen(agentd_argv("run", "--config", str(cfg)), cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 20 and not (emu.snapshot()["position_enu_m"][2] > 0.3):
+                assert proc.poll() is None, proc.communicate()
+                time.sleep(0.05)
+            z_then = emu.snapshot()["position_enu_m"][2]
+            assert 0.3 < z_then < 2.0, z_then  # climbing, 10 s from its 3 m
+            t_sig = time.monotonic()
+            os.killpg(proc.pid, signal.SIGTERM)
+            _out, err = proc.communicate(timeout=10)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        assert time.monotonic() - t_sig < 5.0
+        assert proc.returncode == 1 and "start cancelled" in err and "Traceback" not in err, err
+        snap = emu.snapshot()
+        assert snap["mode"].upper().endswith("LAND") or not snap["armed"], snap["mode"]
+        assert snap["position_enu_m"][2] < z_then + 0.2  # it did not climb on

@@ -250,14 +250,14 @@ def test_recording_gaps_counts_missing_and_restarts(tmp_path):
 @pytest.mark.parametrize("case", list(CASES))
 def test_fault_matrix(tmp_path, mission, case):
     """One case of the matrix with real daemons, router and recorder on loopback."""
-    r = run_case(mission, CASES[case], tmp_path, timeout_s=60.0)
+    r = run_case(mission, CASES[case], tmp_path, timeout_s=30.0)
     if mission == "swap" and not r.formation_reached and r.violation_ticks == 0 \
             and all(p.startswith("timeout after") for p in r.problems):
         # measured: about 1 run in 8 of the swap's cut and SIGKILL cases ends in a local minimum
         # of the soft avoidance field, safe but not re-formed (README, "Faults survived"); one
         # more run, said here. A pair below D is never retried.
         print(f"\n{mission} / {case}: not re-formed (closest pair {r.min_distance_m} m): one retry")
-        r = run_case(mission, CASES[case], tmp_path / "retry", timeout_s=60.0)
+        r = run_case(mission, CASES[case], tmp_path / "retry", timeout_s=30.0)
     print(f"\n{mission} / {case}: closest pair {r.min_distance_m} m, re-formed {r.time_to_reform_s} s after the fault, "
           f"{r.fault_drops} dropped by the fault, {r.recording_gaps} of {r.recorded} missing from the recording")
     assert r.violation_ticks == 0 and r.min_distance_m >= 0.5, r.problems

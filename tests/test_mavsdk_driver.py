@@ -264,6 +264,32 @@ def test_refused_offboard_raises_and_disarms():
         assert snap["mode"] == "Hold" and snap["position_enu_m"][2] == 0.0
 
 
+def test_cancel_start_during_the_climb_lands_and_raises():
+    """What the daemon does on SIGTERM during the take-off: the climb stops, the vehicle lands."""
+    import threading
+
+    from drivers.base import StartCancelled
+
+    with vehicle(fly=False, climb_speed_m_s=0.3) as (emu, d):
+        errors = []
+
+        def run():
+            try:
+                d.start()
+            except DriverError as e:
+                errors.append(e)
+
+        t = threading.Thread(target=run)
+        t.start()
+        assert wait_for(lambda: emu.snapshot()["position_enu_m"][2] > 0.2, 15.0)
+        z_then = emu.snapshot()["position_enu_m"][2]
+        d.cancel_start()
+        t.join(10.0)
+        assert not t.is_alive() and len(errors) == 1 and isinstance(errors[0], StartCancelled), errors
+        assert wait_for(lambda: emu.snapshot()["mode"].upper().endswith("LAND"), 2.0), emu.snapshot()["mode"]
+        assert emu.snapshot()["position_enu_m"][2] < z_then + 0.2
+
+
 def test_no_vehicle_times_out():
     d = MavsdkDriver(MavsdkDriverSettings(url=f"udpin://127.0.0.1:{udp_port()}", connect_timeout_s=0.5), (0.0, 0.0, 1.0))
     t0 = time.monotonic()
