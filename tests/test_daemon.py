@@ -361,13 +361,12 @@ def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
         session.close()
 
 
-def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
-    """`agentd run` against an emulator that denies arming: exit 1, one line with the
-    vehicle's reason, and the vehicle never armed."""
+def _px4_machine_file(tmp_path, **mavlink) -> tuple:
+    """(machine file of a1 flying formation-4-post with the mavlink driver, the UDP port
+    its vehicle must send to); ``mavlink``: more keys of its [driver.mavlink] table."""
     import socket as _socket
 
     from agentd.machine import write_machine_file
-    from sim.px4 import EmulatorSettings, PX4Emulator
 
     with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -375,7 +374,16 @@ def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
     cfg = tmp_path / "a1.toml"
     write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1", driver="mavlink",
                        listen=(f"tcp/127.0.0.1:{free_port()}",), daemon={"start": "now"},
-                       driver_tables={"mavlink": {"url": f"udpin:127.0.0.1:{port}"}})
+                       driver_tables={"mavlink": {"url": f"udpin:127.0.0.1:{port}", **mavlink}})
+    return cfg, port
+
+
+def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
+    """`agentd run` against an emulator that denies arming: exit 1, one line with the
+    vehicle's reason, and the vehicle never armed."""
+    from sim.px4 import EmulatorSettings, PX4Emulator
+
+    cfg, port = _px4_machine_file(tmp_path)
     with PX4Emulator(EmulatorSettings(port=port, deny_arm=True)) as emu:
         r = _agentd("run", "--config", str(cfg))
         assert r.returncode == 1, r.stderr
@@ -390,21 +398,12 @@ def test_sigterm_during_the_px4_take_off_cancels_it_and_lands(tmp_path):
     land (AUTO.LAND), `agentd run` exits 1 within seconds saying the start was cancelled."""
     import os
     import signal
-    import socket as _socket
     import subprocess
 
-    from agentd.machine import write_machine_file
     from fleetlib import ROOT, agentd_argv
     from sim.px4 import EmulatorSettings, PX4Emulator
 
-    with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cfg = tmp_path / "a1.toml"
-    write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1", driver="mavlink",
-                       listen=(f"tcp/127.0.0.1:{free_port()}",), daemon={"start": "now"},
-                       driver_tables={"mavlink": {"url": f"udpin:127.0.0.1:{port}", "takeoff_altitude_m": 3.0,
-                                                  "climb_speed_m_s": 0.3}})
+    cfg, port = _px4_machine_file(tmp_path, takeoff_altitude_m=3.0, climb_speed_m_s=0.3)
     with PX4Emulator(EmulatorSettings(port=port)) as emu:
         proc = subprocess.Popen(agentd_argv("run", "--config", str(cfg)), cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, start_new_session=True)
