@@ -468,6 +468,40 @@ def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T: float) -> f
     return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)
 
 
+#: once the vehicle is landed and the stats are written, the rest of the shutdown (the bus,
+#: the recording, the Zenoh session) may take this long before the process exits anyway
+SHUTDOWN_LIMIT_S = 8.0
+
+
+class _ShutdownWatchdog:
+    """Ends the process if closing the bus or the session hangs (seen once in about a
+    thousand fault-matrix daemons: a daemon that had landed and published its last status
+    never exited, and was SIGKILLed 15 s later). Everything that matters is done before
+    the first stage: the vehicle landed (the driver closed) and the stats written."""
+
+    def __init__(self, limit_s: float | None):
+        self.limit_s = limit_s
+        self.what = ""
+        self._timer: threading.Timer | None = None
+
+    def stage(self, what: str) -> None:
+        self.what = what
+        if self._timer is None and self.limit_s is not None:
+            self._timer = threading.Timer(self.limit_s, self._expired)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def done(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _expired(self) -> None:
+        log.error("shutdown stuck for %g s while %s: exiting without finishing it (the driver had already "
+                  "landed or held the vehicle and closed)", self.limit_s, self.what)
+        logging.shutdown()
+        os._exit(0)
+
+
 class _OffsetClock:
     """time.time() plus a fixed offset (fault injection: a clock that is off)."""
 
@@ -563,6 +597,7 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
         log.warning("fault injection on: driver dropouts %s",
                     ", ".join(f"from {o.start_s:g} s for {o.duration_s:g} s" for o in faults.driver_dropouts if o.agent == cfg.agent_id))
     session = open_session(cfg.zenoh, what=f"agent {cfg.agent_id}")
+    watchdog = _ShutdownWatchdog(SHUTDOWN_LIMIT_S if in_main else None)
     rec = rec_subs = None
     try:
         if cfg.log.record:  # this machine keeps its own copy of the fleet's traffic
@@ -588,17 +623,21 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
                 daemon.run(stop, max_ticks=max_ticks)
                 summary = daemon.summary()
             finally:
-                driver.close()
+                driver.close()  # lands a vehicle still flying, within the driver's own bounds
+            if stats_path:  # before the bus and the session are closed, which have hung once
+                write_json_atomic(stats_path, summary)
         finally:
+            watchdog.stage("closing the bus")
             bus.close()
             for sub in rec_subs or ():
                 sub.undeclare()
             if rec is not None:
+                watchdog.stage("closing the recording")
                 rec.close()
     finally:
+        watchdog.stage("closing the Zenoh session")
         session.close()
-    if stats_path:
-        write_json_atomic(stats_path, summary)
+        watchdog.done()
     st = summary
     log.info(
         "stopped after %d ticks: %d deadline misses, %d fallbacks, tick lag p99 %s ms, state age median %s ms",

@@ -426,3 +426,24 @@ def test_sigterm_during_the_px4_take_off_cancels_it_and_lands(tmp_path):
         snap = emu.snapshot()
         assert snap["mode"].upper().endswith("LAND") or not snap["armed"], snap["mode"]
         assert snap["position_enu_m"][2] < z_then + 0.2  # it did not climb on
+
+
+def test_a_hung_shutdown_ends_the_process_after_its_limit():
+    """Closing the bus or the session hung once after a daemon had landed: the watchdog ends
+    the process (exit 0, it says where it was stuck); a shutdown that finishes is left alone."""
+    import subprocess
+    import sys
+
+    from fleetlib import ROOT
+
+    code = ("import logging, time; logging.basicConfig(); from agentd.daemon import _ShutdownWatchdog; "
+            "w = _ShutdownWatchdog({limit}); w.stage('closing the Zenoh session'); time.sleep({hang}); w.done(); "
+            "time.sleep(0.5); print('finished')")
+    t0 = time.monotonic()
+    hung = subprocess.run([sys.executable, "-c", code.format(limit=0.3, hang=20)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=15)
+    assert time.monotonic() - t0 < 10 and hung.returncode == 0, hung.stderr
+    assert "shutdown stuck for 0.3 s while closing the Zenoh session" in hung.stderr and "finished" not in hung.stdout
+    fine = subprocess.run([sys.executable, "-c", code.format(limit=2.0, hang=0.1)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=15)
+    assert fine.returncode == 0 and "finished" in fine.stdout and "stuck" not in fine.stderr, fine.stderr
