@@ -26,7 +26,6 @@ publisher on egress (without it a client never sends: it knows of no subscriber)
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -110,12 +109,11 @@ def run_fleet_router(tls_dir: str, listen: Sequence[str], connect: Sequence[str]
 
     z, acl, fc = fleet_router_settings(tls_dir, listen, connect, fleet)
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
     from agentd.fleetcmd import serve
+    from agentd.signals import StopSignals
 
-    session = open_session(z, router=True, acl=acl, what="agentd router")
-    serve(session, f"router of fleet {fc.fleet} listening on {', '.join(z.listen)} (mutual TLS, access control: "
-          f"{len(fc.agents)} agents, {len(fc.operators)} operators, {len(fc.tools)} tools, {len(fc.mocap)} mocap)",
-          stop, ready_file)
+    with StopSignals(stop):
+        session = open_session(z, router=True, acl=acl, what="agentd router")
+        serve(session, f"router of fleet {fc.fleet} listening on {', '.join(z.listen)} (mutual TLS, access control: "
+              f"{len(fc.agents)} agents, {len(fc.operators)} operators, {len(fc.tools)} tools, {len(fc.mocap)} mocap)",
+              stop, ready_file)

@@ -35,6 +35,7 @@ from agentd.bus import FleetBus, Heard
 from agentd.control.mpc import AgentController, uncontrolled_result
 from agentd.control.types import ControlResult, NeighborInfo
 from agentd.machine_settings import MachineConfig
+from agentd.signals import StopSignals
 from agentd.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
@@ -556,26 +557,34 @@ def run_daemon(cfg: MachineConfig, *, stop: threading.Event | None = None, stats
     when the driver or the session cannot start (nothing has flown then)."""
     import signal
 
-    from agentd.transport import open_session
-    from drivers.base import driver_class
-
     stop = stop or threading.Event()
     in_main = threading.current_thread() is threading.main_thread()
     starting: list = []  # the driver, while its start() may still be running
 
-    def on_signal(signum, _frame) -> None:
-        # The first SIGTERM/SIGINT stops the loop; later ones are ignored, so that the
-        # landing and the final status are not cut short (systemd escalates to SIGKILL).
-        # During the driver's start (arming, the climb) it cancels that: the vehicle lands.
-        stop.set()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-        for d in starting:
+    def cancel_starts() -> None:
+        for d in list(starting):
             d.cancel_start()
 
-    if in_main:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, on_signal)
+    # The first SIGTERM/SIGINT stops the loop; later ones are ignored, so that the landing
+    # and the final status are not cut short (systemd escalates to SIGKILL). During the
+    # driver's start (arming, the climb) it cancels that: the vehicle lands.
+    with StopSignals(stop, once=True, then=cancel_starts):
+        if in_main:
+            import faulthandler
+            import sys
+
+            # SIGUSR1 writes every thread's stack to stderr (the log): how a stuck daemon says where
+            faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+        return _run(cfg, stop, starting, stats_path=stats_path, max_ticks=max_ticks, in_main=in_main)
+
+
+def _run(cfg: MachineConfig, stop: threading.Event, starting: list, *, stats_path: str | None,
+         max_ticks: int | None, in_main: bool) -> dict:
+    """run_daemon's work, with its signals in place; ``starting`` gets the driver while
+    its start() runs (a signal then cancels that start)."""
+    from agentd.transport import open_session
+    from drivers.base import driver_class
+
     driver = driver_class(cfg.driver).from_config(cfg)
     faults = cfg.mission.faults
     offset = faults.clock_offset_s(cfg.agent_id)

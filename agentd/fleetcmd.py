@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -191,13 +190,13 @@ def run_router(listen, connect=(), *, stop: threading.Event | None = None, ready
     """A Zenoh router session relaying between every daemon and tool that connects to it."""
     from agentd.transport import open_session, router_settings
 
+    from agentd.signals import StopSignals
+
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
-    session = open_session(router_settings(_endpoints("--listen", listen), _endpoints("--connect", connect)), router=True,
-                           what="agentd router")
-    serve(session, f"router listening on {', '.join(listen)}", stop, ready_file)
+    settings = router_settings(_endpoints("--listen", listen), _endpoints("--connect", connect))
+    with StopSignals(stop):
+        session = open_session(settings, router=True, what="agentd router")
+        serve(session, f"router listening on {', '.join(listen)}", stop, ready_file)
 
 
 def serve(session, what: str, stop: threading.Event, ready_file: str | None) -> None:

@@ -307,7 +307,13 @@ class _Proc:
                 self.terminate()
                 self.popen.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.0f s of SIGTERM: killing it", self.name, timeout_s)
+                log.warning("%s did not stop within %.0f s of SIGTERM: killing it (its stacks, from SIGUSR1, are "
+                            "in its log)", self.name, timeout_s)
+                try:
+                    self.popen.send_signal(signal.SIGUSR1)  # a daemon writes where every thread is
+                    self.popen.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    pass
                 self.popen.kill()
                 self.popen.wait(timeout=5)
         self.returncode = self.popen.returncode
@@ -605,7 +611,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         }
         if p.returncode not in (0, None) and status == EXIT_OK:
             status = EXIT_FAILED
-            problems.append(f"{a} exited with status {p.returncode}:\n{p.tail()}")
+            problems.append(f"{a} exited with status {p.returncode}:\n{p.tail(80 if p.returncode == -9 else 15)}")
     summary["per_agent"] = per_agent
     emus = {}
     for p in procs:

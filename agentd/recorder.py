@@ -26,7 +26,6 @@ import collections
 import json
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from typing import Any
 import msgpack
 
 from agentd.machine_settings import ZenohSettings
+from agentd.signals import StopSignals
 from agentd.wire import COMMANDS, MODES, PLAN_STATUSES, SCHEMA_VERSION, is_valid_name, parse_agent_key
 
 __all__ = [
@@ -375,24 +375,6 @@ def _write_ready_file(path: str, fleet: str) -> None:
     os.replace(tmp, path)
 
 
-class _StopSignals:
-    """While active (in the main thread only), SIGTERM and SIGINT set ``event``."""
-
-    def __init__(self, event: threading.Event):
-        self._event = event
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopSignals:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                self._old[sig] = signal.signal(sig, lambda *_: self._event.set())
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 def subscribe_fleet(session, fleet: str, rec: McapRecorder) -> list:
     """Declare the bus subscriber and the liveliness subscriber; returns both."""
     import zenoh
@@ -453,7 +435,7 @@ def run_record(fleet: str, out: str, zenoh: ZenohSettings, *, duration_s: float 
             subs = subscribe_fleet(session, fleet, rec)
             if ready_file:
                 _write_ready_file(ready_file, fleet)
-            with _StopSignals(halt):
+            with StopSignals(halt):
                 _wait(rec, halt, stop, duration_s, t0_s, progress, progress_period_s)
             for s in subs:
                 s.undeclare()

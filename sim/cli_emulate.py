@@ -13,11 +13,11 @@ import argparse
 import json
 import math
 import os
-import signal
 import threading
 import time
 
 from agentd.errors import UsageError
+from agentd.signals import StopSignals
 
 __all__ = ["add_parsers", "parse_floats"]
 
@@ -83,9 +83,7 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
         field, _, why = str(e).partition(": ")
         raise UsageError(f"{_FLAGS.get(field, field)}: {why}") from None
     halt = threading.Event()
-    old = {}
-    if threading.current_thread() is threading.main_thread():  # signals can be caught there only
-        old = {sig: signal.signal(sig, lambda *_: halt.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    signals = StopSignals(halt).__enter__()  # in the main thread only (signals can be caught there only)
     t0 = time.monotonic()
     emu = PX4Emulator(settings)
     try:
@@ -100,8 +98,7 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
             _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        signals.__exit__()
     summary = {"emulator": "px4", "sysid": settings.sysid, "port": settings.port,
                "duration_s": round(time.monotonic() - t0, 3), "failsafes": snap["failsafes"],
                "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"]}
@@ -150,9 +147,7 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
         session = open_session(tool_settings([args.connect]), what="agentd emulate bebop")  # TransportError: exit 1
         callback = ZenohMocap(session, args.fleet, args.id)
     halt = threading.Event()
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        old = {sig: signal.signal(sig, lambda *_: halt.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    signals = StopSignals(halt).__enter__()
     t0 = time.monotonic()
     emu = BebopEmulator(settings, pose_callback=callback)
     try:
@@ -168,8 +163,7 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
             _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        signals.__exit__()
         if callback is not None:
             callback.close()
         if session is not None:
