@@ -138,8 +138,7 @@ class Daemon:
         self._mission_dict = mission_to_dict(m)
         self._driver_ok = True
         self._ahead_warned: set[str] = set()
-        c = m.mpc.controller
-        self._aged_m_per_tick = self.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
+        self._aged_m_per_tick = aged_m_per_tick(m.mpc.controller)
         self._published_stamp_s = -math.inf  # measurement time of the newest state published
         self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
@@ -269,8 +268,7 @@ class Daemon:
                     plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and policy is None) else None,
                     age_ticks=age,
                     consensus=pid in self.listens,
-                    clearance_m=(silent_clearance_m(age, self._aged_m_per_tick, d, self.T) if policy == "obstacle"
-                                 else aged_clearance_m(age, self._aged_m_per_tick)),
+                    clearance_m=neighbor_clearance_m(policy, age, self._aged_m_per_tick, self.T, d),
                 )
             )
         return out
@@ -374,11 +372,11 @@ class Daemon:
         return fresh
 
     def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None) -> None:
-        c = self.mission.mpc.controller
-        if result is None:
-            result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
         now = self.clock()
         if self._fresh(vs):
+            if result is None:
+                c = self.mission.mpc.controller
+                result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
             self._published_stamp_s = max(self._published_stamp_s, vs.stamp_s)
             self._publish_state(tick, vs, mode, result, now)
         self._publish_periodic(now, mode)
@@ -446,6 +444,23 @@ class Daemon:
         return out
 
 
+def aged_m_per_tick(controller) -> float:
+    """How far (m) per tick a neighbour may stray from the plan it sent: T times the largest
+    horizontal input component of ``controller`` (a ControllerSettings)."""
+    c = controller
+    return c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
+
+
+def neighbor_clearance_m(policy: str | None, age_ticks: int, m_per_tick: float, T_s: float, daemon) -> float:
+    """Extra distance (m) on top of D kept from one neighbour, by the policy applied to it:
+    None (fresh enough) the aged clearance, "obstacle" (stale or lost, taken for an
+    obstacle) the silent clearance; ``daemon`` is the DaemonSettings (the daemon and the
+    batch simulator both call this)."""
+    if policy == "obstacle":
+        return silent_clearance_m(age_ticks, m_per_tick, daemon, T_s)
+    return aged_clearance_m(age_ticks, m_per_tick)
+
+
 def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
     """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
     one tick every message is, it may have left the plan it sent by up to one tick of the
@@ -456,7 +471,7 @@ def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
     return max(0, age_ticks - 1) * m_per_tick
 
 
-def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T: float) -> float:
+def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T_s: float) -> float:
     """Extra distance kept from a stale or lost neighbour taken for an obstacle at its last
     position (``stale_policy``/``lost_policy`` = "obstacle"): ``stale_clearance_m``, plus
     the aged clearance grown until its vehicle's blind flight is over. A daemon that died,
@@ -465,7 +480,7 @@ def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T: float) -> f
     |u|max times that of where it was last heard of (measured in the batch simulator, the
     square swap with a2 crashed at 0.5 s and a 0.5 s vehicle timeout: 0.39 m < D without
     the growth, 0.52 m with it)."""
-    cap = int(math.ceil(daemon.blind_flight_s / T - 1e-9)) + 1
+    cap = int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
     return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)
 
 
@@ -475,10 +490,11 @@ SHUTDOWN_LIMIT_S = 8.0
 
 
 class _ShutdownWatchdog:
-    """Ends the process if closing the bus or the session hangs (seen once in about a
-    thousand fault-matrix daemons: a daemon that had landed and published its last status
-    never exited, and was SIGKILLed 15 s later). Everything that matters is done before
-    the first stage: the vehicle landed (the driver closed) and the stats written."""
+    """Ends the process if closing the bus, the recording or the session hangs. A safety
+    net, not a cure: the one hang we saw at shutdown was the signal deadlock that
+    agentd/signals.py removes, and it came before this point. Everything that matters is
+    done before the first stage: the vehicle landed or held (the driver closed) and the
+    stats written."""
 
     def __init__(self, limit_s: float | None):
         self.limit_s = limit_s

@@ -114,6 +114,10 @@ class _Confirmations:
         with self.lock:
             return set(self.done)
 
+    def targets(self, alive) -> set[str]:
+        """Who must confirm: the agents a formation file names, else every agent alive."""
+        return set(self.offsets) if self.command == "formation" else set(alive)
+
 
 def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: float = 3.0, sender: str = "operator",
                  confirm_s: float = 0.0) -> dict:
@@ -164,7 +168,7 @@ def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: flo
             end = time.monotonic() + confirm_s
             while time.monotonic() < end:
                 with lock:
-                    targets = set(conf.offsets) if command == "formation" else set(alive)
+                    targets = conf.targets(alive)
                 if targets and targets <= conf.confirmed():
                     break
                 time.sleep(0.05)
@@ -179,7 +183,7 @@ def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: flo
     out = {"fleet": fleet, "command": command, "subscribers_matched": bool(matched), "agents_alive": heard,
            "offsets": {k: list(v) for k, v in (offsets or {}).items()}}
     if confirm_s > 0:
-        targets = set(conf.offsets) if command == "formation" else set(heard)
+        targets = conf.targets(heard)
         done = conf.confirmed()
         out["agents_confirmed"] = sorted(done & targets)
         out["agents_not_confirmed"] = sorted(targets - done)
@@ -188,9 +192,8 @@ def send_command(fleet: str, command: str, connect, *, offsets=None, wait_s: flo
 
 def run_router(listen, connect=(), *, stop: threading.Event | None = None, ready_file: str | None = None) -> None:
     """A Zenoh router session relaying between every daemon and tool that connects to it."""
-    from agentd.transport import open_session, router_settings
-
     from agentd.signals import StopSignals
+    from agentd.transport import open_session, router_settings
 
     stop = stop or threading.Event()
     settings = router_settings(_endpoints("--listen", listen), _endpoints("--connect", connect))

@@ -71,11 +71,13 @@ class FleetWatch:
         self.ids = mission.ids
         self._index = {a: i for i, a in enumerate(self.ids)}
         self.D = mission.mpc.avoidance.D
+        self.T_s = mission.mpc.controller.T
         self.tol = mission.sim.formation_tolerance_m
         self._obst = [(np.asarray(o.center_xy_m, float), o.radius_m) for o in mission.mpc.obstacles]
         self._lock = threading.Lock()
         self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
         self._last: dict[str, wire.StateMsg] = {}
+        # per agent, its newest motion-capture poses: (tick, position (3,) m world ENU)
         self._poses: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=64) for a in self.ids}
         self.pose_ticks = 0  #: agent-ticks placed by a motion-capture pose instead of a state
         self.alive: set[str] = set()
@@ -153,7 +155,7 @@ class FleetWatch:
         msg = self._decode(sample, "mocap")
         if msg is None:
             return
-        tick = int(math.floor(msg.stamp_s / self.mission.mpc.controller.T))  # the tick whose period holds the pose
+        tick = int(math.floor(msg.stamp_s / self.T_s))  # the tick whose period holds the pose (phase offsets ignored)
         with self._lock:
             self._poses[msg.sender].append((tick, np.asarray(msg.position_m, float)))
 

@@ -24,6 +24,8 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+from agentd import wire
+
 from .base import Driver, VehicleState
 from .plant_driver import PlantDriver
 
@@ -42,7 +44,7 @@ class FaultyDriver(Driver):
         self._was_out = False
         self.dropped_commands = 0
         self._truth_pub = None  # the referee's mocap publisher (simulated plants only)
-        self._truth_key = ""
+        self._agent_id = ""
         self._truth_seq = 0
 
     def _dropped(self) -> bool:
@@ -55,15 +57,10 @@ class FaultyDriver(Driver):
     def attach(self, session: Any, fleet: str, agent_id: str) -> None:
         self.inner.attach(session, fleet, agent_id)
         if isinstance(self.inner, PlantDriver) and session is not None:
-            from agentd import wire
-
-            self._truth_key = wire.mocap_key(fleet, agent_id)
-            self._truth_pub = session.declare_publisher(self._truth_key)
+            self._truth_pub = session.declare_publisher(wire.mocap_key(fleet, agent_id))
             self._agent_id = agent_id
 
     def _publish_truth(self, vs: VehicleState) -> None:
-        from agentd import wire
-
         msg = wire.MocapMsg(sender=self._agent_id, seq=self._truth_seq, stamp_s=vs.stamp_s,
                             position_m=vs.position_m, yaw_rad=vs.yaw_rad)
         self._truth_seq += 1

@@ -156,8 +156,8 @@ class MavlinkDriver(Driver):
 
     def _check_cancel(self, when: str) -> None:
         if self._cancel.is_set():
-            raise StartCancelled(f"mavlink: start cancelled (SIGTERM or SIGINT) {when}; "
-                                 f"the vehicle was {'landed' if self._armed else 'left on the ground, disarmed'}")
+            raise StartCancelled(f"mavlink: start cancelled (SIGTERM or SIGINT) {when}; the vehicle "
+                                 f"{'is told to land' if self._armed else 'stays on the ground, disarmed'}")
 
     def close(self) -> None:
         if self._closed:

@@ -161,8 +161,8 @@ class PlantDriver(Driver):
         """What a restarted daemon needs to know of the vehicle: where it was, when, and
         the command it was flying (a vehicle flies on while no daemon commands it)."""
         with self._lock:
-            return {"position_m": self._plant.position_m.tolist(), "t": self._t,
-                    "command_m_s": self._command.tolist(), "command_t": self._command_t}
+            return {"position_m": self._plant.position_m.tolist(), "t_s": self._t,
+                    "command_m_s": self._command.tolist(), "command_t_s": self._command_t}
 
     def _save(self, path: str) -> None:
         tmp = f"{path}.tmp"
@@ -195,19 +195,21 @@ class PlantDriver(Driver):
         """Where the vehicle is now: while no daemon ran, it flew on its last command until
         its watchdog (``command_timeout_s``) braked it, as a real vehicle does on its own
         setpoint timeout. A state file without that (an older one) resumes where it says."""
-        t, u, tc = data.get("t"), data.get("command_m_s"), data.get("command_t")
+        # wall times (s) of the saved state and of the last command; the command (m/s, world ENU)
+        t_s, u_m_s, command_t_s = data.get("t_s"), data.get("command_m_s"), data.get("command_t_s")
         real = (int, float)
-        if not (isinstance(t, real) and isinstance(tc, real) and isinstance(u, list) and len(u) == 3
-                and all(isinstance(c, real) and math.isfinite(c) for c in (t, tc, *u))):
+        if not (isinstance(t_s, real) and isinstance(command_t_s, real) and isinstance(u_m_s, list) and len(u_m_s) == 3
+                and all(isinstance(c, real) and math.isfinite(c) for c in (t_s, command_t_s, *u_m_s))):
             return p
         timeout = self.settings.command_timeout_s
         now = self._clock()
-        end = min(tc + timeout, now) if timeout > 0 else now
-        dt = max(0.0, end - t)
-        if dt <= 0 or not np.any(u):
+        end_s = min(command_t_s + timeout, now) if timeout > 0 else now
+        blind_s = max(0.0, end_s - t_s)
+        if blind_s <= 0 or not np.any(u_m_s):
             return p
-        q = p + np.asarray(u, float) * dt
+        q = p + np.asarray(u_m_s, float) * blind_s
         q[2] = max(q[2], GROUND_Z_M)
         self._log.warning("%s: the vehicle flew on, blind, for %.2f s on its last command %s while no daemon "
-                          "commanded it (%.2f m)", path, dt, np.round(u, 3).tolist(), float(np.linalg.norm(q - p)))
+                          "commanded it (%.2f m)", path, blind_s, np.round(u_m_s, 3).tolist(),
+                          float(np.linalg.norm(q - p)))
         return q

@@ -176,9 +176,9 @@ def run_trial(
 
     daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's stale policy, mirrored
     after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
-    from agentd.daemon import aged_clearance_m, silent_clearance_m
+    from agentd.daemon import aged_m_per_tick, neighbor_clearance_m
 
-    aged = c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
+    aged = aged_m_per_tick(c)
     err0 = formation_errors(pos[:1], offsets)[0]
     reached = 0 if err0 <= tol and after == 0 else None
     stop_at = K if reached is None else min(K, settle_steps)
@@ -187,8 +187,8 @@ def run_trial(
         from agentd.machine_settings import KinematicDriverSettings
 
         vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
-    last_cmd = np.zeros((n, 3))  # what each vehicle was last told, and when (its watchdog's view)
-    last_cmd_k = [0] * n
+    last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
+    last_cmd_k = [0] * n  # and the step it was told at
     k = 0
     while k < stop_at:
         t_s = k * c.T
@@ -225,10 +225,6 @@ def run_trial(
                     lost = faults.any and down[j]
                     stale = lost or (faults.any and age > daemon.stale_limit_ticks)
                     policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
-                    if policy == "obstacle":
-                        clearance = silent_clearance_m(age, aged, daemon, c.T)
-                    else:
-                        clearance = aged_clearance_m(age, aged) if faults.any else 0.0
                     if policy in ("hold", "land"):
                         hold = True  # the daemon hovers until every neighbour is fresh again
                     nbrs.append(
@@ -239,7 +235,7 @@ def run_trial(
                             plan_u_m_s=msg.plan_u_m_s if (distributed and not stale) else None,
                             age_ticks=age,
                             consensus=j in listens[i],
-                            clearance_m=clearance,
+                            clearance_m=neighbor_clearance_m(policy, age, aged, c.T, daemon),
                         )
                     )
                 if hold:
