@@ -5,7 +5,7 @@ Layout of a recording (one file per run):
 
 - one MCAP channel per Zenoh key, topic = the key (``dmpc/<fleet>/agent/<id>/state``),
   message encoding ``msgpack``, the payload exactly as it was on the bus (garbage too);
-- one schema per message type (state, plan, status, config, cmd, mocap, alive and
+- one schema per message type (state, plan, status, config, cmd, mocap, truth, alive and
   unknown), schema encoding ``jsonschema``: a JSON Schema text of the msgpack map;
 - log_time = the recorder's wall clock when the sample arrived (ns since the Unix
   epoch), publish_time = the payload's ``"t"`` in ns when it is a finite number (else the
@@ -53,7 +53,7 @@ __all__ = [
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_QUEUED = 200_000  #: messages waiting for the writer thread; more are counted as dropped
-KINDS = ("state", "plan", "status", "config", "cmd", "mocap", "alive", "unknown")
+KINDS = ("state", "plan", "status", "config", "cmd", "mocap", "truth", "alive", "unknown")
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "agentd-record"
@@ -142,6 +142,11 @@ _FIELDS: dict[str, dict[str, dict]] = {
     "config": {
         "drv": {"type": "string", "description": "driver name"},
         "mission": {"type": "object", "description": "agentd.mission.mission_to_dict of the daemon's mission"},
+    },
+    "truth": {
+        "p": _vec3("true position of the simulated vehicle, world ENU (m)"),
+        "vel": _vec3("true velocity, world ENU (m/s)"),
+        "yaw": _num("true heading, counter-clockwise from east (rad)"),
     },
     "cmd": {
         "cmd": {"enum": list(COMMANDS)},

@@ -12,6 +12,7 @@ A payload is a msgpack map with short string keys::
              "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive"}
     config: {"type": "config", "v", "from", "seq", "t", "drv", "mission"}
     mocap: {"type": "mocap", "v", "from", "seq", "t", "p", "yaw"}
+    truth: {"type": "truth", "v", "from", "seq", "t", "p", "vel", "yaw"}
 
 Arrays are nested lists of floats. ``decode`` validates strictly and raises
 :class:`WireError` with a short ``reason`` (see :data:`REASONS`); a receiver drops the
@@ -52,6 +53,7 @@ __all__ = [
     "PlanMsg",
     "StateMsg",
     "StatusMsg",
+    "TruthMsg",
     "WireError",
     "alive_key",
     "cmd_key",
@@ -64,6 +66,7 @@ __all__ = [
     "plan_key",
     "state_key",
     "status_key",
+    "truth_key",
 ]
 
 SCHEMA_VERSION = 1
@@ -147,19 +150,26 @@ def mocap_key(fleet: str, agent_id: str) -> str:
     return f"dmpc/{_name('fleet', fleet)}/mocap/{_name('agent id', agent_id)}"
 
 
+def truth_key(fleet: str, agent_id: str) -> str:
+    """Where a simulated vehicle process publishes its true pose for the referee (never
+    read by the daemons)."""
+    return f"dmpc/{_name('fleet', fleet)}/truth/{_name('agent id', agent_id)}"
+
+
 _AGENT_KINDS = ("state", "plan", "status", "config", "alive")
 
 
 def parse_agent_key(key: Any) -> tuple[str, str, str] | None:
     """``"dmpc/<fleet>/agent/<id>/<kind>"`` -> ``(fleet, id, kind)`` for kind in state, plan,
-    status, config, alive; ``"dmpc/<fleet>/mocap/<id>"`` -> ``(fleet, id, "mocap")``; anything else -> None."""
+    status, config, alive; ``"dmpc/<fleet>/mocap/<id>"`` -> ``(fleet, id, "mocap")``, likewise
+    ``truth``; anything else -> None."""
     if not isinstance(key, str):
         return None
     parts = key.split("/")
     if len(parts) == 5 and parts[0] == "dmpc" and parts[2] == "agent" and parts[4] in _AGENT_KINDS:
         fleet, agent_id, kind = parts[1], parts[3], parts[4]
-    elif len(parts) == 4 and parts[0] == "dmpc" and parts[2] == "mocap":
-        fleet, agent_id, kind = parts[1], parts[3], "mocap"
+    elif len(parts) == 4 and parts[0] == "dmpc" and parts[2] in ("mocap", "truth"):
+        fleet, agent_id, kind = parts[1], parts[3], parts[2]
     else:
         return None
     if not (is_valid_name(fleet) and is_valid_name(agent_id)):
@@ -526,7 +536,31 @@ class MocapMsg(_Msg):
         _set(self, "yaw_rad", _float("yaw_rad", self.yaw_rad))
 
 
-Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg | MocapMsg
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TruthMsg(_Msg):
+    """The true pose of one simulated vehicle (``dmpc/<fleet>/truth/<id>``), published by
+    the vehicle process itself at a fixed high rate (>= 100 Hz) for the referee: what the
+    vehicle really did, whatever its daemon knows or publishes. ``stamp_s`` is the
+    vehicle's own time of the sample (wall clock)."""
+
+    v: int = SCHEMA_VERSION
+    sender: str
+    seq: int
+    stamp_s: float
+    position_m: np.ndarray  #: (3,) world ENU
+    velocity_m_s: np.ndarray  #: (3,) world ENU
+    yaw_rad: float  #: heading, counter-clockwise from east
+
+    TYPE = "truth"
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        _set(self, "position_m", _array("position_m", self.position_m, None))
+        _set(self, "velocity_m_s", _array("velocity_m_s", self.velocity_m_s, None))
+        _set(self, "yaw_rad", _float("yaw_rad", self.yaw_rad))
+
+
+Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg | MocapMsg | TruthMsg
 
 # dataclass field -> wire key, per message type (the header first)
 _HEADER = (("v", "v"), ("sender", "from"), ("seq", "seq"))
@@ -554,6 +588,7 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
     ),
     "config": (ConfigMsg, _HEADER + (("stamp_s", "t"), ("driver", "drv"), ("mission", "mission"))),
     "mocap": (MocapMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("yaw_rad", "yaw"))),
+    "truth": (TruthMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"), ("yaw_rad", "yaw"))),
 }
 
 
