@@ -55,7 +55,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError("--jobs must be >= 1")
     if args.seed is not None and args.seed < 0:
         raise UsageError("--seed must be >= 0")
-    if args.settle_steps < 0:
+    if args.settle_steps is not None and args.settle_steps < 0:
         raise UsageError("--settle-steps must be >= 0")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
@@ -388,7 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     s.add_argument("--out", type=Path, default=None, help="directory for summary.json (and plots for a single trial)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission key, e.g. avoidance.mode=soft (repeatable)")
-    s.add_argument("--settle-steps", type=int, default=50, help="single trial: steps to keep flying after the formation is reached (default 50)")
+    s.add_argument("--settle-steps", type=int, default=None,
+                   help="single trial: steps to keep flying after the formation is reached (default: sim.settle_s of the mission)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--plant", choices=("kinematic", "dynamic", "rotorpy"), default="kinematic",
                    help="what the agents fly: the thesis's point model (default), the 12-state quadrotor with its "

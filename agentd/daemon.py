@@ -32,10 +32,12 @@ import numpy as np
 
 from agentd import wire
 from agentd.bus import FleetBus, Heard
+from agentd.controllers import build_controllers
 from agentd.control.mpc import AgentController, uncontrolled_result
 from agentd.control.types import ControlResult, NeighborInfo
 from agentd.machine_settings import MachineConfig
 from agentd.signals import StopSignals
+from agentd.policies import aged_m_per_tick, judge_neighbour
 from agentd.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
@@ -121,8 +123,6 @@ class Daemon:
         self.distributed = m.mpc.controller.architecture == "distributed"
         self.controller: AgentController | None = None
         if self.spec.controlled:
-            from sim.batch import build_controllers
-
             self.controller = build_controllers(_with_time_limit(m, cfg.daemon.solve_budget))[m.index(self.me)]
         self.offset_m = np.asarray(self.spec.offset_m, float)
         self.listens = frozenset(self.spec.listens_to)
@@ -250,25 +250,23 @@ class Daemon:
             if st is None:
                 continue
             age = max(0, tick - st.tick)
-            lost = h.lost_at_s is not None
-            stale = age > d.stale_limit_ticks
-            policy = d.lost_policy if lost else d.stale_policy if stale else None
-            if policy in ("hold", "land"):
-                holding.append(f"{pid} {'lost' if lost else 'stale'}: {policy}")
-                if policy == "land":
-                    self._set_mode("land", f"neighbour {pid} lost (lost_policy = land)")
+            v = judge_neighbour(h.lost_at_s is not None, age, d, self._aged_m_per_tick, self.T)
+            if not v.avoid:
+                holding.append(f"{pid} {v.reason}: {v.policy}")
+                if v.policy == "land":
+                    self._set_mode("land", f"neighbour {pid} {v.reason} ({v.reason}_policy = land)")
                 continue
-            if policy is None:
+            if v.use_plan:
                 self.stats.age_s.append(now - st.stamp_s)
             out.append(
                 NeighborInfo(
                     id=pid,
                     position_m=st.position_m,
                     offset_m=st.offset_m,
-                    plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and policy is None) else None,
+                    plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and v.use_plan) else None,
                     age_ticks=age,
                     consensus=pid in self.listens,
-                    clearance_m=neighbor_clearance_m(policy, age, self._aged_m_per_tick, self.T, d),
+                    clearance_m=v.clearance_m,
                 )
             )
         return out
@@ -442,46 +440,6 @@ class Daemon:
         out["drops"] = self.bus.drops.snapshot()
         out["links"] = {k: list(v) for k, v in self.bus.links().items()}
         return out
-
-
-def aged_m_per_tick(controller) -> float:
-    """How far (m) per tick a neighbour may stray from the plan it sent: T times the largest
-    horizontal input component of ``controller`` (a ControllerSettings)."""
-    c = controller
-    return c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
-
-
-def neighbor_clearance_m(policy: str | None, age_ticks: int, m_per_tick: float, T_s: float, daemon) -> float:
-    """Extra distance (m) on top of D kept from one neighbour, by the policy applied to it:
-    None (fresh enough) the aged clearance, "obstacle" (stale or lost, taken for an
-    obstacle) the silent clearance; ``daemon`` is the DaemonSettings (the daemon and the
-    batch simulator both call this)."""
-    if policy == "obstacle":
-        return silent_clearance_m(age_ticks, m_per_tick, daemon, T_s)
-    return aged_clearance_m(age_ticks, m_per_tick)
-
-
-def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
-    """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
-    one tick every message is, it may have left the plan it sent by up to one tick of the
-    largest horizontal input component per tick (measured: with 20 % loss in the square
-    swap a pair came to 0.48 m < D without it). A margin, not a worst case: that would be
-    |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, and with even sqrt(2) |u|max (the
-    norm over x and y) the cut swap re-formed in 4 of 7 runs within 60 s instead of 7 of 8."""
-    return max(0, age_ticks - 1) * m_per_tick
-
-
-def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T_s: float) -> float:
-    """Extra distance kept from a stale or lost neighbour taken for an obstacle at its last
-    position (``stale_policy``/``lost_policy`` = "obstacle"): ``stale_clearance_m``, plus
-    the aged clearance grown until its vehicle's blind flight is over. A daemon that died,
-    or lost its link, leaves its vehicle on its last setpoint until the vehicle's own
-    timeout (``blind_flight_s``) brakes it; until then it may be anywhere within
-    |u|max times that of where it was last heard of (measured in the batch simulator, the
-    square swap with a2 crashed at 0.5 s and a 0.5 s vehicle timeout: 0.39 m < D without
-    the growth, 0.52 m with it)."""
-    cap = int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
-    return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)
 
 
 #: once the vehicle is landed and the stats are written, the rest of the shutdown (the bus,

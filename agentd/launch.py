@@ -36,6 +36,7 @@ __all__ = ["FleetWatch", "LaunchOptions", "free_port", "launch"]
 log = logging.getLogger("agentd.launch")
 
 EXIT_OK, EXIT_FAILED, EXIT_TIMEOUT = 0, 1, 3
+WORKSPACE_SLACK_M = 0.001  #: a vehicle this far outside the workspace is still in (rounding, not a breach)
 
 
 def free_port() -> int:
@@ -60,7 +61,13 @@ class FleetWatch:
     (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else at its last
     published position. Poses come from the room's motion capture, or, in a simulated
     driver dropout, from the fault injection (drivers/faulty.py): the daemons withhold
-    their state while their vehicle flies blind, and the referee must still see it."""
+    their state while their vehicle flies blind, and the referee must still see it.
+
+    The ground truth: every simulated vehicle process publishes its true pose at >= 100 Hz
+    on ``dmpc/<fleet>/truth/<id>`` (whatever its daemon does, dead or alive). Those
+    streams go to a :class:`agentd.referee.StreamReferee`, which judges every pair, post
+    and the workspace on the vehicles' true motion between the ticks (the ``*_continuous``
+    figures). The tick figures stay what the daemons published, side by side."""
 
     LAG = 3
 
@@ -74,6 +81,12 @@ class FleetWatch:
         self.T_s = mission.mpc.controller.T
         self.tol = mission.sim.formation_tolerance_m
         self._obst = [(np.asarray(o.center_xy_m, float), o.radius_m) for o in mission.mpc.obstacles]
+        ws = mission.mpc.workspace
+        self._room = (np.asarray(ws.min_m, float), np.asarray(ws.max_m, float)) if ws.bounded else None
+        self.max_excursion_m = 0.0  #: farthest a published position was outside the workspace
+        from agentd.referee import StreamReferee
+
+        self.truth = StreamReferee(self.ids, self.D, mission.mpc.obstacles, ws if ws.bounded else None)
         self._lock = threading.Lock()
         self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
         self._last: dict[str, wire.StateMsg] = {}
@@ -105,6 +118,7 @@ class FleetWatch:
         self._subs = [
             session.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state),
             session.declare_subscriber(f"dmpc/{f}/mocap/*", self._on_pose),
+            session.declare_subscriber(f"dmpc/{f}/truth/*", self._on_truth),
             session.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True),
         ]
 
@@ -159,6 +173,13 @@ class FleetWatch:
         with self._lock:
             self._poses[msg.sender].append((tick, np.asarray(msg.position_m, float)))
 
+    def _on_truth(self, sample) -> None:
+        msg = self._decode(sample, "truth")
+        if msg is None:
+            return
+        with self._lock:  # judged later, in snapshot(): the callback stays tiny
+            self.truth.add(msg.sender, msg.stamp_s, msg.position_m)
+
     def _position(self, agent: str, t: int) -> np.ndarray:
         """Where ``agent`` was at closed tick ``t``: its state of that tick, else a newer
         motion-capture pose than its last state (the newest up to tick t), else its last state."""
@@ -208,6 +229,9 @@ class FleetWatch:
             cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
         self.min_distance_m = min(self.min_distance_m, dmin)
         self.min_clearance_m = min(self.min_clearance_m, cmin)
+        if self._room is not None:
+            lo, hi = self._room
+            self.max_excursion_m = max(self.max_excursion_m, float(np.maximum(np.maximum(lo - pos, pos - hi), 0).max()))
         if dmin < self.D or cmin < self.D:
             self.violation_ticks += 1
         z = pos - off
@@ -220,8 +244,11 @@ class FleetWatch:
 
     def snapshot(self) -> dict:
         with self._lock:
+            self.truth.advance()
             T = self.mission.mpc.controller.T
             return {
+                **self.truth.snapshot(),
+                "workspace_excursion_m": round(self.max_excursion_m, 4) if self._room is not None else None,
                 "formation_reached": self.reached_tick is not None,
                 "ticks_to_formation": self.reached_tick,
                 "formation_grid_tick": None if self.reached_tick is None else self.reached_tick + self.start_tick,
@@ -634,6 +661,15 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     if summary.get("violation_ticks"):
         status = EXIT_FAILED
         problems.append(f"{summary['violation_ticks']} ticks with a pair closer than D = {mission.mpc.avoidance.D} m or an agent within D of an obstacle")
+    if summary.get("violation_s_continuous"):
+        status = EXIT_FAILED
+        problems.append(f"the vehicles' true motion came closer than D = {mission.mpc.avoidance.D} m (pairs or posts) for "
+                        f"{summary['violation_s_continuous']} s, closest {summary.get('min_distance_continuous_m')} m "
+                        f"({', '.join(summary.get('closest_pair_continuous') or [])})")
+    excursion_m = max(summary.get("workspace_excursion_continuous_m") or 0.0, summary.get("workspace_excursion_m") or 0.0)
+    if excursion_m > WORKSPACE_SLACK_M:
+        status = EXIT_FAILED
+        problems.append(f"a vehicle left the workspace by {excursion_m} m")
     if opt.record:
         summary["record"] = str(opt.record)
         if opt.report:

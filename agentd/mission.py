@@ -149,8 +149,11 @@ class SimSettings:
     neighbor_noise_std_m: float = 0.0  #: std (m) of Gaussian noise on perceived neighbour positions, per axis
     formation_tolerance_m: float = 0.05  #: reached when max pairwise ||z_i - z_j|| <= this (m)
     seed: int = 0  #: base seed of trial 0; trial t uses seed + t
+    settle_s: float = 2.0  #: after first reaching the formation a trial flies on this long (s); a violation then counts too
 
     def __post_init__(self) -> None:
+        if not (_is_number(self.settle_s) and math.isfinite(self.settle_s) and 0 <= self.settle_s <= 3600):
+            raise InvalidSettings("sim.settle_s", f"must be a number of seconds in [0, 3600]; got {self.settle_s!r}")
         for name in ("max_steps", "seed"):
             v = getattr(self, name)
             low = 1 if name == "max_steps" else 0

@@ -16,34 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agentd.control.consensus import ConsensusPath
 from agentd.control.mpc import AgentController, uncontrolled_result
 from agentd.control.types import NeighborInfo, SolveStatus
+from agentd.controllers import build_controllers
 from agentd.mission import Mission
 
 from .plant import PlantSpec, make_plant
 from .result import TrialResult, formation_errors
-
-
-def build_controllers(mission: Mission) -> list[AgentController | None]:
-    """One controller per controlled agent (None for anchors), as the daemon builds them."""
-    ids = [a.id for a in mission.agents]
-    index = {a: i for i, a in enumerate(ids)}
-    path = None
-    if mission.mpc.controller.reference == "predefined_path":
-        path = ConsensusPath(
-            mission.mpc.controller.T,
-            np.array([a.start_m for a in mission.agents]),
-            np.array([a.offset_m for a in mission.agents]),
-            [[index[j] for j in a.listens_to] for a in mission.agents],
-        )
-    out: list[AgentController | None] = []
-    for i, a in enumerate(mission.agents):
-        if not a.controlled:
-            out.append(None)
-            continue
-        out.append(AgentController(mission.mpc, a.id, a.offset_m, len(ids) - 1, path=path, agent_index=i))
-    return out
 
 
 @dataclass
@@ -127,22 +106,34 @@ def run_trial(
     mission: Mission,
     seed: int,
     *,
-    settle_steps: int = 0,
+    settle_steps: int | None = None,
     tau_s: float = 0.0,
     plant: PlantSpec | None = None,
     daemon=None,
     vehicle_timeout_s: float | None = None,
     on_step: Callable[[int, float], None] | None = None,
 ) -> TrialResult:
-    """Fly the mission once. Stops ``settle_steps`` after the formation is first reached,
-    or after ``mission.sim.max_steps`` steps. ``on_step(k, formation_error_m)`` is called
-    after every step (for a progress bar). ``plant`` picks what the agents fly (default:
-    the kinematic point model with ``tau_s``); the controllers see only positions.
-    ``daemon`` (an :class:`agentd.machine_settings.DaemonSettings`, default its defaults)
-    gives the stale-neighbour policy applied when the mission's faults make messages old.
-    ``vehicle_timeout_s`` (default: the simulated drivers' ``command_timeout_s``) is how
-    long a vehicle whose daemon crashed or lost its driver flies on, blind, on its last
-    command before its own watchdog brakes it."""
+    """Fly the mission once. Stops ``settle_steps`` (default: ``mission.sim.settle_s``)
+    after the formation is first reached, or after ``mission.sim.max_steps`` steps without
+    it; what happens in the settle period counts (a violation there is a violation).
+    ``on_step(k, formation_error_m)`` is called after every step (for a progress bar).
+    ``plant`` picks what the agents fly (default: the kinematic point model with
+    ``tau_s``); the controllers see only positions. ``daemon`` (an
+    :class:`agentd.machine_settings.DaemonSettings`, default its defaults) gives the
+    neighbour policies (:func:`agentd.policies.judge_neighbour`, the daemon's own) applied
+    when the mission's faults make messages old or daemons crash. ``vehicle_timeout_s``
+    (default: the simulated drivers' ``command_timeout_s``) is how long a vehicle whose
+    daemon crashed or lost its driver flies on, blind, on its last command before its own
+    watchdog brakes it.
+
+    The referee (:class:`agentd.referee.Referee`) judges the true motion between ticks at
+    the plant's own resolution (:meth:`sim.plant.PlantSpec.substeps`): for the kinematic
+    plant the exact closest approach of straight segments, for the dynamic plants every
+    internal step."""
+    from agentd.machine_settings import DaemonSettings
+    from agentd.policies import aged_m_per_tick, judge_neighbour
+    from agentd.referee import Referee
+
     rng = np.random.default_rng(seed)
     agents = mission.agents
     n = len(agents)
@@ -156,15 +147,26 @@ def run_trial(
     distributed = c.architecture == "distributed"
     sigma = mission.sim.neighbor_noise_std_m
     tol = mission.sim.formation_tolerance_m
+    settle = settle_steps if settle_steps is not None else int(math.ceil(mission.sim.settle_s / c.T - 1e-9))
+    if settle < 0:
+        raise ValueError(f"settle_steps must be >= 0; got {settle}")
+    workspace = mission.mpc.workspace if mission.mpc.workspace.bounded else None
+    referee = Referee(n, mission.mpc.avoidance.D, tuple(mission.mpc.obstacles), workspace)
+    n_sub = spec.substeps(c.T)
+    h_s = c.T / n_sub
 
     K = mission.sim.max_steps
-    pos = np.zeros((K + 1, n, 3))
-    vel = np.zeros((K + 1, n, 3))
-    cmd = np.zeros((K, n, 3))
-    fallbacks = np.zeros((K, n), bool)
-    slack = np.zeros((K, n), bool)
-    tick_t = np.zeros((K, n))
-    solve_t = np.zeros((K, n))
+    cap = K + settle  # a trial that reaches the formation at step K still flies its settle period
+    pos = np.zeros((cap + 1, n, 3))
+    vel = np.zeros((cap + 1, n, 3))
+    cmd = np.zeros((cap, n, 3))
+    fallbacks = np.zeros((cap, n), bool)
+    slack = np.zeros((cap, n), bool)
+    tick_t = np.zeros((cap, n))
+    solve_t = np.zeros((cap, n))
+    pair_between = np.full(cap, np.inf)  # (K,) closest pair over [k, k+1] on the true motion
+    clear_between = np.full(cap, np.inf)  # (K,) closest approach to a post's surface over [k, k+1]
+    out_between = np.zeros(cap)  # (K,) farthest outside the workspace over [k, k+1]
     pos[0] = [p.position_m for p in plants]
     vel[0] = [p.velocity_m_s for p in plants]
     # Before the first tick every agent has heard every other's initial state (age 0).
@@ -172,23 +174,21 @@ def run_trial(
     faults = mission.faults
     links = _FaultyLinks(first, mission) if faults.any else _Links(first)
     ids = mission.ids
-    from agentd.machine_settings import DaemonSettings
-
-    daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's stale policy, mirrored
+    daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's own policies
     after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
-    from agentd.daemon import aged_m_per_tick, neighbor_clearance_m
-
     aged = aged_m_per_tick(c)
     err0 = formation_errors(pos[:1], offsets)[0]
     reached = 0 if err0 <= tol and after == 0 else None
-    stop_at = K if reached is None else min(K, settle_steps)
+    stop_at = K if reached is None else min(cap, settle)
     down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
+    landing = [False] * n  # a neighbour policy landed it (lost_policy = "land"), for good
     if vehicle_timeout_s is None:
         from agentd.machine_settings import KinematicDriverSettings
 
         vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
     last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
     last_cmd_k = [0] * n  # and the step it was told at
+    sub = np.zeros((n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
     k = 0
     while k < stop_at:
         t_s = k * c.T
@@ -209,6 +209,11 @@ def run_trial(
                 down[i] = False
                 if ctl is not None:
                     ctl.reset()
+            if landing[i]:
+                cmd[k, i] = _land_command(x_i, c.T)
+                last_cmd[i], last_cmd_k[i] = cmd[k, i], k
+                links.publish(i, _Message(x_i.copy(), None, k))
+                continue
             if ctl is None:
                 res = uncontrolled_result(x_i, c.Hu, c.Hp)
             else:
@@ -218,29 +223,29 @@ def run_trial(
                     if j == i:
                         continue
                     msg, age = links.heard(i, j, k)
+                    # a crashed daemon's token vanishes at once: lost; old data: stale
+                    v = judge_neighbour(down[j], age, daemon, aged, c.T)
+                    if not v.avoid:
+                        hold = True  # "hold": hover until every neighbour is fresh; "land": for good
+                        landing[i] = landing[i] or v.policy == "land"
+                        continue
                     p = msg.position_m
                     if sigma > 0:
                         p = p + rng.normal(0.0, sigma, 3)
-                    # a crashed daemon's token vanishes at once: lost_policy; old data: stale_policy
-                    lost = faults.any and down[j]
-                    stale = lost or (faults.any and age > daemon.stale_limit_ticks)
-                    policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
-                    if policy in ("hold", "land"):
-                        hold = True  # the daemon hovers until every neighbour is fresh again
                     nbrs.append(
                         NeighborInfo(
                             id=agents[j].id,
                             position_m=p,
                             offset_m=offsets[j],
-                            plan_u_m_s=msg.plan_u_m_s if (distributed and not stale) else None,
+                            plan_u_m_s=msg.plan_u_m_s if (distributed and v.use_plan) else None,
                             age_ticks=age,
                             consensus=j in listens[i],
-                            clearance_m=neighbor_clearance_m(policy, age, aged, c.T, daemon),
+                            clearance_m=v.clearance_m,
                         )
                     )
                 if hold:
-                    cmd[k, i] = 0.0
-                    last_cmd[i], last_cmd_k[i] = 0.0, k
+                    cmd[k, i] = _land_command(x_i, c.T) if landing[i] else 0.0
+                    last_cmd[i], last_cmd_k[i] = cmd[k, i], k
                     links.publish(i, _Message(x_i.copy(), None, k))
                     continue
                 res = ctl.step(k, x_i, nbrs)
@@ -251,10 +256,16 @@ def run_trial(
             tick_t[k, i] = res.tick_time_s
             solve_t[k, i] = res.solve_time_s
             links.publish(i, _Message(x_i.copy(), res.plan_u_m_s if distributed else None, k))
-        for i in range(n):
-            plants[i].step(cmd[k, i], c.T)
-            pos[k + 1, i] = plants[i].position_m
-            vel[k + 1, i] = plants[i].velocity_m_s
+        sub[0] = pos[k]
+        for s in range(n_sub):
+            for i in range(n):
+                plants[i].step(cmd[k, i], h_s)
+                sub[s + 1, i] = plants[i].position_m
+        pair_between[k], clear_between[k] = referee.observe(sub)
+        if workspace is not None:
+            out_between[k] = referee.last_excursion_m
+        pos[k + 1] = sub[-1]
+        vel[k + 1] = [p.velocity_m_s for p in plants]
         links.end_tick()
         k += 1
         err = formation_errors(pos[k : k + 1], offsets)[0]
@@ -262,7 +273,7 @@ def run_trial(
             on_step(k, float(err))
         if reached is None and err <= tol and k >= after:
             reached = k
-            stop_at = min(K, k + settle_steps)
+            stop_at = min(cap, k + settle)
 
     steps = k
     return TrialResult(
@@ -289,7 +300,20 @@ def run_trial(
         slack_active=slack[:steps],
         tick_time_s=tick_t[:steps],
         solve_time_s=solve_t[:steps],
+        workspace=workspace,
+        settle_steps=settle,
+        pair_min_between_m=pair_between[:steps],
+        clearance_min_between_m=clear_between[:steps],
+        excursion_between_m=out_between[:steps],
     )
+
+
+def _land_command(x_m: np.ndarray, T_s: float) -> np.ndarray:
+    """The velocity (m/s, world ENU) of a simulated driver's land(): straight down at its
+    descent speed, reaching z = 0 exactly, then nothing."""
+    from drivers.plant_driver import LAND_SPEED_M_S
+
+    return np.array([0.0, 0.0, -min(LAND_SPEED_M_S, max(0.0, float(x_m[2])) / T_s)])
 
 
 def trial_summary(r: TrialResult, seed: int) -> dict:
@@ -306,4 +330,14 @@ def trial_summary(r: TrialResult, seed: int) -> dict:
         "fallbacks": int(r.fallbacks.sum()),
         "slack_steps": int(r.slack_active.any(axis=1).sum()),
         "final_formation_error_m": float(r.formation_error_m[-1]),
+        # the referee on the true motion between ticks, and the settle period after the formation
+        "min_distance_continuous_m": r.min_pair_distance_continuous_m(),
+        "min_obstacle_clearance_continuous_m": r.min_obstacle_clearance_continuous_m(),
+        "violation_steps_continuous": r.violation_steps_continuous(),
+        "workspace_excursion_m": r.workspace_excursion_m(),
+        "workspace_excursion_continuous_m": r.workspace_excursion_continuous_m(),
+        "settle_steps": r.settle_steps,
+        "violation_steps_after_formation": r.violation_steps_after_formation(),
+        "settle_max_formation_error_m": (None if r.reached_step is None
+                                         else float(r.formation_error_m[r.reached_step:].max())),
     }

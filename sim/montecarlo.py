@@ -57,10 +57,20 @@ def aggregate(summaries: Sequence[dict]) -> dict:
         "trials": n,
         "successes": len(ok),
         "success_rate": len(ok) / n if n else 0.0,
+        # at the ticks (what the controller sees) ...
         "trials_with_violation": sum(1 for s in summaries if s["violation_steps"] > 0),
         "violation_steps": sum(s["violation_steps"] for s in summaries),
         "min_distance_m": finite(min((s["min_distance_m"] for s in summaries), default=float("inf"))),
         "min_obstacle_clearance_m": finite(min((s["min_obstacle_clearance_m"] for s in summaries), default=float("inf"))),
+        # ... and on the true motion between ticks (the referee), settle period included
+        "trials_with_violation_continuous": sum(1 for s in summaries if (s["violation_steps_continuous"] or 0) > 0),
+        "min_distance_continuous_m": finite(min((s["min_distance_continuous_m"] for s in summaries
+                                                 if s["min_distance_continuous_m"] is not None), default=float("inf"))),
+        "min_obstacle_clearance_continuous_m": finite(min((s["min_obstacle_clearance_continuous_m"] for s in summaries
+                                                           if s["min_obstacle_clearance_continuous_m"] is not None),
+                                                          default=float("inf"))),
+        "workspace_excursion_continuous_m": max((s["workspace_excursion_continuous_m"] or 0.0 for s in summaries), default=0.0),
+        "trials_with_violation_after_formation": sum(1 for s in summaries if (s["violation_steps_after_formation"] or 0) > 0),
         "iterations_to_formation": {
             "median": statistics.median(its) if its else None,
             "max": max(its) if its else None,

@@ -62,6 +62,16 @@ class PlantSpec:
         if self.kind not in PLANTS:
             raise InvalidSettings("plant", f"unknown plant {self.kind!r}; known: {', '.join(PLANTS)}")
 
+    def substeps(self, T_s: float) -> int:
+        """Into how many pieces the batch simulator cuts a tick of ``T_s`` so that the
+        referee sees the motion between ticks: one for the lag-free kinematic point (it
+        flies a straight segment, judged exactly), 5 ms pieces for a lagged one (its
+        chord strays by a |dv/dt| h^2 / 8, under 0.1 mm at 5 m/s over tau = 0.15 s), and
+        every internal step of the dynamic plants."""
+        if self.kind == "kinematic":
+            return 1 if self.tau_s <= 0 else max(1, math.ceil(T_s / 0.005 - 1e-9))
+        return max(1, round(T_s * self.rate_hz))
+
 
 def make_plant(spec: PlantSpec, start_m) -> Plant:
     """A plant at rest (hovering) at ``start_m``."""

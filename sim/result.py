@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agentd.control.settings import Obstacle
+from agentd.control.settings import Obstacle, Workspace
 
 
 def pairwise_horizontal_distances(positions_m: np.ndarray) -> np.ndarray:
@@ -78,6 +78,11 @@ class TrialResult:
     fault_end_step: int = 0  #: the step the mission's last timed fault ends at; the formation counts from there
     messages_sent: int | None = None  #: neighbour messages offered to the faulty links (None: no faults)
     messages_dropped: int | None = None  #: of those, dropped by loss or partition
+    workspace: Workspace | None = None  #: the room the agents must stay in (None: open)
+    settle_steps: int = 0  #: steps flown on after first reaching the formation (they count)
+    pair_min_between_m: np.ndarray | None = None  #: (K,) closest horizontal pair over [k, k+1], true motion
+    clearance_min_between_m: np.ndarray | None = None  #: (K,) closest approach to a post's surface over [k, k+1]
+    excursion_between_m: np.ndarray | None = None  #: (K,) farthest outside the workspace over [k, k+1] (0 inside)
 
     @property
     def steps(self) -> int:
@@ -104,7 +109,11 @@ class TrialResult:
         return float(c.min()) if c.size else float("inf")
 
     def violation_steps(self) -> int:
-        """Steps where some pair is closer than D or some agent is within D of an obstacle."""
+        """Ticks where some pair is closer than D or some agent is within D of an obstacle."""
+        return int(self.violation_mask().sum())
+
+    def violation_mask(self) -> np.ndarray:
+        """(K+1,) bool: at tick k some pair is closer than D or some agent within D of a post."""
         n = len(self.ids)
         bad = np.zeros(self.positions_m.shape[0], dtype=bool)
         if n >= 2:
@@ -114,7 +123,52 @@ class TrialResult:
         c = self.obstacle_clearances_m()
         if c.size:
             bad |= (c < self.D_m).reshape(c.shape[0], -1).any(axis=1)
-        return int(bad.sum())
+        return bad
+
+    # ---- the referee's figures on the true motion between ticks (None: not judged)
+    def continuous_violation_mask(self) -> np.ndarray | None:
+        """(K,) bool: over [k, k+1] some pair came closer than D, or an agent within D of a post."""
+        if self.pair_min_between_m is None:
+            return None
+        return (self.pair_min_between_m < self.D_m) | (self.clearance_min_between_m < self.D_m)
+
+    def min_pair_distance_continuous_m(self) -> float | None:
+        if self.pair_min_between_m is None:
+            return None
+        return float(self.pair_min_between_m.min()) if self.pair_min_between_m.size else float("inf")
+
+    def min_obstacle_clearance_continuous_m(self) -> float | None:
+        if self.clearance_min_between_m is None:
+            return None
+        return float(self.clearance_min_between_m.min()) if self.clearance_min_between_m.size else float("inf")
+
+    def violation_steps_continuous(self) -> int | None:
+        """Intervals [k, k+1] in which the true motion came closer than D (pairs or posts)."""
+        m = self.continuous_violation_mask()
+        return None if m is None else int(m.sum())
+
+    def workspace_excursion_m(self) -> float:
+        """Farthest (m) an agent was outside the workspace at a tick (0 inside or open room)."""
+        if self.workspace is None:
+            return 0.0
+        lo = np.asarray(self.workspace.min_m, float)
+        hi = np.asarray(self.workspace.max_m, float)
+        return float(np.maximum(np.maximum(lo - self.positions_m, self.positions_m - hi), 0.0).max())
+
+    def workspace_excursion_continuous_m(self) -> float | None:
+        if self.excursion_between_m is None:
+            return None
+        return float(self.excursion_between_m.max()) if self.excursion_between_m.size else 0.0
+
+    def violation_steps_after_formation(self) -> int | None:
+        """Violations (ticks, or intervals on the true motion where judged) after the formation
+        was first reached: the settle period. None when it was never reached."""
+        if self.reached_step is None:
+            return None
+        m = self.continuous_violation_mask()
+        if m is None:
+            m = self.violation_mask()
+        return int(m[self.reached_step:].sum())
 
     def connectivity_violation_steps(self) -> int:
         """Steps where some graph edge is longer than E (3D); 0 when connectivity is off."""

@@ -95,7 +95,9 @@ def test_sim_set_overrides_are_reflected_in_parameters(path, mode):
     assert p["controller"]["architecture"] == "decentralized"
     assert p["avoidance"]["mode"] == mode
     assert p["sim"]["max_steps"] == 60
-    assert out["steps"] <= 60
+    # 60 steps to reach the formation, then the settle period (sim.settle_s) when it was reached
+    settle = round(p["sim"]["settle_s"] / p["controller"]["T"])
+    assert out["steps"] == 60 if out["successes"] == 0 else out["steps"] <= 60 + settle
     assert p["mission"]["name"] == path.stem
     # everything else is the file's: the whole resolved mission equals the in-process one
     assert p == resolved(path, overrides)

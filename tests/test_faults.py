@@ -207,7 +207,7 @@ def test_both_stale_policies_keep_a_blind_pair_apart_in_the_swap():
 
 
 def test_the_aged_clearance_grows_past_the_first_tick():
-    from agentd.daemon import aged_clearance_m
+    from agentd.policies import aged_clearance_m
 
     assert aged_clearance_m(0, 0.05) == aged_clearance_m(1, 0.05) == 0.0  # every message is a tick old
     assert aged_clearance_m(3, 0.05) == pytest.approx(0.1)
