@@ -164,13 +164,17 @@ def cmd_fault_matrix(args: argparse.Namespace) -> int:
         if c not in CASES:
             raise UsageError(f"--case {c!r}: known cases: {'; '.join(CASES)}")
 
+    if args.repeat < 1:
+        raise UsageError("--repeat must be >= 1")
+
     def progress(r) -> None:
         if not args.quiet:
-            print(f"agentd fault-matrix: {r.mission} / {r.case}: {'passed' if r.passed else 'FAILED'} "
-                  f"(closest pair {r.min_distance_m} m, re-formed after {r.time_to_reform_s} s, {r.wall_s:.0f} s)"
+            print(f"agentd fault-matrix: {r.mission} / {r.case}: {r.outcome.upper() if not r.passed else 'passed'} "
+                  f"(closest pair {r.min_distance_m} m at ticks, {r.min_distance_continuous_m} m on the true motion, "
+                  f"re-formed after {r.time_to_reform_s} s, {r.wall_s:.0f} s)"
                   + ("".join(f"\n  {p.splitlines()[0]}" for p in r.problems)), file=sys.stderr)
 
-    results = run_matrix(missions, cases, args.out, progress=progress)
+    results = run_matrix(missions, cases, args.out, progress=progress, repeat=args.repeat)
     print(table(results))
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
@@ -346,7 +350,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
-        stagger=not args.no_stagger, emulate=args.emulate,
+        stagger=not args.no_stagger, emulate=args.emulate, in_process_plant=args.in_process_plant,
         emulate_plant=args.emulate_plant, kills=tuple(_parse_kill(k, mission) for k in args.kill or ()),
     )
     status, summary = launch(opt, mission)
@@ -416,6 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("--mission", action="append", metavar="NAME", help="post or swap (repeatable; default both)")
     fm.add_argument("--case", action="append", metavar="NAME", help="one fault case by name (repeatable; default all six)")
     fm.add_argument("--out", type=Path, default=None, help="keep every case's recording, logs and result.json under this directory")
+    fm.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="fly every case N times (no retries: the table counts passed, stalled and unsafe runs)")
     fm.add_argument("--quiet", action="store_true", help="no progress lines")
     fm.set_defaults(func=cmd_fault_matrix)
 
@@ -500,7 +506,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --emulate: the emulators' own simple plant (default) or the 12-state quadrotor of sim.dynamic")
     la.add_argument("--kill", action="append", metavar="AGENT@S+DOWN",
                     help="fault injection: SIGKILL AGENT's daemon S seconds into the flight and restart it DOWN seconds "
-                         "later (repeatable); the simulated plants resume where they were")
+                         "later (repeatable); a simulated vehicle flies on meanwhile")
+    la.add_argument("--in-process-plant", action="store_true",
+                    help="--driver kinematic|dynamic|rotorpy: fly each plant inside its daemon (it dies with it) instead "
+                         "of in a vehicle process of its own (`agentd emulate plant`, the default)")
     la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)
@@ -510,8 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.cli_emulate import add_parsers as add_emulate_parsers
 
     emulators = add_emulate_parsers(sub)
-    # the tools that open a session as one identity (the Bebop emulator publishes mocap poses)
-    for t in [sub.choices[name] for name in ("cmd", "record", "replay")] + [emulators["bebop"]]:
+    # the tools that open a session as one identity (the emulators publish ground truth, the Bebop's mocap poses)
+    for t in [sub.choices[name] for name in ("cmd", "record", "replay")] + list(emulators.values()):
         t.add_argument("--tls-dir", dest="tool_tls_dir", default=None, metavar="DIR",
                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
         t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",

@@ -376,6 +376,7 @@ class LaunchOptions:
     emulate: bool = False  #: start one vehicle emulator per agent for the driver to fly
     emulate_plant: str = "simple"  #: "simple": each emulator's own plant; "dynamic": the 12-state quadrotor (sim.dynamic)
     kills: tuple[tuple[str, float, float], ...] = ()  #: (agent, flight time s, down s): SIGKILL its daemon, restart it later
+    vehicle_timeout_s: float | None = None  #: separate vehicle processes: their own setpoint timeout (s); None: the drivers' default
     progress: bool = True
     extra: dict = field(default_factory=dict)
 

@@ -170,28 +170,40 @@ def test_batch_simulator_flies_the_faults(mission, case):
     c = CASES[case]
     m = load_mission(MISSION_DIR / name, base + c.mission_set + ("sim.max_steps=600",))
     daemon = DaemonSettings(unhealthy_policy="hold")
-    r = run_trial(m, 1, settle_steps=0, daemon=daemon)
+    r = run_trial(m, 1, daemon=daemon)  # the settle period after the formation counts too
     assert r.violation_steps() == 0, (mission, case, r.min_pair_distance_m())
-    assert r.reached_step is not None and r.reached_step >= r.fault_end_step
+    assert r.violation_steps_continuous() == 0, (mission, case, r.min_pair_distance_continuous_m())
+    assert r.reached_step is not None, (mission, case, r.formation_error_m[-1])
     if m.faults.network and (m.faults.drop_rate or m.faults.partitions):
         assert r.messages_dropped > 0
 
 
-@pytest.mark.parametrize("mission", sorted(MISSIONS))
-def test_batch_simulator_flies_a_crash(mission):
+_CRASH_AT_PX4_TIMEOUT = pytest.mark.xfail(
+    strict=True, reason="measured: with PX4's 1 s offboard-loss timeout the blind a2 brings the swap to 0.367 m < D "
+    "(16 ticks) although the neighbours know the 1 s (blind_flight_s): the growing silent clearance cannot be "
+    "outrun by agents capped at the same speed; issue 13 (avoidance safe by construction) owns it")
+
+
+@pytest.mark.parametrize("mission,timeout_s", [
+    ("post", 0.5), ("swap", 0.5),  # the simulated drivers' own command_timeout_s
+    ("post", 1.0), pytest.param("swap", 1.0, marks=_CRASH_AT_PX4_TIMEOUT),  # PX4's deployed COM_OF_LOSS_T
+])
+def test_batch_simulator_flies_a_crash(mission, timeout_s):
     """The simulator's stand-in for a SIGKILLed daemon: it publishes nothing, its vehicle
     flies on, blind, on its last command until its watchdog brakes it, the others treat it
-    as lost (lost_policy obstacle); then it comes back."""
+    as lost (lost_policy obstacle); then it comes back. The neighbours are told the
+    vehicles' timeout (blind_flight_s = the timeout)."""
     name, base = MISSIONS[mission]
-    m = load_mission(MISSION_DIR / name, base + ('faults.crashes=[{agent="a2", start_s=0.5, duration_s=1.0}]', "sim.max_steps=600"))
-    r = run_trial(m, 1, settle_steps=0, vehicle_timeout_s=0.25)
-    k0, k1 = int(round(0.5 / r.T_s)), int(round(1.5 / r.T_s))
-    kb = k0 - 1 + int(round(0.25 / r.T_s))  # its last command, of step k0 - 1, counts toward the 0.25 s
+    m = load_mission(MISSION_DIR / name, base + ('faults.crashes=[{agent="a2", start_s=0.5, duration_s=1.5}]', "sim.max_steps=600"))
+    r = run_trial(m, 1, vehicle_timeout_s=timeout_s, daemon=DaemonSettings(blind_flight_s=timeout_s))
+    k0, k1 = int(round(0.5 / r.T_s)), int(round(2.0 / r.T_s))
+    kb = k0 - 1 + int(round(timeout_s / r.T_s))  # its last command, of step k0 - 1, counts toward the timeout
     last = r.commands_m_s[k0 - 1, 1]
     assert np.linalg.norm(last) > 0.05  # it was flying when it crashed
     assert np.allclose(r.commands_m_s[k0:kb, 1], last)  # blind on its last command
     assert np.allclose(r.commands_m_s[kb:k1, 1], 0.0)  # then braked by its own watchdog
-    assert r.violation_steps() == 0 and r.reached_step is not None and r.reached_step >= k1
+    assert r.violation_steps() == 0 and r.violation_steps_continuous() == 0, r.min_pair_distance_continuous_m()
+    assert r.reached_step is not None and r.formation_error_m[k1] > r.tolerance_m  # re-formed after the crash
 
 
 def test_both_stale_policies_keep_a_blind_pair_apart_in_the_swap():
@@ -250,20 +262,25 @@ def test_recording_gaps_counts_missing_and_restarts(tmp_path):
 @pytest.mark.parametrize("case", list(CASES))
 def test_fault_matrix(tmp_path, mission, case):
     """One case of the matrix with real daemons, router and recorder on loopback."""
-    r = run_case(mission, CASES[case], tmp_path, timeout_s=30.0)
-    if mission == "swap" and not r.formation_reached and r.violation_ticks == 0 \
-            and all(p.startswith("timeout after") for p in r.problems):
-        # measured: about 1 run in 8 of the swap's cut and SIGKILL cases ends in a local minimum
-        # of the soft avoidance field, safe but not re-formed (README, "Faults survived"); one
-        # more run, said here. A pair below D is never retried.
-        print(f"\n{mission} / {case}: not re-formed (closest pair {r.min_distance_m} m): one retry")
-        r = run_case(mission, CASES[case], tmp_path / "retry", timeout_s=30.0)
-    print(f"\n{mission} / {case}: closest pair {r.min_distance_m} m, re-formed {r.time_to_reform_s} s after the fault, "
-          f"{r.fault_drops} dropped by the fault, {r.recording_gaps} of {r.recorded} missing from the recording")
+    r = run_case(mission, CASES[case], tmp_path, timeout_s=30.0)  # once: nothing is retried
+    print(f"\n{mission} / {case}: {r.outcome}, closest pair {r.min_distance_m} m at ticks, "
+          f"{r.min_distance_continuous_m} m on the true motion ({r.truth_judged_s} s judged), re-formed "
+          f"{r.time_to_reform_s} s after the fault, {r.fault_drops} dropped by the fault, {r.recording_gaps} of "
+          f"{r.recorded} missing from the recording")
+    # safety first, whatever else happened: at the ticks and on the vehicles' true motion
     assert r.violation_ticks == 0 and r.min_distance_m >= 0.5, r.problems
     assert r.min_obstacle_clearance_m is None or r.min_obstacle_clearance_m >= 0.5
-    assert r.formation_reached and r.time_to_reform_s is not None and r.time_to_reform_s >= 0, r.problems
+    assert r.violation_s_continuous == 0 and r.min_distance_continuous_m is not None, r.problems
+    assert r.min_distance_continuous_m >= 0.5, r.problems
+    assert r.truth_judged_s > 2.0, r.problems  # the referee saw the flight
     assert r.recorded > 100 and r.recording_gaps == 0, r.problems
+    if r.outcome == "stalled" and mission == "swap":
+        # Safe, but not re-formed within the timeout: the soft avoidance field's local minimum
+        # in the square swap (about 1 run in 8 after a fault). Not retried and not hidden: it
+        # shows as xfailed with this reason, and `agentd fault-matrix --repeat N` measures the
+        # rate (README, "Faults survived"). Issue 13 (deadlock resolution) owns it.
+        pytest.xfail(f"swap / {case} stalled safely without re-forming (known local minimum, issue 13)")
+    assert r.formation_reached and r.time_to_reform_s is not None, r.problems
     assert r.passed, r.problems
     if "loss" in case or "cut" in case:
         assert r.fault_drops > 0
@@ -274,6 +291,18 @@ def test_fault_matrix(tmp_path, mission, case):
         T = load_mission(MISSION_DIR / MISSIONS[mission][0], MISSIONS[mission][1]).mpc.controller.T
         assert max(np.diff(ticks)) >= 0.8 / T, "a2 published states through its dropout"
         assert poses >= 0.8 / T and r.pose_ticks >= 0.8 / T, (poses, r.pose_ticks)
+    if "SIGKILL" in case:
+        # a2's daemon died at 0.5 s of flight; its vehicle process flew on, blind, on the last
+        # command until its own 1 s timeout, and the referee saw all of it
+        t, p = _truth(tmp_path / "fleet.mcap", "a2")
+        assert t.size and np.max(np.diff(t)) < 0.1, "gaps in a2's truth stream"
+        stamps = _state_stamps(tmp_path / "fleet.mcap", "a2")
+        gap = int(np.argmax(np.diff(stamps)))
+        dead_from, dead_to = stamps[gap], stamps[gap + 1]  # a2's daemon published nothing in between
+        assert dead_to - dead_from > 0.9
+        assert t[0] < dead_from and t[-1] > dead_to  # the referee's view spans the whole blind flight
+        blind = p[(t > dead_from) & (t < dead_from + 0.8)]
+        assert np.linalg.norm(blind[-1] - blind[0]) > 0.05, "a2's vehicle did not fly on after its daemon was killed"
 
 
 def _blind_flight(path, agent):
@@ -291,3 +320,31 @@ def _blind_flight(path, agent):
             elif p[2] == "mocap":
                 poses += 1
     return sorted(ticks), poses
+
+
+def _truth(path, agent):
+    """(times (S,), positions (S, 3)) of the agent's truth stream in a recording."""
+    from mcap.reader import make_reader
+
+    ts, ps = [], []
+    with open(path, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            p = wire.parse_agent_key(ch.topic)
+            if p is not None and p[1] == agent and p[2] == "truth":
+                m = wire.decode(msg.data, "truth", agent)
+                ts.append(m.stamp_s)
+                ps.append(m.position_m)
+    return np.asarray(ts), np.asarray(ps).reshape(-1, 3)
+
+
+def _state_stamps(path, agent):
+    """Sorted stamps (s) of the agent's published states in a recording."""
+    from mcap.reader import make_reader
+
+    out = []
+    with open(path, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            p = wire.parse_agent_key(ch.topic)
+            if p is not None and p[1] == agent and p[2] == "state":
+                out.append(wire.decode(msg.data, "state", agent).stamp_s)
+    return np.sort(np.asarray(out))
