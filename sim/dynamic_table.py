@@ -39,10 +39,15 @@ def run(periods=(0.01, 0.05, 0.1), seconds: float = 30.0, with_rotorpy: bool = T
             m = load_mission(MISSIONS / f"{name}.toml", ov)
             for label, spec in plants(with_rotorpy):
                 t0 = time.perf_counter()
-                r = run_trial(m, m.sim.seed, plant=spec, settle_steps=0)
+                r = run_trial(m, m.sim.seed, plant=spec)  # with the mission's settle period after the formation
                 wall = time.perf_counter() - t0
                 row = {"mission": name, "T_s": T, "plant": label, "iterations": r.reached_step, "max_steps": m.sim.max_steps,
                        "min_distance_m": round(r.min_pair_distance_m(), 3), "violation_steps": r.violation_steps(),
+                       "min_distance_continuous_m": round(r.min_pair_distance_continuous_m(), 3),
+                       "min_obstacle_clearance_m": round(r.min_obstacle_clearance_m(), 3),
+                       "min_obstacle_clearance_continuous_m": round(r.min_obstacle_clearance_continuous_m(), 3),
+                       "violation_steps_continuous": r.violation_steps_continuous(),
+                       "violation_steps_after_formation": r.violation_steps_after_formation(),
                        "connectivity_violation_steps": r.connectivity_violation_steps(),
                        "real_time_factor": round(r.steps * T / wall, 1)}
                 rows.append(row)
@@ -52,12 +57,18 @@ def run(periods=(0.01, 0.05, 0.1), seconds: float = 30.0, with_rotorpy: bool = T
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| mission | T (s) | plant | iterations to formation | closest pair (m) | steps below D | steps beyond E | real-time factor |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| mission | T (s) | plant | iterations to formation | closest pair, ticks / true motion (m) | "
+             "closest to the post, ticks / true motion (m) | steps below D, ticks / true motion | of those after the formation | "
+             "steps beyond E | real-time factor |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         its = r["iterations"] if r["iterations"] is not None else f"not in {r['max_steps']}"
         e = r["connectivity_violation_steps"] if "connectivity" in r["mission"] else "-"
-        lines.append(f"| {r['mission']} | {r['T_s']:g} | {r['plant']} | {its} | {r['min_distance_m']:.3f} | {r['violation_steps']} | {e} | {r['real_time_factor']:g} |")
+        after = "-" if r["violation_steps_after_formation"] is None else r["violation_steps_after_formation"]
+        lines.append(f"| {r['mission']} | {r['T_s']:g} | {r['plant']} | {its} | {r['min_distance_m']:.3f} / "
+                     f"{r['min_distance_continuous_m']:.3f} | {r['min_obstacle_clearance_m']:.3f} / "
+                     f"{r['min_obstacle_clearance_continuous_m']:.3f} | {r['violation_steps']} / "
+                     f"{r['violation_steps_continuous']} | {after} | {e} | {r['real_time_factor']:g} |")
     return "\n".join(lines)
 
 

@@ -57,17 +57,25 @@ def run_table(trials: int, jobs: int, seed: int, formulation: str, progress: boo
 
 
 def markdown(cells: list[dict]) -> str:
-    head = "| agents | architecture | hard: ours (thesis) | soft: ours (thesis) | both: ours (thesis) | trials with a step below D (hard / soft / both) | min distance (m, hard / soft / both) |"
+    """The README's table: success against the thesis's, then safety judged at the ticks and
+    on the true motion between ticks (the referee; the settle period after the formation
+    included), per avoidance mode."""
+    head = ("| agents | architecture | hard: ours (thesis) | soft: ours (thesis) | both: ours (thesis) | "
+            "trials below D, ticks / true motion (hard; soft; both) | min distance (m), ticks / true motion (hard; soft; both) |")
     lines = [head, "|---|---|---|---|---|---|---|"]
     by = {(c["agents"], c["architecture"], c["mode"]): c for c in cells}
     for n in (2, 3, 4):
         for arch in ("decentralized", "distributed"):
             row = [by[(n, arch, m)] for m in ("hard", "soft", "both")]
             succ = [f"{100 * c['success_rate']:.1f} % ({c['thesis_success_percent']} %)" for c in row]
-            viol = " / ".join(str(c["trials_with_violation"]) for c in row)
-            mind = " / ".join(f"{c['min_distance_m']:.3f}" for c in row)
+            viol = "; ".join(f"{c['trials_with_violation']} / {c.get('trials_with_violation_continuous', '-')}" for c in row)
+            mind = "; ".join(f"{c['min_distance_m']:.3f} / {_m(c.get('min_distance_continuous_m'))}" for c in row)
             lines.append(f"| {n} | {arch} | {' | '.join(succ)} | {viol} | {mind} |")
     return "\n".join(lines)
+
+
+def _m(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,7 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--formulation", choices=sorted(FORMULATIONS), default="ours")
     p.add_argument("--out", type=Path, default=None, help="directory for table41-<formulation>.json")
+    p.add_argument("--markdown", type=Path, default=None, metavar="JSON",
+                   help="only print the table of a table41-<formulation>.json written before")
     args = p.parse_args(argv)
+    if args.markdown is not None:
+        print(markdown(json.loads(args.markdown.read_text())["cells"]))
+        return 0
     t0 = time.perf_counter()
     cells = run_table(args.trials, args.jobs, args.seed, args.formulation)
     total = time.perf_counter() - t0
