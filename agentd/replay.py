@@ -61,6 +61,8 @@ class AgentTrack:
     alive_events: list[tuple[int, bool]] = field(default_factory=list)  #: (log time ns, alive)
     driver: str | None = None  #: from its config (or status) messages
     config_messages: int = 0
+    truth_stamps_s: list[float] = field(default_factory=list)  #: its vehicle's truth stream (simulated vehicles)
+    truth_positions_m: list[np.ndarray] = field(default_factory=list)  #: each (3,), world ENU
 
     def states(self) -> dict[str, np.ndarray]:
         """The state series sorted by tick, one entry per tick (the first message of a
@@ -160,6 +162,11 @@ class _Loader:
                 self._cmd(decode(data, "cmd", None), log_ns)
             elif kind == "alive":
                 self._alive(self.track(agent_id), data, log_ns)
+            elif kind == "truth":
+                m = decode(data, "truth", agent_id)
+                t = self.track(agent_id)
+                t.truth_stamps_s.append(m.stamp_s)
+                t.truth_positions_m.append(m.position_m)
         except WireError as e:
             self.fail(key, e.reason)
 
@@ -430,6 +437,28 @@ def _agent_metrics(rec: Recording, result, grid: Grid, n: int, pair_m: np.ndarra
     }
 
 
+def _truth_metrics(rec: Recording, notes: list[str]) -> dict[str, Any]:
+    """Safety on the vehicles' true motion, from their truth streams in the recording (the
+    same referee as `agentd launch`'s); nulls when the recording holds none."""
+    from agentd.referee import StreamReferee
+
+    m = rec.mission
+    ws = m.mpc.workspace
+    ref = StreamReferee(m.ids, m.mpc.avoidance.D, m.mpc.obstacles, ws if ws.bounded else None)
+    for i in m.ids:
+        t = rec.agents.get(i)
+        for stamp, p in zip(t.truth_stamps_s, t.truth_positions_m) if t is not None else ():
+            ref.add(i, stamp, p)
+    ref.advance()
+    snap = ref.snapshot()
+    if not ref.started:
+        notes.append("no truth stream of every vehicle in the recording (simulated vehicle processes publish one): "
+                     "the *_continuous figures are null")
+    keys = ("min_distance_continuous_m", "closest_pair_continuous", "min_obstacle_clearance_continuous_m",
+            "workspace_excursion_continuous_m", "violation_s_continuous", "truth_judged_s")
+    return {k: snap[k] for k in keys}
+
+
 def _fleet_metrics(rec: Recording, result, grid: Grid, notes: list[str]) -> dict[str, Any]:
     m = rec.mission
     T = result.T_s
@@ -461,6 +490,7 @@ def _fleet_metrics(rec: Recording, result, grid: Grid, notes: list[str]) -> dict
         "min_obstacle_clearance_m": _finite(result.min_obstacle_clearance_m(), notes, "min_obstacle_clearance_m: the mission has no obstacle"),
         "D_m": result.D_m, "steps_below_D": result.violation_steps(),
         "E_m": E, "steps_above_E": result.connectivity_violation_steps() if E is not None else None,
+        **_truth_metrics(rec, notes),
         "fallbacks": sum(rec.agents[i].plan_status.count("fallback") for i in grid.ids),
         "plans": sum(len(rec.agents[i].plan_ticks) for i in grid.ids),
         "deadline_misses": sum(misses) if misses else None,

@@ -23,6 +23,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from agentd import wire
 from agentd.mission import load_mission, mission_to_dict
 from agentd.recorder import KINDS, McapRecorder, RecordingError, message_kind, recover
 from agentd.transport import open_session, tool_settings
@@ -133,6 +134,8 @@ def sample_messages(t0_s: float) -> dict[str, list[bytes]]:
     out[config_key(FLEET, "a2")] = [encode(ConfigMsg(sender="a2", seq=k, stamp_s=t0_s + k, driver="kinematic", mission=mission)) for k in range(n)]
     out[cmd_key(FLEET, "start")] = [encode(CmdMsg(sender="op", seq=k, stamp_s=t0_s + k, command="start")) for k in range(n)]
     out[mocap_key(FLEET, "a1")] = [msgpack.packb({"type": "mocap", "v": 1, "from": "a1", "seq": k, "t": t0_s + k}) for k in range(n)]
+    out[wire.truth_key(FLEET, "a1")] = [wire.encode(wire.TruthMsg(sender="a1", seq=k, stamp_s=t0_s + k, position_m=[k, 0.0, 1.0],
+                                                                  velocity_m_s=[1.0, 0.0, 0.0], yaw_rad=0.0)) for k in range(n)]
     out[f"dmpc/{FLEET}/agent/a3/state"] = [b"\xc1garbage" + bytes([k]) for k in range(n)]  # not msgpack at all
     out[f"dmpc/{FLEET}/weird/key"] = [msgpack.packb({"t": "soon", "seq": -1}), msgpack.packb([1, 2]), b"", b"\x00", b"x"]
     return out
@@ -208,7 +211,7 @@ def test_record_every_message_type_exactly(bus, tmp_path):
                 assert m.publish_time == m.log_time and m.sequence == 0
     # one schema per type, JSON Schema text, msgpack channels
     expected_kinds = {message_kind(k) for k in counts}
-    assert expected_kinds == {"state", "plan", "status", "config", "cmd", "mocap", "alive", "unknown"} == set(KINDS)
+    assert expected_kinds == {"state", "plan", "status", "config", "cmd", "mocap", "truth", "alive", "unknown"} == set(KINDS)
     assert set(schemas) == {f"agentd.{k}" for k in expected_kinds}
     for s in schemas.values():
         assert s.encoding == "jsonschema"
