@@ -20,7 +20,7 @@ demo: $(STAMP)
 	  --record out/formation-4-post/fleet.mcap --report out/formation-4-post/report
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q -rs --durations=25
 
 bench: $(STAMP)
 	$(BIN)/agentd bench --neighbors 3

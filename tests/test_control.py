@@ -7,7 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from agentd.control.consensus import ConsensusPath, euler_consensus_stable
@@ -429,6 +429,50 @@ def test_commands_are_finite_and_within_bounds_for_random_problems(problem):
         assert np.all(res.plan_u_m_s >= lo - 1e-9) and np.all(res.plan_u_m_s <= hi + 1e-9)
         assert res.plan_u_m_s.shape == (s.controller.Hu, 3) and res.predicted_m.shape == (s.controller.Hp, 3)
         assert res.neighbors_used + res.neighbors_dropped == len(nbrs)
+        # ... and solved: the slacks keep every one of these problems feasible, so braking
+        # instead (the fallback) is a solver failure (0 of 5418 random ticks measured)
+        assert res.status is not SolveStatus.FALLBACK, res.solver_status
+        # an agent with somebody to form with, far from them, is commanded (braking always
+        # would pass every check above)
+        z = [x - offset] + [nb.position_m - nb.offset_m for nb in nbrs if nb.consensus]
+        if len(z) > 1 and np.linalg.norm(np.mean(z, axis=0) - z[0]) > 0.5:
+            assert np.abs(res.command_m_s).max() > 0, (res.solver_status, res.consensus_error_m)
+
+
+@st.composite
+def free_problems(draw):
+    """An agent far from its consensus target with nothing in the way: no avoidance, no
+    connectivity, an open room, neighbours that send no plan (so the target, the mean of the
+    virtual agents plus its offset, stands still). The weights keep the best command well
+    above the solver's tolerance: beta T / gamma >= 0.05."""
+    T = draw(st.sampled_from([0.01, 0.05, 0.1]))
+    beta = draw(st.floats(0.1, 1e3))
+    um = draw(st.floats(0.05, 5.0))
+    c = ControllerSettings(
+        T=T, Hp=(Hp := draw(st.integers(1, 15))), Hu=draw(st.integers(1, Hp)),
+        architecture=draw(st.sampled_from(["decentralized", "distributed"])),
+        beta=beta, gamma=beta * T / draw(st.floats(0.05, 1e3)), u_min=(-um,) * 3, u_max=(um,) * 3,
+    )
+    s = MpcSettings(c, AvoidanceSettings(mode="none"), ConnectivitySettings(mode="none"))
+    nbrs = [NeighborInfo(f"n{i}", draw(vec3), draw(vec3) * 0.2, None, draw(st.integers(0, 3)), True)
+            for i in range(draw(st.integers(1, 4)))]
+    return s, draw(vec3), draw(vec3) * 0.2, nbrs
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(free_problems())
+def test_an_unobstructed_agent_moves_towards_its_consensus_target(problem):
+    s, x, offset, nbrs = problem
+    z = np.array([x - offset] + [nb.position_m - nb.offset_m for nb in nbrs])
+    target = z.mean(axis=0) + offset  # x* = q + d: the consensus of the virtual agents, shifted by its offset
+    far_m = float(np.linalg.norm(target - x))
+    assume(far_m > 0.5)
+    res = AgentController(s, "me", offset, len(nbrs)).step(0, x, nbrs)
+    assert res.status is SolveStatus.SOLVED, res.solver_status
+    assert res.consensus_error_m == pytest.approx(far_m, rel=1e-9)
+    u = res.command_m_s
+    after_m = float(np.linalg.norm(x + s.controller.T * u - target))
+    assert np.dot(u, target - x) > 0 and after_m < far_m, (u, far_m, after_m)
 
 
 def test_swirl_turns_the_repulsion_so_agents_pass_on_the_right():

@@ -37,10 +37,34 @@ def figures(r: TrialResult) -> str:
     )
 
 
+def spread_m(positions_m: np.ndarray, m: Mission) -> np.ndarray:
+    """Largest pairwise distance of the virtual agents x_i - d_i, from the positions and the
+    mission's own offsets (not the result's): (K, N, 3) -> (K,). Zero when the agents sit on
+    their offsets up to a common translation."""
+    z = positions_m - np.array([a.offset_m for a in m.agents])[None]
+    return np.linalg.norm(z[:, :, None] - z[:, None], axis=-1).max(axis=(1, 2))
+
+
 def assert_reached(r: TrialResult, m: Mission) -> None:
+    """The formation was reached, at the step reported, no sooner than the input bounds allow,
+    and held for the settle period flown after it."""
+    tol = m.sim.formation_tolerance_m
     assert r.reached_step is not None, figures(r)
-    assert 0 < r.reached_step <= m.sim.max_steps, figures(r)
-    assert r.formation_error_m[r.reached_step] <= m.sim.formation_tolerance_m, figures(r)
+    k = r.reached_step
+    assert 0 < k <= m.sim.max_steps, figures(r)
+    spread = spread_m(r.positions_m, m)
+    # the reported step is the first one at which the positions are in formation
+    assert spread[k] <= tol + 1e-12 and (spread[:k] > tol).all(), (k, spread[max(0, k - 3) : k + 1], figures(r))
+    # no sooner than the input bounds allow: each x_i moves at most T |u|max sqrt(3) per step,
+    # so a pairwise distance of virtual agents shrinks at most twice that
+    c = m.mpc.controller
+    u_max = max(abs(u) for u in (*c.u_min, *c.u_max))
+    fastest = (spread[0] - tol) / (2 * np.sqrt(3) * u_max * c.T)
+    assert k >= fastest, (k, fastest, figures(r))
+    # held: the settle period after the first arrival stays near the formation and ends in it
+    if r.steps > k:
+        assert spread[k:].max() <= 1.5 * tol, (spread[k:].max(), figures(r))
+        assert spread[-1] <= tol, figures(r)
 
 
 def segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
@@ -148,14 +172,14 @@ def test_predefined_path_reference_on_the_post():
     m = mission("formation-4-post", ov)
     assert m.mpc.controller.reference == "predefined_path"
     r = trial("formation-4-post", m.sim.seed, ov)
+    assert_reached(r, m)
     assert r.violation_steps() == 0, figures(r)
     assert r.min_obstacle_clearance_m() >= m.mpc.avoidance.D, figures(r)
-    assert r.steps > 0
+    assert int(r.fallbacks.sum()) == 0, figures(r)
     # not the local-consensus run under another name
     base = trial("formation-4-post", m.sim.seed)
     k = min(r.steps, base.steps)
     assert not np.array_equal(r.positions_m[:k], base.positions_m[:k])
-    print(f"predefined_path on formation-4-post: success={r.reached_step is not None} {figures(r)}")
 
 
 # --------------------------------------------------------------------------- seeds and noise
