@@ -335,12 +335,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     if args.driver not in known_drivers():
         raise UsageError(f"--driver {args.driver!r}: unknown driver; known drivers: {', '.join(known_drivers())}")
-    from agentd.launch import EMULATED
+    from agentd.launch import EMULATED, PLANT_DRIVERS
 
     if args.emulate and args.driver not in EMULATED:
         raise UsageError(f"--emulate: no emulator for driver {args.driver!r}; emulated drivers: {', '.join(sorted(EMULATED))}")
     if args.emulate_plant != "simple" and not args.emulate:
         raise UsageError("--emulate-plant needs --emulate (it picks the plant of the emulated vehicles)")
+    if args.in_process_plant and args.driver not in PLANT_DRIVERS:
+        raise UsageError(f"--in-process-plant is for the simulated plants' drivers ({', '.join(PLANT_DRIVERS)}), "
+                         f"not --driver {args.driver}")
     if args.driver in EMULATED and not args.emulate:
         print(f"agentd launch: warning: --driver {args.driver} without --emulate flies the vehicles named in the machine "
               "defaults; did you mean --emulate?", file=sys.stderr)

@@ -377,6 +377,7 @@ class LaunchOptions:
     emulate_plant: str = "simple"  #: "simple": each emulator's own plant; "dynamic": the 12-state quadrotor (sim.dynamic)
     kills: tuple[tuple[str, float, float], ...] = ()  #: (agent, flight time s, down s): SIGKILL its daemon, restart it later
     vehicle_timeout_s: float | None = None  #: separate vehicle processes: their own setpoint timeout (s); None: the drivers' default
+    in_process_plant: bool = False  #: kinematic/dynamic/rotorpy: the plant flies inside its daemon, not in a vehicle process
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -488,12 +489,18 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             last = max(at + d for _, at, d in opt.kills)
             watch.fault_end_ticks = max(watch.fault_end_ticks, int(math.ceil(last / T - 1e-9)))
 
-        # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle
+        # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle; the
+        # simulated plants fly in vehicle processes of their own unless in_process_plant
         tables: dict[str, dict] = {}
+        bus_eps = tool_eps if opt.zenoh == "router" else [watch_listen]
+        vehicles = opt.driver in PLANT_DRIVERS and not opt.in_process_plant and not opt.emulate
         if opt.emulate:
-            tables = _start_emulators(opt, mission, work, env, procs, tool_eps if opt.zenoh == "router" else [watch_listen])
+            tables = _start_emulators(opt, mission, work, env, procs, bus_eps)
+        elif vehicles:
+            tables = {a: {opt.driver: {"vehicle_link": f"udp/127.0.0.1:{free_udp_port()}"}} for a in ids}
 
-        # ---- daemons
+        # ---- daemons (their machine files first: a vehicle process flies what its daemon's file says)
+        to_start: list[tuple[str, list[str]]] = []
         for k, a in enumerate(ids):
             cfg_path = work / f"{a}.toml"
             if opt.zenoh == "router":
@@ -506,7 +513,8 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 mode = "peer"
             dtables = tables.get(a)
             if opt.kills and opt.driver in ("kinematic", "dynamic") and dtables is None:
-                # a SIGKILLed daemon's simulated vehicle is where it was when the new one starts
+                # a plant inside a SIGKILLed daemon is where it was when the new one starts (a
+                # vehicle process needs no file: it simply flies on)
                 dtables = {opt.driver: {"state_file": str(work / f"{a}.plant.json")}}
             write_machine_file(
                 cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
@@ -518,6 +526,10 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 argv += ["--mission-set", ov]
             for ov in opt.machine_set:
                 argv += ["--set", ov]
+            to_start.append((a, argv))
+        if vehicles:
+            _start_plant_vehicles(opt, mission, work, env, procs, bus_eps)
+        for a, argv in to_start:
             p = _Proc(a, argv, work / f"{a}.log")
             p.start(env)
             procs.append(p)
@@ -687,6 +699,8 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
 
 #: driver -> the emulator it flies (`agentd emulate KIND`)
 EMULATED = {"mavlink": "px4", "mavsdk": "px4", "bebop": "bebop"}
+#: the simulated plants' drivers: by default each plant flies in a vehicle process (`agentd emulate plant`)
+PLANT_DRIVERS = ("kinematic", "dynamic", "rotorpy")
 
 
 def free_udp_port() -> int:
@@ -698,8 +712,9 @@ def free_udp_port() -> int:
 def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
                      bus_eps: list[str]) -> dict[str, dict]:
     """One emulator per agent, on the ground below the agent's start; returns each agent's
-    ``[driver.<name>]`` table pointing at its emulator. A Bebop emulator also publishes
-    its true pose as the agent's motion-capture pose, through ``bus_eps``."""
+    ``[driver.<name>]`` table pointing at its emulator. Every emulator publishes its
+    ground truth on ``dmpc/<fleet>/truth/<id>`` through ``bus_eps``; a Bebop emulator
+    also its true pose as the agent's motion-capture pose."""
     kind = EMULATED.get(opt.driver)
     if kind is None:
         raise RuntimeError(f"--emulate: no emulator for driver {opt.driver!r} (emulated: {', '.join(sorted(EMULATED))})")
@@ -710,9 +725,12 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
         flag = work / f"{ag.id}.emulator.ready"
         if kind == "px4":
             port = free_udp_port()
-            argv = _agentd("emulate", "px4", "--sysid", str(k + 1), "--port", str(port), f"--start={x},{y},0")
+            argv = _agentd("emulate", "px4", "--sysid", str(k + 1), "--port", str(port), f"--start={x},{y},0",
+                           "--fleet", mission.fleet, "--id", ag.id, "--connect", bus_eps[0])
             if opt.emulate_plant == "dynamic":
                 argv += ["--plant", "dynamic"]
+            if opt.vehicle_timeout_s is not None:
+                argv += ["--loss-timeout", repr(float(opt.vehicle_timeout_s))]
             common = {"sysid": k + 1, "origin_enu_m": [float(x), float(y), 0.0]}
             tables[ag.id] = {"mavlink": {"url": f"udpin:127.0.0.1:{port}", **common},
                              "mavsdk": {"url": f"udpin://127.0.0.1:{port}", **common}}
@@ -732,6 +750,40 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
     for flag, p in ready:
         _wait_file(flag, [p], 30.0, p.name)
     return tables
+
+
+def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
+                          bus_eps: list[str]) -> None:
+    """One `agentd emulate plant` per agent, flying the plant its daemon's machine file
+    (``work/<id>.toml``, with ``opt.machine_set``) describes: the driver's plant, start and
+    settings, at its ``vehicle_link``. The command timeout is ``opt.vehicle_timeout_s`` when
+    set, else the driver's ``command_timeout_s``. Each publishes its ground truth through
+    ``bus_eps``. Returns once every vehicle is up."""
+    from agentd.machine import load_machine
+
+    ready = []
+    for a in mission.ids:
+        cfg = load_machine(work / f"{a}.toml", overrides=opt.machine_set, mission_overrides=opt.mission_overrides)
+        st = cfg.driver_settings[opt.driver]
+        start = st.start_m if st.start_m is not None else cfg.mission.agents[cfg.mission.index(a)].start_m
+        port = st.vehicle_link.rpartition(":")[2]
+        timeout_s = opt.vehicle_timeout_s if opt.vehicle_timeout_s is not None else st.command_timeout_s
+        flag = work / f"{a}.vehicle.ready"
+        argv = _agentd("emulate", "plant", "--plant", opt.driver, "--port", port,
+                       "--start=" + ",".join(repr(float(c)) for c in start), "--command-timeout", repr(float(timeout_s)),
+                       "--fleet", mission.fleet, "--id", a, "--connect", bus_eps[0], "--ready-file", str(flag))
+        if opt.driver == "kinematic":
+            argv += ["--tau", repr(float(st.tau_s))]
+        elif opt.driver == "dynamic":
+            argv += ["--vehicle", st.vehicle, "--rate", repr(float(st.rate_hz))]
+        else:
+            argv += ["--rate", repr(float(st.rate_hz))]
+        p = _Proc(f"emulator {a}", argv, work / f"{a}.vehicle.log")
+        p.start(env)
+        procs.append(p)
+        ready.append((flag, p))
+    for flag, p in ready:
+        _wait_file(flag, [p], 30.0, p.name)
 
 
 def _phase(k: int, n: int, T_s: float, stagger: bool) -> float:

@@ -67,6 +67,24 @@ def _int(name: str, v: Any, low: int) -> None:
         raise InvalidSettings(name, f"must be an integer >= {low}; got {v!r}")
 
 
+def _vehicle_link(table: str, link: Any, connect_timeout_s: Any, state_file: Any = "") -> None:
+    """``vehicle_link`` of a simulated plant's table: "" (the plant flies inside the daemon)
+    or ``udp/HOST:PORT`` of a vehicle process (`agentd emulate plant`)."""
+    ok = isinstance(link, str)
+    if ok and link:
+        proto, _, rest = link.partition("/")
+        host, sep, port = rest.rpartition(":")
+        ok = proto == "udp" and bool(sep) and bool(host) and not any(c.isspace() for c in host)
+        ok = ok and port.isascii() and port.isdigit() and 1 <= int(port) <= 65535
+    if not ok:
+        raise InvalidSettings(f"{table}.vehicle_link", "expected \"\" (the plant flies inside this daemon) or the endpoint "
+                              f"of a vehicle process like \"udp/127.0.0.1:5555\"; got {link!r}")
+    _finite(f"{table}.connect_timeout_s", connect_timeout_s, 0.0, strict=True)
+    if link and state_file:
+        raise InvalidSettings(f"{table}.state_file", "must be empty when vehicle_link is set: the vehicle process "
+                              "keeps its own state (it flies on when the daemon dies)")
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
     """Table ``[zenoh]``: how this daemon's Zenoh session meets the others.
@@ -154,6 +172,8 @@ class KinematicDriverSettings:
     start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
     state_file: str = ""  #: if set, the plant's position is saved here and resumed from it on restart
     command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
+    vehicle_link: str = ""  #: "" = the plant flies inside this daemon; "udp/HOST:PORT" = a vehicle process there flies it
+    connect_timeout_s: float = 5.0  #: with vehicle_link: the vehicle process must answer within this (s)
 
     def __post_init__(self) -> None:
         _finite("driver.kinematic.tau_s", self.tau_s, 0.0)
@@ -165,6 +185,7 @@ class KinematicDriverSettings:
                 raise InvalidSettings("driver.kinematic.start_m", f"must be 3 finite numbers; got {self.start_m!r}")
         if not isinstance(self.state_file, str):
             raise InvalidSettings("driver.kinematic.state_file", f"must be a path string; got {self.state_file!r}")
+        _vehicle_link("driver.kinematic", self.vehicle_link, self.connect_timeout_s, self.state_file)
 
 
 def _start(name: str, v: Any) -> None:
@@ -184,6 +205,8 @@ class DynamicDriverSettings:
     start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
     state_file: str = ""  #: if set, the position is saved here and resumed from it on restart
     command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
+    vehicle_link: str = ""  #: "" = the plant flies inside this daemon; "udp/HOST:PORT" = a vehicle process there flies it
+    connect_timeout_s: float = 5.0  #: with vehicle_link: the vehicle process must answer within this (s)
 
     def __post_init__(self) -> None:
         if self.vehicle not in ("generic_1kg", "bebop2"):
@@ -195,6 +218,7 @@ class DynamicDriverSettings:
         _start("driver.dynamic.start_m", self.start_m)
         if not isinstance(self.state_file, str):
             raise InvalidSettings("driver.dynamic.state_file", f"must be a path string; got {self.state_file!r}")
+        _vehicle_link("driver.dynamic", self.vehicle_link, self.connect_timeout_s, self.state_file)
 
 
 @dataclass(frozen=True)
@@ -205,6 +229,8 @@ class RotorpyDriverSettings:
     rate_hz: float = 200.0  #: rotorpy integration steps per simulated second (Hz)
     start_m: tuple[float, float, float] | None = None  #: start position (world ENU, m); default: the mission's
     command_timeout_s: float = 0.5  #: a command older than this is replaced by zero velocity (s); 0 = never
+    vehicle_link: str = ""  #: "" = the plant flies inside this daemon; "udp/HOST:PORT" = a vehicle process there flies it
+    connect_timeout_s: float = 5.0  #: with vehicle_link: the vehicle process must answer within this (s)
 
     def __post_init__(self) -> None:
         _finite("driver.rotorpy.rate_hz", self.rate_hz, 10.0)
@@ -212,6 +238,7 @@ class RotorpyDriverSettings:
             raise InvalidSettings("driver.rotorpy.rate_hz", f"must be <= 5000 Hz; got {self.rate_hz!r}")
         _finite("driver.rotorpy.command_timeout_s", self.command_timeout_s, 0.0)
         _start("driver.rotorpy.start_m", self.start_m)
+        _vehicle_link("driver.rotorpy", self.vehicle_link, self.connect_timeout_s)
 
 
 def _vec3(name: str, v: Any) -> None:

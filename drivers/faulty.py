@@ -14,7 +14,10 @@ does not know where it is. So that a referee (``agentd launch``'s watcher, a rec
 can judge the blind flight, the wrapper of a simulated plant publishes the plant's true
 pose during a dropout on ``dmpc/<fleet>/mocap/<id>``, as a motion-capture system in the
 room would. The daemons do not use it. (A real vehicle's driver is not given this: its
-pose may already be a motion-capture one, e.g. the Bebop's.)
+pose may already be a motion-capture one, e.g. the Bebop's.) A plant in a vehicle process
+of its own (:class:`drivers.plant_link.PlantLink`) is given it too, from the state the
+vehicle keeps sending; that vehicle also publishes its ground truth on
+``dmpc/<fleet>/truth/<id>`` itself.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from agentd import wire
 
 from .base import Driver, VehicleState
 from .plant_driver import PlantDriver
+from .plant_link import PlantLink
 
 __all__ = ["FaultyDriver"]
 
@@ -56,7 +60,7 @@ class FaultyDriver(Driver):
 
     def attach(self, session: Any, fleet: str, agent_id: str) -> None:
         self.inner.attach(session, fleet, agent_id)
-        if isinstance(self.inner, PlantDriver) and session is not None:
+        if isinstance(self.inner, (PlantDriver, PlantLink)) and session is not None:
             self._truth_pub = session.declare_publisher(wire.mocap_key(fleet, agent_id))
             self._agent_id = agent_id
 

@@ -56,6 +56,23 @@ class PlantDriver(Driver):
         self._saver: threading.Thread | None = None
         self._closed = False
 
+    @classmethod
+    def from_config(cls, cfg: Any) -> Driver:
+        """The plant inside the daemon, or, with ``vehicle_link`` set, a
+        :class:`drivers.plant_link.PlantLink` to the vehicle process that flies it."""
+        settings = cfg.driver_settings.get(cls.name) or cls.settings_class()
+        if getattr(settings, "vehicle_link", ""):
+            from .plant_link import PlantLink
+
+            return PlantLink(cls.name, settings.vehicle_link, connect_timeout_s=settings.connect_timeout_s)
+        return super().from_config(cfg)
+
+    @property
+    def phase(self) -> str:
+        """"flying", "landing" or "landed" (landed stays landed)."""
+        with self._lock:
+            return "landed" if self._landed else "landing" if self._landing else "flying"
+
     def _new_plant(self, start_m: np.ndarray):
         """The plant, at rest (hovering) at ``start_m``: ``position_m``, ``velocity_m_s``
         and ``step(command_m_s, dt_s, yaw_rate_rad_s)``; ``yaw_rad`` if it has a heading."""

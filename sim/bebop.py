@@ -240,6 +240,7 @@ class BebopEmulator:
         self._pos = np.asarray(s.start_enu_m, float).copy()
         self._vel = np.zeros(3)
         self._yaw_enu = wrap_pi(s.start_yaw_enu_rad)
+        self._stepped_wall_s = time.time()  # wall time of the newest step
         self._roll = self._pitch_fwd = 0.0  # roll + right down; pitch_fwd + = nose down (forward)
         self._state = "landed"
         self._state_since = 0.0
@@ -315,6 +316,12 @@ class BebopEmulator:
         return sock.getsockname()[1] if sock is not None else 0
 
     # ------------------------------------------------------------------ observation
+    def truth_sample(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The true pose for the referee (:mod:`sim.truth`): position (3,) m and velocity (3,)
+        m/s world ENU, yaw (ENU rad), and the wall time of the step they are from."""
+        with self._lock:
+            return np.array(self._pos, float), np.array(self._vel, float), float(self._yaw_enu), self._stepped_wall_s
+
     def snapshot(self) -> dict:
         """A thread-safe copy of the drone's state and counters."""
         with self._lock:
@@ -580,6 +587,7 @@ class BebopEmulator:
             pose = None
             with self._lock:
                 self._step(now, dt)
+                self._stepped_wall_s = time.time()
                 dest = self._dest
                 if dest is not None:
                     if now >= ping_due:

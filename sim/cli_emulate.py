@@ -1,5 +1,8 @@
-"""The `agentd emulate px4|bebop` commands: one PX4-like vehicle (:mod:`sim.px4`) or one
-Parrot Bebop 2 (:mod:`sim.bebop`) until SIGTERM / SIGINT or ``--duration``.
+"""The `agentd emulate px4|bebop|plant` commands: one PX4-like vehicle (:mod:`sim.px4`),
+one Parrot Bebop 2 (:mod:`sim.bebop`) or one simulated plant in a process of its own
+(:mod:`sim.plant_vehicle`, for the kinematic/dynamic/rotorpy drivers' ``vehicle_link``)
+until SIGTERM / SIGINT or ``--duration``. With ``--fleet F --id ID --connect EP`` each
+publishes its ground truth on ``dmpc/F/truth/ID`` (:mod:`sim.truth`, ``--truth-rate``).
 
 :func:`add_parsers` registers it on the sub-parsers of :func:`agentd.cli.build_parser`.
 Bad flag values raise :class:`agentd.errors.UsageError` (one line on stderr, exit 2).
@@ -58,8 +61,53 @@ def _write_ready_file(path: str, info: dict) -> None:
     os.replace(tmp, path)
 
 
+def _check_bus_flags(args: argparse.Namespace, what: str) -> None:
+    """--fleet, --id and --connect go together and name valid names; --truth-rate > 0."""
+    bus = (args.fleet, args.id, args.connect)
+    if any(m is not None for m in bus) and not all(m is not None for m in bus):
+        raise UsageError(f"--fleet, --id and --connect go together ({what})")
+    from agentd.mission import is_valid_name
+
+    for flag, name in (("--fleet", args.fleet), ("--id", args.id)):
+        if name is not None and not is_valid_name(name):
+            raise UsageError(f"{flag} {name!r}: 1 to 64 characters of [A-Za-z0-9_.-], not starting with '-' or '.'")
+    rate = getattr(args, "truth_rate", None)
+    if rate is not None and not (math.isfinite(rate) and 1 <= rate <= 1000):
+        raise UsageError(f"--truth-rate {rate:g}: must be 1 to 1000 Hz")
+
+
+def _open_bus(args: argparse.Namespace, what: str):
+    """The Zenoh session of --connect (TransportError: exit 4), or None without it."""
+    if args.connect is None:
+        return None
+    from agentd.transport import open_session, tool_settings
+
+    return open_session(tool_settings([args.connect]), what=what)
+
+
+def _truth_stream(session, args: argparse.Namespace, sample):
+    """A started :class:`sim.truth.TruthStream` of ``sample`` on dmpc/FLEET/truth/ID, or None
+    without a session; returns (stream, sink)."""
+    if session is None:
+        return None, None
+    from sim.truth import TruthStream, ZenohTruth
+
+    sink = ZenohTruth(session, args.fleet, args.id)
+    return TruthStream(sample, sink, args.truth_rate).start(), sink
+
+
+def _close_truth(stream, sink) -> dict | None:
+    """Stop the stream; its counters for the summary."""
+    if stream is None:
+        return None
+    stream.close()
+    sink.close()
+    return {"key": sink.key, "published": stream.published, "errors": stream.errors}
+
+
 def cmd_emulate_px4(args: argparse.Namespace) -> int:
     start = parse_floats("--start", args.start, 3)
+    _check_bus_flags(args, "publish the ground truth over Zenoh")
     rates = parse_floats("--rates", args.rates, 4) if args.rates else None
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError("--duration must be a number of seconds > 0")
@@ -82,6 +130,8 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
     except EmulatorError as e:  # name the flag, not the settings field
         field, _, why = str(e).partition(": ")
         raise UsageError(f"{_FLAGS.get(field, field)}: {why}") from None
+    session = _open_bus(args, "agentd emulate px4")
+    stream = sink = truth = None
     halt = threading.Event()
     signals = StopSignals(halt).__enter__()  # in the main thread only (signals can be caught there only)
     t0 = time.monotonic()
@@ -92,16 +142,21 @@ def cmd_emulate_px4(args: argparse.Namespace) -> int:
         except EmulatorError as e:  # e.g. --host is no address of this machine
             raise UsageError(str(e)) from None
         with emu:
+            stream, sink = _truth_stream(session, args, emu.truth_sample)
             if args.ready_file:
                 _write_ready_file(args.ready_file, {"pid": os.getpid(), "sysid": settings.sysid, "port": settings.port,
-                                                    "local_port": emu.local_port, "listening": True})
+                                                    "local_port": emu.local_port, "truth": sink.key if sink else None,
+                                                    "listening": True})
             _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
         signals.__exit__()
+        truth = _close_truth(stream, sink)
+        if session is not None:
+            session.close()
     summary = {"emulator": "px4", "sysid": settings.sysid, "port": settings.port,
                "duration_s": round(time.monotonic() - t0, 3), "failsafes": snap["failsafes"],
-               "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"]}
+               "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"], "truth": truth}
     print(json.dumps(summary), flush=True)
     return 0
 
@@ -116,14 +171,7 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
         raise UsageError("--duration must be a number of seconds > 0")
     if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
         raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
-    mocap = (args.fleet, args.id, args.connect)
-    if any(m is not None for m in mocap) and not all(m is not None for m in mocap):
-        raise UsageError("--fleet, --id and --connect go together (publish the mocap pose over Zenoh)")
-    from agentd.mission import is_valid_name
-
-    for flag, name in (("--fleet", args.fleet), ("--id", args.id)):
-        if name is not None and not is_valid_name(name):
-            raise UsageError(f"{flag} {name!r}: 1 to 64 characters of [A-Za-z0-9_.-], not starting with '-' or '.'")
+    _check_bus_flags(args, "publish the mocap pose and the ground truth over Zenoh")
 
     from sim.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError, ZenohMocap
 
@@ -140,11 +188,9 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
         flags = {"takeoff_altitude_m": "--takeoff-altitude", "link_timeout_s": "--link-timeout",
                  "navdata_rate_hz": "--navdata-rate", "host": "--host", "discovery_port": "--port"}
         raise UsageError(f"{flags.get(field, field)}: {why}") from None
-    session = callback = None
-    if args.connect is not None:
-        from agentd.transport import open_session, tool_settings
-
-        session = open_session(tool_settings([args.connect]), what="agentd emulate bebop")  # TransportError: exit 1
+    callback = stream = sink = truth = None
+    session = _open_bus(args, "agentd emulate bebop")
+    if session is not None:
         callback = ZenohMocap(session, args.fleet, args.id)
     halt = threading.Event()
     signals = StopSignals(halt).__enter__()
@@ -156,14 +202,17 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
         except EmulatorError as e:  # the port in use, --host no address of this machine
             raise UsageError(str(e)) from None
         with emu:
+            stream, sink = _truth_stream(session, args, emu.truth_sample)
             if args.ready_file:
                 _write_ready_file(args.ready_file, {"pid": os.getpid(), "discovery_port": emu.discovery_port,
                                                     "c2d_port": emu.c2d_port, "host": settings.host,
-                                                    "mocap": callback.key if callback else None, "listening": True})
+                                                    "mocap": callback.key if callback else None,
+                                                    "truth": sink.key if sink else None, "listening": True})
             _wait(halt, args.duration, t0)
             snap = emu.snapshot()
     finally:
         signals.__exit__()
+        truth = _close_truth(stream, sink)
         if callback is not None:
             callback.close()
         if session is not None:
@@ -171,7 +220,66 @@ def cmd_emulate_bebop(args: argparse.Namespace) -> int:
     summary = {"emulator": "bebop", "discovery_port": emu.discovery_port or settings.discovery_port,
                "duration_s": round(time.monotonic() - t0, 3), "flying_state": snap["flying_state"],
                "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "counters": snap["counters"],
-               "pcmd_period_ms": _periods_ms([e[0] for e in snap["pcmd_log"]])}
+               "pcmd_period_ms": _periods_ms([e[0] for e in snap["pcmd_log"]]), "truth": truth}
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+#: PlantVehicleSettings field -> the flag that sets it
+_PLANT_FLAGS = {"plant": "--plant", "host": "--host", "port": "--port", "start_enu_m": "--start", "tau_s": "--tau",
+                "vehicle": "--vehicle", "rate_hz": "--rate", "command_timeout_s": "--command-timeout",
+                "state_rate_hz": "--state-rate", "truth_rate_hz": "--truth-rate"}
+
+
+def cmd_emulate_plant(args: argparse.Namespace) -> int:
+    start = parse_floats("--start", args.start, 3)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError("--duration must be a number of seconds > 0")
+    if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
+        raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
+    _check_bus_flags(args, "publish the ground truth over Zenoh")
+    from agentd.cli import setup_logging  # the daemons' line format: the watchdog's braking, a driver taking over
+    from sim.plant_vehicle import EmulatorError, PlantVehicle, PlantVehicleSettings
+
+    setup_logging("info", f"vehicle {args.id}" if args.id else "vehicle")
+
+    try:
+        settings = PlantVehicleSettings(plant=args.plant, host=args.host, port=args.port, start_enu_m=start,
+                                        tau_s=args.tau, vehicle=args.vehicle, rate_hz=args.rate or 0.0,
+                                        command_timeout_s=args.command_timeout, state_rate_hz=args.state_rate,
+                                        truth_rate_hz=args.truth_rate)
+        vehicle = PlantVehicle(settings)
+    except EmulatorError as e:  # name the flag, not the settings field
+        field, _, why = str(e).partition(": ")
+        raise UsageError(f"{_PLANT_FLAGS[field]}: {why}" if field in _PLANT_FLAGS else str(e)) from None
+    try:
+        vehicle.start()
+    except EmulatorError as e:  # the port in use, --host no address of this machine
+        raise UsageError(str(e)) from None
+    stream = sink = truth = session = None
+    halt = threading.Event()
+    signals = StopSignals(halt).__enter__()
+    t0 = time.monotonic()
+    try:
+        with vehicle:
+            session = _open_bus(args, "agentd emulate plant")
+            stream, sink = _truth_stream(session, args, vehicle.truth_sample)
+            if args.ready_file:
+                _write_ready_file(args.ready_file, {"pid": os.getpid(), "port": vehicle.port, "host": settings.host,
+                                                    "endpoint": vehicle.endpoint, "plant": settings.plant,
+                                                    "truth": sink.key if sink else None, "listening": True})
+            _wait(halt, args.duration, t0)
+            snap = vehicle.snapshot()
+    finally:
+        signals.__exit__()
+        truth = _close_truth(stream, sink)
+        if session is not None:
+            session.close()
+    summary = {"emulator": "plant", "plant": settings.plant, "endpoint": vehicle.endpoint,
+               "duration_s": round(time.monotonic() - t0, 3), "phase": snap["phase"],
+               "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "failsafes": snap["failsafes"],
+               "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"],
+               "bad_datagrams": snap["bad"], "truth": truth}
     print(json.dumps(summary), flush=True)
     return 0
 
@@ -188,9 +296,9 @@ def _periods_ms(arrivals_s: list[float]) -> dict | None:
 
 
 def add_parsers(sub) -> dict:
-    """Register `emulate px4` and `emulate bebop` on ``sub`` (the sub-parsers of `agentd`);
-    returns the two parsers by name."""
-    e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4, bebop)")
+    """Register `emulate px4`, `emulate bebop` and `emulate plant` on ``sub`` (the
+    sub-parsers of `agentd`); returns the three parsers by name."""
+    e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4, bebop, plant)")
     kinds = e.add_subparsers(dest="emulator", required=True, metavar="KIND")
     p = kinds.add_parser("px4", help="a PX4-like vehicle speaking MAVLink 2 over UDP to an offboard companion")
     p.add_argument("--sysid", type=int, required=True, help="the vehicle's MAVLink system id (1-255)")
@@ -211,6 +319,7 @@ def add_parsers(sub) -> dict:
                         "feedback-linearising velocity controller (default kinematic)")
     p.add_argument("--vehicle", choices=("generic_1kg", "bebop2"), default="generic_1kg",
                    help="--plant dynamic: the parameter set (default generic_1kg)")
+    _add_truth_flags(p)
     p.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     p.set_defaults(func=cmd_emulate_px4)
@@ -227,10 +336,44 @@ def add_parsers(sub) -> dict:
     b.add_argument("--fleet", default=None, help="publish the true pose as mocap on dmpc/FLEET/mocap/ID (with --id, --connect)")
     b.add_argument("--id", default=None, help="the agent id of the mocap pose")
     b.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    b.add_argument("--truth-rate", type=float, default=100.0, metavar="HZ",
+                   help="with --connect: ground-truth rate on dmpc/FLEET/truth/ID (default 100)")
     b.add_argument("--plant", choices=("tilt", "dynamic"), default="tilt",
                    help="tilt: first-order tilt, g tan(tilt) and drag; dynamic: the 12-state bebop2 quadrotor under "
                         "an attitude loop (default tilt)")
     b.add_argument("--ready-file", default=None, help="write this file (JSON) once the drone is up")
     b.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     b.set_defaults(func=cmd_emulate_bebop)
-    return {"px4": p, "bebop": b}
+
+    v = kinds.add_parser("plant", help="a simulated plant (kinematic, dynamic, rotorpy) in a process of its own, for a "
+                                       "daemon's vehicle_link (UDP)")
+    v.add_argument("--plant", choices=("kinematic", "dynamic", "rotorpy"), default="kinematic",
+                   help="kinematic: the first-order point (--tau); dynamic: the 12-state quadrotor (--vehicle); "
+                        "rotorpy: rotorpy's multirotor (extra [rotorpy]) (default kinematic)")
+    v.add_argument("--port", type=int, required=True, help="UDP port to serve the link on (0 = any free port)")
+    v.add_argument("--start", required=True, metavar="X,Y,Z", help="start position in world ENU (m), hovering")
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    v.add_argument("--tau", type=float, default=0.0, metavar="S", help="kinematic: velocity time constant (default 0)")
+    v.add_argument("--vehicle", choices=("generic_1kg", "bebop2"), default="generic_1kg",
+                   help="dynamic: the parameter set (default generic_1kg)")
+    v.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="dynamic / rotorpy: the plant's internal rate (default 1000 / 200)")
+    v.add_argument("--command-timeout", type=float, default=0.5, metavar="S",
+                   help="no velocity command for S seconds: brake to a hover (the vehicle's own failsafe; default 0.5, "
+                        "0 = never)")
+    v.add_argument("--state-rate", type=float, default=200.0, metavar="HZ", help="state datagrams to the driver (default 200)")
+    v.add_argument("--fleet", default=None, help="publish the ground truth on dmpc/FLEET/truth/ID (with --id, --connect)")
+    v.add_argument("--id", default=None, help="the agent id of the ground truth")
+    v.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    v.add_argument("--truth-rate", type=float, default=100.0, metavar="HZ", help="ground-truth rate (default 100)")
+    v.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
+    v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
+    v.set_defaults(func=cmd_emulate_plant)
+    return {"px4": p, "bebop": b, "plant": v}
+
+
+def _add_truth_flags(p) -> None:
+    p.add_argument("--fleet", default=None, help="publish the ground truth on dmpc/FLEET/truth/ID (with --id, --connect)")
+    p.add_argument("--id", default=None, help="the agent id of the ground truth")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--truth-rate", type=float, default=100.0, metavar="HZ", help="ground-truth rate (default 100)")

@@ -197,6 +197,7 @@ class PX4Emulator:
         self._started = self._closed = False
         self._tx = mav.MAVLink(_Sender(self), s.sysid, s.compid)
         self._t0 = time.monotonic()
+        self._stepped_wall_s = time.time()  # wall time of the newest plant step
         self._log: collections.deque = collections.deque(maxlen=SETPOINT_LOG_MAXLEN)
         self._counters = dict.fromkeys(COUNTERS, 0)
         self._texts: list[tuple[int, str]] = []  # STATUSTEXTs to send once the lock is released
@@ -276,6 +277,13 @@ class PX4Emulator:
         :data:`SETPOINT_LOG_MAXLEN`."""
         with self._lock:
             return list(self._log)
+
+    def truth_sample(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The true pose for the referee (:mod:`sim.truth`): position (3,) m and velocity (3,)
+        m/s world ENU, yaw (ENU rad), and the wall time of the plant step they are from."""
+        with self._lock:
+            return (np.array(self._plant.position_m, float), np.array(self._plant.velocity_m_s, float),
+                    yaw_ned_to_enu(self._yaw_ned_rad), self._stepped_wall_s)
 
     def snapshot(self) -> dict:
         """A thread-safe copy of the vehicle's state and counters."""
@@ -547,6 +555,7 @@ class PX4Emulator:
             dt, last = min(now - last, 0.1), now
             with self._lock:
                 self._step(now, dt)
+                self._stepped_wall_s = time.time()
                 out = []
                 for msg_id, interval in self._interval_s.items():
                     if interval is not None and now >= self._due_s[msg_id]:
