@@ -378,3 +378,26 @@ def test_px4_and_bebop_emulators_publish_their_ground_truth(tmp_path, procs, tru
     for proc in procs:
         summary = json.loads(proc.text().strip().splitlines()[-1]) if proc.stop(10.0) == 0 else None
         assert summary and summary["truth"]["errors"] == 0 and summary["truth"]["published"] > 100, proc.text()[-2000:]
+
+
+@pytest.mark.slow
+def test_launch_flies_separate_vehicles_and_a_killed_daemon_takes_its_vehicle_over_again(tmp_path):
+    """`agentd launch` (the default: one `agentd emulate plant` per agent): the machine files
+    point at the vehicles and keep no state file; a1's daemon is SIGKILLed on the way, its
+    vehicle brakes on its own timeout, the restarted daemon takes it over where it is
+    (a new driver session) and the fleet forms."""
+    mission = tmp_path / "two.toml"
+    mission.write_text(TWO_AGENTS.replace("start = [4.0, 0.0, 1.0]", "start = [3.0, 0.0, 1.0]"))
+    work = tmp_path / "work"
+    r = subprocess.run(agentd_argv("launch", str(mission), "--until-formation", "--timeout", "40", "--kill", "a1@0.8+1",
+                                   "--settle", "0.3", "--workdir", str(work), "--quiet"),
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-4000:]
+    live = json.loads(r.stdout)
+    assert live["formation_reached"] and [k["agent"] for k in live["kills"]] == ["a1"]
+    text = (work / "a1.toml").read_text()
+    assert 'vehicle_link = "udp/127.0.0.1:' in text and "state_file" not in text
+    assert live["emulators"]["a1"]["failsafes"] == 1, live["emulators"]  # it braked while no daemon flew it
+    vehicle = json.loads((work / "a1.vehicle.log").read_text().strip().splitlines()[-1])
+    assert vehicle["counters"]["driver_changes"] == 1 and vehicle["truth"]["errors"] == 0
+    assert "takes the vehicle over" in (work / "a1.vehicle.log").read_text()
