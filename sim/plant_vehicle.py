@@ -133,9 +133,11 @@ def _flight_model(s: PlantVehicleSettings):
 class PlantVehicle:
     """One simulated vehicle serving the plant link; a context manager.
 
-    Two threads: *rx* (blocking receive, validates and applies commands) and *step* (the
-    plant at :data:`STEP_RATE_HZ` or the state rate, whichever is higher, and the state
-    datagrams). Both stop within a second of :meth:`close`."""
+    Two threads: *rx* (blocking receive, validates and applies commands: each advances
+    the plant to the moment it arrives, then changes the command) and *step* (advances the
+    plant at :data:`STEP_RATE_HZ` or the state rate, whichever is higher, keeps the newest
+    state for the state datagrams and the truth, and sends the state datagrams). Both stop
+    within a second of :meth:`close`."""
 
     def __init__(self, settings: PlantVehicleSettings):
         self.settings = s = settings
@@ -155,6 +157,7 @@ class PlantVehicle:
         self._tx_seq = 0
         self._flying_command_s: float | None = None  # monotonic arrival of the last non-zero velocity, None after hold/land
         self._max_gap_s = 0.0
+        self._latest = None  # the step thread's newest (VehicleState, phase, timeouts), from start()
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> PlantVehicle:
@@ -183,6 +186,7 @@ class PlantVehicle:
             raise EmulatorError(f"cannot bind udp/{s.host}:{s.port}: {e.strerror or e}") from None
         self._sock, self._started, self._port = sock, True, sock.getsockname()[1]
         self._flight.start()
+        self._latest = (self._flight.state(), self._flight.phase, self._flight.timeouts)
         for name, fn in (("vehicle-rx", self._rx_loop), ("vehicle-step", self._step_loop)):
             t = threading.Thread(target=fn, name=name, daemon=True)
             t.start()
@@ -209,8 +213,9 @@ class PlantVehicle:
 
     # ------------------------------------------------------------------ observation
     def truth_sample(self):
-        """(position (3,) m, velocity (3,) m/s world ENU, yaw rad, wall time s): the plant now."""
-        vs = self._flight.state()
+        """(position (3,) m, velocity (3,) m/s world ENU, yaw rad, wall time s): the plant
+        at the step thread's newest step (only that thread steps it)."""
+        vs = self._latest[0]
         return vs.position_m, vs.velocity_m_s, vs.yaw_rad, vs.stamp_s
 
     def snapshot(self) -> dict:
@@ -297,27 +302,27 @@ class PlantVehicle:
         next_t = state_due = time.monotonic()
         while not self._stop.wait(max(0.0, next_t - time.monotonic())):
             now = time.monotonic()
+            vs = self._flight.state()  # the plant advanced to now
+            self._latest = (vs, self._flight.phase, self._flight.timeouts)
             if now >= state_due:
-                self._send_state()  # advances the plant to now, then sends
+                self._send_state()
                 state_due = max(state_due + state_period, now - state_period)
-            else:
-                self._flight.state()  # advance the plant to now
             next_t += period
             if next_t < now - 0.1:  # fell far behind (a stalled machine): do not race to catch up
                 next_t = now
 
     def _send_state(self) -> None:
-        vs = self._flight.state()
+        """The step thread's newest state to the driver (also the answer to a hello)."""
+        vs, phase, timeouts = self._latest
         with self._lock:
             dest = self._dest
             if dest is None:
                 return
             self._tx_seq += 1
-            phase = self._flight.phase
             data = proto.encode_state(self._tx_seq, vs.stamp_s, vs.position_m, vs.velocity_m_s, vs.yaw_rad,
                                       landed=phase == "landed", landing=phase == "landing", ack=self._ack, vid=self._vid,
                                       plant=self.settings.plant, command_timeout_s=self.settings.command_timeout_s,
-                                      timeouts=self._flight.timeouts)
+                                      timeouts=timeouts)
         with self._tx_lock:
             sock = self._sock
             if sock is None:
