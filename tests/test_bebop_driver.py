@@ -20,6 +20,7 @@ from drivers import bebop_proto as bp
 from drivers.base import DriverError, driver_class
 from drivers.bebop import BebopDriver, velocity_to_pcmd
 from fleetlib import wait_for
+from hoststall import StallMeter
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -177,12 +178,22 @@ def test_emergency_cuts_the_motors(rig_factory):
 def test_pcmd_period(rig_factory):
     r = rig_factory()
     r.drv.start()
-    time.sleep(2.0)
-    t = [e[0] for e in r.emu.snapshot()["pcmd_log"][-80:]]
+    with StallMeter() as host:  # the 2 s the last 80 PCMDs are sent in
+        time.sleep(2.0)
+    t = np.array([e[0] for e in r.emu.snapshot()["pcmd_log"][-80:]])
     d = np.diff(t) * 1000.0
     med, p99 = statistics.median(d), float(np.percentile(np.abs(d - 25.0), 99))
-    print(f"\nPCMD period over {len(d)}: median {med:.2f} ms, p99 |period - 25 ms| {p99:.2f} ms, max {d.max():.2f} ms")
-    assert abs(med - 25.0) < 1.0 and p99 <= 5.0
+    print(f"\nPCMD period over {len(d)}: median {med:.2f} ms, p99 |period - 25 ms| {p99:.2f} ms, max {d.max():.2f} ms; {host}")
+    # the stream keeps a 25 ms grid: the median period is on it (a stall moves one send and
+    # the next catches up), and no period strays more than 5 ms plus what the host stalled
+    # (a period is the difference of two arrival times: each can be late by a stall)
+    assert abs(med - 25.0) < 1.0, d
+    assert p99 <= 5.0 + 2 * host.max_s * 1e3, (p99, host)
+    # ... and on average it is the rate: 79 periods in 79 x 25 ms (the two ends late by at
+    # most a stall each), unless a stall longer than a period restarted the driver's schedule
+    if host.max_s < 0.025:
+        mean_ms = (t[-1] - t[0]) / (t.size - 1) * 1e3
+        assert abs(mean_ms - 25.0) <= 0.5 + 2e3 * host.max_s / (t.size - 1), (mean_ms, host)
 
 
 def test_emulator_gone_is_unhealthy_within_the_link_timeout(rig_factory):
@@ -412,16 +423,20 @@ def test_fake_drone_without_acks_gets_five_retries_then_an_error():
     fake = FakeDrone(ack=False)
     d = BebopDriver(settings(fake.port), (0.0, 0.0, 1.0))
     try:
-        t0 = time.monotonic()
-        with pytest.raises(DriverError, match="no ACK for PilotingSettings.MaxTilt"):
-            d.start()
-        took = time.monotonic() - t0
+        with StallMeter() as host:
+            t0 = time.monotonic()
+            with pytest.raises(DriverError, match="no ACK for PilotingSettings.MaxTilt"):
+                d.start()
+            took = time.monotonic() - t0
         frames = fake.got(bp.BUF_C2D_ACK)
         assert len(frames) == 6 and len({f.seq for f in frames}) == 1  # the same frame, resent
         stamps = [t for t, f in fake.frames if f.buffer == bp.BUF_C2D_ACK]
         gaps = np.diff(stamps)
-        assert np.all(gaps > 0.13) and np.all(gaps < 0.25), gaps
-        assert 0.8 < took < 1.5
+        # resent every 0.15 s: a gap is the difference of two arrival times, each late by
+        # at most a stall of the host; the six waits are each late by at most one
+        stall = host.max_s
+        assert np.all(gaps > 0.13 - stall) and np.all(gaps < 0.25 + 2 * stall), (gaps, host)
+        assert 0.8 < took < 1.5 + 6 * stall, (took, host)
     finally:
         d.close()
         fake.close()

@@ -21,6 +21,7 @@ from agentd.transport import open_session
 from drivers.base import DriverError, VehicleState, driver_class, known_drivers
 from drivers.kinematic import LAND_SPEED_M_S, KinematicDriver
 from fleetlib import MISSIONS
+from hoststall import StallMeter
 
 
 class Clock:
@@ -227,7 +228,7 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     driver = SlowDriver(KinematicDriverSettings(), mission.agents[0].start_m, stall_s=1.5 * T, every=4)
     session = open_session(z)
     try:
-        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus, StallMeter() as host:
             driver.start()
             daemon = Daemon(cfg, driver, bus)
             t0 = time.time()
@@ -235,12 +236,27 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
             elapsed = time.time() - t0
     finally:
         session.close()
-    assert stats.ticks == 20
-    # ticks 4, 8, 12, 16, 20 overrun (one more is tolerated: a stall of the host itself)
-    assert 5 <= stats.deadline_misses <= 6
-    assert stats.skipped_ticks == stats.deadline_misses  # each overran one grid time, which was skipped
-    assert len(stats.lag_s) == 20 and float(np.median(stats.lag_s)) < 0.1 * T  # the ticks start on their grid times
-    assert elapsed == pytest.approx((20 + 5) * T, abs=2.5 * T)
+    assert stats.ticks == 20 and driver.calls == 20  # one state() per tick
+    # Judged on each tick's own timing, not with a spare miss for a loaded host: tick i
+    # ended `late` after its grid time, a miss when that is past the next one.
+    lag, work = np.array(stats.lag_s), np.array(stats.work_s)
+    assert lag.size == work.size == 20
+    late = lag + work
+    stalled = np.arange(20) % driver.every == driver.every - 1  # ticks 4, 8, 12, 16, 20 stall in state()
+    assert (work[stalled] >= driver.stall_s).all(), work
+    assert (late[stalled] > T).all()  # ... and each of them overran
+    eps = 1e-6  # the daemon compares its own clock readings; allow their rounding
+    assert (late > T + eps).sum() <= stats.deadline_misses <= (late > T - eps).sum(), (stats.deadline_misses, late / T)
+    assert stats.deadline_misses >= stalled.sum()  # more only where the host made a tick late (its timing above says so)
+    # after a miss the loop skips the grid times it overran, each counted
+    lo = sum(int(np.floor((x - eps) / T)) for x in late if x > T + eps)
+    hi = sum(int(np.floor((x + eps) / T)) for x in late if x > T - eps)
+    assert lo <= stats.skipped_ticks <= hi, (stats.skipped_ticks, late / T)
+    # the ticks start on their grid times, late by no more than the host's own stalls
+    assert (lag > -eps).all() and float(np.median(lag)) < 0.1 * T + host.max_s, (lag, host)
+    # 20 ticks and the skipped grid times: no faster than the grid, no slower than it plus
+    # the start (up to one T), the shutdown and the host's stalls around them
+    assert (19 + stats.skipped_ticks) * T <= elapsed <= (22 + stats.skipped_ticks) * T + 2 * host.max_s, (elapsed, host)
     assert bus.published["state"] == 20 and bus.published["plan"] == 20 and bus.published["config"] == 1
 
 
@@ -343,11 +359,14 @@ def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
             time.sleep(1.0)
             assert daemon.mode == "flying" and daemon._driver_ok
             ticks_before = daemon.stats.ticks
-            emu.close()
-            t0 = time.monotonic()
-            while daemon.mode != "land" and time.monotonic() - t0 < 3.0:
-                time.sleep(0.02)
-            assert daemon.mode == "land" and time.monotonic() - t0 <= 1.5 + 2 * mission.mpc.controller.T
+            with StallMeter() as host:
+                emu.close()
+                t0 = time.monotonic()
+                while daemon.mode != "land" and time.monotonic() - t0 < 5.0:
+                    time.sleep(0.02)
+                took_s = time.monotonic() - t0
+            # the heartbeat timeout (1 s) and two ticks, plus whatever the host stalled meanwhile
+            assert daemon.mode == "land" and took_s <= 1.5 + 2 * mission.mpc.controller.T + host.max_s, (took_s, host)
             time.sleep(0.5)
             assert daemon.stats.ticks > ticks_before + 15  # it keeps ticking and publishing
             assert not daemon._driver_ok

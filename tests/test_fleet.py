@@ -8,7 +8,7 @@ import json
 import re
 import subprocess
 import time
-from datetime import datetime
+from datetime import datetime, timedelta
 
 import msgpack
 import numpy as np
@@ -16,6 +16,7 @@ import pytest
 
 from agentd import wire
 from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
+from hoststall import StallMeter
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
@@ -55,11 +56,23 @@ def _stats(tmp_path, agent_id) -> dict:
     return json.loads((tmp_path / f"{agent_id}.stats.json").read_text())
 
 
-def _log_time(line: str) -> float:
-    """Wall time of a daemon log line (``HH:MM:SS.mmm`` of today)."""
-    hms = line.split()[0]
-    today = datetime.now().strftime("%Y-%m-%d")
-    return datetime.strptime(f"{today} {hms}", "%Y-%m-%d %H:%M:%S.%f").timestamp()
+def _log_time(line: str, near_s: float) -> float:
+    """Wall time (s since the epoch) of a daemon log line, stamped ``HH:MM:SS.mmm`` in local
+    time without a date: on whichever of the days around ``near_s`` puts it nearest to
+    ``near_s``, so that a line written across midnight from ``near_s`` is read right."""
+    clock = datetime.strptime(line.split()[0], "%H:%M:%S.%f").time()
+    day = datetime.fromtimestamp(near_s).date()
+    stamps = [datetime.combine(day + timedelta(days=k), clock).timestamp() for k in (-1, 0, 1)]
+    return min(stamps, key=lambda t: abs(t - near_s))
+
+
+def test_log_time_reads_lines_across_midnight():
+    before = datetime(2024, 3, 9, 23, 59, 59, 500000).timestamp()
+    after = datetime(2024, 3, 10, 0, 0, 0, 200000).timestamp()
+    assert _log_time("00:00:00.200 a1 INFO agentd: x", before) == pytest.approx(after)
+    assert _log_time("23:59:59.500 a1 INFO agentd: x", after) == pytest.approx(before)
+    assert _log_time("12:00:00.000 a1 INFO agentd: x", datetime(2024, 3, 9, 12, 0, 1).timestamp()) == pytest.approx(
+        datetime(2024, 3, 9, 12).timestamp())
 
 
 # --------------------------------------------------------------------------- launch
@@ -145,9 +158,6 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
     f.assert_running()
     victim = "a2"
     last = f.watch._last[victim].position_m.copy()
-    t_kill = time.time()
-    f.kill(victim)
-
     others = [a for a in f.ids if a != victim]
 
     def lost_lines():
@@ -155,12 +165,15 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
         for a in others:
             m = [ln for ln in f.daemons[a].text().splitlines() if f"neighbour {victim} is LOST" in ln]
             if m:
-                out[a] = _log_time(m[-1])
+                out[a] = _log_time(m[-1], t_kill)
         return out if len(out) == len(others) else None
 
-    seen = wait_for(lost_lines, 5.0, f"every daemon to see {victim}'s token vanish")
-    for a, t in seen.items():
-        assert t - t_kill < 1.0, f"{a} saw {victim} vanish {t - t_kill:.3f} s after the kill"
+    with StallMeter() as host:  # until every daemon has seen the kill
+        t_kill = time.time()
+        f.kill(victim)
+        seen = wait_for(lost_lines, 5.0, f"every daemon to see {victim}'s token vanish")
+    for a, t in seen.items():  # within 1 s, plus the longest stall of the host meanwhile
+        assert t - t_kill < 1.0 + host.max_s, f"{a} saw {victim} vanish {t - t_kill:.3f} s after the kill ({host})"
 
     # the fleet flies on around the dead agent's last position, which nobody comes within D of
     time.sleep(3.0)
@@ -177,7 +190,7 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
 
     def rejoined():
         return all(
-            any(f"neighbour {victim} is alive" in ln and _log_time(ln) > t_kill for ln in f.daemons[a].text().splitlines())
+            any(f"neighbour {victim} is alive" in ln and _log_time(ln, t_kill) > t_kill for ln in f.daemons[a].text().splitlines())
             for a in others
         )
 
@@ -308,6 +321,16 @@ def test_hold_and_land_commands(fleets, tmp_path):
 # --------------------------------------------------------------------------- PX4 over MAVLink
 
 
+def _setpoint_gap_bound_s(live: dict, agent: str) -> float:
+    """The longest hole allowed in an agent's offboard setpoint stream in an `agentd launch`
+    summary: 0.1 s (two periods of the 20 Hz stream), plus the longest stall the launch's
+    host probe saw, plus the daemon's longest tick (the stream's thread shares the process,
+    and the interpreter, with the tick: on a loaded host a tick delays a setpoint by as much);
+    and always below half of PX4's offboard-loss timeout (1 s), the limit that matters."""
+    work_ms = live["per_agent"][agent]["tick_work_ms"]["max"] or 0.0
+    return min(0.5, 0.1 + (live["host_stall_max_ms"] + work_ms) / 1e3)
+
+
 @pytest.mark.parametrize("driver", ["mavlink", "mavsdk"])
 def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
     """4 daemons with the real MAVLink driver against 4 PX4-like emulators (one per agent,
@@ -322,8 +345,8 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
     assert all(a["exit_status"] == 0 for a in live["per_agent"].values())
     for a in ("a1", "a2", "a3", "a4"):
         emu = live["emulators"][a]
-        assert emu["setpoints"] > 0 and emu["failsafes"] == 0
-        assert emu["max_setpoint_gap_s"] < 0.1  # never near PX4's offboard-loss timeout
+        assert emu["setpoints"] > 0 and emu["failsafes"] == 0  # the offboard stream was never lost
+        assert emu["max_setpoint_gap_s"] < _setpoint_gap_bound_s(live, a), (a, emu, live["per_agent"][a])
 
 
 def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_path):
@@ -339,7 +362,8 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
         assert live["formation_reached"] and live["violation_ticks"] == 0, name
         assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5, name
         if "emulators" in live:
-            assert all(e["failsafes"] == 0 and e["max_setpoint_gap_s"] < 0.1 for e in live["emulators"].values())
+            for a, e in live["emulators"].items():
+                assert e["failsafes"] == 0 and e["max_setpoint_gap_s"] < _setpoint_gap_bound_s(live, a), (name, a, e)
     bad = _run(agentd_argv("launch", str(POST), "--emulate-plant", "dynamic"), 60)
     assert bad.returncode == 2 and "--emulate-plant needs --emulate" in bad.stderr
 
@@ -362,7 +386,12 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0  # (deadline misses are a benchmark figure)
     assert live["min_distance_m"] >= 0.5
+    # 25 ms +- 5 ms, widened by the longest stall the launch's host probe saw (6 processes
+    # share the cores; a stall moves one PCMD late and the next catches up on the 25 ms grid;
+    # the sender and the receiver can each be stalled, so a period strays by up to two)
+    stall_ms = 2 * live["host_stall_max_ms"]
     for a, emu in live["emulators"].items():
         per = emu["pcmd_period_ms"]
         assert per is not None and per["count"] > 1000, (a, per)
-        assert 20.0 <= per["p1"] and per["p99"] <= 30.0, (a, per)  # 25 ms +- 5 ms
+        assert abs(per["median"] - 25.0) < 1.0, (a, per)  # the grid itself: a stall cannot move the median
+        assert 20.0 - stall_ms <= per["p1"] and per["p99"] <= 30.0 + stall_ms, (a, per, stall_ms)

@@ -19,6 +19,7 @@ from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 from drivers.base import DriverError  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
 from fleetlib import wait_for  # noqa: E402
+from hoststall import StallMeter  # noqa: E402
 from sim.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
@@ -113,10 +114,13 @@ def test_a_vehicle_that_goes_away_makes_the_driver_unhealthy_within_1_5_s():
     with Rig() as r:
         r.drv.start()
         assert r.drv.state().healthy
-        r.emu.close()
-        t0 = time.monotonic()
-        wait_for(lambda: not r.drv.state().healthy, 1.5, "unhealthy")
-        assert time.monotonic() - t0 <= 1.5
+        with StallMeter() as host:
+            r.emu.close()
+            t0 = time.monotonic()
+            wait_for(lambda: not r.drv.state().healthy, 3.0, "unhealthy")
+            took_s = time.monotonic() - t0
+        # the heartbeat timeout (1 s) after the last heartbeat, plus whatever the host stalled
+        assert took_s <= 1.5 + host.max_s, (took_s, host)
         assert "heartbeat" in r.drv.state().detail
 
 
@@ -157,26 +161,28 @@ def test_a_command_reaches_the_vehicle_within_one_setpoint_period():
     with Rig() as r:
         r.drv.start()
         lat = []
-        for k in range(40):
-            v = 0.2 if k % 2 == 0 else -0.2
-            t0 = time.time()
-            r.drv.send_velocity(np.array([v, 0.0, 0.0]))  # east: NED y
-            deadline = time.monotonic() + 0.5
-            got = None
-            while got is None and time.monotonic() < deadline:
-                for t_arr, vx, vy, vz, _ in reversed(list(r.emu.setpoint_log)):
-                    if t_arr < t0:
-                        break
-                    if abs(vy - v) < 1e-6:
-                        got = t_arr
-                time.sleep(0.001)
-            assert got is not None
-            lat.append(got - t0)
-            time.sleep(0.03)
+        with StallMeter() as host:  # while the commands are sent
+            for k in range(40):
+                v = 0.2 if k % 2 == 0 else -0.2
+                t0 = time.time()
+                r.drv.send_velocity(np.array([v, 0.0, 0.0]))  # east: NED y
+                deadline = time.monotonic() + 0.5
+                got = None
+                while got is None and time.monotonic() < deadline:
+                    for t_arr, vx, vy, vz, _ in reversed(list(r.emu.setpoint_log)):
+                        if t_arr < t0:
+                            break
+                        if abs(vy - v) < 1e-6:
+                            got = t_arr
+                    time.sleep(0.001)
+                assert got is not None
+                lat.append(got - t0)
+                time.sleep(0.03)
         r.drv.hold()
         period = 1.0 / r.drv.s.setpoint_rate_hz
-        assert np.percentile(lat, 99) < period
-        assert r.emu.snapshot()["max_setpoint_gap_s"] < 0.1
+        # the next setpoint carries it: within one period, plus the host's longest stall
+        assert np.percentile(lat, 99) < period + host.max_s, (np.percentile(lat, 99), host)
+        assert r.emu.snapshot()["max_setpoint_gap_s"] < 0.1 + host.max_s, host
 
 
 def test_foreign_and_malformed_traffic_changes_nothing():
@@ -189,19 +195,20 @@ def test_foreign_and_malformed_traffic_changes_nothing():
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             rng = np.random.default_rng(3)
-            t_end = time.monotonic() + 1.5  # longer than the vehicle's offboard-loss timeout
-            while time.monotonic() < t_end:  # a steady stream from another "vehicle", and noise
-                spoof.mav.heartbeat_send(2, 12, 0, 0, 4)  # disarmed, mode 0
-                spoof.mav.local_position_ned_send(0, 50.0, 50.0, -10.0, 0, 0, 0)
-                raw.sendto(rng.bytes(int(rng.integers(1, 300))), ("127.0.0.1", port))
-                time.sleep(0.002)
-            time.sleep(0.2)
+            with StallMeter() as host:
+                t_end = time.monotonic() + 1.5  # longer than the vehicle's offboard-loss timeout
+                while time.monotonic() < t_end:  # a steady stream from another "vehicle", and noise
+                    spoof.mav.heartbeat_send(2, 12, 0, 0, 4)  # disarmed, mode 0
+                    spoof.mav.local_position_ned_send(0, 50.0, 50.0, -10.0, 0, 0, 0)
+                    raw.sendto(rng.bytes(int(rng.integers(1, 300))), ("127.0.0.1", port))
+                    time.sleep(0.002)
+                time.sleep(0.2)
             st = r.drv.state()
             assert st.healthy, st.detail
             snap = r.emu.snapshot()
             assert np.allclose(st.position_m, snap["position_enu_m"], atol=0.05)
             assert snap["failsafes"] == 0 and snap["main_mode"] == 6  # the setpoints still reach the vehicle
-            assert snap["max_setpoint_gap_s"] < 0.1
+            assert snap["max_setpoint_gap_s"] < 0.1 + host.max_s, host  # plus the host's longest stall
             assert r.drv.counters["foreign"] > 0
             leaked = []
             while (m := spoof.recv_match(blocking=False)) is not None:

@@ -22,6 +22,7 @@ from agentd.machine_settings import MachineConfig, MavsdkDriverSettings
 from agentd.mission import load_mission
 from drivers.base import DriverError, driver_class
 from drivers.mavsdk_driver import MavsdkDriver
+from hoststall import StallMeter
 from sim.px4 import MODE_OFFBOARD, EmulatorSettings, PX4Emulator
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -194,9 +195,11 @@ def test_yaw_is_reported_in_enu_and_the_heading_is_held_or_turned():
 # --------------------------------------------------------------------------- landing
 def test_land_lands_and_disarms_without_blocking():
     with vehicle() as (emu, d):
-        t0 = time.monotonic()
-        d.land()
-        assert time.monotonic() - t0 < 0.1
+        with StallMeter() as host:
+            t0 = time.monotonic()
+            d.land()
+            took_s = time.monotonic() - t0
+        assert took_s < 0.1 + host.max_s, (took_s, host)  # it returns at once (plus what the host stalled)
         assert wait_for(lambda: not emu.snapshot()["armed"] and not d.state().flying, 10.0), emu.snapshot()
         snap = emu.snapshot()
         assert snap["landed_state"] == mav.MAV_LANDED_STATE_ON_GROUND and abs(snap["position_enu_m"][2]) < 0.01
@@ -212,12 +215,13 @@ def test_land_lands_and_disarms_without_blocking():
 def test_losing_the_vehicle_makes_state_unhealthy_quickly():
     with vehicle() as (emu, d):
         assert d.state().healthy
-        emu.close()
-        t0 = time.monotonic()
-        assert wait_for(lambda: not d.state().healthy, 1.5)
-        took_s = time.monotonic() - t0
+        with StallMeter() as host:
+            emu.close()
+            t0 = time.monotonic()
+            assert wait_for(lambda: not d.state().healthy, 3.0)
+            took_s = time.monotonic() - t0
         assert "no telemetry" in d.state().detail, d.state().detail
-        assert took_s < 1.5
+        assert took_s < 1.5 + host.max_s, (took_s, host)  # the telemetry timeout, plus what the host stalled
         t0 = time.monotonic()
         d.close()  # the vehicle is gone: close must not wait for it
         assert time.monotonic() - t0 < 1.0

@@ -254,11 +254,13 @@ def test_sigkill_then_recover_keeps_all_but_the_last_second(bus, tmp_path):
             r.get_summary()
             list(r.iter_messages())
     fixed = tmp_path / "killed.recovered.mcap"
+    killed_bytes = os.path.getsize(rec.out)
     proc = agentd("recover", rec.out)  # default output name
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["truncated"] is True and summary["out"] == str(fixed)
-    assert summary["lost_bytes"] is not None and summary["lost_bytes"] >= 0
+    # what is lost is the tail after the last complete record, not the file
+    assert isinstance(summary["lost_bytes"], int) and summary["lost_bytes"] < killed_bytes, (summary, killed_bytes)
     _schemas, channels, msgs, _meta = read_mcap(fixed)  # a valid file
     seqs = [msgpack.unpackb(m.data)["seq"] for t, m in msgs if t == state_key(FLEET, "a1")]
     assert summary["messages"] == len(msgs) == len(seqs)

@@ -29,6 +29,7 @@ from agentd.recorder import McapRecorder, RecordingError
 from agentd.replay import load_recording, report
 from agentd.transport import open_session, tool_settings
 from agentd.wire import CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, cmd_key, config_key, encode, plan_key, state_key, status_key
+from hoststall import StallMeter
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ROOT / "deploy" / "missions"
@@ -312,8 +313,9 @@ def test_republish_at_speed_10_keeps_order_and_scaled_spacing(tmp_path):
     got: list[tuple[float, str, bytes]] = []
     try:
         sub = session.declare_subscriber(f"dmpc/{fleet}/**", lambda s: got.append((time.perf_counter(), str(s.key_expr), s.payload.to_bytes())))
-        proc = agentd("replay", path, "--republish", "--speed", "10", "--connect", ep, "--quiet")
-        wait_for(lambda: len(got) >= n, 5.0, "the republished messages")
+        with StallMeter() as host:  # while the messages are republished and received
+            proc = agentd("replay", path, "--republish", "--speed", "10", "--connect", ep, "--quiet")
+            wait_for(lambda: len(got) >= n, 5.0, "the republished messages")
         time.sleep(0.1)
         sub.undeclare()
     finally:
@@ -326,5 +328,7 @@ def test_republish_at_speed_10_keeps_order_and_scaled_spacing(tmp_path):
     assert [k for _t, k, _p in got] == [f"dmpc/{fleet}/agent/a{k % 2}/state" for k in range(n)]
     arrival_s = np.array([t for t, _k, _p in got]) - got[0][0]
     expected_s = (log_ns - log_ns[0]) / 1e9 / 10
-    assert np.abs(arrival_s - expected_s).max() < 0.03, np.abs(arrival_s - expected_s).max()
-    assert summary["timing_error_p99_s"] < 0.02
+    # on the recording's scaled schedule, within a margin plus the host's longest stall (an
+    # arrival is timed against the first one: each can be late by a stall)
+    assert np.abs(arrival_s - expected_s).max() < 0.03 + 2 * host.max_s, (np.abs(arrival_s - expected_s).max(), host)
+    assert summary["timing_error_p99_s"] < 0.02 + host.max_s, (summary["timing_error_p99_s"], host)
