@@ -169,6 +169,26 @@ def test_codec_round_trips_and_names_what_is_wrong():
         proto.decode_state(proto.encode_command("ping", 1, 2, 3.0))  # a command is no state
 
 
+def test_machine_keys_are_validated_naming_the_dotted_key(tmp_path):
+    from agentd.machine import MachineError, load_machine
+
+    mission = tmp_path / "two.toml"
+    mission.write_text(TWO_AGENTS)
+    cfg = tmp_path / "a1.toml"
+    write_machine_file(cfg, mission_path=mission, agent_id="a1", driver="dynamic",
+                       driver_tables={"dynamic": {"vehicle_link": "udp/127.0.0.1:5555", "vehicle": "bebop2"}})
+    got = load_machine(cfg).driver_settings["dynamic"]
+    assert (got.vehicle_link, got.connect_timeout_s, got.vehicle) == ("udp/127.0.0.1:5555", 5.0, "bebop2")
+    for driver, over, key in (("kinematic", "driver.kinematic.vehicle_link=tcp/127.0.0.1:5555", "driver.kinematic.vehicle_link"),
+                              ("rotorpy", "driver.rotorpy.vehicle_link=udp/127.0.0.1:0", "driver.rotorpy.vehicle_link"),
+                              ("dynamic", "driver.dynamic.connect_timeout_s=0", "driver.dynamic.connect_timeout_s"),
+                              ("dynamic", "driver.dynamic.state_file=x.json", "driver.dynamic.state_file")):
+        with pytest.raises(MachineError) as e:
+            load_machine(cfg, driver=driver, overrides=[over, f"driver.{driver}.vehicle_link=udp/127.0.0.1:5555"]
+                         if "vehicle_link" not in over else [over])
+        assert e.value.key == key, (over, e.value)
+
+
 # --------------------------------------------------------------------------- the vehicle process
 
 
@@ -286,6 +306,10 @@ def test_bad_inputs_fail_at_once_in_one_line(tmp_path):
         r = subprocess.run(agentd_argv("emulate", "plant", "--port", "0", *flags), cwd=ROOT, capture_output=True,
                            text=True, timeout=30)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and want in r.stderr, (flags, r.stderr)
+
+    r = subprocess.run(agentd_argv("launch", str(ROOT / "deploy" / "missions" / "formation-4-post.toml"), "--driver",
+                                   "mavlink", "--in-process-plant"), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--in-process-plant is for the simulated plants' drivers" in r.stderr, r.stderr
 
     # nobody at the endpoint: the driver gives up within its connect timeout, naming it
     port = free_udp_port()
