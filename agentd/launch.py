@@ -86,7 +86,9 @@ class FleetWatch:
         self.max_excursion_m = 0.0  #: farthest a published position was outside the workspace
         from agentd.referee import StreamReferee
 
-        self.truth = StreamReferee(self.ids, self.D, mission.mpc.obstacles, ws if ws.bounded else None)
+        # judged from the start command to the stop (mark_start, mark_end): the flight
+        self.truth = StreamReferee(self.ids, self.D, mission.mpc.obstacles, ws if ws.bounded else None, start_s=math.inf)
+        self.end_tick: int | None = None  #: the last tick of the flight (mark_end)
         self._lock = threading.Lock()
         self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
         self._last: dict[str, wire.StateMsg] = {}
@@ -195,9 +197,18 @@ class FleetWatch:
         return np.asarray(last.position_m, float)
 
     def mark_start(self) -> None:
-        """From now on, ticks count toward the time to formation."""
+        """From now on, ticks count toward the time to formation, and the vehicles' true
+        motion is judged."""
         with self._lock:
             self.start_tick = self._newest + 1 if self._newest >= 0 else None
+            self.truth.start_s = time.time()
+
+    def mark_end(self) -> None:
+        """The flight is over (the daemons are told to stop and land): the true motion is
+        judged up to now, the workspace no further (landing goes below a room's floor)."""
+        with self._lock:
+            self.truth.end_s = time.time()
+            self.end_tick = self._newest
 
     def _close_ticks(self) -> None:
         limit = self._newest - self.LAG
@@ -229,7 +240,8 @@ class FleetWatch:
             cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
         self.min_distance_m = min(self.min_distance_m, dmin)
         self.min_clearance_m = min(self.min_clearance_m, cmin)
-        if self._room is not None:
+        in_flight = self.start_tick is not None and t >= self.start_tick and (self.end_tick is None or t <= self.end_tick)
+        if self._room is not None and in_flight:
             lo, hi = self._room
             self.max_excursion_m = max(self.max_excursion_m, float(np.maximum(np.maximum(lo - pos, pos - hi), 0).max()))
         if dmin < self.D or cmin < self.D:
@@ -620,6 +632,8 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         for p in daemons.values():
             p.sample_usage()
         in_flight = watch.snapshot() if watch is not None else {}
+        if watch is not None:
+            watch.mark_end()
         for p in daemons.values():  # SIGTERM to all at once, then wait
             p.terminate()
         for p in daemons.values():

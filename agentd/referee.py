@@ -148,9 +148,17 @@ class StreamReferee:
     grid step. The grid advances to the oldest newest sample of the vehicles that are
     streaming: nothing is judged before every vehicle has said where it was. A vehicle
     whose stream falls more than ``gap_s`` behind the others is judged at its last sample
-    meanwhile and counted in :attr:`gaps` (the referee's own view has a hole there)."""
+    meanwhile and counted in :attr:`gaps` (the referee's own view has a hole there).
 
-    def __init__(self, ids, D_m: float, obstacles=(), workspace=None, *, grid_s: float = 0.005, gap_s: float = 0.5):
+    Only the flight is judged: from ``start_s`` (None: the first instant every vehicle has
+    a sample; ``math.inf``: not yet, until :attr:`start_s` is set) to ``end_s`` (the
+    vehicles standing on the ground before take-off, or landing after the stop, are below a
+    room's floor and under no controller of ours)."""
+
+    def __init__(self, ids, D_m: float, obstacles=(), workspace=None, *, grid_s: float = 0.005, gap_s: float = 0.5,
+                 start_s: float | None = None):
+        self.start_s = start_s  #: wall time (s) the judged flight begins (None: the first common sample)
+        self.end_s = math.inf  #: wall time (s) it ends
         self.ids = list(ids)
         self._index = {a: i for i, a in enumerate(self.ids)}
         self.grid_s = grid_s
@@ -185,14 +193,19 @@ class StreamReferee:
         self.samples += 1
 
     def advance(self) -> None:
-        """Judge every grid instant that all streaming vehicles have passed."""
+        """Judge every grid instant of the flight that all streaming vehicles have passed."""
         if any(not t for t in self._t):
+            return
+        if self.start_s is not None and not math.isfinite(self.start_s):  # not flying yet: keep the newest samples only
+            for ts, ps in zip(self._t, self._p):
+                del ts[:-2]
+                del ps[:-2]
             return
         newest = max(t[-1] for t in self._t)
         live = [t[-1] for t in self._t if newest - t[-1] <= self.gap_s]
-        ready = min(live)
+        ready = min(min(live), self.end_s)
         if self._next_s is None:
-            self._next_s = max(t[0] for t in self._t)
+            self._next_s = max(max(t[0] for t in self._t), self.start_s or -math.inf)
             self.first_s = self._next_s
         if ready < self._next_s:
             return

@@ -444,7 +444,13 @@ def _truth_metrics(rec: Recording, notes: list[str]) -> dict[str, Any]:
 
     m = rec.mission
     ws = m.mpc.workspace
-    ref = StreamReferee(m.ids, m.mpc.avoidance.D, m.mpc.obstacles, ws if ws.bounded else None)
+    # the flight: from the first start command to the last state of an agent under control
+    starts = [c["t_s"] for c in rec.commands if c.get("command") == "start"]
+    ref = StreamReferee(m.ids, m.mpc.avoidance.D, m.mpc.obstacles, ws if ws.bounded else None,
+                        start_s=min(starts) if starts else None)
+    flying = [t for a in rec.agents.values() for t, mode in zip(a.state_stamps_s, a.modes) if mode in ("flying", "hold", "fallback")]
+    if flying:
+        ref.end_s = max(flying)
     for i in m.ids:
         t = rec.agents.get(i)
         for stamp, p in zip(t.truth_stamps_s, t.truth_positions_m) if t is not None else ():

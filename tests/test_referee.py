@@ -165,3 +165,26 @@ def test_stream_referee_waits_for_every_vehicle_and_counts_a_gap():
     snap = ref.snapshot()
     assert snap["min_distance_continuous_m"] == pytest.approx(3.0)
     assert snap["truth_gap_steps"].get("a2", 0) > 100  # judged at its last sample for most of 2 s
+
+
+def test_stream_referee_judges_only_the_flight_window():
+    from agentd.referee import StreamReferee
+
+    ref = StreamReferee(["a1", "a2"], 0.5, start_s=math.inf)
+    for t in np.arange(0, 1, 0.01):  # on the ground, side by side 0.2 m apart, before the start
+        ref.add("a1", t, (0, 0, 0))
+        ref.add("a2", t, (0.2, 0, 0))
+    ref.advance()
+    assert not ref.started
+    ref.start_s = 1.0
+    for t in np.arange(1, 2, 0.01):  # airborne and 2 m apart from the start on
+        ref.add("a1", t, (0, 0, 1))
+        ref.add("a2", t, (2.0, 0, 1))
+    ref.end_s = 1.5
+    for t in np.arange(2, 3, 0.01):  # after the stop: landing, no longer judged
+        ref.add("a1", t, (0, 0, 0))
+        ref.add("a2", t, (0.2, 0, 0))
+    ref.advance()
+    snap = ref.snapshot()
+    assert snap["min_distance_continuous_m"] == pytest.approx(2.0, abs=0.05)  # the 0.2 m before and after never counted
+    assert snap["truth_judged_s"] == pytest.approx(0.5, abs=0.02)
