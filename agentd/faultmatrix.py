@@ -88,6 +88,7 @@ class CaseResult:
     violation_s_continuous: float = 0.0  #: seconds of true motion with a pair or a post closer than D
     truth_judged_s: float = 0.0  #: seconds of the fleet's true motion the referee judged
     outcome: str = ""  #: "passed", "stalled" (safe, not re-formed in time), "unsafe" (D broken) or "failed"
+    host_stall_max_ms: float = 0.0  #: the launcher's probe: the longest scheduling stall of this machine during the flight
     problems: list[str] = field(default_factory=list)
     wall_s: float = 0.0
 
@@ -183,6 +184,7 @@ def run_case(mission_key: str, case: Case, workdir: str | Path, *, timeout_s: fl
         min_obstacle_clearance_continuous_m=s.get("min_obstacle_clearance_continuous_m"),
         violation_s_continuous=float(s.get("violation_s_continuous") or 0.0), truth_judged_s=judged_s,
         outcome="passed" if passed else "unsafe" if unsafe else "stalled" if stalled else "failed",
+        host_stall_max_ms=float(s.get("host_stall_max_ms") or 0.0),
     )
     (work / "result.json").write_text(json.dumps(r.__dict__, indent=2) + "\n")
     return r

@@ -295,7 +295,9 @@ def test_fault_matrix(tmp_path, mission, case):
         # a2's daemon died at 0.5 s of flight; its vehicle process flew on, blind, on the last
         # command until its own 1 s timeout, and the referee saw all of it
         t, p = _truth(tmp_path / "fleet.mcap", "a2")
-        assert t.size and np.max(np.diff(t)) < 0.1, "gaps in a2's truth stream"
+        # 100 Hz, but a loaded 2-core host may starve the vehicle process for as long as it stalls
+        allowed_s = 0.1 + 2e-3 * r.host_stall_max_ms
+        assert t.size and np.max(np.diff(t)) < allowed_s, ("gaps in a2's truth stream", np.max(np.diff(t)), allowed_s)
         stamps = _state_stamps(tmp_path / "fleet.mcap", "a2")
         gap = int(np.argmax(np.diff(stamps)))
         dead_from, dead_to = stamps[gap], stamps[gap + 1]  # a2's daemon published nothing in between
