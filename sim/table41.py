@@ -94,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     cells = run_table(args.trials, args.jobs, args.seed, args.formulation)
     total = time.perf_counter() - t0
-    doc = {"formulation": args.formulation, "trials_per_cell": args.trials, "seed": args.seed, "elapsed_s": round(total, 1), "cells": cells}
+    settle_s = load_mission(MISSIONS / "swap-square-2.toml").sim.settle_s
+    doc = {"formulation": args.formulation, "trials_per_cell": args.trials, "seed": args.seed, "settle_s": settle_s,
+           "elapsed_s": round(total, 1), "cells": cells}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"table41-{args.formulation}.json").write_text(json.dumps(doc, indent=2) + "\n")
