@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agentd.control.mpc import AgentController, uncontrolled_result
+from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import NeighborInfo, SolveStatus
-from agentd.controllers import build_controllers
+from agentd.controllers import build_controllers  # noqa: F401  (re-exported: sim.batch.build_controllers)
 from agentd.mission import Mission
 
 from .plant import PlantSpec, make_plant
