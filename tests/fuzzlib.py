@@ -62,6 +62,7 @@ from agentd.wire import (  # noqa: E402
     PlanMsg,
     StateMsg,
     StatusMsg,
+    TruthMsg,
     WireError,
     decode,
     encode,
@@ -177,6 +178,7 @@ wire_messages = st.one_of(
     st.builds(ConfigMsg, sender=_ids, seq=_u63, stamp_s=_fin, driver=_ids,
               mission=st.just(_MISSION_DICT) | st.dictionaries(st.text(max_size=8), _json, min_size=1, max_size=5)),
     st.builds(MocapMsg, sender=_ids, seq=_u63, stamp_s=_fin, position_m=_vec3, yaw_rad=_fin),
+    st.builds(TruthMsg, sender=_ids, seq=_u63, stamp_s=_fin, position_m=_vec3, velocity_m_s=_vec3, yaw_rad=_fin),
 )
 
 _mp_leaf = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.sampled_from(_EDGE_INTS) | st.floats()

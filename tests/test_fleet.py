@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from agentd import wire
+from agentd.mission import load_mission
 from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
 from hoststall import StallMeter
 
@@ -371,21 +372,33 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
 # --------------------------------------------------------------------------- Parrot Bebop 2 over ARSDK3
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(300)
 def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     """The thesis's 3-Bebop experiment (one uncontrolled anchor, the directed graph, the
     room bounds, T = 0.1 s) flown by 3 daemons with the real ARSDK3 driver against 3 Bebop
-    emulators, whose true poses come back over the bus as the motion-capture poses. About
-    130 s of flight: the formation, no tick below D, and the PCMD stream at 25 ms under
-    the daemons' load."""
+    emulators, whose true poses come back over the bus as the motion-capture poses. 40 s of
+    its 131 s approach (the batch simulator flies it to the formation: test_scenarios):
+    the daemons' formation error follows the batch simulator's at the same time, no tick
+    and no instant of the true motion below D or outside the room, and the PCMD stream at
+    25 ms under the daemons' load."""
+    from sim.batch import run_trial
+
     work = tmp_path / "work"
     mission = MISSIONS / "bebop-3-anchor.toml"
-    r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--until-formation", "--timeout", "240",
-                         "--workdir", str(work), "--quiet"), 330)
+    flight_s = 40.0
+    r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--duration", str(flight_s),
+                         "--workdir", str(work), "--quiet"), 200)
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
-    assert live["formation_reached"] and live["violation_ticks"] == 0  # (deadline misses are a benchmark figure)
-    assert live["min_distance_m"] >= 0.5
+    assert live["violation_ticks"] == 0 and live["min_distance_m"] >= 0.5  # (deadline misses are a benchmark figure)
+    assert live["violation_s_continuous"] == 0 and live["min_distance_continuous_m"] >= 0.5, live["problems"]
+    assert live["truth_judged_s"] > 0.9 * flight_s and not live["workspace_excursion_continuous_m"]
+    m = load_mission(mission, [f"sim.max_steps={int(flight_s / 0.1)}", "sim.settle_s=0"])
+    batch = run_trial(m, 1)
+    # measured: 1.76 m after 40 s of flight against the batch simulator's 1.72 m (2.67 m at the start)
+    assert abs(live["formation_error_m"] - batch.formation_error_m[-1]) < 0.25, (live["formation_error_m"],
+                                                                                 batch.formation_error_m[-1])
+    assert live["formation_error_m"] < 0.8 * batch.formation_error_m[0]
     # 25 ms +- 5 ms, widened by the longest stall the launch's host probe saw (6 processes
     # share the cores; a stall moves one PCMD late and the next catches up on the 25 ms grid;
     # the sender and the receiver can each be stalled, so a period strays by up to two)

@@ -57,7 +57,7 @@ def test_the_targets_cover_every_message_type_and_loader():
         assert what in names
     seen = set()
 
-    @settings(max_examples=60, derandomize=True, database=None, deadline=None)
+    @settings(max_examples=300, derandomize=True, database=None, deadline=None)
     @given(fz.wire_messages)
     def collect(m):
         seen.add(m.TYPE)
