@@ -512,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "later (repeatable); a simulated vehicle flies on meanwhile")
     la.add_argument("--in-process-plant", action="store_true",
                     help="--driver kinematic|dynamic|rotorpy: fly each plant inside its daemon (it dies with it) instead "
-                         "of in a vehicle process of its own (`agentd emulate plant`, the default)")
+                         "of outside it, all the plants in one vehicle process (`agentd emulate plants`, the default)")
     la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)

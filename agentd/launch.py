@@ -388,8 +388,8 @@ class LaunchOptions:
     emulate: bool = False  #: start one vehicle emulator per agent for the driver to fly
     emulate_plant: str = "simple"  #: "simple": each emulator's own plant; "dynamic": the 12-state quadrotor (sim.dynamic)
     kills: tuple[tuple[str, float, float], ...] = ()  #: (agent, flight time s, down s): SIGKILL its daemon, restart it later
-    vehicle_timeout_s: float | None = None  #: separate vehicle processes: their own setpoint timeout (s); None: the drivers' default
-    in_process_plant: bool = False  #: kinematic/dynamic/rotorpy: the plant flies inside its daemon, not in a vehicle process
+    vehicle_timeout_s: float | None = None  #: vehicles outside the daemons: their own setpoint timeout (s); None: the drivers' default
+    in_process_plant: bool = False  #: kinematic/dynamic/rotorpy: the plant flies inside its daemon, not in the vehicle process
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -456,6 +456,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     problems: list[str] = []
     watch = None
     session = None
+    host: _Proc | None = None  # the process of the simulated vehicles (`agentd emulate plants`)
     t_start = time.time()
     summary: dict = {"mission": mission.name, "fleet": mission.fleet, "agents": len(ids), "driver": opt.driver,
                      "T_s": mission.mpc.controller.T, "zenoh": opt.zenoh, "workdir": str(work)}
@@ -502,14 +503,14 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             watch.fault_end_ticks = max(watch.fault_end_ticks, int(math.ceil(last / T - 1e-9)))
 
         # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle; the
-        # simulated plants fly in vehicle processes of their own unless in_process_plant
+        # simulated plants fly outside the daemons, all in one vehicle process, unless in_process_plant
         tables: dict[str, dict] = {}
         bus_eps = tool_eps if opt.zenoh == "router" else [watch_listen]
         vehicles = opt.driver in PLANT_DRIVERS and not opt.in_process_plant and not opt.emulate
         if opt.emulate:
             tables = _start_emulators(opt, mission, work, env, procs, bus_eps)
         elif vehicles:
-            tables = {a: {opt.driver: {"vehicle_link": f"udp/127.0.0.1:{free_udp_port()}"}} for a in ids}
+            tables = {a: {opt.driver: {"vehicle_link": f"udp/127.0.0.1:{port}"}} for a, port in zip(ids, free_udp_ports(len(ids)))}
 
         # ---- daemons (their machine files first: a vehicle process flies what its daemon's file says)
         to_start: list[tuple[str, list[str]]] = []
@@ -540,7 +541,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 argv += ["--set", ov]
             to_start.append((a, argv))
         if vehicles:
-            _start_plant_vehicles(opt, mission, work, env, procs, bus_eps)
+            host = _start_plant_vehicles(opt, mission, work, env, procs, bus_eps)
         for a, argv in to_start:
             p = _Proc(a, argv, work / f"{a}.log")
             p.start(env)
@@ -559,7 +560,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             time.sleep(0.05)
         time.sleep(max(0.3, 3 * mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
         watch.mark_start()
-        for p in daemons.values():
+        for p in [*daemons.values(), *([host] if host is not None else [])]:
             p.mark_cpu()
         _send(session, mission.fleet, "start")
         t_fly = time.time()
@@ -629,7 +630,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         status = EXIT_FAILED
         problems.append(str(e))
     finally:
-        for p in daemons.values():
+        for p in [*daemons.values(), *([host] if host is not None else [])]:
             p.sample_usage()
         in_flight = watch.snapshot() if watch is not None else {}
         if watch is not None:
@@ -669,21 +670,12 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             status = EXIT_FAILED
             problems.append(f"{a} exited with status {p.returncode}:\n{p.tail(80 if p.returncode == -9 else 15)}")
     summary["per_agent"] = per_agent
-    emus = {}
-    for p in procs:
-        if p.name.startswith("emulator "):
-            try:
-                last = json.loads(p.log_path.read_text().strip().splitlines()[-1])
-                counters = last.get("counters", {})
-                emus[p.name.split(" ", 1)[1]] = {
-                    "setpoints": counters.get("setpoints", counters.get("pcmd")),
-                    "failsafes": last.get("failsafes"), "max_setpoint_gap_s": last.get("max_setpoint_gap_s"),
-                    "pcmd_period_ms": last.get("pcmd_period_ms"),
-                }
-            except (OSError, ValueError, KeyError, IndexError, AttributeError):
-                problems.append(f"{p.name}: no summary in its log")
+    emus = _emulator_figures(procs, problems)
     if emus:
         summary["emulators"] = emus
+    if host is not None and host.cpu_s is not None and summary.get("flight_s"):
+        # every simulated vehicle in one process: its share of a core while the fleet flew
+        summary["vehicle_host_cpu_percent"] = round(100.0 * host.cpu_s / summary["flight_s"], 1)
     summary.update(_fleet_figures(per_agent, summary.get("flight_s")))
     if summary.get("violation_ticks"):
         status = EXIT_FAILED
@@ -713,14 +705,31 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
 
 #: driver -> the emulator it flies (`agentd emulate KIND`)
 EMULATED = {"mavlink": "px4", "mavsdk": "px4", "bebop": "bebop"}
-#: the simulated plants' drivers: by default each plant flies in a vehicle process (`agentd emulate plant`)
+#: the simulated plants' drivers: by default the plants fly outside the daemons, all in one vehicle
+#: process (`agentd emulate plants`), each at its own UDP port
 PLANT_DRIVERS = ("kinematic", "dynamic", "rotorpy")
+
+
+VEHICLE_HOST = "vehicle host"  #: the name of the `agentd emulate plants` process in problems and logs
 
 
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago (all bound at once:
+    one at a time, the system may hand out a port twice)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
@@ -767,37 +776,62 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
 
 
 def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
-                          bus_eps: list[str]) -> None:
-    """One `agentd emulate plant` per agent, flying the plant its daemon's machine file
-    (``work/<id>.toml``, with ``opt.machine_set``) describes: the driver's plant, start and
-    settings, at its ``vehicle_link``. The command timeout is ``opt.vehicle_timeout_s`` when
-    set, else the driver's ``command_timeout_s``. Each publishes its ground truth through
-    ``bus_eps``. Returns once every vehicle is up."""
+                          bus_eps: list[str]) -> _Proc:
+    """One `agentd emulate plants` for all the agents (``work/vehicles.json``): each
+    vehicle flies the plant its daemon's machine file (``work/<id>.toml``, with
+    ``opt.machine_set``) describes: the driver's plant, start and settings, at its own
+    ``vehicle_link`` port. The command timeout is ``opt.vehicle_timeout_s`` when set, else
+    the driver's ``command_timeout_s``. The ground truth of every vehicle goes out through
+    ``bus_eps``. Returns the host's process once every vehicle is up."""
     from agentd.machine import load_machine
 
-    ready = []
+    spec = []
     for a in mission.ids:
         cfg = load_machine(work / f"{a}.toml", overrides=opt.machine_set, mission_overrides=opt.mission_overrides)
         st = cfg.driver_settings[opt.driver]
         start = st.start_m if st.start_m is not None else cfg.mission.agents[cfg.mission.index(a)].start_m
-        port = st.vehicle_link.rpartition(":")[2]
         timeout_s = opt.vehicle_timeout_s if opt.vehicle_timeout_s is not None else st.command_timeout_s
-        flag = work / f"{a}.vehicle.ready"
-        argv = _agentd("emulate", "plant", "--plant", opt.driver, "--port", port,
-                       "--start=" + ",".join(repr(float(c)) for c in start), "--command-timeout", repr(float(timeout_s)),
-                       "--fleet", mission.fleet, "--id", a, "--connect", bus_eps[0], "--ready-file", str(flag))
+        v = {"id": a, "plant": opt.driver, "port": int(st.vehicle_link.rpartition(":")[2]),
+             "start_enu_m": [float(c) for c in start], "command_timeout_s": float(timeout_s)}
         if opt.driver == "kinematic":
-            argv += ["--tau", repr(float(st.tau_s))]
+            v["tau_s"] = float(st.tau_s)
         elif opt.driver == "dynamic":
-            argv += ["--vehicle", st.vehicle, "--rate", repr(float(st.rate_hz))]
+            v.update(vehicle=st.vehicle, rate_hz=float(st.rate_hz))
         else:
-            argv += ["--rate", repr(float(st.rate_hz))]
-        p = _Proc(f"emulator {a}", argv, work / f"{a}.vehicle.log")
-        p.start(env)
-        procs.append(p)
-        ready.append((flag, p))
-    for flag, p in ready:
-        _wait_file(flag, [p], 30.0, p.name)
+            v["rate_hz"] = float(st.rate_hz)
+        spec.append(v)
+    spec_path, flag = work / "vehicles.json", work / "vehicles.ready"
+    spec_path.write_text(json.dumps(spec, indent=1) + "\n")
+    argv = _agentd("emulate", "plants", "--spec", str(spec_path), "--fleet", mission.fleet, "--connect", bus_eps[0],
+                   "--ready-file", str(flag))
+    p = _Proc(VEHICLE_HOST, argv, work / "vehicles.log")
+    p.start(env)
+    procs.append(p)
+    _wait_file(flag, [p], 30.0, "the vehicle host")
+    return p
+
+
+def _emulator_figures(procs: list[_Proc], problems: list[str]) -> dict:
+    """Per agent, from the last line (the JSON summary) of each emulator's log: the
+    setpoints it received, its failsafes, the longest gap between setpoints (and a Bebop's
+    PCMD periods). The vehicle host's summary has a section per vehicle."""
+    emus = {}
+    for p in procs:
+        if not (p.name.startswith("emulator ") or p.name == VEHICLE_HOST):
+            continue
+        try:
+            last = json.loads(p.log_path.read_text().strip().splitlines()[-1])
+            sections = last["vehicles"].items() if p.name == VEHICLE_HOST else [(p.name.split(" ", 1)[1], last)]
+            for agent, sec in sections:
+                counters = sec.get("counters", {})
+                emus[agent] = {
+                    "setpoints": counters.get("setpoints", counters.get("pcmd")),
+                    "failsafes": sec.get("failsafes"), "max_setpoint_gap_s": sec.get("max_setpoint_gap_s"),
+                    "pcmd_period_ms": sec.get("pcmd_period_ms"),
+                }
+        except (OSError, ValueError, KeyError, IndexError, AttributeError):
+            problems.append(f"{p.name}: no summary in its log")
+    return emus
 
 
 def _phase(k: int, n: int, T_s: float, stagger: bool) -> float:

@@ -36,11 +36,12 @@ LANDED_HEIGHT_M = 0.02  #: a landing plant this close to the ground has landed
 
 class PlantDriver(Driver):
     """A simulated plant inside the daemon. Settings need ``start_m``,
-    ``command_timeout_s`` and may have ``state_file``."""
+    ``command_timeout_s`` and may have ``state_file``. ``log_name``: the logger of its
+    messages (default ``agentd.driver.<name>``; a process flying many names each one)."""
 
-    def __init__(self, settings: Any, start_m, *, clock=time.time):
+    def __init__(self, settings: Any, start_m, *, clock=time.time, log_name: str = ""):
         self.settings = settings
-        self._log = logging.getLogger(f"agentd.driver.{self.name}")
+        self._log = logging.getLogger(log_name or f"agentd.driver.{self.name}")
         self._clock = clock
         start = np.asarray(settings.start_m if settings.start_m is not None else start_m, float)
         self._plant = self._new_plant(start)
@@ -160,7 +161,7 @@ class PlantDriver(Driver):
     def _fly(self, dt: float, now: float) -> None:
         """Advance by dt with the command held until it expires, then zero (the watchdog)."""
         timeout = self.settings.command_timeout_s
-        if timeout > 0 and self._command_t is not None and np.any(self._command):
+        if timeout > 0 and self._command_t is not None and self._command.any():  # (3,) array; .any() is cheaper per step
             expires = self._command_t + timeout
             if now > expires:
                 held = max(0.0, expires - self._t)

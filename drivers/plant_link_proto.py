@@ -107,10 +107,15 @@ def encode_command(kind: str, seq: int, sid: int, t_s: float, velocity_world_m_s
 def encode_state(seq: int, t_s: float, position_m, velocity_m_s, yaw_rad: float, *, landed: bool, landing: bool,
                  ack: int, vid: int, plant: str, command_timeout_s: float, timeouts: int) -> bytes:
     m = {"v": PROTOCOL_VERSION, "type": "state", "seq": int(seq), "t": float(t_s),
-         "p": [float(c) for c in position_m], "vel": [float(c) for c in velocity_m_s], "yaw": float(yaw_rad),
+         "p": _floats(position_m), "vel": _floats(velocity_m_s), "yaw": float(yaw_rad),
          "landed": bool(landed), "landing": bool(landing), "ack": int(ack), "vid": int(vid), "plant": str(plant),
          "cto": float(command_timeout_s), "timeouts": int(timeouts)}
     return msgpack.packb(m, use_bin_type=True)
+
+
+def _floats(v) -> list[float]:
+    """A sequence of numbers as Python floats (an array's tolist: the same values, fewer calls)."""
+    return v.astype(float, copy=False).tolist() if isinstance(v, np.ndarray) else [float(c) for c in v]
 
 
 # --------------------------------------------------------------------------- decoding

@@ -1,8 +1,10 @@
-"""The `agentd emulate px4|bebop|plant` commands: one PX4-like vehicle (:mod:`sim.px4`),
-one Parrot Bebop 2 (:mod:`sim.bebop`) or one simulated plant in a process of its own
-(:mod:`sim.plant_vehicle`, for the kinematic/dynamic/rotorpy drivers' ``vehicle_link``)
-until SIGTERM / SIGINT or ``--duration``. With ``--fleet F --id ID --connect EP`` each
-publishes its ground truth on ``dmpc/F/truth/ID`` (:mod:`sim.truth`, ``--truth-rate``).
+"""The `agentd emulate px4|bebop|plant|plants` commands: one PX4-like vehicle (:mod:`sim.px4`),
+one Parrot Bebop 2 (:mod:`sim.bebop`), one simulated plant in a process of its own
+(:mod:`sim.plant_vehicle`, for the kinematic/dynamic/rotorpy drivers' ``vehicle_link``), or
+many of those plants in one process (``plants --spec FILE.json``, what `agentd launch`
+starts), until SIGTERM / SIGINT or ``--duration``. With ``--fleet F --id ID --connect EP``
+each publishes its ground truth on ``dmpc/F/truth/ID`` (:mod:`sim.truth`, ``--truth-rate``;
+``plants``: every vehicle under its own id).
 
 :func:`add_parsers` registers it on the sub-parsers of :func:`agentd.cli.build_parser`.
 Bad flag values raise :class:`agentd.errors.UsageError` (one line on stderr, exit 2).
@@ -233,13 +235,10 @@ _PLANT_FLAGS = {"plant": "--plant", "host": "--host", "port": "--port", "start_e
 
 def cmd_emulate_plant(args: argparse.Namespace) -> int:
     start = parse_floats("--start", args.start, 3)
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise UsageError("--duration must be a number of seconds > 0")
-    if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
-        raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
+    _check_run_flags(args)
     _check_bus_flags(args, "publish the ground truth over Zenoh")
     from agentd.cli import setup_logging  # the daemons' line format: the watchdog's braking, a driver taking over
-    from sim.plant_vehicle import EmulatorError, PlantVehicle, PlantVehicleSettings
+    from sim.plant_vehicle import EmulatorError, PlantHost, PlantVehicleSettings
 
     setup_logging("info", f"vehicle {args.id}" if args.id else "vehicle")
 
@@ -248,40 +247,138 @@ def cmd_emulate_plant(args: argparse.Namespace) -> int:
                                         tau_s=args.tau, vehicle=args.vehicle, rate_hz=args.rate or 0.0,
                                         command_timeout_s=args.command_timeout, state_rate_hz=args.state_rate,
                                         truth_rate_hz=args.truth_rate)
-        vehicle = PlantVehicle(settings)
+        host = PlantHost({"": settings})  # the host of one: the same code as `emulate plants`
     except EmulatorError as e:  # name the flag, not the settings field
         field, _, why = str(e).partition(": ")
         raise UsageError(f"{_PLANT_FLAGS[field]}: {why}" if field in _PLANT_FLAGS else str(e)) from None
-    try:
-        vehicle.start()
-    except EmulatorError as e:  # the port in use, --host no address of this machine
-        raise UsageError(str(e)) from None
-    stream = sink = truth = session = None
-    halt = threading.Event()
-    signals = StopSignals(halt).__enter__()
-    t0 = time.monotonic()
-    try:
-        with vehicle:
-            session = _open_bus(args, "agentd emulate plant")
-            stream, sink = _truth_stream(session, args, vehicle.truth_sample)
-            if args.ready_file:
-                _write_ready_file(args.ready_file, {"pid": os.getpid(), "port": vehicle.port, "host": settings.host,
-                                                    "endpoint": vehicle.endpoint, "plant": settings.plant,
-                                                    "truth": sink.key if sink else None, "listening": True})
-            _wait(halt, args.duration, t0)
-            snap = vehicle.snapshot()
-    finally:
-        signals.__exit__()
-        truth = _close_truth(stream, sink)
-        if session is not None:
-            session.close()
-    summary = {"emulator": "plant", "plant": settings.plant, "endpoint": vehicle.endpoint,
-               "duration_s": round(time.monotonic() - t0, 3), "phase": snap["phase"],
-               "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "failsafes": snap["failsafes"],
-               "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"],
-               "bad_datagrams": snap["bad"], "truth": truth}
+
+    def ready(truth_keys: dict) -> dict:
+        return {"pid": os.getpid(), "port": host.port(""), "host": settings.host, "endpoint": host.endpoint(""),
+                "plant": settings.plant, "truth": truth_keys.get(""), "listening": True}
+
+    snap, truth, duration_s = _serve_plants(host, args, {"": args.id}, "agentd emulate plant", ready)
+    summary = {"emulator": "plant", **_vehicle_summary(host, "", snap["vehicles"][""], truth.get("")),
+               "duration_s": duration_s}
     print(json.dumps(summary), flush=True)
     return 0
+
+
+def cmd_emulate_plants(args: argparse.Namespace) -> int:
+    _check_run_flags(args)
+    if (args.fleet is None) != (args.connect is None):
+        raise UsageError("--fleet and --connect go together (publish the ground truth over Zenoh)")
+    from agentd.mission import is_valid_name
+
+    if args.fleet is not None and not is_valid_name(args.fleet):
+        raise UsageError(f"--fleet {args.fleet!r}: 1 to 64 characters of [A-Za-z0-9_.-], not starting with '-' or '.'")
+    if not (math.isfinite(args.truth_rate) and 1 <= args.truth_rate <= 1000):
+        raise UsageError(f"--truth-rate {args.truth_rate:g}: must be 1 to 1000 Hz")
+    from agentd.cli import setup_logging
+    from sim.plant_vehicle import EmulatorError, PlantHost, load_spec
+
+    setup_logging("info", "vehicles")
+    try:
+        host = PlantHost(load_spec(args.spec))
+    except EmulatorError as e:  # the spec's file, vehicle and field are in the text
+        raise UsageError(str(e)) from None
+    nice = None if args.no_cpu_share else _claim_cpu_share(len(host.vehicles))  # before the threads: they inherit it
+
+    def ready(truth_keys: dict) -> dict:
+        return {"pid": os.getpid(), "listening": True, "nice": nice,
+                "vehicles": {vid: {"endpoint": host.endpoint(vid), "port": host.port(vid), "truth": truth_keys.get(vid)}
+                             for vid in host.vehicles}}
+
+    snap, truth, duration_s = _serve_plants(host, args, {vid: vid for vid in host.vehicles}, "agentd emulate plants", ready)
+    summary = {"emulator": "plants", "duration_s": duration_s, "nice": nice, "steps": snap["steps"],
+               "step_lag_max_ms": snap["step_lag_max_ms"], "step_work_max_ms": snap["step_work_max_ms"],
+               "vehicles": {vid: _vehicle_summary(host, vid, snap["vehicles"][vid], truth.get(vid)) for vid in host.vehicles}}
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def _claim_cpu_share(n: int) -> int | None:
+    """Weigh this process like ``n`` vehicle processes in the kernel's scheduler: nice
+    -log1.25(n) (each nice step is a factor 1.25 of CPU weight), on its autogroup (a
+    process started in a session of its own competes as one group with each other session,
+    such as each daemon of a launch) and on its threads. Under CPU overload the N vehicles
+    then get the share N processes of their own had, instead of one process's. Returns the
+    nice value set, or None where the system does not allow it (then one warning line)."""
+    import logging
+
+    nice = -min(19, round(math.log(n) / math.log(1.25))) if n > 1 else 0
+    if nice == 0:
+        return 0
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)  # this thread's, inherited by the threads started after it
+        try:
+            with open("/proc/self/autogroup", "w") as f:  # Linux with CONFIG_SCHED_AUTOGROUP
+                f.write(str(nice))
+        except FileNotFoundError:
+            pass
+    except (OSError, AttributeError) as e:
+        logging.getLogger("sim.cli_emulate").warning(
+            "cannot weigh the %d vehicles as %d processes (nice %d: %s): under CPU overload they share one process's "
+            "time", n, n, nice, getattr(e, "strerror", None) or e)
+        return None
+    return nice
+
+
+def _check_run_flags(args: argparse.Namespace) -> None:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError("--duration must be a number of seconds > 0")
+    if args.ready_file and not os.path.isdir(os.path.dirname(os.path.abspath(args.ready_file))):
+        raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
+
+
+def _serve_plants(host, args: argparse.Namespace, agent_ids: dict[str, str], what: str, ready) -> tuple[dict, dict, float]:
+    """Start ``host`` (a :class:`sim.plant_vehicle.PlantHost`) and serve until SIGTERM /
+    SIGINT or --duration; with --connect, the ground truth of every vehicle (host id ->
+    ``agent_ids``) on dmpc/FLEET/truth/ID, one session and one thread for all. Writes
+    --ready-file with ``ready({host id: truth key})``. Returns (the host's last snapshot,
+    {host id: truth counters}, seconds served)."""
+    from sim.plant_vehicle import EmulatorError
+
+    try:
+        host.start()
+    except EmulatorError as e:  # a port in use, a host that is no address of this machine: the vehicle named
+        raise UsageError(str(e)) from None
+    stream = session = None
+    sinks: dict = {}
+    halt = threading.Event()
+    signals = StopSignals(halt).__enter__()  # in the main thread only (signals can be caught there only)
+    t0 = time.monotonic()
+    try:
+        with host:
+            session = _open_bus(args, what)
+            if session is not None:
+                from sim.truth import TruthStream, ZenohTruth
+
+                sinks = {vid: ZenohTruth(session, args.fleet, agent_ids[vid]) for vid in host.vehicles}
+                # between the step thread's rounds: the two threads take turns rather than contend
+                stream = TruthStream.many([(host.vehicles[vid].truth_sample, sink) for vid, sink in sinks.items()],
+                                          args.truth_rate, origin_s=host.step_origin_s + host.step_period_s / 2).start()
+            if args.ready_file:
+                _write_ready_file(args.ready_file, ready({vid: sink.key for vid, sink in sinks.items()}))
+            _wait(halt, args.duration, t0)
+            snap = host.snapshot()
+    finally:
+        signals.__exit__()
+        if stream is not None:
+            stream.close()
+        for sink in sinks.values():
+            sink.close()
+        if session is not None:
+            session.close()
+    truth = {} if stream is None else {vid: {"key": sink.key, "published": stream.published_by[k], "errors": stream.errors_by[k]}
+                                       for k, (vid, sink) in enumerate(sinks.items())}
+    return snap, truth, round(time.monotonic() - t0, 3)
+
+
+def _vehicle_summary(host, vid: str, snap: dict, truth: dict | None) -> dict:
+    return {"plant": host.vehicles[vid].settings.plant, "endpoint": host.endpoint(vid), "phase": snap["phase"],
+            "position_enu_m": [round(c, 4) for c in snap["position_enu_m"]], "failsafes": snap["failsafes"],
+            "max_setpoint_gap_s": round(snap["max_setpoint_gap_s"], 4), "counters": snap["counters"],
+            "bad_datagrams": snap["bad"], "truth": truth}
 
 
 def _periods_ms(arrivals_s: list[float]) -> dict | None:
@@ -296,8 +393,8 @@ def _periods_ms(arrivals_s: list[float]) -> dict | None:
 
 
 def add_parsers(sub) -> dict:
-    """Register `emulate px4`, `emulate bebop` and `emulate plant` on ``sub`` (the
-    sub-parsers of `agentd`); returns the three parsers by name."""
+    """Register `emulate px4`, `emulate bebop`, `emulate plant` and `emulate plants` on
+    ``sub`` (the sub-parsers of `agentd`); returns the four parsers by name."""
     e = sub.add_parser("emulate", help="run a vehicle emulator for a driver to fly (px4, bebop, plant)")
     kinds = e.add_subparsers(dest="emulator", required=True, metavar="KIND")
     p = kinds.add_parser("px4", help="a PX4-like vehicle speaking MAVLink 2 over UDP to an offboard companion")
@@ -369,7 +466,21 @@ def add_parsers(sub) -> dict:
     v.add_argument("--ready-file", default=None, help="write this file (JSON) once the vehicle is up")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     v.set_defaults(func=cmd_emulate_plant)
-    return {"px4": p, "bebop": b, "plant": v}
+
+    h = kinds.add_parser("plants", help="many simulated plants in one process (what `agentd launch` starts): one step "
+                                        "thread, one receive thread, one truth publisher; each its own UDP port")
+    h.add_argument("--spec", required=True, metavar="FILE.json",
+                   help="a JSON list of vehicles: {id, port, start_enu_m, and optionally plant, host, tau_s, vehicle, "
+                        "rate_hz, command_timeout_s, state_rate_hz} (the fields of `emulate plant`)")
+    h.add_argument("--fleet", default=None, help="publish each vehicle's ground truth on dmpc/FLEET/truth/ID (with --connect)")
+    h.add_argument("--connect", default=None, metavar="ENDPOINT", help="Zenoh endpoint to publish through, e.g. tcp/127.0.0.1:7447")
+    h.add_argument("--truth-rate", type=float, default=100.0, metavar="HZ", help="ground-truth rate of every vehicle (default 100)")
+    h.add_argument("--ready-file", default=None, help="write this file (JSON: every vehicle's endpoint) once all are up")
+    h.add_argument("--no-cpu-share", action="store_true",
+                   help="keep this process's scheduling weight (default: nice -log1.25(N), weighed like N vehicle processes)")
+    h.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
+    h.set_defaults(func=cmd_emulate_plants)
+    return {"px4": p, "bebop": b, "plant": v, "plants": h}
 
 
 def _add_truth_flags(p) -> None:

@@ -1,7 +1,9 @@
-"""Simulated vehicles in processes of their own (`agentd emulate plant`, sim/plant_vehicle.py)
-and the driver that speaks to them (drivers/plant_link.py): real processes, real UDP on
-127.0.0.1, real Zenoh (the ground truth on dmpc/<fleet>/truth/<id>), free ports. Every
-wait is bounded and every process started is stopped in a ``finally``."""
+"""Simulated vehicles outside their daemons (`agentd emulate plant`: one per process;
+`agentd emulate plants`: many in one process, what `agentd launch` starts; both
+sim/plant_vehicle.py) and the driver that speaks to them (drivers/plant_link.py): real
+processes, real UDP on 127.0.0.1, real Zenoh (the ground truth on
+dmpc/<fleet>/truth/<id>), free ports. Every wait is bounded and every process started is
+stopped in a ``finally``."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import json
 import math
 import socket
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -126,6 +129,21 @@ def start_vehicle(procs: list, tmp: Path, name: str, *flags: str, port: int | No
     wait_for(lambda: ready.exists() or not p.alive(), 20, f"vehicle {name} up")
     assert p.alive(), p.text()
     return p, port
+
+
+def start_host(procs: list, tmp: Path, vehicles: list[dict], truth: Truth | None = None) -> tuple[Proc, dict]:
+    """`agentd emulate plants` serving ``vehicles`` (spec entries); returns once its ready
+    file is written, with that file's contents."""
+    spec, ready = tmp / "vehicles.json", tmp / "host.ready"
+    spec.write_text(json.dumps(vehicles))
+    argv = agentd_argv("emulate", "plants", "--spec", str(spec), "--ready-file", str(ready))
+    if truth is not None:
+        argv += ["--fleet", FLEET, "--connect", truth.endpoint]
+    p = Proc("vehicles", argv, tmp / "vehicles.log")
+    procs.append(p)
+    wait_for(lambda: ready.exists() or not p.alive(), 20, "the vehicle host up")
+    assert p.alive(), p.text()
+    return p, json.loads(ready.read_text())
 
 
 def stop_summary(p: Proc) -> dict:
@@ -381,6 +399,129 @@ def test_a_sigkilled_daemon_leaves_its_vehicle_flying_on_its_last_command(tmp_pa
     assert s["failsafes"] == 1 and s["phase"] == "flying"
 
 
+# --------------------------------------------------------------------------- many vehicles in one process
+
+#: a driver in a process of its own, flying one vehicle at argv[2] m/s east on a 0.02 s clock until it is killed
+DRIVER_SCRIPT = """
+import sys, time
+from drivers.plant_link import PlantLink
+link = PlantLink("kinematic", sys.argv[1], connect_timeout_s=5.0)
+link.start()
+print("flying", flush=True)
+deadline = time.monotonic() + 60.0
+while time.monotonic() < deadline:
+    link.send_velocity([float(sys.argv[2]), 0.0, 0.0])
+    time.sleep(0.02)
+"""
+
+
+def test_a_host_of_three_vehicles_flies_each_on_its_own_commands(tmp_path, procs, truth):
+    """One `agentd emulate plants` process, three vehicles, each at its own UDP port with
+    its own driver: each flies its own commands, the truth of every one comes at >= 90 Hz,
+    and when one driver's process is SIGKILLed its vehicle flies on at the last command
+    for its own timeout (0.5 s) and brakes, while the other two fly on, unaffected."""
+    names = ("h1", "h2", "h3")
+    host, ready = start_host(procs, tmp_path, [{"id": n, "port": 0, "start_enu_m": [2.0 * k, 0.0, 1.0],
+                                                "command_timeout_s": 0.5} for k, n in enumerate(names)], truth)
+    eps = {n: ready["vehicles"][n]["endpoint"] for n in names}
+    assert len(set(eps.values())) == 3 and all(ready["vehicles"][n]["truth"] == f"dmpc/{FLEET}/truth/{n}" for n in names)
+    # h2's driver: a process of its own, SIGKILLed below; h1 and h3: this test's, at their own velocities
+    drv = Proc("driver h2", [sys.executable, "-c", DRIVER_SCRIPT, eps["h2"], "0.4"], tmp_path / "driver-h2.log")
+    procs.append(drv)
+    own = {"h1": [0.0, 0.3, 0.0], "h3": [-0.2, 0.0, 0.1]}
+    links = {n: PlantLink("kinematic", eps[n], connect_timeout_s=5.0) for n in own}
+    stop = threading.Event()
+
+    def fly() -> None:
+        while not stop.wait(0.02):
+            for n, link in links.items():
+                link.send_velocity(own[n])
+
+    flier = threading.Thread(target=fly, daemon=True)
+    try:
+        for link in links.values():
+            link.start()
+        flier.start()
+        wait_for(lambda: "flying" in drv.text() or not drv.alive(), 20, "h2's driver flying")
+        assert drv.alive(), drv.text()
+        time.sleep(0.8)
+        for n, link in links.items():
+            assert np.allclose(link.state().velocity_m_s, own[n]), (n, link.state())
+        assert np.allclose(truth.of("h2")[-1].velocity_m_s, [0.4, 0.0, 0.0])
+        t_kill = time.time()
+        drv.kill()
+        time.sleep(1.0)
+        for n, link in links.items():  # unaffected: still on their own commands
+            assert np.allclose(link.state().velocity_m_s, own[n]) and link.state().healthy, (n, link.state())
+        t_end = time.time()
+        s = stop_summary(host)  # while h1 and h3 are still commanded
+    finally:
+        stop.set()
+        if flier.is_alive():
+            flier.join(timeout=2.0)
+        for link in links.values():
+            link.close()
+    after = [m for m in truth.of("h2") if m.stamp_s > t_kill]
+    moving = [m.stamp_s - t_kill for m in after if np.linalg.norm(m.velocity_m_s) > 1e-6]
+    stopped = [m for m in after if np.linalg.norm(m.velocity_m_s) <= 1e-6]
+    assert moving and stopped, "h2: no truth after the kill"
+    assert 0.5 - 0.1 <= max(moving) <= 0.5 + 0.02, max(moving)  # its last command (<= 0.02 s before the kill) + 0.5 s
+    assert min(m.stamp_s for m in stopped) - t_kill > max(moving) and np.allclose(stopped[0].position_m, stopped[-1].position_m)
+    for n in names:
+        samples = truth.of(n)
+        assert rate_hz(samples, t_kill - 0.8, t_end) >= 90.0, (n, rate_hz(samples, t_kill - 0.8, t_end))
+        if n in own:  # flew straight on its own command all along
+            window = [m for m in samples if t_kill - 0.5 <= m.stamp_s <= t_end]
+            assert all(np.allclose(m.velocity_m_s, own[n]) for m in window), n
+    v = s["vehicles"]
+    assert s["emulator"] == "plants" and sorted(v) == sorted(names)
+    assert (v["h1"]["failsafes"], v["h2"]["failsafes"], v["h3"]["failsafes"]) == (0, 1, 0), v
+    assert all(v[n]["truth"]["errors"] == 0 and v[n]["counters"]["setpoints"] > 25 and v[n]["endpoint"] == eps[n] for n in names)
+    assert s["steps"] > 0 and s["nice"] in (-5, None)  # weighed like 3 processes where allowed
+    assert "agentd.driver.kinematic.h2: no velocity command for 0.50 s: braking" in host.text()
+    assert "kinematic.h1: no velocity" not in host.text() and "kinematic.h3: no velocity" not in host.text()
+
+
+def test_a_host_fails_at_once_in_one_line_naming_the_vehicle(tmp_path):
+    """A port in use, a malformed spec: exit 2 before anything flies, one line on stderr
+    naming the vehicle and the endpoint or the field; no other vehicle is left bound."""
+    from sim.plant_vehicle import InvalidVehicleSettings, vehicles_from_spec
+
+    ok = {"id": "a", "port": 0, "start_enu_m": [0, 0, 1]}
+    for spec, want in (({}, "non-empty JSON list"), ([], "non-empty JSON list"), ([ok, 3], "vehicle 2: must be an object"),
+                       ([{**ok, "tua_s": 0.1}], "vehicle 1 (a): unknown key 'tua_s'"),
+                       ([{"id": "a", "port": 0}], "vehicle 1 (a): start_enu_m: required"),
+                       ([ok, {**ok, "port": 5}], "vehicle 2 (a): id: 'a' twice"),
+                       ([{**ok, "id": "-x"}], "vehicle 1 (-x): id: must be"),
+                       ([{**ok, "port": 7000}, {**ok, "id": "b", "port": 7000}], "vehicle 2 (b): port: 7000 is also vehicle a's"),
+                       ([ok, {**ok, "id": "b", "plant": "warp"}], "vehicle 2 (b): plant: must be"),
+                       ([{**ok, "start_enu_m": [0, "x", 1]}], "vehicle 1 (a): start_enu_m: must be 3 finite numbers"),
+                       ([{**ok, "command_timeout_s": -1}], "vehicle 1 (a): command_timeout_s:")):
+        with pytest.raises(InvalidVehicleSettings) as e:
+            vehicles_from_spec(spec, "s.json")
+        assert str(e.value).startswith("s.json: ") and want in str(e.value) and "\n" not in str(e.value), (spec, e.value)
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        first = free_udp_port()
+        spec = tmp_path / "busy.json"
+        spec.write_text(json.dumps([{**ok, "port": first}, {**ok, "id": "b", "port": port}]))
+        t0 = time.monotonic()
+        r = subprocess.run(agentd_argv("emulate", "plants", "--spec", str(spec)), cwd=ROOT, capture_output=True,
+                           text=True, timeout=30)
+        assert r.returncode == 2 and time.monotonic() - t0 < 10
+        assert r.stderr.count("\n") == 1 and f"vehicle b: cannot bind udp/127.0.0.1:{port}" in r.stderr, r.stderr
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:  # the first vehicle's port was let go
+        again.bind(("127.0.0.1", first))
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"id": "a", "port": 0, "start_enu_m": [0, 0, 1],}]')
+    for flags, want in ((["--spec", str(bad)], f"{bad}: not JSON"), (["--spec", str(tmp_path / "none.json")], "cannot read"),
+                        (["--spec", str(spec), "--fleet", FLEET], "--fleet and --connect go together")):
+        r = subprocess.run(agentd_argv("emulate", "plants", *flags), cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and want in r.stderr, (flags, r.stderr)
+
+
 def test_px4_and_bebop_emulators_publish_their_ground_truth(tmp_path, procs, truth):
     """`agentd emulate px4|bebop --fleet F --id ID --connect EP`: ground truth at >= 100 Hz."""
     ready = {}
@@ -406,10 +547,10 @@ def test_px4_and_bebop_emulators_publish_their_ground_truth(tmp_path, procs, tru
 
 @pytest.mark.slow
 def test_launch_flies_separate_vehicles_and_a_killed_daemon_takes_its_vehicle_over_again(tmp_path):
-    """`agentd launch` (the default: one `agentd emulate plant` per agent): the machine files
-    point at the vehicles and keep no state file; a1's daemon is SIGKILLed on the way, its
-    vehicle brakes on its own timeout, the restarted daemon takes it over where it is
-    (a new driver session) and the fleet forms."""
+    """`agentd launch` (the default: one `agentd emulate plants` for all the agents): the
+    machine files point at the vehicles and keep no state file; a1's daemon is SIGKILLed on
+    the way, its vehicle brakes on its own timeout, the restarted daemon takes it over where
+    it is (a new driver session) and the fleet forms."""
     mission = tmp_path / "two.toml"
     mission.write_text(TWO_AGENTS.replace("start = [4.0, 0.0, 1.0]", "start = [3.0, 0.0, 1.0]"))
     work = tmp_path / "work"
@@ -422,6 +563,9 @@ def test_launch_flies_separate_vehicles_and_a_killed_daemon_takes_its_vehicle_ov
     text = (work / "a1.toml").read_text()
     assert 'vehicle_link = "udp/127.0.0.1:' in text and "state_file" not in text
     assert live["emulators"]["a1"]["failsafes"] == 1, live["emulators"]  # it braked while no daemon flew it
-    vehicle = json.loads((work / "a1.vehicle.log").read_text().strip().splitlines()[-1])
+    host = json.loads((work / "vehicles.log").read_text().strip().splitlines()[-1])
+    vehicle = host["vehicles"]["a1"]
     assert vehicle["counters"]["driver_changes"] == 1 and vehicle["truth"]["errors"] == 0
-    assert "takes the vehicle over" in (work / "a1.vehicle.log").read_text()
+    assert host["vehicles"]["a2"]["counters"]["driver_changes"] == 0
+    assert "vehicle a1: a new driver session" in (work / "vehicles.log").read_text()
+    assert live["vehicle_host_cpu_percent"] is not None
