@@ -240,7 +240,8 @@ class FleetWatch:
             cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
         self.min_distance_m = min(self.min_distance_m, dmin)
         self.min_clearance_m = min(self.min_clearance_m, cmin)
-        in_flight = self.start_tick is not None and t >= self.start_tick and (self.end_tick is None or t <= self.end_tick)
+        flying = self.start_tick is not None and t >= self.start_tick  # ticks after the start command
+        in_flight = flying and (self.end_tick is None or t <= self.end_tick)  # and not yet told to stop
         if self._room is not None and in_flight:
             lo, hi = self._room
             self.max_excursion_m = max(self.max_excursion_m, float(np.maximum(np.maximum(lo - pos, pos - hi), 0).max()))
@@ -249,7 +250,6 @@ class FleetWatch:
         z = pos - off
         err = float(np.linalg.norm(z[:, None] - z[None], axis=-1).max()) if len(st) > 1 else 0.0
         self.formation_error_m = err
-        flying = self.start_tick is not None and t >= self.start_tick
         if flying and self.reached_tick is None and err <= self.tol and t - self.start_tick >= self.fault_end_ticks:
             self.reached_tick = t - self.start_tick
             self.reached_s = time.time()
