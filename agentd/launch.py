@@ -95,6 +95,10 @@ class FleetWatch:
         # per agent, its newest motion-capture poses: (tick, position (3,) m world ENU)
         self._poses: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=64) for a in self.ids}
         self.pose_ticks = 0  #: agent-ticks placed by a motion-capture pose instead of a state
+        #: agent-ticks closed without that agent's state of the tick (placed at an older state
+        #: or pose: its state came later than LAG ticks, or never), and the oldest such placement
+        self.stale_agent_ticks = 0
+        self.max_stale_ticks = 0
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.lost_events: list[tuple[str, float]] = []
@@ -187,10 +191,12 @@ class FleetWatch:
         motion-capture pose than its last state (the newest up to tick t), else its last state."""
         last = self._last[agent]
         if last.tick < t:
-            best = None
+            best, best_tick = None, last.tick
             for k, pos in self._poses[agent]:
                 if last.tick < k <= t:
-                    best = pos
+                    best, best_tick = pos, k
+            self.stale_agent_ticks += 1
+            self.max_stale_ticks = max(self.max_stale_ticks, t - best_tick)
             if best is not None:
                 self.pose_ticks += 1
                 return best
@@ -278,6 +284,8 @@ class FleetWatch:
                 "lost_events": [a for a, _ in self.lost_events],
                 "watch_drops": self.drops.snapshot()["total"],
                 "pose_ticks": self.pose_ticks,
+                "stale_agent_ticks": self.stale_agent_ticks,
+                "max_stale_ticks": self.max_stale_ticks,
             }
 
 

@@ -281,15 +281,20 @@ def cmd_emulate_plants(args: argparse.Namespace) -> int:
         host = PlantHost(load_spec(args.spec))
     except EmulatorError as e:  # the spec's file, vehicle and field are in the text
         raise UsageError(str(e)) from None
-    nice = None if args.no_cpu_share else _claim_cpu_share(len(host.vehicles))  # before the threads: they inherit it
+    claimed: dict = {"nice": None}
+
+    def claim() -> None:  # once every port is bound (a bad spec fails first), before the threads: they inherit it
+        if not args.no_cpu_share:
+            claimed["nice"] = _claim_cpu_share(len(host.vehicles))
 
     def ready(truth_keys: dict) -> dict:
-        return {"pid": os.getpid(), "listening": True, "nice": nice,
+        return {"pid": os.getpid(), "listening": True, "nice": claimed["nice"],
                 "vehicles": {vid: {"endpoint": host.endpoint(vid), "port": host.port(vid), "truth": truth_keys.get(vid)}
                              for vid in host.vehicles}}
 
-    snap, truth, duration_s = _serve_plants(host, args, {vid: vid for vid in host.vehicles}, "agentd emulate plants", ready)
-    summary = {"emulator": "plants", "duration_s": duration_s, "nice": nice, "steps": snap["steps"],
+    snap, truth, duration_s = _serve_plants(host, args, {vid: vid for vid in host.vehicles}, "agentd emulate plants", ready,
+                                            before_threads=claim)
+    summary = {"emulator": "plants", "duration_s": duration_s, "nice": claimed["nice"], "steps": snap["steps"],
                "step_lag_max_ms": snap["step_lag_max_ms"], "step_work_max_ms": snap["step_work_max_ms"],
                "vehicles": {vid: _vehicle_summary(host, vid, snap["vehicles"][vid], truth.get(vid)) for vid in host.vehicles}}
     print(json.dumps(summary), flush=True)
@@ -308,18 +313,19 @@ def _claim_cpu_share(n: int) -> int | None:
     nice = -min(19, round(math.log(n) / math.log(1.25))) if n > 1 else 0
     if nice == 0:
         return 0
+    log = logging.getLogger("sim.cli_emulate")
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)  # this thread's, inherited by the threads started after it
-        try:
-            with open("/proc/self/autogroup", "w") as f:  # Linux with CONFIG_SCHED_AUTOGROUP
-                f.write(str(nice))
-        except FileNotFoundError:
-            pass
     except (OSError, AttributeError) as e:
-        logging.getLogger("sim.cli_emulate").warning(
+        log.warning(
             "cannot weigh the %d vehicles as %d processes (nice %d: %s): under CPU overload they share one process's "
             "time", n, n, nice, getattr(e, "strerror", None) or e)
         return None
+    try:  # Linux with CONFIG_SCHED_AUTOGROUP; absent or refused in some containers, where the nice above still holds
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError as e:
+        log.debug("autogroup weight not set (%s): the process's nice %d holds within its group", e.strerror or e, nice)
     return nice
 
 
@@ -330,7 +336,8 @@ def _check_run_flags(args: argparse.Namespace) -> None:
         raise UsageError(f"--ready-file {args.ready_file}: its directory does not exist")
 
 
-def _serve_plants(host, args: argparse.Namespace, agent_ids: dict[str, str], what: str, ready) -> tuple[dict, dict, float]:
+def _serve_plants(host, args: argparse.Namespace, agent_ids: dict[str, str], what: str, ready,
+                  before_threads=None) -> tuple[dict, dict, float]:
     """Start ``host`` (a :class:`sim.plant_vehicle.PlantHost`) and serve until SIGTERM /
     SIGINT or --duration; with --connect, the ground truth of every vehicle (host id ->
     ``agent_ids``) on dmpc/FLEET/truth/ID, one session and one thread for all. Writes
@@ -339,7 +346,7 @@ def _serve_plants(host, args: argparse.Namespace, agent_ids: dict[str, str], wha
     from sim.plant_vehicle import EmulatorError
 
     try:
-        host.start()
+        host.start(before_threads)
     except EmulatorError as e:  # a port in use, a host that is no address of this machine: the vehicle named
         raise UsageError(str(e)) from None
     stream = session = None

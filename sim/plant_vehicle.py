@@ -390,9 +390,10 @@ class PlantHost:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def start(self) -> None:
+    def start(self, before_threads=None) -> None:
         """Bind every socket (EmulatorError naming the vehicle and the endpoint when one is
-        in use: none is left bound) and start the threads."""
+        in use: none is left bound), call ``before_threads()`` if given (what the threads
+        should inherit, such as a scheduling weight), and start the threads."""
         if self._started or self._closed:
             raise EmulatorError("PlantHost.start: already started (a host runs once)")
         self._started = True
@@ -407,6 +408,8 @@ class PlantHost:
         self._selector = sel = selectors.DefaultSelector()
         for vid, sock in self._socks.items():
             sel.register(sock, selectors.EVENT_READ, (self.vehicles[vid], sock))
+        if before_threads is not None:
+            before_threads()
         for v in self.vehicles.values():
             v.start()
         self.step_origin_s = time.monotonic()

@@ -5,6 +5,7 @@ process it started (see tests/fleetlib.py)."""
 from __future__ import annotations
 
 import json
+import math
 import re
 import subprocess
 import time
@@ -101,8 +102,14 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
     assert fleet["reached"] is True
     assert fleet["steps_below_D"] == 0
     assert fleet["reached_tick"] == live["formation_grid_tick"]
-    assert fleet["min_distance_m"] == pytest.approx(live["min_distance_m"], abs=2e-4)
-    assert abs(fleet["final_formation_error_m"] - live["formation_error_m"]) < 0.02
+    # The live watcher closes a tick LAG ticks after the newest; an agent whose state of it
+    # came later is placed at its older state. The recording holds every state, so the two
+    # agree exactly when no tick closed stale; otherwise each of a pair moved at most
+    # |u|max * T per stale tick, which bounds the difference of their distance.
+    u_max = float(np.max(np.abs(load_mission(POST).mpc.controller.u_max)))
+    slack = 2 * u_max * load_mission(POST).mpc.controller.T * live["max_stale_ticks"] * math.sqrt(2)
+    assert fleet["min_distance_m"] == pytest.approx(live["min_distance_m"], abs=2e-4 + slack), live["stale_agent_ticks"]
+    assert abs(fleet["final_formation_error_m"] - live["formation_error_m"]) < 0.02 + 2 * slack
     assert fleet["deadline_misses"] == live["deadline_misses"]
     assert sorted(p.name for p in report.glob("*.png"))
 
