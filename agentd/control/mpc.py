@@ -100,6 +100,27 @@ class AgentController:
         self._u_min = np.tile(np.asarray(c.u_min, float), c.Hu)
         self._u_max = np.tile(np.asarray(c.u_max, float), c.Hu)
         self._prev_plan = np.zeros((c.Hu, 3))
+        self._relaxed_m = 0.0
+        # deadlock watch (planes): the best error and its tick, the plane binding at step 1
+        self._best_err, self._best_k = math.inf, 0
+        self._escape_until: int | None = None
+        self._escape_goal = np.zeros(3)
+        self._binding: np.ndarray | None = None  # (2,) its normal, pointing at us
+        self.escapes = 0  #: sub-goals taken to leave a deadlock
+        # what this agent last published (tick, position, plan): its neighbours' view of it,
+        # from which the separating planes are drawn (None: no plan out, or not last tick)
+        self._pub: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._last_cmd = np.zeros(3)
+        av = settings.avoidance
+        D = av.D + av.margin
+        # Between two ticks two agents close by at most 2 v T; endpoints that keep D + 2b
+        # apart keep D along the straight segments when (D + 2b)^2 - (v T)^2 >= D^2 (chord).
+        v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
+        self._chord_pair = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
+        self._chord_post = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
+                            for ob in settings.obstacles]
+        th = math.radians(av.right_hand_deg)
+        self._rh_cos, self._rh_sin = math.cos(th), math.sin(th)
         self._build_pattern()
 
     # ------------------------------------------------------------------ layout
@@ -114,9 +135,13 @@ class AgentController:
             self._av_steps = np.unique(np.round(np.geomspace(1, Hp, n)).astype(int) - 1)
         else:
             self._av_steps = np.arange(Hp)
-        self._av_per = len(self._av_steps) if av.hard_form == "per_step" else 1
+        self._av_per = 1 if av.hard_form == "average" else len(self._av_steps)
         self._n_av = self._n_targets * self._av_per if av.hard else 0
         self._n_cn = self.max_neighbors if cn.hard else 0
+        # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds)
+        c = s.controller
+        self._rate = math.isfinite(c.a_max)
+        self._n_rate = 3 * (Hu - 1) if self._rate else 0
         # workspace rows: (step t, axis a, side +-1) for finite bounds
         ws_rows = []
         if ws.bounded:
@@ -152,7 +177,7 @@ class AgentController:
         self._P_pattern = P
 
         # ---- A
-        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn
+        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn + self._n_rate
         A = Pattern(m, n)
         r = 0
         self._A_box = A.add(np.arange(nU), np.arange(nU))
@@ -177,6 +202,11 @@ class AgentController:
         cn_c = np.concatenate([np.r_[np.arange(nU), self._col_cn + k] for k in range(self._n_cn)]) if self._n_cn else np.zeros(0, np.int64)
         self._A_cn = A.add(cn_r, cn_c)
         r += self._n_cn
+        self._row_rate = r
+        rate_r = np.repeat(r + np.arange(self._n_rate), 2)
+        rate_c = np.array([[3 * sidx + a - 3, 3 * sidx + a] for sidx in range(1, Hu) for a in range(3)]).ravel() if self._n_rate else np.zeros(0, np.int64)
+        self._A_rate = A.add(rate_r, rate_c)
+        r += self._n_rate
         self._A_pattern = A
         self.m = m
 
@@ -189,12 +219,19 @@ class AgentController:
         for (t, _a, side), sc in zip(ws_rows, self._ws_scale):
             ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
         Av[self._A_ws] = ws_vals
+        Av[self._A_rate] = np.tile([-1.0, 1.0], self._n_rate)
         self._A_vals = Av
         self._P_vals = np.zeros(P.nnz)
         self._P_vals[self._P_slack] = SLACK_QUADRATIC
         self._l = np.full(m, -np.inf)
         self._u = np.full(m, np.inf)
         self._l[:nU], self._u[:nU] = self._u_min, self._u_max
+        if av.planes:  # every plan ends at rest: the shifted plan then stays safe one step longer
+            self._l[nU - 3 : nU] = self._u[nU - 3 : nU] = 0.0
+        if self._rate:
+            step = c.a_max * c.T
+            self._l[self._row_rate : self._row_rate + self._n_rate] = -step
+            self._u[self._row_rate : self._row_rate + self._n_rate] = step
         self._l[nU : nU + n_slack] = 0.0
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
@@ -205,6 +242,8 @@ class AgentController:
     def reset(self) -> None:
         """Forget the previous plan (after a fallback, a restart or a formation change)."""
         self._prev_plan = np.zeros((self.Hu, 3))
+        self._pub = None
+        self._best_err, self._escape_until = math.inf, None
 
     def qp_matrices(self) -> dict[str, np.ndarray]:
         """The last QP as dense arrays, for inspection and tests.
@@ -233,6 +272,7 @@ class AgentController:
     def step(self, k: int, position_m: Sequence[float], neighbors: Sequence[NeighborInfo]) -> ControlResult:
         """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k)."""
         t0 = time.perf_counter()
+        self._relaxed_m = 0.0
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
@@ -262,6 +302,10 @@ class AgentController:
             else:
                 cvec = np.repeat((z - q_now)[None, :], Hp, axis=0)
                 alpha = 0.0 if (distributed and not cons) else 1.0
+        if self._escape_until is not None and k < self._escape_until:
+            # deadlock: steer for the sub-goal on the right of the plane that holds us back
+            cvec = np.repeat((x - self._escape_goal)[None, :], Hp, axis=0)
+            alpha = 1.0
         beta = c.adaptive_beta.beta(err) if c.adaptive_beta.enabled else c.beta
         w = beta * self.window  # (Hp,)
         MtW = M.T * w[None, :]  # (Hu, Hp)
@@ -312,7 +356,9 @@ class AgentController:
                             g = np.zeros((Hu, 3))
                             g[:, _XY] = pen.Mta[j]
                             quad_terms.append((float(pen.rank_one[j]), g))
-                if av.hard:
+                if av.planes:
+                    self._fill_plane_rows(k, x, nbrs, futures, avoid_idx, x[None, :] + M @ shifted)
+                elif av.hard:
                     # Rows only for targets that can come within D during the horizon: beyond
                     # reach (both at full speed, towards each other) a row can never bind.
                     reach = Ds + self._reach_m + np.where(np.asarray(slot) < self.max_neighbors, self._reach_m, 0.0)
@@ -378,9 +424,62 @@ class AgentController:
         update_P = self._store_P_vals(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
+        if self._rate:  # u(k) within a_max T of the last command (widened if the plan could not stop in time)
+            step = np.maximum(c.a_max * c.T, np.abs(self._last_cmd) / (Hu - 1) + 1e-9) if s.avoidance.planes else c.a_max * c.T
+            self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)
+            self._u[:3] = np.minimum(self._u_max[:3], self._last_cmd + step)
+            if s.avoidance.planes:
+                r0 = self._row_rate
+                self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1) if np.ndim(step) else -step
+                self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1) if np.ndim(step) else step
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
-        return self._finish(sol, x, t0, beta, err, len(nbrs), dropped)
+        if s.avoidance.planes and s.avoidance.deadlock_s > 0:
+            self._watch_deadlock(k, x, err, sol)
+        return self._finish(sol, k, x, shifted, t0, beta, err, len(nbrs), dropped)
+
+    def _watch_deadlock(self, k: int, x: np.ndarray, err: float, sol) -> None:
+        """Progress: the error fell by 5 % (or 1 cm) below its best. None for deadlock_s
+        while a plane binds the plan's first step: take the sub-goal D + 2 buffer to the
+        right of that plane (we pass the agent or post that holds us on its left) for
+        deadlock_s. Private to this agent: the planes, and so safety, are untouched."""
+        av = self.settings.avoidance
+        window = max(1, int(round(av.deadlock_s / self.T)))
+        escaping = self._escape_until is not None and k < self._escape_until
+        if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= av.D:
+            self._best_err, self._best_k = err, k
+            self._escape_until = None  # progress: back to the formation
+            return
+        if sol.x is None or not (escaping or k - self._best_k >= window):
+            return
+        binding = self._binding_normal(sol.x)
+        if binding is None:
+            return  # escaping: keep the sub-goal taken last; else nothing holds us: no deadlock
+        # follow the plane that holds us, keeping it on our left, until the error falls
+        right = np.array([-binding[1], binding[0], 0.0])  # heading -n: its right is (-n_y, n_x)
+        self._escape_goal = x + (av.D + 2.0 * av.buffer_m) * right
+        if not escaping:
+            self._escape_until = k + 3 * window
+            self.escapes += 1
+
+    def _binding_normal(self, xsol: np.ndarray) -> np.ndarray | None:
+        """The normal (2,) of the plane row at the first predicted steps that the solution
+        holds tightest (within 2 cm), or None when no plane binds."""
+        if not self._n_av:
+            return None
+        Hu, Hp = self.Hu, self.Hp
+        vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)
+        lo = self._l[self._row_av : self._row_av + self._n_av].reshape(self._n_targets, Hp)
+        U = xsol[: self.nU].reshape(Hu, 3)[:, _XY].ravel()
+        steps = slice(0, min(3, Hp))
+        g = vals[:, steps, : 2 * Hu]
+        res = np.where(np.isfinite(lo[:, steps]), g @ U - lo[:, steps], np.inf)
+        j, t = np.unravel_index(int(np.argmin(res)), res.shape)
+        if not res[j, t] < 0.02 / max(float(np.linalg.norm(self.M[t])), 1e-9):  # rows are scaled by 1/|M_t|
+            return None
+        gv = g[j, t].reshape(Hu, 2)
+        n = gv[0] if np.linalg.norm(gv[0]) > 0 else gv.sum(axis=0)
+        return n / max(float(np.linalg.norm(n)), 1e-12)
 
     # ------------------------------------------------------------------ rows
     def _fill_avoidance_rows(self, a, Mta, h2, Ds, own, Ot, U0, slot) -> None:
@@ -429,6 +528,94 @@ class AgentController:
         r0 = self._row_av
         self._l[r0 : r0 + self._n_av] = lo
         self._u[r0 : r0 + self._n_av] = np.inf
+
+    def _fill_plane_rows(self, k: int, x: np.ndarray, nbrs: list[_Neighbor], futures: list[np.ndarray],
+                         avoid_idx: list[int], own_shifted: np.ndarray) -> None:
+        """Separating half-planes at every predicted step (docs/safety.md), written in place.
+
+        Pair (i, j) at step t: the plane through the midpoint m_t of the two agents'
+        previous plans P_i(t), P_j(t) as both published them, normal n_t along P_i - P_j
+        turned counter-clockwise by the right-hand angle where the pair has room for it.
+        Each agent keeps its own side with half-width w = D/2 + buffer + chord:
+            n_t'(x + M_t U) >= n_t' m_t + w_t.
+        The two agents draw the same plane from the same published data, so when both
+        hold their rows the pair keeps 2 w >= D apart. A post: the plane tangent to the
+        circle of radius R + D + buffer + chord around it, at the point nearest P_i(t).
+        w_t is lowered to what the agent's own shifted plan already keeps (recorded in
+        self._relaxed_m): the shifted plan is always feasible, so is the QP, and a pair
+        that starts too close (or a vehicle that lags its plan) is never pushed closer.
+        """
+        av, Hp, Hu, M = self.settings.avoidance, self.Hp, self.Hu, self.M
+        D = av.D + av.margin
+        reach = self._reach_m
+        pub = self._pub
+        mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k - pub[0] == 1 else None
+        still = np.repeat(x[None, _XY], Hp, axis=0)
+        normals, offsets, halfw, slots, anchors = [], [], [], [], []
+        for slot, i in enumerate(avoid_idx):
+            nb = nbrs[i]
+            Pj = futures[i][1:, _XY]
+            # with the neighbour's plan and ours: the planes between the plans; otherwise
+            # between where we both are (a buffered Voronoi cell, held over the horizon)
+            Pi = mine if (mine is not None and nb.plan_u_m_s is not None) else still
+            w = 0.5 * D + av.buffer_m + self._chord_pair + nb.clearance_m
+            d = Pi - Pj
+            dist = np.linalg.norm(d, axis=1)
+            if float(dist.min()) > 2.0 * w + 4.0 * reach:
+                continue  # no plan of either can bring them within 2 w during this horizon
+            n = np.where(dist[:, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, None],
+                         np.array([1.0, 0.0]) if self.id > nb.id else np.array([-1.0, 0.0]))
+            normals.append(self._right_hand(n, dist, 2.0 * w))
+            offsets.append(0.5 * (Pi + Pj))
+            halfw.append(np.full(Hp, w))
+            slots.append(slot)
+        for o_i, ob in enumerate(self.obstacles):
+            c = np.asarray(ob.center_xy_m, float)
+            Pi = mine if mine is not None else still
+            w = ob.radius_m + D + av.buffer_m + self._chord_post[o_i]
+            d = Pi - c[None, :]
+            dist = np.linalg.norm(d, axis=1)
+            if float(dist.min()) > w + 2.0 * reach:
+                continue
+            n = np.where(dist[:, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, None], np.array([1.0, 0.0]))
+            normals.append(self._right_hand(n, dist, w))
+            offsets.append(np.repeat(c[None, :], Hp, axis=0))
+            halfw.append(np.full(Hp, w))
+            slots.append(self.max_neighbors + o_i)
+        vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)  # a view: written in place
+        vals[:, :, : 2 * Hu] = 0.0
+        vals[:, :, 2 * Hu] = 1.0
+        lo_all = np.full((self._n_targets, Hp), -np.inf)
+        self._relaxed_m = 0.0
+        if slots:
+            N = np.stack(normals)  # (J, Hp, 2)
+            O = np.stack(offsets)  # (J, Hp, 2)
+            W = np.stack(halfw)  # (J, Hp)
+            kept = (N * (own_shifted[None, :, _XY] - O)).sum(axis=2)  # what the shifted plan keeps
+            W_eff = np.minimum(W, kept)
+            self._relaxed_m = float((W - W_eff).max())
+            G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
+            lo = (N * (O - x[None, None, _XY])).sum(axis=2) + W_eff  # (J, Hp)
+            G = G.reshape(len(slots), Hp, 2 * Hu)
+            norms = np.linalg.norm(G, axis=2)
+            inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
+            idx = np.asarray(slots, dtype=np.int64)
+            vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
+            lo_all[idx] = lo * inv
+        r0 = self._row_av
+        self._l[r0 : r0 + self._n_av] = lo_all.ravel()
+        self._u[r0 : r0 + self._n_av] = np.inf
+
+    def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
+        """Normals (Hp, 2) turned counter-clockwise by the right-hand angle, or by less
+        where the pair is too close for it: the turned plane must still leave the shifted
+        plans their distance ``need`` (cos(angle) dist >= need). Both agents of a pair turn
+        their opposite normals alike, so they still draw one plane."""
+        if self._rh_sin == 0.0:
+            return n
+        cos = np.maximum(self._rh_cos, np.minimum(1.0, need / np.maximum(dist, 1e-9)))
+        sin = np.sqrt(np.maximum(0.0, 1.0 - cos * cos))
+        return np.stack([cos * n[:, 0] - sin * n[:, 1], sin * n[:, 0] + cos * n[:, 1]], axis=1)
 
     def _fill_connectivity_rows(self, Mta, h2, U0) -> None:
         """Linearised hard connectivity rows: (2/Hp) a'M U - s <= E^2 - h^2 + (2/Hp) a'M U0."""
@@ -511,24 +698,36 @@ class AgentController:
             raise InvalidState(f"neighbour {nb.id} clearance_m must be finite and >= 0; got {nb.clearance_m}")
         return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear)
 
-    def _finish(self, sol, x, t0, beta, err, n_nbrs, dropped) -> ControlResult:
+    def _finish(self, sol, k, x, shifted, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller
+        planes = self.settings.avoidance.planes
         ok = sol.x is not None
+        slack_max = 0.0
         if ok:
             U = sol.x[: self.nU].reshape(self.Hu, 3)
             U = np.minimum(np.maximum(U, self._u_min[:3]), self._u_max[:3])
             slack = sol.x[self.nU :]
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
-            self._prev_plan = U
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
+        if planes and (not ok or slack_max > 1e-3) and self._pub is not None:
+            # The planes' safe action: fly on the plan the neighbours were told (it ends at
+            # rest and they drew their planes against it), and tell them it again.
+            why = sol.status if not ok else f"safety rows needed a slack of {slack_max:.2g}"
+            U, status, reason = shifted.copy(), SolveStatus.FALLBACK, f"fallback (published plan): {why}"
+        elif ok:
+            pass
         else:
             U = np.zeros((self.Hu, 3))
             U = np.clip(U, np.asarray(c.u_min), np.asarray(c.u_max))
-            slack_max = 0.0
             status = SolveStatus.FALLBACK
-            self.reset()
             reason = f"fallback (brake): {sol.status}"
+        if status is SolveStatus.FALLBACK and not (planes and self._pub is not None):
+            self.reset()
+        else:
+            self._prev_plan = U
+            self._pub = (k, x.copy(), U)
+        self._last_cmd = U[0].copy()
         predicted = x[None, :] + self.M @ U
         return ControlResult(
             command_m_s=U[0].copy(),
@@ -544,6 +743,7 @@ class AgentController:
             consensus_error_m=err,
             neighbors_used=n_nbrs - dropped,
             neighbors_dropped=dropped,
+            relaxed_m=self._relaxed_m,
         )
 
 

@@ -10,7 +10,7 @@ the keys of the mission file's tables: ``[controller]``, ``[controller.adaptive_
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from .errors import InvalidSettings
@@ -19,7 +19,7 @@ Architecture = Literal["decentralized", "distributed"]
 Reference = Literal["local_consensus", "predefined_path"]
 NeighborPrediction = Literal["shifted_plan", "constant_input"]
 Mode = Literal["none", "hard", "soft", "both"]
-HardForm = Literal["average", "per_step"]
+HardForm = Literal["planes", "average", "per_step"]
 HardShape = Literal["squared", "tangent"]
 Linearization = Literal["zero", "shifted_plan"]
 AvoidWhom = Literal["heard", "neighbors"]
@@ -113,10 +113,13 @@ class ControllerSettings:
     architecture: Architecture = "distributed"
     reference: Reference = "local_consensus"
     neighbor_prediction: NeighborPrediction = "shifted_plan"
-    beta: float = 1.0  #: tracking weight (used when adaptive_beta is off)
-    gamma: float = 1.0  #: input weight (s^2/m^2 cost units)
+    beta: float = 0.0  #: tracking weight (used when adaptive_beta is off); 0 with gamma 0 = from convergence_time_s
+    gamma: float = 0.0  #: input weight (s^2/m^2 cost units); 0 with beta 0 = from convergence_time_s
+    #: with beta = gamma = 0: the time constant (s) of the unconstrained closed loop, u(k) = -e(k)/tau, whatever T, Hp, Hu
+    convergence_time_s: float = 0.5
     u_min: Vec3 = (-1.0, -1.0, -1.0)  #: lower input bound, world ENU (m/s)
     u_max: Vec3 = (1.0, 1.0, 1.0)  #: upper input bound, world ENU (m/s)
+    a_max: float = math.inf  #: largest change of the input per second on every axis (m/s^2); inf = none (a kinematic point)
     adaptive_beta: AdaptiveBeta = field(default_factory=AdaptiveBeta)
     solver: SolverSettings = field(default_factory=SolverSettings)
 
@@ -133,8 +136,13 @@ class ControllerSettings:
         _choice("controller.architecture", self.architecture, ("decentralized", "distributed"))
         _choice("controller.reference", self.reference, ("local_consensus", "predefined_path"))
         _choice("controller.neighbor_prediction", self.neighbor_prediction, ("shifted_plan", "constant_input"))
-        _positive("controller.beta", self.beta)
-        _positive("controller.gamma", self.gamma)
+        _positive("controller.beta", self.beta, allow_zero=True)
+        _positive("controller.gamma", self.gamma, allow_zero=True)
+        _positive("controller.convergence_time_s", self.convergence_time_s)
+        if not (self.a_max > 0 and not math.isnan(self.a_max)):
+            raise InvalidSettings("controller.a_max", f"must be > 0 m/s^2 (inf for none); got {self.a_max!r}")
+        if (self.beta == 0) != (self.gamma == 0):  # one given: the other keeps its old default, 1
+            object.__setattr__(self, "beta" if self.beta == 0 else "gamma", 1.0)
         _vec3("controller.u_min", self.u_min)
         _vec3("controller.u_max", self.u_max)
         for a in range(3):
@@ -146,9 +154,11 @@ class ControllerSettings:
 class AvoidanceSettings:
     """Collision avoidance among agents and with fixed cylinders, horizontal (x, y)."""
 
-    mode: Mode = "both"  #: none | hard (linearised constraint) | soft (penalty) | both
+    mode: Mode = "hard"  #: none | hard (constraint rows) | soft (penalty) | both
     D: float = 0.5  #: safety distance (m) between agent centres; to an obstacle's surface
-    hard_form: HardForm = "per_step"  #: one row per target and step, or one averaged over Hp (thesis)
+    #: planes: separating half-planes at every step, safe by construction (docs/safety.md);
+    #: per_step: the thesis's linearised rows at hard_steps steps; average: one averaged over Hp (thesis)
+    hard_form: HardForm = "planes"
     hard_steps: int = 3  #: per_step only: rows at this many horizon steps (geometric spacing); 0 = all Hp
     hard_shape: HardShape = "squared"  #: thesis's linearised squared distance, or tangent half-space
     linearization: Linearization = "shifted_plan"  #: linearise at the shifted previous plan, or U = 0 (thesis)
@@ -159,11 +169,18 @@ class AvoidanceSettings:
     gain_cap: float = 1e4  #: cap on the soft gain k_rho
     avoid: AvoidWhom = "heard"  #: avoid every agent heard on the bus, or graph neighbours only
     margin: float = 0.0  #: extra distance (m) added to D inside the controller only
+    #: planes: bound (m) on each agent's position error as the others see it (estimate vs truth, perception noise)
+    buffer_m: float = 0.05
+    #: planes: turn every separating plane this many degrees counter-clockwise where the pair has room (pass on the right)
+    right_hand_deg: float = 20.0
+    #: planes: an agent whose error has not fallen by 5 % (or 1 cm) for this long while a plane holds it back
+    #: steers for a sub-goal on the right of that plane for as long again (s; 0 = never)
+    deadlock_s: float = 1.0
 
     def __post_init__(self) -> None:
         _choice("avoidance.mode", self.mode, ("none", "hard", "soft", "both"))
         _positive("avoidance.D", self.D)
-        _choice("avoidance.hard_form", self.hard_form, ("average", "per_step"))
+        _choice("avoidance.hard_form", self.hard_form, ("planes", "average", "per_step"))
         if not isinstance(self.hard_steps, int) or isinstance(self.hard_steps, bool) or self.hard_steps < 0:
             raise InvalidSettings("avoidance.hard_steps", f"must be an integer >= 0; got {self.hard_steps!r}")
         _choice("avoidance.hard_shape", self.hard_shape, ("squared", "tangent"))
@@ -175,6 +192,15 @@ class AvoidanceSettings:
         _positive("avoidance.gain_cap", self.gain_cap)
         _choice("avoidance.avoid", self.avoid, ("heard", "neighbors"))
         _positive("avoidance.margin", self.margin, allow_zero=True)
+        _positive("avoidance.buffer_m", self.buffer_m, allow_zero=True)
+        _positive("avoidance.deadlock_s", self.deadlock_s, allow_zero=True)
+        if not (math.isfinite(self.right_hand_deg) and 0.0 <= self.right_hand_deg < 90.0):
+            raise InvalidSettings("avoidance.right_hand_deg", f"must be in [0, 90) degrees; got {self.right_hand_deg!r}")
+
+    @property
+    def planes(self) -> bool:
+        """Separating half-planes (the rows every predicted step must satisfy) are in the problem."""
+        return self.hard and self.hard_form == "planes"
 
     @property
     def hard(self) -> bool:
@@ -259,5 +285,13 @@ class MpcSettings:
     obstacles: tuple[Obstacle, ...] = ()
 
     def __post_init__(self) -> None:
+        c = self.controller
+        if self.avoidance.planes and c.Hu < 2:
+            raise InvalidSettings("controller.Hu", "must be >= 2 with avoidance.hard_form = planes (its plans end at rest)")
+        if c.beta == 0 and c.gamma == 0:
+            from .tuning import weights_for_time_constant
+
+            beta = weights_for_time_constant(c.T, c.Hp, c.Hu, c.Hw, c.convergence_time_s, at_rest=self.avoidance.planes)
+            object.__setattr__(self, "controller", replace(c, beta=beta, gamma=1.0))
         if self.connectivity.mode != "none" and not self.avoidance.D < self.connectivity.E:
             raise InvalidSettings("connectivity.E", f"must be > avoidance.D ({self.avoidance.D}); got {self.connectivity.E}")

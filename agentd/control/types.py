@@ -58,6 +58,8 @@ class ControlResult:
     consensus_error_m: float  #: ||z_i - q_i(k)|| (or ||z_i - r_i(k)|| on a predefined path)
     neighbors_used: int  #: neighbours that entered the problem
     neighbors_dropped: int = 0  #: neighbours left out because all avoidance slots were taken
+    #: planes: how far (m) a separating row's half-width was lowered to what the shifted plan keeps (0 when all held in full)
+    relaxed_m: float = 0.0
 
     @property
     def fallback(self) -> bool:
