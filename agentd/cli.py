@@ -528,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
         t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",
                        help="mutual TLS: whose certificate to present, e.g. op or recorder (default: $AGENTD_TLS_ID)")
+    from sim.scenarios import add_parser as add_scenarios_parser  # numpy only when it runs
+
+    add_scenarios_parser(sub)
     return p
 
 
