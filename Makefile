@@ -4,12 +4,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench fleet-bench faults dynamic table plots clean
+.PHONY: demo test bench fleet-bench faults dynamic table generalization plots clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev,rotorpy]'
+	$(BIN)/pip install --quiet -e '.[dev,rotorpy,bench]'
 	touch $(STAMP)
 
 # 4 daemon processes fly formation-4-post on localhost through a Zenoh router, the bus is
@@ -49,6 +49,11 @@ fleet-bench: $(STAMP)
 table: $(STAMP)
 	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation ours --out docs/results
 	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation thesis --out docs/results
+
+# the generalization benchmark: the controller's defaults on generated missions (5 families,
+# N = 4..30, kinematic and dynamic plants) next to ORCA on the same geometries (sim/generalization.py)
+generalization: $(STAMP)
+	$(BIN)/python -m sim.generalization --jobs 2 --out out/generalization
 
 # the committed result plots under docs/
 plots: $(STAMP)
