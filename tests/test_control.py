@@ -286,7 +286,8 @@ def test_H_is_positive_semidefinite_in_every_option(arch, av, quad, cn, cquad):
 
 
 def test_a_slack_keeps_an_agent_inside_D_feasible_and_it_backs_off():
-    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(mode="hard", D=0.5))
+    """The thesis's linearised rows: a slack keeps the QP feasible inside D."""
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(mode="hard", D=0.5, hard_form="per_step"))
     ctl = AgentController(s, "a", np.zeros(3), 1)
     x = np.array([0.0, 0.0, 1.0])
     other = NeighborInfo("b", np.array([0.3, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
@@ -294,6 +295,25 @@ def test_a_slack_keeps_an_agent_inside_D_feasible_and_it_backs_off():
     assert res.status is SolveStatus.SOLVED, res.solver_status
     assert res.slack_active and res.slack_max > 0.01
     assert res.command_m_s[0] < -0.1  # it moves away from b (b is at +x)
+
+
+def test_planes_inside_D_need_no_slack_and_never_close_in():
+    """Separating planes, a pair already inside D (a bad start): the rows are lowered to
+    what standing still keeps, so the QP is feasible without a slack, the lowering is
+    reported, and no predicted step comes closer to b than now, whatever pulls it there."""
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(D=0.5))
+    assert s.avoidance.planes  # the default
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    x = np.array([0.0, 0.0, 1.0])
+    b = np.array([0.3, 0.0, 1.0])
+    other = NeighborInfo("b", b, np.array([0.5, 0.0, 0.0]), None, age_ticks=0)  # the consensus pulls a onto b
+    for k in range(5):
+        res = ctl.step(k, x, [other])
+        assert res.status is SolveStatus.SOLVED, res.solver_status
+        assert not res.slack_active and res.relaxed_m > 0.1
+        gap = np.linalg.norm(res.predicted_m[:, :2] - b[:2], axis=1)
+        assert gap.min() >= np.linalg.norm(x[:2] - b[:2]) - 2e-3, gap
+        x = x + 0.1 * res.command_m_s
 
 
 def test_a_failed_solve_brakes_and_is_reported_not_raised():
@@ -332,7 +352,9 @@ def test_one_problem_object_serves_every_tick_and_stale_rows_are_cleared():
     persistent problem gives the same answer as a freshly built one."""
     s = MpcSettings(
         controller=ControllerSettings(solver=SolverSettings(eps_abs=1e-7, eps_rel=1e-7)),
-        avoidance=AvoidanceSettings(mode="both", linearization="zero"),
+        # the thesis's rows: the planes carry the published plan from tick to tick, so a
+        # fresh controller would not be the same problem (tests/test_safety.py flies them)
+        avoidance=AvoidanceSettings(mode="both", linearization="zero", hard_form="per_step"),
         connectivity=ConnectivitySettings(mode="both", E=3.0),
         obstacles=(Obstacle((1.0, 1.0), 0.1),),
     )

@@ -32,22 +32,29 @@ from agentd.mission import FaultSettings, SimSettings, load_mission
 
 def test_avoidance_defaults():
     a = AvoidanceSettings()
-    assert a.mode == "both"  # hard rows and the soft field together; either alone lets agents collide (table 4.1)
+    assert a.mode == "hard"  # constraint rows only: the soft field is not needed to make progress (docs/safety.md)
+    assert a.hard_form == "planes"  # separating half-planes at every step, safe by construction (docs/safety.md)
+    assert a.planes
     assert a.D == 0.5  # the safety distance every result is judged against (m)
-    assert a.margin == 0.0  # nothing kept beyond D inside the controller: noise and delay eat into D itself
+    assert a.buffer_m == 0.05  # each agent's position error, as the others see it, that the planes absorb (m)
+    assert a.right_hand_deg == 20.0  # planes turned counter-clockwise where there is room: pairs pass on the right
+    assert a.deadlock_s == 1.0  # no progress for 1 s while a plane holds: follow that plane on the right
+    assert a.margin == 0.0  # nothing kept beyond D + the buffers inside the controller
     assert a.avoid == "heard"  # every agent heard on the bus is avoided, not only the graph neighbours
-    assert a.hard_form == "per_step"  # the thesis's averaged row lets distributed agents collide (table 4.1, thesis formulation)
-    assert a.hard_steps == 3  # hard rows at 3 horizon steps only (1, 4, 15 of 15), not at every one
+    # the thesis's rows, when hard_form = per_step | average:
+    assert a.hard_steps == 3  # per_step rows at 3 horizon steps only (1, 4, 15 of 15), not at every one
     assert a.hard_shape == "squared"  # the thesis's linearised squared distance (the tangent is more conservative)
     assert a.linearization == "shifted_plan"  # linearising at U = 0 fails against moving neighbours
-    assert a.k_d == 10.0  # the soft field's gain: how hard agents push each other away
-    assert a.swirl_deg == 0.0  # no turned repulsion: symmetric head-on swaps can deadlock
+    assert a.k_d == 10.0  # the soft field's gain (mode soft | both): how hard agents push each other away
+    assert a.swirl_deg == 0.0  # no turned repulsion
     assert a.gain_eps == 0.02 and a.gain_cap == 1e4  # the soft gain's clamp below D + 2 cm and its cap
 
 
 def test_input_bound_and_solver_defaults():
     c = ControllerSettings()
     assert c.u_min == (-1.0, -1.0, -1.0) and c.u_max == (1.0, 1.0, 1.0)  # m/s per axis: how far a silent vehicle gets per second
+    assert c.a_max == math.inf  # no input-rate bound: a kinematic point (set it for a real vehicle, m/s^2)
+    assert (c.beta, c.gamma) == (0.0, 0.0) and c.convergence_time_s == 0.5  # weights from a 0.5 s time constant, any T
     s = SolverSettings()
     assert s.time_limit_s == 0.0  # no wall-clock limit in the mission (the daemon adds solve_budget)
     assert s.max_iter == 4000  # OSQP iterations before a solve counts as cut short
@@ -186,7 +193,11 @@ def test_a_mission_with_only_the_required_keys_gets_these_defaults(required_only
     assert m.mpc.avoidance == AvoidanceSettings() and m.mpc.connectivity == ConnectivitySettings()
     assert m.mpc.controller.solver == SolverSettings() and m.mpc.workspace == Workspace() and m.mpc.obstacles == ()
     assert (m.mpc.controller.u_min, m.mpc.controller.u_max) == ((-1.0,) * 3, (1.0,) * 3)
-    assert (m.mpc.controller.beta, m.mpc.controller.gamma) == (1.0, 1.0)
+    # beta from the 0.5 s time constant at this T, Hp, Hu (agentd/control/tuning.py), gamma 1
+    from agentd.control.tuning import first_input_gain
+
+    c = m.mpc.controller
+    assert c.gamma == 1.0 and first_input_gain(c.T, c.Hp, c.Hu, c.Hw, c.beta, c.gamma, at_rest=True) == pytest.approx(2.0)
     assert m.sim == SimSettings() and not m.faults.any
     assert all(a.listens_to == tuple(b.id for b in m.agents if b.id != a.id) and a.controlled for a in m.agents)
 
@@ -199,8 +210,6 @@ def test_a_machine_file_with_only_the_required_keys_gets_these_policies(required
     assert cfg.daemon == DaemonSettings() and cfg.zenoh == ZenohSettings()
 
 
-@pytest.mark.xfail(strict=True, reason="the defaults do not fly the thesis's square swap: 0 of 4 trials form and every "
-                   "one comes below D (0.488 m); the next issue (13) makes defaults safe, then remove this mark")
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_defaults_fly_the_square_swap_safely(required_only, seed):
     from sim.batch import run_trial
@@ -210,3 +219,4 @@ def test_the_defaults_fly_the_square_swap_safely(required_only, seed):
     assert r.violation_steps() == 0 and r.min_pair_distance_m() >= m.mpc.avoidance.D, (
         f"closest pair {r.min_pair_distance_m():.3f} m < D = {m.mpc.avoidance.D} m on {r.violation_steps()} ticks")
     assert r.reached_step is not None, f"no formation in {r.steps} steps (error {r.formation_error_m[-1]:.3f} m)"
+    assert r.min_pair_distance_continuous_m() >= m.mpc.avoidance.D  # between the ticks too (the referee)

@@ -233,6 +233,8 @@ class AgentController:
             self._l[self._row_rate : self._row_rate + self._n_rate] = -step
             self._u[self._row_rate : self._row_rate + self._n_rate] = step
         self._l[nU : nU + n_slack] = 0.0
+        if av.planes:  # the shifted plan always satisfies the planes (see _fill_plane_rows): they need no slack
+            self._u[self._col_av : self._col_av + self._n_av] = 0.0
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
@@ -710,10 +712,11 @@ class AgentController:
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
-        if planes and (not ok or slack_max > 1e-3) and self._pub is not None:
+        plane_slack = float(sol.x[self._col_av : self._col_av + self._n_av].max()) if ok and self._n_av else 0.0
+        if planes and (not ok or plane_slack > 1e-3) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
-            why = sol.status if not ok else f"safety rows needed a slack of {slack_max:.2g}"
+            why = sol.status if not ok else f"separating planes needed a slack of {plane_slack:.2g}"
             U, status, reason = shifted.copy(), SolveStatus.FALLBACK, f"fallback (published plan): {why}"
         elif ok:
             pass
