@@ -32,7 +32,6 @@ import argparse
 import json
 import math
 import multiprocessing as mp
-import os
 import statistics
 import subprocess
 import sys
@@ -306,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         table = KINEMATIC_SEEDS if plant == "kinematic" else DYNAMIC_SEEDS
         return table.get(n, 1)
 
-    from agentd.control.settings import AvoidanceSettings, ControllerSettings
+    from agentd.control.settings import AvoidanceSettings
     from agentd.mission import load_mission, mission_to_dict
 
     work, paths = build_work(families, ns, seeds_for, plants, out)

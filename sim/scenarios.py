@@ -69,6 +69,10 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # numpy is imported where it is used: `agentd` builds its parser without it
+    import numpy as np
 
 __all__ = ["FAMILIES", "Scenario", "generate", "goals_of", "write_scenarios", "main", "add_parser",
            "parse_families", "parse_n_list"]
