@@ -9,6 +9,9 @@ in the README's "Mission files" section.
 Everything is checked before anything runs. Every problem is a :class:`MissionError`
 whose text names the file, the dotted key (``controller.Hu``, ``agents[2].listens_to``,
 ``obstacles[0].radius``) and what was expected; bad input never raises anything else.
+:func:`load_mission` also refuses a formation that cannot be flown safely (offsets closer
+than avoidance.D, a slot at a post or outside the workspace, a required edge longer than
+connectivity.E, starts in violation): see :func:`_check_formation`.
 
 The keys of ``[controller]`` (with ``[controller.adaptive_beta]`` and
 ``[controller.solver]``), ``[avoidance]``, ``[connectivity]`` and ``[sim]`` are read
@@ -840,6 +843,221 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str] | str, sou
     return out
 
 
+# --------------------------------------------------------------------------- formation check
+
+
+#: A distance within this of its limit counts as at the limit: offsets exactly D apart
+#: (written in decimal, so a rounding error away) are allowed.
+_LIMIT_TOL_M = 1e-9
+#: Problems of one kind named in full in the error; the rest are counted.
+_NAMED = 3
+
+
+def _num(x: float) -> str:
+    """A length for an error text: millimetres, trailing zeros dropped."""
+    s = f"{x:.3f}".rstrip("0").rstrip(".")
+    return "0" if s in ("", "-0") else s
+
+
+def _dist(x: float, limit: float) -> str:
+    """``x`` for a text that compares it with ``limit``: never rounded onto the limit."""
+    s = _num(x)
+    return f"{x:.9g}" if s == _num(limit) else s
+
+
+def _point(v: Sequence[float]) -> str:
+    return "(" + ", ".join(_num(c) for c in v) + ")"
+
+
+def _listing(first: str, rest: list[str], noun: str) -> str:
+    """``first; also r1, r2 and K more <noun>`` with at most :data:`_NAMED` named."""
+    shown, more = rest[: _NAMED - 1], len(rest) - (_NAMED - 1)
+    if not shown:
+        return first
+    tail = ", ".join(shown)
+    if more > 0:
+        tail += f" and {more} more {noun}"
+    return f"{first}; also {tail}"
+
+
+def _formation_centres(m: Mission) -> tuple[list[Vec3 | None], str]:
+    """Where each agent's formation slot is centred, and how to say it.
+
+    Predefined path: each agent's reference at the path's last step. Local consensus
+    with anchors: the anchors' z = start - offset (their mean, said to be expected, if
+    they disagree). Local consensus without: the mean of every z_i, an expectation (the
+    agents agree on some centre, not necessarily that one), and the text says so. ``None``
+    for an agent whose path diverges (the controllers refuse that mission when built)."""
+    z = [tuple(s - d for s, d in zip(a.start_m, a.offset_m)) for a in m.agents]
+    n = len(m.agents)
+    if m.mpc.controller.reference == "predefined_path":
+        import inspect
+
+        import numpy as np
+
+        from .control.consensus import ConsensusPath, euler_consensus_stable, laplacian
+
+        graph = m.listens_to_indices
+        if not euler_consensus_stable(m.mpc.controller.T, graph)[0]:
+            return [None] * n, ""
+        steps = inspect.signature(ConsensusPath).parameters["max_steps"].default  # the path holds its value there
+        step = np.eye(n) - m.mpc.controller.T * laplacian(graph)
+        with np.errstate(all="ignore"):  # huge starts overflow: then no slot is checked (inf/nan compare false)
+            final = np.linalg.matrix_power(step, steps) @ np.asarray(z, float)
+        return [tuple(float(c) for c in row) for row in final], \
+            "the final point of its predefined path (controller.reference = 'predefined_path')"
+    anchors = [i for i, a in enumerate(m.agents) if not a.controlled]
+    if anchors:
+        c = tuple(sum(z[i][k] for i in anchors) / len(anchors) for k in range(3))
+        names = ", ".join(m.agents[i].id for i in anchors)
+        agree = all(math.dist(z[i], c) <= _LIMIT_TOL_M for i in anchors)
+        if agree:
+            what = f"the formation centre fixed by anchor{'s' if len(anchors) > 1 else ''} {names} (start - offset)"
+        else:
+            what = f"the expected formation centre (mean of start - offset of anchors {names})"
+        return [c] * n, what
+    c = tuple(sum(zi[k] for zi in z) / n for k in range(3))
+    return [c] * n, "the expected formation centre (mean of start - offset)"
+
+
+def _post_clearance(xy: Sequence[float], m: Mission) -> list[tuple[int, float, float]]:
+    """The posts whose surface ``xy`` is closer to than avoidance.D: (index, distance to the axis, radius + D)."""
+    D = m.mpc.avoidance.D
+    out = []
+    for k, ob in enumerate(m.mpc.obstacles):
+        d = math.hypot(xy[0] - ob.center_xy_m[0], xy[1] - ob.center_xy_m[1])
+        if d < ob.radius_m + D - _LIMIT_TOL_M:
+            out.append((k, d, ob.radius_m + D))
+    return out
+
+
+def _post_text(m: Mission, k: int, d: float, limit: float) -> str:
+    ob = m.mpc.obstacles[k]
+    return (f"{_dist(d, limit)} m (x-y) from the axis of post obstacles[{k}] at (obstacles[{k}].center[0], obstacles[{k}].center[1]) "
+            f"= {_point(ob.center_xy_m)}, closer than obstacles[{k}].radius + avoidance.D = {_num(ob.radius_m)} + {_num(m.mpc.avoidance.D)} m")
+
+
+def _formation_problems(m: Mission) -> tuple[str, str] | None:
+    """The first kind of problem that makes the formation unsafe to fly: (key, message)."""
+    ag, D = m.agents, m.mpc.avoidance.D
+    n = len(ag)
+
+    # 1. offsets closer than D (x-y): the formation itself is a collision
+    close = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = math.hypot(ag[i].offset_m[0] - ag[j].offset_m[0], ag[i].offset_m[1] - ag[j].offset_m[1])
+            if d < D - _LIMIT_TOL_M:
+                close.append((i, j, d))
+    if close:
+        i, j, d = close[0]
+        first = f"agents {ag[i].id} and {ag[j].id}: formation offsets {_dist(d, D)} m apart (x-y), closer than avoidance.D = {_num(D)} m"
+        rest = [f"{ag[a].id} and {ag[b].id} ({_dist(e, D)} m)" for a, b, e in close[1:]]
+        return f"agents[{j}].offset", _listing(first, rest, "pairs")
+
+    # 2. a required edge longer than connectivity.E (3-D): an agent keeps E from those it listens to
+    cn = m.mpc.connectivity
+    if cn.mode != "none":
+        pos = {a.id: i for i, a in enumerate(ag)}
+        far, seen = [], set()
+        for i, a in enumerate(ag):
+            if not a.controlled:  # an anchor runs no controller: it keeps nobody
+                continue
+            for jid in a.listens_to:
+                j = pos[jid]
+                pair = (min(i, j), max(i, j))
+                d = math.dist(a.offset_m, ag[j].offset_m)
+                if pair not in seen and d > cn.E + _LIMIT_TOL_M:
+                    seen.add(pair)
+                    far.append((i, j, d))
+        if far:
+            i, j, d = far[0]
+            first = (f"agents {ag[i].id} and {ag[j].id}: formation offsets {_dist(d, cn.E)} m apart, farther than connectivity.E = "
+                     f"{_num(cn.E)} m, but {ag[i].id} listens to {ag[j].id} and connectivity (connectivity.mode = {cn.mode!r}) "
+                     "keeps them within E")
+            rest = [f"{ag[a].id} and {ag[b].id} ({_dist(e, cn.E)} m)" for a, b, e in far[1:]]
+            return f"agents[{i}].listens_to", _listing(first, rest, "edges")
+
+    # 3. where the formation will be: every controlled agent's slot clear of the posts and inside the workspace
+    centres, what = _formation_centres(m)
+    slots = [(i, tuple(c + d for c, d in zip(centres[i], a.offset_m)))
+             for i, a in enumerate(ag) if a.controlled and centres[i] is not None]
+    hits = [(i, s, k, d, lim) for i, s in slots for k, d, lim in _post_clearance(s, m)]
+    if hits:
+        i, s, k, d, lim = hits[0]
+        first = (f"agent {ag[i].id}: its formation slot {_point(s)} (= {what} {_point(centres[i])} + offset) is "
+                 + _post_text(m, k, d, lim))
+        rest = [f"{ag[a].id} (obstacles[{b}], {_dist(e, l)} m)" for a, _, b, e, l in hits[1:]]
+        return f"agents[{i}].offset", _listing(first, rest, "slots")
+    ws = m.mpc.workspace
+    out = []
+    for i, s in slots:
+        sides = []  # (where, how far)
+        for k, axis in enumerate("xyz"):
+            at = f"{axis} = {_num(s[k])} m"
+            if s[k] < ws.min_m[k] - _LIMIT_TOL_M:
+                sides.append((at, f"{_dist(ws.min_m[k] - s[k], 0)} m below workspace.min[{k}] = {_num(ws.min_m[k])} m"))
+            elif s[k] > ws.max_m[k] + _LIMIT_TOL_M:
+                sides.append((at, f"{_dist(s[k] - ws.max_m[k], 0)} m beyond workspace.max[{k}] = {_num(ws.max_m[k])} m"))
+        if sides:
+            out.append((i, s, sides))
+    if out:
+        i, s, sides = out[0]
+        first = (f"agent {ag[i].id}: its formation slot {_point(s)} (= {what} {_point(centres[i])} + offset) is outside the "
+                 f"workspace: {', '.join(f'{at} is {far}' for at, far in sides)}")
+        rest = [f"{ag[a].id} ({', '.join(at for at, _ in b)})" for a, _, b in out[1:]]
+        return f"agents[{i}].offset", _listing(first, rest, "slots")
+
+    # 4. the starts: the mission would begin in violation
+    close = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = math.hypot(ag[i].start_m[0] - ag[j].start_m[0], ag[i].start_m[1] - ag[j].start_m[1])
+            if d < D - _LIMIT_TOL_M:
+                close.append((i, j, d))
+    if close:
+        i, j, d = close[0]
+        first = (f"agents {ag[i].id} and {ag[j].id}: starts {_dist(d, D)} m apart (x-y), closer than avoidance.D = {_num(D)} m, "
+                 "so the mission would start in violation")
+        rest = [f"{ag[a].id} and {ag[b].id} ({_dist(e, D)} m)" for a, b, e in close[1:]]
+        return f"agents[{j}].start", _listing(first, rest, "pairs")
+    hits = [(i, k, d, lim) for i, a in enumerate(ag) for k, d, lim in _post_clearance(a.start_m, m)]
+    if hits:
+        i, k, d, lim = hits[0]
+        first = f"agent {ag[i].id}: its start {_point(ag[i].start_m)} is {_post_text(m, k, d, lim)}, so the mission would start in violation"
+        rest = [f"{ag[a].id} (obstacles[{b}], {_dist(e, l)} m)" for a, b, e, l in hits[1:]]
+        return f"agents[{i}].start", _listing(first, rest, "starts")
+    return None
+
+
+def _check_formation(m: Mission, overrides: Sequence[str] | str = ()) -> None:
+    """Refuse a mission whose formation cannot be flown safely, before anything runs.
+
+    Distances to other agents and to posts are horizontal (x-y), like the avoidance;
+    connectivity is 3-D. In this order, the first kind found is a :class:`MissionError`
+    naming the agents and the distance (up to three of that kind, then a count):
+
+    1. two formation offsets closer than ``avoidance.D``;
+    2. (connectivity on) an agent listens to one whose offset is farther than ``connectivity.E``;
+    3. a controlled agent's slot (formation centre + offset) within ``avoidance.D`` of a
+       post's surface, or outside the workspace. The centre is the predefined path's
+       final point, the anchors' start - offset, or, for local consensus without anchors,
+       the mean of start - offset: an expectation, and the text says so;
+    4. two starts closer than ``avoidance.D``, or a start within it of a post's surface.
+
+    Limits are inclusive: offsets exactly D apart are allowed.
+    """
+    found = _formation_problems(m)
+    if found is None:
+        return
+    key, message = found
+    for k, ov in _override_keys(overrides):
+        if key == k or key.startswith(k + ".") or k in message:
+            message += f" (set by override {ov!r})"
+            break
+    raise MissionError(m.source, key, message)
+
+
 # --------------------------------------------------------------------------- entry points
 
 
@@ -910,7 +1128,9 @@ def load_mission(path: str | os.PathLike[str], overrides: Sequence[str] = ()) ->
         raise MissionError(src, "", "TOML nested too deeply") from None
     except ValueError as e:  # tomllib lets int()'s limit through: an integer of more than 4300 digits
         raise MissionError(src, "", f"TOML value out of range: {str(e).split(';')[0]}") from None
-    return parse_mission(data, src, overrides)
+    mission = parse_mission(data, src, overrides)
+    _check_formation(mission, overrides)  # a formation that cannot be flown safely fails here, before anything runs
+    return mission
 
 
 def _jsonable(v: Any) -> Any:

@@ -430,11 +430,12 @@ def test_override_values_are_toml_or_bare_strings(tmp_path):
             "controller.gamma=1e-3",
             "controller.adaptive_beta.enabled=true",  # creates the table
             "connectivity.mode=soft",  # creates the table
+            "connectivity.E=3",  # the offsets are 2.83 m apart: the default 2.25 would refuse the formation
             "mission.description=a bare string with spaces",
             'mission.fleet="quoted"',
             "agents.0.controlled=false",
             "agents[1].start=[3, 3, 1]",
-            "obstacles.0.radius=0.25",
+            "obstacles.0.radius=0.2",  # 0.25 would put a1's start (0.707 m from the axis) within avoidance.D of the post
             "workspace.max=[inf, inf, 3.0]",
             "sim.seed=7",
         ],
@@ -444,7 +445,7 @@ def test_override_values_are_toml_or_bare_strings(tmp_path):
     assert m.mpc.connectivity.mode == "soft"
     assert m.description == "a bare string with spaces" and m.fleet == "quoted"
     assert not m.agents[0].controlled and m.agents[1].start_m == (3.0, 3.0, 1.0)
-    assert m.mpc.obstacles[0].radius_m == 0.25
+    assert m.mpc.obstacles[0].radius_m == 0.2
     assert m.mpc.workspace.max_m == (math.inf, math.inf, 3.0)
     assert m.sim.seed == 7
     assert load_mission(path, ["obstacles=[]"]).mpc.obstacles == ()
