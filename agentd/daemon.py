@@ -220,7 +220,7 @@ class Daemon:
             else:
                 if self.start_tick is None:
                     self.start_tick = tick
-                result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs)
+                result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs, vs.velocity_m_s)
                 self.driver.send_velocity(result.command_m_s)
                 self.stats.solve_s.append(result.tick_time_s)
                 if result.fallback:

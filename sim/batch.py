@@ -248,7 +248,7 @@ def run_trial(
                     last_cmd[i], last_cmd_k[i] = cmd[k, i], k
                     links.publish(i, _Message(x_i.copy(), None, k))
                     continue
-                res = ctl.step(k, x_i, nbrs)
+                res = ctl.step(k, x_i, nbrs, plants[i].velocity_m_s)
             cmd[k, i] = res.command_m_s
             last_cmd[i], last_cmd_k[i] = res.command_m_s, k
             fallbacks[k, i] = res.status is SolveStatus.FALLBACK

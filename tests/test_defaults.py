@@ -53,8 +53,9 @@ def test_avoidance_defaults():
 def test_input_bound_and_solver_defaults():
     c = ControllerSettings()
     assert c.u_min == (-1.0, -1.0, -1.0) and c.u_max == (1.0, 1.0, 1.0)  # m/s per axis: how far a silent vehicle gets per second
-    assert c.a_max == math.inf  # no input-rate bound: a kinematic point (set it for a real vehicle, m/s^2)
+    assert c.a_max == 0.0  # no input-rate bound: a kinematic point (set it for a real vehicle, m/s^2)
     assert (c.beta, c.gamma) == (0.0, 0.0) and c.convergence_time_s == 0.5  # weights from a 0.5 s time constant, any T
+    assert c.velocity_tau_s == 0.0  # the vehicle takes the commanded velocity at once (the thesis's model); planes keep a tube for the rest
     s = SolverSettings()
     assert s.time_limit_s == 0.0  # no wall-clock limit in the mission (the daemon adds solve_budget)
     assert s.max_iter == 4000  # OSQP iterations before a solve counts as cut short

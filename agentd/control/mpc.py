@@ -26,7 +26,7 @@ import numpy as np
 
 from .consensus import ConsensusPath
 from .errors import InvalidSettings, InvalidState
-from .prediction import hold_plan, input_to_position, rollout_plan
+from .prediction import hold_plan, lagged_prediction, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import OsqpQp, Pattern
 from .settings import MpcSettings
@@ -85,7 +85,21 @@ class AgentController:
             raise InvalidSettings("controller.reference", "predefined_path needs the mission's consensus path")
         self.path, self.agent_index = path, agent_index
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
-        self.M = input_to_position(c.T, c.Hp, c.Hu)  # (Hp, Hu)
+        # positions x(k+t) = x(k) + F_t v(k) + M_t U; with velocity_tau_s = 0, F = 0 (the thesis's model)
+        self.M, self._F, self._V, self._G = lagged_prediction(c.T, c.Hp, c.Hu, c.velocity_tau_s)
+        self._lag = c.velocity_tau_s > 0
+        self._a_lag = math.exp(-c.T / c.velocity_tau_s) if self._lag else 0.0
+        self._v_est = np.zeros(3)  # the model's velocity when the caller gives none
+        # How far the vehicle strays from the model under the commands it was given: the
+        # one-tick errors x(k) - x(k|k-1), summed over up to a horizon (the drift of a lagging
+        # vehicle adds up), largest such sum (m, x-y). Its planes keep that much more room (a
+        # tube around the model); zero for a vehicle that flies the model.
+        from collections import deque
+
+        self._one_tick: deque[np.ndarray] = deque(maxlen=c.Hp)
+        self._expect: tuple[int, np.ndarray] | None = None  # (tick, x(k+1|k))
+        self.tracking_error_m = 0.0
+        self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
         self.window = np.zeros(c.Hp)
         self.window[c.Hw - 1 :] = 1.0
@@ -140,8 +154,10 @@ class AgentController:
         self._n_cn = self.max_neighbors if cn.hard else 0
         # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds)
         c = s.controller
-        self._rate = math.isfinite(c.a_max)
+        self._rate = c.a_max > 0
         self._n_rate = 3 * (Hu - 1) if self._rate else 0
+        # planes with a lagging vehicle: at rest means its velocity is zero too, v(k+Hu-1) = 0
+        self._n_rest = 3 if (av.planes and self._lag and Hu >= 2) else 0
         # workspace rows: (step t, axis a, side +-1) for finite bounds
         ws_rows = []
         if ws.bounded:
@@ -177,7 +193,7 @@ class AgentController:
         self._P_pattern = P
 
         # ---- A
-        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn + self._n_rate
+        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn + self._n_rate + self._n_rest
         A = Pattern(m, n)
         r = 0
         self._A_box = A.add(np.arange(nU), np.arange(nU))
@@ -207,6 +223,11 @@ class AgentController:
         rate_c = np.array([[3 * sidx + a - 3, 3 * sidx + a] for sidx in range(1, Hu) for a in range(3)]).ravel() if self._n_rate else np.zeros(0, np.int64)
         self._A_rate = A.add(rate_r, rate_c)
         r += self._n_rate
+        self._row_rest = r
+        rest_r = np.repeat(r + np.arange(self._n_rest), Hu - 1)
+        rest_c = np.array([3 * sidx + a for a in range(self._n_rest) for sidx in range(Hu - 1)], np.int64)
+        self._A_rest = A.add(rest_r, rest_c)
+        r += self._n_rest
         self._A_pattern = A
         self.m = m
 
@@ -220,6 +241,7 @@ class AgentController:
             ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
         Av[self._A_ws] = ws_vals
         Av[self._A_rate] = np.tile([-1.0, 1.0], self._n_rate)
+        Av[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest)
         self._A_vals = Av
         self._P_vals = np.zeros(P.nnz)
         self._P_vals[self._P_slack] = SLACK_QUADRATIC
@@ -271,11 +293,29 @@ class AgentController:
     def set_offset(self, offset_m: Sequence[float]) -> None:
         self.offset_m = _finite_vec(offset_m, (3,), f"agent {self.id}", "offset_m")
 
-    def step(self, k: int, position_m: Sequence[float], neighbors: Sequence[NeighborInfo]) -> ControlResult:
-        """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k)."""
+    def step(self, k: int, position_m: Sequence[float], neighbors: Sequence[NeighborInfo],
+             velocity_m_s: Sequence[float] | None = None) -> ControlResult:
+        """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k).
+
+        ``velocity_m_s``: the vehicle's measured velocity, used when the model has a velocity
+        lag (controller.velocity_tau_s > 0); without it the model's own estimate is used."""
         t0 = time.perf_counter()
         self._relaxed_m = 0.0
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
+        if self._lag:
+            v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
+            fv = self._F[:, None] * v0[None, :]  # (Hp, 3) where the vehicle coasts with no new input
+        else:
+            v0, fv = np.zeros(3), 0.0
+        base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
+        dev = 0.0
+        if self._expect is not None and self._expect[0] == k:
+            self._one_tick.append(x[:2] - self._expect[1][:2])
+            run = np.zeros(2)
+            for e in reversed(self._one_tick):
+                run = run + e
+                dev = max(dev, float(np.hypot(*run)))
+        self.tracking_error_m = max(dev, self.tracking_error_m * self._err_decay)
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
         Hp, Hu, M = self.Hp, self.Hu, self.M
@@ -308,6 +348,8 @@ class AgentController:
             # deadlock: steer for the sub-goal on the right of the plane that holds us back
             cvec = np.repeat((x - self._escape_goal)[None, :], Hp, axis=0)
             alpha = 1.0
+        if self._lag:
+            cvec = cvec + alpha * fv  # the tracking error of the free response
         beta = c.adaptive_beta.beta(err) if c.adaptive_beta.enabled else c.beta
         w = beta * self.window  # (Hp,)
         MtW = M.T * w[None, :]  # (Hu, Hp)
@@ -317,7 +359,7 @@ class AgentController:
         # ---- linearisation point
         shifted = hold_plan(self._prev_plan, Hu, 1)  # (Hu, 3): warm start, and U0 when linearising there
         U0 = shifted if s.avoidance.linearization == "shifted_plan" else np.zeros((Hu, 3))
-        own = x[None, :] + M @ U0  # (Hp, 3) predicted own positions at U0
+        own = base + M @ U0  # (Hp, 3) predicted own positions at U0
 
         # ---- avoidance targets: neighbours (all heard, or graph neighbours) and obstacles
         av = s.avoidance
@@ -359,7 +401,7 @@ class AgentController:
                             g[:, _XY] = pen.Mta[j]
                             quad_terms.append((float(pen.rank_one[j]), g))
                 if av.planes:
-                    self._fill_plane_rows(k, x, nbrs, futures, avoid_idx, x[None, :] + M @ shifted)
+                    self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, base + M @ shifted)
                 elif av.hard:
                     # Rows only for targets that can come within D during the horizon: beyond
                     # reach (both at full speed, towards each other) a row can never bind.
@@ -393,13 +435,13 @@ class AgentController:
         # ---- workspace bounds (rows constant, bounds move with x)
         if self._ws_rows:
             ws = s.workspace
-            base = x[None, :]
+            b_ws = np.broadcast_to(base, (Hp, 3))
             for kk, (t, axis, side) in enumerate(self._ws_rows):
                 r = self._row_ws + kk
                 if side < 0:
-                    self._l[r] = (ws.min_m[axis] - base[0, axis]) * self._ws_scale[kk]
+                    self._l[r] = (ws.min_m[axis] - b_ws[t, axis]) * self._ws_scale[kk]
                 else:
-                    self._u[r] = (ws.max_m[axis] - base[0, axis]) * self._ws_scale[kk]
+                    self._u[r] = (ws.max_m[axis] - b_ws[t, axis]) * self._ws_scale[kk]
 
         # ---- P values
         iu, ju = self._P_idx
@@ -434,11 +476,14 @@ class AgentController:
                 r0 = self._row_rate
                 self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1) if np.ndim(step) else -step
                 self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1) if np.ndim(step) else step
+        if self._n_rest:
+            r0 = self._row_rest
+            self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
         if s.avoidance.planes and s.avoidance.deadlock_s > 0:
             self._watch_deadlock(k, x, err, sol)
-        return self._finish(sol, k, x, shifted, t0, beta, err, len(nbrs), dropped)
+        return self._finish(sol, k, x, base, v0, shifted, t0, beta, err, len(nbrs), dropped)
 
     def _watch_deadlock(self, k: int, x: np.ndarray, err: float, sol) -> None:
         """Progress: the error fell by 5 % (or 1 cm) below its best. None for deadlock_s
@@ -531,7 +576,7 @@ class AgentController:
         self._l[r0 : r0 + self._n_av] = lo
         self._u[r0 : r0 + self._n_av] = np.inf
 
-    def _fill_plane_rows(self, k: int, x: np.ndarray, nbrs: list[_Neighbor], futures: list[np.ndarray],
+    def _fill_plane_rows(self, k: int, x: np.ndarray, base: np.ndarray, nbrs: list[_Neighbor], futures: list[np.ndarray],
                          avoid_idx: list[int], own_shifted: np.ndarray) -> None:
         """Separating half-planes at every predicted step (docs/safety.md), written in place.
 
@@ -560,7 +605,7 @@ class AgentController:
             # with the neighbour's plan and ours: the planes between the plans; otherwise
             # between where we both are (a buffered Voronoi cell, held over the horizon)
             Pi = mine if (mine is not None and nb.plan_u_m_s is not None) else still
-            w = 0.5 * D + av.buffer_m + self._chord_pair + nb.clearance_m
+            w = 0.5 * D + av.buffer_m + self._chord_pair + nb.clearance_m + self.tracking_error_m
             d = Pi - Pj
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > 2.0 * w + 4.0 * reach:
@@ -574,7 +619,7 @@ class AgentController:
         for o_i, ob in enumerate(self.obstacles):
             c = np.asarray(ob.center_xy_m, float)
             Pi = mine if mine is not None else still
-            w = ob.radius_m + D + av.buffer_m + self._chord_post[o_i]
+            w = ob.radius_m + D + av.buffer_m + self._chord_post[o_i] + self.tracking_error_m
             d = Pi - c[None, :]
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > w + 2.0 * reach:
@@ -597,7 +642,7 @@ class AgentController:
             W_eff = np.minimum(W, kept)
             self._relaxed_m = float((W - W_eff).max())
             G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
-            lo = (N * (O - x[None, None, _XY])).sum(axis=2) + W_eff  # (J, Hp)
+            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W_eff  # (J, Hp)
             G = G.reshape(len(slots), Hp, 2 * Hu)
             norms = np.linalg.norm(G, axis=2)
             inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
@@ -700,7 +745,7 @@ class AgentController:
             raise InvalidState(f"neighbour {nb.id} clearance_m must be finite and >= 0; got {nb.clearance_m}")
         return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear)
 
-    def _finish(self, sol, k, x, shifted, t0, beta, err, n_nbrs, dropped) -> ControlResult:
+    def _finish(self, sol, k, x, base, v0, shifted, t0, beta, err, n_nbrs, dropped) -> ControlResult:
         c = self.settings.controller
         planes = self.settings.avoidance.planes
         ok = sol.x is not None
@@ -725,16 +770,22 @@ class AgentController:
             U = np.clip(U, np.asarray(c.u_min), np.asarray(c.u_max))
             status = SolveStatus.FALLBACK
             reason = f"fallback (brake): {sol.status}"
+        predicted = base + self.M @ U
+        # what the neighbours are told: the inputs, or with a lagging vehicle the velocities
+        # of its predicted path (rolled out by the integrator, they give that very path)
+        plan = np.diff(np.vstack([x[None, :], predicted]), axis=0) / self.T if self._lag else U
+        self._expect = (k + 1, predicted[0])
         if status is SolveStatus.FALLBACK and not (planes and self._pub is not None):
             self.reset()
         else:
             self._prev_plan = U
-            self._pub = (k, x.copy(), U)
+            self._pub = (k, x.copy(), plan)
         self._last_cmd = U[0].copy()
-        predicted = x[None, :] + self.M @ U
+        if self._lag:
+            self._v_est = self._a_lag * v0 + (1.0 - self._a_lag) * U[0]
         return ControlResult(
             command_m_s=U[0].copy(),
-            plan_u_m_s=U,
+            plan_u_m_s=plan,
             predicted_m=predicted,
             status=status,
             solver_status=reason,

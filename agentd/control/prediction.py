@@ -8,6 +8,8 @@ written without the Kronecker products.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -61,3 +63,41 @@ def rollout_plan(position_m: np.ndarray, U: np.ndarray, T: float, age: int, Hp: 
     steps = hold_plan(U, age + Hp, 0)  # inputs at k-age, ..., k+Hp-1
     path = position_m[None, :] + T * np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
     return path[age:]
+
+
+def lagged_prediction(T: float, Hp: int, Hu: int, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The single integrator behind a first-order velocity lag, exactly discretised.
+
+    The vehicle's velocity v follows the held command u with time constant tau:
+    v(k+1) = a v(k) + (1 - a) u(k), a = exp(-T/tau), and over one tick
+    x(k+1) = x(k) + tau (1 - a) v(k) + (T - tau (1 - a)) u(k). Returns (M, F, V, G):
+    positions x(k+t) = x(k) + F[t-1] v(k) + M[t-1] U (t = 1..Hp) and velocities
+    v(k+t) = G[t] v(k) + V[t] U (t = 0..Hp), U (Hu,) per axis with its last input held.
+    tau = 0 gives the plain integrator (M of :func:`input_to_position`, F = t T... no lag:
+    F = 0 and v(k+t) = u(k+t-1)).
+    """
+    if tau <= 0:
+        M = input_to_position(T, Hp, Hu)
+        V = np.zeros((Hp + 1, Hu))
+        for t in range(1, Hp + 1):
+            V[t, min(t - 1, Hu - 1)] = 1.0
+        return M, np.zeros(Hp), V, np.zeros(Hp + 1)
+    a = math.exp(-T / tau)
+    cv, cu = tau * (1.0 - a), T - tau * (1.0 - a)
+    # simulate the free response (v0 = 1) and each input's unit response together
+    n = Hu + 1
+    v = np.zeros(n)
+    v[Hu] = 1.0  # column Hu: the free response to v(k) = 1
+    x = np.zeros(n)
+    M, F = np.zeros((Hp, Hu)), np.zeros(Hp)
+    V, G = np.zeros((Hp + 1, Hu)), np.zeros(Hp + 1)
+    G[0] = 1.0
+    for t in range(Hp):
+        u = np.zeros(n)
+        u[min(t, Hu - 1)] = 1.0  # input column applied at step t
+        u[Hu] = 0.0
+        x = x + cv * v + cu * u
+        v = a * v + (1.0 - a) * u
+        M[t], F[t] = x[:Hu], x[Hu]
+        V[t + 1], G[t + 1] = v[:Hu], v[Hu]
+    return M, F, V, G

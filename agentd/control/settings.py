@@ -119,7 +119,10 @@ class ControllerSettings:
     convergence_time_s: float = 0.5
     u_min: Vec3 = (-1.0, -1.0, -1.0)  #: lower input bound, world ENU (m/s)
     u_max: Vec3 = (1.0, 1.0, 1.0)  #: upper input bound, world ENU (m/s)
-    a_max: float = math.inf  #: largest change of the input per second on every axis (m/s^2); inf = none (a kinematic point)
+    a_max: float = 0.0  #: largest change of the input per second on every axis (m/s^2); 0 = none (a kinematic point)
+    #: the vehicle's velocity follows the command as a first-order lag of this time constant (s) in the
+    #: prediction model; 0 = at once (the thesis's single integrator)
+    velocity_tau_s: float = 0.0
     adaptive_beta: AdaptiveBeta = field(default_factory=AdaptiveBeta)
     solver: SolverSettings = field(default_factory=SolverSettings)
 
@@ -139,8 +142,8 @@ class ControllerSettings:
         _positive("controller.beta", self.beta, allow_zero=True)
         _positive("controller.gamma", self.gamma, allow_zero=True)
         _positive("controller.convergence_time_s", self.convergence_time_s)
-        if not (self.a_max > 0 and not math.isnan(self.a_max)):
-            raise InvalidSettings("controller.a_max", f"must be > 0 m/s^2 (inf for none); got {self.a_max!r}")
+        _positive("controller.velocity_tau_s", self.velocity_tau_s, allow_zero=True)
+        _positive("controller.a_max", self.a_max, allow_zero=True)
         if (self.beta == 0) != (self.gamma == 0):  # one given: the other keeps its old default, 1
             object.__setattr__(self, "beta" if self.beta == 0 else "gamma", 1.0)
         _vec3("controller.u_min", self.u_min)
