@@ -51,7 +51,7 @@ table: $(STAMP)
 	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation thesis --out docs/results
 
 # the generalization benchmark: the controller's defaults on generated missions (5 families,
-# N = 4..30, kinematic and dynamic plants) next to ORCA on the same geometries (sim/generalization.py)
+# N = 4..20, kinematic and dynamic plants) next to ORCA on the same geometries (about 35 min on 2 cores)
 generalization: $(STAMP)
 	$(BIN)/python -m sim.generalization --jobs 2 --out out/generalization
 

@@ -19,8 +19,8 @@ prints one Markdown table: per family and plant, and over all families,
 - ``closest post``: the smallest horizontal distance of any agent to a post's surface;
 - ``median t``: the median time (s) to the formation over the successful trials.
 
-The same five columns follow for ORCA. Defaults: every family, N in 4, 6, 8, 12, 16, 20,
-30 with most seeds at small N (:data:`KINEMATIC_SEEDS`, :data:`DYNAMIC_SEEDS`: each
+The same five columns follow for ORCA. Defaults: every family, N in 4, 6, 8, 12, 16, 20
+with most seeds at small N (N = 30, about 20 minutes a trial on one core, only on request) (:data:`KINEMATIC_SEEDS`, :data:`DYNAMIC_SEEDS`: each
 (family, N) gets its seeds 0, 1, ...; the dynamic plant flies the first seeds of the
 same files). ``--quick``: N in 4, 8 with one seed. Writes ``OUT/generalization.json``
 (the settings, every trial's row and the table) and ``OUT/table.md``.
@@ -40,10 +40,13 @@ from pathlib import Path
 
 __all__ = ["DYNAMIC_SEEDS", "KINEMATIC_SEEDS", "build_work", "main", "run", "summarise", "table_markdown"]
 
-#: seeds per N of the default run (kinematic point): 300 trials over the five families
-KINEMATIC_SEEDS = {4: 24, 6: 14, 8: 10, 12: 6, 16: 3, 20: 2, 30: 1}
+#: seeds per N of the default run (kinematic point): 320 trials over the five families, most
+#: at small N. A trial's cost grows about as N^2.5 per step, and a failed one flies its whole
+#: budget: measured on 2 cores, N = 4 takes about 2 s, 12 about 10-60 s, 20 about 90-380 s and
+#: 30 about 1000-1500 s, so N = 30 is not in the default run (``--n 30 --seeds 1`` flies it)
+KINEMATIC_SEEDS = {4: 40, 6: 14, 8: 6, 12: 2, 16: 1, 20: 1}
 #: seeds per N flown with the dynamic plant too (the first seeds of the same files): 100 trials
-DYNAMIC_SEEDS = {4: 8, 6: 6, 8: 4, 12: 2}
+DYNAMIC_SEEDS = {4: 10, 6: 6, 8: 3, 12: 1}
 DYNAMIC_MAX_N = 12
 QUICK_N = (4, 8)
 BELOW_D_TOL_M = 1e-4  #: a trial is "below D" when some distance fell under D - this (m)
@@ -252,14 +255,14 @@ def _parse_plants(text: str) -> list[str]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim.generalization", description=__doc__.split("\n\n")[0])
     p.add_argument("--families", default=None, metavar="F[,F...]", help="families (default all)")
-    p.add_argument("--n", default=None, metavar="N[,N...]", help="numbers of agents, 4..30 (default 4,6,8,12,16,20,30)")
+    p.add_argument("--n", default=None, metavar="N[,N...]", help="numbers of agents, 2..64 (default 4,6,8,12,16,20; 30 takes about 20 min a trial)")
     p.add_argument("--seeds", type=int, default=None,
                    help="seeds per family and N, for every plant (default: the schedule KINEMATIC_SEEDS / DYNAMIC_SEEDS, "
                         "most seeds at small N)")
     p.add_argument("--plants", default="kinematic,dynamic", help="kinematic,dynamic (default both; dynamic only N <= 12)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--no-orca", action="store_true", help="do not fly ORCA (no need for the [bench] extra)")
-    p.add_argument("--quick", action="store_true", help="smoke run: N in 4, 8 and one seed (about a minute)")
+    p.add_argument("--quick", action="store_true", help="smoke run: N in 4, 8 and one seed (2-3 minutes on 2 cores)")
     p.add_argument("--out", type=Path, default=Path("out/generalization"), help="output directory (default out/generalization)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return p
