@@ -4,6 +4,7 @@
     python -m sim.table41 --trials 200 --jobs 2 --formulation thesis ...      # the thesis's rows
 
 Each cell is swap-square-{2,3,4} x {decentralized, distributed} x {hard, soft, both}.
+``--formulation planes`` flies the default separating planes with none of the missions' tuning;
 ``--formulation thesis`` flies the thesis's own avoidance rows (one averaged hard row per
 neighbour, linearised at U = 0, no margin beyond D, no swirl); ``ours`` flies the mission files as
 they are (per-step rows linearised about the shifted plan, 0.1 m margin, the soft repulsion turned by swirl_deg). Writes
@@ -33,6 +34,10 @@ THESIS = {  # table 4.1, success %: (n agents, architecture, mode)
 }
 FORMULATIONS = {
     "ours": [],
+    # the default formulation on the thesis's missions: separating planes, weights from the
+    # convergence time, none of the missions' per-mission tuning (margin, swirl, beta, gamma)
+    "planes": ["avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
+               "controller.beta=0", "controller.gamma=0"],
     "thesis": ["avoidance.hard_form=average", "avoidance.linearization=zero", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0"],
 }
 
