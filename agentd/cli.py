@@ -410,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="per-tick controller latency in a live swap of N+1 agents")
     b.add_argument("--neighbors", type=int, default=3, help="neighbours per agent (default 3)")
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
-    b.add_argument("--hard-form", choices=("per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the mission default)")
+    b.add_argument("--hard-form", choices=("planes", "per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the figures of the README; planes is the mission default)")
     b.set_defaults(func=cmd_bench)
 
     rt = sub.add_parser("retime", help="print the --set overrides that fly a mission on another clock with the same per-tick problem")
