@@ -937,18 +937,23 @@ def _post_text(m: Mission, k: int, d: float, limit: float) -> str:
             f"= {_point(ob.center_xy_m)}, closer than obstacles[{k}].radius + avoidance.D = {_num(ob.radius_m)} + {_num(m.mpc.avoidance.D)} m")
 
 
+def _pairs_closer_than(points_m, D: float) -> list[tuple[int, int, float]]:
+    """Index pairs (i < j) of world-ENU points (m) whose x-y distance is below ``D``, with it."""
+    out = []
+    for i in range(len(points_m)):
+        for j in range(i + 1, len(points_m)):
+            d = math.hypot(points_m[i][0] - points_m[j][0], points_m[i][1] - points_m[j][1])
+            if d < D - _LIMIT_TOL_M:
+                out.append((i, j, d))
+    return out
+
+
 def _formation_problems(m: Mission) -> tuple[str, str] | None:
     """The first kind of problem that makes the formation unsafe to fly: (key, message)."""
     ag, D = m.agents, m.mpc.avoidance.D
-    n = len(ag)
 
     # 1. offsets closer than D (x-y): the formation itself is a collision
-    close = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            d = math.hypot(ag[i].offset_m[0] - ag[j].offset_m[0], ag[i].offset_m[1] - ag[j].offset_m[1])
-            if d < D - _LIMIT_TOL_M:
-                close.append((i, j, d))
+    close = _pairs_closer_than([a.offset_m for a in ag], D)
     if close:
         i, j, d = close[0]
         first = f"agents {ag[i].id} and {ag[j].id}: formation offsets {_dist(d, D)} m apart (x-y), closer than avoidance.D = {_num(D)} m"
@@ -1009,12 +1014,7 @@ def _formation_problems(m: Mission) -> tuple[str, str] | None:
         return f"agents[{i}].offset", _listing(first, rest, "slots")
 
     # 4. the starts: the mission would begin in violation
-    close = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            d = math.hypot(ag[i].start_m[0] - ag[j].start_m[0], ag[i].start_m[1] - ag[j].start_m[1])
-            if d < D - _LIMIT_TOL_M:
-                close.append((i, j, d))
+    close = _pairs_closer_than([a.start_m for a in ag], D)
     if close:
         i, j, d = close[0]
         first = (f"agents {ag[i].id} and {ag[j].id}: starts {_dist(d, D)} m apart (x-y), closer than avoidance.D = {_num(D)} m, "

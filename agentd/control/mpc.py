@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -94,10 +95,8 @@ class AgentController:
         # one-tick errors x(k) - x(k|k-1), summed over up to a horizon (the drift of a lagging
         # vehicle adds up), largest such sum (m, x-y). Its planes keep that much more room (a
         # tube around the model); zero for a vehicle that flies the model.
-        from collections import deque
-
-        self._one_tick: deque[np.ndarray] = deque(maxlen=c.Hp)
-        self._expect: tuple[int, np.ndarray] | None = None  # (tick, x(k+1|k))
+        self._one_tick: deque[np.ndarray] = deque(maxlen=c.Hp)  # of (2,) m, x-y world ENU, oldest first
+        self._expect: tuple[int, np.ndarray] | None = None  # (tick k+1, x(k+1|k) (3,) m world ENU)
         self.tracking_error_m = 0.0
         self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
@@ -119,7 +118,6 @@ class AgentController:
         self._best_err, self._best_k = math.inf, 0
         self._escape_until: int | None = None
         self._escape_goal = np.zeros(3)
-        self._binding: np.ndarray | None = None  # (2,) its normal, pointing at us
         self.escapes = 0  #: sub-goals taken to leave a deadlock
         # what this agent last published (tick, position, plan): its neighbours' view of it,
         # from which the separating planes are drawn (None: no plan out, or not last tick)
@@ -130,8 +128,8 @@ class AgentController:
         # Between two ticks two agents close by at most 2 v T; endpoints that keep D + 2b
         # apart keep D along the straight segments when (D + 2b)^2 - (v T)^2 >= D^2 (chord).
         v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
-        self._chord_pair = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
-        self._chord_post = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
+        self._chord_pair_m = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
+        self._chord_post_m = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
                             for ob in settings.obstacles]
         th = math.radians(av.right_hand_deg)
         self._rh_cos, self._rh_sin = math.cos(th), math.sin(th)
@@ -250,13 +248,9 @@ class AgentController:
         self._l[:nU], self._u[:nU] = self._u_min, self._u_max
         if av.planes:  # every plan ends at rest: the shifted plan then stays safe one step longer
             self._l[nU - 3 : nU] = self._u[nU - 3 : nU] = 0.0
-        if self._rate:
-            step = c.a_max * c.T
-            self._l[self._row_rate : self._row_rate + self._n_rate] = -step
-            self._u[self._row_rate : self._row_rate + self._n_rate] = step
         self._l[nU : nU + n_slack] = 0.0
-        if av.planes:  # the shifted plan always satisfies the planes (see _fill_plane_rows): they need no slack
-            self._u[self._col_av : self._col_av + self._n_av] = 0.0
+        if av.planes:  # the shifted plan always satisfies the planes (see _fill_plane_rows): their slacks are pinned
+            self._u[self._col_av : self._col_av + self._n_av] = 0.0  # at 0 (kept as columns: OSQP converges better)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
@@ -311,10 +305,8 @@ class AgentController:
         dev = 0.0
         if self._expect is not None and self._expect[0] == k:
             self._one_tick.append(x[:2] - self._expect[1][:2])
-            run = np.zeros(2)
-            for e in reversed(self._one_tick):
-                run = run + e
-                dev = max(dev, float(np.hypot(*run)))
+            sums = np.cumsum(np.asarray(self._one_tick)[::-1], axis=0)  # (L, 2): the last 1, 2, ... errors summed
+            dev = float(np.sqrt((sums * sums).sum(axis=1).max()))
         self.tracking_error_m = max(dev, self.tracking_error_m * self._err_decay)
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
@@ -468,14 +460,15 @@ class AgentController:
         update_P = self._store_P_vals(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
-        if self._rate:  # u(k) within a_max T of the last command (widened if the plan could not stop in time)
-            step = np.maximum(c.a_max * c.T, np.abs(self._last_cmd) / (Hu - 1) + 1e-9) if s.avoidance.planes else c.a_max * c.T
+        if self._rate:  # u(k) within a_max T of the last command, every change after it too
+            step = np.full(3, c.a_max * c.T)  # (3,) m/s per tick, per axis
+            if s.avoidance.planes:  # widened where the plan could not come to rest in time
+                step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)
             self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)
             self._u[:3] = np.minimum(self._u_max[:3], self._last_cmd + step)
-            if s.avoidance.planes:
-                r0 = self._row_rate
-                self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1) if np.ndim(step) else -step
-                self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1) if np.ndim(step) else step
+            r0 = self._row_rate
+            self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1)
+            self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1)
         if self._n_rest:
             r0 = self._row_rest
             self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
@@ -598,14 +591,14 @@ class AgentController:
         pub = self._pub
         mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k - pub[0] == 1 else None
         still = np.repeat(x[None, _XY], Hp, axis=0)
-        normals, offsets, halfw, slots, anchors = [], [], [], [], []
+        normals, offsets, halfw, slots = [], [], [], []
         for slot, i in enumerate(avoid_idx):
             nb = nbrs[i]
             Pj = futures[i][1:, _XY]
             # with the neighbour's plan and ours: the planes between the plans; otherwise
             # between where we both are (a buffered Voronoi cell, held over the horizon)
             Pi = mine if (mine is not None and nb.plan_u_m_s is not None) else still
-            w = 0.5 * D + av.buffer_m + self._chord_pair + nb.clearance_m + self.tracking_error_m
+            w = 0.5 * D + av.buffer_m + self._chord_pair_m + nb.clearance_m + self.tracking_error_m
             d = Pi - Pj
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > 2.0 * w + 4.0 * reach:
@@ -619,7 +612,7 @@ class AgentController:
         for o_i, ob in enumerate(self.obstacles):
             c = np.asarray(ob.center_xy_m, float)
             Pi = mine if mine is not None else still
-            w = ob.radius_m + D + av.buffer_m + self._chord_post[o_i] + self.tracking_error_m
+            w = ob.radius_m + D + av.buffer_m + self._chord_post_m[o_i] + self.tracking_error_m
             d = Pi - c[None, :]
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > w + 2.0 * reach:
@@ -757,15 +750,14 @@ class AgentController:
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
-        plane_slack = float(sol.x[self._col_av : self._col_av + self._n_av].max()) if ok and self._n_av else 0.0
+        # the planes' slacks are pinned at zero: only a cut-short iterate can leave one above it
+        plane_slack = float(sol.x[self._col_av : self._col_av + self._n_av].max()) if ok and planes and self._n_av else 0.0
         if planes and (not ok or plane_slack > 1e-3) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
-            why = sol.status if not ok else f"separating planes needed a slack of {plane_slack:.2g}"
+            why = sol.status if not ok else f"an iterate {plane_slack:.2g} off a separating plane"
             U, status, reason = shifted.copy(), SolveStatus.FALLBACK, f"fallback (published plan): {why}"
-        elif ok:
-            pass
-        else:
+        elif not ok:
             U = np.zeros((self.Hu, 3))
             U = np.clip(U, np.asarray(c.u_min), np.asarray(c.u_max))
             status = SolveStatus.FALLBACK
