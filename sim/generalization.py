@@ -106,7 +106,7 @@ def _fly(job: tuple[dict, bool]) -> dict:
     from .batch import run_trial, trial_summary
     from .plant import PlantSpec
 
-    mission = load_mission(w["path"])
+    mission = load_mission(w["path"], overrides=w.get("overrides") or [])
     spec = PlantSpec(kind=w["plant"])
     T = mission.mpc.controller.T
     t0 = time.perf_counter()
@@ -265,6 +265,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="smoke run: N in 4, 8 and one seed (2-3 minutes on 2 cores)")
     p.add_argument("--out", type=Path, default=Path("out/generalization"), help="output directory (default out/generalization)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a mission key in every file, as agentd sim --set (repeatable); the table then "
+                        "measures those settings, not the defaults")
     return p
 
 
@@ -312,15 +315,25 @@ def main(argv: list[str] | None = None) -> int:
     from agentd.mission import load_mission, mission_to_dict
 
     work, paths = build_work(families, ns, seeds_for, plants, out)
+    if work and args.overrides:
+        from agentd.mission import MissionError
+
+        try:  # a bad key or value is refused here, naming it, before anything flies
+            load_mission(paths[0], overrides=args.overrides)
+        except MissionError as e:
+            print(f"sim.generalization: error: --set: {e}", file=sys.stderr)
+            return 2
+        for w in work:
+            w["overrides"] = list(args.overrides)
     if not work:
         print("sim.generalization: error: nothing to fly (--plants dynamic flies only N <= 12)", file=sys.stderr)
         return 2
-    first = load_mission(paths[0])
+    first = load_mission(paths[0], overrides=args.overrides)
     c = first.mpc.controller
     info = {"git": git_state(), "families": families, "n": ns, "plants": plants, "jobs": args.jobs,
             "seeds": {p: {n: seeds_for(p, n) for n in ns} for p in plants},
             "trials": {p: sum(1 for w in work if w["plant"] == p) for p in plants},
-            "D_m": AvoidanceSettings().D, "T_s": c.T, "below_D_tolerance_m": BELOW_D_TOL_M,
+            "overrides": list(args.overrides), "D_m": AvoidanceSettings().D, "T_s": c.T, "below_D_tolerance_m": BELOW_D_TOL_M,
             "defaults": mission_to_dict(first)}
     for key in ("agents", "obstacles", "mission", "sim"):
         info["defaults"].pop(key, None)
@@ -353,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     info["elapsed_s"] = round(elapsed, 1)
     doc = {"settings": info, "table": table, "trials": rows}
     (out / "generalization.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    head = (f"Generalization: the controller's defaults (commit {info['git']['commit']}) on {len(paths)} generated "
+    what = "defaults" if not args.overrides else "defaults with " + ", ".join(args.overrides)
+    head = (f"Generalization: the controller's {what} (commit {info['git']['commit']}) on {len(paths)} generated "
             f"mission files, {len(rows)} trials, {elapsed:.0f} s on {args.jobs} jobs. below D: the true motion came closer than "
             f"D = {info['D_m']:g} m (less {BELOW_D_TOL_M * 1e3:g} mm) to another agent or a post's surface; closest: the "
             f"smallest distances over all trials; median t: over the successful trials.")
