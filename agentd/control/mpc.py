@@ -249,8 +249,10 @@ class AgentController:
         if av.planes:  # every plan ends at rest: the shifted plan then stays safe one step longer
             self._l[nU - 3 : nU] = self._u[nU - 3 : nU] = 0.0
         self._l[nU : nU + n_slack] = 0.0
-        if av.planes:  # the shifted plan always satisfies the planes (see _fill_plane_rows): their slacks are pinned
-            self._u[self._col_av : self._col_av + self._n_av] = 0.0  # at 0 (kept as columns: OSQP converges better)
+        if av.planes:  # a plane's slack is bounded by the shifted plan's shortfall (_fill_plane_rows), 0 at first
+            self._u[self._col_av : self._col_av + self._n_av] = 0.0
+        self._plane_short = np.zeros(self._n_av)
+        self._plane_norms = np.ones(self._n_av)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
@@ -581,9 +583,14 @@ class AgentController:
         The two agents draw the same plane from the same published data, so when both
         hold their rows the pair keeps 2 w >= D apart. A post: the plane tangent to the
         circle of radius R + D + buffer + chord around it, at the point nearest P_i(t).
-        w_t is lowered to what the agent's own shifted plan already keeps (recorded in
-        self._relaxed_m): the shifted plan is always feasible, so is the QP, and a pair
-        that starts too close (or a vehicle that lags its plan) is never pushed closer.
+        Where the agent's own shifted plan keeps less than w_t (a pair that starts too
+        close, a vehicle that strays from its plan), the row's slack may give up that
+        shortfall and no more, at the exact L1 penalty: the shifted plan is always
+        feasible, so is the QP, a pair is never pushed closer than the shifted plan keeps,
+        and the penalty takes back every bit of width that some plan can take back (the
+        width given up is reported as relaxed_m). Lowering w_t itself to the shortfall
+        instead would let the plan settle on the lowered plane, and a vehicle that strays
+        the same way every tick would ratchet the pair together.
         """
         av, Hp, Hu, M = self.settings.avoidance, self.Hp, self.Hu, self.M
         D = av.D + av.margin
@@ -626,25 +633,32 @@ class AgentController:
         vals[:, :, : 2 * Hu] = 0.0
         vals[:, :, 2 * Hu] = 1.0
         lo_all = np.full((self._n_targets, Hp), -np.inf)
-        self._relaxed_m = 0.0
+        short_all = np.zeros((self._n_targets, Hp))  # how far the shifted plan falls short of w (scaled)
+        self._plane_norms = np.ones((self._n_targets, Hp))  # |row| before scaling: slack (scaled) * this = metres
         if slots:
             N = np.stack(normals)  # (J, Hp, 2)
             O = np.stack(offsets)  # (J, Hp, 2)
             W = np.stack(halfw)  # (J, Hp)
             kept = (N * (own_shifted[None, :, _XY] - O)).sum(axis=2)  # what the shifted plan keeps
-            W_eff = np.minimum(W, kept)
-            self._relaxed_m = float((W - W_eff).max())
+            short = np.maximum(0.0, W - kept)  # (J, Hp) m
             G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
-            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W_eff  # (J, Hp)
+            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W  # (J, Hp)
             G = G.reshape(len(slots), Hp, 2 * Hu)
             norms = np.linalg.norm(G, axis=2)
             inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
             idx = np.asarray(slots, dtype=np.int64)
             vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
             lo_all[idx] = lo * inv
+            short_all[idx] = short * inv
+            self._plane_norms[idx] = np.maximum(norms, 1e-12)
         r0 = self._row_av
         self._l[r0 : r0 + self._n_av] = lo_all.ravel()
         self._u[r0 : r0 + self._n_av] = np.inf
+        # A row's slack may take up no more than the shifted plan's shortfall: the shifted
+        # plan stays feasible (so does the QP), and the exact penalty restores all the width
+        # that any plan can restore (never less than the shifted plan keeps, no ratchet).
+        self._plane_short = short_all.ravel()
+        self._u[self._col_av : self._col_av + self._n_av] = self._plane_short
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
         """Normals (Hp, 2) turned counter-clockwise by the right-hand angle, or by less
@@ -746,12 +760,19 @@ class AgentController:
         if ok:
             U = sol.x[: self.nU].reshape(self.Hu, 3)
             U = np.minimum(np.maximum(U, self._u_min[:3]), self._u_max[:3])
-            slack = sol.x[self.nU :]
+            slack = sol.x[self.nU :].copy()
+            if planes:  # the planes' width given up is relaxed_m, not a slack (see below)
+                slack[self._col_av - self.nU : self._col_av - self.nU + self._n_av] = 0.0
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
-        # the planes' slacks are pinned at zero: only a cut-short iterate can leave one above it
-        plane_slack = float(sol.x[self._col_av : self._col_av + self._n_av].max()) if ok and planes and self._n_av else 0.0
+        # the planes' slacks are bounded by the shifted plan's shortfall: only a cut-short
+        # iterate can take more; what they do take is the width given up (relaxed_m)
+        plane_slack = 0.0
+        if ok and planes and self._n_av:
+            s_av = sol.x[self._col_av : self._col_av + self._n_av]
+            plane_slack = float((s_av - self._plane_short).max())
+            self._relaxed_m = float((np.maximum(s_av, 0.0) * self._plane_norms.ravel()).max())
         if planes and (not ok or plane_slack > 1e-3) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
