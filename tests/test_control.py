@@ -112,7 +112,7 @@ def test_unconstrained_optimum_is_the_closed_form(arch, Hw):
     s = MpcSettings(
         controller=ControllerSettings(
             T=0.1, Hp=12, Hu=6, Hw=Hw, architecture=arch, neighbor_prediction="constant_input",
-            beta=2.0, gamma=0.5, u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT,
+            beta=2.0, gamma=0.5, smoothing_s=0.0, u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT,
         ),
         avoidance=AvoidanceSettings(mode="none"),
     )
@@ -151,7 +151,7 @@ def test_predefined_path_cost_is_the_closed_form():
     offsets = np.array([[1.0, 0, 0], [-1, 0, 0]])
     path = ConsensusPath(0.1, starts, offsets, [[1], [0]])
     s = MpcSettings(
-        controller=ControllerSettings(T=0.1, Hp=8, Hu=4, reference="predefined_path", beta=1.0, gamma=0.1,
+        controller=ControllerSettings(T=0.1, Hp=8, Hu=4, reference="predefined_path", beta=1.0, gamma=0.1, smoothing_s=0.0,
                                       u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT),
         avoidance=AvoidanceSettings(mode="none"),
     )
@@ -298,22 +298,29 @@ def test_a_slack_keeps_an_agent_inside_D_feasible_and_it_backs_off():
 
 
 def test_planes_inside_D_need_no_slack_and_never_close_in():
-    """Separating planes, a pair already inside D (a bad start): the rows are lowered to
-    what standing still keeps, so the QP is feasible without a slack, the lowering is
-    reported, and no predicted step comes closer to b than now, whatever pulls it there."""
+    """Separating planes, a pair already inside D (a bad start): a row may give up what
+    standing still falls short of, and no more, so the QP is feasible without a safety
+    slack, the width given up is reported and shrinks as the plan takes width back, and no
+    predicted step comes closer to b than now, whatever pulls it there."""
     s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(D=0.5))
     assert s.avoidance.planes  # the default
     ctl = AgentController(s, "a", np.zeros(3), 1)
     x = np.array([0.0, 0.0, 1.0])
     b = np.array([0.3, 0.0, 1.0])
     other = NeighborInfo("b", b, np.array([0.5, 0.0, 0.0]), None, age_ticks=0)  # the consensus pulls a onto b
+    relaxed = []
     for k in range(5):
         res = ctl.step(k, x, [other])
         assert res.status is SolveStatus.SOLVED, res.solver_status
-        assert not res.slack_active and res.relaxed_m > 0.1
+        assert not res.slack_active and res.relaxed_m > 0.0
+        relaxed.append(res.relaxed_m)
         gap = np.linalg.norm(res.predicted_m[:, :2] - b[:2], axis=1)
         assert gap.min() >= np.linalg.norm(x[:2] - b[:2]) - 2e-3, gap
         x = x + 0.1 * res.command_m_s
+    # 0.3 m apart where the planes ask 2 w > 0.6 m: width is given up at first and taken
+    # back tick by tick, at most one tick at full speed each (the plan moves a away from b)
+    assert relaxed[0] > 0.03 and relaxed[-1] < 0.5 * relaxed[0], relaxed
+    assert np.linalg.norm(x[:2] - b[:2]) > 0.3 + 0.1, x
 
 
 def test_a_failed_solve_brakes_and_is_reported_not_raised():
@@ -351,7 +358,8 @@ def test_one_problem_object_serves_every_tick_and_stale_rows_are_cleared():
     """The sparsity pattern is fixed: neighbours come and go, OSQP is set up once, and the
     persistent problem gives the same answer as a freshly built one."""
     s = MpcSettings(
-        controller=ControllerSettings(solver=SolverSettings(eps_abs=1e-7, eps_rel=1e-7)),
+        # no move suppression: it weighs the change from the last command, which a fresh one lacks
+        controller=ControllerSettings(smoothing_s=0.0, solver=SolverSettings(eps_abs=1e-7, eps_rel=1e-7)),
         # the thesis's rows: the planes carry the published plan from tick to tick, so a
         # fresh controller would not be the same problem (tests/test_safety.py flies them)
         avoidance=AvoidanceSettings(mode="both", linearization="zero", hard_form="per_step"),

@@ -34,6 +34,12 @@ from .settings import MpcSettings
 from .types import ControlResult, NeighborInfo, SolveStatus
 
 _XY = slice(0, 2)
+TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fraction of D
+PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives up), normalised cost units
+PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
+ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
+LAG_FIT_EXCITATION = 0.05  #: sum of squared (velocity - command) (m/s)^2, forgotten over 5 s, before the lag fit is used
+LAG_TAU_MAX_S = 1.0  #: the largest velocity lag the fit may give (s)
 SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
 QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
 
@@ -87,19 +93,30 @@ class AgentController:
         self.path, self.agent_index = path, agent_index
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
         # positions x(k+t) = x(k) + F_t v(k) + M_t U; with velocity_tau_s = 0, F = 0 (the thesis's model)
-        self.M, self._F, self._V, self._G = lagged_prediction(c.T, c.Hp, c.Hu, c.velocity_tau_s)
-        self._lag = c.velocity_tau_s > 0
-        self._a_lag = math.exp(-c.T / c.velocity_tau_s) if self._lag else 0.0
+        self._identify = c.identify_velocity_lag
+        # the model carries the velocity state (and the rest rows) when it has a lag or may learn one
+        self._lag = c.velocity_tau_s > 0 or self._identify
         self._v_est = np.zeros(3)  # the model's velocity when the caller gives none
+        # the lag's least-squares fit: (v(k) - u(k-1)) = a (v(k-1) - u(k-1)) per x-y axis, forgetting
+        self._fit_xy, self._fit_xx = 0.0, 0.0
+        self._fit_forget = math.exp(-c.T / 5.0)
+        self._last_v: tuple[int, np.ndarray] | None = None  # (tick, measured velocity (3,) m/s) at the last tick
+        self._set_model(c.velocity_tau_s)
         # How far the vehicle strays from the model under the commands it was given: the
         # one-tick errors x(k) - x(k|k-1), summed over up to a horizon (the drift of a lagging
         # vehicle adds up), largest such sum (m, x-y). Its planes keep that much more room (a
         # tube around the model); zero for a vehicle that flies the model.
         self._one_tick: deque[np.ndarray] = deque(maxlen=c.Hp)  # of (2,) m, x-y world ENU, oldest first
-        self._expect: tuple[int, np.ndarray] | None = None  # (tick k+1, x(k+1|k) (3,) m world ENU)
+        self._expect: tuple[int, np.ndarray] | None = None  # (tick k+1, x(k+1|k) ... x(k+Hp|k) (Hp, 3) m world ENU)
         self.tracking_error_m = 0.0
         self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
-        self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
+        # move suppression (controller.smoothing_s): the first differences of U, u(-1) = last command
+        if c.smoothing_s > 0:
+            Dm = np.eye(c.Hu) - np.eye(c.Hu, k=-1)
+            self._DtD = Dm.T @ Dm
+            self._smooth_factor = (c.smoothing_s**2 / c.T) ** 2
+        else:
+            self._DtD, self._smooth_factor = None, 0.0
         self.window = np.zeros(c.Hp)
         self.window[c.Hw - 1 :] = 1.0
         self.max_neighbors = max(0, int(max_neighbors))
@@ -129,6 +146,7 @@ class AgentController:
         # apart keep D along the straight segments when (D + 2b)^2 - (v T)^2 >= D^2 (chord).
         v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
         self._chord_pair_m = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
+        self._restore_m = v_xy * c.T  # the width a plane asks back per tick at most (one tick at full speed)
         self._chord_post_m = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
                             for ob in settings.obstacles]
         th = math.radians(av.right_hand_deg)
@@ -233,14 +251,9 @@ class AgentController:
         Av = np.zeros(A.nnz)
         Av[self._A_box] = 1.0
         Av[self._A_slack] = 1.0
-        ws_vals = []
-        self._ws_scale = np.array([1.0 / np.linalg.norm(self.M[t]) for t, _a, _s in ws_rows])
-        for (t, _a, side), sc in zip(ws_rows, self._ws_scale):
-            ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
-        Av[self._A_ws] = ws_vals
         Av[self._A_rate] = np.tile([-1.0, 1.0], self._n_rate)
-        Av[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest)
         self._A_vals = Av
+        self._write_model_rows()
         self._P_vals = np.zeros(P.nnz)
         self._P_vals[self._P_slack] = SLACK_QUADRATIC
         self._l = np.full(m, -np.inf)
@@ -252,11 +265,62 @@ class AgentController:
         if av.planes:  # a plane's slack is bounded by the shifted plan's shortfall (_fill_plane_rows), 0 at first
             self._u[self._col_av : self._col_av + self._n_av] = 0.0
         self._plane_short = np.zeros(self._n_av)
+        self._plane_below = np.zeros(self._n_av)
         self._plane_norms = np.ones(self._n_av)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
+        if av.planes:  # taking width back: an exact penalty still (the tracking pull's multipliers
+            # on unit rows of the normalised cost stay well below it), and ADMM converges far faster
+            self._q[self._col_av : self._col_av + self._n_av] = PLANE_SLACK_WEIGHT
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
         self._scale = 1.0
+
+    def _set_model(self, tau_s: float) -> None:
+        """Use the velocity lag ``tau_s`` (s) in the prediction model from now on: M, F, V, G
+        and the rows built from them (workspace, rest)."""
+        c = self.settings.controller
+        self.tau_s = float(tau_s)  #: the velocity lag the model uses now (s)
+        self.M, self._F, self._V, self._G = lagged_prediction(c.T, c.Hp, c.Hu, self.tau_s)
+        self._a_lag = math.exp(-c.T / self.tau_s) if self.tau_s > 0 else 0.0
+        self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
+        if hasattr(self, "_A_vals"):
+            self._write_model_rows()
+
+    def _write_model_rows(self) -> None:
+        """The constraint values that depend on the model: workspace rows (scaled to unit
+        gradient) and the rest rows v(k+Hu-1) = 0 (free when the model has no lag: there
+        u(k+Hu-1) = 0, a box bound, is rest)."""
+        Hu = self.Hu
+        self._ws_scale = np.array([1.0 / np.linalg.norm(self.M[t]) for t, _a, _s in self._ws_rows])
+        ws_vals = []
+        for (t, _a, side), sc in zip(self._ws_rows, self._ws_scale):
+            ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
+        self._A_vals[self._A_ws] = ws_vals
+        self._A_vals[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest) if self.tau_s > 0 else 0.0
+
+    def _identify_lag(self, k: int, v: np.ndarray) -> None:
+        """One sample of the lag's fit from the measured velocity ``v`` (3,): over x and y,
+        (v(k) - u(k-1)) = a (v(k-1) - u(k-1)), a = exp(-T/tau), least squares with
+        exponential forgetting (about 5 s). The model follows when the fit has seen enough
+        excitation (the command off the velocity) and its tau moved by more than 10 % or 0.02 s."""
+        prev, self._last_v = self._last_v, (k, v.copy())
+        if prev is None or prev[0] != k - 1:
+            return  # the first tick, or after a gap: the command flown in between is unknown
+        prev = prev[1]
+        dx = (prev - self._last_cmd)[:2]
+        dy = (v - self._last_cmd)[:2]
+        lam = self._fit_forget
+        self._fit_xy = lam * self._fit_xy + float(dx @ dy)
+        self._fit_xx = lam * self._fit_xx + float(dx @ dx)
+        if self._fit_xx < LAG_FIT_EXCITATION:
+            return
+        T = self.T
+        a = min(max(self._fit_xy / self._fit_xx, 0.0), math.exp(-T / LAG_TAU_MAX_S))
+        tau = -T / math.log(a) if a > 1e-9 else 0.0
+        if tau < 0.01:
+            tau = 0.0
+        if abs(tau - self.tau_s) > max(0.02, 0.1 * self.tau_s):
+            self._set_model(tau)
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -300,16 +364,29 @@ class AgentController:
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         if self._lag:
             v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
+            if self._identify and velocity_m_s is not None:
+                self._identify_lag(k, v0)
             fv = self._F[:, None] * v0[None, :]  # (Hp, 3) where the vehicle coasts with no new input
         else:
             v0, fv = np.zeros(3), 0.0
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
         dev = 0.0
         if self._expect is not None and self._expect[0] == k:
-            self._one_tick.append(x[:2] - self._expect[1][:2])
+            prev_path = self._expect[1]  # (Hp, 3): x(k|k-1) ... x(k+Hp-1|k-1)
+            self._one_tick.append(x[:2] - prev_path[0, :2])
             sums = np.cumsum(np.asarray(self._one_tick)[::-1], axis=0)  # (L, 2): the last 1, 2, ... errors summed
             dev = float(np.sqrt((sums * sums).sum(axis=1).max()))
-        self.tracking_error_m = max(dev, self.tracking_error_m * self._err_decay)
+            # and how far the old plan, flown on from where the vehicle really is (its velocity
+            # too), strays from the path it promised: the width the planes' rows can lose at
+            # once, to which the next tick's stray adds (docs/safety.md, "Vehicles that lag")
+            own_sh = base + self.M @ hold_plan(self._prev_plan, self.Hu, 1)  # (Hp, 3)
+            gap = own_sh[: self.Hp - 1, :2] - prev_path[1:, :2]
+            if len(gap):
+                e1 = float(np.linalg.norm(self._one_tick[-1]))
+                dev = max(dev, float(np.sqrt((gap * gap).sum(axis=1).max())) + e1)
+        # capped: a vehicle that strays further from its plan (a position fix that jumps) is
+        # beyond what a tube can cover (docs/safety.md), and a wider one only stalls the fleet
+        self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(dev, self.tracking_error_m * self._err_decay))
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
         Hp, Hu, M = self.Hp, self.Hu, self.M
@@ -349,6 +426,10 @@ class AgentController:
         MtW = M.T * w[None, :]  # (Hu, Hp)
         H_axis = 2.0 * (alpha * alpha * (MtW @ M) + c.gamma * np.eye(Hu))  # (Hu, Hu)
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
+        if self._DtD is not None:  # move suppression: lam sum_s |u(s) - u(s-1)|^2, u(-1) the last command
+            lam = beta * self._smooth_factor
+            H_axis = H_axis + 2.0 * lam * self._DtD
+            f[0] -= 2.0 * lam * self._last_cmd
 
         # ---- linearisation point
         shifted = hold_plan(self._prev_plan, Hu, 1)  # (Hu, 3): warm start, and U0 when linearising there
@@ -473,8 +554,13 @@ class AgentController:
             self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1)
         if self._n_rest:
             r0 = self._row_rest
-            self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
+            if self.tau_s > 0:
+                self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
+            else:
+                self._l[r0 : r0 + 3], self._u[r0 : r0 + 3] = -np.inf, np.inf
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
+        if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
+            x0[self._col_av : self._col_av + self._n_av] = self._plane_short
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
         if s.avoidance.planes and s.avoidance.deadlock_s > 0:
             self._watch_deadlock(k, x, err, sol)
@@ -492,17 +578,16 @@ class AgentController:
             self._best_err, self._best_k = err, k
             self._escape_until = None  # progress: back to the formation
             return
-        if sol.x is None or not (escaping or k - self._best_k >= window):
-            return
+        if escaping or sol.x is None or k - self._best_k < window:
+            return  # an escape holds its sub-goal to its end: one that turned with every plane would swing
         binding = self._binding_normal(sol.x)
         if binding is None:
-            return  # escaping: keep the sub-goal taken last; else nothing holds us: no deadlock
-        # follow the plane that holds us, keeping it on our left, until the error falls
+            return  # nothing holds us: no deadlock
+        # go round the agent or post that holds us, keeping it on our left, until the error falls
         right = np.array([-binding[1], binding[0], 0.0])  # heading -n: its right is (-n_y, n_x)
-        self._escape_goal = x + (av.D + 2.0 * av.buffer_m) * right
-        if not escaping:
-            self._escape_until = k + 3 * window
-            self.escapes += 1
+        self._escape_goal = x + ESCAPE_REACH * (av.D + 2.0 * av.buffer_m) * right
+        self._escape_until = k + 3 * window
+        self.escapes += 1
 
     def _binding_normal(self, xsol: np.ndarray) -> np.ndarray | None:
         """The normal (2,) of the plane row at the first predicted steps that the solution
@@ -635,14 +720,19 @@ class AgentController:
         lo_all = np.full((self._n_targets, Hp), -np.inf)
         short_all = np.zeros((self._n_targets, Hp))  # how far the shifted plan falls short of w (scaled)
         self._plane_norms = np.ones((self._n_targets, Hp))  # |row| before scaling: slack (scaled) * this = metres
+        below_all = np.zeros((self._n_targets, Hp))  # how far below w the row asks (m): w - W_ask
         if slots:
             N = np.stack(normals)  # (J, Hp, 2)
             O = np.stack(offsets)  # (J, Hp, 2)
             W = np.stack(halfw)  # (J, Hp)
             kept = (N * (own_shifted[None, :, _XY] - O)).sum(axis=2)  # what the shifted plan keeps
-            short = np.maximum(0.0, W - kept)  # (J, Hp) m
+            # the width asked for: w, or (far inside it) what one tick at full speed can add to
+            # what the shifted plan keeps; the slack may give up the shortfall below that
+            W_ask = np.minimum(W, np.maximum(kept, 0.0) + self._restore_m)
+            W_ask = np.where(kept >= W, W, W_ask)
+            short = np.maximum(0.0, W_ask - kept)  # (J, Hp) m, at most restore_m (beyond w - kept)
             G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
-            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W  # (J, Hp)
+            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W_ask  # (J, Hp)
             G = G.reshape(len(slots), Hp, 2 * Hu)
             norms = np.linalg.norm(G, axis=2)
             inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
@@ -651,6 +741,7 @@ class AgentController:
             lo_all[idx] = lo * inv
             short_all[idx] = short * inv
             self._plane_norms[idx] = np.maximum(norms, 1e-12)
+            below_all[idx] = W - W_ask
         r0 = self._row_av
         self._l[r0 : r0 + self._n_av] = lo_all.ravel()
         self._u[r0 : r0 + self._n_av] = np.inf
@@ -658,6 +749,7 @@ class AgentController:
         # plan stays feasible (so does the QP), and the exact penalty restores all the width
         # that any plan can restore (never less than the shifted plan keeps, no ratchet).
         self._plane_short = short_all.ravel()
+        self._plane_below = below_all.ravel()
         self._u[self._col_av : self._col_av + self._n_av] = self._plane_short
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
@@ -771,12 +863,14 @@ class AgentController:
         plane_slack = 0.0
         if ok and planes and self._n_av:
             s_av = sol.x[self._col_av : self._col_av + self._n_av]
-            plane_slack = float((s_av - self._plane_short).max())
-            self._relaxed_m = float((np.maximum(s_av, 0.0) * self._plane_norms.ravel()).max())
-        if planes and (not ok or plane_slack > 1e-3) and self._pub is not None:
+            norms = self._plane_norms.ravel()
+            # m beyond the shortfall, less the solver's relative tolerance on a large one
+            plane_slack = float(((s_av - (1.0 + 1e-3) * self._plane_short) * norms).max())
+            self._relaxed_m = float((self._plane_below + np.maximum(s_av, 0.0) * norms).max())  # below w
+        if planes and (not ok or plane_slack > PLANE_TOL_M) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
-            why = sol.status if not ok else f"an iterate {plane_slack:.2g} off a separating plane"
+            why = sol.status if not ok else f"an iterate {plane_slack * 1e3:.1f} mm across a separating plane"
             U, status, reason = shifted.copy(), SolveStatus.FALLBACK, f"fallback (published plan): {why}"
         elif not ok:
             U = np.zeros((self.Hu, 3))
@@ -786,8 +880,8 @@ class AgentController:
         predicted = base + self.M @ U
         # what the neighbours are told: the inputs, or with a lagging vehicle the velocities
         # of its predicted path (rolled out by the integrator, they give that very path)
-        plan = np.diff(np.vstack([x[None, :], predicted]), axis=0) / self.T if self._lag else U
-        self._expect = (k + 1, predicted[0])
+        plan = np.diff(np.vstack([x[None, :], predicted]), axis=0) / self.T if self.tau_s > 0 else U
+        self._expect = (k + 1, predicted)
         if status is SolveStatus.FALLBACK and not (planes and self._pub is not None):
             self.reset()
         else:

@@ -131,6 +131,7 @@ class OsqpQp:
                 rho=s.rho,
                 alpha=s.alpha,
                 time_limit=s.time_limit_s if s.time_limit_s > 0 else 1e10,
+                eps_prim_inf=1e-7,  # a false "infeasible" on a feasible QP (the shifted plan always is) costs a tick
             )
         else:
             kwargs: dict = {"q": q, "l": l, "u": u}

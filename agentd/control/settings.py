@@ -119,10 +119,16 @@ class ControllerSettings:
     convergence_time_s: float = 0.5
     u_min: Vec3 = (-1.0, -1.0, -1.0)  #: lower input bound, world ENU (m/s)
     u_max: Vec3 = (1.0, 1.0, 1.0)  #: upper input bound, world ENU (m/s)
+    #: move suppression: the cost weighs the command's change as the tracking error times
+    #: (smoothing_s^2 / T)^2 per step (a continuous-time weight, the same at any T); 0 = none
+    smoothing_s: float = 0.3
     a_max: float = 0.0  #: largest change of the input per second on every axis (m/s^2); 0 = none (a kinematic point)
     #: the vehicle's velocity follows the command as a first-order lag of this time constant (s) in the
     #: prediction model; 0 = at once (the thesis's single integrator)
     velocity_tau_s: float = 0.0
+    #: learn velocity_tau_s online from the measured velocity (a least-squares fit of the
+    #: first-order lag, forgetting over about 5 s, within 0 .. 1 s), velocity_tau_s being the start
+    identify_velocity_lag: bool = True
     adaptive_beta: AdaptiveBeta = field(default_factory=AdaptiveBeta)
     solver: SolverSettings = field(default_factory=SolverSettings)
 
@@ -144,6 +150,9 @@ class ControllerSettings:
         _positive("controller.convergence_time_s", self.convergence_time_s)
         _positive("controller.velocity_tau_s", self.velocity_tau_s, allow_zero=True)
         _positive("controller.a_max", self.a_max, allow_zero=True)
+        _positive("controller.smoothing_s", self.smoothing_s, allow_zero=True)
+        if not isinstance(self.identify_velocity_lag, bool):
+            raise InvalidSettings("controller.identify_velocity_lag", f"must be true or false; got {self.identify_velocity_lag!r}")
         if (self.beta == 0) != (self.gamma == 0):  # one given: the other keeps its old default, 1
             object.__setattr__(self, "beta" if self.beta == 0 else "gamma", 1.0)
         _vec3("controller.u_min", self.u_min)
