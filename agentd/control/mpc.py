@@ -93,7 +93,9 @@ class AgentController:
         self.path, self.agent_index = path, agent_index
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
         # positions x(k+t) = x(k) + F_t v(k) + M_t U; with velocity_tau_s = 0, F = 0 (the thesis's model)
-        self._identify = c.identify_velocity_lag
+        # learned only with the separating planes, whose tube covers what the fit misses; the
+        # thesis's rows keep the thesis's model (velocity_tau_s, 0 by default)
+        self._identify = c.identify_velocity_lag and settings.avoidance.planes
         # the model carries the velocity state (and the rest rows) when it has a lag or may learn one
         self._lag = c.velocity_tau_s > 0 or self._identify
         self._v_est = np.zeros(3)  # the model's velocity when the caller gives none

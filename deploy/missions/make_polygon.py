@@ -58,6 +58,7 @@ reference = "local_consensus"
 neighbor_prediction = "shifted_plan"
 beta = 300.0    # our choice: gamma / (beta T^2) = 30 gives about the thesis's 50-70 iterations
 gamma = {gamma}
+smoothing_s = 0.0  # the thesis's cost: no move suppression
 u_min = -{u}    # m/s, every axis
 u_max = {u}
 
