@@ -523,3 +523,61 @@ def test_swirl_turns_the_repulsion_so_agents_pass_on_the_right():
     assert turned[1] < -1e-3  # south, the agent's right
     with pytest.raises(InvalidSettings, match="swirl_deg"):
         AvoidanceSettings(swirl_deg=95.0)
+
+
+# ---------------------------------------------------------------- vehicles that lag
+@pytest.mark.parametrize("tau", [0.0, 0.3])
+def test_the_velocity_lag_is_learned_from_the_measured_velocity(tau):
+    """A first-order plant of time constant tau, flown back and forth past a neighbour:
+    the model takes tau from the measured velocity alone (0 stays exactly 0, the
+    thesis's model), and the tube is zero on the lag-free point."""
+    from sim.kinematic import KinematicPlant
+
+    s = MpcSettings(avoidance=AvoidanceSettings(D=0.5))
+    assert s.controller.identify_velocity_lag and s.controller.velocity_tau_s == 0.0  # the defaults
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    plant = KinematicPlant.at([0.0, 0.0, 1.0], tau_s=tau)
+    for k in range(80):
+        goal = np.array([2.0 if (k // 20) % 2 == 0 else -2.0, 0.0, 0.0])  # the neighbour sets where the consensus is
+        other = NeighborInfo("b", goal + np.array([0.0, 3.0, 1.0]), np.array([0.0, 3.0, 0.0]), None, age_ticks=0)
+        res = ctl.step(k, plant.position_m, [other], plant.velocity_m_s)
+        assert res.status is SolveStatus.SOLVED, res.solver_status
+        plant.step(res.command_m_s, 0.1)
+    if tau == 0.0:
+        assert ctl.tau_s == 0.0 and ctl.tracking_error_m < 1e-9
+    else:
+        assert abs(ctl.tau_s - tau) < 0.1 * tau, ctl.tau_s
+        assert ctl.tracking_error_m < 0.02  # the learned model predicts the lagging plant
+
+
+def test_the_learned_lag_is_off_for_the_thesis_rows_and_when_asked():
+    thesis = MpcSettings(avoidance=AvoidanceSettings(hard_form="per_step"))
+    off = MpcSettings(controller=ControllerSettings(identify_velocity_lag=False))
+    for s in (thesis, off):
+        ctl = AgentController(s, "a", np.zeros(3), 1)
+        v = np.array([0.5, 0.0, 0.0])
+        for k in range(30):  # a plant that keeps 0.5 m/s whatever it is told: a lag the fit would see
+            ctl.step(k, np.array([0.05 * k, 0.0, 1.0]), [], v)
+        assert ctl.tau_s == 0.0
+
+
+def test_move_suppression_adds_the_first_differences_to_the_cost():
+    """smoothing_s: lam sum_s |u(s) - u(s-1)|^2 with u(-1) the last command, lam = beta
+    (smoothing_s^2 / T)^2: H gains 2 lam D'D per axis and f[0] gains -2 lam u(-1)."""
+    base = dict(T=0.1, Hp=8, Hu=4, beta=2.0, gamma=0.5, u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT)
+    nbr = [NeighborInfo("b", np.array([1.0, 2.0, 1.0]), np.zeros(3), None, age_ticks=0)]
+    out = {}
+    for sm in (0.0, 0.3):
+        s = MpcSettings(controller=ControllerSettings(smoothing_s=sm, **base), avoidance=AvoidanceSettings(mode="none"))
+        ctl = AgentController(s, "a", np.zeros(3), 1)
+        ctl.step(0, np.zeros(3), nbr)
+        last = ctl._last_cmd.copy()
+        assert np.linalg.norm(last) > 0.1
+        ctl.step(1, np.array([0.1, 0.0, 0.0]), nbr)
+        out[sm] = (ctl.qp_matrices(), last)
+    lam = 2.0 * (0.3**2 / 0.1) ** 2
+    Dm = np.eye(4) - np.eye(4, k=-1)
+    np.testing.assert_allclose(out[0.3][0]["H"] - out[0.0][0]["H"], np.kron(2 * lam * Dm.T @ Dm, np.eye(3)), rtol=1e-9, atol=1e-9)
+    df = (out[0.3][0]["f"] - out[0.0][0]["f"]).reshape(4, 3)
+    np.testing.assert_allclose(df[0], -2 * lam * out[0.3][1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(df[1:], 0.0, atol=1e-12)
