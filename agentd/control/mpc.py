@@ -587,7 +587,12 @@ class AgentController:
             return  # nothing holds us: no deadlock
         # go round the agent or post that holds us, keeping it on our left, until the error falls
         right = np.array([-binding[1], binding[0], 0.0])  # heading -n: its right is (-n_y, n_x)
-        self._escape_goal = x + ESCAPE_REACH * (av.D + 2.0 * av.buffer_m) * right
+        goal = x + ESCAPE_REACH * (av.D + 2.0 * av.buffer_m) * right
+        ws = self.settings.workspace
+        if ws.bounded:  # never a sub-goal outside the room: it would press the vehicle into a wall
+            lo, hi = np.asarray(ws.min_m, float) + 0.5 * av.D, np.asarray(ws.max_m, float) - 0.5 * av.D
+            goal = np.where(lo <= hi, np.clip(goal, lo, hi), goal)
+        self._escape_goal = goal
         self._escape_until = k + 3 * window
         self.escapes += 1
 
