@@ -266,8 +266,11 @@ class AgentController:
         self._l[nU : nU + n_slack] = 0.0
         if av.planes:  # a plane's slack is bounded by the shifted plan's shortfall (_fill_plane_rows), 0 at first
             self._u[self._col_av : self._col_av + self._n_av] = 0.0
-        self._plane_short = np.zeros(self._n_av)
-        self._plane_below = np.zeros(self._n_av)
+        # per plane row, written in place every tick (_fill_plane_rows): how far the shifted
+        # plan falls short of the width asked (scaled row units, the slack's bound), how far the
+        # width asked lies below w (m), and the row's norm before scaling (slack * norm = m)
+        self._plane_short_scaled = np.zeros(self._n_av)
+        self._plane_below_m = np.zeros(self._n_av)
         self._plane_norms = np.ones(self._n_av)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
@@ -305,6 +308,9 @@ class AgentController:
         (v(k) - u(k-1)) = a (v(k-1) - u(k-1)), a = exp(-T/tau), least squares with
         exponential forgetting (about 5 s). The model follows when the fit has seen enough
         excitation (the command off the velocity) and its tau moved by more than 10 % or 0.02 s."""
+        # u(k-1) is the command this controller gave last tick, which is what the daemon and
+        # the batch simulator fly; a tick without a step (hold, a lost driver) breaks the
+        # chain of ticks, and the fit skips the sample that spans it
         prev, self._last_v = self._last_v, (k, v.copy())
         if prev is None or prev[0] != k - 1:
             return  # the first tick, or after a gap: the command flown in between is unknown
@@ -372,6 +378,10 @@ class AgentController:
         else:
             v0, fv = np.zeros(3), 0.0
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
+        # the previous plan shifted by one tick: the warm start, the linearisation point, and
+        # (flown on from where the vehicle is) the path the planes' recursive feasibility rests on
+        shifted = hold_plan(self._prev_plan, self.Hu, 1)  # (Hu, 3)
+        own_shifted = base + self.M @ shifted  # (Hp, 3)
         dev = 0.0
         if self._expect is not None and self._expect[0] == k:
             prev_path = self._expect[1]  # (Hp, 3): x(k|k-1) ... x(k+Hp-1|k-1)
@@ -381,8 +391,7 @@ class AgentController:
             # and how far the old plan, flown on from where the vehicle really is (its velocity
             # too), strays from the path it promised: the width the planes' rows can lose at
             # once, to which the next tick's stray adds (docs/safety.md, "Vehicles that lag")
-            own_sh = base + self.M @ hold_plan(self._prev_plan, self.Hu, 1)  # (Hp, 3)
-            gap = own_sh[: self.Hp - 1, :2] - prev_path[1:, :2]
+            gap = own_shifted[: self.Hp - 1, :2] - prev_path[1:, :2]
             if len(gap):
                 e1 = float(np.linalg.norm(self._one_tick[-1]))
                 dev = max(dev, float(np.sqrt((gap * gap).sum(axis=1).max())) + e1)
@@ -434,9 +443,11 @@ class AgentController:
             f[0] -= 2.0 * lam * self._last_cmd
 
         # ---- linearisation point
-        shifted = hold_plan(self._prev_plan, Hu, 1)  # (Hu, 3): warm start, and U0 when linearising there
-        U0 = shifted if s.avoidance.linearization == "shifted_plan" else np.zeros((Hu, 3))
-        own = base + M @ U0  # (Hp, 3) predicted own positions at U0
+        if s.avoidance.linearization == "shifted_plan":
+            U0, own = shifted, own_shifted  # (Hp, 3) predicted own positions at U0
+        else:
+            U0 = np.zeros((Hu, 3))
+            own = np.broadcast_to(base, (Hp, 3))
 
         # ---- avoidance targets: neighbours (all heard, or graph neighbours) and obstacles
         av = s.avoidance
@@ -478,7 +489,7 @@ class AgentController:
                             g[:, _XY] = pen.Mta[j]
                             quad_terms.append((float(pen.rank_one[j]), g))
                 if av.planes:
-                    self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, base + M @ shifted)
+                    self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
                 elif av.hard:
                     # Rows only for targets that can come within D during the horizon: beyond
                     # reach (both at full speed, towards each other) a row can never bind.
@@ -488,6 +499,10 @@ class AgentController:
                     self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
             elif self._n_av:
                 self._clear_rows(self._row_av, self._n_av)
+                if av.planes:  # no plane this tick: no shortfall, no width given up
+                    self._plane_short_scaled[:] = 0.0
+                    self._plane_below_m[:] = 0.0
+                    self._u[self._col_av : self._col_av + self._n_av] = 0.0
 
         # ---- connectivity with graph neighbours (3D)
         cn = s.connectivity
@@ -562,7 +577,7 @@ class AgentController:
                 self._l[r0 : r0 + 3], self._u[r0 : r0 + 3] = -np.inf, np.inf
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
-            x0[self._col_av : self._col_av + self._n_av] = self._plane_short
+            x0[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
         if s.avoidance.planes and s.avoidance.deadlock_s > 0:
             self._watch_deadlock(k, x, err, sol)
@@ -724,10 +739,16 @@ class AgentController:
         vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)  # a view: written in place
         vals[:, :, : 2 * Hu] = 0.0
         vals[:, :, 2 * Hu] = 1.0
-        lo_all = np.full((self._n_targets, Hp), -np.inf)
-        short_all = np.zeros((self._n_targets, Hp))  # how far the shifted plan falls short of w (scaled)
-        self._plane_norms = np.ones((self._n_targets, Hp))  # |row| before scaling: slack (scaled) * this = metres
-        below_all = np.zeros((self._n_targets, Hp))  # how far below w the row asks (m): w - W_ask
+        r0, shape = self._row_av, (self._n_targets, Hp)
+        lo_all = self._l[r0 : r0 + self._n_av].reshape(shape)  # views: written in place
+        short_all = self._plane_short_scaled.reshape(shape)
+        norms_all = self._plane_norms.reshape(shape)
+        below_all = self._plane_below_m.reshape(shape)
+        lo_all[:] = -np.inf
+        short_all[:] = 0.0
+        norms_all[:] = 1.0
+        below_all[:] = 0.0
+        self._u[r0 : r0 + self._n_av] = np.inf
         if slots:
             N = np.stack(normals)  # (J, Hp, 2)
             O = np.stack(offsets)  # (J, Hp, 2)
@@ -735,8 +756,7 @@ class AgentController:
             kept = (N * (own_shifted[None, :, _XY] - O)).sum(axis=2)  # what the shifted plan keeps
             # the width asked for: w, or (far inside it) what one tick at full speed can add to
             # what the shifted plan keeps; the slack may give up the shortfall below that
-            W_ask = np.minimum(W, np.maximum(kept, 0.0) + self._restore_m)
-            W_ask = np.where(kept >= W, W, W_ask)
+            W_ask = np.minimum(W, np.maximum(kept, 0.0) + self._restore_m)  # = W wherever kept >= W
             short = np.maximum(0.0, W_ask - kept)  # (J, Hp) m, at most restore_m (beyond w - kept)
             G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
             lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W_ask  # (J, Hp)
@@ -747,17 +767,12 @@ class AgentController:
             vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
             lo_all[idx] = lo * inv
             short_all[idx] = short * inv
-            self._plane_norms[idx] = np.maximum(norms, 1e-12)
+            norms_all[idx] = np.maximum(norms, 1e-12)
             below_all[idx] = W - W_ask
-        r0 = self._row_av
-        self._l[r0 : r0 + self._n_av] = lo_all.ravel()
-        self._u[r0 : r0 + self._n_av] = np.inf
         # A row's slack may take up no more than the shifted plan's shortfall: the shifted
         # plan stays feasible (so does the QP), and the exact penalty restores all the width
         # that any plan can restore (never less than the shifted plan keeps, no ratchet).
-        self._plane_short = short_all.ravel()
-        self._plane_below = below_all.ravel()
-        self._u[self._col_av : self._col_av + self._n_av] = self._plane_short
+        self._u[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
         """Normals (Hp, 2) turned counter-clockwise by the right-hand angle, or by less
@@ -870,10 +885,10 @@ class AgentController:
         plane_slack = 0.0
         if ok and planes and self._n_av:
             s_av = sol.x[self._col_av : self._col_av + self._n_av]
-            norms = self._plane_norms.ravel()
+            norms = self._plane_norms
             # m beyond the shortfall, less the solver's relative tolerance on a large one
-            plane_slack = float(((s_av - (1.0 + 1e-3) * self._plane_short) * norms).max())
-            self._relaxed_m = float((self._plane_below + np.maximum(s_av, 0.0) * norms).max())  # below w
+            plane_slack = float(((s_av - (1.0 + 1e-3) * self._plane_short_scaled) * norms).max())
+            self._relaxed_m = float((self._plane_below_m + np.maximum(s_av, 0.0) * norms).max())  # below w
         if planes and (not ok or plane_slack > PLANE_TOL_M) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
