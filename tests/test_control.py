@@ -550,6 +550,31 @@ def test_the_velocity_lag_is_learned_from_the_measured_velocity(tau):
         assert ctl.tracking_error_m < 0.02  # the learned model predicts the lagging plant
 
 
+def test_the_vehicle_class_rate_bound_holds_once_the_model_lags():
+    """controller.vehicle_a_max (with a_max = 0): a kinematic point's command changes freely;
+    once the model has a lag (set, or learned) the command changes by at most
+    vehicle_a_max T per tick (within the solver's tolerance); a_max > 0 always wins."""
+
+    def largest_change(**kw):
+        ctl = AgentController(MpcSettings(controller=ControllerSettings(identify_velocity_lag=False, **kw)), "a", np.zeros(3), 1)
+        last = np.zeros(3)
+        worst = 0.0
+        for k, goal_x in enumerate([30.0] * 4 + [-30.0] * 4):  # east at full speed, then the consensus jumps west
+            nb = NeighborInfo("b", np.array([goal_x, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+            res = ctl.step(k, np.array([0.1 * k, 0.0, 1.0]), [nb], last)
+            assert res.status is SolveStatus.SOLVED, res.solver_status
+            if k:
+                worst = max(worst, float(np.abs(res.command_m_s - last).max()))
+            last = res.command_m_s
+        return worst, ctl.tau_s
+
+    assert largest_change() == (pytest.approx(2.0, abs=1e-3), 0.0)  # the point: +1 to -1 m/s in one tick
+    worst, tau = largest_change(velocity_tau_s=0.3)
+    assert tau == 0.3 and 0.4 < worst <= 5.0 * 0.1 * (1 + 1e-3)  # vehicle_a_max = 5 m/s^2 at T = 0.1 s
+    assert largest_change(velocity_tau_s=0.3, a_max=2.0)[0] <= 2.0 * 0.1 * (1 + 1e-3)
+    assert largest_change(velocity_tau_s=0.3, vehicle_a_max=0.0)[0] > 1.0
+
+
 def test_the_learned_lag_is_off_for_the_thesis_rows_and_when_asked():
     thesis = MpcSettings(avoidance=AvoidanceSettings(hard_form="per_step"))
     off = MpcSettings(controller=ControllerSettings(identify_velocity_lag=False))

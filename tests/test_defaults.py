@@ -53,7 +53,8 @@ def test_avoidance_defaults():
 def test_input_bound_and_solver_defaults():
     c = ControllerSettings()
     assert c.u_min == (-1.0, -1.0, -1.0) and c.u_max == (1.0, 1.0, 1.0)  # m/s per axis: how far a silent vehicle gets per second
-    assert c.a_max == 0.0  # no input-rate bound: a kinematic point (set it for a real vehicle, m/s^2)
+    assert c.a_max == 0.0  # no input-rate bound of the mission's own ...
+    assert c.vehicle_a_max == 5.0  # ... but the quadrotor class's 5 m/s^2 once the model lags (a kinematic point: none)
     assert (c.beta, c.gamma) == (0.0, 0.0) and c.convergence_time_s == 0.5  # weights from a 0.5 s time constant, any T
     assert c.velocity_tau_s == 0.0  # the vehicle takes the commanded velocity at once (the thesis's model); planes keep a tube for the rest
     s = SolverSettings()

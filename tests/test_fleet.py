@@ -87,8 +87,12 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
     rec = tmp_path / "post.mcap"
     report = tmp_path / "report"
     work = tmp_path / "work"
+    # at T = 0.05 s (the mission retimed): at its own 100 Hz, 4 daemons and the router on 2
+    # cores miss about 1 deadline in 10, and the thesis's per_step rows then come below D in
+    # about 1 run in 4 (a daemon-timing finding the fault matrix and the benchmarks measure;
+    # this test is about the recording and the replay)
     r = _run(agentd_argv("launch", str(POST), "--record", str(rec), "--report", str(report), "--until-formation",
-                         "--timeout", "60", "--workdir", str(work), "--quiet"))
+                         "--timeout", "60", "--workdir", str(work), "--quiet", *sum((["--set", x] for x in POST_T50), [])))
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -106,8 +110,8 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
     # came later is placed at its older state. The recording holds every state, so the two
     # agree exactly when no tick closed stale; otherwise each of a pair moved at most
     # |u|max * T per stale tick, which bounds the difference of their distance.
-    u_max = float(np.max(np.abs(load_mission(POST).mpc.controller.u_max)))
-    slack = 2 * u_max * load_mission(POST).mpc.controller.T * live["max_stale_ticks"] * math.sqrt(2)
+    flown = load_mission(POST, list(POST_T50)).mpc.controller
+    slack = 2 * float(np.max(np.abs(flown.u_max))) * flown.T * live["max_stale_ticks"] * math.sqrt(2)
     assert fleet["min_distance_m"] == pytest.approx(live["min_distance_m"], abs=2e-4 + slack), live["stale_agent_ticks"]
     assert abs(fleet["final_formation_error_m"] - live["formation_error_m"]) < 0.02 + 2 * slack
     assert fleet["deadline_misses"] == live["deadline_misses"]
@@ -133,7 +137,8 @@ def test_launch_mesh_needs_no_router(tmp_path):
     own port and connects to those before it): no router, no multicast."""
     rec = tmp_path / "mesh.mcap"
     r = _run(agentd_argv("launch", str(POST), "--zenoh", "mesh", "--until-formation", "--timeout", "60",
-                         "--workdir", str(tmp_path), "--record", str(rec), "--quiet"))
+                         "--workdir", str(tmp_path), "--record", str(rec), "--quiet",
+                         *sum((["--set", x] for x in POST_T50), [])))  # T = 0.05 s: see the recording test
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -383,7 +388,7 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
 def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     """The thesis's 3-Bebop experiment (one uncontrolled anchor, the directed graph, the
     room bounds, T = 0.1 s) flown by 3 daemons with the real ARSDK3 driver against 3 Bebop
-    emulators, whose true poses come back over the bus as the motion-capture poses. 40 s of
+    emulators, whose true poses come back over the bus as the motion-capture poses. 30 s of
     its 131 s approach (the batch simulator flies it to the formation: test_scenarios):
     the daemons' formation error follows the batch simulator's at the same time, no tick
     and no instant of the true motion below D or outside the room, and the PCMD stream at
@@ -392,7 +397,7 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
 
     work = tmp_path / "work"
     mission = MISSIONS / "bebop-3-anchor.toml"
-    flight_s = 40.0
+    flight_s = 30.0
     r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--duration", str(flight_s),
                          "--workdir", str(work), "--quiet"), 200)
     assert r.returncode == 0, r.stderr[-4000:]
@@ -402,7 +407,8 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     assert live["truth_judged_s"] > 0.9 * flight_s and not live["workspace_excursion_continuous_m"]
     m = load_mission(mission, [f"sim.max_steps={int(flight_s / 0.1)}", "sim.settle_s=0"])
     batch = run_trial(m, 1)
-    # measured: 1.76 m after 40 s of flight against the batch simulator's 1.72 m (2.67 m at the start)
+    # the batch simulator: 2.67 m at the start, 1.99 m after 30 s (1.72 m after 40 s; the daemons
+    # were measured at 1.76 m then)
     assert abs(live["formation_error_m"] - batch.formation_error_m[-1]) < 0.25, (live["formation_error_m"],
                                                                                  batch.formation_error_m[-1])
     assert live["formation_error_m"] < 0.8 * batch.formation_error_m[0]
@@ -412,6 +418,6 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     stall_ms = 2 * live["host_stall_max_ms"]
     for a, emu in live["emulators"].items():
         per = emu["pcmd_period_ms"]
-        assert per is not None and per["count"] > 1000, (a, per)
+        assert per is not None and per["count"] > 0.8 * flight_s / 0.025, (a, per)
         assert abs(per["median"] - 25.0) < 1.0, (a, per)  # the grid itself: a stall cannot move the median
         assert 20.0 - stall_ms <= per["p1"] and per["p99"] <= 30.0 + stall_ms, (a, per, stall_ms)

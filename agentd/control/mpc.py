@@ -170,9 +170,10 @@ class AgentController:
         self._av_per = 1 if av.hard_form == "average" else len(self._av_steps)
         self._n_av = self._n_targets * self._av_per if av.hard else 0
         self._n_cn = self.max_neighbors if cn.hard else 0
-        # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds)
+        # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds):
+        # a_max, or vehicle_a_max while the model has a lag (_rate_now)
         c = s.controller
-        self._rate = c.a_max > 0
+        self._rate = c.a_max > 0 or (c.vehicle_a_max > 0 and self._lag)
         self._n_rate = 3 * (Hu - 1) if self._rate else 0
         # planes with a lagging vehicle: at rest means its velocity is zero too, v(k+Hu-1) = 0
         self._n_rest = 3 if (av.planes and self._lag and Hu >= 2) else 0
@@ -560,8 +561,9 @@ class AgentController:
         update_P = self._store_P_vals(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
+        a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self.tau_s > 0 else math.inf)
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
-            step = np.full(3, c.a_max * c.T)  # (3,) m/s per tick, per axis
+            step = np.full(3, a_now * c.T)  # (3,) m/s per tick, per axis (inf: no bound this tick)
             if s.avoidance.planes:  # widened where the plan could not come to rest in time
                 step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)
             self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)

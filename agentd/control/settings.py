@@ -123,6 +123,9 @@ class ControllerSettings:
     #: (smoothing_s^2 / T)^2 per step (a continuous-time weight, the same at any T); 0 = none
     smoothing_s: float = 0.3
     a_max: float = 0.0  #: largest change of the input per second on every axis (m/s^2); 0 = none (a kinematic point)
+    #: with a_max = 0: the bound used once the prediction model has a velocity lag (set in
+    #: velocity_tau_s or learned), the acceleration of the quadrotor class (m/s^2); 0 = none
+    vehicle_a_max: float = 5.0
     #: the vehicle's velocity follows the command as a first-order lag of this time constant (s) in the
     #: prediction model; 0 = at once (the thesis's single integrator)
     velocity_tau_s: float = 0.0
@@ -150,6 +153,7 @@ class ControllerSettings:
         _positive("controller.convergence_time_s", self.convergence_time_s)
         _positive("controller.velocity_tau_s", self.velocity_tau_s, allow_zero=True)
         _positive("controller.a_max", self.a_max, allow_zero=True)
+        _positive("controller.vehicle_a_max", self.vehicle_a_max, allow_zero=True)
         _positive("controller.smoothing_s", self.smoothing_s, allow_zero=True)
         if not isinstance(self.identify_velocity_lag, bool):
             raise InvalidSettings("controller.identify_velocity_lag", f"must be true or false; got {self.identify_velocity_lag!r}")
