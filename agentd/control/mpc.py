@@ -171,7 +171,7 @@ class AgentController:
         self._n_av = self._n_targets * self._av_per if av.hard else 0
         self._n_cn = self.max_neighbors if cn.hard else 0
         # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds):
-        # a_max, or vehicle_a_max while the model has a lag (_rate_now)
+        # a_max, or vehicle_a_max while the model has a lag (a_now in step)
         c = s.controller
         self._rate = c.a_max > 0 or (c.vehicle_a_max > 0 and self._lag)
         self._n_rate = 3 * (Hu - 1) if self._rate else 0
