@@ -36,6 +36,11 @@ POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "
             "sim.formation_tolerance_m=0.08")  # the emulated vehicles' velocity lag leaves a wobble of a few cm
 
 
+def _sets(overrides) -> list[str]:
+    """`--set KEY=VALUE` arguments, one pair per override."""
+    return [a for ov in overrides for a in ("--set", ov)]
+
+
 @pytest.fixture
 def fleets(tmp_path):
     made: list[LocalFleet] = []
@@ -92,7 +97,7 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
     # about 1 run in 4 (a daemon-timing finding the fault matrix and the benchmarks measure;
     # this test is about the recording and the replay)
     r = _run(agentd_argv("launch", str(POST), "--record", str(rec), "--report", str(report), "--until-formation",
-                         "--timeout", "60", "--workdir", str(work), "--quiet", *sum((["--set", x] for x in POST_T50), [])))
+                         "--timeout", "60", "--workdir", str(work), "--quiet", *_sets(POST_T50)))
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -138,7 +143,7 @@ def test_launch_mesh_needs_no_router(tmp_path):
     rec = tmp_path / "mesh.mcap"
     r = _run(agentd_argv("launch", str(POST), "--zenoh", "mesh", "--until-formation", "--timeout", "60",
                          "--workdir", str(tmp_path), "--record", str(rec), "--quiet",
-                         *sum((["--set", x] for x in POST_T50), [])))  # T = 0.05 s: see the recording test
+                         *_sets(POST_T50)))  # T = 0.05 s: see the recording test
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -154,7 +159,7 @@ def test_launch_mesh_needs_no_router(tmp_path):
 def test_launch_reports_a_timeout(tmp_path):
     """A formation that cannot be reached in time: exit status 3, and the summary says so."""
     r = _run(agentd_argv("launch", str(SWAP), "--until-formation", "--timeout", "1", "--quiet",
-                         *sum((["--set", s] for s in SWAP_SLOW), [])))
+                         *_sets(SWAP_SLOW)))
     assert r.returncode == 3, r.stderr[-3000:]
     live = json.loads(r.stdout)
     assert not live["formation_reached"]
@@ -350,7 +355,7 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
     UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D."""
     work = tmp_path / "work"
     r = _run(agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
-                         "--workdir", str(work), "--quiet", *sum((["--set", x] for x in POST_T50), [])), 240)
+                         "--workdir", str(work), "--quiet", *_sets(POST_T50)), 240)
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -369,7 +374,7 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
     for name, flags in (("dynamic", ["--driver", "dynamic"]),
                         ("px4-dynamic", ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"])):
         r = _run(agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
-                             "--workdir", str(tmp_path / name), "--quiet", *sum((["--set", x] for x in POST_T50), [])), 240)
+                             "--workdir", str(tmp_path / name), "--quiet", *_sets(POST_T50)), 240)
         assert r.returncode == 0, (name, r.stderr[-4000:])
         live = json.loads(r.stdout)
         assert live["formation_reached"] and live["violation_ticks"] == 0, name

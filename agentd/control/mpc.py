@@ -468,7 +468,10 @@ class AgentController:
                 targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
                 safe.append(av.D + av.margin + ob.radius_m)
                 slot.append(self.max_neighbors + o_i)
-            if targets:
+            if av.planes:  # every row rewritten, none where no target is in reach
+                self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
+            rows = av.hard and not av.planes
+            if targets and ((av.soft and av.k_d > 0) or rows):  # the thesis's field and rows, linearised at own
                 Ot = np.stack(targets)  # (J, Hp, 2)
                 Ds = np.asarray(safe)  # (J,)
                 a = own[None, :, _XY] - Ot  # (J, Hp, 2)
@@ -489,21 +492,15 @@ class AgentController:
                             g = np.zeros((Hu, 3))
                             g[:, _XY] = pen.Mta[j]
                             quad_terms.append((float(pen.rank_one[j]), g))
-                if av.planes:
-                    self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
-                elif av.hard:
+                if rows:
                     # Rows only for targets that can come within D during the horizon: beyond
                     # reach (both at full speed, towards each other) a row can never bind.
                     reach = Ds + self._reach_m + np.where(np.asarray(slot) < self.max_neighbors, self._reach_m, 0.0)
                     near = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < reach
                     idx = np.flatnonzero(near)
                     self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
-            elif self._n_av:
+            elif rows and self._n_av:
                 self._clear_rows(self._row_av, self._n_av)
-                if av.planes:  # no plane this tick: no shortfall, no width given up
-                    self._plane_short_scaled[:] = 0.0
-                    self._plane_below_m[:] = 0.0
-                    self._u[self._col_av : self._col_av + self._n_av] = 0.0
 
         # ---- connectivity with graph neighbours (3D)
         cn = s.connectivity
@@ -561,8 +558,8 @@ class AgentController:
         update_P = self._store_P_vals(P_all)
         self._q[: self.nU] = f.ravel() * scale
 
-        a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self.tau_s > 0 else math.inf)
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
+            a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self.tau_s > 0 else math.inf)  # m/s^2
             step = np.full(3, a_now * c.T)  # (3,) m/s per tick, per axis (inf: no bound this tick)
             if s.avoidance.planes:  # widened where the plan could not come to rest in time
                 step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)
