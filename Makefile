@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench fleet-bench faults dynamic table generalization plots clean
+.PHONY: bytecode demo test bench fleet-bench faults dynamic table generalization plots clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,17 +12,24 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev,rotorpy,bench]'
 	touch $(STAMP)
 
+# Every daemon, vehicle host, router and recorder is a Python process of its own. Where
+# PYTHONDONTWRITEBYTECODE is set (as on our CI machines) Python never caches the project's
+# bytecode, and each process compiled all of its modules again: about 0.3 s of CPU per
+# process on 2 cores, 2 s in every 4-agent launch. compileall writes what is out of date.
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q agentd drivers sim
+
 # 4 daemon processes fly formation-4-post on localhost through a Zenoh router, the bus is
 # recorded to MCAP, and the replay report (metrics.json, plots) is made from the recording
-demo: $(STAMP)
+demo: bytecode
 	mkdir -p out/formation-4-post
 	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --until-formation --timeout 60 \
 	  --record out/formation-4-post/fleet.mcap --report out/formation-4-post/report
 
-test: $(STAMP)
+test: bytecode
 	$(BIN)/python -m pytest -q -rs --durations=25
 
-bench: $(STAMP)
+bench: bytecode
 	$(BIN)/agentd bench --neighbors 3
 	$(BIN)/agentd bench --neighbors 29
 	$(BIN)/agentd bench-link mavlink --quiet
@@ -31,32 +38,32 @@ bench: $(STAMP)
 	$(BIN)/agentd bench-plant --quiet --agents 30
 
 # the fault matrix of the README: 2 missions x 6 faults, real daemons (about 2 minutes)
-faults: $(STAMP)
+faults: bytecode
 	$(BIN)/agentd fault-matrix --out out/faults
 
 # the dynamic-plant table of the README: the post missions with every plant (about 3 minutes)
-dynamic: $(STAMP)
+dynamic: bytecode
 	$(BIN)/python -m sim.dynamic_table --out out/dynamic
 
 # the daemon timing figures of the README: 4 daemons at T = 0.1 and 0.02 for 60 s each,
 # then 30 daemons at T = 0.1 (about 5 minutes in all)
-fleet-bench: $(STAMP)
+fleet-bench: bytecode
 	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --set controller.T=0.1 --duration 60 --quiet
 	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --set controller.T=0.02 --duration 60 --quiet
 	$(BIN)/agentd launch deploy/missions/swap-polygon-30-t100.toml --until-formation --timeout 120 --quiet
 
 # table 4.1 of the thesis, 18 cells x 200 trials, in both formulations (about 10 min each on 2 cores)
-table: $(STAMP)
+table: bytecode
 	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation ours --out docs/results
 	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation thesis --out docs/results
 
 # the generalization benchmark: the controller's defaults on generated missions (5 families,
 # N = 4..20, kinematic and dynamic plants) next to ORCA on the same geometries (about 35 min on 2 cores)
-generalization: $(STAMP)
+generalization: bytecode
 	$(BIN)/python -m sim.generalization --jobs 2 --out out/generalization
 
 # the committed result plots under docs/
-plots: $(STAMP)
+plots: bytecode
 	for m in formation-4-post formation-4-post-connectivity bebop-3-anchor swap-polygon-30; do \
 	  $(BIN)/agentd sim deploy/missions/$$m.toml --out docs/results/$$m > /dev/null || exit 1; done
 

@@ -584,7 +584,15 @@ class MavsdkDriver(Driver):
                 self._push(np.zeros(3))
                 self._call("land after the failed start", self._action.land)
             elif armed:
-                self._call("disarm after the failed start", self._action.disarm)
+                try:
+                    self._call("disarm after the failed start", self._action.disarm)
+                except DriverError as e:
+                    # the landed state lags the vehicle by up to a telemetry period: a start
+                    # cancelled just after lift-off reads "on the ground" and PX4 refuses to
+                    # disarm in the air; leaving it there would leave it hovering in Hold
+                    log.warning("%s: landing instead", e)
+                    self._push(np.zeros(3))
+                    self._call("land after the refused disarm", self._action.land)
         except DriverError as e:
             log.error("%s", e)
 

@@ -226,10 +226,10 @@ def test_the_aged_clearance_grows_past_the_first_tick():
 
 
 def test_no_faults_is_the_perfect_link():
-    m = load_mission(POST)
-    a = run_trial(m, 1)
-    b = run_trial(load_mission(POST, ["faults.seed=5"]), 1)  # a table with nothing on: the same flight
-    assert a.reached_step == b.reached_step == 40 and np.array_equal(a.positions_m, b.positions_m)
+    name, base = MISSIONS["post"]  # the matrix's T = 0.05 s: the same test in a third of the steps
+    a = run_trial(load_mission(MISSION_DIR / name, base), 1)
+    b = run_trial(load_mission(MISSION_DIR / name, base + ("faults.seed=5",)), 1)  # a table with nothing on: the same flight
+    assert a.reached_step == b.reached_step == 37 and np.array_equal(a.positions_m, b.positions_m)
 
 
 # --------------------------------------------------------------------------- real daemons

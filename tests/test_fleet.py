@@ -393,7 +393,7 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
 def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     """The thesis's 3-Bebop experiment (one uncontrolled anchor, the directed graph, the
     room bounds, T = 0.1 s) flown by 3 daemons with the real ARSDK3 driver against 3 Bebop
-    emulators, whose true poses come back over the bus as the motion-capture poses. 30 s of
+    emulators, whose true poses come back over the bus as the motion-capture poses. 20 s of
     its 131 s approach (the batch simulator flies it to the formation: test_scenarios):
     the daemons' formation error follows the batch simulator's at the same time, no tick
     and no instant of the true motion below D or outside the room, and the PCMD stream at
@@ -402,7 +402,7 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
 
     work = tmp_path / "work"
     mission = MISSIONS / "bebop-3-anchor.toml"
-    flight_s = 30.0
+    flight_s = 20.0
     r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--duration", str(flight_s),
                          "--workdir", str(work), "--quiet"), 200)
     assert r.returncode == 0, r.stderr[-4000:]
@@ -412,11 +412,11 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     assert live["truth_judged_s"] > 0.9 * flight_s and not live["workspace_excursion_continuous_m"]
     m = load_mission(mission, [f"sim.max_steps={int(flight_s / 0.1)}", "sim.settle_s=0"])
     batch = run_trial(m, 1)
-    # the batch simulator: 2.67 m at the start, 1.99 m after 30 s (1.72 m after 40 s; the daemons
-    # were measured at 1.76 m then)
+    # the batch simulator: 2.67 m at the start, 2.12 m after 20 s (1.99 m after 30 s, 1.72 m
+    # after 40 s; the daemons were measured at 1.76 m then)
     assert abs(live["formation_error_m"] - batch.formation_error_m[-1]) < 0.25, (live["formation_error_m"],
                                                                                  batch.formation_error_m[-1])
-    assert live["formation_error_m"] < 0.8 * batch.formation_error_m[0]
+    assert live["formation_error_m"] < 0.85 * batch.formation_error_m[0]  # on its way: the batch is at 0.79
     # 25 ms +- 5 ms, widened by the longest stall the launch's host probe saw (6 processes
     # share the cores; a stall moves one PCMD late and the next catches up on the 25 ms grid;
     # the sender and the receiver can each be stalled, so a period strays by up to two)

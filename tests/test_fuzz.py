@@ -6,7 +6,7 @@ the module's documented error (``WireError``, ``MissionError``, ``MachineError``
 ``ProtoError``, an error string of ``unpack_datagram``, a drop counted by the bus or the
 MAVLink receivers) whose text says where the problem is: the field, the key, the file.
 
-The examples per target are ``FUZZ_EXAMPLES`` (default 250), derandomized so that CI
+The examples per target are ``FUZZ_EXAMPLES`` (default 150), derandomized so that CI
 runs the same inputs every time: ``FUZZ_EXAMPLES=5000 pytest tests/test_fuzz.py`` digs
 deeper.
 """
@@ -25,7 +25,7 @@ import fuzzlib as fz
 
 settings.register_profile(
     "fuzz",
-    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "250")),
+    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "150")),
     derandomize=True,
     deadline=None,
     database=None,

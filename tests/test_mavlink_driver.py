@@ -34,8 +34,16 @@ def udp_port() -> int:
 ORIGIN = (2.0, -1.0, 0.0)  # the vehicle powers on here (world ENU)
 
 
+#: PX4 sends HEARTBEAT at 1 Hz, and the driver confirms arming and OFFBOARD from it, so a
+#: start at PX4's rate waits about 3 s on heartbeats alone. The tests here are about what
+#: happens after the start: they run the emulator's heartbeat at 5 Hz, and the start test
+#: (and the fleet's launches) at PX4's own 1 Hz.
+TEST_HEARTBEAT_HZ = 5.0
+
+
 class Rig:
-    def __init__(self, *, start_z=1.0, origin=ORIGIN, **emu):
+    def __init__(self, *, start_z=0.5, origin=ORIGIN, **emu):
+        emu.setdefault("heartbeat_rate_hz", TEST_HEARTBEAT_HZ)
         port = udp_port()
         self.emu = PX4Emulator(EmulatorSettings(sysid=3, port=port, start_enu_m=origin, **emu))
         self.drv = MavlinkDriver(
@@ -53,7 +61,7 @@ class Rig:
 
 
 def test_start_arms_switches_to_offboard_and_climbs_to_the_mission_altitude():
-    with Rig(start_z=1.0) as r:
+    with Rig(start_z=1.0, heartbeat_rate_hz=1.0) as r:  # PX4's own heartbeat rate
         r.drv.start()
         snap = r.emu.snapshot()
         assert snap["armed"] and snap["main_mode"] == 6
@@ -102,7 +110,7 @@ def test_yaw_is_reported_counter_clockwise_from_east():
 
 
 def test_land_ends_landed_and_disarmed():
-    with Rig() as r:
+    with Rig(land_disarm_delay_s=0.5) as r:  # PX4 disarms 2 s after touchdown: the same logic, sooner
         r.drv.start()
         r.drv.land()
         wait_for(lambda: r.emu.snapshot()["landed_state"] == 1 and not r.emu.snapshot()["armed"], 15.0, "landed and disarmed")

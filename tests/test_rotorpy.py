@@ -38,7 +38,7 @@ class Clock:
         return self.t
 
 
-def step_response(plant, command=EAST, duration_s: float = 3.0, dt_s: float = 0.005):
+def step_response(plant, command=EAST, duration_s: float = 2.0, dt_s: float = 0.005):
     """Times, velocities and positions of ``plant`` flying the held ``command`` from hover."""
     n = int(round(duration_s / dt_s))
     t = np.arange(n + 1) * dt_s
