@@ -606,3 +606,31 @@ def test_move_suppression_adds_the_first_differences_to_the_cost():
     df = (out[0.3][0]["f"] - out[0.0][0]["f"]).reshape(4, 3)
     np.testing.assert_allclose(df[0], -2 * lam * out[0.3][1], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(df[1:], 0.0, atol=1e-12)
+
+
+def test_a_lagging_vehicle_keeps_a_second_buffer_from_a_post():
+    """A post takes no share of a vehicle's stray: once the model has a velocity lag the
+    post's plane keeps D + 2 buffer from its surface, the point keeps D + buffer (plus the
+    between-ticks chord, below a millimetre here, and the tube). The agent is pulled straight through
+    the post, so its plan presses against the plane."""
+    post = Obstacle((0.0, 0.0), 0.2)
+
+    def closest_to_surface(tau_s):
+        s = MpcSettings(controller=ControllerSettings(identify_velocity_lag=False, velocity_tau_s=tau_s),
+                        obstacles=(post,))
+        ctl = AgentController(s, "a", np.zeros(3), 1)
+        x, v = np.array([-1.2, 0.0, 1.0]), np.zeros(3)
+        nb = NeighborInfo("b", np.array([5.0, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+        closest = np.inf
+        for k in range(20):  # the vehicle flies its model's first predicted step
+            res = ctl.step(k, x, [nb], v)
+            assert res.status is SolveStatus.SOLVED, res.solver_status
+            # less the tube this tick's rows added (the model's stray; zero on the point)
+            closest = min(closest, float(np.linalg.norm(res.predicted_m[:, :2], axis=1).min()) - ctl.tracking_error_m)
+            x, v = res.predicted_m[0], (res.predicted_m[0] - x) / 0.1
+        return closest - post.radius_m
+
+    D, b = AvoidanceSettings().D, AvoidanceSettings().buffer_m
+    point, lagging = closest_to_surface(0.0), closest_to_surface(0.3)
+    assert D + b - 1e-3 <= point < D + b + 0.02, point  # it does press against the plane
+    assert D + 2 * b - 1e-3 <= lagging < D + 2 * b + 0.02, lagging

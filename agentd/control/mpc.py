@@ -688,7 +688,8 @@ class AgentController:
             n_t'(x + M_t U) >= n_t' m_t + w_t.
         The two agents draw the same plane from the same published data, so when both
         hold their rows the pair keeps 2 w >= D apart. A post: the plane tangent to the
-        circle of radius R + D + buffer + chord around it, at the point nearest P_i(t).
+        circle of radius R + D + buffer + chord around it (a second buffer once the model
+        has a lag: a post takes no share of a stray), at the point nearest P_i(t).
         Where the agent's own shifted plan keeps less than w_t (a pair that starts too
         close, a vehicle that strays from its plan), the row's slack may give up that
         shortfall and no more, at the exact L1 penalty: the shifted plan is always
@@ -725,7 +726,10 @@ class AgentController:
         for o_i, ob in enumerate(self.obstacles):
             c = np.asarray(ob.center_xy_m, float)
             Pi = mine if mine is not None else still
-            w = ob.radius_m + D + av.buffer_m + self._chord_post_m[o_i] + self.tracking_error_m
+            # a post takes no share of a stray: a vehicle that lags (its model has a lag, tau_s > 0)
+            # keeps a second buffer against it (docs/safety.md, condition 4)
+            extra = av.buffer_m if self.tau_s > 0 else 0.0
+            w = ob.radius_m + D + av.buffer_m + extra + self._chord_post_m[o_i] + self.tracking_error_m
             d = Pi - c[None, :]
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > w + 2.0 * reach:
