@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 # Every daemon, vehicle host, router and recorder is a Python process of its own. Where
 # PYTHONDONTWRITEBYTECODE is set (it is on the machines this project is built on) Python never caches the project's
 # bytecode, and each process compiled all of its modules again: about 0.3 s of CPU per
-# process on 2 cores, 2 s in every 4-agent launch. compileall writes what is out of date.
+# process, about 2 CPU-s in every 4-agent launch (7 processes). compileall writes what is out of date.
 bytecode: $(STAMP)
 	$(BIN)/python -m compileall -q agentd drivers sim
 
