@@ -580,19 +580,19 @@ class MavsdkDriver(Driver):
         with self._lock:
             armed, flying = self._tel.armed or self._arm_sent, self._tel.flying
         try:
-            if flying:
-                self._push(np.zeros(3))
-                self._call("land after the failed start", self._action.land)
-            elif armed:
+            if armed and not flying:
                 try:
                     self._call("disarm after the failed start", self._action.disarm)
+                    return
                 except DriverError as e:
                     # the landed state lags the vehicle by up to a telemetry period: a start
                     # cancelled just after lift-off reads "on the ground" and PX4 refuses to
                     # disarm in the air; leaving it there would leave it hovering in Hold
                     log.warning("%s: landing instead", e)
-                    self._push(np.zeros(3))
-                    self._call("land after the refused disarm", self._action.land)
+                    flying = True
+            if flying:
+                self._push(np.zeros(3))
+                self._call("land after the failed start", self._action.land)
         except DriverError as e:
             log.error("%s", e)
 

@@ -24,6 +24,10 @@ from agentd.transport import open_session, tool_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ROOT / "deploy" / "missions"
+#: the PX4 emulator's heartbeat in tests about what follows a start (Hz). PX4 sends HEARTBEAT
+#: at 1 Hz and the drivers confirm arming and OFFBOARD from it, so a start at PX4's rate waits
+#: about 3 s on heartbeats alone; the start tests and the fleet's launches keep PX4's 1 Hz.
+PX4_TEST_HEARTBEAT_HZ = 5.0
 
 
 def agentd_argv(*args: str) -> list[str]:

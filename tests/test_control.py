@@ -627,7 +627,7 @@ def test_a_lagging_vehicle_keeps_a_second_buffer_from_a_post():
             assert res.status is SolveStatus.SOLVED, res.solver_status
             # less the tube this tick's rows added (the model's stray; zero on the point)
             closest = min(closest, float(np.linalg.norm(res.predicted_m[:, :2], axis=1).min()) - ctl.tracking_error_m)
-            x, v = res.predicted_m[0], (res.predicted_m[0] - x) / 0.1
+            x, v = res.predicted_m[0], (res.predicted_m[0] - x) / s.controller.T
         return closest - post.radius_m
 
     D, b = AvoidanceSettings().D, AvoidanceSettings().buffer_m

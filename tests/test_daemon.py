@@ -20,7 +20,7 @@ from agentd.mission import load_mission
 from agentd.transport import open_session
 from drivers.base import DriverError, VehicleState, driver_class, known_drivers
 from drivers.kinematic import LAND_SPEED_M_S, KinematicDriver
-from fleetlib import MISSIONS
+from fleetlib import MISSIONS, PX4_TEST_HEARTBEAT_HZ
 from hoststall import StallMeter
 
 
@@ -342,8 +342,7 @@ def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
         port = s.getsockname()[1]
     mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05", "controller.gamma=75"])
     start = mission.agents[0].start_m
-    # the heartbeat at 5 Hz (PX4's is 1 Hz, tests/test_mavlink_driver.py): the start waits on it less
-    emu = PX4Emulator(EmulatorSettings(port=port, start_enu_m=(start[0], start[1], 0.0), heartbeat_rate_hz=5.0))
+    emu = PX4Emulator(EmulatorSettings(port=port, start_enu_m=(start[0], start[1], 0.0), heartbeat_rate_hz=PX4_TEST_HEARTBEAT_HZ))
     emu.start()
     drv = MavlinkDriver(MavlinkDriverSettings(url=f"udpin:127.0.0.1:{port}", origin_enu_m=(start[0], start[1], 0.0)), start)
     z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
@@ -404,7 +403,7 @@ def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
     from sim.px4 import EmulatorSettings, PX4Emulator
 
     cfg, port = _px4_machine_file(tmp_path)
-    with PX4Emulator(EmulatorSettings(port=port, deny_arm=True, heartbeat_rate_hz=5.0)) as emu:
+    with PX4Emulator(EmulatorSettings(port=port, deny_arm=True, heartbeat_rate_hz=PX4_TEST_HEARTBEAT_HZ)) as emu:
         r = _agentd("run", "--config", str(cfg))
         assert r.returncode == 1, r.stderr
         err = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
@@ -424,7 +423,7 @@ def test_sigterm_during_the_px4_take_off_cancels_it_and_lands(tmp_path):
     from sim.px4 import EmulatorSettings, PX4Emulator
 
     cfg, port = _px4_machine_file(tmp_path, takeoff_altitude_m=3.0, climb_speed_m_s=0.3)
-    with PX4Emulator(EmulatorSettings(port=port, heartbeat_rate_hz=5.0)) as emu:
+    with PX4Emulator(EmulatorSettings(port=port, heartbeat_rate_hz=PX4_TEST_HEARTBEAT_HZ)) as emu:
         proc = subprocess.Popen(agentd_argv("run", "--config", str(cfg)), cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, start_new_session=True)
         try:

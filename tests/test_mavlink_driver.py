@@ -18,7 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
 from drivers.base import DriverError  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
-from fleetlib import wait_for  # noqa: E402
+from fleetlib import PX4_TEST_HEARTBEAT_HZ, wait_for  # noqa: E402
 from hoststall import StallMeter  # noqa: E402
 from sim.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
 
@@ -34,16 +34,9 @@ def udp_port() -> int:
 ORIGIN = (2.0, -1.0, 0.0)  # the vehicle powers on here (world ENU)
 
 
-#: PX4 sends HEARTBEAT at 1 Hz, and the driver confirms arming and OFFBOARD from it, so a
-#: start at PX4's rate waits about 3 s on heartbeats alone. The tests here are about what
-#: happens after the start: they run the emulator's heartbeat at 5 Hz, and the start test
-#: (and the fleet's launches) at PX4's own 1 Hz.
-TEST_HEARTBEAT_HZ = 5.0
-
-
 class Rig:
     def __init__(self, *, start_z=0.5, origin=ORIGIN, **emu):
-        emu.setdefault("heartbeat_rate_hz", TEST_HEARTBEAT_HZ)
+        emu.setdefault("heartbeat_rate_hz", PX4_TEST_HEARTBEAT_HZ)
         port = udp_port()
         self.emu = PX4Emulator(EmulatorSettings(sysid=3, port=port, start_enu_m=origin, **emu))
         self.drv = MavlinkDriver(

@@ -22,6 +22,7 @@ from agentd.machine_settings import MachineConfig, MavsdkDriverSettings
 from agentd.mission import load_mission
 from drivers.base import DriverError, driver_class
 from drivers.mavsdk_driver import MavsdkDriver
+from fleetlib import PX4_TEST_HEARTBEAT_HZ
 from hoststall import StallMeter
 from sim.px4 import MODE_OFFBOARD, EmulatorSettings, PX4Emulator
 
@@ -34,9 +35,6 @@ MISSIONS = Path(__file__).resolve().parents[1] / "deploy" / "missions"
 START_ENU_M = (2.0, 3.0, 0.0)  #: the vehicle's power-on point on the ground (world ENU)
 ALTITUDE_M = 1.0  #: the mission altitude: the agent's start z
 CLIMB_M_S = 1.0
-#: PX4 sends HEARTBEAT at 1 Hz; the tests here are about what follows the start and run the
-#: emulator's at 5 Hz (the start test and the fleet's launches keep PX4's 1 Hz)
-TEST_HEARTBEAT_HZ = 5.0
 
 
 def udp_port() -> int:
@@ -64,7 +62,7 @@ def vehicle(fly: bool = True, emu: dict | None = None, **driver_kw):
     """(emulator, driver); the driver started (armed, offboard, at ALTITUDE_M) if ``fly``."""
     port = udp_port()
     e = PX4Emulator(EmulatorSettings(port=port, start_enu_m=START_ENU_M,
-                                     **{"heartbeat_rate_hz": TEST_HEARTBEAT_HZ, **(emu or {})}))
+                                     **{"heartbeat_rate_hz": PX4_TEST_HEARTBEAT_HZ, **(emu or {})}))
     kw = dict(url=f"udpin://127.0.0.1:{port}", origin_enu_m=START_ENU_M, climb_speed_m_s=CLIMB_M_S,
               connect_timeout_s=5.0)
     kw.update(driver_kw)

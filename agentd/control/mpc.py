@@ -281,6 +281,12 @@ class AgentController:
         self._qp = OsqpQp(P, A, self.settings.controller.solver)
         self._scale = 1.0
 
+    @property
+    def _model_lags(self) -> bool:
+        """The prediction model has a velocity lag now (set, or learned): a vehicle, not the
+        kinematic point; the vehicle class's rate bound and a post's second buffer apply."""
+        return self.tau_s > 0
+
     def _set_model(self, tau_s: float) -> None:
         """Use the velocity lag ``tau_s`` (s) in the prediction model from now on: M, F, V, G
         and the rows built from them (workspace, rest)."""
@@ -302,7 +308,7 @@ class AgentController:
         for (t, _a, side), sc in zip(self._ws_rows, self._ws_scale):
             ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
         self._A_vals[self._A_ws] = ws_vals
-        self._A_vals[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest) if self.tau_s > 0 else 0.0
+        self._A_vals[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest) if self._model_lags else 0.0
 
     def _identify_lag(self, k: int, v: np.ndarray) -> None:
         """One sample of the lag's fit from the measured velocity ``v`` (3,): over x and y,
@@ -559,7 +565,7 @@ class AgentController:
         self._q[: self.nU] = f.ravel() * scale
 
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
-            a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self.tau_s > 0 else math.inf)  # m/s^2
+            a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self._model_lags else math.inf)  # m/s^2
             step = np.full(3, a_now * c.T)  # (3,) m/s per tick, per axis (inf: no bound this tick)
             if s.avoidance.planes:  # widened where the plan could not come to rest in time
                 step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)
@@ -570,7 +576,7 @@ class AgentController:
             self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1)
         if self._n_rest:
             r0 = self._row_rest
-            if self.tau_s > 0:
+            if self._model_lags:
                 self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
             else:
                 self._l[r0 : r0 + 3], self._u[r0 : r0 + 3] = -np.inf, np.inf
@@ -723,13 +729,13 @@ class AgentController:
             offsets.append(0.5 * (Pi + Pj))
             halfw.append(np.full(Hp, w))
             slots.append(slot)
+        # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
+        # against it (docs/safety.md, condition 4)
+        post_extra_m = av.buffer_m if self._model_lags else 0.0
         for o_i, ob in enumerate(self.obstacles):
             c = np.asarray(ob.center_xy_m, float)
             Pi = mine if mine is not None else still
-            # a post takes no share of a stray: a vehicle that lags (its model has a lag, tau_s > 0)
-            # keeps a second buffer against it (docs/safety.md, condition 4)
-            extra = av.buffer_m if self.tau_s > 0 else 0.0
-            w = ob.radius_m + D + av.buffer_m + extra + self._chord_post_m[o_i] + self.tracking_error_m
+            w = ob.radius_m + D + av.buffer_m + post_extra_m + self._chord_post_m[o_i] + self.tracking_error_m
             d = Pi - c[None, :]
             dist = np.linalg.norm(d, axis=1)
             if float(dist.min()) > w + 2.0 * reach:
@@ -905,7 +911,7 @@ class AgentController:
         predicted = base + self.M @ U
         # what the neighbours are told: the inputs, or with a lagging vehicle the velocities
         # of its predicted path (rolled out by the integrator, they give that very path)
-        plan = np.diff(np.vstack([x[None, :], predicted]), axis=0) / self.T if self.tau_s > 0 else U
+        plan = np.diff(np.vstack([x[None, :], predicted]), axis=0) / self.T if self._model_lags else U
         self._expect = (k + 1, predicted)
         if status is SolveStatus.FALLBACK and not (planes and self._pub is not None):
             self.reset()
