@@ -9,8 +9,9 @@ ORCA (:mod:`sim.orca`) on the same starts, goals and posts with the same plant, 
 prints one Markdown table: per family and plant, and over all families,
 
 - ``trials``;
-- ``success``: formation reached within the file's ``max_steps`` (for ORCA: every agent
-  within ``sim.formation_tolerance_m`` of its goal);
+- ``success``: formation reached within the file's ``max_steps``: the formation error
+  (:func:`sim.result.formation_errors`) within ``sim.formation_tolerance_m``, the same
+  test for the MPC and for ORCA;
 - ``below D``: trials in which the true motion between ticks (the referee,
   :mod:`agentd.referee`, settle period included) brought a pair of agents, or an agent
   and a post's surface, closer than D - 0.1 mm (the 0.1 mm absorbs RVO2's single

@@ -30,8 +30,11 @@ How ORCA is set up against the MPC of the same mission (:func:`orca_setup`):
   within ``2 vmax tau + D`` (all that can reach it within the horizon).
 
 Goals are :func:`sim.scenarios.goals_of`: the centroid of the starts plus the offsets,
-where the consensus of the MPC takes the formation. Success: every agent within the
-mission's ``sim.formation_tolerance_m`` of its goal. Safety is judged as for the MPC:
+where the consensus of the MPC takes the formation. Success is judged as the MPC's: the
+formation error (:func:`sim.result.formation_errors`, the largest pairwise distance of
+the virtual agents x_i - d_i) within the mission's ``sim.formation_tolerance_m``. (Until
+commit 6cdbabb ORCA was done once every agent was within the tolerance of its goal, which
+allows a formation error up to twice the tolerance: ORCA was judged on a looser test.) Safety is judged as for the MPC:
 horizontal centre distances of every pair and clearances to each post's surface, at the
 ticks and on the true motion between them by :class:`agentd.referee.Referee`, with the
 same D. ORCA flies the same plant as the MPC it is compared with: the kinematic point
@@ -113,13 +116,16 @@ def orca_setup(mission) -> OrcaSetup:
 
 def fly_orca(mission, plant=None, *, goals_m: np.ndarray | None = None, setup: OrcaSetup | None = None) -> dict:
     """Fly ORCA on the mission's starts, goals and posts for up to ``sim.max_steps``
-    ticks; stop at the first tick every agent is within the formation tolerance of its
-    goal. ``plant``: a :class:`sim.plant.PlantSpec` (default the kinematic point).
+    ticks; stop at the first tick the formation error is within the formation tolerance,
+    the MPC's own test (the goals fix where the formation is; success does not). With
+    explicit ``goals_m`` (not a formation of the mission's offsets): every agent within
+    the tolerance of its own goal. ``plant``: a :class:`sim.plant.PlantSpec` (default the kinematic point).
     Returns the trial's figures (JSON-able)."""
     pyrvo = require_pyrvo()
     from agentd.referee import Referee
 
     from .plant import PlantSpec, make_plant
+    from .result import formation_errors
     from .scenarios import goals_of
 
     t0 = time.perf_counter()
@@ -165,8 +171,12 @@ def fly_orca(mission, plant=None, *, goals_m: np.ndarray | None = None, setup: O
                     for o in obstacles), default=math.inf)
         return dmin, cmin
 
+    offsets = np.array([a.offset_m for a in mission.agents], float)
+
     def reached(P: np.ndarray) -> bool:
-        return bool(np.linalg.norm(P - goals, axis=1).max() <= tol)
+        if goals_m is not None:
+            return bool(np.linalg.norm(P - goals, axis=1).max() <= tol)
+        return bool(formation_errors(P[None], offsets)[0] <= tol)
 
     d0, c0 = judge_tick(pos)
     min_pair_tick, min_clear_tick = d0, c0

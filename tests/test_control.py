@@ -634,3 +634,47 @@ def test_a_lagging_vehicle_keeps_a_second_buffer_from_a_post():
     point, lagging = closest_to_surface(0.0), closest_to_surface(0.3)
     assert D + b - 1e-3 <= point < D + b + 0.02, point  # it does press against the plane
     assert D + 2 * b - 1e-3 <= lagging < D + 2 * b + 0.02, lagging
+
+
+def test_an_agent_that_makes_progress_past_a_post_takes_no_deadlock_escape():
+    """The deadlock watch compares the error with its best so far: an agent that goes
+    round a post, its plan pressed against the post's plane but its error falling, never
+    steers for a sub-goal (one that did lost about 2 s on each post), and arrives."""
+    for y0 in (0.0, 0.2, 0.4):
+        s = MpcSettings(controller=ControllerSettings(), obstacles=(Obstacle((0.0, 0.0), 0.2),))
+        ctl = AgentController(s, "a", np.zeros(3), 1)
+        x = np.array([-1.5, y0, 1.0])
+        b = NeighborInfo("b", np.array([1.5, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)  # still: a flies to b's plane
+        for k in range(48):
+            res = ctl.step(k, x, [b])
+            assert res.status is SolveStatus.SOLVED, res.solver_status
+            x = x + s.controller.T * res.command_m_s
+        assert ctl.escapes == 0, y0
+        assert np.linalg.norm(x[:2] - b.position_m[:2]) < 0.66, (y0, x)
+
+
+def test_a_held_agent_escapes_to_the_right_and_ends_the_escape_at_its_sub_goal():
+    """No right-hand turn to break the symmetry: an agent pulled straight through a still
+    neighbour stops at their plane; after deadlock_s without progress it steers for the
+    sub-goal on the right of the plane (b on its left), gives the sub-goal up once there
+    (before the 3 deadlock_s limit), goes round b and reaches its target beyond b."""
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(right_hand_deg=0.0))
+    window = round(s.avoidance.deadlock_s / s.controller.T)
+    ctl = AgentController(s, "a", np.array([1.5, 0.0, 0.0]), 1)  # the target: 1.5 m beyond b
+    x = np.array([-1.5, 0.0, 1.0])
+    b = NeighborInfo("b", np.array([0.0, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+    taken = ended = None
+    for k in range(100):
+        res = ctl.step(k, x, [b])
+        assert res.status is SolveStatus.SOLVED, res.solver_status
+        x = x + s.controller.T * res.command_m_s
+        if taken is None and ctl.escapes:
+            taken, until = k, ctl._escape_until
+            assert ctl._escape_goal[1] < -1.0, ctl._escape_goal  # on the right of a heading +x: -y
+        if taken is not None and ended is None and ctl._escape_until is None:
+            ended = k
+        assert np.linalg.norm(x[:2]) > 0.6 - 1e-3, (k, x)  # b's plane held
+    assert taken is not None and taken >= window, taken  # only after deadlock_s of no progress
+    assert ended is not None and ended < until, (ended, until)  # the sub-goal reached, not timed out
+    assert ctl.escapes == 1
+    assert np.linalg.norm(x[:2] - np.array([1.5, 0.0])) < 0.05, x

@@ -38,6 +38,7 @@ TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fra
 PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives up), normalised cost units
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
+ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 LAG_FIT_EXCITATION = 0.05  #: sum of squared (velocity - command) (m/s)^2, forgotten over 5 s, before the lag fit is used
 LAG_TAU_MAX_S = 1.0  #: the largest velocity lag the fit may give (s)
 SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
@@ -591,17 +592,28 @@ class AgentController:
     def _watch_deadlock(self, k: int, x: np.ndarray, err: float, sol) -> None:
         """Progress: the error fell by 5 % (or 1 cm) below its best. None for deadlock_s
         while a plane binds the plan's first step: take the sub-goal D + 2 buffer to the
-        right of that plane (we pass the agent or post that holds us on its left) for
-        deadlock_s. Private to this agent: the planes, and so safety, are untouched."""
+        right of that plane (we pass the agent or post that holds us on its left) until
+        the error falls below its best, the sub-goal is reached, or 3 deadlock_s pass;
+        then deadlock_s more to make progress before the next one. Private to this agent:
+        the planes, and so safety, are untouched."""
         av = self.settings.avoidance
         window = max(1, int(round(av.deadlock_s / self.T)))
-        escaping = self._escape_until is not None and k < self._escape_until
+        if not math.isfinite(self._best_err):  # the first tick (or after a reset): the error to beat
+            self._best_err, self._best_k = err, k
+            return
         if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= av.D:
             self._best_err, self._best_k = err, k
             self._escape_until = None  # progress: back to the formation
             return
-        if escaping or sol.x is None or k - self._best_k < window:
-            return  # an escape holds its sub-goal to its end: one that turned with every plane would swing
+        if self._escape_until is not None:
+            reached = float(np.linalg.norm((x - self._escape_goal)[:2])) <= ESCAPE_DONE * (av.D + 2.0 * av.buffer_m)
+            if k < self._escape_until and not reached:
+                return  # an escape holds its sub-goal: one that turned with every plane would swing
+            # the escape is over: a full window to make progress from here before the next
+            self._escape_until, self._best_k = None, k
+            return
+        if sol.x is None or k - self._best_k < window:
+            return
         binding = self._binding_normal(sol.x)
         if binding is None:
             return  # nothing holds us: no deadlock
