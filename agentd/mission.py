@@ -287,7 +287,7 @@ def _keys_of(cls: type, required: tuple[str, ...] = (), skip: tuple[str, ...] = 
     keys: list[_Key] = []
     subs: dict[str, type] = {}
     for f in fields(cls):
-        if f.name in skip:
+        if f.name in skip or f.metadata.get("internal"):  # set by the code, not a mission key
             continue
         tp = hints[f.name]
         if is_dataclass(tp):
@@ -1154,12 +1154,17 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
     Every key is present with its resolved value (defaults filled in, listens_to
     resolved); tuples become lists; the infinite workspace bounds become the strings
     ``"inf"`` / ``"-inf"`` (the only non-finite values a mission holds). ``source`` is
-    not included. ``parse_mission(mission_to_dict(m), m.source) == m``.
+    not included. ``parse_mission(mission_to_dict(m), m.source) == m``. Weights that come
+    from ``convergence_time_s`` are written as the file gives them (beta = gamma = 0): the
+    controller solves them again for each agent's share of the consensus reference.
     """
     spec = {t.name: t for t in _ROOT.tables}
+    controller = _table_dict(m.mpc.controller, spec["controller"])
+    if m.mpc.controller.weights_tau_s > 0:  # weights from convergence_time_s: solved per tick, so written as asked
+        controller["beta"] = controller["gamma"] = 0.0
     return {
         "mission": {"name": m.name, "fleet": m.fleet, "description": m.description},
-        "controller": _table_dict(m.mpc.controller, spec["controller"]),
+        "controller": controller,
         "avoidance": _table_dict(m.mpc.avoidance, spec["avoidance"]),
         "connectivity": _table_dict(m.mpc.connectivity, spec["connectivity"]),
         "workspace": _table_dict(m.mpc.workspace, spec["workspace"]),
@@ -1180,7 +1185,9 @@ def retime_overrides(m: Mission, period_s: float) -> list[str]:
     input bounds by T / T'; the tracking and safety terms are in positions and do not
     change. The flight then takes the same ticks, T' / T times longer in real time.
     (Only ``controller.T`` changed instead makes a different problem; at T = 0.05 with
-    the T = 0.01 weights the formation-4-post fleet drifts off after forming.)"""
+    the T = 0.01 weights the formation-4-post fleet drifts off after forming.) A mission
+    whose weights come from ``convergence_time_s`` (no beta, no gamma) needs only the new
+    ``controller.T``: its weights are solved for the same behaviour in seconds at any T."""
     if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
         raise ValueError(f"period must be a finite number > 0 s, not {period_s!r}")
     c = m.mpc.controller
@@ -1192,6 +1199,11 @@ def retime_overrides(m: Mission, period_s: float) -> list[str]:
     def vec(v) -> str:
         return "[" + ",".join(num(x / r) for x in v) + "]"  # no spaces: one shell word
 
+    if c.weights_tau_s > 0:
+        # weights from convergence_time_s are solved at every T for the same behaviour in
+        # seconds: the new clock is all there is to change (writing the solved beta and a
+        # scaled gamma would turn that off)
+        return [f"controller.T={num(period_s)}"]
     out = [f"controller.T={num(period_s)}", f"controller.gamma={num(c.gamma * r * r)}",
            f"controller.u_min={vec(c.u_min)}", f"controller.u_max={vec(c.u_max)}"]
     if c.solver.time_limit_s > 0:

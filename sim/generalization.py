@@ -20,6 +20,10 @@ prints one Markdown table: per family and plant, and over all families,
 - ``closest post``: the smallest horizontal distance of any agent to a post's surface;
 - ``median t``: the median time (s) to the formation over the successful trials.
 
+With ORCA, two more: the trials both formed, and the median times of the MPC and of ORCA
+over those trials (the comparison the benchmark is judged by: the MPC's median over all
+its successes also holds missions ORCA never completes).
+
 The same five columns follow for ORCA. Defaults: every family, N in 4, 6, 8, 12, 16, 20
 with most seeds at small N (N = 30, about 20 minutes a trial on one core, only on request) (:data:`KINEMATIC_SEEDS`, :data:`DYNAMIC_SEEDS`: each
 (family, N) gets its seeds 0, 1, ...; the dynamic plant flies the first seeds of the
@@ -210,8 +214,16 @@ def summarise(rows: list[dict], families, plants) -> list[dict]:
             sel = pr if fam == "all" else [r for r in pr if r["family"] == fam]
             if not sel:
                 continue
-            out.append({"family": fam, "plant": plant, "n": sorted({r["n"] for r in sel}),
-                        "mpc": _group(sel, "mpc", "time_to_formation_s"), "orca": _group(sel, "orca", "time_to_goal_s")})
+            row = {"family": fam, "plant": plant, "n": sorted({r["n"] for r in sel}),
+                   "mpc": _group(sel, "mpc", "time_to_formation_s"), "orca": _group(sel, "orca", "time_to_goal_s")}
+            # the must-reach's comparison: median times over the trials both formed
+            both = [r for r in sel if "orca" in r and r["mpc"]["success"] and r["orca"]["success"]]
+            row["both_formed"] = {
+                "trials": len(both),
+                "mpc_median_time_s": statistics.median(r["mpc"]["time_to_formation_s"] for r in both) if both else None,
+                "orca_median_time_s": statistics.median(r["orca"]["time_to_goal_s"] for r in both) if both else None,
+            }
+            out.append(row)
     return out
 
 
@@ -224,7 +236,8 @@ def table_markdown(table: list[dict], with_orca: bool) -> str:
 
     head = ["family", "plant", "N", "trials", "success", "below D", "closest pair (m)", "closest post (m)", "median t (s)"]
     if with_orca:
-        head += ["ORCA trials", "ORCA success", "ORCA below D", "ORCA closest pair (m)", "ORCA closest post (m)", "ORCA median t (s)"]
+        head += ["ORCA trials", "ORCA success", "ORCA below D", "ORCA closest pair (m)", "ORCA closest post (m)", "ORCA median t (s)",
+                 "both formed", "median t, both formed: MPC / ORCA (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         g, o = t["mpc"], t["orca"]
@@ -233,10 +246,12 @@ def table_markdown(table: list[dict], with_orca: bool) -> str:
                  frac(g, "success"), frac(g, "below_D"), f(g["closest_pair_m"]), f(g["closest_post_m"]), f(g["median_time_s"], 1)]
         if with_orca:
             if o["trials"]:
+                b = t.get("both_formed") or {"trials": 0, "mpc_median_time_s": None, "orca_median_time_s": None}
                 cells += [str(o["trials"]), frac(o, "success"), frac(o, "below_D"), f(o["closest_pair_m"]),
-                          f(o["closest_post_m"]), f(o["median_time_s"], 1)]
+                          f(o["closest_post_m"]), f(o["median_time_s"], 1), str(b["trials"]),
+                          f"{f(b['mpc_median_time_s'], 1)} / {f(b['orca_median_time_s'], 1)}"]
             else:
-                cells += ["-"] * 6
+                cells += ["-"] * 8
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

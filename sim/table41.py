@@ -42,11 +42,16 @@ FORMULATIONS = {
 }
 
 
-def run_table(trials: int, jobs: int, seed: int, formulation: str, progress: bool = True) -> list[dict]:
+ARCHITECTURES = ("decentralized", "distributed")
+MODES = ("hard", "soft", "both")
+
+
+def run_table(trials: int, jobs: int, seed: int, formulation: str, progress: bool = True,
+              architectures=ARCHITECTURES, modes=MODES) -> list[dict]:
     cells = []
     for n in (2, 3, 4):
-        for arch in ("decentralized", "distributed"):
-            for mode in ("hard", "soft", "both"):
+        for arch in (a for a in ARCHITECTURES if a in architectures):
+            for mode in (m for m in MODES if m in modes):
                 sets = [f"controller.architecture={arch}", f"avoidance.mode={mode}", *FORMULATIONS[formulation]]
                 mission = load_mission(MISSIONS / f"swap-square-{n}.toml", sets)
                 t0 = time.perf_counter()
@@ -70,13 +75,25 @@ def markdown(cells: list[dict]) -> str:
     lines = [head, "|---|---|---|---|---|---|---|"]
     by = {(c["agents"], c["architecture"], c["mode"]): c for c in cells}
     for n in (2, 3, 4):
-        for arch in ("decentralized", "distributed"):
-            row = [by[(n, arch, m)] for m in ("hard", "soft", "both")]
-            succ = [f"{100 * c['success_rate']:.1f} % ({c['thesis_success_percent']} %)" for c in row]
-            viol = "; ".join(f"{c['trials_with_violation']} / {c.get('trials_with_violation_continuous', '-')}" for c in row)
-            mind = "; ".join(f"{c['min_distance_m']:.3f} / {_m(c.get('min_distance_continuous_m'))}" for c in row)
+        for arch in ARCHITECTURES:
+            row = [by.get((n, arch, m)) for m in MODES]
+            if not any(row):
+                continue  # a table of some cells only (--modes, --architectures)
+            succ = ["-" if c is None else f"{100 * c['success_rate']:.1f} % ({c['thesis_success_percent']} %)" for c in row]
+            viol = "; ".join("-" if c is None else f"{c['trials_with_violation']} / {c.get('trials_with_violation_continuous', '-')}"
+                             for c in row)
+            mind = "; ".join("-" if c is None else f"{c['min_distance_m']:.3f} / {_m(c.get('min_distance_continuous_m'))}"
+                             for c in row)
             lines.append(f"| {n} | {arch} | {' | '.join(succ)} | {viol} | {mind} |")
     return "\n".join(lines)
+
+
+def _pick(flag: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
+    got = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [x for x in got if x not in known]
+    if bad or not got:
+        raise SystemExit(f"python -m sim.table41: {flag} {text!r}: expected some of {', '.join(known)}")
+    return got
 
 
 def _m(v) -> str:
@@ -90,17 +107,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--formulation", choices=sorted(FORMULATIONS), default="ours")
     p.add_argument("--out", type=Path, default=None, help="directory for table41-<formulation>.json")
+    p.add_argument("--modes", default=",".join(MODES), metavar="M[,M...]", help="avoidance modes (default all three)")
+    p.add_argument("--architectures", default=",".join(ARCHITECTURES), metavar="A[,A...]",
+                   help="architectures (default both)")
     p.add_argument("--markdown", type=Path, default=None, metavar="JSON",
                    help="only print the table of a table41-<formulation>.json written before")
     args = p.parse_args(argv)
     if args.markdown is not None:
         print(markdown(json.loads(args.markdown.read_text())["cells"]))
         return 0
+    modes, archs = _pick("--modes", args.modes, MODES), _pick("--architectures", args.architectures, ARCHITECTURES)
     t0 = time.perf_counter()
-    cells = run_table(args.trials, args.jobs, args.seed, args.formulation)
+    cells = run_table(args.trials, args.jobs, args.seed, args.formulation, architectures=archs, modes=modes)
     total = time.perf_counter() - t0
     settle_s = load_mission(MISSIONS / "swap-square-2.toml").sim.settle_s
     doc = {"formulation": args.formulation, "trials_per_cell": args.trials, "seed": args.seed, "settle_s": settle_s,
+           "modes": list(modes), "architectures": list(archs),
            "elapsed_s": round(total, 1), "cells": cells}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)

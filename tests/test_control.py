@@ -4,6 +4,7 @@ forms, finite differences, and properties over random states."""
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -588,7 +589,8 @@ def test_the_learned_lag_is_off_for_the_thesis_rows_and_when_asked():
 
 def test_move_suppression_adds_the_first_differences_to_the_cost():
     """smoothing_s: lam sum_s |u(s) - u(s-1)|^2 with u(-1) the last command, lam = beta
-    (smoothing_s^2 / T)^2: H gains 2 lam D'D per axis and f[0] gains -2 lam u(-1)."""
+    (s^2 / T)^2, s = min(smoothing_s, a fifth of the horizon Hp T): H gains 2 lam D'D per
+    axis and f[0] gains -2 lam u(-1). Here the horizon is 0.8 s: 0.3 s acts as 0.16 s."""
     base = dict(T=0.1, Hp=8, Hu=4, beta=2.0, gamma=0.5, u_min=(-1e3,) * 3, u_max=(1e3,) * 3, solver=TIGHT)
     nbr = [NeighborInfo("b", np.array([1.0, 2.0, 1.0]), np.zeros(3), None, age_ticks=0)]
     out = {}
@@ -600,7 +602,7 @@ def test_move_suppression_adds_the_first_differences_to_the_cost():
         assert np.linalg.norm(last) > 0.1
         ctl.step(1, np.array([0.1, 0.0, 0.0]), nbr)
         out[sm] = (ctl.qp_matrices(), last)
-    lam = 2.0 * (0.3**2 / 0.1) ** 2
+    lam = 2.0 * (min(0.3, 0.2 * 8 * 0.1) ** 2 / 0.1) ** 2
     Dm = np.eye(4) - np.eye(4, k=-1)
     np.testing.assert_allclose(out[0.3][0]["H"] - out[0.0][0]["H"], np.kron(2 * lam * Dm.T @ Dm, np.eye(3)), rtol=1e-9, atol=1e-9)
     df = (out[0.3][0]["f"] - out[0.0][0]["f"]).reshape(4, 3)
@@ -678,3 +680,39 @@ def test_a_held_agent_escapes_to_the_right_and_ends_the_escape_at_its_sub_goal()
     assert ended is not None and ended < until, (ended, until)  # the sub-goal reached, not timed out
     assert ctl.escapes == 1
     assert np.linalg.norm(x[:2] - np.array([1.5, 0.0])) < 0.05, x
+
+
+def _time_to_close(T: float, n: int, **controller) -> float | None:
+    """A fully connected fleet of n + 1 distributed agents, each 0.15 m off its slot (no
+    saturation, no plane near): the time (s) its formation error takes to fall to 1/e."""
+    s = MpcSettings(controller=ControllerSettings(T=T, **controller))
+    N = n + 1
+    offs = [np.array([3.0 * i, 0.0, 0.0]) for i in range(N)]
+    X = [offs[i] + np.array([0.0, 0.15 * (-1) ** i, 1.0]) for i in range(N)]
+    ctls = [AgentController(s, f"a{i}", offs[i], n) for i in range(N)]
+    plans: list = [None] * N
+    e0 = None
+    for k in range(int(3.0 / T)):
+        Z = np.array([X[i] - offs[i] for i in range(N)])
+        e = float(np.abs(Z[:, 1] - Z[:, 1].mean()).max())
+        e0 = e if e0 is None else e0
+        if e <= e0 / math.e:
+            return k * T
+        res = [ctls[i].step(k, X[i], [NeighborInfo(f"a{j}", X[j].copy(), offs[j], plans[j], age_ticks=1)
+                                      for j in range(N) if j != i]) for i in range(N)]
+        for i in range(N):
+            X[i] = X[i] + T * res[i].command_m_s
+            plans[i] = res[i].plan_u_m_s
+    return None
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
+    """Weights from controller.convergence_time_s (0.5 s): the formation error of a fleet
+    decays with about that time constant at T = 0.1, 0.05, 0.02 and 0.01 s alike, with the
+    default move suppression. (With beta solved for a still target the consensus share made
+    the agents slower at short horizons, and 0.3 s of move suppression over a 0.15 s
+    horizon kept them from moving at all: never at T = 0.02.)"""
+    times = {T: _time_to_close(T, n) for T in (0.1, 0.05, 0.02, 0.01)}
+    assert all(t is not None and 0.4 <= t <= 0.85 for t in times.values()), times
+    assert max(times.values()) <= 1.7 * min(times.values()), times

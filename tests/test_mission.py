@@ -29,6 +29,7 @@ from agentd.mission import (
     load_mission,
     mission_to_dict,
     parse_mission,
+    retime_overrides,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -654,3 +655,21 @@ def test_an_empty_override_and_an_empty_key_are_named(tmp_path):
     with pytest.raises(MissionError) as e:
         load_mission(write(tmp_path, BASE + '[""]\nx = 1\n'))
     assert e.value.key == '""' and str(e.value).startswith(f'{path}: "": unknown table')
+
+
+def test_weights_from_the_convergence_time_survive_the_resolved_file_and_retime():
+    """A mission without beta and gamma: the controller solves them per tick (for each
+    agent's consensus share), so the resolved file writes them as the mission gave them
+    and `agentd retime` changes only T (it used to write gamma, which made beta 1)."""
+    raw = {"mission": {"name": "bare"}, "controller": {"T": 0.1, "Hp": 15, "Hu": 10},
+           "agents": [{"id": "a1", "start": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]},
+                      {"id": "a2", "start": [2.0, 0.0, 1.0], "offset": [1.0, 0.0, 0.0]}]}
+    m = parse_mission(raw)
+    assert m.mpc.controller.weights_tau_s == m.mpc.controller.convergence_time_s == 0.5
+    d = mission_to_dict(m)
+    assert d["controller"]["beta"] == d["controller"]["gamma"] == 0.0
+    assert parse_mission(json.loads(json.dumps(d, allow_nan=False))).mpc == m.mpc
+    assert retime_overrides(m, 0.02) == ["controller.T=0.02"]
+    tuned = parse_mission({**raw, "controller": {**raw["controller"], "beta": 300.0, "gamma": 0.9}})
+    assert tuned.mpc.controller.weights_tau_s == 0.0
+    assert "controller.gamma=0.036" in retime_overrides(tuned, 0.02)

@@ -147,6 +147,11 @@ def test_generalization_quick_smoke_run(tmp_path):
             g = t[who]
             assert set(g) == {"trials", "success", "below_D", "closest_pair_m", "closest_post_m", "median_time_s"}
             assert g["trials"] == 1 and 0 <= g["success"] <= 1 and 0 <= g["below_D"] <= 1
+        b = t["both_formed"]  # the medians over the trials both formed
+        assert b["trials"] == int(row["mpc"]["success"] and row["orca"]["success"])
+        if b["trials"]:
+            assert b["mpc_median_time_s"] == row["mpc"]["time_to_formation_s"]
+            assert b["orca_median_time_s"] == row["orca"]["time_to_goal_s"]
     assert (out / "table.md").read_text().count("| grid-line | kinematic |") == 1
     assert "| all | kinematic |" in r.stdout
     assert "[1/1" in r.stderr  # progress

@@ -104,3 +104,21 @@ def test_table_runner_fills_every_cell_and_writes_json(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.startswith("| agents") and "\n|---" in out and out.count("\n| ") == 6  # header, rule, six rows
     assert "18 cells x 1 trials" in out
+
+
+def test_table_runner_flies_some_cells_only(tmp_path, capsys):
+    """--modes / --architectures: the default formulation's headline cells alone, one trial
+    each (seed 1); a bad name is refused naming the flag."""
+    assert table41.main(["--trials", "1", "--jobs", "2", "--formulation", "planes", "--modes", "both",
+                         "--architectures", "distributed", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "table41-planes.json").read_text())
+    assert doc["modes"] == ["both"] and doc["architectures"] == ["distributed"]
+    assert [(c["agents"], c["architecture"], c["mode"]) for c in doc["cells"]] == [
+        (2, "distributed", "both"), (3, "distributed", "both"), (4, "distributed", "both")]
+    for c in doc["cells"]:
+        assert "avoidance.hard_form=planes" in c["overrides"] and c["trials"] == 1
+        assert c["successes"] == 1 and c["trials_with_violation"] == 0, c  # seed 1 forms, never below D
+    out = capsys.readouterr().out
+    assert out.count("\n| ") == 3 and "| 4 | distributed | - | - | 100.0 % (99.2 %) |" in out
+    with pytest.raises(SystemExit, match="--modes"):
+        table41.main(["--trials", "1", "--modes", "hard,nope"])

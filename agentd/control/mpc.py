@@ -31,6 +31,7 @@ from .prediction import hold_plan, lagged_prediction, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import OsqpQp, Pattern
 from .settings import MpcSettings
+from .tuning import consensus_share_weight
 from .types import ControlResult, NeighborInfo, SolveStatus
 
 _XY = slice(0, 2)
@@ -38,6 +39,7 @@ TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fra
 PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives up), normalised cost units
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
+SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 LAG_FIT_EXCITATION = 0.05  #: sum of squared (velocity - command) (m/s)^2, forgotten over 5 s, before the lag fit is used
 LAG_TAU_MAX_S = 1.0  #: the largest velocity lag the fit may give (s)
@@ -117,7 +119,10 @@ class AgentController:
         if c.smoothing_s > 0:
             Dm = np.eye(c.Hu) - np.eye(c.Hu, k=-1)
             self._DtD = Dm.T @ Dm
-            self._smooth_factor = (c.smoothing_s**2 / c.T) ** 2
+            # at most a fifth of the horizon: a plan cannot trade a change of speed against a
+            # tracking gain it does not see (0.3 s over a 0.15 s horizon all but froze the agent)
+            s_eff = min(c.smoothing_s, SMOOTHING_MAX_HORIZON_FRACTION * c.Hp * c.T)
+            self._smooth_factor = (s_eff**2 / c.T) ** 2
         else:
             self._DtD, self._smooth_factor = None, 0.0
         self.window = np.zeros(c.Hp)
@@ -441,12 +446,18 @@ class AgentController:
         if self._lag:
             cvec = cvec + alpha * fv  # the tracking error of the free response
         beta = c.adaptive_beta.beta(err) if c.adaptive_beta.enabled else c.beta
+        beta_own = beta  # the weight on the error the agent's own motion removes (move suppression's scale)
+        if c.weights_tau_s > 0 and not c.adaptive_beta.enabled and 0.0 < alpha < 1.0:
+            # weights from the convergence time, distributed: solved for this agent's share of
+            # the consensus reference, so that u = -(z - q) / tau at any T and fleet size
+            beta = consensus_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes)
+            beta_own = beta * alpha * alpha
         w = beta * self.window  # (Hp,)
         MtW = M.T * w[None, :]  # (Hu, Hp)
         H_axis = 2.0 * (alpha * alpha * (MtW @ M) + c.gamma * np.eye(Hu))  # (Hu, Hu)
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
         if self._DtD is not None:  # move suppression: lam sum_s |u(s) - u(s-1)|^2, u(-1) the last command
-            lam = beta * self._smooth_factor
+            lam = beta_own * self._smooth_factor
             H_axis = H_axis + 2.0 * lam * self._DtD
             f[0] -= 2.0 * lam * self._last_cmd
 

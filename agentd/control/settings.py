@@ -134,6 +134,10 @@ class ControllerSettings:
     identify_velocity_lag: bool = True
     adaptive_beta: AdaptiveBeta = field(default_factory=AdaptiveBeta)
     solver: SolverSettings = field(default_factory=SolverSettings)
+    #: not a mission key: set by :class:`MpcSettings` when beta and gamma came from
+    #: convergence_time_s (then the controller solves beta again for its share of the
+    #: consensus reference); 0 = the user's own beta and gamma
+    weights_tau_s: float = field(default=0.0, metadata={"internal": True})
 
     def __post_init__(self) -> None:
         _positive("controller.T", self.T)
@@ -308,6 +312,6 @@ class MpcSettings:
             from .tuning import weights_for_time_constant
 
             beta = weights_for_time_constant(c.T, c.Hp, c.Hu, c.Hw, c.convergence_time_s, at_rest=self.avoidance.planes)
-            object.__setattr__(self, "controller", replace(c, beta=beta, gamma=1.0))
+            object.__setattr__(self, "controller", replace(c, beta=beta, gamma=1.0, weights_tau_s=c.convergence_time_s))
         if self.connectivity.mode != "none" and not self.avoidance.D < self.connectivity.E:
             raise InvalidSettings("connectivity.E", f"must be > avoidance.D ({self.avoidance.D}); got {self.connectivity.E}")

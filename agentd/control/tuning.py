@@ -15,6 +15,7 @@ at which kappa = 1/tau, by bisection: kappa grows monotonically with beta/gamma.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -39,6 +40,7 @@ def first_input_gain(T: float, Hp: int, Hu: int, Hw: int, beta: float, gamma: fl
     return float(np.linalg.solve(H, g)[0])
 
 
+@functools.lru_cache(maxsize=256)
 def weights_for_time_constant(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, *, at_rest: bool = False) -> float:
     """beta (with gamma = 1) at which the unconstrained closed loop decays with time
     constant ``tau_s``; the nearest end of :data:`BETA_RANGE` when that rate is out of
@@ -60,3 +62,19 @@ def weights_for_time_constant(T: float, Hp: int, Hu: int, Hw: int, tau_s: float,
         else:
             hi = mid
     return math.exp(0.5 * (lo + hi))
+
+
+def consensus_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, n_consensus: int, *, at_rest: bool = False) -> float:
+    """beta (gamma = 1) for a distributed agent with ``n_consensus`` consensus neighbours.
+
+    Its reference is the mean q of its own and its neighbours' virtual positions, and its
+    own plan moves that mean: the tracking term is |c + a M U|^2 with a = n / (n + 1) and
+    c = a (z - m), m the neighbours' mean. That is a^2 |(z - m) + M U|^2: the agent
+    tracks m with the weight a^2 beta. Solving beta for the time constant tau / a on m and
+    dividing it by a^2 gives u(k) = -(z - q) / tau = -a (z - m) / tau whatever the horizon:
+    the formation error of a fully connected fleet then decays with time constant tau, at
+    any T and fleet size. (With the beta of a still target, the first-input gain came out
+    a times too small at short horizons, where it grows about linearly with beta: 0.54
+    of the asked rate for a pair at T = 0.01, 1.0 at T = 0.1, where it grows as sqrt(beta).)"""
+    a = n_consensus / (n_consensus + 1.0)
+    return weights_for_time_constant(T, Hp, Hu, Hw, tau_s / a, at_rest=at_rest) / (a * a)
