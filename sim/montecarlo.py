@@ -79,4 +79,8 @@ def aggregate(summaries: Sequence[dict]) -> dict:
         "trials_with_connectivity_violation": sum(1 for s in summaries if s["connectivity_violation_steps"] > 0),
         "trials_with_slack": sum(1 for s in summaries if s["slack_steps"] > 0),
         "fallbacks": sum(s["fallbacks"] for s in summaries),
+        # which trials to fly again (`agentd sim --seed S`): the seeds that did not form, or came below D
+        "seeds_not_formed": [s["seed"] for s in summaries if not s["success"]],
+        "seeds_below_D": [s["seed"] for s in summaries
+                          if s["violation_steps"] > 0 or (s["violation_steps_continuous"] or 0) > 0],
     }

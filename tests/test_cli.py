@@ -76,6 +76,7 @@ def test_sim_prints_one_json_summary_with_typed_figures():
     # the shipped swap succeeds with the mission's defaults, so the figures are numbers
     assert out["success_rate"] == 1.0
     assert out["trials_with_violation"] == 0
+    assert out["seeds_not_formed"] == [] and out["seeds_below_D"] == []  # which trials to fly again: none
     assert out["min_distance_m"] >= load_mission(SWAP2).mpc.avoidance.D
     assert is_number(its["median"]) and is_int(its["max"]) and 0 < its["median"] <= its["max"]
     assert its["max"] <= out["parameters"]["sim"]["max_steps"]
@@ -98,6 +99,7 @@ def test_sim_set_overrides_are_reflected_in_parameters(path, mode):
     # 60 steps to reach the formation, then the settle period (sim.settle_s) when it was reached
     settle = round(p["sim"]["settle_s"] / p["controller"]["T"])
     assert out["steps"] == 60 if out["successes"] == 0 else out["steps"] <= 60 + settle
+    assert out["seeds_not_formed"] == ([] if out["successes"] else [out["seed"]])
     assert p["mission"]["name"] == path.stem
     # everything else is the file's: the whole resolved mission equals the in-process one
     assert p == resolved(path, overrides)
