@@ -691,15 +691,18 @@ def _time_to_close(T: float, n: int, **controller) -> float | None:
     X = [offs[i] + np.array([0.0, 0.15 * (-1) ** i, 1.0]) for i in range(N)]
     ctls = [AgentController(s, f"a{i}", offs[i], n) for i in range(N)]
     plans: list = [None] * N
+    heard = [x.copy() for x in X]  # what the neighbours published last tick, as the batch simulator delivers it
     e0 = None
     for k in range(int(3.0 / T)):
         Z = np.array([X[i] - offs[i] for i in range(N)])
         e = float(np.abs(Z[:, 1] - Z[:, 1].mean()).max())
         e0 = e if e0 is None else e0
         if e <= e0 / math.e:
-            return k * T
-        res = [ctls[i].step(k, X[i], [NeighborInfo(f"a{j}", X[j].copy(), offs[j], plans[j], age_ticks=1)
+            prev = float(np.abs(Zp[:, 1] - Zp[:, 1].mean()).max())
+            return (k - 1 + (math.log(prev / e0) + 1.0) / math.log(prev / e)) * T  # the crossing, interpolated
+        res = [ctls[i].step(k, X[i], [NeighborInfo(f"a{j}", heard[j], offs[j], plans[j], age_ticks=1)
                                       for j in range(N) if j != i]) for i in range(N)]
+        heard, Zp = [x.copy() for x in X], Z
         for i in range(N):
             X[i] = X[i] + T * res[i].command_m_s
             plans[i] = res[i].plan_u_m_s
@@ -708,11 +711,11 @@ def _time_to_close(T: float, n: int, **controller) -> float | None:
 
 @pytest.mark.parametrize("n", [1, 3])
 def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
-    """Weights from controller.convergence_time_s (0.5 s): the formation error of a fleet
-    decays with about that time constant at T = 0.1, 0.05, 0.02 and 0.01 s alike, with the
-    default move suppression. (With beta solved for a still target the consensus share made
-    the agents slower at short horizons, and 0.3 s of move suppression over a 0.15 s
-    horizon kept them from moving at all: never at T = 0.02.)"""
-    times = {T: _time_to_close(T, n) for T in (0.1, 0.05, 0.02, 0.01)}
-    assert all(t is not None and 0.4 <= t <= 0.85 for t in times.values()), times
-    assert max(times.values()) <= 1.7 * min(times.values()), times
+    """Weights from controller.convergence_time_s (0.5 s): the formation error of a fully
+    connected fleet falls to 1/e in that time at T = 0.1, 0.05, 0.02 and 0.01 s alike, with
+    and without move suppression. (With beta solved for a still target the neighbours'
+    share of the reference made a pair take 0.7 s at T = 0.1, and 0.3 s of move
+    suppression over the 0.15 s horizon at T = 0.02 kept the agents from moving at all.)"""
+    for smoothing in (0.3, 0.0):
+        times = {T: _time_to_close(T, n, smoothing_s=smoothing) for T in (0.1, 0.05, 0.02, 0.01)}
+        assert all(t is not None and 0.45 <= t <= 0.56 for t in times.values()), (smoothing, times)

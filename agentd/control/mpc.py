@@ -31,7 +31,7 @@ from .prediction import hold_plan, lagged_prediction, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import OsqpQp, Pattern
 from .settings import MpcSettings
-from .tuning import consensus_share_weight
+from .tuning import consensus_share_weight, still_target_share_weight
 from .types import ControlResult, NeighborInfo, SolveStatus
 
 _XY = slice(0, 2)
@@ -449,8 +449,15 @@ class AgentController:
         beta_own = beta  # the weight on the error the agent's own motion removes (move suppression's scale)
         if c.weights_tau_s > 0 and not c.adaptive_beta.enabled and 0.0 < alpha < 1.0:
             # weights from the convergence time, distributed: solved for this agent's share of
-            # the consensus reference, so that u = -(z - q) / tau at any T and fleet size
-            beta = consensus_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes)
+            # the consensus reference, so that a fleet's formation error decays in tau at any
+            # T, horizon and fleet size
+            if self._model_lags:
+                # a vehicle that lags cannot fly the fleet's loop at that rate without its commands
+                # outrunning it (measured: 1 of 100 dynamic generated missions came to 0.468 m)
+                beta = still_target_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes)
+            else:
+                beta = consensus_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes,
+                                              smooth_factor=self._smooth_factor)
             beta_own = beta * alpha * alpha
         w = beta * self.window  # (Hp,)
         MtW = M.T * w[None, :]  # (Hu, Hp)

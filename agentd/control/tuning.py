@@ -7,10 +7,14 @@ user gives the rate instead, as a time constant tau (s), and beta follows.
 
 Away from the input bounds and the safety rows, the first input of the plan is linear in
 the tracking error, u(k) = -kappa e(k), for a target that does not move (a predefined
-path's end, or the consensus reference seen by one agent). The closed loop is then
+path's end, or the decentralized consensus reference). The closed loop is then
 e(k+1) = (1 - T kappa) e(k), a first-order decay with time constant 1/kappa. We choose
 gamma = 1 (only the ratio matters: the controller normalises its objective) and the beta
-at which kappa = 1/tau, by bisection: kappa grows monotonically with beta/gamma.
+at which kappa = 1/tau, by bisection: kappa grows monotonically with beta/gamma
+(:func:`weights_for_time_constant`).
+
+A distributed agent's reference moves with its neighbours' plans, and its own plan moves
+it: there the closed loop of a whole fleet is flown instead (:func:`consensus_share_weight`).
 """
 
 from __future__ import annotations
@@ -64,17 +68,98 @@ def weights_for_time_constant(T: float, Hp: int, Hu: int, Hw: int, tau_s: float,
     return math.exp(0.5 * (lo + hi))
 
 
-def consensus_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, n_consensus: int, *, at_rest: bool = False) -> float:
-    """beta (gamma = 1) for a distributed agent with ``n_consensus`` consensus neighbours.
-
-    Its reference is the mean q of its own and its neighbours' virtual positions, and its
-    own plan moves that mean: the tracking term is |c + a M U|^2 with a = n / (n + 1) and
-    c = a (z - m), m the neighbours' mean. That is a^2 |(z - m) + M U|^2: the agent
-    tracks m with the weight a^2 beta. Solving beta for the time constant tau / a on m and
-    dividing it by a^2 gives u(k) = -(z - q) / tau = -a (z - m) / tau whatever the horizon:
-    the formation error of a fully connected fleet then decays with time constant tau, at
-    any T and fleet size. (With the beta of a still target, the first-input gain came out
-    a times too small at short horizons, where it grows about linearly with beta: 0.54
-    of the asked rate for a pair at T = 0.01, 1.0 at T = 0.1, where it grows as sqrt(beta).)"""
+def still_target_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, n_consensus: int, *,
+                              at_rest: bool = False) -> float:
+    """beta (gamma = 1) for a distributed agent with ``n_consensus`` consensus neighbours
+    held still: its tracking term is a^2 |(z - m) + M U|^2 (a = n / (n + 1), m the
+    neighbours' mean), so the beta of a still target for tau / a, divided by a^2, gives
+    u(k) = -(z - q) / tau. Used once the model lags (see :func:`consensus_share_weight`)."""
     a = n_consensus / (n_consensus + 1.0)
     return weights_for_time_constant(T, Hp, Hu, Hw, tau_s / a, at_rest=at_rest) / (a * a)
+
+
+def _fleet_time_constant(T: float, Hp: int, Hu: int, Hw: int, beta: float, alpha: float, at_rest: bool,
+                         smooth_factor: float, span_s: float = 8.0) -> float:
+    """The time (s) the formation error of a fully connected fleet of distributed agents
+    takes to fall to 1/e, flown with the unconstrained plans of weight ``beta`` (gamma =
+    1); inf when it does not within ``span_s``.
+
+    The fleet is symmetric about its centroid, each agent's error e = z - centroid. A
+    neighbour's predicted virtual positions come from its plan of the last tick, and the
+    errors of all agents sum to zero, so the neighbours' predictions sum to minus this
+    agent's own shifted plan: the tracking term of step t is c_t + a M_t U with
+    c_t = e + (1 - a) M_t S, S the agent's previous plan shifted by one step and a =
+    n / (n + 1). The plan is linear in (e, S, the last command), which makes the closed
+    loop a small linear recursion."""
+    M = input_to_position(T, Hp, Hu)
+    m = Hu - 1 if at_rest else Hu
+    Mr = M[:, :m]
+    w = np.zeros(Hp)
+    w[Hw - 1 :] = beta
+    MtW = Mr.T * w[None, :]
+    H = alpha * alpha * (MtW @ Mr) + np.eye(m)
+    lam = beta * alpha * alpha * smooth_factor  # move suppression, scaled as the controller scales it
+    D = np.eye(m) - np.eye(m, k=-1)
+    if lam > 0:
+        H = H + lam * (D.T @ D)
+    Hinv = np.linalg.inv(H)
+    k_e = -alpha * Hinv @ (MtW @ np.ones(Hp))  # U = k_e e + K_s S + k_u u_last
+    K_s = -alpha * (1.0 - alpha) * Hinv @ (MtW @ M)
+    k_u = lam * Hinv[:, 0] if lam > 0 else np.zeros(m)
+    e, S, u_last = 1.0, np.zeros(Hu), 0.0
+    prev = 1.0
+    for k in range(int(math.ceil(span_s / T)) + 1):
+        U = np.zeros(Hu)
+        U[:m] = k_e * e + K_s @ S + k_u * u_last
+        u_last = U[0]
+        S = np.concatenate([U[1:], U[-1:]])
+        prev, e = e, e + T * U[0]
+        if abs(e) <= 1.0 / math.e:
+            if e <= 0 or prev <= 1.0 / math.e:
+                return (k + 1) * T
+            # interpolate the crossing on log e between the two ticks
+            frac = (math.log(prev) + 1.0) / (math.log(prev) - math.log(e))
+            return (k + frac) * T
+    return math.inf
+
+
+@functools.lru_cache(maxsize=256)
+def consensus_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, n_consensus: int, *,
+                           at_rest: bool = False, smooth_factor: float = 0.0) -> float:
+    """beta (gamma = 1) for a distributed agent with ``n_consensus`` consensus neighbours:
+    the formation error of a fully connected fleet of n + 1 such agents falls to 1/e in
+    ``tau_s``, flown without constraints on the kinematic point with one-tick-old plans
+    (:func:`_fleet_time_constant`), whatever T, the horizon and the fleet's size.
+
+    Its reference is the mean of its own and its neighbours' virtual positions, whose
+    plans move them too: the beta of a still target (:func:`weights_for_time_constant`)
+    came out too weak, the more so the shorter the horizon (a pair at T = 0.01 closed at
+    0.54 of the rate asked, at T = 0.1 at about 0.7). The smallest beta that is fast
+    enough (a coarse scan upwards, then bisection); the fastest beta of the scan when the
+    rate is out of reach."""
+    a = n_consensus / (n_consensus + 1.0)
+
+    def t_of(log_beta: float) -> float:
+        return _fleet_time_constant(T, Hp, Hu, Hw, math.exp(log_beta), a, at_rest, smooth_factor, 3.0 * tau_s + 2.0 * T)
+
+    # the closed loop slows as beta falls, but it is not monotone upwards: anticipating its
+    # neighbours' plans a pair overshoots and goes unstable at large beta. So: the first
+    # beta on a coarse grid from below that is fast enough, then bisection below it.
+    grid = np.arange(math.log(BETA_RANGE[0]), math.log(BETA_RANGE[1]) + 1e-9, 0.5)
+    times = []
+    for i, lb in enumerate(grid):
+        times.append(t_of(lb))
+        if times[-1] <= tau_s:
+            break
+    else:  # out of reach: the fastest beta of the grid
+        return math.exp(grid[int(np.argmin(times))])
+    if i == 0:
+        return BETA_RANGE[0]
+    lo, hi = grid[i - 1], grid[i]
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if t_of(mid) > tau_s:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(hi)
