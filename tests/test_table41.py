@@ -65,7 +65,7 @@ CELLS = [
     ("thesis", 2, "distributed", "soft"),  # none formed (a deadlock), none below D
     ("thesis", 4, "distributed", "hard"),  # all formed, every one below D (the averaged hard row)
     ("thesis", 4, "distributed", "both"),  # 129 of 200 formed
-    ("planes", 4, "distributed", "both"),  # the default formulation: 199 of 200 formed, none below D
+    ("planes", 4, "distributed", "both"),  # the default formulation: 200 of 200 formed, none below D
 ]
 
 
