@@ -121,8 +121,8 @@ class AgentController:
             self._DtD = Dm.T @ Dm
             # at most a fifth of the horizon: a plan cannot trade a change of speed against a
             # tracking gain it does not see (0.3 s over a 0.15 s horizon all but froze the agent)
-            s_eff = min(c.smoothing_s, SMOOTHING_MAX_HORIZON_FRACTION * c.Hp * c.T)
-            self._smooth_factor = (s_eff**2 / c.T) ** 2
+            smoothing_eff_s = min(c.smoothing_s, SMOOTHING_MAX_HORIZON_FRACTION * c.Hp * c.T)
+            self._smooth_factor = (smoothing_eff_s**2 / c.T) ** 2  # s^2: lam = (tracking weight) * this
         else:
             self._DtD, self._smooth_factor = None, 0.0
         self.window = np.zeros(c.Hp)

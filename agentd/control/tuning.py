@@ -78,7 +78,7 @@ def still_target_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float,
     return weights_for_time_constant(T, Hp, Hu, Hw, tau_s / a, at_rest=at_rest) / (a * a)
 
 
-def _fleet_time_constant(T: float, Hp: int, Hu: int, Hw: int, beta: float, alpha: float, at_rest: bool,
+def _fleet_time_to_1_over_e_s(T: float, Hp: int, Hu: int, Hw: int, beta: float, alpha: float, at_rest: bool,
                          smooth_factor: float, span_s: float = 8.0) -> float:
     """The time (s) the formation error of a fully connected fleet of distributed agents
     takes to fall to 1/e, flown with the unconstrained plans of weight ``beta`` (gamma =
@@ -91,9 +91,9 @@ def _fleet_time_constant(T: float, Hp: int, Hu: int, Hw: int, beta: float, alpha
     c_t = e + (1 - a) M_t S, S the agent's previous plan shifted by one step and a =
     n / (n + 1). The plan is linear in (e, S, the last command), which makes the closed
     loop a small linear recursion."""
-    M = input_to_position(T, Hp, Hu)
-    m = Hu - 1 if at_rest else Hu
-    Mr = M[:, :m]
+    M = input_to_position(T, Hp, Hu)  # (Hp, Hu)
+    m = Hu - 1 if at_rest else Hu  # free inputs: the last is zero at rest
+    Mr = M[:, :m]  # (Hp, m)
     w = np.zeros(Hp)
     w[Hw - 1 :] = beta
     MtW = Mr.T * w[None, :]
@@ -103,10 +103,11 @@ def _fleet_time_constant(T: float, Hp: int, Hu: int, Hw: int, beta: float, alpha
     if lam > 0:
         H = H + lam * (D.T @ D)
     Hinv = np.linalg.inv(H)
-    k_e = -alpha * Hinv @ (MtW @ np.ones(Hp))  # U = k_e e + K_s S + k_u u_last
-    K_s = -alpha * (1.0 - alpha) * Hinv @ (MtW @ M)
-    k_u = lam * Hinv[:, 0] if lam > 0 else np.zeros(m)
-    e, S, u_last = 1.0, np.zeros(Hu), 0.0
+    # U (m,) = k_e e + K_s S + k_u u_last, per axis (the fleet's error along one axis, m)
+    k_e = -alpha * Hinv @ (MtW @ np.ones(Hp))  # (m,)
+    K_s = -alpha * (1.0 - alpha) * Hinv @ (MtW @ M)  # (m, Hu)
+    k_u = lam * Hinv[:, 0] if lam > 0 else np.zeros(m)  # (m,)
+    e, S, u_last = 1.0, np.zeros(Hu), 0.0  # error (m), shifted plan (Hu,) and last command (m/s)
     prev = 1.0
     for k in range(int(math.ceil(span_s / T)) + 1):
         U = np.zeros(Hu)
@@ -129,18 +130,19 @@ def consensus_share_weight(T: float, Hp: int, Hu: int, Hw: int, tau_s: float, n_
     """beta (gamma = 1) for a distributed agent with ``n_consensus`` consensus neighbours:
     the formation error of a fully connected fleet of n + 1 such agents falls to 1/e in
     ``tau_s``, flown without constraints on the kinematic point with one-tick-old plans
-    (:func:`_fleet_time_constant`), whatever T, the horizon and the fleet's size.
+    (:func:`_fleet_time_to_1_over_e_s`), whatever T, the horizon and the fleet's size.
 
     Its reference is the mean of its own and its neighbours' virtual positions, whose
     plans move them too: the beta of a still target (:func:`weights_for_time_constant`)
     came out too weak, the more so the shorter the horizon (a pair at T = 0.01 closed at
-    0.54 of the rate asked, at T = 0.1 at about 0.7). The smallest beta that is fast
+    0.54 of the rate asked, at T = 0.1 at about 0.7). ``smooth_factor`` (s^2) is the
+    controller's move-suppression factor, (smoothing_s^2 / T)^2. The smallest beta that is fast
     enough (a coarse scan upwards, then bisection); the fastest beta of the scan when the
     rate is out of reach."""
     a = n_consensus / (n_consensus + 1.0)
 
     def t_of(log_beta: float) -> float:
-        return _fleet_time_constant(T, Hp, Hu, Hw, math.exp(log_beta), a, at_rest, smooth_factor, 3.0 * tau_s + 2.0 * T)
+        return _fleet_time_to_1_over_e_s(T, Hp, Hu, Hw, math.exp(log_beta), a, at_rest, smooth_factor, 3.0 * tau_s + 2.0 * T)
 
     # the closed loop slows as beta falls, but it is not monotone upwards: anticipating its
     # neighbours' plans a pair overshoots and goes unstable at large beta. So: the first
