@@ -27,7 +27,8 @@ import numpy as np
 
 from .consensus import ConsensusPath
 from .errors import InvalidSettings, InvalidState
-from .prediction import hold_plan, lagged_prediction, rollout_plan
+from .lag import LagFit
+from .prediction import hold_plan, lag_prediction, lag_step, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import OsqpQp, Pattern
 from .settings import MpcSettings
@@ -41,8 +42,6 @@ PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowe
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
 SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
-LAG_FIT_EXCITATION = 0.05  #: sum of squared (velocity - command) (m/s)^2, forgotten over 5 s, before the lag fit is used
-LAG_TAU_MAX_S = 1.0  #: the largest velocity lag the fit may give (s)
 SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
 QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
 
@@ -95,25 +94,29 @@ class AgentController:
             raise InvalidSettings("controller.reference", "predefined_path needs the mission's consensus path")
         self.path, self.agent_index = path, agent_index
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
-        # positions x(k+t) = x(k) + F_t v(k) + M_t U; with velocity_tau_s = 0, F = 0 (the thesis's model)
-        # learned only with the separating planes, whose tube covers what the fit misses; the
-        # thesis's rows keep the thesis's model (velocity_tau_s, 0 by default)
+        # positions x(k+t) = x(k) + F_t (v(k), w(k)) + M_t U, the velocity v behind the
+        # command's lag and the velocity's (agentd/control/lag.py); with both 0, F = 0 (the
+        # thesis's model). Learned only with the separating planes, whose tube covers what
+        # the fit misses; the thesis's rows keep the thesis's model (velocity_tau_s, 0 by default)
         self._identify = c.identify_velocity_lag and settings.avoidance.planes
         # the model carries the velocity state (and the rest rows) when it has a lag or may learn one
         self._lag = c.velocity_tau_s > 0 or self._identify
-        self._v_est = np.zeros(3)  # the model's velocity when the caller gives none
-        # the lag's least-squares fit: (v(k) - u(k-1)) = a (v(k-1) - u(k-1)) per x-y axis, forgetting
-        self._fit_xy, self._fit_xx = 0.0, 0.0
-        self._fit_forget = math.exp(-c.T / 5.0)
+        self._v_est = np.zeros(3)  # the model's velocity when the caller gives none (m/s, world ENU)
+        self._w_est = np.zeros(3)  # the model's filtered command w(k) (m/s, world ENU)
+        self._fit = LagFit(c.T) if self._identify else None
         self._last_v: tuple[int, np.ndarray] | None = None  # (tick, measured velocity (3,) m/s) at the last tick
-        self._set_model(c.velocity_tau_s)
+        self._last_k: int | None = None  # the last tick stepped: w is carried over consecutive ticks only
+        self.tau_cmd_s = 0.0  #: the command's lag the model uses now (s); 0: a first-order lag (or none)
+        self._set_model(0.0, c.velocity_tau_s)
         # How far the vehicle strays from the model under the commands it was given: the
         # one-tick errors x(k) - x(k|k-1), summed over up to a horizon (the drift of a lagging
         # vehicle adds up), largest such sum (m, x-y). Its planes keep that much more room (a
         # tube around the model); zero for a vehicle that flies the model.
         self._one_tick: deque[np.ndarray] = deque(maxlen=c.Hp)  # of (2,) m, x-y world ENU, oldest first
         self._expect: tuple[int, np.ndarray] | None = None  # (tick k+1, x(k+1|k) ... x(k+Hp|k) (Hp, 3) m world ENU)
-        self.tracking_error_m = 0.0
+        self.tracking_error_m = 0.0  #: the tube: the planes' extra half-width for the vehicle's stray (m)
+        self._stray_m = 0.0  # the largest summed one-tick stray, remembered (m)
+        self._new_model = False  # the model changed this tick: its one-tick stray is the old model's
         self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
         # move suppression (controller.smoothing_s): the first differences of U, u(-1) = last command
         if c.smoothing_s > 0:
@@ -182,7 +185,8 @@ class AgentController:
         self._rate = c.a_max > 0 or (c.vehicle_a_max > 0 and self._lag)
         self._n_rate = 3 * (Hu - 1) if self._rate else 0
         # planes with a lagging vehicle: at rest means its velocity is zero too, v(k+Hu-1) = 0
-        self._n_rest = 3 if (av.planes and self._lag and Hu >= 2) else 0
+        # (and, when the model may learn a command lag, its filtered command w too)
+        self._n_rest = (6 if self._identify else 3) if (av.planes and self._lag and Hu >= 2) else 0
         # workspace rows: (step t, axis a, side +-1) for finite bounds
         ws_rows = []
         if ws.bounded:
@@ -250,7 +254,7 @@ class AgentController:
         r += self._n_rate
         self._row_rest = r
         rest_r = np.repeat(r + np.arange(self._n_rest), Hu - 1)
-        rest_c = np.array([3 * sidx + a for a in range(self._n_rest) for sidx in range(Hu - 1)], np.int64)
+        rest_c = np.array([3 * sidx + a % 3 for a in range(self._n_rest) for sidx in range(Hu - 1)], np.int64)
         self._A_rest = A.add(rest_r, rest_c)
         r += self._n_rest
         self._A_pattern = A
@@ -293,55 +297,59 @@ class AgentController:
         kinematic point; the vehicle class's rate bound and a post's second buffer apply."""
         return self.tau_s > 0
 
-    def _set_model(self, tau_s: float) -> None:
-        """Use the velocity lag ``tau_s`` (s) in the prediction model from now on: M, F, V, G
+    def _set_model(self, tau_cmd_s: float, tau_s: float) -> None:
+        """Fly the model with the command's lag ``tau_cmd_s`` and the velocity's ``tau_s`` (s)
+        from now on (:func:`agentd.control.prediction.lag_prediction`): M, the free responses
         and the rows built from them (workspace, rest)."""
         c = self.settings.controller
-        self.tau_s = float(tau_s)  #: the velocity lag the model uses now (s)
-        self.M, self._F, self._V, self._G = lagged_prediction(c.T, c.Hp, c.Hu, self.tau_s)
-        self._a_lag = math.exp(-c.T / self.tau_s) if self.tau_s > 0 else 0.0
+        if tau_s <= 0.0:  # a lag on the command alone is the first-order lag
+            tau_cmd_s, tau_s = 0.0, max(tau_cmd_s, 0.0)
+        self.tau_s = float(tau_s)  #: the velocity's lag the model uses now (s)
+        self.tau_cmd_s = float(tau_cmd_s)
+        pred = lag_prediction(c.T, c.Hp, c.Hu, self.tau_cmd_s, self.tau_s)
+        self.M = pred["M"]
+        self._F, self._V, self._G, self._W, self._Gw = pred["F"], pred["V"], pred["G"], pred["W"], pred["Gw"]
+        self._step_A, self._step_B, _C, _D = lag_step(c.T, self.tau_cmd_s, self.tau_s)
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
         if hasattr(self, "_A_vals"):
             self._write_model_rows()
 
     def _write_model_rows(self) -> None:
         """The constraint values that depend on the model: workspace rows (scaled to unit
-        gradient) and the rest rows v(k+Hu-1) = 0 (free when the model has no lag: there
-        u(k+Hu-1) = 0, a box bound, is rest)."""
+        gradient) and the rest rows v(k+Hu-1) = 0 and w(k+Hu-1) = 0 (free when the model has
+        no lag: there u(k+Hu-1) = 0, a box bound, is rest; w's free without a command lag)."""
         Hu = self.Hu
         self._ws_scale = np.array([1.0 / np.linalg.norm(self.M[t]) for t, _a, _s in self._ws_rows])
         ws_vals = []
         for (t, _a, side), sc in zip(self._ws_rows, self._ws_scale):
             ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
         self._A_vals[self._A_ws] = ws_vals
-        self._A_vals[self._A_rest] = np.tile(self._V[Hu - 1, : Hu - 1], self._n_rest) if self._model_lags else 0.0
+        n_v = min(3, self._n_rest)
+        v_rows = np.tile(self._V[Hu - 1, : Hu - 1], n_v) if self._model_lags else np.zeros(n_v * (Hu - 1))
+        w_rows = np.tile(self._W[Hu - 1, : Hu - 1], self._n_rest - n_v) if self.tau_cmd_s > 0 else np.zeros((self._n_rest - n_v) * (Hu - 1))
+        self._A_vals[self._A_rest] = np.concatenate([v_rows, w_rows])
 
     def _identify_lag(self, k: int, v: np.ndarray) -> None:
-        """One sample of the lag's fit from the measured velocity ``v`` (3,): over x and y,
-        (v(k) - u(k-1)) = a (v(k-1) - u(k-1)), a = exp(-T/tau), least squares with
-        exponential forgetting (about 5 s). The model follows when the fit has seen enough
-        excitation (the command off the velocity) and its tau moved by more than 10 % or 0.02 s."""
+        """One sample of the lag's fit (agentd/control/lag.py) from the measured velocity
+        ``v`` (3,) and the command of the last tick; the model follows the fit's best pair."""
         # u(k-1) is the command this controller gave last tick, which is what the daemon and
         # the batch simulator fly; a tick without a step (hold, a lost driver) breaks the
         # chain of ticks, and the fit skips the sample that spans it
         prev, self._last_v = self._last_v, (k, v.copy())
         if prev is None or prev[0] != k - 1:
-            return  # the first tick, or after a gap: the command flown in between is unknown
-        prev = prev[1]
-        dx = (prev - self._last_cmd)[:2]
-        dy = (v - self._last_cmd)[:2]
-        lam = self._fit_forget
-        self._fit_xy = lam * self._fit_xy + float(dx @ dy)
-        self._fit_xx = lam * self._fit_xx + float(dx @ dx)
-        if self._fit_xx < LAG_FIT_EXCITATION:
+            self._fit.restart(v)  # the first tick, or after a gap: the command flown in between is unknown
             return
-        T = self.T
-        a = min(max(self._fit_xy / self._fit_xx, 0.0), math.exp(-T / LAG_TAU_MAX_S))
-        tau = -T / math.log(a) if a > 1e-9 else 0.0
-        if tau < 0.01:
-            tau = 0.0
-        if abs(tau - self.tau_s) > max(0.02, 0.1 * self.tau_s):
-            self._set_model(tau)
+        self._fit.sample(prev[1], v, self._last_cmd)
+        pair = self._fit.best((self.tau_cmd_s, self.tau_s))
+        if pair is not None:
+            self._set_model(*pair)
+            # a new model, a new tube: the strays measured against the old one say nothing
+            # of this one's (what the old plan, flown under the new model, loses against the
+            # path it promised is still measured this tick: the tube's gap term)
+            self._one_tick.clear()
+            self._stray_m = 0.0
+            self._new_model = True
+        self._w_est = self._fit.w(self.tau_cmd_s)
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
@@ -387,7 +395,11 @@ class AgentController:
             v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
             if self._identify and velocity_m_s is not None:
                 self._identify_lag(k, v0)
-            fv = self._F[:, None] * v0[None, :]  # (Hp, 3) where the vehicle coasts with no new input
+            if self._last_k is None or self._last_k != k - 1:
+                # no chain of commands to filter (the first tick, after a hold): as in steady flight
+                self._w_est = v0.copy()
+            s0 = np.stack([v0, self._w_est])  # (2, 3): v(k), w(k)
+            fv = self._F @ s0  # (Hp, 3) where the vehicle coasts with no new input
         else:
             v0, fv = np.zeros(3), 0.0
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
@@ -395,22 +407,30 @@ class AgentController:
         # (flown on from where the vehicle is) the path the planes' recursive feasibility rests on
         shifted = hold_plan(self._prev_plan, self.Hu, 1)  # (Hu, 3)
         own_shifted = base + self.M @ shifted  # (Hp, 3)
-        dev = 0.0
+        gap_m = 0.0
         if self._expect is not None and self._expect[0] == k:
             prev_path = self._expect[1]  # (Hp, 3): x(k|k-1) ... x(k+Hp-1|k-1)
-            self._one_tick.append(x[:2] - prev_path[0, :2])
-            sums = np.cumsum(np.asarray(self._one_tick)[::-1], axis=0)  # (L, 2): the last 1, 2, ... errors summed
-            dev = float(np.sqrt((sums * sums).sum(axis=1).max()))
+            e1_xy = x[:2] - prev_path[0, :2]
+            if self._new_model:  # a stray from the old model's prediction: this tick's alone
+                self._new_model = False
+            else:
+                self._one_tick.append(e1_xy)
+                sums = np.cumsum(np.asarray(self._one_tick)[::-1], axis=0)  # (L, 2): the last 1, 2, ... errors summed
+                # the strays shown: remembered over about 2 s, since what a vehicle did it does again
+                self._stray_m = max(float(np.sqrt((sums * sums).sum(axis=1).max())), self._stray_m * self._err_decay)
             # and how far the old plan, flown on from where the vehicle really is (its velocity
             # too), strays from the path it promised: the width the planes' rows can lose at
-            # once, to which the next tick's stray adds (docs/safety.md, "Vehicles that lag")
+            # once, to which the next tick's stray adds (docs/safety.md, "Vehicles that lag").
+            # This tick's alone: the next tick's plan is drawn from what it publishes now
             gap = own_shifted[: self.Hp - 1, :2] - prev_path[1:, :2]
             if len(gap):
-                e1 = float(np.linalg.norm(self._one_tick[-1]))
-                dev = max(dev, float(np.sqrt((gap * gap).sum(axis=1).max())) + e1)
+                e1 = float(np.linalg.norm(e1_xy))
+                gap_m = float(np.sqrt((gap * gap).sum(axis=1).max())) + e1
+        else:
+            self._stray_m *= self._err_decay
         # capped: a vehicle that strays further from its plan (a position fix that jumps) is
         # beyond what a tube can cover (docs/safety.md), and a wider one only stalls the fleet
-        self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(dev, self.tracking_error_m * self._err_decay))
+        self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(self._stray_m, gap_m))
         nbrs = [self._check_neighbor(nb) for nb in neighbors]
         s, c = self.settings, self.settings.controller
         Hp, Hu, M = self.Hp, self.Hu, self.M
@@ -596,7 +616,12 @@ class AgentController:
         if self._n_rest:
             r0 = self._row_rest
             if self._model_lags:
-                self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -self._G[Hu - 1] * v0
+                self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -(self._G[Hu - 1] @ s0)
+                if self._n_rest > 3:  # w(k+Hu-1) = 0 as well, free without a command lag
+                    if self.tau_cmd_s > 0:
+                        self._l[r0 + 3 : r0 + 6] = self._u[r0 + 3 : r0 + 6] = -(self._Gw[Hu - 1] @ s0)
+                    else:
+                        self._l[r0 + 3 : r0 + 6], self._u[r0 + 3 : r0 + 6] = -np.inf, np.inf
             else:
                 self._l[r0 : r0 + 3], self._u[r0 : r0 + 3] = -np.inf, np.inf
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
@@ -949,8 +974,10 @@ class AgentController:
             self._prev_plan = U
             self._pub = (k, x.copy(), plan)
         self._last_cmd = U[0].copy()
-        if self._lag:
-            self._v_est = self._a_lag * v0 + (1.0 - self._a_lag) * U[0]
+        if self._lag:  # the model's state one tick on, under the command sent
+            s1 = self._step_A @ np.stack([v0, self._w_est]) + np.outer(self._step_B, U[0])  # (2, 3)
+            self._v_est, self._w_est = s1[0], s1[1]
+        self._last_k = k
         return ControlResult(
             command_m_s=U[0].copy(),
             plan_u_m_s=plan,

@@ -65,39 +65,70 @@ def rollout_plan(position_m: np.ndarray, U: np.ndarray, T: float, age: int, Hp: 
     return path[age:]
 
 
-def lagged_prediction(T: float, Hp: int, Hu: int, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The single integrator behind a first-order velocity lag, exactly discretised.
+def lag_step(T: float, tau_cmd: float, tau_vel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One tick of the vehicle's velocity response, exactly discretised for a held command.
 
-    The vehicle's velocity v follows the held command u with time constant tau:
-    v(k+1) = a v(k) + (1 - a) u(k), a = exp(-T/tau), and over one tick
-    x(k+1) = x(k) + tau (1 - a) v(k) + (T - tau (1 - a)) u(k). Returns (M, F, V, G):
-    positions x(k+t) = x(k) + F[t-1] v(k) + M[t-1] U (t = 1..Hp) and velocities
-    v(k+t) = G[t] v(k) + V[t] U (t = 0..Hp), U (Hu,) per axis with its last input held.
-    tau = 0 gives the plain integrator (M of :func:`input_to_position`, F = t T... no lag:
-    F = 0 and v(k+t) = u(k+t-1)).
+    The command u passes two first-order lags in cascade: w' = (u - w) / tau_cmd (the
+    attitude loop: how fast the tilt, and so the thrust's pull, follows the command) and
+    v' = (w - v) / tau_vel, x' = v. With the state s = (v, w) per axis:
+    s(k+1) = A s(k) + B u(k), x(k+1) = x(k) + C s(k) + D u(k). Returns (A (2, 2), B (2,),
+    C (2,), D). tau_cmd = 0 is the first-order lag (w = u, its column zero); both 0 is the
+    single integrator, v(k+1) = u(k) and x(k+1) = x(k) + T u(k). A lag only on the command
+    (tau_vel = 0 < tau_cmd) is the same first-order lag and is taken as tau_vel.
     """
-    if tau <= 0:
-        M = input_to_position(T, Hp, Hu)
-        V = np.zeros((Hp + 1, Hu))
-        for t in range(1, Hp + 1):
-            V[t, min(t - 1, Hu - 1)] = 1.0
-        return M, np.zeros(Hp), V, np.zeros(Hp + 1)
-    a = math.exp(-T / tau)
-    cv, cu = tau * (1.0 - a), T - tau * (1.0 - a)
-    # simulate the free response (v0 = 1) and each input's unit response together
-    n = Hu + 1
-    v = np.zeros(n)
-    v[Hu] = 1.0  # column Hu: the free response to v(k) = 1
+    if tau_vel <= 0.0:
+        tau_cmd, tau_vel = 0.0, max(tau_cmd, 0.0)
+    if tau_vel <= 0.0:
+        return np.zeros((2, 2)), np.array([1.0, 0.0]), np.zeros(2), T
+    if tau_cmd <= 0.0:
+        a = math.exp(-T / tau_vel)
+        cv = tau_vel * (1.0 - a)
+        return np.array([[a, 0.0], [0.0, 0.0]]), np.array([1.0 - a, 0.0]), np.array([cv, 0.0]), T - cv
+    # continuous (x, v, w, u) with u held: the exponential of the 4 x 4 generator
+    from scipy.linalg import expm
+
+    G = np.zeros((4, 4))
+    G[0, 1] = 1.0
+    G[1, 1], G[1, 2] = -1.0 / tau_vel, 1.0 / tau_vel
+    G[2, 2], G[2, 3] = -1.0 / tau_cmd, 1.0 / tau_cmd
+    Phi = expm(G * T)
+    return Phi[1:3, 1:3].copy(), Phi[1:3, 3].copy(), Phi[0, 1:3].copy(), float(Phi[0, 3])
+
+
+def lag_prediction(T: float, Hp: int, Hu: int, tau_cmd: float, tau_vel: float) -> dict[str, np.ndarray]:
+    """Stacked predictions of the model of :func:`lag_step`, per axis.
+
+    With U (Hu,) the inputs (the last one held) and s0 = (v(k), w(k)):
+    positions x(k+t) - x(k) = F[t-1] s0 + M[t-1] U (t = 1..Hp), velocities
+    v(k+t) = G[t] s0 + V[t] U and filtered commands w(k+t) = Gw[t] s0 + W[t] U (t = 0..Hp).
+    Returns {"M": (Hp, Hu), "F": (Hp, 2), "V": (Hp+1, Hu), "G": (Hp+1, 2), "W": (Hp+1, Hu),
+    "Gw": (Hp+1, 2)}. Both lags 0 give the single integrator's M (:func:`input_to_position`).
+    """
+    if T <= 0 or Hu < 1 or Hp < Hu:
+        raise ValueError(f"need T > 0 and 1 <= Hu <= Hp; got T={T}, Hp={Hp}, Hu={Hu}")
+    A, B, C, D = lag_step(T, tau_cmd, tau_vel)
+    n = Hu + 2  # columns: the Hu inputs, then the free responses to v(k) = 1 and to w(k) = 1
+    s = np.zeros((2, n))
+    s[0, Hu], s[1, Hu + 1] = 1.0, 1.0
     x = np.zeros(n)
-    M, F = np.zeros((Hp, Hu)), np.zeros(Hp)
-    V, G = np.zeros((Hp + 1, Hu)), np.zeros(Hp + 1)
-    G[0] = 1.0
+    out = {"M": np.zeros((Hp, Hu)), "F": np.zeros((Hp, 2)), "V": np.zeros((Hp + 1, Hu)), "G": np.zeros((Hp + 1, 2)),
+           "W": np.zeros((Hp + 1, Hu)), "Gw": np.zeros((Hp + 1, 2))}
+    out["G"][0], out["Gw"][0] = s[0, Hu:], s[1, Hu:]
     for t in range(Hp):
         u = np.zeros(n)
-        u[min(t, Hu - 1)] = 1.0  # input column applied at step t
-        u[Hu] = 0.0
-        x = x + cv * v + cu * u
-        v = a * v + (1.0 - a) * u
-        M[t], F[t] = x[:Hu], x[Hu]
-        V[t + 1], G[t + 1] = v[:Hu], v[Hu]
-    return M, F, V, G
+        u[min(t, Hu - 1)] = 1.0  # the input column applied at step t
+        x = x + C @ s + D * u
+        s = A @ s + np.outer(B, u)
+        out["M"][t], out["F"][t] = x[:Hu], x[Hu:]
+        out["V"][t + 1], out["G"][t + 1] = s[0, :Hu], s[0, Hu:]
+        out["W"][t + 1], out["Gw"][t + 1] = s[1, :Hu], s[1, Hu:]
+    if tau_cmd <= 0.0 and tau_vel <= 0.0:
+        out["M"] = input_to_position(T, Hp, Hu)  # the same, without rounding
+    return out
+
+
+def lagged_prediction(T: float, Hp: int, Hu: int, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The first-order lag of :func:`lag_prediction` (tau_cmd = 0): (M, F, V, G) with F (Hp,)
+    and G (Hp+1,) the free responses to v(k) alone."""
+    p = lag_prediction(T, Hp, Hu, 0.0, tau)
+    return p["M"], p["F"][:, 0], p["V"], p["G"][:, 0]

@@ -129,8 +129,9 @@ class ControllerSettings:
     #: the vehicle's velocity follows the command as a first-order lag of this time constant (s) in the
     #: prediction model; 0 = at once (the thesis's single integrator)
     velocity_tau_s: float = 0.0
-    #: learn velocity_tau_s online from the measured velocity (a least-squares fit of the
-    #: first-order lag, forgetting over about 5 s, within 0 .. 1 s), velocity_tau_s being the start
+    #: learn the vehicle's velocity response online from the measured velocity: two lags in
+    #: cascade, the command's (0 .. 0.4 s) and the velocity's (0 .. 1 s), the best of a grid
+    #: of candidates over about 5 s (agentd/control/lag.py); velocity_tau_s is the start
     identify_velocity_lag: bool = True
     adaptive_beta: AdaptiveBeta = field(default_factory=AdaptiveBeta)
     solver: SolverSettings = field(default_factory=SolverSettings)

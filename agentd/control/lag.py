@@ -1,0 +1,110 @@
+"""Learning how a vehicle's velocity follows its commands, from the measured velocity.
+
+The model (:func:`agentd.control.prediction.lag_step`) is two first-order lags in
+cascade, the command's (tau_cmd, the attitude loop) and the velocity's (tau_vel):
+w' = (u - w) / tau_cmd, v' = (w - v) / tau_vel. tau_cmd = 0 is the first-order lag;
+both 0 is the kinematic point, v = u.
+
+Why two: a quadrotor's velocity loop acts through its tilt, so its response to a step
+of the command starts slowly and then catches up (the 12-state model of `--plant
+dynamic` has three poles at 10 rad/s). The best first-order lag for it predicts a 1 s
+horizon to 0.086 m (p95, commands that change every few ticks); two lags in cascade,
+0.15 s each, to 0.030 m. What the model misses becomes the planes' tube
+(:attr:`agentd.control.mpc.AgentController.tracking_error_m`), so the better model
+leaves the fleet its room.
+
+The fit is a bank of candidate pairs on a fixed grid, each one's one-tick prediction of
+the measured velocity scored by its squared error, forgotten over about 5 s: the pair
+with the least error is the model. A grid rather than a least-squares fit of the
+discrete coefficients: every candidate is a vehicle that can exist (stable, unit gain,
+no overshoot), the score is the error that matters (the velocity, hence the path, the
+model predicts), and the filtered command w of each candidate is known exactly from the
+commands alone. The kinematic point's exact answer (0, 0) is in the grid, so a plant
+that flies its commands learns no lag at all.
+
+Pure math: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .prediction import lag_step
+
+#: the command's lag (the attitude loop), s: 0 and 8 steps to 0.4 s
+TAU_CMD_GRID_S = (0.0, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.4)
+LAG_TAU_MAX_S = 1.0  #: the largest velocity lag in the grid (s)
+#: the velocity's lag, s: 40 steps from 0.02 s to LAG_TAU_MAX_S, geometric (10 % apart)
+TAU_VEL_GRID_S = tuple(float(t) for t in np.geomspace(0.02, LAG_TAU_MAX_S, 40))
+LAG_FIT_EXCITATION = 0.05  #: sum of squared (velocity - command) (m/s)^2, forgotten, before the fit is used
+LAG_FIT_MIN_S = 0.3  #: and at least this long (and 3 samples) of consecutive ticks
+LAG_FIT_FORGET_S = 5.0  #: the fit's memory (s)
+LAG_SWITCH_GAIN = 0.9  #: the model changes when a candidate's score is below this fraction of the model's
+
+
+class LagFit:
+    """The candidate bank (see the module docstring) for one controller at period ``T``.
+
+    :meth:`sample` adds one tick (the measured velocity before and after the command
+    flown over it); :meth:`best` is the pair to use, or None while the fit has seen too
+    little; :meth:`w` is a candidate's filtered command now (3,), which the model's free
+    response needs."""
+
+    def __init__(self, T: float):
+        self.T = float(T)
+        pairs = [(0.0, 0.0)] + [(tc, tv) for tc in TAU_CMD_GRID_S for tv in TAU_VEL_GRID_S]
+        self.pairs: tuple[tuple[float, float], ...] = tuple(pairs)
+        steps = [lag_step(self.T, tc, tv) for tc, tv in pairs]
+        self._a_vv = np.array([A[0, 0] for A, _B, _C, _D in steps])  # (n,)
+        self._a_vw = np.array([A[0, 1] for A, _B, _C, _D in steps])
+        self._b_v = np.array([B[0] for _A, B, _C, _D in steps])
+        # the filtered command depends on tau_cmd alone: one state per grid value
+        self._tc_index = np.array([TAU_CMD_GRID_S.index(tc) for tc, _tv in pairs])
+        self._a_w = np.array([math.exp(-self.T / tc) if tc > 0 else 0.0 for tc in TAU_CMD_GRID_S])  # (m,)
+        self._w = np.zeros((len(TAU_CMD_GRID_S), 3))  # (m, 3) m/s: w of each tau_cmd, world ENU
+        self._score = np.zeros(len(pairs))  # forgotten sum of squared one-tick velocity errors, (m/s)^2
+        self._excitation = 0.0
+        self._samples = 0
+        self._forget = math.exp(-self.T / LAG_FIT_FORGET_S)
+        self._min_samples = max(3, int(math.ceil(LAG_FIT_MIN_S / self.T - 1e-9)))
+
+    def sample(self, v_before: np.ndarray, v_after: np.ndarray, u: np.ndarray) -> None:
+        """One tick: the vehicle's velocity v_before (3,) when the command u (3,) was sent,
+        v_after (3,) one tick later. Scored over x and y (the vertical loop of a
+        quadrotor is another one); every w advances over all three axes."""
+        w_xy = self._w[self._tc_index, :2]  # (n, 2)
+        pred = self._a_vv[:, None] * v_before[None, :2] + self._a_vw[:, None] * w_xy + self._b_v[:, None] * u[None, :2]
+        err = pred - v_after[None, :2]
+        lam = self._forget
+        self._score = lam * self._score + (err * err).sum(axis=1)
+        d = (v_before - u)[:2]
+        self._excitation = lam * self._excitation + float(d @ d)
+        self._samples += 1
+        self._w = self._a_w[:, None] * self._w + (1.0 - self._a_w)[:, None] * u[None, :]
+
+    def restart(self, v: np.ndarray) -> None:
+        """After a gap in the ticks (the commands flown in between unknown): every w is
+        taken as the velocity, as in steady flight, and the count of consecutive ticks
+        starts again; the scores are kept."""
+        self._w[:] = np.asarray(v, float)[None, :]
+        self._samples = 0
+
+    def w(self, tau_cmd: float) -> np.ndarray:
+        """The filtered command (3,) m/s of the candidates with this command lag, now."""
+        return self._w[TAU_CMD_GRID_S.index(tau_cmd)].copy() if tau_cmd in TAU_CMD_GRID_S else np.zeros(3)
+
+    def score(self, pair: tuple[float, float]) -> float:
+        return float(self._score[self.pairs.index(pair)]) if pair in self.pairs else math.inf
+
+    def best(self, current: tuple[float, float]) -> tuple[float, float] | None:
+        """The pair to fly from now on: the best candidate when the fit has seen enough
+        and it beats ``current`` by LAG_SWITCH_GAIN (no flapping between near-equals),
+        else None (keep the model)."""
+        if self._excitation < LAG_FIT_EXCITATION or self._samples < self._min_samples:
+            return None
+        j = int(np.argmin(self._score))
+        if self.pairs[j] == current or not self._score[j] < LAG_SWITCH_GAIN * self.score(current):
+            return None
+        return self.pairs[j]
