@@ -27,11 +27,11 @@ Pure math: no clock, no I/O.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
-from .prediction import lag_step
 
 #: the command's lag (the attitude loop), s: 0 and 8 steps to 0.4 s
 TAU_CMD_GRID_S = (0.0, 0.02, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3, 0.4)
@@ -44,6 +44,30 @@ LAG_FIT_FORGET_S = 5.0  #: the fit's memory (s)
 LAG_SWITCH_GAIN = 0.9  #: the model changes when a candidate's score is below this fraction of the model's
 
 
+@functools.lru_cache(maxsize=16)
+def _bank(T: float) -> tuple[tuple[tuple[float, float], ...], np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates at period T: their pairs and the coefficients of the velocity's
+    one-tick step, v(k+1) = a_vv v(k) + a_vw w(k) + b_v u(k), each (n,) and read-only
+    (the same for every controller at this T: built once, about 0.1 s of matrix exponentials)."""
+    pairs = ((0.0, 0.0),) + tuple((tc, tv) for tc in TAU_CMD_GRID_S for tv in TAU_VEL_GRID_S)
+    tc = np.array([p[0] for p in pairs])
+    tv = np.array([p[1] for p in pairs])
+    # closed forms of lag_step's first row: v(T) from v(0) = 1 is exp(-T/tv); from w(0) = 1
+    # (w decaying with tc) it is tc (exp(-T/tc) - exp(-T/tv)) / (tc - tv), (T/tv) exp(-T/tv)
+    # at tc = tv; and a held u of 1 from rest gives the rest of the unit gain
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        a_vv = np.where(tv > 0, np.exp(-T / np.where(tv > 0, tv, 1.0)), 0.0)
+        e_c = np.where(tc > 0, np.exp(-T / np.where(tc > 0, tc, 1.0)), 0.0)
+        same = np.isclose(tc, tv, rtol=1e-9, atol=0.0)
+        a_vw = np.where(tc > 0, np.where(same, (T / np.where(tv > 0, tv, 1.0)) * a_vv,
+                                          tc * (e_c - a_vv) / np.where(same, 1.0, tc - tv)), 0.0)
+    b_v = 1.0 - a_vv - a_vw
+    out = [a_vv, a_vw, b_v]
+    for a in out:
+        a.setflags(write=False)
+    return pairs, out[0], out[1], out[2]
+
+
 class LagFit:
     """The candidate bank (see the module docstring) for one controller at period ``T``.
 
@@ -54,17 +78,12 @@ class LagFit:
 
     def __init__(self, T: float):
         self.T = float(T)
-        pairs = [(0.0, 0.0)] + [(tc, tv) for tc in TAU_CMD_GRID_S for tv in TAU_VEL_GRID_S]
-        self.pairs: tuple[tuple[float, float], ...] = tuple(pairs)
-        steps = [lag_step(self.T, tc, tv) for tc, tv in pairs]
-        self._a_vv = np.array([A[0, 0] for A, _B, _C, _D in steps])  # (n,)
-        self._a_vw = np.array([A[0, 1] for A, _B, _C, _D in steps])
-        self._b_v = np.array([B[0] for _A, B, _C, _D in steps])
+        self.pairs, self._a_vv, self._a_vw, self._b_v = _bank(self.T)
         # the filtered command depends on tau_cmd alone: one state per grid value
-        self._tc_index = np.array([TAU_CMD_GRID_S.index(tc) for tc, _tv in pairs])
+        self._tc_index = np.array([TAU_CMD_GRID_S.index(tc) for tc, _tv in self.pairs])
         self._a_w = np.array([math.exp(-self.T / tc) if tc > 0 else 0.0 for tc in TAU_CMD_GRID_S])  # (m,)
         self._w = np.zeros((len(TAU_CMD_GRID_S), 3))  # (m, 3) m/s: w of each tau_cmd, world ENU
-        self._score = np.zeros(len(pairs))  # forgotten sum of squared one-tick velocity errors, (m/s)^2
+        self._score = np.zeros(len(self.pairs))  # forgotten sum of squared one-tick velocity errors, (m/s)^2
         self._excitation = 0.0
         self._samples = 0
         self._forget = math.exp(-self.T / LAG_FIT_FORGET_S)
