@@ -682,6 +682,61 @@ def test_a_held_agent_escapes_to_the_right_and_ends_the_escape_at_its_sub_goal()
     assert np.linalg.norm(x[:2] - np.array([1.5, 0.0])) < 0.05, x
 
 
+def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(tmp_path, monkeypatch):
+    """Two agents meet head-on in a gate between two posts, too narrow for both (no
+    right-hand turn to break the symmetry). Going right would take either into a post, so
+    the pair's order decides: "a" (the smaller id) steers for a sub-goal behind it, "b"
+    takes no sub-goal and goes through, then "a" follows. Before, both steered right into
+    the posts at the same tick and met again a second later (84 steps, this one 66)."""
+    from agentd.mission import load_mission
+    from sim.batch import run_trial
+
+    path = tmp_path / "gate.toml"
+    path.write_text("""
+[mission]
+name = "gate"
+[controller]
+T = 0.1
+Hp = 15
+Hu = 10
+[avoidance]
+right_hand_deg = 0.0
+[sim]
+max_steps = 120
+[[obstacles]]
+center = [0.0, 0.85]
+radius = 0.2
+[[obstacles]]
+center = [0.0, -0.85]
+radius = 0.2
+[[agents]]
+id = "a"
+start = [-1.5, 0.0, 1.0]
+offset = [1.5, 0.0, 0.0]
+[[agents]]
+id = "b"
+start = [1.5, 0.0, 1.0]
+offset = [-1.5, 0.0, 0.0]
+""")
+    escapes = []
+    watch = AgentController._watch_deadlock
+
+    def logged(self, k, x, err, sol):
+        before = self.escapes
+        watch(self, k, x, err, sol)
+        if self.escapes != before:
+            escapes.append((k, self.id, np.asarray(x, float).copy(), self._escape_goal.copy()))
+
+    monkeypatch.setattr(AgentController, "_watch_deadlock", logged)
+    r = run_trial(load_mission(path), 0)
+    assert escapes, "the pair never stalled in the gate"
+    k0, who, x, goal = escapes[0]
+    assert who == "a" and all(e[0] > k0 for e in escapes if e[1] == "b"), escapes
+    assert goal[0] < x[0] - 1.0 and abs(goal[1]) < 0.1, (x, goal)  # straight back, out of the gate
+    assert r.reached_step is not None and r.reached_step < 90, r.reached_step
+    assert r.min_pair_distance_continuous_m() >= 0.5 and r.min_obstacle_clearance_continuous_m() >= 0.5
+
+
 def _time_to_close(T: float, n: int, **controller) -> float | None:
     """A fully connected fleet of n + 1 distributed agents, each 0.15 m off its slot (no
     saturation, no plane near): the time (s) its formation error takes to fall to 1/e."""

@@ -146,6 +146,7 @@ class AgentController:
         self._best_err, self._best_k = math.inf, 0
         self._escape_until: int | None = None
         self._escape_goal = np.zeros(3)
+        self._slot_ids: list[str] = []  # the neighbour in each avoidance slot, this tick
         self.escapes = 0  #: sub-goals taken to leave a deadlock
         # what this agent last published (tick, position, plan): its neighbours' view of it,
         # from which the separating planes are drawn (None: no plan out, or not last tick)
@@ -513,6 +514,7 @@ class AgentController:
                 targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
                 safe.append(av.D + av.margin + ob.radius_m)
                 slot.append(self.max_neighbors + o_i)
+            self._slot_ids = [nbrs[i].id for i in avoid_idx]  # the neighbour behind each avoidance slot
             if av.planes:  # every row rewritten, none where no target is in reach
                 self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
             rows = av.hard and not av.planes
@@ -657,12 +659,21 @@ class AgentController:
             return
         if sol.x is None or k - self._best_k < window:
             return
-        binding = self._binding_normal(sol.x)
-        if binding is None:
+        held = self._binding_normal(sol.x)
+        if held is None:
             return  # nothing holds us: no deadlock
+        binding, slot = held
         # go round the agent or post that holds us, keeping it on our left, until the error falls
         right = np.array([-binding[1], binding[0], 0.0])  # heading -n: its right is (-n_y, n_x)
-        goal = x + ESCAPE_REACH * (av.D + 2.0 * av.buffer_m) * right
+        reach = ESCAPE_REACH * (av.D + 2.0 * av.buffer_m)
+        goal = x + reach * right
+        if slot < len(self._slot_ids) and self._post_in_the_way(x, goal):
+            # an agent in a gate: no room on the right. The two of a pair know each other's
+            # id, so one of them (the smaller id) backs away along the plane's normal and the
+            # other keeps its way: a strict order, so some agent always goes on
+            if self.id > self._slot_ids[slot]:
+                return
+            goal = x + reach * np.array([binding[0], binding[1], 0.0])
         ws = self.settings.workspace
         if ws.bounded:  # never a sub-goal outside the room: it would press the vehicle into a wall
             lo, hi = np.asarray(ws.min_m, float) + 0.5 * av.D, np.asarray(ws.max_m, float) - 0.5 * av.D
@@ -671,9 +682,22 @@ class AgentController:
         self._escape_until = k + 3 * window
         self.escapes += 1
 
-    def _binding_normal(self, xsol: np.ndarray) -> np.ndarray | None:
+    def _post_in_the_way(self, x: np.ndarray, goal: np.ndarray) -> bool:
+        """A post keeps the straight way from x to goal from clearing it by D + buffer."""
+        av = self.settings.avoidance
+        a, d = x[:2], (goal - x)[:2]
+        L2 = float(d @ d)
+        for ob in self.obstacles:
+            c = np.asarray(ob.center_xy_m, float)
+            t = min(1.0, max(0.0, float((c - a) @ d) / L2)) if L2 > 0 else 0.0
+            if float(np.linalg.norm(a + t * d - c)) < ob.radius_m + av.D + av.buffer_m:
+                return True
+        return False
+
+    def _binding_normal(self, xsol: np.ndarray) -> tuple[np.ndarray, int] | None:
         """The normal (2,) of the plane row at the first predicted steps that the solution
-        holds tightest (within 2 cm), or None when no plane binds."""
+        holds tightest (within 2 cm) and its target slot (a neighbour's below
+        max_neighbors, then the posts'), or None when no plane binds."""
         if not self._n_av:
             return None
         Hu, Hp = self.Hu, self.Hp
@@ -688,7 +712,7 @@ class AgentController:
             return None
         gv = g[j, t].reshape(Hu, 2)
         n = gv[0] if np.linalg.norm(gv[0]) > 0 else gv.sum(axis=0)
-        return n / max(float(np.linalg.norm(n)), 1e-12)
+        return n / max(float(np.linalg.norm(n)), 1e-12), int(j)
 
     # ------------------------------------------------------------------ rows
     def _fill_avoidance_rows(self, a, Mta, h2, Ds, own, Ot, U0, slot) -> None:
