@@ -158,3 +158,52 @@ def test_the_controller_learns_the_quadrotor_and_its_tube_stays_small():
     assert ctl.tau_cmd_s in TAU_CMD_GRID_S and ctl.tau_cmd_s > 0
     assert 0.05 <= ctl.tau_cmd_s + ctl.tau_s <= 0.6
     assert max(tubes) < 0.03, max(tubes)
+
+
+def test_a_vehicle_that_stops_lagging_gets_the_kinematic_model_back_and_still_solves():
+    """A cascade learned, then a plant that flies its commands exactly (a driver swapped,
+    say): the fit comes back to (0, 0) once it has forgotten the lag, and every tick after
+    still solves (the rest rows of the command's lag are freed, not left at their last
+    values, which made the kinematic model's QP infeasible)."""
+    s = MpcSettings(avoidance=AvoidanceSettings(D=0.5))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    A, B, _C, _D = lag_step(0.1, 0.15, TAU_VEL_GRID_S[15])
+    state = np.zeros((2, 3))
+    x = np.array([0.0, 0.0, 1.0])
+    kinematic_from = None
+    for k in range(560):
+        goal = np.array([2.0 if (k // 25) % 2 == 0 else -2.0, 0.0, 0.0])
+        other = NeighborInfo("b", goal + np.array([0.0, 3.0, 1.0]), np.array([0.0, 3.0, 0.0]), None, age_ticks=0)
+        res = ctl.step(k, x, [other], state[0])
+        assert res.status is SolveStatus.SOLVED, (k, res.solver_status)
+        u = res.command_m_s
+        if k < 60:  # the cascade
+            x = x + _D * u + _C @ state
+            state = A @ state + np.outer(B, u)
+        else:  # the kinematic point
+            x = x + 0.1 * u
+            state = np.stack([u, u])
+        if k == 59:
+            assert ctl.tau_cmd_s > 0
+        if kinematic_from is None and ctl.tau_s == 0.0 and k >= 60:
+            kinematic_from = k
+    # the old lag's errors weigh on every candidate until forgotten (about 5 s each), so the
+    # way back walks down through ever smaller first-order lags: about 42 s here
+    assert kinematic_from is not None and kinematic_from < 540, kinematic_from
+    assert ctl.tau_cmd_s == 0.0 and ctl.tracking_error_m < 1e-9
+
+
+def test_a_switch_from_a_cascade_straight_to_no_lag_frees_the_rest_rows():
+    """The command lag's rest rows, w(k+Hu-1) = 0, are equality rows while the model has
+    one; a model with no lag at all must free them (with zero coefficients and the old
+    bounds, the QP would ask 0 = w's old free response: infeasible)."""
+    ctl = AgentController(MpcSettings(avoidance=AvoidanceSettings(D=0.5)), "a", np.zeros(3), 1)
+    nb = NeighborInfo("b", np.array([2.0, 3.0, 1.0]), np.array([0.0, 3.0, 0.0]), None, age_ticks=0)
+    ctl._set_model(0.15, 0.2)
+    v = np.array([0.6, 0.0, 0.0])
+    res = ctl.step(0, np.array([0.0, 0.0, 1.0]), [nb], v)
+    res = ctl.step(1, np.array([0.06, 0.0, 1.0]), [nb], v)  # a moving vehicle: w's rest row binds
+    assert res.status is SolveStatus.SOLVED, res.solver_status
+    ctl._set_model(0.0, 0.0)
+    res = ctl.step(2, np.array([0.12, 0.0, 1.0]), [nb], res.command_m_s)
+    assert res.status is SolveStatus.SOLVED, res.solver_status

@@ -625,7 +625,7 @@ class AgentController:
                     else:
                         self._l[r0 + 3 : r0 + 6], self._u[r0 + 3 : r0 + 6] = -np.inf, np.inf
             else:
-                self._l[r0 : r0 + 3], self._u[r0 : r0 + 3] = -np.inf, np.inf
+                self._l[r0 : r0 + self._n_rest], self._u[r0 : r0 + self._n_rest] = -np.inf, np.inf
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
             x0[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
