@@ -682,42 +682,24 @@ def test_a_held_agent_escapes_to_the_right_and_ends_the_escape_at_its_sub_goal()
     assert np.linalg.norm(x[:2] - np.array([1.5, 0.0])) < 0.05, x
 
 
-def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(tmp_path, monkeypatch):
+def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(monkeypatch):
     """Two agents meet head-on in a gate between two posts, too narrow for both (no
     right-hand turn to break the symmetry). Going right would take either into a post, so
     the pair's order decides: "a" (the smaller id) steers for a sub-goal behind it, "b"
     takes no sub-goal and goes through, then "a" follows. Before, both steered right into
     the posts at the same tick and met again a second later (84 steps, this one 66)."""
-    from agentd.mission import load_mission
+    from agentd.mission import parse_mission
     from sim.batch import run_trial
 
-    path = tmp_path / "gate.toml"
-    path.write_text("""
-[mission]
-name = "gate"
-[controller]
-T = 0.1
-Hp = 15
-Hu = 10
-[avoidance]
-right_hand_deg = 0.0
-[sim]
-max_steps = 120
-[[obstacles]]
-center = [0.0, 0.85]
-radius = 0.2
-[[obstacles]]
-center = [0.0, -0.85]
-radius = 0.2
-[[agents]]
-id = "a"
-start = [-1.5, 0.0, 1.0]
-offset = [1.5, 0.0, 0.0]
-[[agents]]
-id = "b"
-start = [1.5, 0.0, 1.0]
-offset = [-1.5, 0.0, 0.0]
-""")
+    mission = parse_mission({
+        "mission": {"name": "gate"},
+        "controller": {"T": 0.1, "Hp": 15, "Hu": 10},
+        "avoidance": {"right_hand_deg": 0.0},
+        "sim": {"max_steps": 120},
+        "obstacles": [{"center": [0.0, y], "radius": 0.2} for y in (0.85, -0.85)],
+        "agents": [{"id": "a", "start": [-1.5, 0.0, 1.0], "offset": [1.5, 0.0, 0.0]},
+                   {"id": "b", "start": [1.5, 0.0, 1.0], "offset": [-1.5, 0.0, 0.0]}],
+    })
     escapes = []
     watch = AgentController._watch_deadlock
 
@@ -728,7 +710,7 @@ offset = [-1.5, 0.0, 0.0]
             escapes.append((k, self.id, np.asarray(x, float).copy(), self._escape_goal.copy()))
 
     monkeypatch.setattr(AgentController, "_watch_deadlock", logged)
-    r = run_trial(load_mission(path), 0)
+    r = run_trial(mission, 0)
     assert escapes, "the pair never stalled in the gate"
     k0, who, x, goal = escapes[0]
     assert who == "a" and all(e[0] > k0 for e in escapes if e[1] == "b"), escapes

@@ -43,18 +43,29 @@ def test_the_stacked_prediction_is_the_cascade_exactly_discretised(tau_cmd, tau_
     p = lag_prediction(T, Hp, Hu, tau_cmd, tau_vel)
     s0 = np.array([v0, w0])
     xs, vs, ws = _fine_rollout(T, tau_cmd, tau_vel, v0, w0, U, Hp)
-    np.testing.assert_allclose(p["F"] @ s0 + p["M"] @ U, xs, atol=2e-4)
-    np.testing.assert_allclose(p["G"] @ s0 + p["V"] @ U, vs, atol=2e-4)
+    np.testing.assert_allclose(p.F @ s0 + p.M @ U, xs, atol=2e-4)
+    np.testing.assert_allclose(p.G @ s0 + p.V @ U, vs, atol=2e-4)
     if tau_cmd > 0:
-        np.testing.assert_allclose(p["Gw"] @ s0 + p["W"] @ U, ws, atol=2e-4)
+        np.testing.assert_allclose(p.Gw @ s0 + p.W @ U, ws, atol=2e-4)
 
 
 def test_no_lag_is_the_single_integrator_and_a_command_lag_alone_is_the_first_order_lag():
     p = lag_prediction(0.1, 15, 10, 0.0, 0.0)
-    np.testing.assert_array_equal(p["M"], input_to_position(0.1, 15, 10))
-    assert not p["F"].any()
+    np.testing.assert_array_equal(p.M, input_to_position(0.1, 15, 10))
+    assert not p.F.any()
     for a, b in zip(lag_step(0.1, 0.3, 0.0), lag_step(0.1, 0.0, 0.3)):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("T", [0.1, 0.02, 0.01])
+def test_the_fit_s_closed_forms_are_the_model_s_own_step(T):
+    """The candidate bank writes the velocity row of lag_step in closed form: the two agree."""
+    from agentd.control.lag import _bank
+
+    pairs, a_vv, a_vw, b_v, _tc = _bank(T)
+    for j in range(0, len(pairs), 7):
+        A, B, _C, _D = lag_step(T, *pairs[j])
+        np.testing.assert_allclose([a_vv[j], a_vw[j], b_v[j]], [A[0, 0], A[0, 1], B[0]], rtol=0, atol=1e-12)
 
 
 def _fly_cascade(fit, tau_cmd, tau_vel, n=120, T=0.1, seed=0):

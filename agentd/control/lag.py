@@ -45,10 +45,13 @@ LAG_SWITCH_GAIN = 0.9  #: the model changes when a candidate's score is below th
 
 
 @functools.lru_cache(maxsize=16)
-def _bank(T: float) -> tuple[tuple[tuple[float, float], ...], np.ndarray, np.ndarray, np.ndarray]:
-    """The candidates at period T: their pairs and the coefficients of the velocity's
-    one-tick step, v(k+1) = a_vv v(k) + a_vw w(k) + b_v u(k), each (n,) and read-only
-    (the same for every controller at this T: built once, about 0.1 s of matrix exponentials)."""
+def _bank(T: float) -> tuple[tuple[tuple[float, float], ...], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates at period T (s): their pairs (tau_cmd, tau_vel) in s, the
+    coefficients of the velocity's one-tick step v(k+1) = a_vv v(k) + a_vw w(k) + b_v u(k),
+    each (n,), and each pair's index into TAU_CMD_GRID_S (n,); read-only, the same for every
+    controller at this T. The first row of :func:`agentd.control.prediction.lag_step` in
+    closed form (its matrix exponentials took 0.5 s for the bank; tests/test_lag.py holds
+    the two to each other)."""
     pairs = ((0.0, 0.0),) + tuple((tc, tv) for tc in TAU_CMD_GRID_S for tv in TAU_VEL_GRID_S)
     tc = np.array([p[0] for p in pairs])
     tv = np.array([p[1] for p in pairs])
@@ -62,10 +65,10 @@ def _bank(T: float) -> tuple[tuple[tuple[float, float], ...], np.ndarray, np.nda
         a_vw = np.where(tc > 0, np.where(same, (T / np.where(tv > 0, tv, 1.0)) * a_vv,
                                           tc * (e_c - a_vv) / np.where(same, 1.0, tc - tv)), 0.0)
     b_v = 1.0 - a_vv - a_vw
-    out = [a_vv, a_vw, b_v]
-    for a in out:
+    tc_index = np.array([TAU_CMD_GRID_S.index(p[0]) for p in pairs])
+    for a in (a_vv, a_vw, b_v, tc_index):
         a.setflags(write=False)
-    return pairs, out[0], out[1], out[2]
+    return pairs, a_vv, a_vw, b_v, tc_index
 
 
 class LagFit:
@@ -78,9 +81,8 @@ class LagFit:
 
     def __init__(self, T: float):
         self.T = float(T)
-        self.pairs, self._a_vv, self._a_vw, self._b_v = _bank(self.T)
-        # the filtered command depends on tau_cmd alone: one state per grid value
-        self._tc_index = np.array([TAU_CMD_GRID_S.index(tc) for tc, _tv in self.pairs])
+        # the filtered command depends on tau_cmd alone: one state per grid value, _tc_index its row per pair
+        self.pairs, self._a_vv, self._a_vw, self._b_v, self._tc_index = _bank(self.T)
         self._a_w = np.array([math.exp(-self.T / tc) if tc > 0 else 0.0 for tc in TAU_CMD_GRID_S])  # (m,)
         self._w = np.zeros((len(TAU_CMD_GRID_S), 3))  # (m, 3) m/s: w of each tau_cmd, world ENU
         self._score = np.zeros(len(self.pairs))  # forgotten sum of squared one-tick velocity errors, (m/s)^2

@@ -27,6 +27,7 @@ import numpy as np
 
 from .consensus import ConsensusPath
 from .errors import InvalidSettings, InvalidState
+from .geometry import closest_on_segments
 from .lag import LagFit
 from .prediction import hold_plan, lag_prediction, lag_step, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
@@ -307,9 +308,9 @@ class AgentController:
             tau_cmd_s, tau_s = 0.0, max(tau_cmd_s, 0.0)
         self.tau_s = float(tau_s)  #: the velocity's lag the model uses now (s)
         self.tau_cmd_s = float(tau_cmd_s)
-        pred = lag_prediction(c.T, c.Hp, c.Hu, self.tau_cmd_s, self.tau_s)
-        self.M = pred["M"]
-        self._F, self._V, self._G, self._W, self._Gw = pred["F"], pred["V"], pred["G"], pred["W"], pred["Gw"]
+        self._pred = lag_prediction(c.T, c.Hp, c.Hu, self.tau_cmd_s, self.tau_s)
+        self.M = self._pred.M
+        # one tick of the model's state s = (v, w) per axis: s(k+1) = A s(k) + B u(k), A (2, 2), B (2,)
         self._step_A, self._step_B, _C, _D = lag_step(c.T, self.tau_cmd_s, self.tau_s)
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
         if hasattr(self, "_A_vals"):
@@ -317,18 +318,19 @@ class AgentController:
 
     def _write_model_rows(self) -> None:
         """The constraint values that depend on the model: workspace rows (scaled to unit
-        gradient) and the rest rows v(k+Hu-1) = 0 and w(k+Hu-1) = 0 (free when the model has
-        no lag: there u(k+Hu-1) = 0, a box bound, is rest; w's free without a command lag)."""
+        gradient) and the rest rows v(k+Hu-1) = 0, then w(k+Hu-1) = 0, per axis, each group in
+        force only when the model has that state (without a lag u(k+Hu-1) = 0, a box bound,
+        is rest; without a command lag w is the command itself)."""
         Hu = self.Hu
         self._ws_scale = np.array([1.0 / np.linalg.norm(self.M[t]) for t, _a, _s in self._ws_rows])
         ws_vals = []
         for (t, _a, side), sc in zip(self._ws_rows, self._ws_scale):
             ws_vals += list(self.M[t] * sc) + [1.0 if side < 0 else -1.0]
         self._A_vals[self._A_ws] = ws_vals
-        n_v = min(3, self._n_rest)
-        v_rows = np.tile(self._V[Hu - 1, : Hu - 1], n_v) if self._model_lags else np.zeros(n_v * (Hu - 1))
-        w_rows = np.tile(self._W[Hu - 1, : Hu - 1], self._n_rest - n_v) if self.tau_cmd_s > 0 else np.zeros((self._n_rest - n_v) * (Hu - 1))
-        self._A_vals[self._A_rest] = np.concatenate([v_rows, w_rows])
+        has_state = np.repeat([self._model_lags, self.tau_cmd_s > 0], 3)[: self._n_rest]  # (n_rest,): v rows, then w rows
+        coef = np.concatenate([np.tile(self._pred.V[Hu - 1, : Hu - 1], 3), np.tile(self._pred.W[Hu - 1, : Hu - 1], 3)])
+        self._A_vals[self._A_rest] = np.where(np.repeat(has_state, Hu - 1), coef[: self._n_rest * (Hu - 1)], 0.0)
+        self._rest_on = has_state
 
     def _identify_lag(self, k: int, v: np.ndarray) -> None:
         """One sample of the lag's fit (agentd/control/lag.py) from the measured velocity
@@ -350,6 +352,7 @@ class AgentController:
             self._one_tick.clear()
             self._stray_m = 0.0
             self._new_model = True
+        # the fit filters every candidate's command already: the model's own w is its candidate's
         self._w_est = self._fit.w(self.tau_cmd_s)
 
     # ------------------------------------------------------------------ public
@@ -400,7 +403,7 @@ class AgentController:
                 # no chain of commands to filter (the first tick, after a hold): as in steady flight
                 self._w_est = v0.copy()
             s0 = np.stack([v0, self._w_est])  # (2, 3): v(k), w(k)
-            fv = self._F @ s0  # (Hp, 3) where the vehicle coasts with no new input
+            fv = self._pred.F @ s0  # (Hp, 3) where the vehicle coasts with no new input
         else:
             v0, fv = np.zeros(3), 0.0
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
@@ -615,17 +618,11 @@ class AgentController:
             r0 = self._row_rate
             self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1)
             self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1)
-        if self._n_rest:
+        if self._n_rest:  # v(k+Hu-1) = 0 and w(k+Hu-1) = 0: the inputs cancel the free response
             r0 = self._row_rest
-            if self._model_lags:
-                self._l[r0 : r0 + 3] = self._u[r0 : r0 + 3] = -(self._G[Hu - 1] @ s0)
-                if self._n_rest > 3:  # w(k+Hu-1) = 0 as well, free without a command lag
-                    if self.tau_cmd_s > 0:
-                        self._l[r0 + 3 : r0 + 6] = self._u[r0 + 3 : r0 + 6] = -(self._Gw[Hu - 1] @ s0)
-                    else:
-                        self._l[r0 + 3 : r0 + 6], self._u[r0 + 3 : r0 + 6] = -np.inf, np.inf
-            else:
-                self._l[r0 : r0 + self._n_rest], self._u[r0 : r0 + self._n_rest] = -np.inf, np.inf
+            free = np.concatenate([self._pred.G[Hu - 1] @ s0, self._pred.Gw[Hu - 1] @ s0])[: self._n_rest]  # (n_rest,) m/s
+            self._l[r0 : r0 + self._n_rest] = np.where(self._rest_on, -free, -np.inf)
+            self._u[r0 : r0 + self._n_rest] = np.where(self._rest_on, -free, np.inf)
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
             x0[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
@@ -683,16 +680,13 @@ class AgentController:
         self.escapes += 1
 
     def _post_in_the_way(self, x: np.ndarray, goal: np.ndarray) -> bool:
-        """A post keeps the straight way from x to goal from clearing it by D + buffer."""
+        """A post keeps the straight way from x to goal (3,) m, world ENU, from clearing it by D + buffer."""
+        if not self.obstacles:
+            return False
         av = self.settings.avoidance
-        a, d = x[:2], (goal - x)[:2]
-        L2 = float(d @ d)
-        for ob in self.obstacles:
-            c = np.asarray(ob.center_xy_m, float)
-            t = min(1.0, max(0.0, float((c - a) @ d) / L2)) if L2 > 0 else 0.0
-            if float(np.linalg.norm(a + t * d - c)) < ob.radius_m + av.D + av.buffer_m:
-                return True
-        return False
+        c = np.array([ob.center_xy_m for ob in self.obstacles], float)  # (J, 2)
+        r = np.array([ob.radius_m for ob in self.obstacles], float)  # (J,)
+        return bool((closest_on_segments(x[None, :2] - c, goal[None, :2] - c) < r + av.D + av.buffer_m).any())
 
     def _binding_normal(self, xsol: np.ndarray) -> tuple[np.ndarray, int] | None:
         """The normal (2,) of the plane row at the first predicted steps that the solution
@@ -998,7 +992,7 @@ class AgentController:
             self._prev_plan = U
             self._pub = (k, x.copy(), plan)
         self._last_cmd = U[0].copy()
-        if self._lag:  # the model's state one tick on, under the command sent
+        if self._lag:  # the model's state one tick on, under the command sent (a fit, when on, gives w instead)
             s1 = self._step_A @ np.stack([v0, self._w_est]) + np.outer(self._step_B, U[0])  # (2, 3)
             self._v_est, self._w_est = s1[0], s1[1]
         self._last_k = k

@@ -9,6 +9,7 @@ written without the Kronecker products.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -95,15 +96,24 @@ def lag_step(T: float, tau_cmd: float, tau_vel: float) -> tuple[np.ndarray, np.n
     return Phi[1:3, 1:3].copy(), Phi[1:3, 3].copy(), Phi[0, 1:3].copy(), float(Phi[0, 3])
 
 
-def lag_prediction(T: float, Hp: int, Hu: int, tau_cmd: float, tau_vel: float) -> dict[str, np.ndarray]:
-    """Stacked predictions of the model of :func:`lag_step`, per axis.
+class LagPrediction(NamedTuple):
+    """The stacked predictions of :func:`lag_prediction`, per axis, s0 = (v(k), w(k)) in m/s
+    and U (Hu,) the inputs in m/s: positions x(k+t) - x(k) = F[t-1] s0 + M[t-1] U in m
+    (t = 1..Hp), velocities v(k+t) = G[t] s0 + V[t] U and filtered commands
+    w(k+t) = Gw[t] s0 + W[t] U in m/s (t = 0..Hp)."""
 
-    With U (Hu,) the inputs (the last one held) and s0 = (v(k), w(k)):
-    positions x(k+t) - x(k) = F[t-1] s0 + M[t-1] U (t = 1..Hp), velocities
-    v(k+t) = G[t] s0 + V[t] U and filtered commands w(k+t) = Gw[t] s0 + W[t] U (t = 0..Hp).
-    Returns {"M": (Hp, Hu), "F": (Hp, 2), "V": (Hp+1, Hu), "G": (Hp+1, 2), "W": (Hp+1, Hu),
-    "Gw": (Hp+1, 2)}. Both lags 0 give the single integrator's M (:func:`input_to_position`).
-    """
+    M: np.ndarray  #: (Hp, Hu) s
+    F: np.ndarray  #: (Hp, 2) s
+    V: np.ndarray  #: (Hp + 1, Hu)
+    G: np.ndarray  #: (Hp + 1, 2)
+    W: np.ndarray  #: (Hp + 1, Hu)
+    Gw: np.ndarray  #: (Hp + 1, 2)
+
+
+def lag_prediction(T: float, Hp: int, Hu: int, tau_cmd: float, tau_vel: float) -> LagPrediction:
+    """Stacked predictions (:class:`LagPrediction`) of the model of :func:`lag_step`, the
+    last input held beyond Hu. Both lags 0 give the single integrator's M
+    (:func:`input_to_position`)."""
     if T <= 0 or Hu < 1 or Hp < Hu:
         raise ValueError(f"need T > 0 and 1 <= Hu <= Hp; got T={T}, Hp={Hp}, Hu={Hu}")
     A, B, C, D = lag_step(T, tau_cmd, tau_vel)
@@ -111,24 +121,17 @@ def lag_prediction(T: float, Hp: int, Hu: int, tau_cmd: float, tau_vel: float) -
     s = np.zeros((2, n))
     s[0, Hu], s[1, Hu + 1] = 1.0, 1.0
     x = np.zeros(n)
-    out = {"M": np.zeros((Hp, Hu)), "F": np.zeros((Hp, 2)), "V": np.zeros((Hp + 1, Hu)), "G": np.zeros((Hp + 1, 2)),
-           "W": np.zeros((Hp + 1, Hu)), "Gw": np.zeros((Hp + 1, 2))}
-    out["G"][0], out["Gw"][0] = s[0, Hu:], s[1, Hu:]
+    M, F = np.zeros((Hp, Hu)), np.zeros((Hp, 2))
+    V, G, W, Gw = np.zeros((Hp + 1, Hu)), np.zeros((Hp + 1, 2)), np.zeros((Hp + 1, Hu)), np.zeros((Hp + 1, 2))
+    G[0], Gw[0] = s[0, Hu:], s[1, Hu:]
     for t in range(Hp):
         u = np.zeros(n)
         u[min(t, Hu - 1)] = 1.0  # the input column applied at step t
         x = x + C @ s + D * u
         s = A @ s + np.outer(B, u)
-        out["M"][t], out["F"][t] = x[:Hu], x[Hu:]
-        out["V"][t + 1], out["G"][t + 1] = s[0, :Hu], s[0, Hu:]
-        out["W"][t + 1], out["Gw"][t + 1] = s[1, :Hu], s[1, Hu:]
+        M[t], F[t] = x[:Hu], x[Hu:]
+        V[t + 1], G[t + 1] = s[0, :Hu], s[0, Hu:]
+        W[t + 1], Gw[t + 1] = s[1, :Hu], s[1, Hu:]
     if tau_cmd <= 0.0 and tau_vel <= 0.0:
-        out["M"] = input_to_position(T, Hp, Hu)  # the same, without rounding
-    return out
-
-
-def lagged_prediction(T: float, Hp: int, Hu: int, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The first-order lag of :func:`lag_prediction` (tau_cmd = 0): (M, F, V, G) with F (Hp,)
-    and G (Hp+1,) the free responses to v(k) alone."""
-    p = lag_prediction(T, Hp, Hu, 0.0, tau)
-    return p["M"], p["F"][:, 0], p["V"], p["G"][:, 0]
+        M = input_to_position(T, Hp, Hu)  # the same, without rounding
+    return LagPrediction(M, F, V, G, W, Gw)
