@@ -952,6 +952,14 @@ def _formation_problems(m: Mission) -> tuple[str, str] | None:
     """The first kind of problem that makes the formation unsafe to fly: (key, message)."""
     ag, D = m.agents, m.mpc.avoidance.D
 
+    # 0. too few neighbour slots for the safety argument (docs/safety.md, "Neighbour slots")
+    from .control.mpc import slot_plan
+
+    try:
+        slot_plan(m.mpc, len(ag) - 1)
+    except InvalidSettings as e:
+        return e.field, f"{e.message} (the fleet has {len(ag)} agents)"
+
     # 1. offsets closer than D (x-y): the formation itself is a collision
     close = _pairs_closer_than([a.offset_m for a in ag], D)
     if close:

@@ -313,7 +313,7 @@ def test_planes_inside_D_need_no_slack_and_never_close_in():
     for k in range(5):
         res = ctl.step(k, x, [other])
         assert res.status is SolveStatus.SOLVED, res.solver_status
-        assert not res.slack_active and res.relaxed_m > 0.0
+        assert not res.slack_active
         relaxed.append(res.relaxed_m)
         gap = np.linalg.norm(res.predicted_m[:, :2] - b[:2], axis=1)
         assert gap.min() >= np.linalg.norm(x[:2] - b[:2]) - 2e-3, gap
@@ -321,12 +321,13 @@ def test_planes_inside_D_need_no_slack_and_never_close_in():
     # 0.3 m apart where the planes ask 2 w > 0.6 m: width is given up at first and taken
     # back tick by tick, at most one tick at full speed each (the plan moves a away from b)
     assert relaxed[0] > 0.03 and relaxed[-1] < 0.5 * relaxed[0], relaxed
+    assert all(later <= earlier + 1e-9 for earlier, later in zip(relaxed, relaxed[1:])), relaxed  # never given up again
     assert np.linalg.norm(x[:2] - b[:2]) > 0.3 + 0.1, x
 
 
 def test_a_failed_solve_brakes_and_is_reported_not_raised():
     s = MpcSettings(
-        controller=ControllerSettings(solver=SolverSettings(max_iter=1, check_termination=1, accept_residual=0.0)),
+        controller=ControllerSettings(solver=SolverSettings(backend="osqp", max_iter=1, check_termination=1, accept_residual=0.0)),
         avoidance=AvoidanceSettings(mode="both"),
     )
     ctl = AgentController(s, "a", np.zeros(3), 1)

@@ -83,6 +83,7 @@ class LagFit:
         self.T = float(T)
         # the filtered command depends on tau_cmd alone: one state per grid value, _tc_index its row per pair
         self.pairs, self._a_vv, self._a_vw, self._b_v, self._tc_index = _bank(self.T)
+        self._pair_index = {p: j for j, p in enumerate(self.pairs)}
         self._a_w = np.array([math.exp(-self.T / tc) if tc > 0 else 0.0 for tc in TAU_CMD_GRID_S])  # (m,)
         self._w = np.zeros((len(TAU_CMD_GRID_S), 3))  # (m, 3) m/s: w of each tau_cmd, world ENU
         self._score = np.zeros(len(self.pairs))  # forgotten sum of squared one-tick velocity errors, (m/s)^2
@@ -117,7 +118,8 @@ class LagFit:
         return self._w[TAU_CMD_GRID_S.index(tau_cmd)].copy() if tau_cmd in TAU_CMD_GRID_S else np.zeros(3)
 
     def score(self, pair: tuple[float, float]) -> float:
-        return float(self._score[self.pairs.index(pair)]) if pair in self.pairs else math.inf
+        j = self._pair_index.get(pair)
+        return math.inf if j is None else float(self._score[j])
 
     def best(self, current: tuple[float, float]) -> tuple[float, float] | None:
         """The pair to fly from now on: the best candidate when the fit has seen enough

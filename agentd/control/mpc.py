@@ -27,11 +27,11 @@ import numpy as np
 
 from .consensus import ConsensusPath
 from .errors import InvalidSettings, InvalidState
-from .geometry import closest_on_segments
+from .geometry import closest_on_segments, packing_bound, packing_radius
 from .lag import LagFit
 from .prediction import hold_plan, lag_prediction, lag_step, rollout_plan
 from .penalties import avoidance_penalty, connectivity_penalty
-from .qp import OsqpQp, Pattern
+from .qp import Pattern, make_qp
 from .settings import MpcSettings
 from .tuning import consensus_share_weight, still_target_share_weight
 from .types import ControlResult, NeighborInfo, SolveStatus
@@ -67,6 +67,36 @@ class _Neighbor(NamedTuple):
     age_ticks: int
     consensus: bool
     clearance_m: float
+
+
+def slot_plan(settings: MpcSettings, max_neighbors: int) -> tuple[int, float]:
+    """(K, rho): the neighbour slots of one agent's QP and the trust region (m per axis,
+    inf: none) that lets K hold every neighbour in reach (docs/safety.md, "Neighbour
+    slots"). A plan at step t departs from the shifted one by at most dev_t = T t
+    (u_max - u_min) per axis; a pair whose published plans are more than
+    R_t = 2 w + 2 sqrt(2) min(rho, dev_t) apart at step t cannot come within 2 w there,
+    and at most packing_bound(R, D) agents lie within R of one. Raises InvalidSettings
+    (avoidance.neighbor_slots) naming the slots needed when K leaves no rho > 0."""
+    av, c = settings.avoidance, settings.controller
+    n = max(0, int(max_neighbors))
+    K = av.neighbor_slots
+    if not (av.planes and 0 < K < n):
+        return n, math.inf
+    D = av.D + av.margin
+    v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
+    w0 = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D) + 0.5 * D + av.buffer_m  # chord + D/2 + buffer
+    du = float(np.max(np.asarray(c.u_max, float)[:2] - np.asarray(c.u_min, float)[:2]))
+    r_full = 2.0 * w0 + 2.0 * math.sqrt(2.0) * c.T * c.Hp * du
+    if packing_bound(r_full, D) <= K:
+        return K, math.inf  # every neighbour in reach fits already
+    rho = (packing_radius(K, D, r_full) - 2.0 * w0) / (2.0 * math.sqrt(2.0))
+    if rho <= 0.0:
+        need = packing_bound(2.0 * w0 * (1.0 + 1e-9), D)
+        raise InvalidSettings(
+            "avoidance.neighbor_slots",
+            f"{K} slots cannot hold every neighbour that can be within 2 w = {2.0 * w0:.3f} m of an agent "
+            f"(twice D/2 + buffer + chord, D + margin = {D:g} m): at least {need} are needed, or 0 for one per neighbour")
+    return K, rho
 
 
 class AgentController:
@@ -162,16 +192,28 @@ class AgentController:
         self._restore_m = v_xy * c.T  # the width a plane asks back per tick at most (one tick at full speed)
         self._chord_post_m = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
                             for ob in settings.obstacles]
+        self._chord_post = np.asarray(self._chord_post_m, float)  # (P,) m
+        self._post_xy = np.array([ob.center_xy_m for ob in settings.obstacles], float).reshape(-1, 2)  # (P, 2) m
+        self._post_r = np.array([ob.radius_m for ob in settings.obstacles], float)  # (P,) m
         th = math.radians(av.right_hand_deg)
         self._rh_cos, self._rh_sin = math.cos(th), math.sin(th)
+        self._plan_slots(av, c)
         self._build_pattern()
+
+    def _plan_slots(self, av, c) -> None:
+        """The neighbour slots K and the trust region rho they need (slot_plan)."""
+        du = float(np.max(np.asarray(c.u_max, float)[:2] - np.asarray(c.u_min, float)[:2]))  # m/s per axis
+        #: (Hp,) m: the most a plan's position at step t+1 can differ per axis from the shifted plan's
+        self._dev_m = c.T * (np.arange(self.Hp) + 1.0) * du
+        self._w0_m = 0.5 * (av.D + av.margin) + av.buffer_m + self._chord_pair_m  # a pair's half-width, no tube or clearance
+        self._k, self._rho_m = slot_plan(self.settings, self.max_neighbors)
 
     # ------------------------------------------------------------------ layout
     def _build_pattern(self) -> None:
         s, Hp, Hu = self.settings, self.Hp, self.Hu
         nU = 3 * Hu
         av, cn, ws = s.avoidance, s.connectivity, s.workspace
-        self._n_targets = self.max_neighbors + len(self.obstacles)
+        self._n_targets = self._k + len(self.obstacles)
         if av.hard_form == "per_step":
             n = Hp if av.hard_steps == 0 else min(av.hard_steps, Hp)
             # geometrically spaced steps, always including the first and the last
@@ -179,7 +221,8 @@ class AgentController:
         else:
             self._av_steps = np.arange(Hp)
         self._av_per = 1 if av.hard_form == "average" else len(self._av_steps)
-        self._n_av = self._n_targets * self._av_per if av.hard else 0
+        self._n_av = self._n_targets * self._av_per if av.hard else 0  # avoidance rows
+        self._n_av_slack = self._n_targets if av.hard else 0  # one slack per target slot, in all its rows
         self._n_cn = self.max_neighbors if cn.hard else 0
         # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds):
         # a_max, or vehicle_a_max while the model has a lag (a_now in step)
@@ -189,6 +232,9 @@ class AgentController:
         # planes with a lagging vehicle: at rest means its velocity is zero too, v(k+Hu-1) = 0
         # (and, when the model may learn a command lag, its filtered command w too)
         self._n_rest = (6 if self._identify else 3) if (av.planes and self._lag and Hu >= 2) else 0
+        # the trust region of fewer neighbour slots than neighbours: |x_a(t) - shifted_a(t)| <= rho
+        # per horizontal axis a and step t (_plan_slots)
+        self._n_tr = 2 * Hp if math.isfinite(self._rho_m) else 0
         # workspace rows: (step t, axis a, side +-1) for finite bounds
         ws_rows = []
         if ws.bounded:
@@ -199,14 +245,18 @@ class AgentController:
                     if math.isfinite(ws.max_m[a]):
                         ws_rows.append((t, a, +1))
         self._ws_rows = ws_rows
+        self._ws_t = np.array([t for t, _a, _s in ws_rows], np.int64)
+        self._ws_axis = np.array([a for _t, a, _s in ws_rows], np.int64)
+        self._ws_lower = np.array([sd < 0 for _t, _a, sd in ws_rows], bool)
+        self._ws_limit = np.array([ws.min_m[a] if sd < 0 else ws.max_m[a] for _t, a, sd in ws_rows], float)
         self._n_ws_slack = Hp if ws_rows else 0
-        n_slack = self._n_ws_slack + self._n_av + self._n_cn
+        n_slack = self._n_ws_slack + self._n_av_slack + self._n_cn
         self.nU, self.n_slack = nU, n_slack
         n = nU + n_slack
         # slack column offsets
         self._col_ws = nU
         self._col_av = nU + self._n_ws_slack
-        self._col_cn = self._col_av + self._n_av
+        self._col_cn = self._col_av + self._n_av_slack
 
         # ---- P: the U block, dense upper triangle when x-y coupling can appear
         P = Pattern(n, n)
@@ -224,7 +274,7 @@ class AgentController:
         self._P_pattern = P
 
         # ---- A
-        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn + self._n_rate + self._n_rest
+        m = nU + n_slack + len(ws_rows) + self._n_av + self._n_cn + self._n_rate + self._n_rest + self._n_tr
         A = Pattern(m, n)
         r = 0
         self._A_box = A.add(np.arange(nU), np.arange(nU))
@@ -241,7 +291,8 @@ class AgentController:
         self._row_av = r
         xy_cols = np.array([3 * sidx + a for sidx in range(Hu) for a in (0, 1)])
         av_r = np.repeat(r + np.arange(self._n_av), 2 * Hu + 1)
-        av_c = np.concatenate([np.r_[xy_cols, self._col_av + k] for k in range(self._n_av)]) if self._n_av else np.zeros(0, np.int64)
+        # every row of a slot shares the slot's slack: row (slot j, step) holds column col_av + j
+        av_c = np.concatenate([np.r_[xy_cols, self._col_av + k // self._av_per] for k in range(self._n_av)]) if self._n_av else np.zeros(0, np.int64)
         self._A_av = A.add(av_r, av_c)
         r += self._n_av
         self._row_cn = r
@@ -259,6 +310,11 @@ class AgentController:
         rest_c = np.array([3 * sidx + a % 3 for a in range(self._n_rest) for sidx in range(Hu - 1)], np.int64)
         self._A_rest = A.add(rest_r, rest_c)
         r += self._n_rest
+        self._row_tr = r  # row 2 t + a: step t, axis a (x, y)
+        tr_r = np.repeat(r + np.arange(self._n_tr), Hu)
+        tr_c = np.array([3 * sidx + a for _t in range(Hp) for a in (0, 1) for sidx in range(Hu)], np.int64) if self._n_tr else np.zeros(0, np.int64)
+        self._A_tr = A.add(tr_r, tr_c)
+        r += self._n_tr
         self._A_pattern = A
         self.m = m
 
@@ -271,26 +327,27 @@ class AgentController:
         self._write_model_rows()
         self._P_vals = np.zeros(P.nnz)
         self._P_vals[self._P_slack] = SLACK_QUADRATIC
+        self._P_key = None  # the tracking Hessian P holds now (_tracking_hessian's key)
         self._l = np.full(m, -np.inf)
         self._u = np.full(m, np.inf)
         self._l[:nU], self._u[:nU] = self._u_min, self._u_max
         if av.planes:  # every plan ends at rest: the shifted plan then stays safe one step longer
             self._l[nU - 3 : nU] = self._u[nU - 3 : nU] = 0.0
         self._l[nU : nU + n_slack] = 0.0
-        if av.planes:  # a plane's slack is bounded by the shifted plan's shortfall (_fill_plane_rows), 0 at first
-            self._u[self._col_av : self._col_av + self._n_av] = 0.0
+        if av.planes:  # a slot's slack is a fraction of the shifted plan's shortfalls (_fill_plane_rows), 0 at first
+            self._u[self._col_av : self._col_av + self._n_av_slack] = 0.0
         # per plane row, written in place every tick (_fill_plane_rows): how far the shifted
-        # plan falls short of the width asked (scaled row units, the slack's bound), how far the
-        # width asked lies below w (m), and the row's norm before scaling (slack * norm = m)
+        # plan falls short of the width asked (scaled row units: the row's slack coefficient),
+        # how far the width asked lies below w (m), and the row's norm before scaling (scaled * norm = m)
         self._plane_short_scaled = np.zeros(self._n_av)
         self._plane_below_m = np.zeros(self._n_av)
-        self._plane_norms = np.ones(self._n_av)
+        self._plane_norms = np.tile(self._M_norm, self._n_targets) if (av.planes and self._n_av) else np.ones(self._n_av)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         if av.planes:  # taking width back: an exact penalty still (the tracking pull's multipliers
             # on unit rows of the normalised cost stay well below it), and ADMM converges far faster
-            self._q[self._col_av : self._col_av + self._n_av] = PLANE_SLACK_WEIGHT
-        self._qp = OsqpQp(P, A, self.settings.controller.solver)
+            self._q[self._col_av : self._col_av + self._n_av_slack] = 0.0  # W times the slot's summed shortfall, per tick
+        self._qp = make_qp(P, A, self.settings.controller.solver)
         self._scale = 1.0
 
     @property
@@ -313,8 +370,23 @@ class AgentController:
         # one tick of the model's state s = (v, w) per axis: s(k+1) = A s(k) + B u(k), A (2, 2), B (2,)
         self._step_A, self._step_B, _C, _D = lag_step(c.T, self.tau_cmd_s, self.tau_s)
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
+        self._model_key = (self.tau_cmd_s, self.tau_s)  # what the cached Hessian was built for
+        self._H_key = None
         if hasattr(self, "_A_vals"):
             self._write_model_rows()
+
+    def _tracking_hessian(self, alpha: float, beta: float, lam: float) -> np.ndarray:
+        """H_U per axis, 2 (alpha^2 beta M'WM + gamma I + lam D'D) (Hu, Hu), the same while
+        the weights and the model are (most ticks): kept, not rebuilt. Read-only."""
+        key = (alpha, beta, lam, self._model_key)
+        if self._H_key != key:
+            MtWM = (self._Mt * self.window[None, :]) @ self.M  # M' W M for beta = 1
+            H = 2.0 * (alpha * alpha * beta * MtWM + self.settings.controller.gamma * np.eye(self.Hu))
+            if self._DtD is not None:
+                H += 2.0 * lam * self._DtD
+            H.setflags(write=False)
+            self._H_key, self._H_axis = key, H
+        return self._H_axis
 
     def _write_model_rows(self) -> None:
         """The constraint values that depend on the model: workspace rows (scaled to unit
@@ -331,6 +403,12 @@ class AgentController:
         coef = np.concatenate([np.tile(self._pred.V[Hu - 1, : Hu - 1], 3), np.tile(self._pred.W[Hu - 1, : Hu - 1], 3)])
         self._A_vals[self._A_rest] = np.where(np.repeat(has_state, Hu - 1), coef[: self._n_rest * (Hu - 1)], 0.0)
         self._rest_on = has_state
+        self._M_norm = np.maximum(np.linalg.norm(self.M, axis=1), 1e-12)  # (Hp,)
+        self._M_unit = self.M / self._M_norm[:, None]  # (Hp, Hu): a plane row's gradient is n_t (x) M_t / |M_t|
+        if hasattr(self, "_plane_norms"):  # |n_t' M_t| = |M_t| for a unit normal: a plane row's norm before scaling
+            self._plane_norms[:] = np.tile(self._M_norm, self._n_targets) if self.settings.avoidance.planes and self._n_av else 1.0
+        if self._n_tr:  # rows scaled to unit gradient, as the workspace's
+            self._A_vals[self._A_tr] = np.repeat(self.M / self._M_norm[:, None], 2, axis=0).ravel()
 
     def _identify_lag(self, k: int, v: np.ndarray) -> None:
         """One sample of the lag's fit (agentd/control/lag.py) from the measured velocity
@@ -435,15 +513,18 @@ class AgentController:
         # capped: a vehicle that strays further from its plan (a position fix that jumps) is
         # beyond what a tube can cover (docs/safety.md), and a wider one only stalls the fleet
         self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(self._stray_m, gap_m))
-        nbrs = [self._check_neighbor(nb) for nb in neighbors]
+        nbrs = self._check_neighbors(neighbors)
         s, c = self.settings, self.settings.controller
         Hp, Hu, M = self.Hp, self.Hu, self.M
         z = x - self.offset_m
 
-        # ---- neighbour predictions: (Hp+1, 3) rows k..k+Hp
+        # ---- neighbour predictions: (J, Hp+1, 3) rows k..k+Hp
         distributed = c.architecture == "distributed"
         futures = self._neighbor_futures(nbrs, distributed)
         cons = [i for i, nb in enumerate(nbrs) if nb.consensus]
+        cons_a = np.asarray(cons, dtype=np.int64)
+        if len(cons):  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
+            Zc = futures[cons_a] - np.stack([nbrs[i].offset_m for i in cons])[:, None, :]
 
         # ---- tracking reference
         if c.reference == "predefined_path":
@@ -452,12 +533,10 @@ class AgentController:
             alpha = 1.0
             err = float(np.linalg.norm(z - self.path.at(k)[self.agent_index]))
         else:
-            zs_now = [futures[i][0] - nbrs[i].offset_m for i in cons]
-            q_now = (z + sum(zs_now, np.zeros(3))) / (len(cons) + 1)
+            q_now = (z + (Zc[:, 0].sum(axis=0) if cons else 0.0)) / (len(cons) + 1)
             err = float(np.linalg.norm(z - q_now))
             if distributed and cons:
-                zsum = sum((futures[i][1:] - nbrs[i].offset_m for i in cons), np.zeros((Hp, 3)))
-                A_i = (zsum + z[None, :]) / (len(cons) + 1)
+                A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (len(cons) + 1)
                 cvec = z[None, :] - A_i
                 alpha = len(cons) / (len(cons) + 1)
             else:
@@ -483,13 +562,11 @@ class AgentController:
                 beta = consensus_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes,
                                               smooth_factor=self._smooth_factor)
             beta_own = beta * alpha * alpha
-        w = beta * self.window  # (Hp,)
-        MtW = M.T * w[None, :]  # (Hu, Hp)
-        H_axis = 2.0 * (alpha * alpha * (MtW @ M) + c.gamma * np.eye(Hu))  # (Hu, Hu)
+        lam = beta_own * self._smooth_factor  # move suppression: lam sum_s |u(s) - u(s-1)|^2, u(-1) the last command
+        MtW = self._Mt * (beta * self.window)[None, :]  # (Hu, Hp)
+        H_axis = self._tracking_hessian(alpha, beta, lam)  # (Hu, Hu)
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
-        if self._DtD is not None:  # move suppression: lam sum_s |u(s) - u(s-1)|^2, u(-1) the last command
-            lam = beta_own * self._smooth_factor
-            H_axis = H_axis + 2.0 * lam * self._DtD
+        if self._DtD is not None:
             f[0] -= 2.0 * lam * self._last_cmd
 
         # ---- linearisation point
@@ -503,11 +580,11 @@ class AgentController:
         av = s.avoidance
         avoid_idx = [i for i, nb in enumerate(nbrs) if av.avoid == "heard" or nb.consensus]
         dropped = 0
-        if len(avoid_idx) > self.max_neighbors:
+        if len(avoid_idx) > self._k and not av.planes:  # the planes fill their slots step by step
             dist = [np.linalg.norm(futures[i][0, :2] - x[:2]) for i in avoid_idx]
             order = np.argsort(dist)
-            dropped = len(avoid_idx) - self.max_neighbors
-            avoid_idx = [avoid_idx[j] for j in order[: self.max_neighbors]]
+            dropped = len(avoid_idx) - self._k
+            avoid_idx = [avoid_idx[j] for j in order[: self._k]]
         quad_terms: list[tuple[float, np.ndarray]] = []  # (coef, g (Hu, 3)) -> coef * g g'
         if av.mode != "none":
             targets = [futures[i][1:, :2] for i in avoid_idx]
@@ -516,10 +593,9 @@ class AgentController:
             for o_i, ob in enumerate(self.obstacles):
                 targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
                 safe.append(av.D + av.margin + ob.radius_m)
-                slot.append(self.max_neighbors + o_i)
-            self._slot_ids = [nbrs[i].id for i in avoid_idx]  # the neighbour behind each avoidance slot
+                slot.append(self._k + o_i)
             if av.planes:  # every row rewritten, none where no target is in reach
-                self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
+                dropped = self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
             rows = av.hard and not av.planes
             if targets and ((av.soft and av.k_d > 0) or rows):  # the thesis's field and rows, linearised at own
                 Ot = np.stack(targets)  # (J, Hp, 2)
@@ -545,7 +621,7 @@ class AgentController:
                 if rows:
                     # Rows only for targets that can come within D during the horizon: beyond
                     # reach (both at full speed, towards each other) a row can never bind.
-                    reach = Ds + self._reach_m + np.where(np.asarray(slot) < self.max_neighbors, self._reach_m, 0.0)
+                    reach = Ds + self._reach_m + np.where(np.asarray(slot) < self._k, self._reach_m, 0.0)
                     near = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < reach
                     idx = np.flatnonzero(near)
                     self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
@@ -557,7 +633,7 @@ class AgentController:
         if cn.mode != "none":
             cn_idx = cons[: self.max_neighbors]
             if cn_idx:
-                Xj = np.stack([futures[i][1:] for i in cn_idx])  # (J, Hp, 3)
+                Xj = futures[np.asarray(cn_idx, dtype=np.int64), 1:]  # (J, Hp, 3)
                 a = own[None] - Xj
                 h2 = (a * a).sum(axis=(1, 2)) / Hp
                 Mta = self._Mt @ a  # (J, Hu, 3)
@@ -574,38 +650,34 @@ class AgentController:
 
         # ---- workspace bounds (rows constant, bounds move with x)
         if self._ws_rows:
-            ws = s.workspace
-            b_ws = np.broadcast_to(base, (Hp, 3))
-            for kk, (t, axis, side) in enumerate(self._ws_rows):
-                r = self._row_ws + kk
-                if side < 0:
-                    self._l[r] = (ws.min_m[axis] - b_ws[t, axis]) * self._ws_scale[kk]
-                else:
-                    self._u[r] = (ws.max_m[axis] - b_ws[t, axis]) * self._ws_scale[kk]
+            b_ws = np.broadcast_to(base, (Hp, 3))[self._ws_t, self._ws_axis]  # (R,) the free response at each row
+            r0, r1 = self._row_ws, self._row_ws + len(self._ws_rows)
+            bound = (self._ws_limit - b_ws) * self._ws_scale
+            self._l[r0:r1] = np.where(self._ws_lower, bound, -np.inf)
+            self._u[r0:r1] = np.where(self._ws_lower, np.inf, bound)
 
         # ---- P values
         iu, ju = self._P_idx
+        # Normalise the objective so its Hessian has unit mean diagonal: OSQP converges
+        # better, and the slack weight is then relative to the cost's own scale.
+        scale = Hu / max(float(np.trace(H_axis)), 1e-12)
+        self._scale = scale
         if quad_terms:
             H = np.kron(H_axis, np.eye(3))
             # Each rank-one term is capped at QUAD_CAP times the tracking Hessian's mean
             # diagonal: near D or E its coefficient diverges and would wreck OSQP's conditioning.
             limit = QUAD_CAP * float(np.trace(H_axis)) / Hu
-            for coef, g in quad_terms:
-                gv = g.ravel()
-                g2 = float(gv @ gv)
-                if g2 > 0:
-                    H += min(coef, limit / g2) * np.outer(gv, gv)
-            P_vals = H[iu, ju]
+            Gq = np.stack([g.ravel() for _c, g in quad_terms])  # (Q, 3 Hu)
+            g2 = (Gq * Gq).sum(axis=1)
+            coef = np.where(g2 > 0, np.minimum([c_ for c_, _g in quad_terms], limit / np.where(g2 > 0, g2, 1.0)), 0.0)
+            H += Gq.T @ (coef[:, None] * Gq)
+            update_P = self._store_P_vals(H[iu, ju] * scale)
+            self._P_key = None
+        elif self._P_key != self._H_key or not self._qp.is_set_up:  # the tracking Hessian alone: new weights
+            update_P = self._store_P_vals(H_axis[self._P_si, self._P_sj] * self._P_same * scale)
+            self._P_key = self._H_key
         else:
-            P_vals = H_axis[self._P_si, self._P_sj] * self._P_same
-        # Normalise the objective so its Hessian has unit mean diagonal: OSQP converges
-        # better, and the slack weight is then relative to the cost's own scale.
-        scale = Hu / max(float(np.trace(H_axis)), 1e-12)
-        self._scale = scale
-        P_all = np.empty(self._P_pattern.nnz)
-        P_all[self._P_slice] = P_vals * scale
-        P_all[self._P_slack] = SLACK_QUADRATIC
-        update_P = self._store_P_vals(P_all)
+            update_P = False
         self._q[: self.nU] = f.ravel() * scale
 
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
@@ -623,9 +695,15 @@ class AgentController:
             free = np.concatenate([self._pred.G[Hu - 1] @ s0, self._pred.Gw[Hu - 1] @ s0])[: self._n_rest]  # (n_rest,) m/s
             self._l[r0 : r0 + self._n_rest] = np.where(self._rest_on, -free, -np.inf)
             self._u[r0 : r0 + self._n_rest] = np.where(self._rest_on, -free, np.inf)
+        if self._n_tr:  # the trust region around the shifted plan, where it is tighter than any plan's reach
+            r0 = self._row_tr
+            centre = ((self.M @ shifted[:, _XY]) / self._M_norm[:, None]).ravel()  # (2 Hp,) scaled: step-major, x then y
+            half = np.repeat(np.where(self._dev_m > self._rho_m, self._rho_m / self._M_norm, np.inf), 2)
+            self._l[r0 : r0 + self._n_tr] = centre - half
+            self._u[r0 : r0 + self._n_tr] = centre + half
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
-            x0[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
+            x0[self._col_av : self._col_av + self._n_av_slack] = self._u[self._col_av : self._col_av + self._n_av_slack]
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
         if s.avoidance.planes and s.avoidance.deadlock_s > 0:
             self._watch_deadlock(k, x, err, sol)
@@ -659,16 +737,16 @@ class AgentController:
         held = self._binding_normal(sol.x)
         if held is None:
             return  # nothing holds us: no deadlock
-        binding, slot = held
+        binding, who = held
         # go round the agent or post that holds us, keeping it on our left, until the error falls
         right = np.array([-binding[1], binding[0], 0.0])  # heading -n: its right is (-n_y, n_x)
         reach = ESCAPE_REACH * (av.D + 2.0 * av.buffer_m)
         goal = x + reach * right
-        if slot < len(self._slot_ids) and self._post_in_the_way(x, goal):
+        if who is not None and self._post_in_the_way(x, goal):
             # an agent in a gate: no room on the right. The two of a pair know each other's
             # id, so one of them (the smaller id) backs away along the plane's normal and the
             # other keeps its way: a strict order, so some agent always goes on
-            if self.id > self._slot_ids[slot]:
+            if self.id > who:
                 return
             goal = x + reach * np.array([binding[0], binding[1], 0.0])
         ws = self.settings.workspace
@@ -688,10 +766,10 @@ class AgentController:
         r = np.array([ob.radius_m for ob in self.obstacles], float)  # (J,)
         return bool((closest_on_segments(x[None, :2] - c, goal[None, :2] - c) < r + av.D + av.buffer_m).any())
 
-    def _binding_normal(self, xsol: np.ndarray) -> tuple[np.ndarray, int] | None:
+    def _binding_normal(self, xsol: np.ndarray) -> tuple[np.ndarray, str | None] | None:
         """The normal (2,) of the plane row at the first predicted steps that the solution
-        holds tightest (within 2 cm) and its target slot (a neighbour's below
-        max_neighbors, then the posts'), or None when no plane binds."""
+        holds tightest (within 2 cm) and the id of the neighbour behind it (None: a post),
+        or None when no plane binds."""
         if not self._n_av:
             return None
         Hu, Hp = self.Hu, self.Hp
@@ -706,7 +784,11 @@ class AgentController:
             return None
         gv = g[j, t].reshape(Hu, 2)
         n = gv[0] if np.linalg.norm(gv[0]) > 0 else gv.sum(axis=0)
-        return n / max(float(np.linalg.norm(n)), 1e-12), int(j)
+        who = None
+        if j < self._k:
+            nb = int(self._slot_nbr[j, t]) if self.settings.avoidance.planes else int(j)
+            who = self._slot_ids[nb] if 0 <= nb < len(self._slot_ids) else None
+        return n / max(float(np.linalg.norm(n)), 1e-12), who
 
     # ------------------------------------------------------------------ rows
     def _fill_avoidance_rows(self, a, Mta, h2, Ds, own, Ot, U0, slot) -> None:
@@ -757,8 +839,9 @@ class AgentController:
         self._u[r0 : r0 + self._n_av] = np.inf
 
     def _fill_plane_rows(self, k: int, x: np.ndarray, base: np.ndarray, nbrs: list[_Neighbor], futures: list[np.ndarray],
-                         avoid_idx: list[int], own_shifted: np.ndarray) -> None:
-        """Separating half-planes at every predicted step (docs/safety.md), written in place.
+                         avoid_idx: list[int], own_shifted: np.ndarray) -> int:
+        """Separating half-planes at every predicted step (docs/safety.md), written in place;
+        returns how many (neighbour, step) pairs in reach found no slot (0 unless K is too few).
 
         Pair (i, j) at step t: the plane through the midpoint m_t of the two agents'
         previous plans P_i(t), P_j(t) as both published them, normal n_t along P_i - P_j
@@ -769,6 +852,9 @@ class AgentController:
         hold their rows the pair keeps 2 w >= D apart. A post: the plane tangent to the
         circle of radius R + D + buffer + chord around it (a second buffer once the model
         has a lag: a post takes no share of a stray), at the point nearest P_i(t).
+        Step t's K neighbour slots take the neighbours in reach there, nearest first: those
+        whose plans come within 2 w + 2 sqrt(2) min(rho, dev_t) (_plan_slots); a pair
+        farther apart cannot meet at that step.
         Where the agent's own shifted plan keeps less than w_t (a pair that starts too
         close, a vehicle that strays from its plan), the row's slack may give up that
         shortfall and no more, at the exact L1 penalty: the shifted plan is always
@@ -780,84 +866,91 @@ class AgentController:
         """
         av, Hp, Hu, M = self.settings.avoidance, self.Hp, self.Hu, self.M
         D = av.D + av.margin
-        reach = self._reach_m
+        K = self._k
         pub = self._pub
         mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k - pub[0] == 1 else None
-        still = np.repeat(x[None, _XY], Hp, axis=0)
-        normals, offsets, halfw, slots = [], [], [], []
-        for slot, i in enumerate(avoid_idx):
-            nb = nbrs[i]
-            Pj = futures[i][1:, _XY]
+        still = np.broadcast_to(x[None, _XY], (Hp, 2))
+        dev = np.sqrt(2.0) * np.minimum(self._rho_m, self._dev_m)  # (Hp,) m: how far one agent's plan can move at step t
+        n_tg = self._n_targets
+        N_all = np.zeros((n_tg, Hp, 2))  # the rows' normals, offsets, half-widths; unused rows stay off
+        O_all = np.zeros((n_tg, Hp, 2))
+        W_all = np.zeros((n_tg, Hp))
+        on = np.zeros((n_tg, Hp), bool)
+        dropped = 0
+        self._slot_nbr = np.full((K, Hp), -1)  # the neighbour (index into self._slot_ids) in slot s at step t
+        self._slot_ids = [nbrs[i].id for i in avoid_idx]
+        J = len(avoid_idx)
+        if J and K:
+            Pj = futures[np.asarray(avoid_idx, dtype=np.int64), 1:, _XY]  # (J, Hp, 2)
             # with the neighbour's plan and ours: the planes between the plans; otherwise
             # between where we both are (a buffered Voronoi cell, held over the horizon)
-            Pi = mine if (mine is not None and nb.plan_u_m_s is not None) else still
-            w = 0.5 * D + av.buffer_m + self._chord_pair_m + nb.clearance_m + self.tracking_error_m
+            with_plan = np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx]) & (mine is not None)
+            Pi = np.where(with_plan[:, None, None], mine if mine is not None else still, still[None])  # (J, Hp, 2)
+            clear = np.array([nbrs[i].clearance_m for i in avoid_idx])
+            w = self._w0_m + clear + self.tracking_error_m  # (J,)
             d = Pi - Pj
-            dist = np.linalg.norm(d, axis=1)
-            if float(dist.min()) > 2.0 * w + 4.0 * reach:
-                continue  # no plan of either can bring them within 2 w during this horizon
-            n = np.where(dist[:, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, None],
-                         np.array([1.0, 0.0]) if self.id > nb.id else np.array([-1.0, 0.0]))
-            normals.append(self._right_hand(n, dist, 2.0 * w))
-            offsets.append(0.5 * (Pi + Pj))
-            halfw.append(np.full(Hp, w))
-            slots.append(slot)
-        # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
-        # against it (docs/safety.md, condition 4)
-        post_extra_m = av.buffer_m if self._model_lags else 0.0
-        for o_i, ob in enumerate(self.obstacles):
-            c = np.asarray(ob.center_xy_m, float)
-            Pi = mine if mine is not None else still
-            w = ob.radius_m + D + av.buffer_m + post_extra_m + self._chord_post_m[o_i] + self.tracking_error_m
-            d = Pi - c[None, :]
-            dist = np.linalg.norm(d, axis=1)
-            if float(dist.min()) > w + 2.0 * reach:
-                continue
-            n = np.where(dist[:, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, None], np.array([1.0, 0.0]))
-            normals.append(self._right_hand(n, dist, w))
-            offsets.append(np.repeat(c[None, :], Hp, axis=0))
-            halfw.append(np.full(Hp, w))
-            slots.append(self.max_neighbors + o_i)
-        vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)  # a view: written in place
-        vals[:, :, : 2 * Hu] = 0.0
-        vals[:, :, 2 * Hu] = 1.0
-        r0, shape = self._row_av, (self._n_targets, Hp)
-        lo_all = self._l[r0 : r0 + self._n_av].reshape(shape)  # views: written in place
-        short_all = self._plane_short_scaled.reshape(shape)
-        norms_all = self._plane_norms.reshape(shape)
-        below_all = self._plane_below_m.reshape(shape)
-        lo_all[:] = -np.inf
-        short_all[:] = 0.0
-        norms_all[:] = 1.0
-        below_all[:] = 0.0
+            dist = np.sqrt((d * d).sum(axis=2))  # (J, Hp)
+            key = np.where(dist <= 2.0 * w[:, None] + 2.0 * dev[None, :], dist, np.inf)  # in reach at step t
+            order = np.argsort(key, axis=0, kind="stable")[:K]  # (K', Hp) nearest first, per step
+            k_used = order.shape[0]
+            taken = np.isfinite(np.take_along_axis(key, order, axis=0))  # (K', Hp)
+            dropped = int(np.isfinite(key).sum() - taken.sum())
+            tie = np.where(np.array([self.id > nbrs[i].id for i in avoid_idx]), 1.0, -1.0)  # (J,) coincident plans
+            n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None],
+                         np.stack([tie, np.zeros(J)], axis=1)[:, None, :])
+            N = self._right_hand(n, dist, 2.0 * w[:, None])
+            sel = (order, np.arange(Hp)[None, :])
+            N_all[:k_used] = N[sel]
+            O_all[:k_used] = 0.5 * (Pi + Pj)[sel]
+            W_all[:k_used] = w[order]
+            on[:k_used] = taken
+            self._slot_nbr[:k_used] = np.where(taken, order, -1)
+        if self.obstacles:
+            # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
+            # against it (docs/safety.md, condition 4)
+            post_extra_m = av.buffer_m if self._model_lags else 0.0
+            c = self._post_xy  # (P, 2)
+            Pi = mine if mine is not None else still  # (Hp, 2)
+            w = self._post_r + D + av.buffer_m + post_extra_m + self._chord_post + self.tracking_error_m  # (P,)
+            d = Pi[None] - c[:, None, :]  # (P, Hp, 2)
+            dist = np.sqrt((d * d).sum(axis=2))
+            n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], np.array([1.0, 0.0]))
+            N_all[K:] = self._right_hand(n, dist, w[:, None])
+            O_all[K:] = c[:, None, :]
+            W_all[K:] = w[:, None]
+            on[K:] = dist <= w[:, None] + dev[None, :]
+        vals = self._A_vals[self._A_av].reshape(n_tg, Hp, 2 * Hu + 1)  # a view: written in place
+        r0 = self._row_av
+        N_all *= on[:, :, None]  # rows out of reach: no gradient, no bound
+        kept = (N_all * (own_shifted[None, :, _XY] - O_all)).sum(axis=2)  # (J, Hp) what the shifted plan keeps
+        # the width asked for: w, or (far inside it) what one tick at full speed can add to
+        # what the shifted plan keeps; the slack may give up the shortfall below that
+        W_ask = np.minimum(W_all, np.maximum(kept, 0.0) + self._restore_m)  # = W wherever kept >= W
+        inv = 1.0 / self._M_norm  # (Hp,) rows scaled to a unit gradient
+        short_scaled = np.maximum(0.0, W_ask - kept) * on * inv  # (J, Hp) at most restore_m (beyond w - kept), scaled
+        lo = (N_all * (O_all - base[None, :, _XY])).sum(axis=2) + W_ask  # (J, Hp); base (Hp, 3) or (1, 3)
+        vals[:, :, : 2 * Hu] = (self._M_unit[None, :, :, None] * N_all[:, :, None, :]).reshape(n_tg, Hp, 2 * Hu)
+        self._l[r0 : r0 + self._n_av] = np.where(on, lo * inv, -np.inf).ravel()
         self._u[r0 : r0 + self._n_av] = np.inf
-        if slots:
-            N = np.stack(normals)  # (J, Hp, 2)
-            O = np.stack(offsets)  # (J, Hp, 2)
-            W = np.stack(halfw)  # (J, Hp)
-            kept = (N * (own_shifted[None, :, _XY] - O)).sum(axis=2)  # what the shifted plan keeps
-            # the width asked for: w, or (far inside it) what one tick at full speed can add to
-            # what the shifted plan keeps; the slack may give up the shortfall below that
-            W_ask = np.minimum(W, np.maximum(kept, 0.0) + self._restore_m)  # = W wherever kept >= W
-            short = np.maximum(0.0, W_ask - kept)  # (J, Hp) m, at most restore_m (beyond w - kept)
-            G = M[None, :, :, None] * N[:, :, None, :]  # (J, Hp, Hu, 2)
-            lo = (N * (O - np.broadcast_to(base, (Hp, 3))[None, :, _XY])).sum(axis=2) + W_ask  # (J, Hp)
-            G = G.reshape(len(slots), Hp, 2 * Hu)
-            norms = np.linalg.norm(G, axis=2)
-            inv = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
-            idx = np.asarray(slots, dtype=np.int64)
-            vals[idx, :, : 2 * Hu] = G * inv[:, :, None]
-            lo_all[idx] = lo * inv
-            short_all[idx] = short * inv
-            norms_all[idx] = np.maximum(norms, 1e-12)
-            below_all[idx] = W - W_ask
-        # A row's slack may take up no more than the shifted plan's shortfall: the shifted
-        # plan stays feasible (so does the QP), and the exact penalty restores all the width
-        # that any plan can restore (never less than the shifted plan keeps, no ratchet).
-        self._u[self._col_av : self._col_av + self._n_av] = self._plane_short_scaled
+        self._plane_short_scaled[:] = short_scaled.ravel()
+        self._plane_below_m[:] = ((W_all - W_ask) * on).ravel()
+        # One slack s_j in [0, S_j] per slot, S_j its largest shortfall, entering row t with
+        # coefficient short_t / S_j: a row gives up at most its own shortfall, rows without
+        # one are hard, the shifted plan (s_j = S_j) stays feasible (so does the QP), and no
+        # plan comes closer than the shifted plan keeps (no ratchet). Its cost
+        # W sum_t short_t / S_j per unit is exact whenever W exceeds every row's multiplier,
+        # as with one slack per row (sum_t lambda_t short_t / S_j <= max lambda sum_t short_t / S_j).
+        S = short_scaled.max(axis=1)  # (J,) scaled row units
+        has = S > 0.0
+        coef = np.where(has[:, None], short_scaled / np.where(has, S, 1.0)[:, None], 0.0)
+        vals[:, :, 2 * Hu] = coef
+        c0 = self._col_av
+        self._u[c0 : c0 + self._n_av_slack] = S
+        self._q[c0 : c0 + self._n_av_slack] = PLANE_SLACK_WEIGHT * coef.sum(axis=1)
+        return dropped
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
-        """Normals (Hp, 2) turned counter-clockwise by the right-hand angle, or by less
+        """Normals (..., 2) turned counter-clockwise by the right-hand angle, or by less
         where the pair is too close for it: the turned plane must still leave the shifted
         plans their distance ``need`` (cos(angle) dist >= need). Both agents of a pair turn
         their opposite normals alike, so they still draw one plane."""
@@ -865,7 +958,7 @@ class AgentController:
             return n
         cos = np.maximum(self._rh_cos, np.minimum(1.0, need / np.maximum(dist, 1e-9)))
         sin = np.sqrt(np.maximum(0.0, 1.0 - cos * cos))
-        return np.stack([cos * n[:, 0] - sin * n[:, 1], sin * n[:, 0] + cos * n[:, 1]], axis=1)
+        return np.stack([cos * n[..., 0] - sin * n[..., 1], sin * n[..., 0] + cos * n[..., 1]], axis=-1)
 
     def _fill_connectivity_rows(self, Mta, h2, U0) -> None:
         """Linearised hard connectivity rows: (2/Hp) a'M U - s <= E^2 - h^2 + (2/Hp) a'M U0."""
@@ -890,15 +983,19 @@ class AgentController:
         self._l[row0 : row0 + n] = -np.inf
         self._u[row0 : row0 + n] = np.inf
 
-    def _store_P_vals(self, P_vals: np.ndarray) -> bool:
-        """Keep P's new values; True when OSQP must be given them (changed, or not set up yet)."""
-        if self._qp.is_set_up and np.array_equal(P_vals, self._P_vals):
+    def _store_P_vals(self, P_U: np.ndarray) -> bool:
+        """Keep P's new values of the U block (the slacks' are constant); True when the
+        solver must be given them (changed, or not set up yet)."""
+        if self._qp.is_set_up and np.array_equal(P_U, self._P_vals[self._P_slice]):
             return False
-        self._P_vals = P_vals
+        P_all = np.empty(self._P_pattern.nnz)
+        P_all[self._P_slice] = P_U
+        P_all[self._P_slack] = SLACK_QUADRATIC
+        self._P_vals = P_all
         return True
 
-    def _neighbor_futures(self, nbrs: list[_Neighbor], distributed: bool) -> list[np.ndarray]:
-        """Each neighbour's positions at k, ..., k+Hp: (Hp+1, 3) per neighbour.
+    def _neighbor_futures(self, nbrs: list[_Neighbor], distributed: bool) -> np.ndarray:
+        """Each neighbour's positions at k, ..., k+Hp: (J, Hp+1, 3).
 
         Distributed: rolled out from its plan (the whole shifted plan, or its first input
         held); otherwise, or without a plan, static at its last reported position. Plans of
@@ -907,29 +1004,50 @@ class AgentController:
         """
         Hp, T = self.Hp, self.T
         constant = self.settings.controller.neighbor_prediction == "constant_input"
-        out: list[np.ndarray | None] = [None] * len(nbrs)
+        out = np.empty((len(nbrs), Hp + 1, 3))
         groups: dict[tuple[int, int], list[int]] = {}
         for i, nb in enumerate(nbrs):
             if distributed and nb.plan_u_m_s is not None:
                 L = 1 if constant else nb.plan_u_m_s.shape[0]
                 groups.setdefault((L, nb.age_ticks), []).append(i)
             else:
-                out[i] = np.repeat(nb.position_m[None, :], Hp + 1, axis=0)
+                out[i] = nb.position_m
         for (L, age), members in groups.items():
-            if len(members) == 1:
-                nb = nbrs[members[0]]
-                out[members[0]] = rollout_plan(nb.position_m, nb.plan_u_m_s[:L], T, age, Hp)
-                continue
             plans = np.stack([nbrs[i].plan_u_m_s[:L] for i in members])  # (G, L, 3)
-            steps = plans[:, np.minimum(np.arange(age + Hp), L - 1)]  # inputs at k-age .. k+Hp-1
-            start = np.stack([nbrs[i].position_m for i in members])[:, None, :]  # (G, 1, 3)
-            zero = np.zeros((len(members), 1, 3))
-            paths = start + T * np.concatenate([zero, np.cumsum(steps, axis=1)], axis=1)
-            for g, i in enumerate(members):
-                out[i] = paths[g, age:]
-        return out  # type: ignore[return-value]
+            if not math.isfinite(plans.sum()):  # validated here, stacked (cheaper than one by one)
+                bad = next(nbrs[i].id for i in members if not np.isfinite(nbrs[i].plan_u_m_s).all())
+                raise InvalidState(f"neighbour {bad} plan_u_m_s must be finite")
+            idx = np.minimum(np.arange(age, age + Hp), L - 1)  # inputs at k .. k+Hp-1
+            # from the reported position at k - age, along the inputs flown since: where it is at k
+            flown = plans[:, np.minimum(np.arange(age), L - 1)].sum(axis=1) if age else 0.0  # (G, 3)
+            start = np.stack([nbrs[i].position_m for i in members]) + T * flown  # (G, 3)
+            out[members, 0] = start
+            out[members, 1:] = start[:, None, :] + T * np.cumsum(plans[:, idx], axis=1)
+        return out
 
     # ------------------------------------------------------------------ checks
+    def _check_neighbors(self, neighbors: Sequence[NeighborInfo]) -> list[_Neighbor]:
+        """The neighbours validated all at once (shapes, finite values; the plans' values are
+        checked where they are stacked, in _neighbor_futures); the one-by-one check names
+        the culprit when the batch fails."""
+        n = len(neighbors)
+        if not n:
+            return []
+        try:
+            pos = np.array([nb.position_m for nb in neighbors], dtype=float)
+            off = np.array([nb.offset_m for nb in neighbors], dtype=float)
+            aux = np.array([(nb.age_ticks, nb.clearance_m) for nb in neighbors], dtype=float)  # (J, 2)
+            plans = [None if nb.plan_u_m_s is None else np.asarray(nb.plan_u_m_s, dtype=float) for nb in neighbors]
+        except (TypeError, ValueError):
+            return [self._check_neighbor(nb) for nb in neighbors]
+        ok = (pos.shape == (n, 3) and off.shape == (n, 3) and math.isfinite(pos.sum() + off.sum() + aux.sum())
+              and bool((aux >= 0.0).all()) and all(p is None or (p.ndim == 2 and p.shape[1] == 3 and p.shape[0] >= 1) for p in plans))
+        if not ok:
+            return [self._check_neighbor(nb) for nb in neighbors]
+        ages = aux[:, 0].astype(int).tolist()
+        clears = aux[:, 1].tolist()
+        return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j]) for j, nb in enumerate(neighbors)]
+
     def _check_neighbor(self, nb: NeighborInfo) -> _Neighbor:
         pos = _finite_vec(nb.position_m, (3,), f"neighbour {nb.id}", "position_m")
         off = _finite_vec(nb.offset_m, (3,), f"neighbour {nb.id}", "offset_m")
@@ -958,7 +1076,7 @@ class AgentController:
             U = np.minimum(np.maximum(U, self._u_min[:3]), self._u_max[:3])
             slack = sol.x[self.nU :].copy()
             if planes:  # the planes' width given up is relaxed_m, not a slack (see below)
-                slack[self._col_av - self.nU : self._col_av - self.nU + self._n_av] = 0.0
+                slack[self._col_av - self.nU : self._col_av - self.nU + self._n_av_slack] = 0.0
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
@@ -966,11 +1084,19 @@ class AgentController:
         # iterate can take more; what they do take is the width given up (relaxed_m)
         plane_slack = 0.0
         if ok and planes and self._n_av:
-            s_av = sol.x[self._col_av : self._col_av + self._n_av]
-            norms = self._plane_norms
-            # m beyond the shortfall, less the solver's relative tolerance on a large one
-            plane_slack = float(((s_av - (1.0 + 1e-3) * self._plane_short_scaled) * norms).max())
-            self._relaxed_m = float((self._plane_below_m + np.maximum(s_av, 0.0) * norms).max())  # below w
+            Hu, Hp = self.Hu, self.Hp
+            S = self._u[self._col_av : self._col_av + self._n_av_slack]  # (J,) each slot's largest shortfall
+            s_av = np.clip(sol.x[self._col_av : self._col_av + self._n_av_slack], 0.0, S) / np.where(S > 0, S, 1.0)  # (J,) in [0, 1]
+            vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)
+            lo = self._l[self._row_av : self._row_av + self._n_av].reshape(self._n_targets, Hp)
+            short = self._plane_short_scaled.reshape(self._n_targets, Hp)
+            norms = self._plane_norms.reshape(self._n_targets, Hp)
+            kept = vals[:, :, : 2 * Hu] @ U[:, _XY].ravel()  # (J, Hp) scaled row units
+            # m across what the shifted plan keeps (w asked less the whole shortfall), less
+            # the solver's relative tolerance on a large shortfall
+            across = np.where(np.isfinite(lo), (lo - (1.0 + 1e-3) * short - kept) * norms, -np.inf)
+            plane_slack = float(across.max())
+            self._relaxed_m = float((self._plane_below_m.reshape(self._n_targets, Hp) + s_av[:, None] * short * norms).max())  # below w
         if planes and (not ok or plane_slack > PLANE_TOL_M) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.

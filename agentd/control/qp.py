@@ -1,14 +1,25 @@
-"""A QP with a fixed sparsity pattern, solved by OSQP and updated in place every tick.
+"""A QP with a fixed sparsity pattern, solved every tick and updated in place.
 
 OSQP keeps its factorisation's symbolic structure only while the sparsity patterns of P
 and A stay the same. :class:`Pattern` records the structural entries once, including
 entries whose value is zero now but may not be later, and maps a flat array of values in
 the order they were declared (the "natural" order the controller fills) to the CSC
 order OSQP expects.
+
+Backends. Every solver class here has the interface of :class:`OsqpQp` (constructor
+``(P, A, settings)``, ``is_set_up``, ``solve(...) -> QpSolution``) and reports OSQP's
+status codes, so the controller cannot tell them apart: ``osqp`` (ADMM, sparse),
+``daqp`` (dual active set, dense), ``proxsuite`` (ProxQP, proximal augmented
+Lagrangian, dense) and ``piqp`` (proximal interior point, dense). :func:`make_qp` builds
+the one that ``settings.backend`` names; :func:`installed_backends` lists those
+importable here.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +69,12 @@ class Pattern:
             self._csc = (rows[perm], np.cumsum(indptr), perm)
         return self._csc
 
+    def entries(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of every structural entry, in the natural order."""
+        rows = np.concatenate(self._rows) if self._rows else np.zeros(0, np.int64)
+        cols = np.concatenate(self._cols) if self._cols else np.zeros(0, np.int64)
+        return rows, cols
+
     def matrix(self, natural_values: np.ndarray) -> sp.csc_matrix:
         indices, indptr, perm = self.csc_structure()
         return sp.csc_matrix((natural_values[perm], indices, indptr), shape=self.shape)
@@ -78,9 +95,29 @@ class QpSolution:
 
 _LIMITS = {7: "maximum iterations reached", 8: "run time limit reached"}
 
+# OSQP's status codes (OSQP 1.x), which every backend reports; a failure OSQP has no code
+# for is negative (as -100, "lower bound above upper bound")
+SOLVED, SOLVED_INACCURATE, PRIMAL_INFEASIBLE, PRIMAL_INFEASIBLE_INACCURATE = 1, 2, 3, 4
+DUAL_INFEASIBLE, MAX_ITER, TIME_LIMIT, NON_CONVEX, UNSOLVED = 5, 7, 8, 9, 11
+NUMERICAL_ERROR = -101  #: the solver gave up for numerical reasons (a bad factorisation, cycling)
+SOLVER_ERROR = -102  #: the solver refused the problem data or its settings
+
+
+def usable(status_val: int, primal_residual: float, settings: SolverSettings) -> bool:
+    """The one rule that decides whether an answer may be flown (else the caller brakes):
+    solved; solved inaccurate when ``accept_inaccurate``; cut short by the iteration or time
+    limit with a primal residual within ``accept_residual``."""
+    return (
+        status_val == SOLVED
+        or (status_val == SOLVED_INACCURATE and settings.accept_inaccurate)
+        or (status_val in _LIMITS and primal_residual <= settings.accept_residual)
+    )
+
 
 class OsqpQp:
     """min 1/2 x'Px + q'x  s.t.  l <= Ax <= u, with fixed patterns of P (upper) and A."""
+
+    backend = "osqp"
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings):
         if P.shape[0] != P.shape[1] or P.shape[1] != A.shape[1]:
@@ -146,13 +183,384 @@ class OsqpQp:
         status_val = int(r.info.status_val)
         pri = float(r.info.prim_res)
         x = None
-        s = self._settings
-        # the one place that decides whether an answer may be flown; None means brake
-        usable = (
-            status_val == 1
-            or (status_val == 2 and s.accept_inaccurate)
-            or (status_val in _LIMITS and pri <= s.accept_residual)
-        )
-        if usable and r.x is not None and np.all(np.isfinite(r.x)):
+        if usable(status_val, pri, self._settings) and r.x is not None and np.all(np.isfinite(r.x)):
             x = np.array(r.x)
         return QpSolution(x, status_val, str(r.info.status), int(r.info.iter), float(r.info.run_time), pri)
+
+
+# --------------------------------------------------------------------------- dense backends
+
+
+def _identity_block(rows: np.ndarray, cols: np.ndarray, n: int) -> bool:
+    """The entries of rows 0..n-1 are exactly the diagonal (i, i), i = 0..n-1: those rows
+    are simple bounds on every variable (duplicates are rejected by the pattern)."""
+    head = rows < n
+    return int(head.sum()) == n and bool(np.all(rows[head] == cols[head]))
+
+
+class _DenseLayout:
+    """Where each natural value of P (upper triangle) and A goes in dense arrays (flat
+    C-order indices, valid for either memory order through ``np.put``), computed once."""
+
+    def __init__(self, P: Pattern, A: Pattern, *, simple_bounds: bool):
+        n = A.shape[1]
+        P.csc_structure()
+        A.csc_structure()  # both refuse a duplicate entry
+        pr, pc = P.entries()
+        if np.any(pr > pc):
+            raise ValueError("P must hold its upper triangle only (an entry below the diagonal was declared)")
+        self.P_upper = pr * n + pc
+        self.P_lower = pc * n + pr
+        ar, ac = A.entries()
+        #: rows 0..n-1 of A are the identity: given to the solver as simple bounds, not rows
+        self.box = simple_bounds and _identity_block(ar, ac, n)
+        self.r0 = n if self.box else 0  #: first row of A that is a general row
+        self.mg = A.shape[0] - self.r0  #: general rows
+        if self.box:
+            head = np.flatnonzero(ar < n)
+            self.box_sel = head[np.argsort(ar[head])]  #: natural index of entry (i, i)
+            self.gen_sel = np.flatnonzero(ar >= n)
+        else:
+            self.box_sel = np.zeros(0, np.int64)
+            self.gen_sel = np.arange(ar.size)
+        self.G_flat = (ar[self.gen_sel] - self.r0) * n + ac[self.gen_sel]
+
+
+class _DenseQp:
+    """The common part of the dense backends: P and A written in place into preallocated
+    dense arrays (only when their values changed), the bounds into preallocated vectors,
+    and the same acceptance rule as :class:`OsqpQp`. The primal residual is computed
+    here, max(l - Ax, Ax - u, 0) on the original rows, whatever the solver reports.
+
+    When rows 0..n-1 of A are the identity (the controller's box bounds on every
+    variable, checked at setup and on every solve that their values are 1) they go to the
+    solver as simple bounds; otherwise every row is a general row."""
+
+    backend = ""
+    module = ""
+    symmetric = True  #: the solver reads both triangles of P (else the upper one)
+    order = "C"  #: memory order the solver takes its matrices in
+    infinity = np.inf  #: what an infinite bound is given as
+
+    def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings):
+        if P.shape[0] != P.shape[1] or P.shape[1] != A.shape[1]:
+            raise ValueError("P must be n x n and A m x n")
+        self.P, self.A = P, A
+        self.n, self.m = A.shape[1], A.shape[0]
+        self._settings = settings
+        self._lib = importlib.import_module(self.module)
+        self._allocate(simple_bounds=True)
+
+    def _allocate(self, *, simple_bounds: bool) -> None:
+        lay = self._lay = _DenseLayout(self.P, self.A, simple_bounds=simple_bounds)
+        n = self.n
+        self._H = np.zeros((n, n), order=self.order)
+        self._G = np.zeros((lay.mg, n), order=self.order)
+        self._f = np.zeros(n)
+        self._lo = np.zeros(self.m)  # the bounds as the solver is given them
+        self._hi = np.zeros(self.m)
+        self._P_last = np.zeros(self.P.nnz)
+        self._A_last = np.zeros(self.A.nnz)
+        self._solver = None
+
+    @property
+    def is_set_up(self) -> bool:
+        """True once the solver holds the problem (after the first solve)."""
+        return self._solver is not None
+
+    @property
+    def simple_bounds(self) -> bool:
+        """Rows 0..n-1 of A go to the solver as simple bounds on the variables."""
+        return self._lay.box
+
+    def solve(
+        self,
+        P_vals: np.ndarray,
+        q: np.ndarray,
+        A_vals: np.ndarray,
+        l: np.ndarray,
+        u: np.ndarray,
+        x0: np.ndarray | None = None,
+        *,
+        update_P: bool = True,
+        update_A: bool = True,
+    ) -> QpSolution:
+        """Solve with the given values (natural order), as :meth:`OsqpQp.solve`."""
+        t0 = time.perf_counter()
+        if np.any(l > u):
+            return QpSolution(None, -100, "lower bound above upper bound", 0, 0.0)
+        lay = self._lay
+        if lay.box and not np.all(A_vals[lay.box_sel] == 1.0):
+            self._allocate(simple_bounds=False)  # not simple bounds after all: rows from now on
+            lay = self._lay
+        first = self._solver is None
+        new_P = first or (update_P and not np.array_equal(P_vals, self._P_last))
+        if new_P:
+            np.copyto(self._P_last, P_vals)
+            np.put(self._H, lay.P_upper, P_vals)
+            if self.symmetric:
+                np.put(self._H, lay.P_lower, P_vals)
+        new_A = first or (update_A and not np.array_equal(A_vals, self._A_last))
+        if new_A:
+            np.copyto(self._A_last, A_vals)
+            np.put(self._G, lay.G_flat, A_vals[lay.gen_sel])
+        np.copyto(self._f, q)
+        np.clip(l, -self.infinity, self.infinity, out=self._lo)
+        np.clip(u, -self.infinity, self.infinity, out=self._hi)
+        x, status_val, status, iters, run_time = self._run(new_P, new_A, x0)
+        if run_time is None:
+            run_time = time.perf_counter() - t0
+        finite = x is not None and bool(np.all(np.isfinite(x)))
+        pri = self._violation(x, l, u) if finite else float("inf")
+        if not (finite and usable(status_val, pri, self._settings)):
+            x = None
+        return QpSolution(x, status_val, status, iters, float(run_time), pri)
+
+    def _violation(self, x: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
+        """max(l - Ax, Ax - u, 0) over every row of A."""
+        lay, n = self._lay, self.n
+        v = 0.0
+        if lay.box:
+            v = max(v, float(np.max(l[:n] - x)), float(np.max(x - u[:n])))
+        if lay.mg:
+            Gx = self._G @ x
+            v = max(v, float(np.max(l[lay.r0 :] - Gx)), float(np.max(Gx - u[lay.r0 :])))
+        return v
+
+    def _run(self, new_P: bool, new_A: bool, x0: np.ndarray | None):
+        """Hand the solver the new data and solve: (x, status_val, status, iterations,
+        run_time_s or None for the wall time of the whole solve call)."""
+        raise NotImplementedError
+
+
+class DaqpQp(_DenseQp):
+    """DAQP, a dual active-set method on the dense problem.
+
+    Infinite bounds are given as 1e30 (DAQP's own infinity), rows with l == u as equality
+    constraints (sense 5: active and immutable). The workspace is set up once and then
+    updated: only the parts whose values changed are handed over, so an unchanged P
+    keeps its factorisation. Warm start: DAQP starts every solve from the working set
+    (the active constraints) of the last one, the natural warm start of an active-set
+    method; ``x0`` seeds the working set of the first solve only (DAQP takes a primal start
+    at setup alone). When the set of equality rows changes, the constraint types are
+    handed over again with the last solve's active constraints marked active (from the
+    signs of its multipliers), so the warm start survives; should DAQP refuse that working
+    set, the solve is repeated from the equalities alone. ``max_iter`` is DAQP's iteration
+    limit (one active-set change each), ``time_limit_s`` its time limit; its primal
+    tolerance is its own (1e-6)."""
+
+    backend = module = "daqp"
+    infinity = 1e30
+
+    _STATUS = {
+        1: (SOLVED, "solved"),
+        2: (SOLVED_INACCURATE, "solved, soft constraints violated"),
+        -1: (PRIMAL_INFEASIBLE, "primal infeasible"),
+        -2: (NUMERICAL_ERROR, "cycling detected"),
+        -3: (DUAL_INFEASIBLE, "unbounded"),
+        -4: (MAX_ITER, "maximum iterations reached"),
+        -5: (NON_CONVEX, "problem non convex"),
+        -6: (NUMERICAL_ERROR, "initial working set overdetermined"),
+        -7: (TIME_LIMIT, "run time limit reached"),
+        -8: (SOLVER_ERROR, "unsupported problem"),
+    }
+
+    def _allocate(self, *, simple_bounds: bool) -> None:
+        super()._allocate(simple_bounds=simple_bounds)
+        self._sense = np.zeros(self.m, dtype=np.intc)
+        self._eq = np.zeros(self.m, dtype=bool)
+        self._eq_now = np.zeros(self.m, dtype=bool)
+        self._lam: np.ndarray | None = None  # the last solve's multipliers (> 0 upper, < 0 lower bound active)
+
+    def _status(self, flag: int) -> tuple[int, str]:
+        return self._STATUS.get(int(flag), (SOLVER_ERROR, f"DAQP exit flag {int(flag)}"))
+
+    def _run(self, new_P, new_A, x0):
+        np.equal(self._lo, self._hi, out=self._eq_now)
+        self._eq_now &= np.abs(self._lo) < self.infinity
+        new_sense = self._solver is None or not np.array_equal(self._eq_now, self._eq)
+        warm = new_sense and self._solver is not None and self._lam is not None
+        if new_sense:
+            np.copyto(self._eq, self._eq_now)
+            self._sense.fill(0)
+            if warm:  # keep the working set: active (1), at its lower bound (2)
+                self._sense[self._lam != 0] = 1
+                self._sense[self._lam < 0] += 2
+            self._sense[self._eq] = 5  # active + immutable: an equality
+        out = self._solve_daqp(new_P, new_A, new_sense, x0)
+        if warm and out[1] not in (SOLVED, SOLVED_INACCURATE):  # refused that working set: from the equalities alone
+            self._sense.fill(0)
+            self._sense[self._eq] = 5
+            again = self._solve_daqp(False, False, True, x0)
+            out = (*again[:4], out[4] + again[4])
+        return out
+
+    def _solve_daqp(self, new_P, new_A, new_sense, x0):
+        t0 = time.perf_counter()
+        if self._solver is None:
+            model = self._lib.Model()
+            flag, _setup_s = model.setup(self._H, self._f, self._G, self._hi, self._lo, self._sense,
+                                         primal_start=None if x0 is None else np.ascontiguousarray(x0, dtype=float))
+            if flag < 0:
+                return (None, *self._status(flag), 0, time.perf_counter() - t0)
+            s = self._settings
+            model.settings = {"iter_limit": int(s.max_iter), "time_limit": float(s.time_limit_s)}
+            self._solver = model
+        else:
+            flag = self._solver.update(
+                H=self._H if new_P else None,
+                f=self._f,
+                A=self._G if new_A else None,
+                bupper=self._hi,
+                blower=self._lo,
+                sense=self._sense if new_sense else None,
+            )
+            if flag < 0:
+                return (None, *self._status(flag), 0, time.perf_counter() - t0)
+        x, _fval, flag, info = self._solver.solve()
+        run_time = time.perf_counter() - t0  # update (the factorisations) and solve
+        self._lam = info["lam"] if flag > 0 else None
+        return (x, *self._status(flag), int(info["iterations"]), run_time)
+
+
+class ProxsuiteQp(_DenseQp):
+    """ProxQP (proxsuite), a proximal augmented-Lagrangian method, dense backend with its
+    box constraints for the simple bounds.
+
+    Infinite bounds are given as they are (ProxQP takes +-inf), rows with l == u as two-sided
+    rows. ``eps_abs``, ``eps_rel`` and ``max_iter`` (outer iterations) are ProxQP's own
+    settings of the same name; it has no time limit. Warm start: from ``x0`` when given,
+    else from the previous result."""
+
+    backend = module = "proxsuite"
+
+    def _run(self, new_P, new_A, x0):
+        px = self._lib.proxqp
+        lay, n = self._lay, self.n
+        lo_g, hi_g = self._lo[lay.r0 :], self._hi[lay.r0 :]
+        box = (self._lo[:n], self._hi[:n]) if lay.box else ()
+        if self._solver is None:
+            self._solved = False
+            qp = px.dense.QP(n, 0, lay.mg, lay.box)
+            st, s = qp.settings, self._settings
+            st.eps_abs, st.eps_rel, st.max_iter = float(s.eps_abs), float(s.eps_rel), int(s.max_iter)
+            st.verbose = False
+            st.compute_timings = True
+            qp.init(self._H, self._f, None, None, self._G, lo_g, hi_g, *box)
+            self._solver = qp
+            self._status_map = {
+                px.QPSolverOutput.PROXQP_SOLVED: (SOLVED, "solved"),
+                px.QPSolverOutput.PROXQP_MAX_ITER_REACHED: (MAX_ITER, "maximum iterations reached"),
+                px.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE: (PRIMAL_INFEASIBLE, "primal infeasible"),
+                px.QPSolverOutput.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: (PRIMAL_INFEASIBLE_INACCURATE, "solved the closest primal feasible problem"),
+                px.QPSolverOutput.PROXQP_DUAL_INFEASIBLE: (DUAL_INFEASIBLE, "dual infeasible"),
+                px.QPSolverOutput.PROXQP_NOT_RUN: (UNSOLVED, "not run"),
+            }
+        else:
+            self._solver.update(self._H if new_P else None, self._f, None, None, self._G if new_A else None, lo_g, hi_g, *box)
+        qp = self._solver
+        if x0 is not None:
+            qp.settings.initial_guess = px.InitialGuess.WARM_START
+            qp.solve(np.ascontiguousarray(x0, dtype=float), None, None)
+        else:  # (with no previous result ProxQP 0.8 crashes on WARM_START_WITH_PREVIOUS_RESULT)
+            qp.settings.initial_guess = (px.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT if self._solved
+                                         else px.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS)
+            qp.solve()
+        self._solved = True
+        info = qp.results.info
+        status_val, status = self._status_map.get(info.status, (SOLVER_ERROR, str(info.status)))
+        return np.array(qp.results.x), status_val, status, int(info.iter), float(info.run_time) * 1e-6
+
+
+class PiqpQp(_DenseQp):
+    """PIQP, a proximal interior-point method, dense backend (it reads the upper triangle
+    of P) with its box constraints for the simple bounds.
+
+    Infinite bounds are given as they are. A general row with both bounds infinite is
+    handed over as the row 0 <= 1 (its coefficients zeroed here): PIQP would zero such a
+    row itself, print a warning, and keep it zeroed once the row is in force again. Rows
+    with l == u are two-sided rows. ``eps_abs``, ``eps_rel`` (also on the duality gap) and
+    ``max_iter`` are PIQP's settings; it has no time limit. An interior-point method
+    starts from its own central point: ``x0`` is not used."""
+
+    backend = module = "piqp"
+    symmetric = False
+    order = "F"
+
+    _STATUS_NAMES = {
+        "PIQP_SOLVED": (SOLVED, "solved"),
+        "PIQP_MAX_ITER_REACHED": (MAX_ITER, "maximum iterations reached"),
+        "PIQP_PRIMAL_INFEASIBLE": (PRIMAL_INFEASIBLE, "primal infeasible"),
+        "PIQP_DUAL_INFEASIBLE": (DUAL_INFEASIBLE, "dual infeasible"),
+        "PIQP_NUMERICS": (NUMERICAL_ERROR, "numerical error"),
+        "PIQP_UNSOLVED": (UNSOLVED, "unsolved"),
+        "PIQP_INVALID_SETTINGS": (SOLVER_ERROR, "invalid settings"),
+    }
+
+    def _allocate(self, *, simple_bounds: bool) -> None:
+        super()._allocate(simple_bounds=simple_bounds)
+        self._off = np.zeros(self._lay.mg, dtype=bool)  # general rows given as 0 <= 1
+        self._off_now = np.zeros(self._lay.mg, dtype=bool)
+        self._status_map = {getattr(self._lib.Status, k): v for k, v in self._STATUS_NAMES.items()}
+
+    def _run(self, new_P, new_A, x0):
+        lay, n = self._lay, self.n
+        lo_g, hi_g = self._lo[lay.r0 :], self._hi[lay.r0 :]
+        np.logical_and(np.isinf(lo_g), np.isinf(hi_g), out=self._off_now)
+        if new_A or not np.array_equal(self._off_now, self._off):
+            if not new_A:  # rows back in force: their coefficients again
+                np.put(self._G, lay.G_flat, self._A_last[lay.gen_sel])
+            np.copyto(self._off, self._off_now)
+            self._G[self._off] = 0.0
+            new_A = True
+        hi_g[self._off] = 1.0
+        G = self._G if lay.mg else None
+        rows = (lo_g, hi_g) if lay.mg else (None, None)
+        box = (self._lo[:n], self._hi[:n]) if lay.box else (None, None)
+        if self._solver is None:
+            solver = self._lib.DenseSolver()
+            st, s = solver.settings, self._settings
+            st.eps_abs, st.eps_rel, st.max_iter = float(s.eps_abs), float(s.eps_rel), int(s.max_iter)
+            st.eps_duality_gap_abs, st.eps_duality_gap_rel = float(s.eps_abs), float(s.eps_rel)
+            st.verbose = False
+            st.compute_timings = True
+            solver.setup(self._H, self._f, None, None, G, *rows, *box)
+            self._solver = solver
+        else:
+            self._solver.update(P=self._H if new_P else None, c=self._f, G=G if new_A else None,
+                                h_l=rows[0], h_u=rows[1], x_l=box[0], x_u=box[1])
+        status = self._solver.solve()
+        r = self._solver.result
+        status_val, text = self._status_map.get(status, (SOLVER_ERROR, str(status)))
+        return np.array(r.x), status_val, text, int(r.info.iter), float(r.info.run_time)
+
+
+# --------------------------------------------------------------------------- choosing one
+
+#: every backend by name, with the module it needs and its class
+BACKENDS: dict[str, tuple[str, type]] = {
+    "osqp": ("osqp", OsqpQp),
+    "daqp": ("daqp", DaqpQp),
+    "proxsuite": ("proxsuite", ProxsuiteQp),
+    "piqp": ("piqp", PiqpQp),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def _installed() -> tuple[str, ...]:
+    return tuple(name for name, (module, _cls) in BACKENDS.items() if importlib.util.find_spec(module) is not None)
+
+
+def installed_backends() -> list[str]:
+    """The backends whose solver module can be imported here, in :data:`BACKENDS` order."""
+    return list(_installed())
+
+
+def make_qp(P: Pattern, A: Pattern, settings: SolverSettings):
+    """The solver ``settings.backend`` names, for the patterns P (upper triangle) and A."""
+    name = settings.backend
+    if name not in BACKENDS:
+        raise ValueError(f"unknown QP backend {name!r}; known: {', '.join(BACKENDS)}")
+    if name not in _installed():
+        raise ValueError(f"QP backend {name!r} is not installed (pip install {BACKENDS[name][0]}); installed: {', '.join(_installed())}")
+    return BACKENDS[name][1](P, A, settings)

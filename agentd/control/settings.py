@@ -74,20 +74,33 @@ class AdaptiveBeta:
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """OSQP options and the exact-penalty weight of the slack variables."""
+    """The QP solver, its options, and the exact-penalty weight of the slack variables."""
 
-    eps_abs: float = 1e-4  #: OSQP absolute tolerance
-    eps_rel: float = 1e-4  #: OSQP relative tolerance
-    max_iter: int = 4000  #: OSQP iteration limit per solve
+    eps_abs: float = 1e-4  #: absolute tolerance (OSQP; ProxQP and PIQP take it too)
+    eps_rel: float = 1e-4  #: relative tolerance (OSQP; ProxQP and PIQP take it too)
+    max_iter: int = 4000  #: iteration limit per solve (in the backend's own iterations)
     check_termination: int = 5  #: OSQP checks convergence every this many iterations
     rho: float = 0.1  #: OSQP's initial ADMM step (adapted during the solve)
     alpha: float = 1.6  #: OSQP's relaxation parameter, in (0, 2)
-    time_limit_s: float = 0.0  #: OSQP wall-clock limit per solve (s); 0 = none
+    time_limit_s: float = 0.0  #: wall-clock limit per solve (s; OSQP and DAQP only); 0 = none
     slack_weight: float = 1e3  #: L1 penalty per unit of slack (rows and cost are normalised)
     accept_inaccurate: bool = True  #: use a "solved inaccurate" result instead of braking
     accept_residual: float = 1e-2  #: use an iteration/time-limited iterate whose primal residual is below this (normalised rows, ~m); else brake
+    #: QP solver: osqp (ADMM, sparse), daqp (dual active set, dense), proxsuite (ProxQP,
+    #: dense), piqp (proximal interior point, dense); see agentd/control/qp.py. Must be installed
+    backend: str = "daqp"
 
     def __post_init__(self) -> None:
+        from .qp import BACKENDS, installed_backends  # (qp imports this module)
+
+        installed = installed_backends()
+        if not isinstance(self.backend, str) or self.backend not in BACKENDS:
+            raise InvalidSettings("controller.solver.backend",
+                                  f"must be one of {', '.join(BACKENDS)} (installed here: {', '.join(installed)}); got {self.backend!r}")
+        if self.backend not in installed:
+            raise InvalidSettings("controller.solver.backend",
+                                  f"{self.backend!r} is not installed here (pip install {BACKENDS[self.backend][0]}); "
+                                  f"installed: {', '.join(installed)}")
         _positive("controller.solver.eps_abs", self.eps_abs)
         _positive("controller.solver.eps_rel", self.eps_rel, allow_zero=True)
         if self.max_iter < 1:
@@ -197,9 +210,15 @@ class AvoidanceSettings:
     #: planes: an agent whose error has not fallen by 5 % (or 1 cm) for this long while a plane holds it back
     #: steers for a sub-goal on the right of that plane for as long again (s; 0 = never)
     deadlock_s: float = 1.0
+    #: planes: neighbour slots in each agent's QP, filled every step with the nearest neighbours in reach
+    #: (0 = one for every other agent). Fewer than the fleet bounds how far a plan may move per tick
+    #: (docs/safety.md, "Neighbour slots"); below the fewest D allows, the mission is refused
+    neighbor_slots: int = 0
 
     def __post_init__(self) -> None:
         _choice("avoidance.mode", self.mode, ("none", "hard", "soft", "both"))
+        if not isinstance(self.neighbor_slots, int) or isinstance(self.neighbor_slots, bool) or self.neighbor_slots < 0:
+            raise InvalidSettings("avoidance.neighbor_slots", f"must be an integer >= 0; got {self.neighbor_slots!r}")
         _positive("avoidance.D", self.D)
         _choice("avoidance.hard_form", self.hard_form, ("planes", "average", "per_step"))
         if not isinstance(self.hard_steps, int) or isinstance(self.hard_steps, bool) or self.hard_steps < 0:
