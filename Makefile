@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: bytecode demo test bench fleet-bench faults dynamic table generalization plots clean
+.PHONY: bytecode demo test bench bench-qp fleet-bench faults dynamic table generalization plots clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,12 @@ bench: bytecode
 	$(BIN)/agentd bench-link mavsdk --quiet
 	$(BIN)/agentd bench-plant --quiet
 	$(BIN)/agentd bench-plant --quiet --agents 30
+
+# the QP backends on the controller's own QPs: every shipped mission and 3 generated ones,
+# 60 ticks each, captured and solved again by osqp, daqp, proxsuite, piqp (about 3 minutes)
+bench-qp: bytecode
+	mkdir -p out
+	$(BIN)/agentd bench-qp > out/bench-qp.json
 
 # the fault matrix of the README: 2 missions x 6 faults, real daemons (about 2 minutes)
 faults: bytecode

@@ -1,5 +1,5 @@
 """The `agentd` command line: the daemon (run), its tools (router, cmd, record, replay,
-recover, launch, certs) and the offline commands (sim, bench).
+recover, launch, certs) and the offline commands (sim, bench, bench-qp).
 
 User mistakes (a bad mission file, a bad flag value) end with one clear line on
 stderr and exit status 2, never a traceback.
@@ -210,6 +210,51 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_qp(args: argparse.Namespace) -> int:
+    from agentd.control.qp import BACKENDS, installed_backends
+    from agentd.mission import load_mission
+    from agentd.qpbench import default_sources, generated_missions, load, run_bench_qp
+
+    if args.steps < 1:
+        raise UsageError("--steps must be >= 1")
+    if args.every < 1:
+        raise UsageError("--every must be >= 1")
+    if args.agents < 0:
+        raise UsageError("--agents must be >= 0")
+    if args.generated is not None and args.generated < 0:
+        raise UsageError("--generated must be >= 0")
+    backends = None
+    if args.backends is not None:
+        backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+        have = installed_backends()
+        for b in backends:
+            if b not in BACKENDS:
+                raise UsageError(f"--backends: unknown backend {b!r}; known: {', '.join(BACKENDS)}")
+            if b not in have:
+                raise UsageError(f"--backends: {b!r} is not installed (pip install {BACKENDS[b][0]}); installed: {', '.join(have)}")
+        if not backends:
+            raise UsageError("--backends: name at least one backend")
+    qps, missions = None, []
+    if args.load is not None:
+        if args.missions or args.generated:
+            raise UsageError("--load compares the QPs of a file: give no --missions or --generated with it")
+        try:
+            qps = load(args.load)
+        except ValueError as e:
+            raise UsageError(f"--load: {e}") from None
+        if not qps:
+            raise UsageError(f"--load: {args.load} holds no QPs")
+    else:
+        paths = args.missions if args.missions else default_sources()
+        missions = [load_mission(p) for p in paths]
+        missions += generated_missions(args.generated if args.generated is not None else (0 if args.missions else 3))
+        if not missions:
+            raise UsageError("nothing to capture: no mission given and --generated 0")
+    print(_dump(run_bench_qp(missions, args.steps, backends, every=args.every, agents=args.agents or None, qps=qps,
+                             save_to=args.save, quiet=args.quiet)))
+    return 0
+
+
 def setup_logging(level: str, name: str, file: str = "") -> None:
     import logging
 
@@ -412,6 +457,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
     b.add_argument("--hard-form", choices=("planes", "per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the figures of the README; planes is the mission default)")
     b.set_defaults(func=cmd_bench)
+
+    bq = sub.add_parser("bench-qp", help="capture the controller's QPs from flown missions; time and compare every QP backend on them")
+    bq.add_argument("--missions", nargs="+", type=Path, default=None, metavar="FILE",
+                    help="mission files to fly (default: every deploy/missions/*.toml)")
+    bq.add_argument("--generated", type=int, default=None, metavar="N",
+                    help="also fly N generated scenarios (sim.scenarios; default 3, or 0 with --missions)")
+    bq.add_argument("--steps", type=int, default=60, metavar="S", help="ticks flown per mission (default 60; fewer once the formation is reached)")
+    bq.add_argument("--every", type=int, default=1, metavar="K", help="capture every K-th QP of each agent (default 1: the sequence mode sees every tick)")
+    bq.add_argument("--agents", type=int, default=6, metavar="N",
+                    help="capture the QPs of the first N controlled agents of each mission (default 6; 0 = all); all of them fly")
+    bq.add_argument("--backends", default=None, metavar="A,B", help="backends to compare (default: every installed one)")
+    bq.add_argument("--save", type=Path, default=None, metavar="F.npz", help="write the captured QPs to this file")
+    bq.add_argument("--load", type=Path, default=None, metavar="F.npz", help="compare the QPs of this file instead of flying missions")
+    bq.add_argument("--quiet", action="store_true", help="no progress bars")
+    bq.set_defaults(func=cmd_bench_qp)
 
     rt = sub.add_parser("retime", help="print the --set overrides that fly a mission on another clock with the same per-tick problem")
     rt.add_argument("mission", type=Path, help="mission file (TOML)")
