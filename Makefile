@@ -30,8 +30,8 @@ test: bytecode
 	$(BIN)/python -m pytest -q -rs --durations=25
 
 bench: bytecode
-	$(BIN)/agentd bench --neighbors 3
-	$(BIN)/agentd bench --neighbors 29
+	mkdir -p out
+	$(BIN)/agentd bench --neighbors 3,9,29 --backend daqp,osqp > out/bench.json
 	$(BIN)/agentd bench-link mavlink --quiet
 	$(BIN)/agentd bench-link mavsdk --quiet
 	$(BIN)/agentd bench-plant --quiet

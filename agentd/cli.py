@@ -199,14 +199,61 @@ def cmd_bench_plant(args: argparse.Namespace) -> int:
     return 0
 
 
+def _int_list(text: str, flag: str, low: int) -> list[int]:
+    try:
+        out = [int(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise UsageError(f"{flag} takes integers separated by commas; got {text!r}") from None
+    if not out or min(out) < low:
+        raise UsageError(f"{flag} must list integers >= {low}; got {text!r}")
+    return out
+
+
+def _profiled(fn, title: str, top: int = 18):
+    """Run ``fn`` under cProfile and print to stderr where its time went: the functions
+    with the most time of their own (the solver's compiled call, the controller's
+    assembly), per controller tick (the run's setup included: imports, the weights' root search). The profiler slows Python code more than compiled
+    code: the shares, not the times, are what to read."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    out = prof.runcall(fn)
+    st = pstats.Stats(prof)
+    ticks = max(1, int(out.get("samples", 1)))
+    rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)  # by own time
+    total = sum(v[2] for _k, v in rows) or 1.0
+    print(f"profile, {title}: {ticks} controller ticks; own time per tick, share of all", file=sys.stderr)
+    for (path, line, name), (_cc, calls, own, _cum, _callers) in rows[:top]:
+        where = name if path == "~" else f"{os.path.basename(path)}:{line} {name}"
+        print(f"  {own / ticks * 1e3:8.3f} ms  {100 * own / total:5.1f} %  {calls / ticks:6.1f} calls  {where}", file=sys.stderr)
+    return out
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from agentd.bench import run_bench
+    from agentd.control.qp import BACKENDS, installed_backends
 
-    if args.neighbors < 1:
-        raise UsageError("--neighbors must be >= 1")
+    counts = _int_list(args.neighbors, "--neighbors", 1)
     if args.ticks < 1:
         raise UsageError("--ticks must be >= 1")
-    print(_dump(run_bench(args.neighbors, args.ticks, args.hard_form)))
+    backends = [b.strip() for b in args.backend.split(",") if b.strip()]
+    for b in backends:
+        if b not in BACKENDS or b not in installed_backends():
+            raise UsageError(f"--backend {b!r}: installed backends are {', '.join(installed_backends())}")
+    runs = []
+    for n in counts:
+        for b in backends:
+            if args.profile:
+                r = _profiled(lambda: run_bench(n, args.ticks, args.hard_form, b, args.slots), f"{n} neighbours, {b}")
+            else:
+                r = run_bench(n, args.ticks, args.hard_form, b, args.slots)
+            if not args.quiet:
+                print(f"{n:3d} neighbours, {b:9s}: tick median {r['tick_ms']['median']:.3f} ms, p99 {r['tick_ms']['p99']:.3f} ms; "
+                      f"solver median {r['solver_run_time_ms']['median']:.3f} ms, p99 {r['solver_run_time_ms']['p99']:.3f} ms; "
+                      f"{r['fallbacks']} fallbacks", file=sys.stderr)
+            runs.append(r)
+    print(_dump(runs[0] if len(runs) == 1 else {"runs": runs}))
     return 0
 
 
@@ -453,9 +500,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="per-tick controller latency in a live swap of N+1 agents")
-    b.add_argument("--neighbors", type=int, default=3, help="neighbours per agent (default 3)")
+    b.add_argument("--neighbors", default="3,9,29", metavar="N[,N...]", help="neighbours per agent (default 3,9,29)")
     b.add_argument("--ticks", type=int, default=300, help="ticks per agent (default 300)")
-    b.add_argument("--hard-form", choices=("planes", "per_step", "average"), default="per_step", help="hard avoidance rows (default per_step, the figures of the README; planes is the mission default)")
+    b.add_argument("--backend", default="daqp,osqp", metavar="B[,B...]", help="QP backends (controller.solver.backend; default daqp,osqp)")
+    b.add_argument("--slots", type=int, default=0, help="avoidance.neighbor_slots (default 0: one per neighbour)")
+    b.add_argument("--hard-form", choices=("planes", "per_step", "average"), default="planes",
+                   help="hard avoidance rows (default planes, the mission default; per_step and average fly the thesis's rows)")
+    b.add_argument("--quiet", action="store_true", help="no summary lines on stderr")
+    b.add_argument("--profile", action="store_true", help="run under cProfile and print where a tick's time goes (stderr)")
     b.set_defaults(func=cmd_bench)
 
     bq = sub.add_parser("bench-qp", help="capture the controller's QPs from flown missions; time and compare every QP backend on them")

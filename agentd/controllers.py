@@ -32,5 +32,6 @@ def build_controllers(mission: Mission) -> list[AgentController | None]:
         if not a.controlled:
             out.append(None)
             continue
-        out.append(AgentController(mission.mpc, a.id, a.offset_m, len(ids) - 1, path=path, agent_index=i))
+        out.append(AgentController(mission.mpc, a.id, a.offset_m, len(ids) - 1, path=path, agent_index=i,
+                                   consensus_neighbors=len(a.listens_to)))
     return out

@@ -245,16 +245,23 @@ def test_bad_input_negative_seed():
 
 
 def test_bench_prints_latency_figures():
-    out = ok_json(agentd("bench", "--neighbors", "3", "--ticks", "20"))
-    assert out["neighbors"] == 3 and out["agents"] == 4
+    out = ok_json(agentd("bench", "--neighbors", "3", "--ticks", "20", "--backend", "daqp"))
+    assert out["neighbors"] == 3 and out["agents"] == 4 and out["setup"]["backend"] == "daqp"
     assert out["ticks_per_agent"] == 20 and out["samples"] == 80
-    for table in ("tick_ms", "osqp_run_time_ms"):
+    for table in ("tick_ms", "solver_run_time_ms"):
         for stat in ("median", "p99"):
             v = out[table][stat]
             assert is_number(v) and v > 0, (table, stat, v)
     # a tick is the solve plus the assembly around it
-    assert out["tick_ms"]["median"] >= out["osqp_run_time_ms"]["median"]
+    assert out["tick_ms"]["median"] >= out["solver_run_time_ms"]["median"]
     r = out["tick_to_solve_ratio"]
     assert is_number(r) and r > 0
-    assert r == pytest.approx(out["tick_ms"]["median"] / out["osqp_run_time_ms"]["median"])
+    assert r == pytest.approx(out["tick_ms"]["median"] / out["solver_run_time_ms"]["median"])
     assert out["fallbacks"] == 0
+
+
+def test_bench_runs_every_count_and_backend_and_refuses_an_unknown_one():
+    runs = ok_json(agentd("bench", "--neighbors", "2,3", "--ticks", "5", "--backend", "daqp,osqp", "--quiet"))["runs"]
+    assert [(r["neighbors"], r["setup"]["backend"]) for r in runs] == [(2, "daqp"), (2, "osqp"), (3, "daqp"), (3, "osqp")]
+    p = agentd("bench", "--backend", "gurobi", "--ticks", "5")
+    assert p.returncode == 2 and "installed backends are" in p.stderr and "osqp" in p.stderr

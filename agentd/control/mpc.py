@@ -104,7 +104,8 @@ class AgentController:
 
     ``max_neighbors`` bounds how many other agents can enter one problem (the sparsity
     pattern is sized for it). ``path`` is required for the predefined-path reference and
-    ``agent_index`` is this agent's row in it.
+    ``agent_index`` is this agent's row in it. ``consensus_neighbors``, the number of agents
+    it listens to, lets the construction do the work the first tick would otherwise do.
     """
 
     def __init__(
@@ -116,6 +117,7 @@ class AgentController:
         *,
         path: ConsensusPath | None = None,
         agent_index: int = 0,
+        consensus_neighbors: int | None = None,
     ):
         self.settings = settings
         self.id = agent_id
@@ -199,6 +201,13 @@ class AgentController:
         self._rh_cos, self._rh_sin = math.cos(th), math.sin(th)
         self._plan_slots(av, c)
         self._build_pattern()
+        if consensus_neighbors and c.weights_tau_s > 0 and not c.adaptive_beta.enabled and c.architecture == "distributed":
+            # the weights from the convergence time are a root search, cached per fleet size:
+            # done now for the graph this agent flies, not on its first tick (a deadline)
+            n = int(consensus_neighbors)
+            consensus_share_weight(c.T, c.Hp, c.Hu, c.Hw, c.weights_tau_s, n, at_rest=av.planes, smooth_factor=self._smooth_factor)
+            if self._lag:
+                still_target_share_weight(c.T, c.Hp, c.Hu, c.Hw, c.weights_tau_s, n, at_rest=av.planes)
 
     def _plan_slots(self, av, c) -> None:
         """The neighbour slots K and the trust region rho they need (slot_plan)."""
