@@ -14,6 +14,51 @@ daemons on different machines with synchronised clocks tick together. One tick:
 A tick whose work ends after the next grid time is a deadline miss: it is counted and
 logged, and the next tick starts on the next grid time still ahead (no catch-up burst).
 Nothing in a tick waits on the network or the vehicle.
+
+Overload: every grid time gets one command, from the plan the neighbours know
+------------------------------------------------------------------------------
+The neighbours predict this agent along the plan it published last: the plan of tick
+k_pub holds the inputs for k_pub, k_pub + 1, ... (last one held), and they roll it out
+from the state of that tick (with a lagging vehicle model the plan holds the velocities of
+the predicted path, which is what their integrator rolls out, so it is flown as the
+velocity command as it stands). So at every grid time k the vehicle gets exactly one
+command, and it is one of that plan, or the tick's own new one:
+
+- the tick of grid time k commands it (u(k|k)) when its answer is ready while grid time k
+  is still under way; its plan then becomes the plan in force;
+- a grid time that comes while the loop still works on an older tick has no tick of its
+  own (the loop skips it, as ever). A watchdog thread (:meth:`Daemon._watchdog`), which
+  wakes at every grid time, then sends the plan in force's input for it:
+  ``plan[k - k_pub]``, counted as ``plan_steps``;
+- a tick whose answer comes after its grid time is over (a late result) does not send
+  it: the grid time under way already has, or now gets, its input from the plan the
+  neighbours had when it began. The late plan is still published (its state is of its
+  own tick, so the neighbours take it with that age and its aged clearance) and is the
+  plan in force from then on, counted as ``late_results``;
+- past the plan's end (more grid times without a tick than the plan has steps) its last
+  input is held only if it is at rest (|u| <= :data:`REST_M_S` per axis: plans end at rest
+  in the default formulation); otherwise the vehicle brakes to zero (``plan_brakes``),
+  which the neighbours do not expect, and the log says so.
+
+Counted besides: ``starved_grid_times``, grid times that passed with no command at all
+(the watchdog itself got the CPU too late), and the plan steps' lateness after their grid
+time (``plan_step_lag_ms``): the watchdog needs the GIL, which a tick computing in Python
+hands over only every ``sys.getswitchinterval()`` (5 ms). (Lowering that interval to T / 50
+made it worse in the overloaded fleet of tests/test_overload.py: the daemons' ticks took
+twice as long, their neighbours went stale five times as often.)
+
+A lock (``_cmd_lock``) serialises every command to the driver (velocity, hold, land) and
+the bookkeeping of which grid time was last commanded, so the watchdog and the loop never
+both command one grid time, and a stale answer never overwrites a newer grid time's plan
+input. Holding, landing, a withheld state (the plan is then not published, so the older
+one stays in force) and the shutdown are respected: hold and land clear the plan in
+force, after which the watchdog sends nothing. The drivers' command methods take their
+own locks (drivers/base.py); the watchdog never reads the state.
+
+Between a tick's start and its command the vehicle flies the previous command, as it
+always has; a tick that overruns its own grid time therefore flies the previous tick's
+u(k-1|k-1) one period longer than the plan says (the plan's next input differs from it
+by one step of the plan), and the plan from the next grid time on.
 """
 
 from __future__ import annotations
@@ -41,13 +86,17 @@ from agentd.policies import aged_m_per_tick, judge_neighbour
 from agentd.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
-__all__ = ["Daemon", "TickStats", "grid_after"]
+__all__ = ["REST_M_S", "Daemon", "TickStats", "grid_after"]
 
 log = logging.getLogger("agentd.daemon")
 
 CONFIG_PERIOD_S = 5.0  #: how often the config message is repeated (late recorders still get it)
 WINDOW = 1000  #: ticks (and neighbour uses) the status message's percentiles cover
 _MISS_LOG_EVERY_S = 5.0
+#: a plan's last input at most this large on every axis (m/s) is at rest: held past the plan's end
+REST_M_S = 1e-3
+#: grid index of a time that far (in ticks) before a grid time counts as that grid time (float rounding)
+_GRID_EPS = 1e-4
 
 
 def grid_after(t_s: float, T_s: float, offset_s: float = 0.0) -> float:
@@ -73,12 +122,21 @@ class TickStats:
     work_s: deque = field(default_factory=_series)  #: tick start to the end of its publishing
     solve_s: deque = field(default_factory=_series)  #: the controller's own tick time
     age_s: deque = field(default_factory=_series)  #: neighbour state age at use: use time - its publish stamp
+    step_lag_s: deque = field(default_factory=_series)  #: plan steps: time sent minus their grid time
     ticks: int = 0
     deadline_misses: int = 0
     fallbacks: int = 0
     slack_ticks: int = 0
     skipped_ticks: int = 0  #: grid times passed over after misses
     ahead_uses: int = 0  #: neighbour uses whose every state was of this tick or later (a clock ahead)
+    plan_steps: int = 0  #: grid times without a tick of their own, flown on the published plan's input
+    plan_brakes: int = 0  #: plan steps past the plan's end whose last input was not at rest: braked to zero
+    late_results: int = 0  #: ticks whose answer came after their grid time: not sent (published only)
+    #: grid times that passed with no command at all while a plan was in force, and no tick of
+    #: their own either (the watchdog itself woke too late): the vehicle flew the command
+    #: before them that much longer. (A late tick's own grid time also has no command: it is
+    #: counted in late_results, not here.)
+    starved_grid_times: int = 0
 
     def percentiles(self, values, window: int | None = None) -> dict[str, float | None]:
         """Median, p99 and max of the newest ``window`` values (all kept values if None)."""
@@ -98,6 +156,11 @@ class TickStats:
             "ahead_uses": self.ahead_uses,
             "fallbacks": self.fallbacks,
             "slack_ticks": self.slack_ticks,
+            "plan_steps": self.plan_steps,
+            "plan_brakes": self.plan_brakes,
+            "late_results": self.late_results,
+            "starved_grid_times": self.starved_grid_times,
+            "plan_step_lag_ms": ms(self.percentiles(self.step_lag_s)),
             "tick_lag_ms": ms(self.percentiles(self.lag_s)),
             "tick_work_ms": ms(self.percentiles(self.work_s)),
             "controller_ms": ms(self.percentiles(self.solve_s)),
@@ -141,6 +204,17 @@ class Daemon:
         self._aged_m_per_tick = aged_m_per_tick(m.mpc.controller)
         self._published_stamp_s = -math.inf  # measurement time of the newest state published
         self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
+        # The commands to the driver, from the loop and the plan watchdog (module docstring):
+        # one at a time, and one per grid time. The lock guards the fields below and the stats' plan counters.
+        self._cmd_lock = threading.RLock()
+        self._busy_tick: int | None = None  # the grid tick the loop works on (None between ticks)
+        self._ran: set[int] = set()  # grid ticks whose tick started since the last command (for starved_grid_times)
+        self._commanded_tick: int | None = None  # the newest grid tick a velocity command was sent for
+        self._in_force: tuple[int, np.ndarray] | None = None  # (k_pub, plan (L, 3) m/s) the vehicle flies; None: hold/land/idle
+        self._ran_out_of: int | None = None  # k_pub of the plan whose end was met last
+        self._last_step_log_s = -1e9
+        self._last_runout_log_s = -1e9
+        self._last_watch_error_s = -1e9
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.faults import LinkFaults
 
@@ -160,6 +234,23 @@ class Daemon:
             self.me, self.mission.fleet, self.T, self.driver.name,
             "controlled" if self.controller else "anchor (never moves)", self.cfg.daemon.start,
         )
+        done = threading.Event()
+        watchdog = None
+        if self.controller is not None:  # an anchor never commands its vehicle
+            watchdog = threading.Thread(target=self._watchdog, args=(stop, done), name="plan-watchdog", daemon=True)
+            watchdog.start()
+        try:
+            self._loop(stop, max_ticks)
+        finally:
+            done.set()
+            if watchdog is not None:
+                watchdog.join(timeout=2.0)
+                if watchdog.is_alive():
+                    log.error("the plan watchdog did not stop within 2 s; landing anyway (the lock keeps it out)")
+            self._shutdown()
+        return self.stats
+
+    def _loop(self, stop: threading.Event, max_ticks: int | None) -> None:
         grid = grid_after(self.clock(), self.T, self.offset_s)
         while not stop.is_set():
             wait = grid - self.clock()
@@ -167,32 +258,149 @@ class Daemon:
                 break
             t0 = self.clock()
             tick = int(round((grid - self.offset_s) / self.T))
+            with self._cmd_lock:
+                self._busy_tick = tick
+                self._ran.add(tick)
             self.stats.lag_s.append(t0 - grid)
             try:
                 self._tick(tick, t0)
             except Exception:  # a bug in one tick must not take the vehicle down with it
                 log.exception("tick %d failed; holding", tick)
                 self._safe_hold()
-            t1 = self.clock()
+            nxt = grid + self.T
+            with self._cmd_lock:
+                self._busy_tick = None
+                t1 = self.clock()
+                # late: past the next grid time, or the watchdog already flew it (it woke while we were busy)
+                late = t1 > nxt or (self._commanded_tick is not None and self._commanded_tick > tick)
+                if late:  # the grid time under way gets no tick of its own: its plan input, unless it has it
+                    self._fly_plan_locked(self._grid_index(t1))
             self.stats.work_s.append(t1 - t0)
             self.stats.ticks += 1
-            nxt = grid + self.T
-            if t1 > nxt:
+            if late:
                 self.stats.deadline_misses += 1
-                later = grid_after(t1, self.T, self.offset_s)
+                later = grid_after(max(t1, nxt), self.T, self.offset_s)
                 self.stats.skipped_ticks += int(round((later - nxt) / self.T))
                 if t1 - self._last_miss_log_s > _MISS_LOG_EVERY_S:
                     log.warning(
-                        "deadline miss at tick %d: started %.2f ms late, worked %.2f ms (T = %.1f ms); %d misses so far",
+                        "deadline miss at tick %d: started %.2f ms late, worked %.2f ms (T = %.1f ms); %d misses, "
+                        "%d grid times flown on the published plan so far",
                         tick, (t0 - grid) * 1e3, (t1 - t0) * 1e3, self.T * 1e3, self.stats.deadline_misses,
+                        self.stats.plan_steps,
                     )
                     self._last_miss_log_s = t1
                 nxt = later
             grid = nxt
             if max_ticks is not None and self.stats.ticks >= max_ticks:
                 break
-        self._shutdown()
-        return self.stats
+
+    # ----------------------------------------------------------------- one command per grid time
+    def _grid_index(self, t_s: float) -> int:
+        """The grid tick under way at ``t_s`` (on this daemon's clock)."""
+        return int(math.floor((t_s - self.offset_s) / self.T + _GRID_EPS))
+
+    def _watchdog(self, stop: threading.Event, done: threading.Event) -> None:
+        """Thread: wake at every grid time; if the loop still works on an older tick, fly
+        the plan in force's input for this one (:meth:`on_grid`). Never reads the driver's
+        state, never publishes."""
+        while not (stop.is_set() or done.is_set()):
+            g = grid_after(self.clock(), self.T, self.offset_s)
+            k = int(round((g - self.offset_s) / self.T))
+            for _ in range(1000):  # an Event's wait can return a hair before the grid time on this clock
+                dt = g - self.clock()
+                if dt <= 0:
+                    break
+                if done.wait(dt):
+                    return
+            if stop.is_set():
+                return
+            try:
+                self.on_grid(k)
+            except Exception as e:  # a driver error: say so (at most every 5 s), keep watching
+                now = self.clock()
+                if now - self._last_watch_error_s > _MISS_LOG_EVERY_S:
+                    self._last_watch_error_s = now
+                    log.error("plan step for tick %d not sent: %s: %s", k, type(e).__name__, e)
+
+    def on_grid(self, k: int) -> bool:
+        """What the watchdog does at grid time ``k``: if the loop is busy with an older tick,
+        send the plan in force's input for the grid time under way (``k``, or a later one if
+        the watchdog woke late), unless it has its command. True if a command was sent."""
+        with self._cmd_lock:
+            busy = self._busy_tick
+            if busy is None or busy >= k:
+                return False
+            return self._fly_plan_locked(max(k, self._grid_index(self.clock())))
+
+    def _command_tick(self, tick: int, u: np.ndarray, plan: np.ndarray, published: bool) -> bool:
+        """The tick's command ``u`` for grid time ``tick``, sent only while that grid time is
+        still under way and nothing newer was commanded; otherwise the grid time under way
+        gets the input of the plan in force until now (the late answer is not flown).
+        ``plan``, about to be published (``published``), is then the plan in force.
+        True if ``u`` was sent."""
+        with self._cmd_lock:
+            now_k = self._grid_index(self.clock())
+            sent = False
+            if now_k <= tick and (self._commanded_tick is None or self._commanded_tick < tick):
+                self.driver.send_velocity(u)
+                self._count_starved(tick)
+                self._commanded_tick = tick
+                sent = True
+            else:
+                self.stats.late_results += 1
+                self._fly_plan_locked(now_k)
+            if published:
+                self._in_force = (tick, np.array(plan, dtype=float))
+            return sent
+
+    def _count_starved(self, k: int) -> None:
+        """Grid times between the last one commanded and ``k`` that got no command although a
+        plan was in force (caller holds ``_cmd_lock``)."""
+        c = self._commanded_tick
+        if self._in_force is not None and c is not None and k - c > 1:
+            self.stats.starved_grid_times += k - c - 1 - sum(1 for g in self._ran if c < g < k)
+        self._ran = {g for g in self._ran if g > k}
+
+    def _fly_plan_locked(self, k: int) -> bool:
+        """Command grid time ``k`` from the plan in force, unless it (or a later one) was
+        commanded or no plan is in force; the caller holds ``_cmd_lock``. True if sent."""
+        if self._in_force is None or (self._commanded_tick is not None and self._commanded_tick >= k):
+            return False
+        k_pub, plan = self._in_force
+        i = max(0, k - k_pub)
+        braked = False
+        if i < len(plan):
+            u = plan[i]
+        else:  # the plan ran out: hold its last input only if it is at rest
+            last = plan[-1]
+            at_rest = float(np.abs(last).max()) <= REST_M_S
+            u = last if at_rest else np.zeros(3)
+            braked = not at_rest
+            now = self.clock()
+            if self._ran_out_of != k_pub and now - self._last_runout_log_s > _MISS_LOG_EVERY_S:
+                self._last_runout_log_s = now
+                if at_rest:
+                    log.warning("the plan of tick %d ran out at tick %d (%d steps, no new tick since): holding its "
+                                "last input, at rest", k_pub, k, len(plan))
+                else:
+                    log.warning("the plan of tick %d ran out at tick %d (%d steps, no new tick since) and its last "
+                                "input %s m/s is not at rest: braking to zero (the neighbours expect it held); "
+                                "%d plan steps braked so far", k_pub, k, len(plan), np.round(last, 3).tolist(),
+                                self.stats.plan_brakes + 1)
+            self._ran_out_of = k_pub
+        self.driver.send_velocity(u)
+        now = self.clock()
+        self._count_starved(k)
+        self._commanded_tick = k
+        self.stats.plan_steps += 1
+        self.stats.plan_brakes += braked
+        self.stats.step_lag_s.append(now - (k * self.T + self.offset_s))
+        if now - self._last_step_log_s > _MISS_LOG_EVERY_S:
+            self._last_step_log_s = now
+            log.warning("tick %d has no command of its own in time (the loop is on an older tick): flying step %d of "
+                        "the plan of tick %d, %s m/s; %d plan steps so far", k, i, k_pub,
+                        np.round(u, 3).tolist(), self.stats.plan_steps)
+        return True
 
     # ----------------------------------------------------------------- one tick
     def _tick(self, tick: int, t0: float) -> None:
@@ -200,6 +408,7 @@ class Daemon:
         for cmd in self.bus.take_commands():
             self._command(cmd, tick)
         self._check_driver(vs)
+        fresh = self._fresh(vs)  # published this tick? (else the plan published last stays in force)
         snap = self.bus.snapshot()
         now = self.clock()
 
@@ -215,13 +424,17 @@ class Daemon:
             if self.mode != "flying":  # a neighbour policy landed us
                 mode = self.mode
             elif holding:
-                self.driver.send_velocity(np.zeros(3))  # brake where we are, stay under our control
+                c = self.mission.mpc.controller  # brake where we are, stay under our control; publish a plan at rest
+                self._command_tick(tick, np.zeros(3), np.zeros((c.Hu, 3)), fresh)
+                self.controller.reset()  # its fallback must not fly on a plan older than the one at rest just published
                 mode = "hold"
             else:
                 if self.start_tick is None:
                     self.start_tick = tick
                 result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs, vs.velocity_m_s)
-                self.driver.send_velocity(result.command_m_s)
+                self._command_tick(tick, result.command_m_s, result.plan_u_m_s, fresh)
+                if not fresh:  # withheld: nobody knows this plan, so no fallback may fly on it
+                    self.controller.reset()
                 self.stats.solve_s.append(result.tick_time_s)
                 if result.fallback:
                     self.stats.fallbacks += 1
@@ -229,7 +442,7 @@ class Daemon:
                 if result.slack_active:
                     self.stats.slack_ticks += 1
         self._note_reasons(holding)
-        self._publish(tick, vs, mode, result)
+        self._publish(tick, vs, mode, result, fresh)
 
     def _neighbors(self, tick: int, now: float, snap: dict[str, Heard], holding: list[str]) -> list[NeighborInfo]:
         d = self.cfg.daemon
@@ -306,7 +519,9 @@ class Daemon:
         log.info("mode %s -> %s (%s)", self.mode, mode, why)
         self.mode = mode
         if mode == "land":
-            self.driver.land()
+            with self._cmd_lock:
+                self._in_force = None  # the watchdog flies no plan over a landing
+                self.driver.land()
         elif mode == "hold":
             self._safe_hold()
 
@@ -336,10 +551,12 @@ class Daemon:
         self._reasons = now
 
     def _safe_hold(self) -> None:
-        try:
-            self.driver.hold()
-        except Exception:
-            log.exception("driver hold failed")
+        with self._cmd_lock:
+            self._in_force = None  # the watchdog flies no plan over a hold
+            try:
+                self.driver.hold()
+            except Exception:
+                log.exception("driver hold failed")
 
     # ----------------------------------------------------------------- publishing
     def _next_seq(self, kind: str) -> int:
@@ -369,9 +586,9 @@ class Daemon:
                             "the neighbours age the last ones", age_s, vs.detail or "no new measurement")
         return fresh
 
-    def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None) -> None:
+    def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None, fresh: bool) -> None:
         now = self.clock()
-        if self._fresh(vs):
+        if fresh:
             if result is None:
                 c = self.mission.mpc.controller
                 result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
@@ -421,12 +638,14 @@ class Daemon:
     def _shutdown(self) -> None:
         """On stop: a flying vehicle is landed (a simulated one too), then the final
         status goes out so that a recording holds the last counters."""
-        if self.mode != "land":
-            log.info("stopping: landing")
-            try:
-                self.driver.land()
-            except Exception:
-                log.exception("driver land failed")
+        with self._cmd_lock:
+            self._in_force = None
+            if self.mode != "land":
+                log.info("stopping: landing")
+                try:
+                    self.driver.land()
+                except Exception:
+                    log.exception("driver land failed")
         try:
             self.bus.publish(self.status_msg(self.clock(), "land"))
         except Exception:
@@ -623,7 +842,9 @@ def _run(cfg: MachineConfig, stop: threading.Event, starting: list, *, stats_pat
         watchdog.done()
     st = summary
     log.info(
-        "stopped after %d ticks: %d deadline misses, %d fallbacks, tick lag p99 %s ms, state age median %s ms",
-        st["ticks"], st["deadline_misses"], st["fallbacks"], st["tick_lag_ms"]["p99"], st["state_age_ms"]["median"],
+        "stopped after %d ticks: %d deadline misses, %d grid times flown on the published plan (%d braked past its "
+        "end), %d fallbacks, tick lag p99 %s ms, state age median %s ms",
+        st["ticks"], st["deadline_misses"], st["plan_steps"], st["plan_brakes"], st["fallbacks"],
+        st["tick_lag_ms"]["p99"], st["state_age_ms"]["median"],
     )
     return summary

@@ -672,7 +672,9 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             "exit_status": p.returncode,
             "cpu_s": p.cpu_s,
             "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
-            **({k: st[k] for k in ("ticks", "deadline_misses", "fallbacks", "tick_lag_ms", "tick_work_ms", "state_age_ms", "drops")} if st else {}),
+            **({k: st[k] for k in ("ticks", "deadline_misses", "plan_steps", "plan_brakes", "late_results",
+                                   "starved_grid_times", "fallbacks",
+                                   "tick_lag_ms", "tick_work_ms", "plan_step_lag_ms", "state_age_ms", "drops") if k in st} if st else {}),
         }
         if p.returncode not in (0, None) and status == EXIT_OK:
             status = EXIT_FAILED
@@ -856,6 +858,13 @@ def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:
     rss = [a["rss_peak_mb"] for a in per_agent.values() if a.get("rss_peak_mb") is not None]
     return {
         "deadline_misses": sum(a.get("deadline_misses", 0) for a in per_agent.values()),
+        # grid times a daemon had no tick for in time and flew its published plan's input (of those,
+        # past the plan's end with a last input not at rest: braked); ticks whose late answer was not flown
+        "plan_steps": sum(a.get("plan_steps", 0) for a in per_agent.values()),
+        "plan_brakes": sum(a.get("plan_brakes", 0) for a in per_agent.values()),
+        "late_results": sum(a.get("late_results", 0) for a in per_agent.values()),
+        "starved_grid_times": sum(a.get("starved_grid_times", 0) for a in per_agent.values()),
+        "plan_step_lag_max_ms_worst": max(vals("plan_step_lag_ms", "max"), default=None),
         "fallbacks": sum(a.get("fallbacks", 0) for a in per_agent.values()),
         "tick_lag_p99_ms_worst": max(vals("tick_lag_ms", "p99"), default=None),
         "tick_lag_max_ms_worst": max(vals("tick_lag_ms", "max"), default=None),

@@ -9,6 +9,12 @@ crosses this interface is world ENU, SI units; a driver converts to its vehicle'
 Lifecycle: ``start()`` once (connect; arm and take off where the vehicle needs it), then
 ``state()`` / ``send_velocity()`` every tick, ``hold()`` / ``land()`` as the daemon's
 policies decide, ``close()`` once (idempotent). A driver is a context manager.
+
+Threads: the commands (``send_velocity``, ``hold``, ``land``) come from the daemon's tick
+or from its plan watchdog (a grid time whose tick is late flies the published plan's
+input, agentd/daemon.py), never two at once (the daemon serialises them), while
+``state()`` may run on the tick meanwhile. So a driver guards what its commands and its
+state share with a lock of its own, as every driver here does.
 """
 
 from __future__ import annotations

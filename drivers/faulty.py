@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -46,6 +47,7 @@ class FaultyDriver(Driver):
         self._out = out
         self._last: VehicleState | None = None
         self._was_out = False
+        self._lock = threading.Lock()  # state() (the tick) and commands (the tick or the daemon's plan watchdog) race here
         self.dropped_commands = 0
         self._truth_pub = None  # the referee's mocap publisher (simulated plants only)
         self._agent_id = ""
@@ -53,9 +55,10 @@ class FaultyDriver(Driver):
 
     def _dropped(self) -> bool:
         out = bool(self._out())
-        if out != self._was_out:
-            log.warning("driver dropout (fault injection) %s", "begins" if out else "ends")
-            self._was_out = out
+        with self._lock:
+            if out != self._was_out:
+                log.warning("driver dropout (fault injection) %s", "begins" if out else "ends")
+                self._was_out = out
         return out
 
     def attach(self, session: Any, fleet: str, agent_id: str) -> None:
@@ -89,13 +92,15 @@ class FaultyDriver(Driver):
 
     def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
         if self._dropped():
-            self.dropped_commands += 1
+            with self._lock:
+                self.dropped_commands += 1
             return
         self.inner.send_velocity(velocity_world_m_s, yaw_rate_rad_s)
 
     def hold(self) -> None:
         if self._dropped():
-            self.dropped_commands += 1
+            with self._lock:
+                self.dropped_commands += 1
             return
         self.inner.hold()
 

@@ -1,0 +1,346 @@
+"""Overload stays safe (issue 14, item 5): a grid time whose tick cannot command the vehicle
+in time flies the published plan's input for it (agentd/daemon.py, module docstring).
+
+Two fast tests of the daemon in this process, on the real kinematic plant driver and a real
+Zenoh session on 127.0.0.1 (a free port): the bookkeeping grid time by grid time on a
+settable clock, and the loop with ticks that really overrun (their driver read burns the
+CPU for longer than T). Then a fleet of real processes under twice the CPU it can serve:
+`agentd launch` flies a 4-agent swap while its four daemons are confined to one core that
+a CPU hog also burns; the recording's truth streams say no pair came closer than D.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agentd import wire
+from agentd.bus import FleetBus
+from agentd.daemon import REST_M_S, Daemon
+from agentd.launch import free_port
+from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.mission import load_mission
+from agentd.transport import open_session
+from drivers.base import VehicleState
+from drivers.kinematic import KinematicDriver
+from fleetlib import MISSIONS, ROOT, agentd_argv
+
+
+class Clock:
+    """A settable wall clock, shared by the daemon and its plant."""
+
+    def __init__(self, t: float):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _config(mission) -> tuple[MachineConfig, ZenohSettings]:
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    return MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="now")), z
+
+
+# --------------------------------------------------------------------------- the bookkeeping
+
+
+def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(caplog):
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    T, Hu = mission.mpc.controller.T, mission.mpc.controller.Hu
+    k = 40_000  # a grid tick; its grid time k T is 2000 s on the settable clock
+    clk = Clock(k * T + 0.001)
+    cfg, z = _config(mission)
+    driver = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.0), mission.agents[0].start_m, clock=clk)
+    session = open_session(z)
+    caplog.set_level(logging.WARNING, logger="agentd.daemon")
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            driver.start()
+            d = Daemon(cfg, driver, bus, clock=clk)
+            at = driver.state().position_m.copy()
+
+            def flies(u, dt_s: float) -> None:
+                """The plant moves on ``u`` for the next ``dt_s`` (the real driver integrates it)."""
+                nonlocal at
+                clk.t += dt_s
+                now = driver.state().position_m
+                assert np.allclose(now - at, np.asarray(u) * dt_s, atol=1e-12), (now - at, u)
+                at = now.copy()
+
+            def goto(t_s: float) -> None:  # the clock to t_s, the plant flying its command meanwhile
+                nonlocal at
+                clk.t = t_s
+                at = driver.state().position_m.copy()
+
+            plan = np.zeros((Hu, 3))
+            plan[:, 0] = 0.1 * np.arange(1, Hu + 1)
+            plan[-1] = [0.0, 0.3, 0.0]  # ends moving: not at rest
+            # tick k commands its own grid time, and its plan is the plan in force
+            d._busy_tick = k
+            assert d._command_tick(k, plan[0], plan, published=True)
+            flies(plan[0], 0.02)
+            # grid time k+1 comes while the loop is still on tick k: the watchdog flies plan[1], once
+            goto((k + 1) * T)
+            assert d.on_grid(k + 1) and d.stats.plan_steps == 1
+            assert not d.on_grid(k + 1)  # one command per grid time
+            flies(plan[1], 0.03)
+            # tick k+2 runs, and its answer comes after its grid time: not flown, but in force from then on
+            goto((k + 2) * T + 0.001)
+            d._busy_tick = k + 2
+            goto((k + 3) * T)
+            assert d.on_grid(k + 3)
+            flies(plan[3], 0.001)  # step 3 of the plan of tick k
+            late = np.zeros((Hu, 3))
+            late[:, 1] = -0.2
+            assert not d._command_tick(k + 2, late[0], late, published=True)
+            assert d.stats.late_results == 1 and d.stats.plan_steps == 2
+            flies(plan[3], 0.04)  # the late answer did not replace the grid time's plan input
+            goto((k + 4) * T)
+            assert d.on_grid(k + 4)
+            flies(late[2], 0.01)  # step 2 of the plan of tick k+2
+            # the loop idle (between ticks): the tick of the grid time commands it, not the watchdog
+            d._busy_tick = None
+            assert not d.on_grid(k + 5)
+            # past the end of a plan that ends moving: brake to zero, and say so once
+            d._busy_tick = k + 2
+            goto((k + 2 + Hu) * T)
+            assert d.on_grid(k + 2 + Hu)
+            flies(np.zeros(3), 0.01)
+            assert d.stats.plan_brakes == 1
+            braked = [r.getMessage() for r in caplog.records if "braking to zero" in r.getMessage()]
+            assert len(braked) == 1 and f"plan of tick {k + 2} ran out" in braked[0], braked
+            # past the end of a plan that ends at rest: its last input is held, no brake counted
+            rest = plan.copy()
+            rest[-1] = [REST_M_S / 2, 0.0, 0.0]
+            goto((k + 20) * T + 0.001)
+            d._busy_tick = k + 20
+            assert d._command_tick(k + 20, rest[0], rest, published=True)
+            goto((k + 20 + Hu + 3) * T)
+            assert d.on_grid(k + 20 + Hu + 3)
+            flies(rest[-1], 0.01)
+            assert d.stats.plan_brakes == 1 and d.stats.plan_steps == 5
+            # a withheld state publishes no plan: the one published before stays in force
+            goto((k + 40) * T + 0.001)
+            d._busy_tick = k + 40
+            assert d._command_tick(k + 40, plan[0], plan, published=False)
+            goto((k + 41) * T)
+            assert d.on_grid(k + 41)
+            flies(rest[-1], 0.01)  # step 21 of the plan of tick k+20: past its end, at rest
+            # hold (and land) clear the plan in force: nothing is flown over them
+            d._safe_hold()
+            goto((k + 42) * T)
+            assert not d.on_grid(k + 42)
+            assert d.summary()["plan_steps"] == 6 and d.summary()["plan_brakes"] == 1
+            driver.close()
+    finally:
+        session.close()
+
+
+# --------------------------------------------------------------------------- the loop, overrunning
+
+
+class BurningDriver(KinematicDriver):
+    """The kinematic plant, whose state() burns the CPU for ``burn_s`` on every ``every``-th
+    call (a tick that really overruns), and which keeps every velocity command it gets as
+    (wall time, velocity)."""
+
+    name = "burning"
+
+    def __init__(self, *a, burn_s: float, every: int, **kw):
+        super().__init__(*a, **kw)
+        self.burn_s, self.every, self.calls = burn_s, every, 0
+        self.sent: list[tuple[float, np.ndarray]] = []
+        self._sent_lock = threading.Lock()
+
+    def state(self) -> VehicleState:
+        self.calls += 1
+        if self.calls % self.every == 0:
+            end = time.perf_counter() + self.burn_s
+            while time.perf_counter() < end:
+                pass
+        return super().state()
+
+    def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
+        with self._sent_lock:
+            self.sent.append((time.time(), np.array(velocity_world_m_s, float)))
+        super().send_velocity(velocity_world_m_s, yaw_rate_rad_s)
+
+
+def test_overrunning_ticks_fly_the_published_plan_one_command_per_grid_time():
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    T = mission.mpc.controller.T
+    cfg, z = _config(mission)
+    driver = BurningDriver(KinematicDriverSettings(), mission.agents[0].start_m, burn_s=1.6 * T, every=3)
+    session = open_session(z)
+    plans: list[wire.PlanMsg] = []
+    try:
+        sub = session.declare_subscriber(wire.plan_key(mission.fleet, "a1"),
+                                         lambda s: plans.append(wire.decode(s.payload.to_bytes(), "plan", "a1")))
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            driver.start()
+            daemon = Daemon(cfg, driver, bus)
+            stats = daemon.run(threading.Event(), max_ticks=24)
+            driver.close()
+        time.sleep(0.2)  # the last plans reach the subscriber
+        sub.undeclare()
+    finally:
+        session.close()
+    stalls = 24 // 3
+    # every stalled tick overran its grid time: the next grid time flew the plan
+    assert stats.deadline_misses >= stalls and stats.plan_steps >= stalls, stats.summary()
+    assert stats.late_results >= stalls  # each stalled tick's answer came after its grid time: not flown
+    # one command per grid time, in grid order: never an older grid time's answer after a newer one
+    grid = [int(np.floor(t / T + 1e-4)) for t, _ in driver.sent]
+    assert all(b > a for a, b in zip(grid, grid[1:])), grid
+    assert len(driver.sent) == stats.ticks - stats.late_results + stats.plan_steps
+    # each plan step is the input, for its grid time, of a plan this agent published
+    by_tick = {p.tick: np.asarray(p.plan_u_m_s) for p in plans}
+    assert len(by_tick) == stats.ticks
+    own = set()  # the grid times the ticks commanded themselves: the first command of a tick's grid time
+    for (_t, u), g in zip(driver.sent, grid):
+        if g in by_tick and np.allclose(u, by_tick[g][0]):
+            own.add(g)
+            continue
+        known = [P[min(g - kp, len(P) - 1)] for kp, P in by_tick.items() if kp < g]
+        assert any(np.allclose(u, x) for x in known) or not u.any(), (g, u)
+    assert len(own) == stats.ticks - stats.late_results
+
+
+# --------------------------------------------------------------------------- a fleet under twice its CPU
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _procs_with(text: str) -> list[int]:
+    """Pids of the processes whose command line holds ``text`` (Linux /proc)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit() and int(name) != os.getpid() and text in _cmdline(int(name)):
+            out.append(int(name))
+    return out
+
+
+def _pin(pid: int, cpus: set[int]) -> None:
+    """Every thread of ``pid`` onto ``cpus`` (threads it starts later inherit it)."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except OSError:  # the thread ended meanwhile
+            pass
+
+
+SWAP = MISSIONS / "swap-square-4.toml"
+#: the default formulation (the separating planes, none of the mission's tuning) on the
+#: mission's own clock, T = 0.01 s: 274 ticks to the formation in the batch simulator
+DEFAULT_PLANES = ("avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
+                  "controller.beta=0", "controller.gamma=0")
+FLIGHT_S = 12.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity and /proc: Linux")
+def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
+    """Four daemons of the square swap at T = 0.01 s need about 1.3 cores (a third of a core
+    each, measured unloaded on a 2-core machine); here they are confined to one core, which
+    a CPU hog burns too. The router, the recorder, the vehicle process and the launcher keep
+    the other cores. Measured: each daemon then runs a tick for about every second grid
+    time, and flies the published plan's input on the others; the true motion keeps D."""
+    cpus = sorted(os.sched_getaffinity(0))
+    core = {cpus[-1]}
+    rest = set(cpus[:-1]) or core
+    work = tmp_path / "work"
+    rec = tmp_path / "fleet.mcap"
+    sets = [a for ov in DEFAULT_PLANES for a in ("--set", ov)]
+    argv = agentd_argv("launch", str(SWAP), *sets, "--duration", str(FLIGHT_S), "--timeout", "60",
+                       "--workdir", str(work), "--record", str(rec))
+    hog = launch = None
+    seen_running: set[int] = set()
+    try:
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
+                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        os.sched_setaffinity(hog.pid, core)
+        launch = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  stdin=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        os.sched_setaffinity(launch.pid, rest)  # the launcher (and, inherited, the router, recorder and vehicles)
+        deadline = time.monotonic() + 150
+        while launch.poll() is None and time.monotonic() < deadline:
+            for pid in _procs_with(str(work)):
+                seen_running.add(pid)
+                line = _cmdline(pid)
+                _pin(pid, core if " run --config " in line else rest)
+            time.sleep(0.2)
+        out, err = launch.communicate(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        for p in (launch, hog):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+    assert launch.returncode == 0, err[-4000:]
+    live = json.loads(out)
+    # (d) every process of the fleet has exited: none is left with the work directory in its command line
+    assert len(seen_running) >= 7, seen_running  # 4 daemons, the router, the recorder, the vehicle process
+    assert _procs_with(str(work)) == []
+
+    # (a) the daemons were overloaded: many deadlines missed, many grid times without a tick of their own
+    grid_times = sum(a["ticks"] for a in live["per_agent"].values()) + live["plan_steps"]
+    per = {a: (s["ticks"], s["deadline_misses"], s["plan_steps"]) for a, s in live["per_agent"].items()}
+    figures = {k: live.get(k) for k in ("deadline_misses", "plan_steps", "plan_brakes", "late_results",
+                                        "starved_grid_times", "fallbacks",
+                                        "plan_step_lag_max_ms_worst", "min_distance_continuous_m", "truth_judged_s",
+                                        "cpu_percent_per_daemon", "formation_error_m")}
+    expected = 4 * FLIGHT_S / 0.01
+    assert grid_times >= 0.8 * expected, (grid_times, figures, per)
+    assert live["deadline_misses"] >= 0.1 * expected, (figures, per)
+    # (b) and flew the plan they had published: about one grid time in four or more
+    assert live["plan_steps"] >= 0.25 * grid_times, (figures, per)
+    assert all(s["plan_steps"] > 0 for s in live["per_agent"].values()), per
+
+    # (c) no pair came closer than D on the vehicles' true motion, judged from the recording
+    from agentd.referee import StreamReferee
+    from agentd.replay import load_recording
+
+    recd = load_recording(str(rec))
+    m = recd.mission
+    D = m.mpc.avoidance.D
+    starts = [c["t_s"] for c in recd.commands if c.get("command") == "start"]
+    assert starts, "no start command in the recording"
+    ref = StreamReferee(m.ids, D, m.mpc.obstacles, None, start_s=min(starts))
+    flying = [t for a in recd.agents.values() for t, mode in zip(a.state_stamps_s, a.modes) if mode in ("flying", "hold", "fallback")]
+    ref.end_s = max(flying)
+    moved = {}
+    for a in m.ids:
+        t = recd.agents[a]
+        p = np.asarray(t.truth_positions_m)
+        moved[a] = float(np.linalg.norm(p[:, :2] - p[0, :2], axis=1).max())
+        for stamp, pos in zip(t.truth_stamps_s, t.truth_positions_m):
+            ref.add(a, stamp, pos)
+    ref.advance()
+    snap = ref.snapshot()
+    assert snap["truth_judged_s"] >= 0.8 * FLIGHT_S, snap
+    assert snap["violation_s_continuous"] == 0.0, (snap, figures)
+    assert snap["min_distance_continuous_m"] >= D, (snap, figures)
+    # the swap was flown, not sat out: every vehicle crossed at least half the square's diagonal
+    assert all(v >= 1.4 for v in moved.values()), moved
+    # the launcher's own referee (the live truth streams) agrees
+    assert live["violation_s_continuous"] == 0.0 and live["violation_ticks"] == 0, figures
+    print(json.dumps({"figures": figures, "per_agent": per, "recording": snap, "moved_m": moved}))
