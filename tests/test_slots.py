@@ -11,7 +11,8 @@ import pytest
 
 from agentd.control.geometry import packing_bound, packing_radius
 from agentd.control.mpc import AgentController, slot_plan
-from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings
+from agentd.control.qp import OsqpQp
+from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings, SolverSettings
 from agentd.control.types import NeighborInfo
 from agentd.mission import MissionError, load_mission
 from sim.batch import run_trial
@@ -130,3 +131,24 @@ def test_a_dense_fleet_with_fewer_slots_than_neighbours_keeps_D(tmp_path, seed):
     assert r.min_pair_distance_continuous_m() >= D, f"closest pair {r.min_pair_distance_continuous_m():.4f} m < D"
     assert r.fallbacks.sum() == 0
     assert r.formation_error_m[-1] < r.formation_error_m[0]  # and it gets on with the swap
+
+
+def test_after_skipped_ticks_the_plan_in_force_is_shifted_by_the_ticks_that_passed():
+    """A daemon that skipped grid times flew its published plan's inputs for them (the
+    watchdog): the controller's shifted plan, its warm start and its fallback, starts
+    where that plan has got to, not one step on."""
+    s = MpcSettings(avoidance=AvoidanceSettings(D=0.5))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    far = NeighborInfo("b", np.array([5.0, 5.0, 1.0]), np.array([2.0, 0.0, 0.0]), None, 1, True)
+    x = np.array([0.0, 0.0, 1.0])
+    first = ctl.step(0, x, [far])
+    plan = first.plan_u_m_s  # the kinematic point: the published plan is the inputs
+    assert np.abs(plan).max() > 0.1  # it moves towards its slot
+    # three ticks later (1 and 2 were flown on the plan): the fallback flies plan[3:]
+    # a real solver that cannot solve: OSQP cut at one iteration, no iterate accepted
+    ctl._qp = OsqpQp(ctl._P_pattern, ctl._A_pattern, SolverSettings(backend="osqp", max_iter=1, check_termination=1, accept_residual=0.0))
+    x3 = x + 0.1 * plan[:3].sum(axis=0)
+    res = ctl.step(3, x3, [far])
+    assert res.fallback and "published plan" in res.solver_status
+    expected = np.vstack([plan[3:], np.repeat(plan[-1:], 3, axis=0)])
+    np.testing.assert_allclose(res.plan_u_m_s, expected)

@@ -496,7 +496,10 @@ class AgentController:
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
         # the previous plan shifted by one tick: the warm start, the linearisation point, and
         # (flown on from where the vehicle is) the path the planes' recursive feasibility rests on
-        shifted = hold_plan(self._prev_plan, self.Hu, 1)  # (Hu, 3)
+        # by as many ticks as passed since it was published: a daemon that skipped grid times
+        # flew the plan's inputs for them (its watchdog), so what is left of the plan is this
+        gone = 1 if self._pub is None else max(1, k - self._pub[0])
+        shifted = hold_plan(self._prev_plan, self.Hu, gone)  # (Hu, 3)
         own_shifted = base + self.M @ shifted  # (Hp, 3)
         gap_m = 0.0
         if self._expect is not None and self._expect[0] == k:
