@@ -12,6 +12,8 @@ from agentd.control.mpc import AgentController
 from agentd.control.prediction import input_to_position, lag_prediction, lag_step
 from agentd.control.settings import AvoidanceSettings, MpcSettings
 from agentd.control.types import NeighborInfo, SolveStatus
+from agentd.mission import load_mission
+from sim.batch import run_trial
 
 
 def _fine_rollout(T, tau_cmd, tau_vel, v0, w0, U, Hp, sub=4000):
@@ -218,3 +220,33 @@ def test_a_switch_from_a_cascade_straight_to_no_lag_frees_the_rest_rows():
     ctl._set_model(0.0, 0.0)
     res = ctl.step(2, np.array([0.12, 0.0, 1.0]), [nb], res.command_m_s)
     assert res.status is SolveStatus.SOLVED, res.solver_status
+
+
+def test_a_model_switch_that_leaves_the_qp_infeasible_is_solved_again_not_a_fallback(tmp_path):
+    """Generated row-gates, 8 agents, seed 2, on the 12-state quadrotor: at tick 3 agent a7
+    learns its lag (0.15 s, 0.16 s); under the new model the shifted plan is not at rest
+    and its changes exceed the rate bound of the new last command, and with the planes
+    tight the QP was infeasible (DAQP and OSQP agreed): the agent fell back and the fleet
+    never formed. Solved again without the rest rows and with the shifted plan's rate
+    bounds, the tick flies a plan (the planes in full) and says so."""
+    from sim.plant import PlantSpec
+    from sim.scenarios import write_scenarios
+
+    (path,) = write_scenarios(["row-gates"], [8], [2], tmp_path)
+    m = load_mission(path, overrides=["sim.max_steps=12"])
+    seen = []
+    orig = AgentController._finish
+
+    def spy(self, sol, k, *a, **kw):
+        res = orig(self, sol, k, *a, **kw)
+        seen.append((self.id, k, res.status, res.solver_status))
+        return res
+
+    AgentController._finish = spy
+    try:
+        r = run_trial(m, m.sim.seed, plant=PlantSpec(kind="dynamic"))
+    finally:
+        AgentController._finish = orig
+    assert r.fallbacks.sum() == 0, [s for s in seen if s[2] is SolveStatus.FALLBACK]
+    again = [s for s in seen if "solved again" in s[3]]
+    assert again and all(s[2] is not SolveStatus.FALLBACK for s in again)

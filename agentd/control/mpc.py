@@ -481,6 +481,7 @@ class AgentController:
         lag (controller.velocity_tau_s > 0); without it the model's own estimate is used."""
         t0 = time.perf_counter()
         self._relaxed_m = 0.0
+        self._relaxed_rows = False
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         if self._lag:
             v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
@@ -717,6 +718,30 @@ class AgentController:
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
             x0[self._col_av : self._col_av + self._n_av_slack] = self._u[self._col_av : self._col_av + self._n_av_slack]
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
+        self._relaxed_rows = False
+        if sol.x is None and s.avoidance.planes and (self._n_rest or self._rate):
+            # The shifted plan meets every row but two kinds when the model has just changed:
+            # the new model's rest rows (the old plan comes to rest under the old model), and
+            # rate bounds that shrank with the last command. Solved again without the rest rows
+            # and with the rate bounds widened to the shifted plan's own changes, the QP is
+            # feasible (the shifted plan is a point of it) and the planes still hold in full
+            # (docs/safety.md, "Recursive feasibility"): better than the published plan's
+            # fallback, which the next ticks could not leave either.
+            if self._n_rest:
+                r0 = self._row_rest
+                self._l[r0 : r0 + self._n_rest] = -np.inf
+                self._u[r0 : r0 + self._n_rest] = np.inf
+            if self._rate:
+                moves = np.abs(np.diff(np.vstack([self._last_cmd[None, :], shifted]), axis=0)).max(axis=0) + 1e-9  # (3,)
+                r0 = self._row_rate
+                wide = np.maximum(self._u[r0 : r0 + 3], moves)
+                self._l[:3] = np.maximum(self._u_min[:3], np.minimum(self._l[:3], self._last_cmd - moves))
+                self._u[:3] = np.minimum(self._u_max[:3], np.maximum(self._u[:3], self._last_cmd + moves))
+                self._l[r0 : r0 + self._n_rate] = -np.tile(wide, Hu - 1)
+                self._u[r0 : r0 + self._n_rate] = np.tile(wide, Hu - 1)
+            again = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=False)
+            if again.x is not None:
+                sol, self._relaxed_rows = again, True
         if s.avoidance.planes and s.avoidance.deadlock_s > 0:
             self._watch_deadlock(k, x, err, sol)
         return self._finish(sol, k, x, base, v0, shifted, t0, beta, err, len(nbrs), dropped)
@@ -1092,6 +1117,8 @@ class AgentController:
             slack_max = float(slack.max()) if slack.size else 0.0
             status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
+            if self._relaxed_rows:
+                reason += " (solved again without the rest rows and with the rate bounds of the shifted plan)"
         # the planes' slacks are bounded by the shifted plan's shortfall: only a cut-short
         # iterate can take more; what they do take is the width given up (relaxed_m)
         plane_slack = 0.0
