@@ -30,11 +30,15 @@ command, and it is one of that plan, or the tick's own new one:
   own (the loop skips it, as ever). A watchdog thread (:meth:`Daemon._watchdog`), which
   wakes at every grid time, then sends the plan in force's input for it:
   ``plan[k - k_pub]``, counted as ``plan_steps``;
-- a tick whose answer comes after its grid time is over (a late result) does not send
-  it: the grid time under way already has, or now gets, its input from the plan the
-  neighbours had when it began. The late plan is still published (its state is of its
-  own tick, so the neighbours take it with that age and its aged clearance) and is the
-  plan in force from then on, counted as ``late_results``;
+- a tick whose answer comes after its grid time is over (a late result) neither sends nor
+  publishes it: the grid time under way already has, or now gets, its input from the plan
+  in force, and that plan stays in force, so what the vehicle flies is still what the
+  neighbours hold. The controller is rolled back to before the tick
+  (:meth:`AgentController.restore`, its last command set to the one flown), counted as
+  ``late_results``. (Publishing the late plan made it the plan in force although the
+  vehicle had flown the old plan's input over its first interval: the neighbours then
+  drew their planes against a trajectory up to 2 v T off the vehicle's, and an
+  overloaded 30-daemon fleet came to 0.10 m.)
 - past the plan's end (more grid times without a tick than the plan has steps) its last
   input is held only if it is at rest (|u| <= :data:`REST_M_S` per axis: plans end at rest
   in the default formulation); otherwise the vehicle brakes to zero (``plan_brakes``),
@@ -211,6 +215,7 @@ class Daemon:
         self._ran: set[int] = set()  # grid ticks whose tick started since the last command (for starved_grid_times)
         self._commanded_tick: int | None = None  # the newest grid tick a velocity command was sent for
         self._in_force: tuple[int, np.ndarray] | None = None  # (k_pub, plan (L, 3) m/s) the vehicle flies; None: hold/land/idle
+        self._last_sent_u: np.ndarray | None = None  # the last velocity command sent by a tick or the watchdog (m/s)
         self._ran_out_of: int | None = None  # k_pub of the plan whose end was met last
         self._last_step_log_s = -1e9
         self._last_runout_log_s = -1e9
@@ -343,13 +348,14 @@ class Daemon:
             sent = False
             if now_k <= tick and (self._commanded_tick is None or self._commanded_tick < tick):
                 self.driver.send_velocity(u)
+                self._last_sent_u = np.array(u, dtype=float)
                 self._count_starved(tick)
                 self._commanded_tick = tick
                 sent = True
             else:
                 self.stats.late_results += 1
                 self._fly_plan_locked(now_k)
-            if published:
+            if published and sent:
                 self._in_force = (tick, np.array(plan, dtype=float))
             return sent
 
@@ -389,6 +395,7 @@ class Daemon:
                                 self.stats.plan_brakes + 1)
             self._ran_out_of = k_pub
         self.driver.send_velocity(u)
+        self._last_sent_u = np.array(u, dtype=float)
         now = self.clock()
         self._count_starved(k)
         self._commanded_tick = k
@@ -425,15 +432,21 @@ class Daemon:
                 mode = self.mode
             elif holding:
                 c = self.mission.mpc.controller  # brake where we are, stay under our control; publish a plan at rest
-                self._command_tick(tick, np.zeros(3), np.zeros((c.Hu, 3)), fresh)
+                if not self._command_tick(tick, np.zeros(3), np.zeros((c.Hu, 3)), fresh):
+                    fresh = False  # late: the plan in force flies on, so nothing is published
                 self.controller.reset()  # its fallback must not fly on a plan older than the one at rest just published
                 mode = "hold"
             else:
                 if self.start_tick is None:
                     self.start_tick = tick
+                cp = self.controller.checkpoint()
                 result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs, vs.velocity_m_s)
-                self._command_tick(tick, result.command_m_s, result.plan_u_m_s, fresh)
-                if not fresh:  # withheld: nobody knows this plan, so no fallback may fly on it
+                if not self._command_tick(tick, result.command_m_s, result.plan_u_m_s, fresh):
+                    # late: neither flown nor published (what the vehicle flies is the plan in
+                    # force, which the neighbours hold); the controller forgets the tick
+                    self.controller.restore(cp, self._last_sent_u)
+                    fresh = False
+                elif not fresh:  # withheld: nobody knows this plan, so no fallback may fly on it
                     self.controller.reset()
                 self.stats.solve_s.append(result.tick_time_s)
                 if result.fallback:

@@ -257,7 +257,9 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     # 20 ticks and the skipped grid times: no faster than the grid, no slower than it plus
     # the start (up to one T), the shutdown and the host's stalls around them
     assert (19 + stats.skipped_ticks) * T <= elapsed <= (22 + stats.skipped_ticks) * T + 2 * host.max_s, (elapsed, host)
-    assert bus.published["state"] == 20 and bus.published["plan"] == 20 and bus.published["config"] == 1
+    # a late tick (its answer after its grid time) is neither flown nor published
+    assert stats.late_results >= stalled.sum()
+    assert bus.published["state"] == bus.published["plan"] == 20 - stats.late_results and bus.published["config"] == 1
 
 
 # --------------------------------------------------------------------------- bad input at the command line

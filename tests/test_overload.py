@@ -93,7 +93,8 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
             assert d.on_grid(k + 1) and d.stats.plan_steps == 1
             assert not d.on_grid(k + 1)  # one command per grid time
             flies(plan[1], 0.03)
-            # tick k+2 runs, and its answer comes after its grid time: not flown, but in force from then on
+            # tick k+2 runs, and its answer comes after its grid time: neither flown nor in force
+            # (the vehicle flew the plan of tick k over that grid time; the neighbours hold that plan)
             goto((k + 2) * T + 0.001)
             d._busy_tick = k + 2
             goto((k + 3) * T)
@@ -106,18 +107,18 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
             flies(plan[3], 0.04)  # the late answer did not replace the grid time's plan input
             goto((k + 4) * T)
             assert d.on_grid(k + 4)
-            flies(late[2], 0.01)  # step 2 of the plan of tick k+2
+            flies(plan[4], 0.01)  # still the plan of tick k: the late one never came into force
             # the loop idle (between ticks): the tick of the grid time commands it, not the watchdog
             d._busy_tick = None
             assert not d.on_grid(k + 5)
             # past the end of a plan that ends moving: brake to zero, and say so once
             d._busy_tick = k + 2
-            goto((k + 2 + Hu) * T)
-            assert d.on_grid(k + 2 + Hu)
+            goto((k + Hu) * T)
+            assert d.on_grid(k + Hu)
             flies(np.zeros(3), 0.01)
             assert d.stats.plan_brakes == 1
             braked = [r.getMessage() for r in caplog.records if "braking to zero" in r.getMessage()]
-            assert len(braked) == 1 and f"plan of tick {k + 2} ran out" in braked[0], braked
+            assert len(braked) == 1 and f"plan of tick {k} ran out" in braked[0], braked
             # past the end of a plan that ends at rest: its last input is held, no brake counted
             rest = plan.copy()
             rest[-1] = [REST_M_S / 2, 0.0, 0.0]
@@ -204,7 +205,7 @@ def test_overrunning_ticks_fly_the_published_plan_one_command_per_grid_time():
     assert len(driver.sent) == stats.ticks - stats.late_results + stats.plan_steps
     # each plan step is the input, for its grid time, of a plan this agent published
     by_tick = {p.tick: np.asarray(p.plan_u_m_s) for p in plans}
-    assert len(by_tick) == stats.ticks
+    assert len(by_tick) == stats.ticks - stats.late_results  # a late answer is not published either
     own = set()  # the grid times the ticks commanded themselves: the first command of a tick's grid time
     for (_t, u), g in zip(driver.sent, grid):
         if g in by_tick and np.allclose(u, by_tick[g][0]):

@@ -449,6 +449,31 @@ class AgentController:
         self._pub = None
         self._best_err, self._escape_until = math.inf, None
 
+    _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_last_k", "_last_v",
+                   "_stray_m", "_new_model", "tracking_error_m", "_best_err", "_best_k", "_escape_until",
+                   "_escape_goal", "escapes")
+
+    def checkpoint(self) -> dict:
+        """What a tick changes in this controller, to :meth:`restore` if its answer is never
+        flown nor published (a daemon's late tick). The lag fit's sample is kept: it is a
+        measurement, not a plan."""
+        cp = {name: getattr(self, name) for name in self._TICK_STATE}
+        cp["_one_tick"] = list(self._one_tick)
+        cp["model"] = (self.tau_cmd_s, self.tau_s)
+        return cp
+
+    def restore(self, cp: dict, flown_m_s: Sequence[float] | None = None) -> None:
+        """Back to ``cp`` (from :meth:`checkpoint`): as if the tick had not run. ``flown_m_s``
+        is the command the vehicle flew instead (the input-rate rows start from it)."""
+        for name in self._TICK_STATE:
+            setattr(self, name, cp[name])
+        self._one_tick.clear()
+        self._one_tick.extend(cp["_one_tick"])
+        if (self.tau_cmd_s, self.tau_s) != cp["model"]:
+            self._set_model(*cp["model"])
+        if flown_m_s is not None:
+            self._last_cmd = np.array(flown_m_s, dtype=float)
+
     def qp_matrices(self) -> dict[str, np.ndarray]:
         """The last QP as dense arrays, for inspection and tests.
 
