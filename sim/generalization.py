@@ -271,7 +271,7 @@ def _parse_plants(text: str) -> list[str]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim.generalization", description=__doc__.split("\n\n")[0])
     p.add_argument("--families", default=None, metavar="F[,F...]", help="families (default all)")
-    p.add_argument("--n", default=None, metavar="N[,N...]", help="numbers of agents, 2..64 (default 4,6,8,12,16,20; 30 takes about 20 min a trial)")
+    p.add_argument("--n", default=None, metavar="N[,N...]", help="numbers of agents, 2..64 (default 4,6,8,12,16,20; N = 30 took 31 s for one seed of each family on 2 jobs)")
     p.add_argument("--seeds", type=int, default=None,
                    help="seeds per family and N, for every plant (default: the schedule KINEMATIC_SEEDS / DYNAMIC_SEEDS, "
                         "most seeds at small N)")
