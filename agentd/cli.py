@@ -199,16 +199,6 @@ def cmd_bench_plant(args: argparse.Namespace) -> int:
     return 0
 
 
-def _int_list(text: str, flag: str, low: int) -> list[int]:
-    try:
-        out = [int(p) for p in text.split(",") if p.strip()]
-    except ValueError:
-        raise UsageError(f"{flag} takes integers separated by commas; got {text!r}") from None
-    if not out or min(out) < low:
-        raise UsageError(f"{flag} must list integers >= {low}; got {text!r}")
-    return out
-
-
 def _profiled(fn, title: str, top: int = 18):
     """Run ``fn`` under cProfile and print to stderr where its time went: the functions
     with the most time of their own (the solver's compiled call, the controller's
@@ -233,8 +223,9 @@ def _profiled(fn, title: str, top: int = 18):
 def cmd_bench(args: argparse.Namespace) -> int:
     from agentd.bench import run_bench
     from agentd.control.qp import BACKENDS, installed_backends
+    from sim.scenarios import parse_n_list
 
-    counts = _int_list(args.neighbors, "--neighbors", 1)
+    counts = parse_n_list(args.neighbors, "--neighbors", 1, 63)
     if args.ticks < 1:
         raise UsageError("--ticks must be >= 1")
     backends = [b.strip() for b in args.backend.split(",") if b.strip()]

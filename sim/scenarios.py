@@ -407,7 +407,7 @@ def parse_n_list(text: str, flag: str = "--n", lo: int = N_MIN, hi: int = N_MAX)
         except ValueError:
             raise UsageError(f"{flag} {text!r}: expected integers separated by commas, like 4,8,12") from None
         if not lo <= v <= hi:
-            raise UsageError(f"{flag} {v}: the number of agents must be in {lo}..{hi}")
+            raise UsageError(f"{flag} {v}: must be in {lo}..{hi}")
         if v not in out:
             out.append(v)
     return out

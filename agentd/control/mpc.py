@@ -69,6 +69,18 @@ class _Neighbor(NamedTuple):
     clearance_m: float
 
 
+def _slot_geometry(settings: MpcSettings) -> tuple[float, float]:
+    """(w0_m, du_m_s): a pair's half-width without tube or clearance, D/2 + buffer + chord
+    (m, docs/safety.md "Between the ticks"), and the widest horizontal input box per axis,
+    max(u_max - u_min) (m/s), from which a plan's departure from the shifted one is bounded."""
+    av, c = settings.avoidance, settings.controller
+    D = av.D + av.margin
+    v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
+    chord = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
+    du = float(np.max(np.asarray(c.u_max, float)[:2] - np.asarray(c.u_min, float)[:2]))
+    return 0.5 * D + av.buffer_m + chord, du
+
+
 def slot_plan(settings: MpcSettings, max_neighbors: int) -> tuple[int, float]:
     """(K, rho): the neighbour slots of one agent's QP and the trust region (m per axis,
     inf: none) that lets K hold every neighbour in reach (docs/safety.md, "Neighbour
@@ -83,9 +95,7 @@ def slot_plan(settings: MpcSettings, max_neighbors: int) -> tuple[int, float]:
     if not (av.planes and 0 < K < n):
         return n, math.inf
     D = av.D + av.margin
-    v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
-    w0 = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D) + 0.5 * D + av.buffer_m  # chord + D/2 + buffer
-    du = float(np.max(np.asarray(c.u_max, float)[:2] - np.asarray(c.u_min, float)[:2]))
+    w0, du = _slot_geometry(settings)
     r_full = 2.0 * w0 + 2.0 * math.sqrt(2.0) * c.T * c.Hp * du
     if packing_bound(r_full, D) <= K:
         return K, math.inf  # every neighbour in reach fits already
@@ -192,9 +202,8 @@ class AgentController:
         v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
         self._chord_pair_m = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
         self._restore_m = v_xy * c.T  # the width a plane asks back per tick at most (one tick at full speed)
-        self._chord_post_m = [math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
-                            for ob in settings.obstacles]
-        self._chord_post = np.asarray(self._chord_post_m, float)  # (P,) m
+        self._chord_post_m = np.array([math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
+                                       for ob in settings.obstacles], float)  # (P,) m
         self._post_xy = np.array([ob.center_xy_m for ob in settings.obstacles], float).reshape(-1, 2)  # (P, 2) m
         self._post_r = np.array([ob.radius_m for ob in settings.obstacles], float)  # (P,) m
         th = math.radians(av.right_hand_deg)
@@ -210,11 +219,10 @@ class AgentController:
                 still_target_share_weight(c.T, c.Hp, c.Hu, c.Hw, c.weights_tau_s, n, at_rest=av.planes)
 
     def _plan_slots(self, av, c) -> None:
-        """The neighbour slots K and the trust region rho they need (slot_plan)."""
-        du = float(np.max(np.asarray(c.u_max, float)[:2] - np.asarray(c.u_min, float)[:2]))  # m/s per axis
+        """The neighbour slots K and the trust region rho (m per axis; inf: none) they need (slot_plan)."""
+        self._w0_m, du = _slot_geometry(self.settings)  # m (no tube or clearance), m/s per axis
         #: (Hp,) m: the most a plan's position at step t+1 can differ per axis from the shifted plan's
         self._dev_m = c.T * (np.arange(self.Hp) + 1.0) * du
-        self._w0_m = 0.5 * (av.D + av.margin) + av.buffer_m + self._chord_pair_m  # a pair's half-width, no tube or clearance
         self._k, self._rho_m = slot_plan(self.settings, self.max_neighbors)
 
     # ------------------------------------------------------------------ layout
@@ -347,10 +355,9 @@ class AgentController:
             self._u[self._col_av : self._col_av + self._n_av_slack] = 0.0
         # per plane row, written in place every tick (_fill_plane_rows): how far the shifted
         # plan falls short of the width asked (scaled row units: the row's slack coefficient),
-        # how far the width asked lies below w (m), and the row's norm before scaling (scaled * norm = m)
+        # and how far the width asked lies below w (m); a row's norm before scaling is |M_t| (_M_norm)
         self._plane_short_scaled = np.zeros(self._n_av)
         self._plane_below_m = np.zeros(self._n_av)
-        self._plane_norms = np.tile(self._M_norm, self._n_targets) if (av.planes and self._n_av) else np.ones(self._n_av)
         self._q = np.zeros(n)
         self._q[nU:] = self.settings.controller.solver.slack_weight
         if av.planes:  # taking width back: an exact penalty still (the tracking pull's multipliers
@@ -412,12 +419,11 @@ class AgentController:
         coef = np.concatenate([np.tile(self._pred.V[Hu - 1, : Hu - 1], 3), np.tile(self._pred.W[Hu - 1, : Hu - 1], 3)])
         self._A_vals[self._A_rest] = np.where(np.repeat(has_state, Hu - 1), coef[: self._n_rest * (Hu - 1)], 0.0)
         self._rest_on = has_state
-        self._M_norm = np.maximum(np.linalg.norm(self.M, axis=1), 1e-12)  # (Hp,)
+        # (Hp,): |M_t|, a plane row's norm before scaling (|n_t' M_t| for a unit normal n_t)
+        self._M_norm = np.maximum(np.linalg.norm(self.M, axis=1), 1e-12)
         self._M_unit = self.M / self._M_norm[:, None]  # (Hp, Hu): a plane row's gradient is n_t (x) M_t / |M_t|
-        if hasattr(self, "_plane_norms"):  # |n_t' M_t| = |M_t| for a unit normal: a plane row's norm before scaling
-            self._plane_norms[:] = np.tile(self._M_norm, self._n_targets) if self.settings.avoidance.planes and self._n_av else 1.0
         if self._n_tr:  # rows scaled to unit gradient, as the workspace's
-            self._A_vals[self._A_tr] = np.repeat(self.M / self._M_norm[:, None], 2, axis=0).ravel()
+            self._A_vals[self._A_tr] = np.repeat(self._M_unit, 2, axis=0).ravel()
 
     def _identify_lag(self, k: int, v: np.ndarray) -> None:
         """One sample of the lag's fit (agentd/control/lag.py) from the measured velocity
@@ -743,7 +749,6 @@ class AgentController:
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
             x0[self._col_av : self._col_av + self._n_av_slack] = self._u[self._col_av : self._col_av + self._n_av_slack]
         sol = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=update_P)
-        self._relaxed_rows = False
         if sol.x is None and s.avoidance.planes and (self._n_rest or self._rate):
             # The shifted plan meets every row but two kinds when the model has just changed:
             # the new model's rest rows (the old plan comes to rest under the old model), and
@@ -846,10 +851,8 @@ class AgentController:
             return None
         gv = g[j, t].reshape(Hu, 2)
         n = gv[0] if np.linalg.norm(gv[0]) > 0 else gv.sum(axis=0)
-        who = None
-        if j < self._k:
-            nb = int(self._slot_nbr[j, t]) if self.settings.avoidance.planes else int(j)
-            who = self._slot_ids[nb] if 0 <= nb < len(self._slot_ids) else None
+        nb = int(self._slot_nbr[j, t]) if j < self._k else -1  # (only the planes watch for deadlocks)
+        who = self._slot_ids[nb] if nb >= 0 else None
         return n / max(float(np.linalg.norm(n)), 1e-12), who
 
     # ------------------------------------------------------------------ rows
@@ -973,7 +976,7 @@ class AgentController:
             post_extra_m = av.buffer_m if self._model_lags else 0.0
             c = self._post_xy  # (P, 2)
             Pi = mine if mine is not None else still  # (Hp, 2)
-            w = self._post_r + D + av.buffer_m + post_extra_m + self._chord_post + self.tracking_error_m  # (P,)
+            w = self._post_r + D + av.buffer_m + post_extra_m + self._chord_post_m + self.tracking_error_m  # (P,)
             d = Pi[None] - c[:, None, :]  # (P, Hp, 2)
             dist = np.sqrt((d * d).sum(axis=2))
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], np.array([1.0, 0.0]))
@@ -1144,8 +1147,8 @@ class AgentController:
             reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
             if self._relaxed_rows:
                 reason += " (solved again without the rest rows and with the rate bounds of the shifted plan)"
-        # the planes' slacks are bounded by the shifted plan's shortfall: only a cut-short
-        # iterate can take more; what they do take is the width given up (relaxed_m)
+        # a plane row may give up its shortfall and no more: an iterate beyond that (a cut-short
+        # solve) is refused; what the slacks do give up is the width given up (relaxed_m)
         plane_slack = 0.0
         if ok and planes and self._n_av:
             Hu, Hp = self.Hu, self.Hp
@@ -1154,7 +1157,7 @@ class AgentController:
             vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)
             lo = self._l[self._row_av : self._row_av + self._n_av].reshape(self._n_targets, Hp)
             short = self._plane_short_scaled.reshape(self._n_targets, Hp)
-            norms = self._plane_norms.reshape(self._n_targets, Hp)
+            norms = self._M_norm[None, :]  # (1, Hp) a plane row's norm: scaled * norm = m
             kept = vals[:, :, : 2 * Hu] @ U[:, _XY].ravel()  # (J, Hp) scaled row units
             # m across what the shifted plan keeps (w asked less the whole shortfall), less
             # the solver's relative tolerance on a large shortfall
