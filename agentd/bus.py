@@ -64,7 +64,7 @@ class Heard:
         states = self.states if before_tick is None else [m for m in self.states if m.tick < before_tick]
         if not states:
             return None, None
-        st = states[-1]
+        st = max(states, key=lambda m: m.tick)  # a late publication may arrive after a newer one
         for pl in reversed(self.plans):
             if pl.tick == st.tick:
                 return st, pl
@@ -87,6 +87,7 @@ class FleetBus:
         self._clock = clock
         self._want_plans = plans  # the decentralized architecture never uses them
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # notified on every state or plan kept
         self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
         self._links: dict[str, LinkStats] = {p: LinkStats() for p in self.peers}
         self._cmds: deque[CmdMsg] = deque(maxlen=64)
@@ -163,6 +164,32 @@ class FleetBus:
                 p: Heard(list(sl.states), list(sl.plans), sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
             }
 
+    def wait_for(self, peers, tick: int, until_s: float) -> bool:
+        """Wait until every peer in ``peers`` has a state of ``tick`` or later with the plan
+        of that state's tick, or until ``until_s`` on this bus's clock. True if they all
+        have. The daemon waits so for the data its plan must be drawn from (agentd/daemon.py,
+        "One tick ahead"); the wait is bounded and short of the deadline."""
+        peers = [p for p in peers if p in self._heard]
+        with self._arrived:
+            while True:
+                now = self._clock()
+                if self._held:
+                    self._release(now)
+                if all(self._has(self._heard[p], tick) for p in peers):
+                    return True
+                left = until_s - now
+                if left <= 0:
+                    return False
+                # held-back (fault-injected) messages are released by time, not by an arrival
+                self._arrived.wait(min(left, 0.002) if self._held else left)
+
+    @staticmethod
+    def _has(sl: "_Slot", tick: int) -> bool:
+        for st in reversed(sl.states):
+            if st.tick >= tick and any(pl.tick == st.tick for pl in sl.plans):
+                return True
+        return False
+
     def links(self) -> dict[str, tuple[int, int, int]]:
         with self._lock:
             return {p: (ls.received, max(ls.first_seq, 0), max(ls.last_seq, 0)) for p, ls in self._links.items() if ls.received}
@@ -238,13 +265,14 @@ class FleetBus:
             t, _, kind, sender, msg, key = heapq.heappop(self._held)
             if kind == "state":
                 self._accept_state(sender, msg, key, t)
-            else:
-                self._keep(self._heard[sender].plans, msg, key)
+            elif self._keep(self._heard[sender].plans, msg, key):
+                self._arrived.notify_all()
 
     def _accept_state(self, sender: str, msg, key: str, now: float) -> None:
         sl = self._heard[sender]
         if not self._keep(sl.states, msg, key):
             return
+        self._arrived.notify_all()
         sl.state_rx_s = now
         ls = self._links[sender]
         if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
@@ -278,7 +306,8 @@ class FleetBus:
             with self._lock:
                 if self._faults is not None and self._injected("plan", sender, msg, key, self._clock()):
                     return
-                self._keep(self._heard[sender].plans, msg, key)
+                if self._keep(self._heard[sender].plans, msg, key):
+                    self._arrived.notify_all()
         except Exception:
             log.exception("plan callback")
 

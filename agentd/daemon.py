@@ -1,68 +1,69 @@
 """The agent daemon: one quadrotor's control loop on a fixed clock.
 
 Ticks are aligned to wall-clock multiples of T (plus ``daemon.tick_offset_s``), so that
-daemons on different machines with synchronised clocks tick together. One tick:
+daemons on different machines with synchronised clocks tick together.
 
-1. read the vehicle state from the driver (the latest cached one; never blocks);
-2. take the fleet commands that arrived, and a snapshot of the neighbours' latest state
-   and plan; a neighbour older than ``stale_limit_ticks`` is stale, one whose liveliness
-   token vanished is lost, and each is handled by its configured policy;
-3. solve this agent's MPC (:class:`agentd.control.mpc.AgentController`), which falls
-   back to braking, and says so, when the solve cannot be flown;
-4. send u(k|k) to the driver, publish state and plan (and, now and then, status and config).
+One tick ahead
+--------------
+The plan for grid time m is made during the period before it, from what is known at
+grid time m - 1, and is flown from grid time m on. So what the vehicle flies is exactly
+the plan it published (for the kinematic point; a lagging vehicle's stray is the tube's),
+however long the tick took within its period, and every neighbour drew its own plan for m
+from the same data: every agent's tick-(m - 1) message. The loop, at grid time m - 1:
+
+1. sends the command for grid time m - 1: the input of the plan in force for it (the
+   plan made for m - 1, when that tick was on time);
+2. reads the vehicle state (the latest cached one; never blocks) and predicts where the
+   vehicle will be at grid time m under that command (:meth:`AgentController.advance`):
+   the start of the plan for m;
+3. takes the fleet commands that arrived and the neighbours' latest state and plan. A
+   neighbour within reach whose tick-(m - 1) message has not arrived is waited for, up to
+   ``daemon.neighbor_wait`` T into the period; one still missing then is *unknown*: its
+   plan in force is not known, and the controller keeps clear of everything it can fly
+   since its last plan heard, or keeps the plan in force (status "kept"). A neighbour
+   older than ``stale_limit_ticks`` is stale, one whose liveliness token vanished is lost,
+   and each is handled by its configured policy;
+4. solves this agent's MPC for grid time m (:class:`agentd.control.mpc.AgentController`);
+5. puts the plan in force for grid time m and publishes it as tick m's state (the plan's
+   start) and plan, if that is still before ``daemon.publish_lead`` T ahead of grid time m
+   (the publication deadline). A later answer is late: neither flown nor published, and
+   the controller is rolled back to before it (:meth:`AgentController.restore`).
+
+One publication per tick
+------------------------
+Every tick m has exactly one state and one plan message while flying: the plan made for
+it, or, when none was made by the publication deadline, the plan in force rolled on to m
+(status "kept"; :meth:`Daemon._publish_kept`). A watchdog thread (:meth:`Daemon._watchdog`)
+wakes at every publication deadline to publish the kept plan when the loop has not
+(:meth:`Daemon.on_deadline`), and at every grid time to send the plan in force's input
+when the loop still works on an older tick (:meth:`Daemon.on_grid`, counted as
+``plan_steps``). So the neighbours always know, by grid time m, what this vehicle flies
+from m on, and they draw their planes against it (docs/safety.md, "Ticks that miss their
+deadline"). Past the plan's end (more grid times without a plan made than it has steps)
+its last input is held if it is at rest (|u| <= :data:`REST_M_S` per axis: plans end at
+rest in the default formulation); otherwise the vehicle brakes to zero (``plan_brakes``),
+and the kept plans say so (zeros past its end).
 
 A tick whose work ends after the next grid time is a deadline miss: it is counted and
 logged, and the next tick starts on the next grid time still ahead (no catch-up burst).
-Nothing in a tick waits on the network or the vehicle.
-
-Overload: every grid time gets one command, from the plan the neighbours know
-------------------------------------------------------------------------------
-The neighbours predict this agent along the plan it published last: the plan of tick
-k_pub holds the inputs for k_pub, k_pub + 1, ... (last one held), and they roll it out
-from the state of that tick (with a lagging vehicle model the plan holds the velocities of
-the predicted path, which is what their integrator rolls out, so it is flown as the
-velocity command as it stands). So at every grid time k the vehicle gets exactly one
-command, and it is one of that plan, or the tick's own new one:
-
-- the tick of grid time k commands it (u(k|k)) when its answer is ready while grid time k
-  is still under way; its plan then becomes the plan in force;
-- a grid time that comes while the loop still works on an older tick has no tick of its
-  own (the loop skips it, as ever). A watchdog thread (:meth:`Daemon._watchdog`), which
-  wakes at every grid time, then sends the plan in force's input for it:
-  ``plan[k - k_pub]``, counted as ``plan_steps``;
-- a tick whose answer comes after its grid time is over (a late result) neither sends nor
-  publishes it: the grid time under way already has, or now gets, its input from the plan
-  in force, and that plan stays in force, so what the vehicle flies is still what the
-  neighbours hold. The controller is rolled back to before the tick
-  (:meth:`AgentController.restore`, its last command set to the one flown), counted as
-  ``late_results``. (Publishing the late plan made it the plan in force although the
-  vehicle had flown the old plan's input over its first interval: the neighbours then
-  drew their planes against a trajectory up to 2 v T off the vehicle's, and an
-  overloaded 30-daemon fleet came to 0.10 m.)
-- past the plan's end (more grid times without a tick than the plan has steps) its last
-  input is held only if it is at rest (|u| <= :data:`REST_M_S` per axis: plans end at rest
-  in the default formulation); otherwise the vehicle brakes to zero (``plan_brakes``),
-  which the neighbours do not expect, and the log says so.
 
 Counted besides: ``starved_grid_times``, grid times that passed with no command at all
 (the watchdog itself got the CPU too late), and the plan steps' lateness after their grid
 time (``plan_step_lag_ms``): the watchdog needs the GIL, which a tick computing in Python
 hands over only every ``sys.getswitchinterval()`` (5 ms). (Lowering that interval to T / 50
 made it worse in the overloaded fleet of tests/test_overload.py: the daemons' ticks took
-twice as long, their neighbours went stale five times as often.)
+twice as long, their neighbours went stale five times as often.) A command sent late
+leaves the previous one in force that much longer: the vehicle is then off its published
+plan by the lateness times the change of input, which no software on a starved host can
+prevent.
 
-A lock (``_cmd_lock``) serialises every command to the driver (velocity, hold, land) and
-the bookkeeping of which grid time was last commanded, so the watchdog and the loop never
-both command one grid time, and a stale answer never overwrites a newer grid time's plan
-input. Holding, landing, a withheld state (the plan is then not published, so the older
-one stays in force) and the shutdown are respected: hold and land clear the plan in
-force, after which the watchdog sends nothing. The drivers' command methods take their
+A lock (``_cmd_lock``) serialises every command to the driver (velocity, hold, land), the
+bookkeeping of which grid time was last commanded and which tick was last published, so
+the watchdog and the loop never both command one grid time nor both publish one tick.
+Holding, landing, a withheld state (the plan made is then neither flown nor published; the
+neighbours age the last one) and the shutdown are respected: hold and land clear the plan
+in force, after which the watchdog sends nothing. The drivers' command methods take their
 own locks (drivers/base.py); the watchdog never reads the state.
-
-Between a tick's start and its command the vehicle flies the previous command, as it
-always has; a tick that overruns its own grid time therefore flies the previous tick's
-u(k-1|k-1) one period longer than the plan says (the plan's next input differs from it
-by one step of the plan), and the plan from the next grid time on.
 """
 
 from __future__ import annotations
@@ -82,8 +83,9 @@ import numpy as np
 from agentd import wire
 from agentd.bus import FleetBus, Heard
 from agentd.controllers import build_controllers
-from agentd.control.mpc import AgentController, uncontrolled_result
-from agentd.control.types import ControlResult, NeighborInfo
+from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
+from agentd.control.prediction import hold_plan, rollout_plan
+from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
 from agentd.machine_settings import MachineConfig
 from agentd.signals import StopSignals
 from agentd.policies import aged_m_per_tick, judge_neighbour
@@ -135,7 +137,10 @@ class TickStats:
     ahead_uses: int = 0  #: neighbour uses whose every state was of this tick or later (a clock ahead)
     plan_steps: int = 0  #: grid times without a tick of their own, flown on the published plan's input
     plan_brakes: int = 0  #: plan steps past the plan's end whose last input was not at rest: braked to zero
-    late_results: int = 0  #: ticks whose answer came after their grid time: not sent (published only)
+    late_results: int = 0  #: ticks whose answer came after their grid time: neither flown nor published
+    unknown_ticks: int = 0  #: ticks that kept the plan in force: a neighbour's plan in force was not known, and it was in the way
+    kept_published: int = 0  #: grid times without a plan of their own whose plan in force was published as kept
+    waits: int = 0  #: ticks that waited for a neighbour's data of the tick before (daemon.neighbor_wait)
     #: grid times that passed with no command at all while a plan was in force, and no tick of
     #: their own either (the watchdog itself woke too late): the vehicle flew the command
     #: before them that much longer. (A late tick's own grid time also has no command: it is
@@ -163,6 +168,9 @@ class TickStats:
             "plan_steps": self.plan_steps,
             "plan_brakes": self.plan_brakes,
             "late_results": self.late_results,
+            "unknown_ticks": self.unknown_ticks,
+            "waits": self.waits,
+            "kept_published": self.kept_published,
             "starved_grid_times": self.starved_grid_times,
             "plan_step_lag_ms": ms(self.percentiles(self.step_lag_s)),
             "tick_lag_ms": ms(self.percentiles(self.lag_s)),
@@ -197,7 +205,8 @@ class Daemon:
         self.mode = "flying" if cfg.daemon.start == "now" else "idle"
         self.start_tick: int | None = None
         self.stats = TickStats()
-        self._seq = {"state": 0, "plan": 0, "status": 0, "config": 0}
+        # the loop and the watchdog (a kept plan) both publish: next() of a count is atomic
+        self._seq = {k: itertools.count() for k in ("state", "plan", "status", "config")}
         self._next_status_s = 0.0
         self._next_config_s = 0.0
         self._last_miss_log_s = -1e9
@@ -206,15 +215,22 @@ class Daemon:
         self._driver_ok = True
         self._ahead_warned: set[str] = set()
         self._aged_m_per_tick = aged_m_per_tick(m.mpc.controller)
+        c = m.mpc.controller
+        # two agents each moving at most _aged_m_per_tick per axis per tick meet within the
+        # horizon only from closer than this (on the larger horizontal axis)
+        av = m.mpc.avoidance
+        self._reach_m = av.D * (1.0 + 2.0 * TUBE_MAX_FRACTION_OF_D) + 2.0 * av.buffer_m + 2.0 * c.Hp * self._aged_m_per_tick
+        self._last_unknown_log_s = -1e9
         self._published_stamp_s = -math.inf  # measurement time of the newest state published
         self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
         # The commands to the driver, from the loop and the plan watchdog (module docstring):
         # one at a time, and one per grid time. The lock guards the fields below and the stats' plan counters.
         self._cmd_lock = threading.RLock()
         self._busy_tick: int | None = None  # the grid tick the loop works on (None between ticks)
-        self._ran: set[int] = set()  # grid ticks whose tick started since the last command (for starved_grid_times)
         self._commanded_tick: int | None = None  # the newest grid tick a velocity command was sent for
-        self._in_force: tuple[int, np.ndarray] | None = None  # (k_pub, plan (L, 3) m/s) the vehicle flies; None: hold/land/idle
+        # (k_pub, plan (L, 3) m/s, its start (3,) m) the vehicle flies from grid time k_pub on; None: hold/land/idle
+        self._in_force: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._pub_stamp: int | None = None  # the newest tick whose state and plan were published (made or kept)
         self._last_sent_u: np.ndarray | None = None  # the last velocity command sent by a tick or the watchdog (m/s)
         self._ran_out_of: int | None = None  # k_pub of the plan whose end was met last
         self._last_step_log_s = -1e9
@@ -264,11 +280,13 @@ class Daemon:
             t0 = self.clock()
             tick = int(round((grid - self.offset_s) / self.T))
             with self._cmd_lock:
+                # this grid time's command: the plan in force's input for it (the plan the
+                # last tick made for it, when that tick was on time)
+                self._fly_plan_locked(tick)
                 self._busy_tick = tick
-                self._ran.add(tick)
             self.stats.lag_s.append(t0 - grid)
             try:
-                self._tick(tick, t0)
+                self._tick(tick + 1, t0, grid + self.T)
             except Exception:  # a bug in one tick must not take the vehicle down with it
                 log.exception("tick %d failed; holding", tick)
                 self._safe_hold()
@@ -305,27 +323,43 @@ class Daemon:
         return int(math.floor((t_s - self.offset_s) / self.T + _GRID_EPS))
 
     def _watchdog(self, stop: threading.Event, done: threading.Event) -> None:
-        """Thread: wake at every grid time; if the loop still works on an older tick, fly
-        the plan in force's input for this one (:meth:`on_grid`). Never reads the driver's
-        state, never publishes."""
+        """Thread: wake at every tick's publication deadline (``daemon.publish_lead`` T
+        before its grid time), to publish the plan in force as kept if no plan was made for
+        it (:meth:`on_deadline`), and at every grid time, to fly the plan in force's input if
+        the loop still works on an older tick (:meth:`on_grid`). Never reads the driver's state."""
+        lead = self.cfg.daemon.publish_lead * self.T
         while not (stop.is_set() or done.is_set()):
-            g = grid_after(self.clock(), self.T, self.offset_s)
+            g = grid_after(self.clock() + lead, self.T, self.offset_s)  # the next grid time whose deadline is ahead
             k = int(round((g - self.offset_s) / self.T))
-            for _ in range(1000):  # an Event's wait can return a hair before the grid time on this clock
-                dt = g - self.clock()
-                if dt <= 0:
-                    break
-                if done.wait(dt):
+            for at, act, what in ((g - lead, self.on_deadline, "kept plan"), (g, self.on_grid, "plan step")):
+                for _ in range(1000):  # an Event's wait can return a hair before the time on this clock
+                    dt = at - self.clock()
+                    if dt <= 0:
+                        break
+                    if done.wait(dt):
+                        return
+                if stop.is_set():
                     return
-            if stop.is_set():
-                return
-            try:
-                self.on_grid(k)
-            except Exception as e:  # a driver error: say so (at most every 5 s), keep watching
-                now = self.clock()
-                if now - self._last_watch_error_s > _MISS_LOG_EVERY_S:
-                    self._last_watch_error_s = now
-                    log.error("plan step for tick %d not sent: %s: %s", k, type(e).__name__, e)
+                try:
+                    act(k)
+                except Exception as e:  # a driver error: say so (at most every 5 s), keep watching
+                    now = self.clock()
+                    if now - self._last_watch_error_s > _MISS_LOG_EVERY_S:
+                        self._last_watch_error_s = now
+                        log.error("%s for tick %d not sent: %s: %s", what, k, type(e).__name__, e)
+
+    def on_deadline(self, k: int) -> bool:
+        """What the watchdog does at tick ``k``'s publication deadline: if no plan was made
+        for grid time ``k`` in time, publish the plan in force as the plan of tick ``k``
+        (kept), so that the neighbours hear by grid time ``k`` what this vehicle flies from
+        then on; a plan for ``k`` that comes later is then late. True if published."""
+        with self._cmd_lock:
+            f = self._in_force
+            if f is None or f[0] >= k or (self._pub_stamp is not None and self._pub_stamp >= k):
+                return False
+            if self.mode != "flying" or self._withheld:
+                return False
+            return self._publish_kept(k, k - f[0])
 
     def on_grid(self, k: int) -> bool:
         """What the watchdog does at grid time ``k``: if the loop is busy with an older tick,
@@ -337,43 +371,37 @@ class Daemon:
                 return False
             return self._fly_plan_locked(max(k, self._grid_index(self.clock())))
 
-    def _command_tick(self, tick: int, u: np.ndarray, plan: np.ndarray, published: bool) -> bool:
-        """The tick's command ``u`` for grid time ``tick``, sent only while that grid time is
-        still under way and nothing newer was commanded; otherwise the grid time under way
-        gets the input of the plan in force until now (the late answer is not flown).
-        ``plan``, about to be published (``published``), is then the plan in force.
-        True if ``u`` was sent."""
+    def _command_tick(self, stamp: int, plan: np.ndarray, start_m: np.ndarray) -> bool:
+        """Put the tick's ``plan`` (its inputs from grid time ``stamp`` on, flown from
+        ``start_m``) in force, if grid time ``stamp`` has not begun and nothing newer is in
+        force or was commanded: it is then flown from that grid time on. Otherwise the
+        answer is late: not flown, and the caller does not publish it. True if in force."""
         with self._cmd_lock:
             now_k = self._grid_index(self.clock())
-            sent = False
-            if now_k <= tick and (self._commanded_tick is None or self._commanded_tick < tick):
-                self.driver.send_velocity(u)
-                self._last_sent_u = np.array(u, dtype=float)
-                self._count_starved(tick)
-                self._commanded_tick = tick
-                sent = True
-            else:
-                self.stats.late_results += 1
-                self._fly_plan_locked(now_k)
-            if published and sent:
-                self._in_force = (tick, np.array(plan, dtype=float))
-            return sent
+            if (now_k < stamp and (self._commanded_tick is None or self._commanded_tick < stamp)
+                    and (self._pub_stamp is None or self._pub_stamp < stamp)):  # not kept already
+                self._in_force = (stamp, np.array(plan, dtype=float), np.array(start_m, dtype=float))
+                return True
+            self.stats.late_results += 1
+            self._fly_plan_locked(now_k)
+            return False
 
     def _count_starved(self, k: int) -> None:
         """Grid times between the last one commanded and ``k`` that got no command although a
         plan was in force (caller holds ``_cmd_lock``)."""
         c = self._commanded_tick
         if self._in_force is not None and c is not None and k - c > 1:
-            self.stats.starved_grid_times += k - c - 1 - sum(1 for g in self._ran if c < g < k)
-        self._ran = {g for g in self._ran if g > k}
+            self.stats.starved_grid_times += k - c - 1
 
     def _fly_plan_locked(self, k: int) -> bool:
         """Command grid time ``k`` from the plan in force, unless it (or a later one) was
         commanded or no plan is in force; the caller holds ``_cmd_lock``. True if sent."""
         if self._in_force is None or (self._commanded_tick is not None and self._commanded_tick >= k):
             return False
-        k_pub, plan = self._in_force
-        i = max(0, k - k_pub)
+        k_pub, plan, _start = self._in_force
+        i = k - k_pub
+        if i < 0:  # a plan for a later grid time: nothing for this one (cannot happen: it is made during k)
+            return False
         braked = False
         if i < len(plan):
             u = plan[i]
@@ -399,8 +427,12 @@ class Daemon:
         now = self.clock()
         self._count_starved(k)
         self._commanded_tick = k
+        if i == 0:  # the plan made for this grid time: its own command
+            return True
         self.stats.plan_steps += 1
         self.stats.plan_brakes += braked
+        if self.mode == "flying" and not self._withheld and (self._pub_stamp is None or self._pub_stamp < k):
+            self._publish_kept(k, i)
         self.stats.step_lag_s.append(now - (k * self.T + self.offset_s))
         if now - self._last_step_log_s > _MISS_LOG_EVERY_S:
             self._last_step_log_s = now
@@ -410,14 +442,23 @@ class Daemon:
         return True
 
     # ----------------------------------------------------------------- one tick
-    def _tick(self, tick: int, t0: float) -> None:
+    def _tick(self, tick: int, t0: float, deadline_s: float) -> None:
+        """The plan for grid time ``tick`` (the next one), made during the grid time before
+        it, which began at most a moment ago at ``t0``; it must be in force by
+        ``deadline_s``, the grid time of ``tick``."""
         vs = self.driver.state()
         for cmd in self.bus.take_commands():
             self._command(cmd, tick)
         self._check_driver(vs)
         fresh = self._fresh(vs)  # published this tick? (else the plan published last stays in force)
-        snap = self.bus.snapshot()
-        now = self.clock()
+        # where the plan starts: the vehicle one period on, flying the command just sent
+        start_m, start_v = vs.position_m, vs.velocity_m_s
+        with self._cmd_lock:
+            flying_plan = self._in_force is not None and self._last_sent_u is not None
+            u_now = self._last_sent_u
+        if self.controller is not None and flying_plan:
+            start_m, v1 = self.controller.advance(tick - 1, vs.position_m, vs.velocity_m_s, u_now)
+            start_v = u_now if v1 is None else v1
 
         holding: list[str] = []
         result: ControlResult | None = None
@@ -427,35 +468,85 @@ class Daemon:
         elif self.mode == "flying" and not self._driver_ok:
             mode = "hold"  # the unhealthy policy was applied when it happened
         elif self.mode == "flying":
+            snap = self.bus.snapshot()
+            missing = self._missing(tick, start_m, snap)
+            if missing:  # wait (bounded) for the data of the tick before from the neighbours in reach
+                self.stats.waits += 1
+                until = deadline_s - (1.0 - self.cfg.daemon.neighbor_wait) * self.T
+                self.bus.wait_for(missing, tick - 1, until)
+                snap = self.bus.snapshot()
+            now = self.clock()
             nbrs = self._neighbors(tick, now, snap, holding)
+            c = self.mission.mpc.controller
             if self.mode != "flying":  # a neighbour policy landed us
                 mode = self.mode
             elif holding:
-                c = self.mission.mpc.controller  # brake where we are, stay under our control; publish a plan at rest
-                if not self._command_tick(tick, np.zeros(3), np.zeros((c.Hu, 3)), fresh):
+                # brake where we are, stay under our control; publish a plan at rest
+                if not self._command_tick(tick, np.zeros((c.Hu, 3)), start_m):
                     fresh = False  # late: the plan in force flies on, so nothing is published
                 self.controller.reset()  # its fallback must not fly on a plan older than the one at rest just published
                 mode = "hold"
+                result = uncontrolled_result(start_m, c.Hu, c.Hp)
             else:
                 if self.start_tick is None:
                     self.start_tick = tick
                 cp = self.controller.checkpoint()
-                result = self.controller.step(max(tick - self.start_tick, 0), vs.position_m, nbrs, vs.velocity_m_s)
-                if not self._command_tick(tick, result.command_m_s, result.plan_u_m_s, fresh):
+                result = self.controller.step(max(tick - self.start_tick, 0), start_m, nbrs, start_v)
+                if not fresh:
+                    # withheld: nobody would know this plan, so it is not flown either; the
+                    # plan in force flies on (the neighbours age its last publication)
+                    self.controller.restore(cp, self._last_sent_u)
+                elif not self._command_tick(tick, result.plan_u_m_s, start_m):
                     # late: neither flown nor published (what the vehicle flies is the plan in
                     # force, which the neighbours hold); the controller forgets the tick
                     self.controller.restore(cp, self._last_sent_u)
                     fresh = False
-                elif not fresh:  # withheld: nobody knows this plan, so no fallback may fly on it
-                    self.controller.reset()
                 self.stats.solve_s.append(result.tick_time_s)
+                if result.status is SolveStatus.KEPT:  # a neighbour's plan in force unknown: the plan in force flies on
+                    self.stats.unknown_ticks += 1
+                    now = self.clock()
+                    if now - self._last_unknown_log_s > _MISS_LOG_EVERY_S:
+                        self._last_unknown_log_s = now
+                        log.warning("tick %d: %s; %d such ticks so far (waited up to %.0f ms for the data of tick %d)",
+                                    tick, result.solver_status, self.stats.unknown_ticks,
+                                    self.cfg.daemon.neighbor_wait * self.T * 1e3, tick - 1)
                 if result.fallback:
                     self.stats.fallbacks += 1
                     mode = "fallback"
                 if result.slack_active:
                     self.stats.slack_ticks += 1
         self._note_reasons(holding)
-        self._publish(tick, vs, mode, result, fresh)
+        self._publish(tick, vs, start_m, start_v, mode, result, fresh)
+
+    def _missing(self, tick: int, start_m: np.ndarray, snap: dict[str, Heard]) -> list[str]:
+        """The neighbours whose plan in force at grid time ``tick`` - 1 this daemon does not
+        know (no state and plan of that tick yet), and which could come within D of this
+        agent within the horizon (docs/safety.md, "Ticks that miss their deadline"). Lost
+        and stale neighbours are the policies' (``lost_policy``, ``stale_policy``)."""
+        if not self.distributed:
+            return []
+        d = self.cfg.daemon
+        out = []
+        for pid in self.peers:
+            h = snap[pid]
+            if h.lost_at_s is not None:
+                continue
+            st, plan = h.pair(tick)
+            if st is None:
+                continue
+            age = tick - st.tick
+            if age > d.stale_limit_ticks or (age == 1 and plan is not None):
+                continue
+            if not st.controlled:  # an anchor never moves: where it is, is its plan
+                continue
+            # where the neighbour can be, from its last known plan rolled on to now, against
+            # where this agent can be: each at most mpt (m per tick, per axis) per tick
+            # from there, the neighbour also up to 2 mpt per tick of age since its last plan
+            where = st.position_m if plan is None else rollout_plan(st.position_m, plan.plan_u_m_s, self.T, age, 1)[0]
+            gap = float(np.abs(np.asarray(where[:2]) - start_m[:2]).max())
+            if gap <= self._reach_m + 2.0 * (age - 1) * self._aged_m_per_tick:
+                out.append(pid)
+        return out
 
     def _neighbors(self, tick: int, now: float, snap: dict[str, Heard], holding: list[str]) -> list[NeighborInfo]:
         d = self.cfg.daemon
@@ -484,6 +575,9 @@ class Daemon:
                 continue
             if v.use_plan:
                 self.stats.age_s.append(now - st.stamp_s)
+            # its plan in force at the tick before is known when its message of that tick came
+            # (a daemon publishes every tick: a plan made, or the plan in force kept)
+            known = not (self.distributed and v.use_plan and st.controlled) or (age <= 1 and plan is not None)
             out.append(
                 NeighborInfo(
                     id=pid,
@@ -493,6 +587,7 @@ class Daemon:
                     age_ticks=age,
                     consensus=pid in self.listens,
                     clearance_m=v.clearance_m,
+                    known=known,
                 )
             )
         return out
@@ -573,9 +668,7 @@ class Daemon:
 
     # ----------------------------------------------------------------- publishing
     def _next_seq(self, kind: str) -> int:
-        s = self._seq[kind]
-        self._seq[kind] = s + 1
-        return s
+        return next(self._seq[kind])
 
     def _fresh(self, vs: VehicleState) -> bool:
         """Is the vehicle's measurement fit to be published as this tick's state?
@@ -599,31 +692,66 @@ class Daemon:
                             "the neighbours age the last ones", age_s, vs.detail or "no new measurement")
         return fresh
 
-    def _publish(self, tick: int, vs: VehicleState, mode: str, result: ControlResult | None, fresh: bool) -> None:
+    def _publish(self, tick: int, vs: VehicleState, start_m: np.ndarray, start_v: np.ndarray, mode: str,
+                 result: ControlResult | None, fresh: bool) -> None:
         now = self.clock()
         if fresh:
             if result is None:
                 c = self.mission.mpc.controller
-                result = uncontrolled_result(vs.position_m, c.Hu, c.Hp)
+                result = uncontrolled_result(start_m, c.Hu, c.Hp)
             self._published_stamp_s = max(self._published_stamp_s, vs.stamp_s)
-            self._publish_state(tick, vs, mode, result, now)
+            self._publish_state(tick, start_m, start_v, mode, result.plan_u_m_s, result.predicted_m, result.status.value,
+                                max(0.0, result.solve_time_s), max(0, int(result.iterations)), now)
         self._publish_periodic(now, mode)
 
-    def _publish_state(self, tick: int, vs: VehicleState, mode: str, result: ControlResult, now: float) -> None:
+    def _publish_state(self, tick: int, position_m, velocity_m_s, mode: str, plan_u, predicted, status: str,
+                       solve_time_s: float, iterations: int, now: float) -> bool:
+        """The state (the plan's start) and the plan of ``tick``; False if that tick was
+        published already (kept, by the watchdog): one publication per tick."""
+        with self._cmd_lock:
+            if self._pub_stamp is not None and self._pub_stamp >= tick:
+                return False
+            self._pub_stamp = tick
         self.bus.publish(
             wire.StateMsg(
                 sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
-                position_m=vs.position_m, velocity_m_s=vs.velocity_m_s, offset_m=self.offset_m,
+                position_m=position_m, velocity_m_s=velocity_m_s, offset_m=self.offset_m,
                 mode=mode, controlled=self.controller is not None,
             )
         )
         self.bus.publish(
             wire.PlanMsg(
                 sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
-                plan_u_m_s=result.plan_u_m_s, predicted_m=result.predicted_m, status=result.status.value,
-                solve_time_s=max(0.0, result.solve_time_s), iterations=max(0, int(result.iterations)),
+                plan_u_m_s=plan_u, predicted_m=predicted, status=status,
+                solve_time_s=solve_time_s, iterations=iterations,
             )
         )
+        return True
+
+    def _publish_kept(self, k: int, i: int) -> bool:
+        """Grid time ``k`` flies step ``i`` > 0 of the plan in force, and no tick made a plan
+        for it: publish that plan as the plan of tick ``k`` (status "kept"), its inputs from
+        k on and its start where it puts the vehicle at k. The neighbours' next plans are
+        then drawn from what this vehicle flies (docs/safety.md, "Ticks that miss their
+        deadline"). The caller holds ``_cmd_lock``."""
+        k_pub, plan, start = self._in_force
+        c = self.mission.mpc.controller
+        n = i + max(len(plan), c.Hp)
+        if float(np.abs(plan[-1]).max()) <= REST_M_S:
+            steps = hold_plan(plan, n, 0)  # inputs from k_pub on, the last one (at rest) held
+        else:  # as the plan steps fly it: past its end a last input not at rest is braked to zero
+            steps = np.concatenate([plan, np.zeros((max(0, n - len(plan)), 3))])[:n]
+        pos = start + self.T * steps[:i].sum(axis=0)
+        rest = steps[i:]
+        predicted = pos[None, :] + self.T * np.cumsum(rest[: c.Hp], axis=0)
+        try:
+            if self._publish_state(k, pos, steps[i - 1], "flying", rest[: len(plan)], predicted, "kept", 0.0, 0,
+                                   self.clock()):
+                self.stats.kept_published += 1
+                return True
+        except Exception:
+            log.exception("kept plan of tick %d not published", k)
+        return False
 
     def _publish_periodic(self, now: float, mode: str) -> None:
         if now >= self._next_status_s:

@@ -673,7 +673,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             "cpu_s": p.cpu_s,
             "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
             **({k: st[k] for k in ("ticks", "deadline_misses", "plan_steps", "plan_brakes", "late_results",
-                                   "starved_grid_times", "fallbacks",
+                                   "unknown_ticks", "waits", "kept_published", "starved_grid_times", "fallbacks",
                                    "tick_lag_ms", "tick_work_ms", "plan_step_lag_ms", "state_age_ms", "drops") if k in st} if st else {}),
         }
         if p.returncode not in (0, None) and status == EXIT_OK:
@@ -863,6 +863,8 @@ def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:
         "plan_steps": sum(a.get("plan_steps", 0) for a in per_agent.values()),
         "plan_brakes": sum(a.get("plan_brakes", 0) for a in per_agent.values()),
         "late_results": sum(a.get("late_results", 0) for a in per_agent.values()),
+        # ticks that made no plan: a neighbour in reach had not published the tick before in time
+        "unknown_ticks": sum(a.get("unknown_ticks", 0) for a in per_agent.values()),
         "starved_grid_times": sum(a.get("starved_grid_times", 0) for a in per_agent.values()),
         "plan_step_lag_max_ms_worst": max(vals("plan_step_lag_ms", "max"), default=None),
         "fallbacks": sum(a.get("fallbacks", 0) for a in per_agent.values()),

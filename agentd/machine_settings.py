@@ -358,6 +358,8 @@ class DaemonSettings:
     status_period_s: float = 1.0  #: period of the status message (s)
     tick_offset_s: float = 0.0  #: phase of this daemon's ticks within the period (s, 0 <= offset < T)
     solve_budget: float = 0.5  #: fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit
+    publish_lead: float = 0.25  #: fraction of T before its grid time by which a tick's plan must be published; past it the plan in force is published, kept
+    neighbor_wait: float = 0.25  #: fraction of T after its start a tick may wait for a neighbour's data of the tick before
     same_tick: bool = False  #: also use a neighbour's message of the current tick (fresher, but its age then varies)
     state_max_age_s: float = 0.1  #: a vehicle measurement older than this (s) that is not newer than the last one published is not published again: the neighbours age it instead
 
@@ -374,6 +376,11 @@ class DaemonSettings:
         _finite("daemon.tick_offset_s", self.tick_offset_s, 0.0)
         _finite("daemon.solve_budget", self.solve_budget, 0.0)
         _finite("daemon.state_max_age_s", self.state_max_age_s, 0.0)
+        _finite("daemon.neighbor_wait", self.neighbor_wait, 0.0)
+        _finite("daemon.publish_lead", self.publish_lead, 0.0)
+        if self.neighbor_wait + self.publish_lead >= 1.0:
+            raise InvalidSettings("daemon.neighbor_wait", f"plus daemon.publish_lead must be below 1 (fractions of T, "
+                                  f"what is left is the tick's time to plan); got {self.neighbor_wait!r} + {self.publish_lead!r}")
         if not isinstance(self.same_tick, bool):
             raise InvalidSettings("daemon.same_tick", f"must be true or false; got {self.same_tick!r}")
         if self.solve_budget > 1.0:

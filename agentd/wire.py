@@ -78,6 +78,8 @@ _MAX_INT = 2**63 - 1
 
 MODES = ("idle", "flying", "hold", "land", "fallback")
 COMMANDS = ("start", "hold", "land", "formation")
+#: a plan's status: the controller's ("kept": no plan made for that grid time, the plan in
+#: force flies on, its inputs from that tick on; agentd/daemon.py)
 PLAN_STATUSES = tuple(s.value for s in SolveStatus)
 
 #: Every ``WireError.reason`` decode can produce.

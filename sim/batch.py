@@ -241,6 +241,9 @@ def run_trial(
                             age_ticks=age,
                             consensus=j in listens[i],
                             clearance_m=v.clearance_m,
+                            # as the daemon: a plan in force not heard of (a message lost or
+                            # late) is kept clear of whatever it can be (docs/safety.md)
+                            known=not (distributed and v.use_plan) or age <= 1,
                         )
                     )
                 if hold:

@@ -259,7 +259,10 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     assert (19 + stats.skipped_ticks) * T <= elapsed <= (22 + stats.skipped_ticks) * T + 2 * host.max_s, (elapsed, host)
     # a late tick (its answer after its grid time) is neither flown nor published
     assert stats.late_results >= stalled.sum()
-    assert bus.published["state"] == bus.published["plan"] == 20 - stats.late_results and bus.published["config"] == 1
+    # ... and a grid time with no plan of its own publishes the plan in force, kept
+    assert stats.kept_published > 0
+    assert bus.published["state"] == bus.published["plan"] == 20 - stats.late_results + stats.kept_published
+    assert bus.published["config"] == 1
 
 
 # --------------------------------------------------------------------------- bad input at the command line

@@ -57,16 +57,21 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
     mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
     T, Hu = mission.mpc.controller.T, mission.mpc.controller.Hu
     k = 40_000  # a grid tick; its grid time k T is 2000 s on the settable clock
-    clk = Clock(k * T + 0.001)
+    clk = Clock((k - 1) * T + 0.001)
     cfg, z = _config(mission)
     driver = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.0), mission.agents[0].start_m, clock=clk)
     session = open_session(z)
     caplog.set_level(logging.WARNING, logger="agentd.daemon")
+    heard: dict[str, list] = {"state": [], "plan": []}
+    subs = [session.declare_subscriber(key(mission.fleet, "a1"),
+                                       lambda s, kind=kind: heard[kind].append(wire.decode(s.payload.to_bytes(), kind, "a1")))
+            for kind, key in (("state", wire.state_key), ("plan", wire.plan_key))]
     try:
         with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
             driver.start()
             d = Daemon(cfg, driver, bus, clock=clk)
-            at = driver.state().position_m.copy()
+            start = driver.state().position_m.copy()
+            at = start.copy()
 
             def flies(u, dt_s: float) -> None:
                 """The plant moves on ``u`` for the next ``dt_s`` (the real driver integrates it)."""
@@ -81,36 +86,55 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
                 clk.t = t_s
                 at = driver.state().position_m.copy()
 
+            def loop_top(g: int) -> bool:  # what the loop does first at grid time g
+                with d._cmd_lock:
+                    return d._fly_plan_locked(g)
+
+            def kept_of(tick: int):
+                deadline = time.monotonic() + 2.0
+                while time.monotonic() < deadline:
+                    got = [m for m in heard["plan"] if m.tick == tick]
+                    st = [m for m in heard["state"] if m.tick == tick]
+                    if got and st:
+                        return st[-1], got[-1]
+                    time.sleep(0.01)
+                raise AssertionError(f"nothing published for tick {tick}: {[m.tick for m in heard['plan']]}")
+
             plan = np.zeros((Hu, 3))
             plan[:, 0] = 0.1 * np.arange(1, Hu + 1)
             plan[-1] = [0.0, 0.3, 0.0]  # ends moving: not at rest
-            # tick k commands its own grid time, and its plan is the plan in force
-            d._busy_tick = k
-            assert d._command_tick(k, plan[0], plan, published=True)
+            # the tick made during grid time k - 1 puts its plan in force for grid time k; nothing is sent yet
+            d._busy_tick = k - 1
+            assert d._command_tick(k, plan, start)
+            assert not driver.state().velocity_m_s.any()
+            # grid time k: the loop sends the plan's own first input, no plan step
+            goto(k * T)
+            d._busy_tick = None
+            assert loop_top(k) and d.stats.plan_steps == 0
+            d._busy_tick = k  # the loop now makes the plan for k + 1
             flies(plan[0], 0.02)
-            # grid time k+1 comes while the loop is still on tick k: the watchdog flies plan[1], once
+            # grid time k+1 comes while the loop is still on it: the watchdog flies plan[1], once,
+            # and publishes the plan in force as the plan of tick k+1 (kept)
             goto((k + 1) * T)
             assert d.on_grid(k + 1) and d.stats.plan_steps == 1
             assert not d.on_grid(k + 1)  # one command per grid time
+            st, pl = kept_of(k + 1)
+            assert pl.status == "kept" and np.allclose(pl.plan_u_m_s[0], plan[1]) and len(pl.plan_u_m_s) == Hu
+            assert np.allclose(st.position_m, start + T * plan[0])  # where the plan puts the vehicle at k+1
+            assert d.stats.kept_published == 1
             flies(plan[1], 0.03)
-            # tick k+2 runs, and its answer comes after its grid time: neither flown nor in force
-            # (the vehicle flew the plan of tick k over that grid time; the neighbours hold that plan)
-            goto((k + 2) * T + 0.001)
-            d._busy_tick = k + 2
-            goto((k + 3) * T)
-            assert d.on_grid(k + 3)
-            flies(plan[3], 0.001)  # step 3 of the plan of tick k
-            late = np.zeros((Hu, 3))
-            late[:, 1] = -0.2
-            assert not d._command_tick(k + 2, late[0], late, published=True)
-            assert d.stats.late_results == 1 and d.stats.plan_steps == 2
-            flies(plan[3], 0.04)  # the late answer did not replace the grid time's plan input
-            goto((k + 4) * T)
-            assert d.on_grid(k + 4)
-            flies(plan[4], 0.01)  # still the plan of tick k: the late one never came into force
-            # the loop idle (between ticks): the tick of the grid time commands it, not the watchdog
+            # the answer for k+1 comes after its grid time: neither flown nor in force, nor published
+            assert not d._command_tick(k + 1, -plan, start)
+            assert d.stats.late_results == 1 and d.stats.plan_steps == 1
+            flies(plan[1], 0.02)  # the late answer did not replace the grid time's plan input
+            # the loop, late, starts at grid time k+2: step 2 of the plan of tick k, kept again
+            goto((k + 2) * T)
+            assert loop_top(k + 2)
+            flies(plan[2], 0.01)
+            assert kept_of(k + 2)[1].status == "kept" and d.stats.kept_published == 2
+            # the loop idle (between ticks): the watchdog leaves the grid time to the loop
             d._busy_tick = None
-            assert not d.on_grid(k + 5)
+            assert not d.on_grid(k + 3)
             # past the end of a plan that ends moving: brake to zero, and say so once
             d._busy_tick = k + 2
             goto((k + Hu) * T)
@@ -122,27 +146,28 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
             # past the end of a plan that ends at rest: its last input is held, no brake counted
             rest = plan.copy()
             rest[-1] = [REST_M_S / 2, 0.0, 0.0]
-            goto((k + 20) * T + 0.001)
-            d._busy_tick = k + 20
-            assert d._command_tick(k + 20, rest[0], rest, published=True)
+            goto((k + 19) * T + 0.001)
+            assert d._command_tick(k + 20, rest, start)
             goto((k + 20 + Hu + 3) * T)
             assert d.on_grid(k + 20 + Hu + 3)
             flies(rest[-1], 0.01)
-            assert d.stats.plan_brakes == 1 and d.stats.plan_steps == 5
-            # a withheld state publishes no plan: the one published before stays in force
-            goto((k + 40) * T + 0.001)
-            d._busy_tick = k + 40
-            assert d._command_tick(k + 40, plan[0], plan, published=False)
+            assert d.stats.plan_brakes == 1 and d.stats.plan_steps == 4
+            # a withheld state publishes nothing, not even the plan kept
+            d._withheld = True
+            n_kept = d.stats.kept_published
             goto((k + 41) * T)
             assert d.on_grid(k + 41)
-            flies(rest[-1], 0.01)  # step 21 of the plan of tick k+20: past its end, at rest
+            assert d.stats.kept_published == n_kept
+            flies(rest[-1], 0.01)
             # hold (and land) clear the plan in force: nothing is flown over them
             d._safe_hold()
             goto((k + 42) * T)
             assert not d.on_grid(k + 42)
-            assert d.summary()["plan_steps"] == 6 and d.summary()["plan_brakes"] == 1
+            assert d.summary()["plan_steps"] == 5 and d.summary()["plan_brakes"] == 1
             driver.close()
     finally:
+        for sub in subs:
+            sub.undeclare()
         session.close()
 
 
@@ -203,17 +228,21 @@ def test_overrunning_ticks_fly_the_published_plan_one_command_per_grid_time():
     grid = [int(np.floor(t / T + 1e-4)) for t, _ in driver.sent]
     assert all(b > a for a, b in zip(grid, grid[1:])), grid
     assert len(driver.sent) == stats.ticks - stats.late_results + stats.plan_steps
-    # each plan step is the input, for its grid time, of a plan this agent published
+    # every grid time commanded is published once: the plan made for it, or the plan in force kept
     by_tick = {p.tick: np.asarray(p.plan_u_m_s) for p in plans}
-    assert len(by_tick) == stats.ticks - stats.late_results  # a late answer is not published either
-    own = set()  # the grid times the ticks commanded themselves: the first command of a tick's grid time
+    made = {p.tick for p in plans if p.status != "kept"}
+    assert len(plans) == len(by_tick)  # one publication per tick
+    assert len(made) == stats.ticks - stats.late_results  # a late answer is neither flown nor published
+    assert len(by_tick) - len(made) == stats.kept_published == stats.plan_steps
+    # each command is the first input of the plan published for its grid time (made or kept):
+    # what the vehicle flies is what the neighbours hold
     for (_t, u), g in zip(driver.sent, grid):
-        if g in by_tick and np.allclose(u, by_tick[g][0]):
-            own.add(g)
-            continue
-        known = [P[min(g - kp, len(P) - 1)] for kp, P in by_tick.items() if kp < g]
-        assert any(np.allclose(u, x) for x in known) or not u.any(), (g, u)
-    assert len(own) == stats.ticks - stats.late_results
+        assert g in by_tick and np.allclose(u, by_tick[g][0]), (g, u, sorted(by_tick))
+    # and a kept plan is the plan in force, rolled on: its inputs are the older plan's
+    for g in sorted(set(by_tick) - made):
+        older = max(kp for kp in by_tick if kp < g)
+        P = by_tick[older]
+        assert np.allclose(by_tick[g][0], P[min(g - older, len(P) - 1)]), g
 
 
 # --------------------------------------------------------------------------- a fleet under twice its CPU
@@ -264,8 +293,12 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     """Four daemons of the square swap at T = 0.01 s need about 1.3 cores (a third of a core
     each, measured unloaded on a 2-core machine); here they are confined to one core, which
     a CPU hog burns too. The router, the recorder, the vehicle process and the launcher keep
-    the other cores. Measured: each daemon then runs a tick for about every second grid
-    time, and flies the published plan's input on the others; the true motion keeps D."""
+    the other cores. Each daemon then has about an eighth of a core, a tick takes 15-19 ms
+    of wall time against the 10 ms period, and almost no plan is ready by its deadline: the
+    vehicles fly the plans in force, told again as kept (docs/safety.md, "Ticks that miss
+    their deadline"). The true motion keeps D, and what each vehicle flew is what it
+    published. The cost is progress (measured: the vehicles moved 0-4.6 m in 12 s, the
+    fleet did not form)."""
     cpus = sorted(os.sched_getaffinity(0))
     core = {cpus[-1]}
     rest = set(cpus[:-1]) or core
@@ -304,7 +337,8 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
 
     # (a) the daemons were overloaded: many deadlines missed, many grid times without a tick of their own
     grid_times = sum(a["ticks"] for a in live["per_agent"].values()) + live["plan_steps"]
-    per = {a: (s["ticks"], s["deadline_misses"], s["plan_steps"]) for a, s in live["per_agent"].items()}
+    per = {a: (s["ticks"], s["deadline_misses"], s["plan_steps"], s.get("unknown_ticks"), s.get("late_results"))
+           for a, s in live["per_agent"].items()}
     figures = {k: live.get(k) for k in ("deadline_misses", "plan_steps", "plan_brakes", "late_results",
                                         "starved_grid_times", "fallbacks",
                                         "plan_step_lag_max_ms_worst", "min_distance_continuous_m", "truth_judged_s",
@@ -340,8 +374,22 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     assert snap["truth_judged_s"] >= 0.8 * FLIGHT_S, snap
     assert snap["violation_s_continuous"] == 0.0, (snap, figures)
     assert snap["min_distance_continuous_m"] >= D, (snap, figures)
-    # the swap was flown, not sat out: every vehicle crossed at least half the square's diagonal
-    assert all(v >= 1.4 for v in moved.values()), moved
+    # (e) what each vehicle flew is what it published: tick m's start is tick m-1's start
+    # moved on by that message's first input (made or kept), to within a command's lateness
+    T = m.mpc.controller.T
+    kept = made = 0
+    for a in m.ids:
+        t = recd.agents[a]
+        u0 = dict(zip(t.plan_ticks, t.plan_u0_m_s))
+        status = dict(zip(t.plan_ticks, t.plan_status))
+        ks, X = list(t.state_ticks), np.asarray(t.positions_m)
+        errs = [float(np.linalg.norm(X[n, :2] - X[n - 1, :2] - T * np.asarray(u0[ks[n - 1]])[:2]))
+                for n in range(1, len(ks)) if ks[n] == ks[n - 1] + 1 and ks[n - 1] in u0 and t.modes[n - 1] == "flying"]
+        assert errs and float(np.median(errs)) < 1e-6 and max(errs) < 0.15, (a, np.percentile(errs, [50, 99, 100]))
+        kept += sum(1 for s in status.values() if s == "kept")
+        made += sum(1 for s in status.values() if s in ("solved", "solved_inaccurate"))
+    # (f) most plans were kept (the plan in force told again), and some were made
+    assert kept > made > 0, (kept, made, moved)
     # the launcher's own referee (the live truth streams) agrees
     assert live["violation_s_continuous"] == 0.0 and live["violation_ticks"] == 0, figures
     print(json.dumps({"figures": figures, "per_agent": per, "recording": snap, "moved_m": moved}))

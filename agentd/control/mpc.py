@@ -67,6 +67,19 @@ class _Neighbor(NamedTuple):
     age_ticks: int
     consensus: bool
     clearance_m: float
+    known: bool = True
+
+
+class _NotSolved(NamedTuple):
+    x: None = None
+    status: str = "not solved"
+    status_val: int = 0
+    iterations: int = 0
+    run_time_s: float = 0.0
+    primal_residual: float = math.nan
+
+
+_NOT_SOLVED = _NotSolved()
 
 
 def _slot_geometry(settings: MpcSettings) -> tuple[float, float]:
@@ -145,6 +158,9 @@ class AgentController:
         # the model carries the velocity state (and the rest rows) when it has a lag or may learn one
         self._lag = c.velocity_tau_s > 0 or self._identify
         self._v_est = np.zeros(3)  # the model's velocity when the caller gives none (m/s, world ENU)
+        self._w_step = None  # the w(k) the last step started from (advance() steps it)
+        self._ahead = False  # a daemon predicts the start one tick ahead (advance()): step() then samples no fit
+        self._measured = None  # (k, v, u flown) of the last measurement advance() took, for the lag fit
         self._w_est = np.zeros(3)  # the model's filtered command w(k) (m/s, world ENU)
         self._fit = LagFit(c.T) if self._identify else None
         self._last_v: tuple[int, np.ndarray] | None = None  # (tick, measured velocity (3,) m/s) at the last tick
@@ -221,6 +237,7 @@ class AgentController:
     def _plan_slots(self, av, c) -> None:
         """The neighbour slots K and the trust region rho (m per axis; inf: none) they need (slot_plan)."""
         self._w0_m, du = _slot_geometry(self.settings)  # m (no tube or clearance), m/s per axis
+        self._du_m_s = du
         #: (Hp,) m: the most a plan's position at step t+1 can differ per axis from the shifted plan's
         self._dev_m = c.T * (np.arange(self.Hp) + 1.0) * du
         self._k, self._rho_m = slot_plan(self.settings, self.max_neighbors)
@@ -384,7 +401,7 @@ class AgentController:
         self._pred = lag_prediction(c.T, c.Hp, c.Hu, self.tau_cmd_s, self.tau_s)
         self.M = self._pred.M
         # one tick of the model's state s = (v, w) per axis: s(k+1) = A s(k) + B u(k), A (2, 2), B (2,)
-        self._step_A, self._step_B, _C, _D = lag_step(c.T, self.tau_cmd_s, self.tau_s)
+        self._step_A, self._step_B, self._step_C, self._step_D = lag_step(c.T, self.tau_cmd_s, self.tau_s)
         self._Mt = np.ascontiguousarray(self.M.T)  # (Hu, Hp)
         self._model_key = (self.tau_cmd_s, self.tau_s)  # what the cached Hessian was built for
         self._H_key = None
@@ -455,7 +472,7 @@ class AgentController:
         self._pub = None
         self._best_err, self._escape_until = math.inf, None
 
-    _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_last_k", "_last_v",
+    _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_w_step", "_last_k", "_last_v",
                    "_stray_m", "_new_model", "tracking_error_m", "_best_err", "_best_k", "_escape_until",
                    "_escape_goal", "escapes")
 
@@ -501,6 +518,47 @@ class AgentController:
             "scale": np.array(self._scale),
         }
 
+    def advance(self, k: int, position_m: Sequence[float], velocity_m_s: Sequence[float] | None,
+                u_m_s: Sequence[float]) -> tuple[np.ndarray, np.ndarray | None]:
+        """Where the vehicle will be one period after the measurement of grid tick ``k``
+        (``position_m``, ``velocity_m_s``), flying the command ``u_m_s`` sent for that
+        period: the start of the plan a daemon computes during the period, for tick k + 1
+        (agentd/daemon.py, "One tick ahead"). Returns (position, velocity) at k + 1, the
+        velocity None when the model has no lag.
+
+        The kinematic point is exact: x + T u. A model with a velocity lag steps its state
+        (v, w) once, w being the filtered command the model used at its last step; the lag
+        fit (``controller.identify_velocity_lag``) takes its sample here, from the measured
+        velocities of consecutive ticks and the command flown between them, and
+        :meth:`step` then does not sample the velocity it is given (a prediction)."""
+        x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
+        u = _finite_vec(u_m_s, (3,), f"agent {self.id}", "u_m_s")
+        T = self.settings.controller.T
+        if not self._lag:
+            return x + T * u, None
+        v = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
+        self._ahead = True
+        if self._identify and velocity_m_s is not None:
+            prev, self._measured = self._measured, (k, v.copy(), u.copy())
+            if prev is None or prev[0] != k - 1:
+                self._fit.restart(v)  # the first tick, or after a gap: the command flown in between is unknown
+            else:
+                self._fit.sample(prev[1], v, prev[2])
+                pair = self._fit.best((self.tau_cmd_s, self.tau_s))
+                if pair is not None:
+                    self._set_model(*pair)
+                    self._one_tick.clear()  # a new model, a new tube (as in _identify_lag)
+                    self._stray_m = 0.0
+                    self._new_model = True
+            w = self._fit.w(self.tau_cmd_s)  # w(k): the fit filters every candidate's command
+        else:
+            w = v if self._w_step is None else self._w_step  # w(k), as the model's last step used it
+        s0 = np.stack([v, w])  # (2, 3): v(k), w(k)
+        x1 = x + self._step_C @ s0 + self._step_D * u
+        s1 = self._step_A @ s0 + np.outer(self._step_B, u)
+        self._w_est = s1[1]  # w(k + 1), which step(k + 1) starts from
+        return x1, s1[0]
+
     def set_offset(self, offset_m: Sequence[float]) -> None:
         self.offset_m = _finite_vec(offset_m, (3,), f"agent {self.id}", "offset_m")
 
@@ -516,12 +574,13 @@ class AgentController:
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
         if self._lag:
             v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
-            if self._identify and velocity_m_s is not None:
+            if self._identify and velocity_m_s is not None and not self._ahead:
                 self._identify_lag(k, v0)
             if self._last_k is None or self._last_k != k - 1:
                 # no chain of commands to filter (the first tick, after a hold): as in steady flight
                 self._w_est = v0.copy()
             s0 = np.stack([v0, self._w_est])  # (2, 3): v(k), w(k)
+            self._w_step = self._w_est.copy()
             fv = self._pred.F @ s0  # (Hp, 3) where the vehicle coasts with no new input
         else:
             v0, fv = np.zeros(3), 0.0
@@ -640,6 +699,10 @@ class AgentController:
                 slot.append(self._k + o_i)
             if av.planes:  # every row rewritten, none where no target is in reach
                 dropped = self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
+                if self._blocked:
+                    return self._finish(None, k, x, base, v0, shifted, t0, beta, err, len(nbrs), dropped,
+                                        kept_why=f"plan in force kept: {', '.join(self._blocked)} may fly a plan "
+                                                 "not heard of, which the shifted plan alone keeps clear of")
             rows = av.hard and not av.planes
             if targets and ((av.soft and av.k_d > 0) or rows):  # the thesis's field and rows, linearised at own
                 Ot = np.stack(targets)  # (J, Hp, 2)
@@ -933,7 +996,10 @@ class AgentController:
         D = av.D + av.margin
         K = self._k
         pub = self._pub
-        mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k - pub[0] == 1 else None
+        # this agent's plan in force as the neighbours hold it: published at pub[0] and told
+        # again at every tick since (a daemon publishes the plan in force, kept, for a tick
+        # that made none; the batch simulator plans at every tick)
+        mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k > pub[0] else None
         still = np.broadcast_to(x[None, _XY], (Hp, 2))
         dev = np.sqrt(2.0) * np.minimum(self._rho_m, self._dev_m)  # (Hp,) m: how far one agent's plan can move at step t
         n_tg = self._n_targets
@@ -942,6 +1008,8 @@ class AgentController:
         W_all = np.zeros((n_tg, Hp))
         on = np.zeros((n_tg, Hp), bool)
         dropped = 0
+        unk_rows = np.zeros((n_tg, Hp), bool)  # rows against a neighbour whose plan in force is not known
+        self._blocked = []
         self._slot_nbr = np.full((K, Hp), -1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
         J = len(avoid_idx)
@@ -955,7 +1023,18 @@ class AgentController:
             w = self._w0_m + clear + self.tracking_error_m  # (J,)
             d = Pi - Pj
             dist = np.sqrt((d * d).sum(axis=2))  # (J, Hp)
-            key = np.where(dist <= 2.0 * w[:, None] + 2.0 * dev[None, :], dist, np.inf)  # in reach at step t
+            reach = 2.0 * w[:, None] + 2.0 * dev[None, :]  # (J, Hp)
+            unknown = ~np.array([nbrs[i].known for i in avoid_idx])  # (J,) plan in force not heard of
+            if unknown.any():
+                # what it may fly since its last plan heard: any input in the box, from the
+                # tick after that plan's (from its position, without a plan), so at step t it
+                # is within r_t per axis of that plan's rollout (docs/safety.md, "Ticks that
+                # miss their deadline"); this agent keeps the whole 2 w beyond that box
+                ages = np.array([nbrs[i].age_ticks for i in avoid_idx], dtype=float)
+                lead = np.where(np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx]), ages - 1.0, ages)
+                box = np.where(unknown[:, None], self.T * self._du_m_s * (np.arange(1.0, Hp + 1.0)[None, :] + lead[:, None]), 0.0)
+                reach = np.where(unknown[:, None], 2.0 * w[:, None] + np.sqrt(2.0) * box + dev[None, :], reach)
+            key = np.where(dist <= reach, dist, np.inf)  # in reach at step t
             order = np.argsort(key, axis=0, kind="stable")[:K]  # (K', Hp) nearest first, per step
             k_used = order.shape[0]
             taken = np.isfinite(np.take_along_axis(key, order, axis=0))  # (K', Hp)
@@ -964,12 +1043,21 @@ class AgentController:
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None],
                          np.stack([tie, np.zeros(J)], axis=1)[:, None, :])
             N = self._right_hand(n, dist, 2.0 * w[:, None])
+            O = 0.5 * (Pi + Pj)
+            W = np.broadcast_to(w[:, None], (J, Hp))
+            if unknown.any():  # the plane at the box's far side, not the pair's shared one
+                u3 = unknown[:, None, None]
+                N = np.where(u3, n, N)
+                O = np.where(u3, Pj, O)
+                W = np.where(unknown[:, None], 2.0 * w[:, None] + np.abs(n).sum(axis=2) * box, W)
             sel = (order, np.arange(Hp)[None, :])
             N_all[:k_used] = N[sel]
-            O_all[:k_used] = 0.5 * (Pi + Pj)[sel]
-            W_all[:k_used] = w[order]
+            O_all[:k_used] = O[sel]
+            W_all[:k_used] = W[sel]
             on[:k_used] = taken
             self._slot_nbr[:k_used] = np.where(taken, order, -1)
+            if unknown.any():
+                unk_rows[:k_used] = unknown[order] & taken
         if self.obstacles:
             # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
             # against it (docs/safety.md, condition 4)
@@ -988,6 +1076,16 @@ class AgentController:
         r0 = self._row_av
         N_all *= on[:, :, None]  # rows out of reach: no gradient, no bound
         kept = (N_all * (own_shifted[None, :, _XY] - O_all)).sum(axis=2)  # (J, Hp) what the shifted plan keeps
+        if unk_rows.any():
+            # A row against an unknown plan is hard, or no plan is drawn: the shifted plan is
+            # safe against whatever the neighbour flies (it drew its own planes against it),
+            # a new plan only where it keeps clear of all of that. Where the shifted plan does
+            # not, the plan in force flies on (step() returns it, KEPT).
+            short = unk_rows & (kept < W_all - 1e-9)
+            if short.any():
+                slots = np.flatnonzero(short.any(axis=1))
+                idx = {int(self._slot_nbr[s_, t]) for s_ in slots for t in np.flatnonzero(short[s_])}
+                self._blocked = sorted(self._slot_ids[i] for i in idx if i >= 0)
         # the width asked for: w, or (far inside it) what one tick at full speed can add to
         # what the shifted plan keeps; the slack may give up the shortfall below that
         W_ask = np.minimum(W_all, np.maximum(kept, 0.0) + self._restore_m)  # = W wherever kept >= W
@@ -1111,7 +1209,8 @@ class AgentController:
             return [self._check_neighbor(nb) for nb in neighbors]
         ages = aux[:, 0].astype(int).tolist()
         clears = aux[:, 1].tolist()
-        return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j]) for j, nb in enumerate(neighbors)]
+        return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j], bool(nb.known))
+                for j, nb in enumerate(neighbors)]
 
     def _check_neighbor(self, nb: NeighborInfo) -> _Neighbor:
         pos = _finite_vec(nb.position_m, (3,), f"neighbour {nb.id}", "position_m")
@@ -1129,11 +1228,13 @@ class AgentController:
         clear = float(nb.clearance_m)
         if not (math.isfinite(clear) and clear >= 0.0):
             raise InvalidState(f"neighbour {nb.id} clearance_m must be finite and >= 0; got {nb.clearance_m}")
-        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear)
+        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear, bool(nb.known))
 
-    def _finish(self, sol, k, x, base, v0, shifted, t0, beta, err, n_nbrs, dropped) -> ControlResult:
+    def _finish(self, sol, k, x, base, v0, shifted, t0, beta, err, n_nbrs, dropped, kept_why: str | None = None) -> ControlResult:
         c = self.settings.controller
         planes = self.settings.avoidance.planes
+        if kept_why is not None:  # no solve: the plan in force (shifted) flies on, told again
+            sol = _NOT_SOLVED
         ok = sol.x is not None
         slack_max = 0.0
         if ok:
@@ -1164,7 +1265,9 @@ class AgentController:
             across = np.where(np.isfinite(lo), (lo - (1.0 + 1e-3) * short - kept) * norms, -np.inf)
             plane_slack = float(across.max())
             self._relaxed_m = float((self._plane_below_m.reshape(self._n_targets, Hp) + s_av[:, None] * short * norms).max())  # below w
-        if planes and (not ok or plane_slack > PLANE_TOL_M) and self._pub is not None:
+        if kept_why is not None:
+            U, status, reason = shifted.copy(), SolveStatus.KEPT, kept_why
+        elif planes and (not ok or plane_slack > PLANE_TOL_M) and self._pub is not None:
             # The planes' safe action: fly on the plan the neighbours were told (it ends at
             # rest and they drew their planes against it), and tell them it again.
             why = sol.status if not ok else f"an iterate {plane_slack * 1e3:.1f} mm across a separating plane"

@@ -27,6 +27,10 @@ class NeighborInfo:
     age_ticks: int = 1
     consensus: bool = True
     clearance_m: float = 0.0  #: added to D for this neighbour (m, >= 0): a stale or lost neighbour is kept clear of by more
+    #: its plan in force at the tick before is known (its message of that tick arrived, plan
+    #: and all). False: it may fly a plan this agent has not heard of, and the planes keep
+    #: clear of everything it can fly since its last plan heard (docs/safety.md)
+    known: bool = True
 
 
 class SolveStatus(enum.Enum):
@@ -34,6 +38,9 @@ class SolveStatus(enum.Enum):
     SOLVED_INACCURATE = "solved_inaccurate"
     FALLBACK = "fallback"  #: the solve failed or gave non-finite values: brake to zero
     UNCONTROLLED = "uncontrolled"  #: an anchor: it never moves
+    #: no plan drawn: a neighbour's plan in force is not known and the plan in force does not
+    #: keep clear of all it may fly; the plan in force flies on (told again)
+    KEPT = "kept"
 
 
 @dataclass(frozen=True)
