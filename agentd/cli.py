@@ -436,7 +436,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
-        stagger=not args.no_stagger, emulate=args.emulate, in_process_plant=args.in_process_plant,
+        stagger=args.stagger and not args.no_stagger, emulate=args.emulate, in_process_plant=args.in_process_plant,
         emulate_plant=args.emulate_plant, kills=tuple(_parse_kill(k, mission) for k in args.kill or ()),
     )
     status, summary = launch(opt, mission)
@@ -616,7 +616,10 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--in-process-plant", action="store_true",
                     help="--driver kinematic|dynamic|rotorpy: fly each plant inside its daemon (it dies with it) instead "
                          "of outside it, all the plants in one vehicle process (`agentd emulate plants`, the default)")
-    la.add_argument("--no-stagger", action="store_true", help="tick every daemon at the same phase (default: phases spread over T)")
+    la.add_argument("--stagger", action="store_true",
+                    help="spread the daemons' tick phases over T (default: all on one phase, as the planes' safety "
+                         "argument needs: docs/safety.md)")
+    la.add_argument("--no-stagger", action="store_true", help="all daemons on one phase (the default)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)
     from agentd.cli_record import add_parsers

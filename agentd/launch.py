@@ -388,7 +388,10 @@ class LaunchOptions:
     timeout_s: float = 120.0
     settle_s: float = 1.0
     zenoh: str = "router"  #: "router": everyone connects to one router; "mesh": peers connect to each other
-    stagger: bool = True  #: spread the daemons' tick phases over the period (they share this machine's cores)
+    #: spread the daemons' tick phases over the period (they share this machine's cores). Off by
+    #: default: the planes compare the agents' positions at one instant, and a daemon planning
+    #: one tick ahead needs its neighbours' messages of the tick before by its own phase
+    stagger: bool = False
     workdir: str | None = None
     log_level: str = "warning"
     startup_timeout_s: float = 60.0
