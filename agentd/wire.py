@@ -238,11 +238,46 @@ _SEQUENCES = frozenset((list, tuple))
 _THREE = frozenset((3,))
 
 
+def _list_array(v: list, rows: int | None, max_rows: int) -> np.ndarray | None:
+    """The hot path of :func:`_array`, for what msgpack decodes (lists of int and float):
+    the frozen float64 array if ``v`` is a valid one, else None (the full checks then say
+    what is wrong). The same rules, fewer Python steps."""
+    if rows is None:
+        if len(v) != 3 or not _PLAIN_NUMBERS.issuperset(map(type, v)):
+            return None
+        flat = v
+    else:
+        if not 1 <= len(v) <= max_rows or type(v[0]) is not list:
+            return None
+        try:
+            if set(map(len, v)) != _THREE:
+                return None
+        except TypeError:
+            return None
+        flat = list(itertools.chain.from_iterable(v))
+        if not _PLAIN_NUMBERS.issuperset(map(type, flat)):  # rows that are not lists hold other types
+            return None
+    try:
+        a = np.array(flat, dtype=np.float64)
+    except (OverflowError, ValueError):
+        return None
+    if not all(map(math.isfinite, flat)):  # every int fits a float here (np.array took them)
+        return None
+    if rows is not None:
+        a = a.reshape(len(v), 3)
+    a.setflags(write=False)
+    return a
+
+
 def _array(name: str, v: Any, rows: int | None, max_rows: int = 0) -> np.ndarray:
     """A (3,) vector (rows None) or an (L, 3) array with 1 <= L <= max_rows, finite float64.
 
     Lists/tuples are checked element by element (bool is not a number); ndarrays must have
     an integer or float dtype."""
+    if type(v) is list:
+        a = _list_array(v, rows, max_rows)
+        if a is not None:
+            return a
     if isinstance(v, np.ndarray):
         if v.dtype.kind not in "iuf":
             raise WireError("bad_field", f"{name}: array dtype {v.dtype} is not numeric", name)
@@ -592,6 +627,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
     "mocap": (MocapMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("yaw_rad", "yaw"))),
     "truth": (TruthMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"), ("yaw_rad", "yaw"))),
 }
+#: the keys of each message type on the wire ("type" included)
+_KEYS: dict[str, frozenset[str]] = {t: frozenset(key for _, key in spec) | {"type"} for t, (_cls, spec) in _WIRE.items()}
 
 
 # --------------------------------------------------------------------------- encode / decode
@@ -692,9 +729,11 @@ def decode(payload: bytes, expected_type: str, key_sender: str | None = None) ->
     d = _unpack(payload)
     if not isinstance(d, dict):
         raise WireError("not_a_map", f"top level is {type(d).__name__}")
-    for k in d:
-        if not isinstance(k, str):
-            raise WireError("bad_field", f"map key {k!r:.40} is not a string")
+    exact = d.keys() == _KEYS[expected_type]  # the usual case: every key, each once, nothing else
+    if not exact:
+        for k in d:
+            if not isinstance(k, str):
+                raise WireError("bad_field", f"map key {k!r:.40} is not a string")
     v = d.get("v")
     if not isinstance(v, int) or isinstance(v, bool) or v != SCHEMA_VERSION:
         raise WireError("bad_version", f"v: expected {SCHEMA_VERSION}, found {v!r:.20}", "v")
@@ -703,13 +742,13 @@ def decode(payload: bytes, expected_type: str, key_sender: str | None = None) ->
     if d["type"] != expected_type:
         raise WireError("wrong_type", f"expected {expected_type!r}, found {d['type']!r:.40}", "type")
     cls, spec = _WIRE[expected_type]
-    known = {key for _, key in spec} | {"type"}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise WireError("unknown_field", ", ".join(k[:40] or '""' for k in unknown[:5]))
-    missing = [key for _, key in spec if key not in d]
-    if missing:
-        raise WireError("missing_field", ", ".join(missing))
+    if not exact:
+        unknown = sorted(set(d) - _KEYS[expected_type])
+        if unknown:
+            raise WireError("unknown_field", ", ".join(k[:40] or '""' for k in unknown[:5]))
+        missing = [key for _, key in spec if key not in d]
+        if missing:
+            raise WireError("missing_field", ", ".join(missing))
     try:
         msg = cls(**{attr: d[key] for attr, key in spec})
     except WireError:
