@@ -250,6 +250,7 @@ def run_trial(
                     cmd[k, i] = _land_command(x_i, c.T) if landing[i] else 0.0
                     last_cmd[i], last_cmd_k[i] = cmd[k, i], k
                     links.publish(i, _Message(x_i.copy(), None, k))
+                    ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
                     continue
                 res = ctl.step(k, x_i, nbrs, plants[i].velocity_m_s)
             cmd[k, i] = res.command_m_s
