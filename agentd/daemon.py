@@ -305,11 +305,15 @@ class Daemon:
                 later = grid_after(max(t1, nxt), self.T, self.offset_s)
                 self.stats.skipped_ticks += int(round((later - nxt) / self.T))
                 if t1 - self._last_miss_log_s > _MISS_LOG_EVERY_S:
+                    st = self.stats
+                    kept = st.plan_steps / max(1, st.ticks + st.skipped_ticks)
                     log.warning(
                         "deadline miss at tick %d: started %.2f ms late, worked %.2f ms (T = %.1f ms); %d misses, "
-                        "%d grid times flown on the published plan so far",
-                        tick, (t0 - grid) * 1e3, (t1 - t0) * 1e3, self.T * 1e3, self.stats.deadline_misses,
-                        self.stats.plan_steps,
+                        "%d grid times flown on the published plan so far%s",
+                        tick, (t0 - grid) * 1e3, (t1 - t0) * 1e3, self.T * 1e3, st.deadline_misses, st.plan_steps,
+                        "" if kept < 0.5 else
+                        f"; {kept:.0%} of the grid times had no plan of their own: this machine cannot plan every "
+                        f"T = {self.T * 1e3:.0f} ms (fewer daemons on it, or a longer T: agentd retime)",
                     )
                     self._last_miss_log_s = t1
                 nxt = later

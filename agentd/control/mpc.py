@@ -1008,7 +1008,7 @@ class AgentController:
         W_all = np.zeros((n_tg, Hp))
         on = np.zeros((n_tg, Hp), bool)
         dropped = 0
-        unk_rows = np.zeros((n_tg, Hp), bool)  # rows against a neighbour whose plan in force is not known
+        unk_rows = None  # (n_tg, Hp): rows against a neighbour whose plan in force is not known, if any
         self._blocked = []
         self._slot_nbr = np.full((K, Hp), -1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
@@ -1024,8 +1024,9 @@ class AgentController:
             d = Pi - Pj
             dist = np.sqrt((d * d).sum(axis=2))  # (J, Hp)
             reach = 2.0 * w[:, None] + 2.0 * dev[None, :]  # (J, Hp)
-            unknown = ~np.array([nbrs[i].known for i in avoid_idx])  # (J,) plan in force not heard of
-            if unknown.any():
+            any_unknown = not all(nbrs[i].known for i in avoid_idx)
+            if any_unknown:
+                unknown = ~np.array([nbrs[i].known for i in avoid_idx])  # (J,) plan in force not heard of
                 # what it may fly since its last plan heard: any input in the box, from the
                 # tick after that plan's (from its position, without a plan), so at step t it
                 # is within r_t per axis of that plan's rollout (docs/safety.md, "Ticks that
@@ -1043,21 +1044,20 @@ class AgentController:
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None],
                          np.stack([tie, np.zeros(J)], axis=1)[:, None, :])
             N = self._right_hand(n, dist, 2.0 * w[:, None])
-            O = 0.5 * (Pi + Pj)
-            W = np.broadcast_to(w[:, None], (J, Hp))
-            if unknown.any():  # the plane at the box's far side, not the pair's shared one
+            sel = (order, np.arange(Hp)[None, :])
+            if any_unknown:  # the plane at the box's far side, not the pair's shared one
                 u3 = unknown[:, None, None]
                 N = np.where(u3, n, N)
-                O = np.where(u3, Pj, O)
-                W = np.where(unknown[:, None], 2.0 * w[:, None] + np.abs(n).sum(axis=2) * box, W)
-            sel = (order, np.arange(Hp)[None, :])
+                O_all[:k_used] = np.where(u3, Pj, 0.5 * (Pi + Pj))[sel]
+                W_all[:k_used] = np.where(unknown[:, None], 2.0 * w[:, None] + np.abs(n).sum(axis=2) * box, w[:, None])[sel]
+                unk_rows = np.zeros((n_tg, Hp), bool)
+                unk_rows[:k_used] = unknown[order] & taken
+            else:
+                O_all[:k_used] = 0.5 * (Pi + Pj)[sel]
+                W_all[:k_used] = w[order]
             N_all[:k_used] = N[sel]
-            O_all[:k_used] = O[sel]
-            W_all[:k_used] = W[sel]
             on[:k_used] = taken
             self._slot_nbr[:k_used] = np.where(taken, order, -1)
-            if unknown.any():
-                unk_rows[:k_used] = unknown[order] & taken
         if self.obstacles:
             # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
             # against it (docs/safety.md, condition 4)
@@ -1076,7 +1076,7 @@ class AgentController:
         r0 = self._row_av
         N_all *= on[:, :, None]  # rows out of reach: no gradient, no bound
         kept = (N_all * (own_shifted[None, :, _XY] - O_all)).sum(axis=2)  # (J, Hp) what the shifted plan keeps
-        if unk_rows.any():
+        if unk_rows is not None and unk_rows.any():
             # A row against an unknown plan is hard, or no plan is drawn: the shifted plan is
             # safe against whatever the neighbour flies (it drew its own planes against it),
             # a new plan only where it keeps clear of all of that. Where the shifted plan does
