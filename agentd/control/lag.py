@@ -91,20 +91,26 @@ class LagFit:
         self._samples = 0
         self._forget = math.exp(-self.T / LAG_FIT_FORGET_S)
         self._min_samples = max(3, int(math.ceil(LAG_FIT_MIN_S / self.T - 1e-9)))
+        # the bank's one-tick predictions as two products: (a_vv, b_v) on (v, u), and a_vw
+        # on each candidate's own w (a one-hot (n, m) on the m command lags' w)
+        self._vu = np.stack([self._a_vv, self._b_v], axis=1)  # (n, 2)
+        self._w_of = np.zeros((len(self.pairs), len(TAU_CMD_GRID_S)))  # (n, m)
+        self._w_of[np.arange(len(self.pairs)), self._tc_index] = self._a_vw
+        self._keep_w = self._a_w[:, None]  # (m, 1)
+        self._take_u = (1.0 - self._a_w)[:, None]
 
     def sample(self, v_before: np.ndarray, v_after: np.ndarray, u: np.ndarray) -> None:
         """One tick: the vehicle's velocity v_before (3,) when the command u (3,) was sent,
         v_after (3,) one tick later. Scored over x and y (the vertical loop of a
         quadrotor is another one); every w advances over all three axes."""
-        w_xy = self._w[self._tc_index, :2]  # (n, 2)
-        pred = self._a_vv[:, None] * v_before[None, :2] + self._a_vw[:, None] * w_xy + self._b_v[:, None] * u[None, :2]
-        err = pred - v_after[None, :2]
+        vu = np.array([v_before[:2], u[:2]])  # (2, 2): rows v and u, x-y
+        err = self._vu @ vu + self._w_of @ self._w[:, :2] - v_after[:2]  # (n, 2): each candidate's prediction error
         lam = self._forget
-        self._score = lam * self._score + (err * err).sum(axis=1)
+        self._score = lam * self._score + np.einsum("ij,ij->i", err, err)
         d = (v_before - u)[:2]
         self._excitation = lam * self._excitation + float(d @ d)
         self._samples += 1
-        self._w = self._a_w[:, None] * self._w + (1.0 - self._a_w)[:, None] * u[None, :]
+        self._w = self._keep_w * self._w + self._take_u * u
 
     def restart(self, v: np.ndarray) -> None:
         """After a gap in the ticks (the commands flown in between unknown): every w is

@@ -209,7 +209,8 @@ class AgentController:
         self.escapes = 0  #: sub-goals taken to leave a deadlock
         # what this agent last published (tick, position, plan): its neighbours' view of it,
         # from which the separating planes are drawn (None: no plan out, or not last tick)
-        self._pub: tuple[int, np.ndarray, np.ndarray] | None = None
+        # (k, x, plan, path): the last plan published, its start and its positions at steps 1..Hp
+        self._pub: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._last_cmd = np.zeros(3)
         av = settings.avoidance
         D = av.D + av.margin
@@ -240,6 +241,10 @@ class AgentController:
         self._du_m_s = du
         #: (Hp,) m: the most a plan's position at step t+1 can differ per axis from the shifted plan's
         self._dev_m = c.T * (np.arange(self.Hp) + 1.0) * du
+        self._steps_row = np.arange(self.Hp)[None, :]  # (1, Hp): the step index, for picking per step
+        self._roll_idx: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (L, age) -> the rollouts' input indices
+        self._nbr_pos: np.ndarray | None = None  # (J, 3) the neighbours' positions of this tick, stacked
+        self._held_steps = np.arange(1.0, self.Hp + 1.0)[:, None]  # (Hp, 1): 1, 2, ... steps past a path's end
         self._k, self._rho_m = slot_plan(self.settings, self.max_neighbors)
 
     # ------------------------------------------------------------------ layout
@@ -553,7 +558,7 @@ class AgentController:
             w = self._fit.w(self.tau_cmd_s)  # w(k): the fit filters every candidate's command
         else:
             w = v if self._w_step is None else self._w_step  # w(k), as the model's last step used it
-        s0 = np.stack([v, w])  # (2, 3): v(k), w(k)
+        s0 = np.array([v, w])  # (2, 3): v(k), w(k)
         x1 = x + self._step_C @ s0 + self._step_D * u
         s1 = self._step_A @ s0 + np.outer(self._step_B, u)
         self._w_est = s1[1]  # w(k + 1), which step(k + 1) starts from
@@ -579,7 +584,7 @@ class AgentController:
             if self._last_k is None or self._last_k != k - 1:
                 # no chain of commands to filter (the first tick, after a hold): as in steady flight
                 self._w_est = v0.copy()
-            s0 = np.stack([v0, self._w_est])  # (2, 3): v(k), w(k)
+            s0 = np.array([v0, self._w_est])  # (2, 3): v(k), w(k)
             self._w_step = self._w_est.copy()
             fv = self._pred.F @ s0  # (Hp, 3) where the vehicle coasts with no new input
         else:
@@ -627,7 +632,7 @@ class AgentController:
         cons = [i for i, nb in enumerate(nbrs) if nb.consensus]
         cons_a = np.asarray(cons, dtype=np.int64)
         if len(cons):  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
-            Zc = futures[cons_a] - np.stack([nbrs[i].offset_m for i in cons])[:, None, :]
+            Zc = futures[cons_a] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
 
         # ---- tracking reference
         if c.reference == "predefined_path":
@@ -795,8 +800,9 @@ class AgentController:
             self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)
             self._u[:3] = np.minimum(self._u_max[:3], self._last_cmd + step)
             r0 = self._row_rate
-            self._l[r0 : r0 + self._n_rate] = -np.tile(step, Hu - 1)
-            self._u[r0 : r0 + self._n_rate] = np.tile(step, Hu - 1)
+            steps = np.tile(step, Hu - 1)
+            self._l[r0 : r0 + self._n_rate] = -steps
+            self._u[r0 : r0 + self._n_rate] = steps
         if self._n_rest:  # v(k+Hu-1) = 0 and w(k+Hu-1) = 0: the inputs cancel the free response
             r0 = self._row_rest
             free = np.concatenate([self._pred.G[Hu - 1] @ s0, self._pred.Gw[Hu - 1] @ s0])[: self._n_rest]  # (n_rest,) m/s
@@ -999,8 +1005,15 @@ class AgentController:
         # this agent's plan in force as the neighbours hold it: published at pub[0] and told
         # again at every tick since (a daemon publishes the plan in force, kept, for a tick
         # that made none; the batch simulator plans at every tick)
-        mine = rollout_plan(pub[1], pub[2], self.T, k - pub[0], Hp)[1:, _XY] if pub is not None and k > pub[0] else None
-        still = np.broadcast_to(x[None, _XY], (Hp, 2))
+        mine = None
+        if pub is not None and k > pub[0]:  # its path from step gone on, the last input held past its end
+            gone_pub = k - pub[0]
+            g = min(gone_pub, Hp)
+            path = pub[3][:, _XY]  # (Hp, 2): the published positions at steps 1..Hp
+            held = self._held_steps[:g] + float(gone_pub - g)  # steps past the path's end
+            mine = np.concatenate([path[g:], path[-1] + self.T * pub[2][-1, _XY] * held])
+        still = np.empty((Hp, 2))
+        still[:] = x[_XY]
         dev = np.sqrt(2.0) * np.minimum(self._rho_m, self._dev_m)  # (Hp,) m: how far one agent's plan can move at step t
         n_tg = self._n_targets
         N_all = np.zeros((n_tg, Hp, 2))  # the rows' normals, offsets, half-widths; unused rows stay off
@@ -1038,13 +1051,14 @@ class AgentController:
             key = np.where(dist <= reach, dist, np.inf)  # in reach at step t
             order = np.argsort(key, axis=0, kind="stable")[:K]  # (K', Hp) nearest first, per step
             k_used = order.shape[0]
-            taken = np.isfinite(np.take_along_axis(key, order, axis=0))  # (K', Hp)
+            sel = (order, self._steps_row)
+            taken = np.isfinite(key[sel])  # (K', Hp)
             dropped = int(np.isfinite(key).sum() - taken.sum())
             tie = np.where(np.array([self.id > nbrs[i].id for i in avoid_idx]), 1.0, -1.0)  # (J,) coincident plans
-            n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None],
-                         np.stack([tie, np.zeros(J)], axis=1)[:, None, :])
+            coincident = np.zeros((J, 1, 2))
+            coincident[:, 0, 0] = tie
+            n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], coincident)
             N = self._right_hand(n, dist, 2.0 * w[:, None])
-            sel = (order, np.arange(Hp)[None, :])
             if any_unknown:  # the plane at the box's far side, not the pair's shared one
                 u3 = unknown[:, None, None]
                 N = np.where(u3, n, N)
@@ -1121,7 +1135,11 @@ class AgentController:
             return n
         cos = np.maximum(self._rh_cos, np.minimum(1.0, need / np.maximum(dist, 1e-9)))
         sin = np.sqrt(np.maximum(0.0, 1.0 - cos * cos))
-        return np.stack([cos * n[..., 0] - sin * n[..., 1], sin * n[..., 0] + cos * n[..., 1]], axis=-1)
+        out = np.empty(n.shape)
+        nx, ny = n[..., 0], n[..., 1]
+        out[..., 0] = cos * nx - sin * ny
+        out[..., 1] = sin * nx + cos * ny
+        return out
 
     def _fill_connectivity_rows(self, Mta, h2, U0) -> None:
         """Linearised hard connectivity rows: (2/Hp) a'M U - s <= E^2 - h^2 + (2/Hp) a'M U0."""
@@ -1176,14 +1194,19 @@ class AgentController:
             else:
                 out[i] = nb.position_m
         for (L, age), members in groups.items():
-            plans = np.stack([nbrs[i].plan_u_m_s[:L] for i in members])  # (G, L, 3)
+            plans = np.array([nbrs[i].plan_u_m_s[:L] for i in members])  # (G, L, 3)
             if not math.isfinite(plans.sum()):  # validated here, stacked (cheaper than one by one)
                 bad = next(nbrs[i].id for i in members if not np.isfinite(nbrs[i].plan_u_m_s).all())
                 raise InvalidState(f"neighbour {bad} plan_u_m_s must be finite")
-            idx = np.minimum(np.arange(age, age + Hp), L - 1)  # inputs at k .. k+Hp-1
+            key = (L, age)
+            ix = self._roll_idx.get(key)
+            if ix is None:  # inputs at k .. k+Hp-1, and those flown from k - age to k
+                ix = self._roll_idx[key] = (np.minimum(np.arange(age, age + Hp), L - 1), np.minimum(np.arange(age), L - 1))
+            idx, idx_flown = ix
             # from the reported position at k - age, along the inputs flown since: where it is at k
-            flown = plans[:, np.minimum(np.arange(age), L - 1)].sum(axis=1) if age else 0.0  # (G, 3)
-            start = np.stack([nbrs[i].position_m for i in members]) + T * flown  # (G, 3)
+            flown = plans[:, idx_flown].sum(axis=1) if age else 0.0  # (G, 3)
+            pos = self._nbr_pos[members] if self._nbr_pos is not None else np.stack([nbrs[i].position_m for i in members])
+            start = pos + T * flown  # (G, 3)
             out[members, 0] = start
             out[members, 1:] = start[:, None, :] + T * np.cumsum(plans[:, idx], axis=1)
         return out
@@ -1194,6 +1217,7 @@ class AgentController:
         checked where they are stacked, in _neighbor_futures); the one-by-one check names
         the culprit when the batch fails."""
         n = len(neighbors)
+        self._nbr_pos = None
         if not n:
             return []
         try:
@@ -1209,6 +1233,7 @@ class AgentController:
             return [self._check_neighbor(nb) for nb in neighbors]
         ages = aux[:, 0].astype(int).tolist()
         clears = aux[:, 1].tolist()
+        self._nbr_pos = pos  # (J, 3), for the rollouts (_neighbor_futures)
         return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j], bool(nb.known))
                 for j, nb in enumerate(neighbors)]
 
@@ -1254,7 +1279,7 @@ class AgentController:
         if ok and planes and self._n_av:
             Hu, Hp = self.Hu, self.Hp
             S = self._u[self._col_av : self._col_av + self._n_av_slack]  # (J,) each slot's largest shortfall
-            s_av = np.clip(sol.x[self._col_av : self._col_av + self._n_av_slack], 0.0, S) / np.where(S > 0, S, 1.0)  # (J,) in [0, 1]
+            s_av = np.minimum(np.maximum(sol.x[self._col_av : self._col_av + self._n_av_slack], 0.0), S) / np.where(S > 0, S, 1.0)  # (J,) in [0, 1]
             vals = self._A_vals[self._A_av].reshape(self._n_targets, Hp, 2 * Hu + 1)
             lo = self._l[self._row_av : self._row_av + self._n_av].reshape(self._n_targets, Hp)
             short = self._plane_short_scaled.reshape(self._n_targets, Hp)
@@ -1286,11 +1311,13 @@ class AgentController:
             self.reset()
         else:
             self._prev_plan = U
-            self._pub = (k, x.copy(), plan)
+            self._pub = (k, x.copy(), plan, predicted)
         self._last_cmd = U[0].copy()
         if self._lag:  # the model's state one tick on, under the command sent (a fit, when on, gives w instead)
-            s1 = self._step_A @ np.stack([v0, self._w_est]) + np.outer(self._step_B, U[0])  # (2, 3)
-            self._v_est, self._w_est = s1[0], s1[1]
+            (a00, a01), (a10, a11) = self._step_A
+            b0, b1 = self._step_B
+            w0 = self._w_est
+            self._v_est, self._w_est = a00 * v0 + a01 * w0 + b0 * U[0], a10 * v0 + a11 * w0 + b1 * U[0]
         self._last_k = k
         return ControlResult(
             command_m_s=U[0].copy(),
