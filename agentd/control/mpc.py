@@ -244,6 +244,8 @@ class AgentController:
         self._steps_row = np.arange(self.Hp)[None, :]  # (1, Hp): the step index, for picking per step
         self._roll_idx: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (L, age) -> the rollouts' input indices
         self._nbr_pos: np.ndarray | None = None  # (J, 3) the neighbours' positions of this tick, stacked
+        self._slot_nbr: np.ndarray | None = None  # (K, Hp) the neighbour in each slot at each step (-1: none)
+        self._rate_steps = np.empty((max(self.Hu - 1, 0), 3))  # the input-rate rows' bounds of this tick
         self._held_steps = np.arange(1.0, self.Hp + 1.0)[:, None]  # (Hp, 1): 1, 2, ... steps past a path's end
         self._k, self._rho_m = slot_plan(self.settings, self.max_neighbors)
 
@@ -614,7 +616,7 @@ class AgentController:
             # This tick's alone: the next tick's plan is drawn from what it publishes now
             gap = own_shifted[: self.Hp - 1, :2] - prev_path[1:, :2]
             if len(gap):
-                e1 = float(np.linalg.norm(e1_xy))
+                e1 = math.sqrt(float(e1_xy @ e1_xy))
                 gap_m = float(np.sqrt((gap * gap).sum(axis=1).max())) + e1
         else:
             self._stray_m *= self._err_decay
@@ -642,7 +644,8 @@ class AgentController:
             err = float(np.linalg.norm(z - self.path.at(k)[self.agent_index]))
         else:
             q_now = (z + (Zc[:, 0].sum(axis=0) if cons else 0.0)) / (len(cons) + 1)
-            err = float(np.linalg.norm(z - q_now))
+            dz = z - q_now
+            err = math.sqrt(float(dz @ dz))
             if distributed and cons:
                 A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (len(cons) + 1)
                 cvec = z[None, :] - A_i
@@ -800,9 +803,10 @@ class AgentController:
             self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)
             self._u[:3] = np.minimum(self._u_max[:3], self._last_cmd + step)
             r0 = self._row_rate
-            steps = np.tile(step, Hu - 1)
-            self._l[r0 : r0 + self._n_rate] = -steps
-            self._u[r0 : r0 + self._n_rate] = steps
+            steps = self._rate_steps  # (Hu - 1, 3), each row the bound: the rows' order, step-major
+            steps[:] = step
+            self._l[r0 : r0 + self._n_rate] = -steps.ravel()
+            self._u[r0 : r0 + self._n_rate] = steps.ravel()
         if self._n_rest:  # v(k+Hu-1) = 0 and w(k+Hu-1) = 0: the inputs cancel the free response
             r0 = self._row_rest
             free = np.concatenate([self._pred.G[Hu - 1] @ s0, self._pred.Gw[Hu - 1] @ s0])[: self._n_rest]  # (n_rest,) m/s
@@ -1023,7 +1027,9 @@ class AgentController:
         dropped = 0
         unk_rows = None  # (n_tg, Hp): rows against a neighbour whose plan in force is not known, if any
         self._blocked = []
-        self._slot_nbr = np.full((K, Hp), -1)  # the neighbour (index into self._slot_ids) in slot s at step t
+        if self._slot_nbr is None or self._slot_nbr.shape != (K, Hp):
+            self._slot_nbr = np.empty((K, Hp), dtype=np.int64)
+        self._slot_nbr.fill(-1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
         J = len(avoid_idx)
         if J and K:
@@ -1053,7 +1059,7 @@ class AgentController:
             k_used = order.shape[0]
             sel = (order, self._steps_row)
             taken = np.isfinite(key[sel])  # (K', Hp)
-            dropped = int(np.isfinite(key).sum() - taken.sum())
+            dropped = 0 if k_used == J else int(np.isfinite(key).sum() - taken.sum())  # every one has a slot when K >= J
             tie = np.where(np.array([self.id > nbrs[i].id for i in avoid_idx]), 1.0, -1.0)  # (J,) coincident plans
             coincident = np.zeros((J, 1, 2))
             coincident[:, 0, 0] = tie

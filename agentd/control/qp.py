@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import math
 import time
 from dataclasses import dataclass
 
@@ -290,7 +291,8 @@ class _DenseQp:
         if np.any(l > u):
             return QpSolution(None, -100, "lower bound above upper bound", 0, 0.0)
         lay = self._lay
-        if lay.box and not np.all(A_vals[lay.box_sel] == 1.0):
+        changed_A = self._solver is None or (update_A and not np.array_equal(A_vals, self._A_last))
+        if changed_A and lay.box and not np.all(A_vals[lay.box_sel] == 1.0):
             self._allocate(simple_bounds=False)  # not simple bounds after all: rows from now on
             lay = self._lay
         first = self._solver is None
@@ -300,7 +302,7 @@ class _DenseQp:
             np.put(self._H, lay.P_upper, P_vals)
             if self.symmetric:
                 np.put(self._H, lay.P_lower, P_vals)
-        new_A = first or (update_A and not np.array_equal(A_vals, self._A_last))
+        new_A = first or changed_A
         if new_A:
             np.copyto(self._A_last, A_vals)
             np.put(self._G, lay.G_flat, A_vals[lay.gen_sel])
@@ -310,7 +312,7 @@ class _DenseQp:
         x, status_val, status, iters, run_time = self._run(new_P, new_A, x0)
         if run_time is None:
             run_time = time.perf_counter() - t0
-        finite = x is not None and bool(np.all(np.isfinite(x)))
+        finite = x is not None and math.isfinite(float(x.sum()))  # (a sum that overflows is no usable plan either)
         pri = self._violation(x, l, u) if finite else float("inf")
         if not (finite and usable(status_val, pri, self._settings)):
             x = None
@@ -321,10 +323,10 @@ class _DenseQp:
         lay, n = self._lay, self.n
         v = 0.0
         if lay.box:
-            v = max(v, float(np.max(l[:n] - x)), float(np.max(x - u[:n])))
+            v = max(v, float(np.maximum(l[:n] - x, x - u[:n]).max()))
         if lay.mg:
             Gx = self._G @ x
-            v = max(v, float(np.max(l[lay.r0 :] - Gx)), float(np.max(Gx - u[lay.r0 :])))
+            v = max(v, float(np.maximum(l[lay.r0 :] - Gx, Gx - u[lay.r0 :]).max()))
         return v
 
     def _run(self, new_P: bool, new_A: bool, x0: np.ndarray | None):
