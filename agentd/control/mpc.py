@@ -426,6 +426,7 @@ class AgentController:
                 H += 2.0 * lam * self._DtD
             H.setflags(write=False)
             self._H_key, self._H_axis = key, H
+            self._H_trace = float(np.trace(H))
         return self._H_axis
 
     def _write_model_rows(self) -> None:
@@ -775,7 +776,7 @@ class AgentController:
         iu, ju = self._P_idx
         # Normalise the objective so its Hessian has unit mean diagonal: OSQP converges
         # better, and the slack weight is then relative to the cost's own scale.
-        scale = Hu / max(float(np.trace(H_axis)), 1e-12)
+        scale = Hu / max(self._H_trace, 1e-12)
         self._scale = scale
         if quad_terms:
             H = np.kron(H_axis, np.eye(3))
@@ -1060,7 +1061,7 @@ class AgentController:
             sel = (order, self._steps_row)
             taken = np.isfinite(key[sel])  # (K', Hp)
             dropped = 0 if k_used == J else int(np.isfinite(key).sum() - taken.sum())  # every one has a slot when K >= J
-            tie = np.where(np.array([self.id > nbrs[i].id for i in avoid_idx]), 1.0, -1.0)  # (J,) coincident plans
+            tie = np.array([1.0 if self.id > nbrs[i].id else -1.0 for i in avoid_idx])  # (J,) coincident plans
             coincident = np.zeros((J, 1, 2))
             coincident[:, 0, 0] = tie
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], coincident)

@@ -51,8 +51,11 @@ def hold_plan(U: np.ndarray, Hu: int, shift: int) -> np.ndarray:
     U: (L, 3) a plan whose row 0 was applied ``shift`` steps ago -> (Hu, 3).
     """
     L = U.shape[0]
-    idx = np.minimum(np.arange(shift, shift + Hu), L - 1)
-    return U[idx]
+    if shift + Hu <= L:  # all within the plan: a copy of those rows
+        return U[shift : shift + Hu].copy()
+    if shift < L:  # the rest of the plan, then its last input
+        return np.concatenate([U[shift:], np.repeat(U[-1:], shift + Hu - L, axis=0)])
+    return np.repeat(U[-1:], Hu, axis=0)
 
 
 def rollout_plan(position_m: np.ndarray, U: np.ndarray, T: float, age: int, Hp: int) -> np.ndarray:
