@@ -221,6 +221,9 @@ class Daemon:
         av = m.mpc.avoidance
         self._reach_m = av.D * (1.0 + 2.0 * TUBE_MAX_FRACTION_OF_D) + 2.0 * av.buffer_m + 2.0 * c.Hp * self._aged_m_per_tick
         self._last_unknown_log_s = -1e9
+        #: a grid time without a plan of its own flies the plan in force on (the planes: their
+        #: argument covers it), or brakes (the thesis's formulations: nothing does)
+        self._fly_on = bool(m.mpc.avoidance.planes)
         self._published_stamp_s = -math.inf  # measurement time of the newest state published
         self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
         # The commands to the driver, from the loop and the plan watchdog (module docstring):
@@ -363,7 +366,25 @@ class Daemon:
                 return False
             if self.mode != "flying" or self._withheld:
                 return False
+            if not self._fly_on and f[1].any():  # the thesis's formulations brake (_brake_locked)
+                n = self.stats.kept_published
+                self._brake_locked(k)
+                return self.stats.kept_published > n
             return self._publish_kept(k, k - f[0])
+
+    def _brake_locked(self, k: int) -> None:
+        """The thesis's formulations: no plan of theirs is known safe to fly on open loop
+        (measured: 30 daemons flying their old plans on came to 0.06 m), so a grid time
+        without a plan of its own brakes. The plan in force becomes the vehicle at rest from
+        grid time ``k`` on, where the plan before put it, and is published as tick ``k``'s
+        (kept) unless that tick was published. The caller holds ``_cmd_lock``."""
+        k_pub, plan, start = self._in_force
+        i = k - k_pub
+        at = start + self.T * hold_plan(plan, i, 0).sum(axis=0) if i > 0 else start
+        self._in_force = (k, np.zeros_like(plan), at)
+        self.stats.plan_brakes += 1
+        if self.mode == "flying" and not self._withheld and (self._pub_stamp is None or self._pub_stamp < k):
+            self._publish_kept(k, 0)
 
     def on_grid(self, k: int) -> bool:
         """What the watchdog does at grid time ``k``: if the loop is busy with an older tick,
@@ -402,10 +423,14 @@ class Daemon:
         commanded or no plan is in force; the caller holds ``_cmd_lock``. True if sent."""
         if self._in_force is None or (self._commanded_tick is not None and self._commanded_tick >= k):
             return False
-        k_pub, plan, _start = self._in_force
+        k_pub, plan, start = self._in_force
         i = k - k_pub
         if i < 0:  # a plan for a later grid time: nothing for this one (cannot happen: it is made during k)
             return False
+        if i > 0 and not self._fly_on and plan.any():
+            self._brake_locked(k)
+            k_pub, plan, start = self._in_force
+            i = 0
         braked = False
         if i < len(plan):
             u = plan[i]
@@ -431,7 +456,7 @@ class Daemon:
         now = self.clock()
         self._count_starved(k)
         self._commanded_tick = k
-        if i == 0:  # the plan made for this grid time: its own command
+        if i == 0:  # the plan made for this grid time (or, braking, the rest taken at it): its own command
             return True
         self.stats.plan_steps += 1
         self.stats.plan_brakes += braked
@@ -749,8 +774,8 @@ class Daemon:
         rest = steps[i:]
         predicted = pos[None, :] + self.T * np.cumsum(rest[: c.Hp], axis=0)
         try:
-            if self._publish_state(k, pos, steps[i - 1], "flying", rest[: len(plan)], predicted, "kept", 0.0, 0,
-                                   self.clock()):
+            if self._publish_state(k, pos, steps[i - 1] if i > 0 else steps[0], "flying", rest[: len(plan)], predicted,
+                                   "kept", 0.0, 0, self.clock()):
                 self.stats.kept_published += 1
                 return True
         except Exception:

@@ -35,6 +35,12 @@ from drivers.kinematic import KinematicDriver
 from fleetlib import MISSIONS, ROOT, agentd_argv
 
 
+#: the default formulation (the separating planes, none of the mission's tuning) on the
+#: mission's own clock, T = 0.01 s: 274 ticks to the formation in the batch simulator
+DEFAULT_PLANES = ("avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
+                  "controller.beta=0", "controller.gamma=0")
+
+
 class Clock:
     """A settable wall clock, shared by the daemon and its plant."""
 
@@ -54,7 +60,7 @@ def _config(mission) -> tuple[MachineConfig, ZenohSettings]:
 
 
 def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(caplog):
-    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05", *DEFAULT_PLANES])
     T, Hu = mission.mpc.controller.T, mission.mpc.controller.Hu
     k = 40_000  # a grid tick; its grid time k T is 2000 s on the settable clock
     clk = Clock((k - 1) * T + 0.001)
@@ -171,6 +177,53 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
         session.close()
 
 
+def test_in_the_thesis_formulation_a_grid_time_without_a_plan_brakes_and_says_so():
+    """The thesis's formulations have no argument for flying a plan on open loop: the
+    watchdog brakes instead, and the kept message is the vehicle at rest where the plan put it."""
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    assert not mission.mpc.avoidance.planes
+    T, Hu = mission.mpc.controller.T, mission.mpc.controller.Hu
+    k = 40_000
+    clk = Clock((k - 1) * T + 0.001)
+    cfg, z = _config(mission)
+    driver = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.0), mission.agents[0].start_m, clock=clk)
+    session = open_session(z)
+    heard: list = []
+    sub = session.declare_subscriber(wire.plan_key(mission.fleet, "a1"),
+                                     lambda s: heard.append(wire.decode(s.payload.to_bytes(), "plan", "a1")))
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            driver.start()
+            d = Daemon(cfg, driver, bus, clock=clk)
+            start = driver.state().position_m.copy()
+            plan = np.zeros((Hu, 3))
+            plan[:, 0] = 0.4
+            d._busy_tick = k - 1
+            assert d._command_tick(k, plan, start)
+            clk.t = k * T
+            with d._cmd_lock:
+                assert d._fly_plan_locked(k)  # its own first input
+            d._busy_tick = k  # the loop is late with the plan for k + 1
+            clk.t = (k + 1) * T - 0.25 * T  # the publication deadline of tick k + 1
+            assert d.on_deadline(k + 1)
+            at = driver.state().position_m.copy()
+            clk.t = (k + 1) * T
+            assert d.on_grid(k + 1) and d._commanded_tick == k + 1  # the watchdog brakes grid time k + 1
+            clk.t += 0.02
+            assert np.allclose(driver.state().position_m, at + 0.25 * T * plan[0], atol=1e-9)  # then stands
+            assert d.stats.plan_brakes == 1 and d.stats.kept_published == 1 and d.stats.plan_steps == 0
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and not any(m.tick == k + 1 for m in heard):
+                time.sleep(0.01)
+            kept = [m for m in heard if m.tick == k + 1]
+            assert kept and kept[0].status == "kept" and not np.asarray(kept[0].plan_u_m_s).any()
+            assert np.allclose(kept[0].predicted_m[:, 0], start[0] + T * 0.4)  # at rest where the plan put it
+            driver.close()
+    finally:
+        sub.undeclare()
+        session.close()
+
+
 # --------------------------------------------------------------------------- the loop, overrunning
 
 
@@ -202,7 +255,7 @@ class BurningDriver(KinematicDriver):
 
 
 def test_overrunning_ticks_fly_the_published_plan_one_command_per_grid_time():
-    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05", *DEFAULT_PLANES])
     T = mission.mpc.controller.T
     cfg, z = _config(mission)
     driver = BurningDriver(KinematicDriverSettings(), mission.agents[0].start_m, burn_s=1.6 * T, every=3)
@@ -279,10 +332,6 @@ def _pin(pid: int, cpus: set[int]) -> None:
 
 
 SWAP = MISSIONS / "swap-square-4.toml"
-#: the default formulation (the separating planes, none of the mission's tuning) on the
-#: mission's own clock, T = 0.01 s: 274 ticks to the formation in the batch simulator
-DEFAULT_PLANES = ("avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
-                  "controller.beta=0", "controller.gamma=0")
 FLIGHT_S = 12.0
 
 
