@@ -42,7 +42,9 @@ from m on, and they draw their planes against it (docs/safety.md, "Ticks that mi
 deadline"). Past the plan's end (more grid times without a plan made than it has steps)
 its last input is held if it is at rest (|u| <= :data:`REST_M_S` per axis: plans end at
 rest in the default formulation); otherwise the vehicle brakes to zero (``plan_brakes``),
-and the kept plans say so (zeros past its end).
+and the kept plans say so (zeros past its end). In the thesis's formulations (not the
+planes), whose plans nothing makes safe to fly on open loop, a grid time without a plan
+of its own brakes at once, and the kept plan is the vehicle at rest (:meth:`_brake_locked`).
 
 A tick whose work ends after the next grid time is a deadline miss: it is counted and
 logged, and the next tick starts on the next grid time still ahead (no catch-up burst).
