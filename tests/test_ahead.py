@@ -15,7 +15,7 @@ import pytest
 from agentd import wire
 from agentd.bus import FleetBus
 from agentd.control.mpc import AgentController
-from agentd.control.prediction import lag_step, rollout_plan
+from agentd.control.prediction import lag_step
 from agentd.control.settings import ControllerSettings, MpcSettings
 from agentd.control.types import NeighborInfo, SolveStatus
 from agentd.launch import free_port
