@@ -342,12 +342,13 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     """Four daemons of the square swap at T = 0.01 s need about 1.3 cores (a third of a core
     each, measured unloaded on a 2-core machine); here they are confined to one core, which
     a CPU hog burns too. The router, the recorder, the vehicle process and the launcher keep
-    the other cores. Each daemon then has about an eighth of a core, a tick takes 15-19 ms
-    of wall time against the 10 ms period, and almost no plan is ready by its deadline: the
-    vehicles fly the plans in force, told again as kept (docs/safety.md, "Ticks that miss
-    their deadline"). The true motion keeps D, and what each vehicle flew is what it
-    published. The cost is progress (measured: the vehicles moved 0-4.6 m in 12 s, the
-    fleet did not form)."""
+    the other cores. Each daemon then has about an eighth of a core, a tick takes about
+    9 ms of wall time against the 10 ms period, and many plans are not ready by their
+    deadline or are kept for a neighbour whose plan is unknown: the vehicles fly the plans
+    in force, told again as kept (docs/safety.md, "Ticks that miss their deadline"). The
+    true motion keeps D, and what each vehicle flew is what it published (measured: the
+    fleet formed in 3 of 3 runs, closest pair 0.77-0.79 m; progress is not asserted, it
+    depends on the machine)."""
     cpus = sorted(os.sched_getaffinity(0))
     core = {cpus[-1]}
     rest = set(cpus[:-1]) or core
