@@ -220,18 +220,32 @@ def _profiled(fn, title: str, top: int = 18):
     return out
 
 
+def _backend_list(text: str, flag: str) -> list[str]:
+    """The QP backends of a comma-separated ``text`` given to ``flag``, each known and
+    installed (else a UsageError naming the flag and the installed ones)."""
+    from agentd.control.qp import BACKENDS, installed_backends
+
+    have = installed_backends()
+    backends = [b.strip() for b in text.split(",") if b.strip()]
+    for b in backends:
+        if b not in BACKENDS:
+            raise UsageError(f"{flag}: unknown backend {b!r}; installed backends are {', '.join(have)}")
+        if b not in have:
+            raise UsageError(f"{flag}: {b!r} is not installed (pip install {BACKENDS[b][0]}); "
+                             f"installed backends are {', '.join(have)}")
+    if not backends:
+        raise UsageError(f"{flag}: name at least one backend")
+    return backends
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from agentd.bench import run_bench
-    from agentd.control.qp import BACKENDS, installed_backends
     from sim.scenarios import parse_n_list
 
     counts = parse_n_list(args.neighbors, "--neighbors", 1, 63)
     if args.ticks < 1:
         raise UsageError("--ticks must be >= 1")
-    backends = [b.strip() for b in args.backend.split(",") if b.strip()]
-    for b in backends:
-        if b not in BACKENDS or b not in installed_backends():
-            raise UsageError(f"--backend {b!r}: installed backends are {', '.join(installed_backends())}")
+    backends = _backend_list(args.backend, "--backend")
     runs = []
     for n in counts:
         for b in backends:
@@ -249,7 +263,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_qp(args: argparse.Namespace) -> int:
-    from agentd.control.qp import BACKENDS, installed_backends
     from agentd.mission import load_mission
     from agentd.qpbench import default_sources, generated_missions, load, run_bench_qp
 
@@ -261,17 +274,7 @@ def cmd_bench_qp(args: argparse.Namespace) -> int:
         raise UsageError("--agents must be >= 0")
     if args.generated is not None and args.generated < 0:
         raise UsageError("--generated must be >= 0")
-    backends = None
-    if args.backends is not None:
-        backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-        have = installed_backends()
-        for b in backends:
-            if b not in BACKENDS:
-                raise UsageError(f"--backends: unknown backend {b!r}; known: {', '.join(BACKENDS)}")
-            if b not in have:
-                raise UsageError(f"--backends: {b!r} is not installed (pip install {BACKENDS[b][0]}); installed: {', '.join(have)}")
-        if not backends:
-            raise UsageError("--backends: name at least one backend")
+    backends = None if args.backends is None else _backend_list(args.backends, "--backends")
     qps, missions = None, []
     if args.load is not None:
         if args.missions or args.generated:

@@ -86,15 +86,15 @@ from agentd import wire
 from agentd.bus import FleetBus, Heard
 from agentd.controllers import build_controllers
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
-from agentd.control.prediction import hold_plan, rollout_plan
+from agentd.control.prediction import rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
 from agentd.machine_settings import MachineConfig
 from agentd.signals import StopSignals
-from agentd.policies import aged_m_per_tick, judge_neighbour
+from agentd.policies import aged_m_per_tick, judge_neighbour, plan_known
 from agentd.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
-__all__ = ["REST_M_S", "Daemon", "TickStats", "grid_after"]
+__all__ = ["REST_M_S", "Daemon", "TickStats", "at_rest", "flown_inputs", "grid_after"]
 
 log = logging.getLogger("agentd.daemon")
 
@@ -110,6 +110,22 @@ _GRID_EPS = 1e-4
 def grid_after(t_s: float, T_s: float, offset_s: float = 0.0) -> float:
     """The first grid time ``n T + offset`` strictly after ``t_s``."""
     return (math.floor((t_s - offset_s) / T_s) + 1) * T_s + offset_s
+
+
+def at_rest(u_m_s: np.ndarray) -> bool:
+    """A velocity (3,) m/s at rest: at most REST_M_S on every axis."""
+    return float(np.abs(u_m_s).max()) <= REST_M_S
+
+
+def flown_inputs(plan_m_s: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) m/s: the commands a plan in force (L, 3) gives its grid times from its first
+    on: its own inputs, then past its end its last input if that is at rest, else zero (the
+    vehicle is braked; module docstring)."""
+    L = len(plan_m_s)
+    if n <= L:
+        return plan_m_s[:n]
+    tail = plan_m_s[-1] if at_rest(plan_m_s[-1]) else np.zeros(3)
+    return np.concatenate([plan_m_s, np.repeat(tail[None, :], n - L, axis=0)])
 
 
 #: samples kept per timing series: the summary's percentiles cover the newest ones, so a
@@ -369,24 +385,21 @@ class Daemon:
             if self.mode != "flying" or self._withheld:
                 return False
             if not self._fly_on and f[1].any():  # the thesis's formulations brake (_brake_locked)
-                n = self.stats.kept_published
-                self._brake_locked(k)
-                return self.stats.kept_published > n
+                return self._brake_locked(k)
             return self._publish_kept(k, k - f[0])
 
-    def _brake_locked(self, k: int) -> None:
+    def _brake_locked(self, k: int) -> bool:
         """The thesis's formulations: no plan of theirs is known safe to fly on open loop
         (measured: 30 daemons flying their old plans on came to 0.06 m), so a grid time
         without a plan of its own brakes. The plan in force becomes the vehicle at rest from
         grid time ``k`` on, where the plan before put it, and is published as tick ``k``'s
-        (kept) unless that tick was published. The caller holds ``_cmd_lock``."""
+        (kept) unless that tick was published (True if it was now). The caller holds ``_cmd_lock``."""
         k_pub, plan, start = self._in_force
         i = k - k_pub
-        at = start + self.T * hold_plan(plan, i, 0).sum(axis=0) if i > 0 else start
+        at = start + self.T * flown_inputs(plan, i).sum(axis=0)  # (3,) m, where the plan put it at k
         self._in_force = (k, np.zeros_like(plan), at)
         self.stats.plan_brakes += 1
-        if self.mode == "flying" and not self._withheld and (self._pub_stamp is None or self._pub_stamp < k):
-            self._publish_kept(k, 0)
+        return self._publish_kept(k, 0)
 
     def on_grid(self, k: int) -> bool:
         """What the watchdog does at grid time ``k``: if the loop is busy with an older tick,
@@ -434,22 +447,19 @@ class Daemon:
             k_pub, plan, start = self._in_force
             i = 0
         braked = False
-        if i < len(plan):
-            u = plan[i]
-        else:  # the plan ran out: hold its last input only if it is at rest
+        u = flown_inputs(plan, i + 1)[i]
+        if i >= len(plan):  # the plan ran out: its last input is held only if it is at rest
             last = plan[-1]
-            at_rest = float(np.abs(last).max()) <= REST_M_S
-            u = last if at_rest else np.zeros(3)
-            braked = not at_rest
+            braked = not at_rest(last)
             now = self.clock()
             if self._ran_out_of != k_pub and now - self._last_runout_log_s > _MISS_LOG_EVERY_S:
                 self._last_runout_log_s = now
-                if at_rest:
+                if not braked:
                     log.warning("the plan of tick %d ran out at tick %d (%d steps, no new tick since): holding its "
                                 "last input, at rest", k_pub, k, len(plan))
                 else:
                     log.warning("the plan of tick %d ran out at tick %d (%d steps, no new tick since) and its last "
-                                "input %s m/s is not at rest: braking to zero (the neighbours expect it held); "
+                                "input %s m/s is not at rest: braking to zero (as the kept plans tell); "
                                 "%d plan steps braked so far", k_pub, k, len(plan), np.round(last, 3).tolist(),
                                 self.stats.plan_brakes + 1)
             self._ran_out_of = k_pub
@@ -462,8 +472,7 @@ class Daemon:
             return True
         self.stats.plan_steps += 1
         self.stats.plan_brakes += braked
-        if self.mode == "flying" and not self._withheld and (self._pub_stamp is None or self._pub_stamp < k):
-            self._publish_kept(k, i)
+        self._publish_kept(k, i)
         self.stats.step_lag_s.append(now - (k * self.T + self.offset_s))
         if now - self._last_step_log_s > _MISS_LOG_EVERY_S:
             self._last_step_log_s = now
@@ -563,12 +572,11 @@ class Daemon:
             if h.lost_at_s is not None:
                 continue
             st, plan = h.pair(tick)
-            if st is None:
+            if st is None or not st.controlled:  # an anchor never moves: where it is, is its plan
                 continue
             age = tick - st.tick
-            if age > d.stale_limit_ticks or (age == 1 and plan is not None):
-                continue
-            if not st.controlled:  # an anchor never moves: where it is, is its plan
+            v = judge_neighbour(False, age, d, self._aged_m_per_tick, self.T)
+            if not v.use_plan or plan_known(v, True, age, plan is not None):  # stale: the policy's
                 continue
             # where the neighbour can be, from its last known plan rolled on to now, against
             # where this agent can be: each at most mpt (m per tick, per axis) per tick
@@ -608,7 +616,7 @@ class Daemon:
                 self.stats.age_s.append(now - st.stamp_s)
             # its plan in force at the tick before is known when its message of that tick came
             # (a daemon publishes every tick: a plan made, or the plan in force kept)
-            known = not (self.distributed and v.use_plan and st.controlled) or (age <= 1 and plan is not None)
+            known = not st.controlled or plan_known(v, self.distributed, age, plan is not None)
             out.append(
                 NeighborInfo(
                     id=pid,
@@ -764,15 +772,14 @@ class Daemon:
         for it: publish that plan as the plan of tick ``k`` (status "kept"), its inputs from
         k on and its start where it puts the vehicle at k. The neighbours' next plans are
         then drawn from what this vehicle flies (docs/safety.md, "Ticks that miss their
-        deadline"). The caller holds ``_cmd_lock``."""
+        deadline"). Only while flying with a fresh state, and once per tick. The caller holds
+        ``_cmd_lock``."""
+        if self.mode != "flying" or self._withheld:
+            return False
         k_pub, plan, start = self._in_force
         c = self.mission.mpc.controller
-        n = i + max(len(plan), c.Hp)
-        if float(np.abs(plan[-1]).max()) <= REST_M_S:
-            steps = hold_plan(plan, n, 0)  # inputs from k_pub on, the last one (at rest) held
-        else:  # as the plan steps fly it: past its end a last input not at rest is braked to zero
-            steps = np.concatenate([plan, np.zeros((max(0, n - len(plan)), 3))])[:n]
-        pos = start + self.T * steps[:i].sum(axis=0)
+        steps = flown_inputs(plan, i + max(len(plan), c.Hp))  # (n, 3) m/s from k_pub on, as they are flown
+        pos = start + self.T * steps[:i].sum(axis=0)  # (3,) m at grid time k
         rest = steps[i:]
         predicted = pos[None, :] + self.T * np.cumsum(rest[: c.Hp], axis=0)
         try:

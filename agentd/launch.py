@@ -867,7 +867,7 @@ def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:
         "plan_steps": sum(a.get("plan_steps", 0) for a in per_agent.values()),
         "plan_brakes": sum(a.get("plan_brakes", 0) for a in per_agent.values()),
         "late_results": sum(a.get("late_results", 0) for a in per_agent.values()),
-        # ticks that made no plan: a neighbour in reach had not published the tick before in time
+        # ticks that kept the plan in force: a neighbour's plan in force was unknown, and in the way
         "unknown_ticks": sum(a.get("unknown_ticks", 0) for a in per_agent.values()),
         "starved_grid_times": sum(a.get("starved_grid_times", 0) for a in per_agent.values()),
         "plan_step_lag_max_ms_worst": max(vals("plan_step_lag_ms", "max"), default=None),

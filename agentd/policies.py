@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 __all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "judge_neighbour", "neighbor_clearance_m",
-           "silent_clearance_m"]
+           "plan_known", "silent_clearance_m"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,16 @@ def judge_neighbour(lost: bool, age_ticks: int, daemon, m_per_tick: float, T_s: 
     reason = "lost" if lost else "stale" if stale else ""
     policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
     return NeighbourVerdict(policy, reason, neighbor_clearance_m(policy, age_ticks, m_per_tick, T_s, daemon))
+
+
+def plan_known(verdict: NeighbourVerdict, distributed: bool, age_ticks: int, plan_heard: bool) -> bool:
+    """Whether a neighbour's plan in force at the tick before is known: its message of that
+    tick came (``age_ticks`` <= 1) with its plan (``plan_heard``). Only a distributed fleet
+    whose verdict trusts the plan asks; otherwise the plan is not used and nothing is
+    unknown. An unknown plan is kept clear of as a whole box (NeighborInfo.known,
+    docs/safety.md "Ticks that miss their deadline"); the daemon and the batch simulator
+    both ask here."""
+    return not (distributed and verdict.use_plan) or (age_ticks <= 1 and plan_heard)
 
 
 def aged_m_per_tick(controller) -> float:

@@ -136,20 +136,14 @@ def capture(mission, steps: int, every: int = 1, *, agents: int | None = None, s
         raise ValueError("agents must be >= 1")
     flown = replace(mission, sim=replace(mission.sim, max_steps=int(steps)))
     out: list[CapturedQp] = []
-    build = batch.build_controllers
     solver = mission.mpc.controller.solver
 
-    def recording(m):
-        ctls = build(m)
+    def recording(ctls: list) -> None:
         for c in [c for c in ctls if c is not None][:agents]:
             c._qp = RecordingQp(c._qp, f"{mission.name}/{c.id}", c.nU, solver, out, every)
-        return ctls
 
-    batch.build_controllers = recording  # run_trial builds its controllers through this name
-    try:
-        batch.run_trial(flown, seed=mission.sim.seed if seed is None else seed, settle_steps=0, on_step=on_step)
-    finally:
-        batch.build_controllers = build
+    batch.run_trial(flown, seed=mission.sim.seed if seed is None else seed, settle_steps=0, on_step=on_step,
+                    on_controllers=recording)
     return out
 
 

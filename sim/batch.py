@@ -18,7 +18,7 @@ import numpy as np
 
 from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import NeighborInfo, SolveStatus
-from agentd.controllers import build_controllers  # noqa: F401  (re-exported: sim.batch.build_controllers)
+from agentd.controllers import build_controllers
 from agentd.mission import Mission
 
 from .plant import PlantSpec, make_plant
@@ -112,11 +112,14 @@ def run_trial(
     daemon=None,
     vehicle_timeout_s: float | None = None,
     on_step: Callable[[int, float], None] | None = None,
+    on_controllers: Callable[[list], None] | None = None,
 ) -> TrialResult:
     """Fly the mission once. Stops ``settle_steps`` (default: ``mission.sim.settle_s``)
     after the formation is first reached, or after ``mission.sim.max_steps`` steps without
     it; what happens in the settle period counts (a violation there is a violation).
-    ``on_step(k, formation_error_m)`` is called after every step (for a progress bar).
+    ``on_step(k, formation_error_m)`` is called after every step (for a progress bar);
+    ``on_controllers(controllers)`` once with the controllers built, before the first step
+    (agentd.qpbench wraps their QP solvers to capture the QPs).
     ``plant`` picks what the agents fly (default: the kinematic point model with
     ``tau_s``); the controllers see only positions. ``daemon`` (an
     :class:`agentd.machine_settings.DaemonSettings`, default its defaults) gives the
@@ -131,7 +134,7 @@ def run_trial(
     plant the exact closest approach of straight segments, for the dynamic plants every
     internal step."""
     from agentd.machine_settings import DaemonSettings
-    from agentd.policies import aged_m_per_tick, judge_neighbour
+    from agentd.policies import aged_m_per_tick, judge_neighbour, plan_known
     from agentd.referee import Referee
 
     rng = np.random.default_rng(seed)
@@ -142,6 +145,8 @@ def run_trial(
     listens = [tuple(index[j] for j in a.listens_to) for a in agents]
     offsets = np.array([a.offset_m for a in agents], float)
     controllers = build_controllers(mission)
+    if on_controllers is not None:
+        on_controllers(controllers)
     spec = plant if plant is not None else PlantSpec(kind="kinematic", tau_s=tau_s)
     plants = [make_plant(spec, a.start_m) for a in agents]
     distributed = c.architecture == "distributed"
@@ -241,9 +246,8 @@ def run_trial(
                             age_ticks=age,
                             consensus=j in listens[i],
                             clearance_m=v.clearance_m,
-                            # as the daemon: a plan in force not heard of (a message lost or
-                            # late) is kept clear of whatever it can be (docs/safety.md)
-                            known=not (distributed and v.use_plan) or age <= 1,
+                            # a message here carries its sender's plan whole (None: it holds, at rest)
+                            known=plan_known(v, distributed, age, plan_heard=True),
                         )
                     )
                 if hold:

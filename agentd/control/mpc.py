@@ -160,7 +160,7 @@ class AgentController:
         self._v_est = np.zeros(3)  # the model's velocity when the caller gives none (m/s, world ENU)
         self._w_step = None  # the w(k) the last step started from (advance() steps it)
         self._ahead = False  # a daemon predicts the start one tick ahead (advance()): step() then samples no fit
-        self._measured = None  # (k, v, u flown) of the last measurement advance() took, for the lag fit
+        self._flown_m_s = np.zeros(3)  # the command advance() was told is flown from its measurement on (m/s)
         self._w_est = np.zeros(3)  # the model's filtered command w(k) (m/s, world ENU)
         self._fit = LagFit(c.T) if self._identify else None
         self._last_v: tuple[int, np.ndarray] | None = None  # (tick, measured velocity (3,) m/s) at the last tick
@@ -214,10 +214,8 @@ class AgentController:
         self._last_cmd = np.zeros(3)
         av = settings.avoidance
         D = av.D + av.margin
-        # Between two ticks two agents close by at most 2 v T; endpoints that keep D + 2b
-        # apart keep D along the straight segments when (D + 2b)^2 - (v T)^2 >= D^2 (chord).
-        v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))
-        self._chord_pair_m = 0.5 * (math.sqrt(D * D + (v_xy * c.T) ** 2) - D)
+        # (a pair's chord between the ticks is in _slot_geometry, docs/safety.md "Between the ticks")
+        v_xy = float(np.hypot(*np.maximum(np.abs(c.u_min), np.abs(c.u_max))[:2]))  # m/s
         self._restore_m = v_xy * c.T  # the width a plane asks back per tick at most (one tick at full speed)
         self._chord_post_m = np.array([math.sqrt((D + ob.radius_m) ** 2 + (0.5 * v_xy * c.T) ** 2) - (D + ob.radius_m)
                                        for ob in settings.obstacles], float)  # (P,) m
@@ -450,17 +448,17 @@ class AgentController:
         if self._n_tr:  # rows scaled to unit gradient, as the workspace's
             self._A_vals[self._A_tr] = np.repeat(self._M_unit, 2, axis=0).ravel()
 
-    def _identify_lag(self, k: int, v: np.ndarray) -> None:
-        """One sample of the lag's fit (agentd/control/lag.py) from the measured velocity
-        ``v`` (3,) and the command of the last tick; the model follows the fit's best pair."""
-        # u(k-1) is the command this controller gave last tick, which is what the daemon and
-        # the batch simulator fly; a tick without a step (hold, a lost driver) breaks the
-        # chain of ticks, and the fit skips the sample that spans it
+    def _identify_lag(self, k: int, v: np.ndarray, flown_m_s: np.ndarray) -> None:
+        """One sample of the lag's fit (agentd/control/lag.py) from the velocity ``v`` (3,)
+        measured at tick k and ``flown_m_s`` (3,), the command flown since the measurement of
+        tick k - 1; the model follows the fit's best pair."""
+        # a tick without a measurement (hold, a lost driver) breaks the chain of ticks, and
+        # the fit skips the sample that spans it
         prev, self._last_v = self._last_v, (k, v.copy())
         if prev is None or prev[0] != k - 1:
             self._fit.restart(v)  # the first tick, or after a gap: the command flown in between is unknown
             return
-        self._fit.sample(prev[1], v, self._last_cmd)
+        self._fit.sample(prev[1], v, flown_m_s)
         pair = self._fit.best((self.tau_cmd_s, self.tau_s))
         if pair is not None:
             self._set_model(*pair)
@@ -480,7 +478,7 @@ class AgentController:
         self._pub = None
         self._best_err, self._escape_until = math.inf, None
 
-    _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_w_step", "_last_k", "_last_v",
+    _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_w_step", "_last_k",
                    "_stray_m", "_new_model", "tracking_error_m", "_best_err", "_best_k", "_escape_until",
                    "_escape_goal", "escapes")
 
@@ -547,17 +545,8 @@ class AgentController:
         v = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
         self._ahead = True
         if self._identify and velocity_m_s is not None:
-            prev, self._measured = self._measured, (k, v.copy(), u.copy())
-            if prev is None or prev[0] != k - 1:
-                self._fit.restart(v)  # the first tick, or after a gap: the command flown in between is unknown
-            else:
-                self._fit.sample(prev[1], v, prev[2])
-                pair = self._fit.best((self.tau_cmd_s, self.tau_s))
-                if pair is not None:
-                    self._set_model(*pair)
-                    self._one_tick.clear()  # a new model, a new tube (as in _identify_lag)
-                    self._stray_m = 0.0
-                    self._new_model = True
+            self._identify_lag(k, v, self._flown_m_s)
+            self._flown_m_s = u.copy()
             w = self._fit.w(self.tau_cmd_s)  # w(k): the fit filters every candidate's command
         else:
             w = v if self._w_step is None else self._w_step  # w(k), as the model's last step used it
@@ -583,7 +572,8 @@ class AgentController:
         if self._lag:
             v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
             if self._identify and velocity_m_s is not None and not self._ahead:
-                self._identify_lag(k, v0)
+                # u(k-1) is the command this controller gave last tick, which the batch simulator flies
+                self._identify_lag(k, v0, self._last_cmd)
             if self._last_k is None or self._last_k != k - 1:
                 # no chain of commands to filter (the first tick, after a hold): as in steady flight
                 self._w_est = v0.copy()
@@ -1052,8 +1042,10 @@ class AgentController:
                 # is within r_t per axis of that plan's rollout (docs/safety.md, "Ticks that
                 # miss their deadline"); this agent keeps the whole 2 w beyond that box
                 ages = np.array([nbrs[i].age_ticks for i in avoid_idx], dtype=float)
-                lead = np.where(np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx]), ages - 1.0, ages)
-                box = np.where(unknown[:, None], self.T * self._du_m_s * (np.arange(1.0, Hp + 1.0)[None, :] + lead[:, None]), 0.0)
+                # (J,) ticks it may have flown unheard of before step 1: since its plan's first input, or since its position
+                unheard = np.where(np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx]), ages - 1.0, ages)
+                # (J, Hp) m per axis; _dev_m[t] is T (t + 1) du, the same box from step 1 on
+                box = np.where(unknown[:, None], self._dev_m[None, :] + self.T * self._du_m_s * unheard[:, None], 0.0)
                 reach = np.where(unknown[:, None], 2.0 * w[:, None] + np.sqrt(2.0) * box + dev[None, :], reach)
             key = np.where(dist <= reach, dist, np.inf)  # in reach at step t
             order = np.argsort(key, axis=0, kind="stable")[:K]  # (K', Hp) nearest first, per step

@@ -302,7 +302,7 @@ class _DenseQp:
             np.put(self._H, lay.P_upper, P_vals)
             if self.symmetric:
                 np.put(self._H, lay.P_lower, P_vals)
-        new_A = first or changed_A
+        new_A = changed_A  # (the first solve included)
         if new_A:
             np.copyto(self._A_last, A_vals)
             np.put(self._G, lay.G_flat, A_vals[lay.gen_sel])
