@@ -1,4 +1,4 @@
-"""The `agentd record`, `agentd recover` and `agentd replay` commands.
+"""The `agentd record`, `agentd recover`, `agentd replay` and `agentd export` commands.
 
 :func:`add_parsers` registers them on the sub-parsers of :func:`agentd.cli.build_parser`.
 User mistakes raise :class:`agentd.errors.UsageError` or
@@ -116,6 +116,28 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from agentd.export import export_foxglove
+
+    out = Path(args.foxglove)
+    if out.is_dir():
+        raise _usage(f"--foxglove {out}: is a directory, expected a file name such as flight-foxglove.mcap")
+    if not out.parent.is_dir():
+        raise _usage(f"--foxglove {out}: the directory {out.parent} does not exist")
+    mission = None
+    if args.mission is not None:
+        from agentd.mission import load_mission
+
+        mission = load_mission(args.mission)
+    progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    summary = export_foxglove(args.file, out, mission=mission, raw=args.raw, overwrite=args.force, progress=progress)
+    if not args.quiet:
+        print(f"agentd export: {summary['frames']} frames, {summary['derived_messages']} messages written to {out} "
+              f"in {summary['wall_s']:.1f} s; open it in Foxglove with the layout deploy/foxglove/fleet.json", file=sys.stderr)
+    _print_json(summary)
+    return 0
+
+
 def _endpoints(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="extend", nargs="+", metavar="EP", help="Zenoh endpoint(s) to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--listen", action="extend", nargs="+", metavar="EP", help="Zenoh endpoint(s) to listen on")
@@ -147,3 +169,14 @@ def add_parsers(sub) -> None:
     _endpoints(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=cmd_replay)
+
+    e = sub.add_parser("export", help="a recording as Foxglove reads it: 3D scene, poses, plottable metrics, log",
+                       description="Write the derived Foxglove channels of an agentd recording (a 3D scene in the ENU 'world' "
+                                   "frame, poses, transforms, metrics with JSON schemas, log lines) to a new MCAP file.")
+    e.add_argument("file", help="a finished recording (MCAP) of agentd record or agentd launch --record")
+    e.add_argument("--foxglove", required=True, metavar="OUT.mcap", help="the MCAP file to write")
+    e.add_argument("--mission", default=None, help="the mission to draw (default: the recording's first valid config message)")
+    e.add_argument("--raw", action="store_true", help="copy the raw msgpack channels into OUT.mcap too")
+    e.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
+    e.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    e.set_defaults(func=cmd_export)
