@@ -413,6 +413,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
         raise UsageError("--duration must be > 0")
     if args.report and not args.record:
         raise UsageError("--report needs --record FILE.mcap (the report is made from the recording)")
+    if args.foxglove and not args.record:
+        raise UsageError("--foxglove needs --record FILE.mcap (it writes the Foxglove channels into the recording)")
     if args.record:
         out = Path(args.record)
         if out.parent and not out.parent.exists():
@@ -435,7 +437,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
               "defaults; did you mean --emulate?", file=sys.stderr)
     opt = LaunchOptions(
         mission_path=str(args.mission), mission_overrides=tuple(args.set or ()), driver=args.driver,
-        record=str(args.record) if args.record else None, report=str(args.report) if args.report else None,
+        record=str(args.record) if args.record else None, record_foxglove=args.foxglove, report=str(args.report) if args.report else None,
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
@@ -601,6 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--driver", default="kinematic", help="driver of every daemon (default kinematic)")
     la.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record the whole bus to this MCAP file")
     la.add_argument("--report", type=Path, default=None, metavar="DIR", help="with --record: write the replay report (metrics, plots) here")
+    la.add_argument("--foxglove", action="store_true", help="with --record: the recording also holds the Foxglove channels (agentd record --foxglove)")
     la.add_argument("--until-formation", action="store_true", help="stop once the formation is reached (after --settle seconds)")
     la.add_argument("--duration", type=float, default=None, help="fly this many seconds, then stop (success)")
     la.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds of flight (exit 3; default 120)")

@@ -55,9 +55,16 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise _usage(f"--out {out}: is a directory, expected a file name such as run.mcap")
     if not out.parent.is_dir():
         raise _usage(f"--out {out}: the directory {out.parent} does not exist")
+    mission = None
+    if args.mission is not None:
+        if not args.foxglove:
+            raise _usage("--mission: only with --foxglove (the raw recording needs no mission)")
+        from agentd.mission import load_mission
+
+        mission = load_mission(args.mission)
     z = _zenoh(args, "agentd record")
     summary = run_record(args.fleet, str(out), z, duration_s=args.duration, stop=None,
-                         ready_file=args.ready_file, progress=not args.quiet)
+                         ready_file=args.ready_file, progress=not args.quiet, foxglove=args.foxglove, mission=mission)
     if not args.quiet:
         print(f"wrote {summary['messages']} messages to {out} ({summary['dropped']} dropped)", file=sys.stderr)
     _print_json(summary)
@@ -133,7 +140,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     summary = export_foxglove(args.file, out, mission=mission, raw=args.raw, overwrite=args.force, progress=progress)
     if not args.quiet:
         print(f"agentd export: {summary['frames']} frames, {summary['derived_messages']} messages written to {out} "
-              f"in {summary['wall_s']:.1f} s; open it in Foxglove with the layout deploy/foxglove/fleet.json", file=sys.stderr)
+              f"in {summary['wall_s']:.1f} s; open it in Foxglove and import the layout {summary['layout']}", file=sys.stderr)
     _print_json(summary)
     return 0
 
@@ -151,6 +158,9 @@ def add_parsers(sub) -> None:
     _endpoints(r)
     r.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     r.add_argument("--ready-file", default=None, metavar="F", help="write F once the subscribers are declared")
+    r.add_argument("--foxglove", action="store_true",
+                   help="also write the Foxglove channels of `agentd export` (scene, poses, metrics, log) into the same file")
+    r.add_argument("--mission", default=None, help="--foxglove: the mission to draw (default: the first valid config message heard)")
     r.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     r.set_defaults(func=cmd_record)
 

@@ -2,7 +2,8 @@
 
 The recording's msgpack traffic is decoded and turned into the derived channels of
 :mod:`agentd.foxglove_scene` (a 3D scene, poses, transforms, plottable metrics and log
-lines, protobuf and JSON with their schemas). OUT.mcap holds only those; the raw
+lines, protobuf and JSON with their schemas), and a layout for the mission's agents is
+written beside it (OUT.layout.json, :mod:`agentd.foxglove_layout`). OUT.mcap holds only those; the raw
 channels stay in FILE.mcap (``--raw`` copies them too, so one file serves both
 `agentd replay` and Foxglove, as `agentd record --foxglove` writes it).
 
@@ -27,7 +28,7 @@ from agentd.mission import Mission, MissionError, parse_mission
 from agentd.recorder import LIBRARY, RecordingError, message_kind
 from agentd.wire import SCHEMA_VERSION, WireError, decode, parse_agent_key
 
-__all__ = ["Deriver", "DerivedWriter", "export_foxglove", "foxglove_available"]
+__all__ = ["Deriver", "DerivedWriter", "export_foxglove", "foxglove_available", "layout_path"]
 
 PENDING_MAX = 20_000  #: raw messages held while the mission is not known yet
 
@@ -216,7 +217,7 @@ def export_foxglove(src: str | Path, dst: str | Path, *, mission: Mission | None
         next_note = t0 + 2.0
         for topic, data, ns, rec in _messages(src):
             raw_in += 1
-            if raw:
+            if raw and topic.startswith("dmpc/"):  # (a recording made with --foxglove: its derived channels are made anew)
                 schema, channel, msg = rec
                 if channel.id not in raw_channels:
                     if schema is not None and schema.id not in raw_schemas:
@@ -238,9 +239,19 @@ def export_foxglove(src: str | Path, dst: str | Path, *, mission: Mission | None
             raise RecordingError(_version_text(src, deriver))
         raise RecordingError(f"{src}: no valid state message in the recording: nothing to draw")
     os.replace(tmp, dst)
-    return {"out": dst, "source": src, "mission": deriver.scene.mission.name, "mission_from": deriver.mission_from,
+    from agentd.foxglove_layout import fleet_layout
+
+    layout = layout_path(dst)
+    with open(layout, "w", encoding="utf-8") as f:
+        f.write(fleet_layout([a.id for a in deriver.scene.mission.agents]) + "\n")
+    return {"out": dst, "layout": layout, "source": src, "mission": deriver.scene.mission.name, "mission_from": deriver.mission_from,
             "messages_read": raw_in, "frames": deriver.scene.frames, "derived_messages": dw.written,
             "raw_copied": raw, "decode_failures": dict(deriver.failures), "wall_s": round(time.perf_counter() - t0, 3)}
+
+
+def layout_path(dst: str) -> str:
+    """OUT.mcap -> OUT.layout.json: where the export writes its Foxglove layout."""
+    return (dst[: -len(".mcap")] if dst.endswith(".mcap") else dst) + ".layout.json"
 
 
 def _version_text(src: str, d: Deriver) -> str:

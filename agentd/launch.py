@@ -382,6 +382,7 @@ class LaunchOptions:
     mission_overrides: tuple[str, ...] = ()
     driver: str = "kinematic"
     record: str | None = None
+    record_foxglove: bool = False  #: the recording also holds the Foxglove channels (agentd record --foxglove)
     report: str | None = None
     until_formation: bool = False
     duration_s: float | None = None
@@ -492,7 +493,8 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         # ---- recorder
         if opt.record:
             ready = work / "recorder.ready"
-            argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet")
+            argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet",
+                           *(("--foxglove",) if opt.record_foxglove else ()))
             for ep in tool_eps:
                 argv += ["--connect", ep]
             if opt.zenoh == "mesh":

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import math
 import os
 import sys
@@ -51,6 +52,7 @@ __all__ = [
     "schema_text",
 ]
 
+log = logging.getLogger("agentd.recorder")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_QUEUED = 200_000  #: messages waiting for the writer thread; more are counted as dropped
 KINDS = ("state", "plan", "status", "config", "cmd", "mocap", "truth", "alive", "unknown")
@@ -224,7 +226,7 @@ class McapRecorder:
 
     def __init__(self, path: str, *, chunk_size: int = 64 * 1024, flush_period_s: float = 0.5,
                  compression: str = "zstd", metadata: Mapping[str, str] | None = None,
-                 max_queued: int = MAX_QUEUED):
+                 max_queued: int = MAX_QUEUED, derive=None):
         from mcap.writer import Writer
 
         if not (isinstance(flush_period_s, (int, float)) and math.isfinite(flush_period_s) and flush_period_s > 0):
@@ -242,6 +244,10 @@ class McapRecorder:
         self._error: BaseException | None = None
         self._closing = threading.Event()
         self._closed = False
+        #: an agentd.export.Deriver: the Foxglove channels derived on the writer thread, beside the raw ones
+        self._derive = derive
+        self._derive_errors = 0
+        self._derived = None
         self._file = open(self.path, "wb")
         try:
             self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=kind)
@@ -249,6 +255,10 @@ class McapRecorder:
             if metadata:
                 self._writer.add_metadata("agentd", {str(k): str(v) for k, v in metadata.items()})
             self._writer.flush()
+            if derive is not None:
+                from agentd.export import DerivedWriter
+
+                self._derived = DerivedWriter(self._writer)
         except BaseException:
             self._file.close()
             raise
@@ -281,6 +291,15 @@ class McapRecorder:
         with self._lock:
             return dict(self._counts)
 
+    def derived_summary(self) -> dict[str, Any] | None:
+        """What the Foxglove derivation wrote (None without one)."""
+        if self._derived is None:
+            return None
+        d = self._derive
+        return {"messages": self._derived.written, "frames": d.scene.frames if d.scene is not None else 0,
+                "mission_from": d.mission_from, "errors": self._derive_errors, "decode_failures": dict(d.failures),
+                "held_before_mission_dropped": d.pending_dropped}
+
     def queued(self) -> int:
         return len(self._queue)
 
@@ -303,6 +322,13 @@ class McapRecorder:
         self._writer.add_message(self._channel(key), log_time_ns, payload, publish_ns, seq)
         with self._lock:
             self._counts[key] = self._counts.get(key, 0) + 1
+        if self._derived is not None:
+            try:
+                self._derived.write(self._derive.take(key, payload, log_time_ns))
+            except Exception:  # a bug in the scene must never cost the raw recording
+                self._derive_errors += 1
+                if self._derive_errors == 1:
+                    log.exception("deriving the Foxglove channels (the raw channels are still recorded)")
 
     def _drain(self, limit: int = 5000) -> int:
         n = 0
@@ -354,6 +380,13 @@ class McapRecorder:
                 end = {"stop_time_ns": str(time.time_ns()), "messages": str(sum(self.counts().values())),
                        "dropped": str(self.dropped)}
                 end.update({str(k): str(v) for k, v in (end_metadata or {}).items()})
+                if self._derived is not None:
+                    try:
+                        self._derived.write(self._derive.flush())
+                    except Exception:
+                        self._derive_errors += 1
+                    end["foxglove_messages"] = str(self._derived.written)
+                    end["foxglove_errors"] = str(self._derive_errors)
                 self._writer.add_metadata("agentd.end", end)
                 self._writer.finish()
         finally:
@@ -410,9 +443,13 @@ def _progress_line(rec: McapRecorder, elapsed_s: float, last: tuple[float, int])
 
 def run_record(fleet: str, out: str, zenoh: ZenohSettings, *, duration_s: float | None = None,
                stop: threading.Event | None = None, ready_file: str | None = None,
-               progress: bool = False, progress_period_s: float = 5.0) -> dict:
+               progress: bool = False, progress_period_s: float = 5.0, foxglove: bool = False, mission=None) -> dict:
     """Record every message of ``dmpc/<fleet>/**`` and the fleet's liveliness tokens to
     ``out`` until SIGTERM/SIGINT (when run in the main thread), ``duration_s`` or ``stop``.
+
+    ``foxglove``: also write the derived Foxglove channels (:mod:`agentd.export`) into the
+    same file, the raw channels unchanged; the mission drawn is ``mission`` or the first
+    valid config message heard.
 
     Returns ``{"out", "messages", "per_key": {key: n}, "dropped", "duration_s"}``.
     Raises :class:`agentd.transport.TransportError` when the session cannot be opened.
@@ -427,7 +464,15 @@ def run_record(fleet: str, out: str, zenoh: ZenohSettings, *, duration_s: float 
     start_ns = time.time_ns()
     meta = {"fleet": fleet, "start_time_ns": str(start_ns), "tool": "agentd record",
             "start_time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(start_ns / 1e9))}
-    rec = McapRecorder(out, metadata=meta)
+    derive = None
+    if foxglove:
+        from agentd.export import Deriver, foxglove_available
+
+        need = foxglove_available()
+        if need:
+            raise RecordingError(f"--foxglove: {need}")
+        derive = Deriver(mission, source=f"fleet {fleet}")
+    rec = McapRecorder(out, metadata=meta, derive=derive)
     t0_s = time.monotonic()
     try:
         try:
@@ -449,8 +494,11 @@ def run_record(fleet: str, out: str, zenoh: ZenohSettings, *, duration_s: float 
     finally:
         rec.close()
     counts = rec.counts()
-    return {"out": str(out), "messages": sum(counts.values()), "per_key": dict(sorted(counts.items())),
-            "dropped": rec.dropped, "duration_s": round(time.monotonic() - t0_s, 3)}
+    out_d = {"out": str(out), "messages": sum(counts.values()), "per_key": dict(sorted(counts.items())),
+             "dropped": rec.dropped, "duration_s": round(time.monotonic() - t0_s, 3)}
+    if derive is not None:
+        out_d["foxglove"] = rec.derived_summary()
+    return out_d
 
 
 def _wait(rec: McapRecorder, halt: threading.Event, stop: threading.Event | None, duration_s: float | None,
