@@ -437,7 +437,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
               "defaults; did you mean --emulate?", file=sys.stderr)
     opt = LaunchOptions(
         mission_path=str(args.mission), mission_overrides=tuple(args.set or ()), driver=args.driver,
-        record=str(args.record) if args.record else None, record_foxglove=args.foxglove, report=str(args.report) if args.report else None,
+        record=str(args.record) if args.record else None, record_foxglove=args.foxglove, view=args.view, view_port=args.view_port, report=str(args.report) if args.report else None,
         until_formation=args.until_formation, duration_s=args.duration, timeout_s=args.timeout, zenoh=args.zenoh,
         workdir=str(args.workdir) if args.workdir else None, log_level=args.log_level,
         machine_set=tuple(args.machine_set or ()), progress=not args.quiet, settle_s=args.settle,
@@ -603,6 +603,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--driver", default="kinematic", help="driver of every daemon (default kinematic)")
     la.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record the whole bus to this MCAP file")
     la.add_argument("--report", type=Path, default=None, metavar="DIR", help="with --record: write the replay report (metrics, plots) here")
+    la.add_argument("--view", action="store_true", help="serve the fleet live to Foxglove while it flies (agentd view)")
+    la.add_argument("--view-port", type=int, default=8765, metavar="P", help="--view: the WebSocket port (default 8765; 0: any free port)")
     la.add_argument("--foxglove", action="store_true", help="with --record: the recording also holds the Foxglove channels (agentd record --foxglove)")
     la.add_argument("--until-formation", action="store_true", help="stop once the formation is reached (after --settle seconds)")
     la.add_argument("--duration", type=float, default=None, help="fly this many seconds, then stop (success)")
@@ -635,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     emulators = add_emulate_parsers(sub)
     # the tools that open a session as one identity (the emulators publish ground truth, the Bebop's mocap poses)
-    for t in [sub.choices[name] for name in ("cmd", "record", "replay")] + list(emulators.values()):
+    for t in [sub.choices[name] for name in ("cmd", "record", "replay", "view")] + list(emulators.values()):
         t.add_argument("--tls-dir", dest="tool_tls_dir", default=None, metavar="DIR",
                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
         t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",

@@ -1,4 +1,4 @@
-"""The `agentd record`, `agentd recover`, `agentd replay` and `agentd export` commands.
+"""The `agentd record`, `agentd recover`, `agentd replay`, `agentd export` and `agentd view` commands.
 
 :func:`add_parsers` registers them on the sub-parsers of :func:`agentd.cli.build_parser`.
 User mistakes raise :class:`agentd.errors.UsageError` or
@@ -145,6 +145,25 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from agentd.view import run_view
+
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise _usage("--duration must be a number of seconds > 0")
+    if not 0 <= args.port <= 65535:
+        raise _usage(f"--port {args.port}: expected 0 (any free port) to 65535")
+    mission = None
+    if args.mission is not None:
+        from agentd.mission import load_mission
+
+        mission = load_mission(args.mission)
+    z = _zenoh(args, "agentd view")
+    summary = run_view(args.fleet, z, host=args.host, port=args.port, mission=mission, duration_s=args.duration,
+                       ready_file=args.ready_file, progress=not args.quiet)
+    _print_json(summary)
+    return 0
+
+
 def _endpoints(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="extend", nargs="+", metavar="EP", help="Zenoh endpoint(s) to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--listen", action="extend", nargs="+", metavar="EP", help="Zenoh endpoint(s) to listen on")
@@ -190,3 +209,16 @@ def add_parsers(sub) -> None:
     e.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
     e.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     e.set_defaults(func=cmd_export)
+
+    v = sub.add_parser("view", help="serve a flying fleet live to Foxglove (a Foxglove WebSocket server)",
+                       description="Subscribe to a fleet's bus and serve the scene, poses, metrics and log of `agentd export` "
+                                   "live on a Foxglove WebSocket server (ws://HOST:PORT).")
+    v.add_argument("--fleet", required=True, help="fleet name: views dmpc/<fleet>/**")
+    _endpoints(v)
+    v.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (default 127.0.0.1)")
+    v.add_argument("--port", type=int, default=8765, help="its port (default 8765, Foxglove's; 0: any free port)")
+    v.add_argument("--mission", default=None, help="the mission to draw (default: the first valid config message heard)")
+    v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    v.add_argument("--ready-file", default=None, metavar="F", help="write the bound port to F once serving")
+    v.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    v.set_defaults(func=cmd_view)

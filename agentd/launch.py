@@ -384,6 +384,8 @@ class LaunchOptions:
     record: str | None = None
     record_foxglove: bool = False  #: the recording also holds the Foxglove channels (agentd record --foxglove)
     report: str | None = None
+    view: bool = False  #: serve the fleet live to Foxglove (agentd view)
+    view_port: int = 8765  #: its WebSocket port (0: any free port)
     until_formation: bool = False
     duration_s: float | None = None
     timeout_s: float = 120.0
@@ -504,6 +506,24 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             procs.append(rec)
             _wait_file(ready, [rec], 20.0, "the recorder")
 
+        # ---- live view (a Foxglove WebSocket server fed from the bus)
+        view_listen = f"tcp/127.0.0.1:{free_port()}"
+        if opt.view:
+            ready = work / "view.ready"
+            argv = _agentd("view", "--fleet", mission.fleet, "--port", str(opt.view_port), "--ready-file", str(ready), "--quiet")
+            for ep in tool_eps:
+                argv += ["--connect", ep]
+            if opt.zenoh == "mesh":
+                argv += ["--listen", view_listen]
+            vp = _Proc("view", argv, work / "view.log")
+            vp.start(env)
+            procs.append(vp)
+            _wait_file(ready, [vp], 20.0, "the live view")
+            summary["view"] = {"url": f"ws://127.0.0.1:{ready.read_text().strip()}"}
+            if opt.progress:
+                print(f"agentd launch: live view on {summary['view']['url']} (Foxglove: Open connection -> Foxglove WebSocket)",
+                      file=sys.stderr, flush=True)
+
         # ---- the launcher's own session (watching, and sending start)
         if opt.zenoh == "router":
             session = open_session(tool_settings(tool_eps), what="agentd launch")
@@ -536,6 +556,8 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 connect = tuple(f"tcp/127.0.0.1:{ports[b]}" for b in ids[:k]) + (watch_listen,)
                 if opt.record:
                     connect += (rec_listen,)
+                if opt.view:
+                    connect += (view_listen,)
                 mode = "peer"
             dtables = tables.get(a)
             if opt.kills and opt.driver in ("kinematic", "dynamic") and dtables is None:
