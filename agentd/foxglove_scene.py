@@ -76,6 +76,10 @@ def _num(desc: str) -> dict:
     return {"type": "number", "description": desc}
 
 
+def _num_or_null(desc: str) -> dict:
+    return {"type": ["number", "null"], "description": desc}
+
+
 FLEET_METRICS_SCHEMA = {
     "title": "agentd.FleetMetrics",
     "type": "object",
@@ -83,9 +87,9 @@ FLEET_METRICS_SCHEMA = {
         "tick": {"type": "integer", "description": "grid tick index round(t / T)"},
         "step": {"type": "integer", "description": "ticks since the first frame"},
         "formation_error_m": _num("largest 3-D distance between two formation points x_i - d_i (m)"),
-        "closest_pair_m": _num("smallest horizontal distance between two agents (m); null for one agent"),
+        "closest_pair_m": _num_or_null("smallest horizontal distance between two agents (m); null for one agent"),
         "closest_pair": {"type": "string", "description": "the two agents of closest_pair_m, 'a-b'"},
-        "closest_post_m": _num("smallest horizontal distance from an agent to a post's surface (m); null without posts"),
+        "closest_post_m": _num_or_null("smallest horizontal distance from an agent to a post's surface (m); null without posts"),
         "D_m": _num("avoidance.D (m)"),
         "agents_flying": {"type": "integer", "description": "agents whose mode is flying"},
         "agents_heard": {"type": "integer", "description": "agents with a state in this frame"},
@@ -105,7 +109,7 @@ AGENT_METRICS_SCHEMA = {
         "speed_m_s": _num("horizontal speed (m/s)"),
         "command_m_s": {"type": "array", "items": {"type": "number"}, "description": "u(k|k) of the latest plan, world ENU (m/s)"},
         "slot_error_m": _num("distance from the agent to its formation slot (the fleet's mean formation point + its offset) (m)"),
-        "nearest_m": _num("horizontal distance to the nearest other agent (m)"),
+        "nearest_m": _num_or_null("horizontal distance to the nearest other agent (m)"),
         "age_ms": _num("log time of the frame minus the state's own stamp (ms): how old the state is when shown"),
     },
 }

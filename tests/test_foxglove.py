@@ -1,0 +1,271 @@
+"""Foxglove from every recording: `agentd export --foxglove`, `agentd record --foxglove`.
+
+One real fleet (4 daemon processes, a Zenoh router, the recorder with --foxglove) flies
+formation-4-post through `agentd launch`; its recording is exported and every derived
+message is decoded with the official schemas: the protobuf descriptors the Foxglove SDK
+writes into the file (mcap-protobuf-support's decoder) and the JSON schemas (jsonschema).
+The scene's positions are checked against the state messages recorded beside them, and
+the closest pair against `agentd replay --report`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from agentd.export import export_foxglove, layout_path
+from agentd.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
+from agentd.mission import load_mission
+from agentd.recorder import McapRecorder, RecordingError
+from agentd.wire import ConfigMsg, StateMsg, config_key, encode, state_key
+
+ROOT = Path(__file__).resolve().parents[1]
+MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
+pytestmark = pytest.mark.timeout(120)
+
+
+def _agentd(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agentd.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """A real launched flight recorded with --foxglove, its launch summary and replay report."""
+    d = tmp_path_factory.mktemp("fx")
+    rec, rep = d / "fleet.mcap", d / "report"
+    p = _agentd("launch", str(MISSION), "--until-formation", "--timeout", "60", "--record", str(rec), "--foxglove",
+                "--report", str(rep), "--quiet")
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads(p.stdout)
+    out = d / "export.mcap"
+    exp = export_foxglove(rec, out)
+    return {"dir": d, "recording": rec, "launch": summary, "export": out, "export_summary": exp,
+            "report": json.loads((rep / "metrics.json").read_text())}
+
+
+def _read(path: Path, topics=None):
+    """[(topic, schema name, schema encoding, message encoding, log ns, raw bytes, decoded or None)]"""
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        decoders = {}
+        for schema, channel, msg in reader.iter_messages(topics=topics, log_time_order=True):
+            dec = None
+            if channel.message_encoding == "protobuf":
+                key = schema.id
+                if key not in decoders:
+                    decoders[key] = DecoderFactory().decoder_for("protobuf", schema)
+                dec = decoders[key](msg.data)
+            out.append((channel.topic, schema.name if schema else "", schema.encoding if schema else "",
+                        channel.message_encoding, msg.log_time, msg.data, dec))
+    assert summary is not None
+    return out
+
+
+def _schemas(path: Path) -> dict[str, dict]:
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+    return {ch.topic: json.loads(s.schemas[ch.schema_id].data) for ch in s.channels.values()
+            if ch.message_encoding == "json" and ch.schema_id in s.schemas}
+
+
+# --------------------------------------------------------------------------- the export
+
+
+def test_every_derived_message_decodes_with_the_official_schemas(flight):
+    msgs = _read(flight["export"])
+    schemas = _schemas(flight["export"])
+    topics = {m[0] for m in msgs}
+    ids = [a.id for a in load_mission(MISSION).agents]
+    want = {"/scene", "/scene/static", "/tf", "/poses", "/fleet/metrics", "/log"} | {f"/agent/{i}/metrics" for i in ids}
+    assert want <= topics, want - topics
+    counts = defaultdict(int)
+    for topic, sname, senc, menc, _ns, data, dec in msgs:
+        counts[topic] += 1
+        if menc == "protobuf":
+            assert senc == "protobuf" and sname.startswith("foxglove."), (topic, sname)
+            assert dec is not None and type(dec).__name__ == sname.split(".")[-1]
+        else:
+            assert menc == "json" and senc == "jsonschema"
+            jsonschema.validate(json.loads(data), schemas[topic])
+    frames = flight["export_summary"]["frames"]
+    assert counts["/scene"] == counts["/poses"] == counts["/tf"] == counts["/fleet/metrics"] == frames > 50
+    # the scene holds every agent with its D-cylinder, and the posts
+    last_scene = [m[6] for m in msgs if m[0] == "/scene"][-1]
+    ents = {e.id: e for e in last_scene.entities}
+    D = load_mission(MISSION).mpc.avoidance.D
+    for i in ids:
+        cyl = ents[f"agent/{i}"].cylinders[0]
+        assert cyl.size.x == pytest.approx(D) and cyl.size.y == pytest.approx(D)
+    static = [m[6] for m in msgs if m[0] == "/scene/static"][0]
+    posts = {e.id: e for e in static.entities}["posts"].cylinders
+    assert len(posts) == len(load_mission(MISSION).mpc.obstacles) >= 1
+    assert Path(layout_path(str(flight["export"]))).exists()
+
+
+def test_scene_positions_are_the_recorded_states(flight):
+    """Each scene frame draws every agent at its latest recorded state (log time <= the frame's)."""
+    states = defaultdict(list)  # id -> [(log ns, position)]
+    with open(flight["recording"], "rb") as f:
+        from agentd.wire import decode
+
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            if ch.topic.endswith("/state"):
+                m = decode(msg.data, "state")
+                states[m.sender].append((msg.log_time, m.position_m))
+    checked = 0
+    for topic, *_rest, ns, _data, dec in _read(flight["export"], topics=["/scene"]):
+        for e in dec.entities:
+            if not e.id.startswith("agent/"):
+                continue
+            aid = e.id.split("/", 1)[1]
+            before = [p for t, p in states[aid] if t <= ns]
+            assert before, (aid, ns)
+            c = e.cylinders[0].pose.position
+            assert np.allclose([c.x, c.y, c.z], before[-1], atol=1e-9), (aid, ns)
+            checked += 1
+    assert checked >= 4 * 50
+
+
+def test_closest_pair_agrees_with_the_replay_report(flight):
+    fleet = [json.loads(m[5]) for m in _read(flight["export"], topics=["/fleet/metrics"])]
+    closest = min(x["closest_pair_m"] for x in fleet if x["closest_pair_m"] is not None)
+    assert closest == pytest.approx(flight["report"]["fleet"]["min_distance_m"], abs=1e-9)
+    # and the error falls to the formation: the launch formed
+    assert min(x["formation_error_m"] for x in fleet) <= load_mission(MISSION).sim.formation_tolerance_m
+
+
+def test_record_foxglove_keeps_the_raw_channels_and_matches_the_export(flight):
+    """One file serves both: the raw channels are msgpack with their agentd schemas, as
+    without --foxglove, and the derived channels written live equal the export's."""
+    with open(flight["recording"], "rb") as f:
+        s = make_reader(f).get_summary()
+    raw = [ch for ch in s.channels.values() if ch.topic.startswith("dmpc/")]
+    assert raw and all(ch.message_encoding == "msgpack" and s.schemas[ch.schema_id].name.startswith("agentd.") for ch in raw)
+    live = [json.loads(m[5]) for m in _read(flight["recording"], topics=["/fleet/metrics"])]
+    exported = [json.loads(m[5]) for m in _read(flight["export"], topics=["/fleet/metrics"])]
+    assert len(live) == len(exported) > 50
+    assert [x["tick"] for x in live] == [x["tick"] for x in exported]
+    assert max(abs(a["formation_error_m"] - b["formation_error_m"]) for a, b in zip(live, exported)) < 1e-9
+    # and exporting the --foxglove recording again with --raw gives a file replay still reads
+    again = flight["dir"] / "again.mcap"
+    export_foxglove(flight["recording"], again, raw=True)
+    from agentd.replay import load_recording
+
+    rec = load_recording(str(again))
+    assert set(rec.agents) == {a.id for a in load_mission(MISSION).agents}
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_export_refuses_bad_files_in_one_line(tmp_path):
+    out = tmp_path / "out.mcap"
+    junk = tmp_path / "notes.mcap"
+    junk.write_text("not an mcap file\n")
+    for path, words in ((tmp_path / "missing.mcap", "no such file"), (junk, "not an MCAP")):
+        p = _agentd("export", str(path), "--foxglove", str(out), timeout=60)
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in p.stderr, p.stderr
+        assert words.lower() in lines[0].lower(), lines[0]
+
+
+def test_export_refuses_a_truncated_recording_naming_recover(flight, tmp_path):
+    data = flight["recording"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    p = _agentd("export", str(cut), "--foxglove", str(tmp_path / "o.mcap"), timeout=60)
+    assert p.returncode == 2
+    line = p.stderr.strip()
+    assert len(line.splitlines()) == 1 and str(cut) in line and "agentd recover" in line, line
+
+
+def test_export_refuses_an_unknown_wire_version(tmp_path):
+    m = load_mission(MISSION)
+    from agentd.mission import mission_to_dict
+
+    path = tmp_path / "v99.mcap"
+    with McapRecorder(str(path)) as rec:
+        cfg = encode(ConfigMsg(sender="a1", seq=1, stamp_s=1.0, driver="kinematic", mission=mission_to_dict(m)))
+        rec.add(config_key(m.fleet, "a1"), cfg.replace(b"\xa1v\x01", b"\xa1v\x63"), 1_000_000_000)
+        st = encode(StateMsg(sender="a1", seq=1, tick=1, stamp_s=1.0, position_m=np.zeros(3), velocity_m_s=np.zeros(3),
+                             offset_m=np.zeros(3), mode="idle", controlled=True))
+        rec.add(state_key(m.fleet, "a1"), st.replace(b"\xa1v\x01", b"\xa1v\x63"), 1_000_000_001)
+    with pytest.raises(RecordingError, match=r"wire version 99.*reads version 1"):
+        export_foxglove(path, tmp_path / "o.mcap")
+    # the same file with a good mission given: still nothing of this version to draw
+    with pytest.raises(RecordingError, match="wire version 99"):
+        export_foxglove(path, tmp_path / "o.mcap", mission=m)
+
+
+def test_export_never_overwrites_without_force(flight, tmp_path):
+    out = tmp_path / "o.mcap"
+    out.write_bytes(b"keep me")
+    with pytest.raises(RecordingError, match="--force"):
+        export_foxglove(flight["recording"], out)
+    assert out.read_bytes() == b"keep me"
+    with pytest.raises(RecordingError, match="overwrite the recording"):
+        export_foxglove(flight["recording"], flight["recording"], overwrite=True)
+
+
+# --------------------------------------------------------------------------- the scene's own arithmetic
+
+
+@pytest.mark.parametrize("v", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (-1, 0, 0), (1, -2, 0.5), (-1, 1e-12, 0)])
+def test_the_command_arrow_points_along_the_command(v):
+    x, y, z, w = _quat_x_to(np.asarray(v, float))
+    q = np.array([x, y, z])
+    e = np.array([1.0, 0.0, 0.0])
+    rotated = e + 2.0 * np.cross(q, np.cross(q, e) + w * e)  # q e q*, unit quaternion
+    assert math.isclose(x * x + y * y + z * z + w * w, 1.0, abs_tol=1e-12)
+    assert np.allclose(rotated, np.asarray(v, float) / np.linalg.norm(v), atol=1e-9)
+
+
+def _state(i: str, tick: int, xy, off=(0.0, 0.0)) -> StateMsg:
+    return StateMsg(sender=i, seq=tick, tick=tick, stamp_s=float(tick), position_m=np.array([xy[0], xy[1], 1.0]),
+                    velocity_m_s=np.zeros(3), offset_m=np.array([off[0], off[1], 0.0]), mode="flying", controlled=True)
+
+
+def test_frames_close_on_the_next_tick_with_the_pair_and_the_edges():
+    import foxglove.messages as fm
+
+    m = load_mission(MISSION)
+    scene = FleetScene(m)
+    E = m.mpc.connectivity.E
+    a, b = sorted({tuple(sorted((x.id, j))) for x in m.agents for j in x.listens_to})[0]  # an edge of the graph
+    ids = [a, b] + [x.id for x in m.agents if x.id not in (a, b)]
+    spots = {ids[0]: (0.0, 0.0), ids[1]: (EDGE_ALERT * E + 0.01, 0.0), ids[2]: (0.5, 0.8), ids[3]: (1.2, 0.8)}
+    out = []
+    for i in ids:
+        out += scene.take_state(_state(i, 10, spots[i]), 10_000 + ids.index(i))
+    assert not [d for d in out if d.topic.topic == "/scene"]  # tick 10 is not closed yet
+    out = scene.take_state(_state(ids[0], 11, spots[ids[0]]), 20_000)
+    fleet = [json.loads(d.data) for d in out if d.topic.topic == "/fleet/metrics"]
+    assert len(fleet) == 1 and fleet[0]["tick"] == 10 and fleet[0]["agents_heard"] == 4
+    assert fleet[0]["closest_pair_m"] == pytest.approx(0.7)
+    assert set(fleet[0]["closest_pair"].split("-")) == {ids[2], ids[3]}
+    scene_msg = [d for d in out if d.topic.topic == "/scene"][0]
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(fm.SceneUpdate.get_schema().data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.SceneUpdate"))
+    dec = cls.FromString(scene_msg.data)
+    line = [e for e in dec.entities if e.id == "edges"][0].lines[0]
+    red = [(line.points[k].x, line.points[k + 1].x) for k in range(0, len(line.points), 2)
+           if line.colors[k].r > 0.8 and line.colors[k].g < 0.2]
+    assert red == [(0.0, pytest.approx(EDGE_ALERT * E + 0.01))], "the edge beyond EDGE_ALERT * E, and only it, is red"
