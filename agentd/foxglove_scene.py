@@ -26,7 +26,8 @@ topic                  schema (encoding)                what
                                                         formation error, nearest neighbour
 ``/log``               foxglove.Log (protobuf)          mode changes, plan fallbacks and
                                                         kept plans, lost neighbours, fleet
-                                                        commands
+                                                        commands, the mission's faults at
+                                                        their flight times
 =====================  ===============================  ===================================
 
 One tick is one frame. A frame is emitted when the first state of a later tick arrives
@@ -191,6 +192,25 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _fault_events(m: Mission) -> list[tuple[float, int, str]]:
+    """The mission's [faults] as log lines at their flight times (agentd/faults.py)."""
+    f = m.faults
+    ev: list[tuple[float, int, str]] = []
+    if f.drop_rate > 0 or f.delay_s > 0:
+        what = f"loss {f.drop_rate:g}, delay {f.delay_s:g} s +- {f.jitter_s:g} s on every state and plan link"
+        ev.append((f.start_s, 3, what + " begins"))
+        if f.duration_s > 0:
+            ev.append((f.start_s + f.duration_s, 2, what + " ends"))
+    for p in f.partitions:
+        ev += [(p.start_s, 3, f"link {p.a} - {p.b} cut"), (p.start_s + p.duration_s, 2, f"link {p.a} - {p.b} restored")]
+    for o in f.driver_dropouts:
+        ev += [(o.start_s, 3, f"{o.agent}: driver drops out"), (o.start_s + o.duration_s, 2, f"{o.agent}: driver back")]
+    for o in f.crashes:
+        ev += [(o.start_s, 4, f"{o.agent}: crash"), (o.start_s + o.duration_s, 2, f"{o.agent}: restarted")]
+    ev += [(0.0, 3, f"{c.agent}: clock runs {c.offset_s:+g} s off") for c in f.clock_offsets if c.offset_s]
+    return sorted(ev, key=lambda e: e[0])
+
+
 @dataclass
 class _Agent:
     state: StateMsg | None = None
@@ -226,6 +246,8 @@ class FleetScene:
         self._edges = sorted({tuple(sorted((a.id, j))) for a in m.agents for j in a.listens_to})
         self._post_xy = np.array([o.center_xy_m for o in m.mpc.obstacles], float).reshape(-1, 2)
         self._post_r = np.array([o.radius_m for o in m.mpc.obstacles], float)
+        self._faults = _fault_events(m)  # (flight time s, level, text), in time order
+        self._flight_ns: int | None = None  # log time of the first flying state: flight time 0
 
     # ------------------------------------------------------------------ intake
     def topics(self) -> list[Topic]:
@@ -250,6 +272,8 @@ class FleetScene:
             out.append(self._log(log_ns, 2 if msg.mode != "fallback" else 4, f"{msg.sender}: mode {a.mode} -> {msg.mode}"))
         a.mode = msg.mode
         a.state, a.state_ns = msg, log_ns
+        if self._flight_ns is None and msg.mode == "flying":
+            self._flight_ns = log_ns
         if self._frame_tick is None or msg.tick > self._frame_tick:
             self._frame_tick = msg.tick
             if self._first_tick is None:
@@ -299,6 +323,9 @@ class FleetScene:
         ids = self._order()
         self.frames += 1
         out: list[Derived] = []
+        while self._faults and self._flight_ns is not None and self._flight_ns + self._faults[0][0] * 1e9 <= ns:
+            t_s, level, text = self._faults.pop(0)
+            out.append(self._log(self._flight_ns + int(t_s * 1e9), level, f"fault at {t_s:g} s of flight: {text}"))
         if self._static_ns is None or ns - self._static_ns >= STATIC_PERIOD_S * 1e9:
             out.append(Derived(self._topics["static"], self._static_scene(ts).encode(), ns))
             self._static_ns = ns

@@ -269,3 +269,35 @@ def test_frames_close_on_the_next_tick_with_the_pair_and_the_edges():
     red = [(line.points[k].x, line.points[k + 1].x) for k in range(0, len(line.points), 2)
            if line.colors[k].r > 0.8 and line.colors[k].g < 0.2]
     assert red == [(0.0, pytest.approx(EDGE_ALERT * E + 0.01))], "the edge beyond EDGE_ALERT * E, and only it, is red"
+
+
+def test_the_missions_faults_are_logged_at_their_flight_times():
+    import dataclasses
+
+    import foxglove.messages as fm
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    from agentd.faults import FaultSettings, Outage, Partition
+
+    m = load_mission(MISSION)
+    ids = [a.id for a in m.agents]
+    m = dataclasses.replace(m, faults=FaultSettings(partitions=(Partition(ids[0], ids[1], 1.0, 0.5),),
+                                                    driver_dropouts=(Outage(ids[2], 2.0, 1.0),)))
+    scene = FleetScene(m)
+    fds = descriptor_pb2.FileDescriptorSet.FromString(fm.Log.get_schema().data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    Log = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.Log"))
+    t0 = 5_000_000_000
+    logs = []
+    for k in range(40):  # 4 s of flight at 0.1 s
+        for n, i in enumerate(ids):
+            for d in scene.take_state(_state(i, 100 + k, (float(n), 0.0)), t0 + k * 100_000_000 + n):
+                if d.topic.topic == "/log":
+                    msg = Log.FromString(d.data)
+                    logs.append((msg.timestamp.seconds * 10**9 + msg.timestamp.nanos - t0, msg.message))
+    faults = [(ns, text) for ns, text in logs if text.startswith("fault")]
+    assert [text.split(": ", 1)[1] for _, text in faults] == [
+        f"link {ids[0]} - {ids[1]} cut", f"link {ids[0]} - {ids[1]} restored", f"{ids[2]}: driver drops out", f"{ids[2]}: driver back"]
+    assert [ns for ns, _ in faults] == [1_000_000_000, 1_500_000_000, 2_000_000_000, 3_000_000_000]
