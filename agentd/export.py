@@ -56,9 +56,10 @@ class Deriver:
         self.pending_dropped = 0
         self.mission_from: str | None = "given" if mission is not None else None
         self._pending: collections.deque[tuple[str, bytes, int]] = collections.deque()
+        self._keys: dict[str, tuple[str, str | None]] = {}
 
     def take(self, key: str, payload: bytes, log_ns: int) -> list[Derived]:
-        kind = message_kind(key)
+        kind = self._key(key)[0]
         if self.scene is None:
             if kind == "config":
                 self._learn(key, payload)
@@ -98,10 +99,18 @@ class Deriver:
             except Exception:
                 self.versions[None] += 1
 
+    def _key(self, key: str) -> tuple[str, str | None]:
+        """(kind, sender id or None) of a key, cached: a fleet has a few keys per agent."""
+        got = self._keys.get(key)
+        if got is None:
+            parsed = parse_agent_key(key)
+            got = (message_kind(key), parsed[1] if parsed else None)
+            if len(self._keys) < 100_000:
+                self._keys[key] = got
+        return got
+
     def _derive(self, key: str, payload: bytes, log_ns: int) -> list[Derived]:
-        kind = message_kind(key)
-        parsed = parse_agent_key(key)
-        sender = parsed[1] if parsed else None
+        kind, sender = self._key(key)
         try:
             if kind == "state":
                 return self.scene.take_state(decode(payload, "state", sender), log_ns)
@@ -225,7 +234,7 @@ def export_foxglove(src: str | Path, dst: str | Path, *, mission: Mission | None
                     raw_channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
                                                                   raw_schemas.get(schema.id, 0) if schema else 0, dict(channel.metadata))
                 w.add_message(raw_channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-            dw.write(deriver._derive(topic, data, ns) if message_kind(topic) != "config" else ())
+            dw.write(deriver._derive(topic, data, ns))
             if progress is not None and time.perf_counter() >= next_note:
                 progress(f"agentd export: {raw_in} messages read, {deriver.scene.frames} frames")
                 next_note += 2.0

@@ -376,6 +376,7 @@ class FleetScene:
             "agents_flying": sum(1 for s in st if s.mode == "flying"), "agents_heard": n,
         }
         out.append(Derived(self._topics["fleet"], json.dumps(fleet).encode(), ns))
+        slot_err = np.linalg.norm(pos - (centre + off), axis=1).tolist()
         for k, i in enumerate(ids):
             a = self._agents[i]
             s, p = a.state, a.plan
@@ -384,7 +385,7 @@ class FleetScene:
                 "tick": s.tick, "mode": s.mode, "mode_code": MODE_CODES[s.mode],
                 "speed_m_s": float(math.hypot(s.velocity_m_s[0], s.velocity_m_s[1])),
                 "command_m_s": [float(c) for c in u0],
-                "slot_error_m": float(np.linalg.norm(pos[k] - (centre + off[k]))),
+                "slot_error_m": slot_err[k],
                 "nearest_m": _finite_or_none(float(nearest[k])),
                 "age_ms": (ns / 1e9 - s.stamp_s) * 1e3,
             }
@@ -403,9 +404,6 @@ class FleetScene:
         def v3(x):
             return fm.Vector3(x=float(x[0]), y=float(x[1]), z=float(x[2]))
 
-        def pt(x):
-            return fm.Point3(x=float(x[0]), y=float(x[1]), z=float(x[2]))
-
         cyl = fm.CylinderPrimitive(pose=fm.Pose(position=v3(p), orientation=ident),
                                    size=fm.Vector3(x=self._D, y=self._D, z=BODY_HEIGHT_M),
                                    bottom_scale=1.0, top_scale=1.0, color=fm.Color(r=r, g=g, b=b, a=al))
@@ -415,11 +413,11 @@ class FleetScene:
                                        color=fm.Color(r=0.2, g=0.6, b=1.0, a=0.6))
         lines, arrows = [], []
         if plan is not None and len(plan.predicted_m):
-            path = np.vstack([p[None, :], plan.predicted_m])
+            path = np.vstack([p[None, :], plan.predicted_m]).tolist()
             lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.03, scale_invariant=False,
-                                          points=[pt(q) for q in path], color=fm.Color(r=r, g=g, b=b, a=0.9)))
-            u0 = np.asarray(plan.plan_u_m_s[0], float)
-            speed = float(np.linalg.norm(u0))
+                                          points=[fm.Point3(x=x, y=y, z=z) for x, y, z in path], color=fm.Color(r=r, g=g, b=b, a=0.9)))
+            u0 = plan.plan_u_m_s[0]
+            speed = math.sqrt(float(u0 @ u0))
             if speed > 1e-3:
                 x, y, z, w = _quat_x_to(u0)
                 arrows.append(fm.ArrowPrimitive(pose=fm.Pose(position=v3(p), orientation=fm.Quaternion(x=x, y=y, z=z, w=w)),
@@ -430,17 +428,16 @@ class FleetScene:
                               metadata=[fm.KeyValuePair(key="mode", value=s.mode)])
 
     def _edge_entity(self, fm, ts, pos: np.ndarray, index: dict[str, int]):
-        pts, cols = [], []
-        for a, b in self._edges:
-            if a not in index or b not in index:
-                continue
-            pa, pb = pos[index[a]], pos[index[b]]
-            frac = float(np.linalg.norm(pa - pb)) / self._E if self._E > 0 else 0.0
-            col = (0.9, 0.1, 0.1, 1.0) if frac >= EDGE_ALERT else (1.0, 0.65, 0.0, 1.0) if frac >= EDGE_WARN else (0.5, 0.5, 0.5, 0.4)
-            for q in (pa, pb):
-                pts.append(fm.Point3(x=float(q[0]), y=float(q[1]), z=float(q[2])))
-                cols.append(fm.Color(r=col[0], g=col[1], b=col[2], a=col[3]))
-        lines = [fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.015, points=pts, colors=cols)] if pts else []
+        pairs = [(index[a], index[b]) for a, b in self._edges if a in index and b in index]
+        lines = []
+        if pairs:
+            ij = np.array(pairs)  # (P, 2)
+            frac = np.linalg.norm(pos[ij[:, 0]] - pos[ij[:, 1]], axis=1) / self._E if self._E > 0 else np.zeros(len(ij))
+            grey, amber, red = (fm.Color(r=0.5, g=0.5, b=0.5, a=0.4), fm.Color(r=1.0, g=0.65, b=0.0, a=1.0),
+                                fm.Color(r=0.9, g=0.1, b=0.1, a=1.0))
+            pts = [fm.Point3(x=x, y=y, z=z) for x, y, z in pos[ij.ravel()].tolist()]
+            cols = [red if f >= EDGE_ALERT else amber if f >= EDGE_WARN else grey for f in frac.tolist() for _ in (0, 1)]
+            lines = [fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.015, points=pts, colors=cols)]
         return fm.SceneEntity(timestamp=ts, frame_id="world", id="edges", lines=lines)
 
     def _static_scene(self, ts):
