@@ -426,10 +426,12 @@ def parse_handshake_reply(data: bytes) -> dict:
     return reply
 
 
-def handshake_reply(c2d_port: int, status: int = 0, **extra: object) -> bytes:
+def handshake_reply(c2d_port: int, status: int = 0, *, nul: bool = True, **extra: object) -> bytes:
     """The drone's JSON reply (for an emulator): ``status``, ``c2d_port`` and any ``extra`` keys.
 
-    No trailing NUL is appended (:func:`parse_handshake_reply` accepts either).
+    Ends with one NUL byte, as the Bebop firmware's reply does (third-party clients such as
+    pyparrot drop the reply's last byte before parsing it); ``nul=False`` leaves it out, as
+    some firmware versions do. :func:`parse_handshake_reply` accepts either.
     """
     _check_port("c2d_port", c2d_port)
-    return json.dumps({"status": status, "c2d_port": c2d_port, **extra}).encode("utf-8")
+    return json.dumps({"status": status, "c2d_port": c2d_port, **extra}).encode("utf-8") + (b"\0" if nul else b"")

@@ -6,11 +6,13 @@ Link, as the drone does it:
 - *Handshake*: a TCP server on ``discovery_port`` (0 = any free port,
   :attr:`BebopEmulator.discovery_port`) reads one JSON object (a trailing NUL or none)
   naming ``d2c_port`` and replies ``handshake_reply(c2d_port, status)`` with the UDP port
-  it bound (ephemeral, :attr:`BebopEmulator.c2d_port`), then closes the connection. From
-  then on it sends UDP to the TCP peer's address at ``d2c_port``. ``handshake_status``
-  non-zero replies that status and opens nothing; ``handshake_garbage`` replies bytes that
-  are not JSON (both for a driver's error tests). A later good handshake replaces the
-  controller and resets every sequence counter, duplicate filter and pending event.
+  it bound (ephemeral, :attr:`BebopEmulator.c2d_port`): JSON and one NUL byte in one
+  send, as the firmware ends it (pyparrot drops the last byte before parsing), then
+  closes the connection. From then on it sends UDP to the TCP peer's address at
+  ``d2c_port``. ``handshake_status`` non-zero replies that status and opens nothing;
+  ``handshake_garbage`` replies bytes that are not JSON (both for a driver's error tests).
+  A later good handshake replaces the controller and resets every sequence counter,
+  duplicate filter and pending event.
 - *UDP in*: every datagram through ``unpack_datagram`` (bad bytes are counted in
   ``bad_datagrams``, never raised). Every DATA_WITH_ACK frame is acked, repeats too, and
   applied once (:class:`~drivers.bebop_proto.Dedup` per buffer). Pongs (buffer 1) are

@@ -285,9 +285,11 @@ def test_no_drone_is_a_driver_error():
 # ------------------------------------------------------------------ a tiny fake drone
 class FakeDrone:
     """A handshake server and a UDP socket speaking the codec; records what arrives.
-    ``ack`` False: never acks the controller's frames (to see the retries)."""
+    ``ack`` False: never acks the controller's frames (to see the retries). ``nul``: the
+    reply's trailing NUL "end" (with the JSON, as the firmware), "later" (in a send of its
+    own 50 ms after) or "none" (firmware versions differ)."""
 
-    def __init__(self, *, status=0, reply=None, ack=True):
+    def __init__(self, *, status=0, reply=None, ack=True, nul="end"):
         self.tcp = socket.socket()
         self.tcp.bind(("127.0.0.1", 0))
         self.tcp.listen(1)
@@ -296,7 +298,7 @@ class FakeDrone:
         self.udp.bind(("127.0.0.1", 0))
         self.udp.settimeout(0.1)
         self.port = self.tcp.getsockname()[1]
-        self.status, self.reply, self.ack = status, reply, ack
+        self.status, self.reply, self.ack, self.nul = status, reply, ack, nul
         self.frames: list[tuple[float, bp.Frame]] = []
         self.dest = None
         self.seqs = bp.SeqCounters()
@@ -314,8 +316,16 @@ class FakeDrone:
             with conn:
                 req = json.loads(conn.recv(4096))
                 self.dest = (addr[0], req["d2c_port"])
-                conn.sendall(self.reply if self.reply is not None else
-                             bp.handshake_reply(self.udp.getsockname()[1], self.status) + b"\0")
+                if self.reply is not None:
+                    conn.sendall(self.reply)
+                    continue
+                conn.sendall(bp.handshake_reply(self.udp.getsockname()[1], self.status, nul=self.nul == "end"))
+                if self.nul == "later":
+                    time.sleep(0.05)
+                    try:
+                        conn.sendall(b"\0")
+                    except OSError:  # the controller may have closed on the complete JSON already
+                        pass
 
     def _udp_loop(self):
         while not self.stop.is_set():
@@ -378,6 +388,23 @@ def test_fake_drone_refusal_and_bad_port():
     finally:
         d.close()
         fake.close()
+
+
+@pytest.mark.parametrize("nul", ["end", "later", "none"])
+def test_handshake_reply_with_or_without_its_trailing_nul(nul):
+    """protocols.md: the reply's JSON may be followed by a NUL; the driver takes it either way."""
+    fake = FakeDrone(nul=nul)
+    d = BebopDriver(settings(fake.port, connect_timeout_s=2.0), (0.0, 0.0, 1.0))
+    t, box = start_in_thread(d)
+    try:
+        wait_for(lambda: fake.got(bp.BUF_C2D_ACK), 3.0, "the first command after the handshake")
+        assert d.handshake == {"status": 0, "c2d_port": fake.udp.getsockname()[1]}, box
+        assert bp.decode_command(fake.got(bp.BUF_C2D_ACK)[0].payload)[0] == "PilotingSettings.MaxTilt"
+    finally:
+        d.close()
+        fake.close()
+    t.join(5.0)
+    assert not t.is_alive()
 
 
 def test_fake_drone_acks_repeats_pongs_and_survives_garbage():

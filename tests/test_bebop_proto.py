@@ -314,7 +314,8 @@ def test_handshake_request():
 
 
 def test_handshake_reply_good_with_and_without_nul():
-    raw = handshake_reply(54321, arstream_fragment_size=65000)
+    raw = handshake_reply(54321, arstream_fragment_size=65000, nul=False)
+    assert raw.endswith(b"}") and handshake_reply(54321, arstream_fragment_size=65000) == raw + b"\0"  # as the firmware
     for data in (raw, raw + b"\0"):
         reply = parse_handshake_reply(data)
         assert reply["c2d_port"] == 54321 and reply["status"] == 0
