@@ -3,14 +3,29 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# the Node.js test client of the live view (tests/test_view.py): its packages from the lockfile
+NODE_DIR   := tests/node
+NODE_STAMP := $(NODE_DIR)/node_modules/.installed
 
 .PHONY: bytecode demo test bench bench-qp fleet-bench faults dynamic table generalization plots clean
 
-$(STAMP): pyproject.toml
+# the node packages are an order-only prerequisite: installed when missing or older than the
+# lockfile, without making the Python install out of date
+$(STAMP): pyproject.toml | $(NODE_STAMP)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev,rotorpy,bench]'
 	touch $(STAMP)
+
+# without npm this warns and goes on (the Python install still works; the test that needs
+# the client skips and says so), and tries again on the next make
+$(NODE_STAMP): $(NODE_DIR)/package-lock.json $(NODE_DIR)/package.json
+	@if command -v npm >/dev/null 2>&1; then \
+	  echo "npm ci --prefix $(NODE_DIR)" && npm ci --prefix $(NODE_DIR) --no-audit --no-fund --loglevel=error && touch $@; \
+	else \
+	  echo "warning: npm not found: $(NODE_DIR)/node_modules not installed, so the live-view test of tests/test_view.py will skip" \
+	       "(install Node.js and npm, then run: make $(STAMP))" >&2; \
+	fi
 
 # Every daemon, vehicle host, router and recorder is a Python process of its own. Where
 # PYTHONDONTWRITEBYTECODE is set (it is on the machines this project is built on) Python never caches the project's
@@ -74,4 +89,4 @@ plots: bytecode
 	  $(BIN)/agentd sim deploy/missions/$$m.toml --out docs/results/$$m > /dev/null || exit 1; done
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache $(NODE_DIR)/node_modules

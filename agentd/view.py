@@ -77,7 +77,7 @@ class FleetView:
         try:
             self._server = foxglove.start_server(name=f"agentd {self.fleet}", host=self.host, port=self._want_port, context=self._ctx)
         except RuntimeError as e:
-            raise ViewError(f"agentd view: cannot serve on {self.host}:{self._want_port}: {e}") from None
+            raise ViewError(f"cannot serve on {self.host}:{self._want_port}: {e}") from None
         self.port = int(self._server.port)
         if self.deriver.scene is not None:
             for t in self.deriver.scene.topics():
