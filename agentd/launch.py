@@ -54,8 +54,17 @@ class FleetWatch:
 
     A tick is *closed* once a state of a tick 3 or more ahead has arrived; a closed tick's
     positions (the last known position for an agent whose message is missing) enter the
-    figures: minimum horizontal pair distance, minimum obstacle clearance, ticks below D,
-    formation error (largest pairwise ||z_i - z_j||, offsets as the agents publish them).
+    figures: minimum horizontal pair distance (and its pair), minimum obstacle clearance,
+    ticks below D, formation error (largest pairwise ||z_i - z_j||, offsets as the agents
+    publish them). Ticks close from the first one at which every agent has published a
+    state; :meth:`flush` closes the last ones once the daemons have stopped.
+
+    The flight's tick 0 (``start_tick``) is the first tick of a state message in one of
+    :data:`agentd.wire.FLIGHT_MODES`: the first tick the fleet flew after its start command
+    (the daemons tick idle until then). ``ticks_to_formation`` counts from it: the first
+    closed tick from ``start_tick`` on (and past the last timed fault) whose formation error
+    is within the tolerance. The replay report counts the same way from a recording
+    (agentd/replay.py), so the two agree on the same flight.
 
     An agent that publishes no state for a tick is taken where a motion-capture pose
     (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else at its last
@@ -86,9 +95,12 @@ class FleetWatch:
         self.max_excursion_m = 0.0  #: farthest a published position was outside the workspace
         from agentd.referee import StreamReferee
 
-        # judged from the start command to the stop (mark_start, mark_end): the flight
+        # judged from the start command's stamp (mark_start) to the last state message in a
+        # flight mode (after mark_end): the flight, as the replay report judges it
         self.truth = StreamReferee(self.ids, self.D, mission.mpc.obstacles, ws if ws.bounded else None, start_s=math.inf)
         self.end_tick: int | None = None  #: the last tick of the flight (mark_end)
+        self._end_wall_s: float | None = None  #: when mark_end was called
+        self.last_flight_stamp_s: float | None = None  #: stamp of the newest state in a flight mode
         self._lock = threading.Lock()
         self._by_tick: dict[int, dict[str, wire.StateMsg]] = {}
         self._last: dict[str, wire.StateMsg] = {}
@@ -99,6 +111,9 @@ class FleetWatch:
         #: or pose: its state came later than LAG ticks, or never), and the oldest such placement
         self.stale_agent_ticks = 0
         self.max_stale_ticks = 0
+        #: state messages that came after their tick had closed (so the recording, not these
+        #: figures, has them): with none, the figures are those of the recording's states
+        self.late_states = 0
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.lost_events: list[tuple[str, float]] = []
@@ -106,8 +121,9 @@ class FleetWatch:
         self.drops = wire.DropCounter()
         self.closed_ticks = 0
         self.first_tick: int | None = None
-        self.start_tick: int | None = None
+        self.start_tick: int | None = None  #: the first tick of a state in a flight mode: tick 0 of the counts
         self.min_distance_m = float("inf")
+        self.closest_pair: tuple[str, str] | None = None  #: the pair at min_distance_m
         self.min_clearance_m = float("inf")
         self.violation_ticks = 0
         self.formation_error_m = float("inf")
@@ -167,6 +183,11 @@ class FleetWatch:
         with self._lock:
             self._by_tick.setdefault(msg.tick, {})[msg.sender] = msg
             self.modes[msg.sender] = msg.mode
+            if msg.mode in wire.FLIGHT_MODES:
+                if self.start_tick is None or msg.tick < self.start_tick:
+                    self.start_tick = msg.tick
+                if self.last_flight_stamp_s is None or msg.stamp_s > self.last_flight_stamp_s:
+                    self.last_flight_stamp_s = msg.stamp_s
             if msg.tick > self._newest:
                 self._newest = msg.tick
             self._close_ticks()
@@ -202,26 +223,38 @@ class FleetWatch:
                 return best
         return np.asarray(last.position_m, float)
 
-    def mark_start(self) -> None:
-        """From now on, ticks count toward the time to formation, and the vehicles' true
-        motion is judged."""
+    def mark_start(self, start_s: float | None = None) -> None:
+        """The start command goes out, stamped ``start_s`` (wall time s; None: now): the
+        vehicles' true motion is judged from that instant on. (The ticks count from the first
+        state in a flight mode, whenever it comes.)"""
         with self._lock:
-            self.start_tick = self._newest + 1 if self._newest >= 0 else None
-            self.truth.start_s = time.time()
+            self.truth.start_s = time.time() if start_s is None else float(start_s)
 
     def mark_end(self) -> None:
-        """The flight is over (the daemons are told to stop and land): the true motion is
-        judged up to now, the workspace no further (landing goes below a room's floor)."""
+        """The flight is over (the daemons are told to stop and land): the workspace is
+        judged on the ticks no further (landing goes below a room's floor), the true motion
+        up to the last state message in a flight mode (the daemons' last ticks before they
+        stop; their landing comes after it)."""
         with self._lock:
-            self.truth.end_s = time.time()
+            self._end_wall_s = time.time()
             self.end_tick = self._newest
 
-    def _close_ticks(self) -> None:
-        limit = self._newest - self.LAG
+    def flush(self) -> None:
+        """Close every tick still open (call once the daemons have stopped: no newer state
+        comes to close them)."""
+        with self._lock:
+            self._close_ticks(self._newest)
+
+    def _close_ticks(self, limit: int | None = None) -> None:
+        if limit is None:
+            limit = self._newest - self.LAG
         for t in sorted(k for k in self._by_tick if k <= limit):
             msgs = self._by_tick.pop(t)
-            self._last.update(msgs)
+            for a, m in msgs.items():  # a late state never replaces a newer one
+                if a not in self._last or m.tick > self._last[a].tick:
+                    self._last[a] = m
             if t <= self._closed_upto:
+                self.late_states += len(msgs)
                 continue
             self._closed_upto = t
             if len(self._last) < len(self.ids):
@@ -244,9 +277,12 @@ class FleetWatch:
         cmin = float("inf")
         for c, r in self._obst:
             cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
-        self.min_distance_m = min(self.min_distance_m, dmin)
+        if dmin < self.min_distance_m:
+            k = int(np.argmin(d[iu]))
+            self.min_distance_m = dmin
+            self.closest_pair = (self.ids[iu[0][k]], self.ids[iu[1][k]])
         self.min_clearance_m = min(self.min_clearance_m, cmin)
-        flying = self.start_tick is not None and t >= self.start_tick  # ticks after the start command
+        flying = self.start_tick is not None and t >= self.start_tick  # ticks of the flight (from its tick 0)
         in_flight = flying and (self.end_tick is None or t <= self.end_tick)  # and not yet told to stop
         if self._room is not None and in_flight:
             lo, hi = self._room
@@ -262,6 +298,9 @@ class FleetWatch:
 
     def snapshot(self) -> dict:
         with self._lock:
+            if self._end_wall_s is not None:
+                last = self.last_flight_stamp_s
+                self.truth.end_s = last if last is not None else self._end_wall_s
             self.truth.advance()
             T = self.mission.mpc.controller.T
             return {
@@ -269,12 +308,14 @@ class FleetWatch:
                 "workspace_excursion_m": round(self.max_excursion_m, 4) if self._room is not None else None,
                 "formation_reached": self.reached_tick is not None,
                 "ticks_to_formation": self.reached_tick,
+                "start_grid_tick": self.start_tick,
                 "formation_grid_tick": None if self.reached_tick is None else self.reached_tick + self.start_tick,
                 "time_to_formation_s": None if self.reached_tick is None else round(self.reached_tick * T, 3),
                 "fault_end_s": round(self.fault_end_ticks * T, 3),
                 "time_to_reform_s": None if self.reached_tick is None else round((self.reached_tick - self.fault_end_ticks) * T, 3),
                 "formation_error_m": None if not np.isfinite(self.formation_error_m) else round(self.formation_error_m, 4),
                 "min_distance_m": None if not np.isfinite(self.min_distance_m) else round(self.min_distance_m, 4),
+                "closest_pair": list(self.closest_pair) if self.closest_pair else None,
                 "min_obstacle_clearance_m": None if not np.isfinite(self.min_clearance_m) else round(self.min_clearance_m, 4),
                 "violation_ticks": self.violation_ticks,
                 "fallback_ticks": self.fallback_ticks,
@@ -286,6 +327,7 @@ class FleetWatch:
                 "pose_ticks": self.pose_ticks,
                 "stale_agent_ticks": self.stale_agent_ticks,
                 "max_stale_ticks": self.max_stale_ticks,
+                "late_states": self.late_states,
             }
 
 
@@ -594,10 +636,9 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 raise RuntimeError(f"daemons not up within {opt.startup_timeout_s:.0f} s: {', '.join(missing)}")
             time.sleep(0.05)
         time.sleep(max(0.3, 3 * mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
-        watch.mark_start()
         for p in [*daemons.values(), *([host] if host is not None else [])]:
             p.mark_cpu()
-        _send(session, mission.fleet, "start")
+        watch.mark_start(_send(session, mission.fleet, "start"))
         t_fly = time.time()
         probe = HostProbe().start()
         summary["startup_s"] = round(t_fly - t_start, 3)
@@ -679,6 +720,7 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             if p.name not in daemons:
                 p.stop(15.0)
         if watch is not None:
+            watch.flush()  # the daemons have stopped: the ticks still open close now
             summary.update(watch.snapshot())  # the figures include the last ticks before the stop
             summary["agents_alive"] = in_flight.get("agents_alive", [])  # at the end of the flight
             summary["lost_events"] = in_flight.get("lost_events", [])  # tokens lost during the flight
@@ -907,6 +949,8 @@ def _fleet_figures(per_agent: dict, flight_s: float | None) -> dict:
     }
 
 
-def _send(session, fleet: str, command: str, offsets=None) -> None:
+def _send(session, fleet: str, command: str, offsets=None) -> float:
+    """Put a fleet command; returns its stamp (wall time s)."""
     msg = wire.CmdMsg(sender="launcher", seq=time.time_ns() & (2**62 - 1), stamp_s=time.time(), command=command, offsets=offsets or {})
     session.put(wire.cmd_key(fleet, command), wire.encode(msg))
+    return msg.stamp_s

@@ -6,6 +6,33 @@ Every figure comes from the recording alone: positions and offsets from the stat
 messages, solver outcomes from the plans, counters and link statistics from each
 agent's last status, the mission from the first valid config message (or a mission
 file given explicitly). A figure that cannot be computed is null with a note.
+
+The report counts as `agentd launch` does (agentd/launch.py, FleetWatch), so that the
+launch's summary and the report of its recording agree on the same flight:
+
+- Tick 0 of the flight (``grid.start_tick``) is the first tick of a mission agent's state
+  message in a flight mode (:data:`agentd.wire.FLIGHT_MODES`: flying, hold, fallback): the
+  first tick the fleet flew after its start command; the daemons tick idle before it. The
+  start command's own grid tick (``grid.start_command_tick``: the first tick at or after
+  its stamp, the daemons' k = 0) is usually one earlier, since a daemon plans each tick
+  one period ahead and had published that tick's state, idle, when the command came.
+- ``fleet.ticks_to_formation`` counts from tick 0 to the first tick, from tick 0 plus
+  the mission's last timed fault on, whose formation error is within
+  ``sim.formation_tolerance_m``; ``time_to_formation_s`` is that times T. Raw grid ticks
+  are in the ``grid`` section only. (A `launch --kill` restart is not in the recording: the
+  launch counts the formation from the restart, the report from the mission's faults only.)
+- The tick figures (distances, clearances, ticks below D or above E, formation errors)
+  cover the ticks from the first at which every agent on the grid had published a state
+  (``grid.all_heard_tick``) to the last, as the launch's watcher closes them.
+- ``deadline_misses`` sums each daemon's own counter over its whole run: here from its
+  last status message (a daemon publishes a final one as it stops), in the launch from
+  its stats file. The same counter, so the two agree.
+- The true motion (``*_continuous``) is judged from the earliest start command's stamp to
+  the stamp of the last state message in a flight mode, as the launch judges it.
+
+The launch decides the formation live, on ticks it closes a few ticks behind the newest
+state: a state that came later is in the recording but not in the launch's figures (its
+summary counts those in ``late_states``; with none, both have the same tick figures).
 """
 
 from __future__ import annotations
@@ -27,7 +54,7 @@ import numpy as np
 from agentd.machine_settings import ZenohSettings
 from agentd.mission import Mission, MissionError, mission_to_dict, parse_mission
 from agentd.recorder import MCAP_MAGIC, RecordingError, check_mcap_magic, message_kind
-from agentd.wire import CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
+from agentd.wire import FLIGHT_MODES, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
 
 __all__ = ["AgentTrack", "Recording", "build_trial", "load_recording", "report", "republish"]
 
@@ -297,7 +324,8 @@ def load_recording(path: str, mission: Mission | None = None) -> Recording:
 
 @dataclass
 class Grid:
-    """The common tick grid of a report: ticks ``first_tick`` .. ``first_tick + ticks - 1``."""
+    """The common tick grid of a report: ticks ``first_tick`` .. ``first_tick + ticks - 1``.
+    Indices (``heard``, ``start``, ``formation``) count from ``first_tick``."""
 
     ids: tuple[str, ...]  #: agents on the grid (mission order, those with state messages)
     missing: tuple[str, ...]  #: mission agents without any valid state message
@@ -306,6 +334,15 @@ class Grid:
     offsets_m: np.ndarray  #: (G, N, 3) each tick's offsets (held like the positions)
     held_ticks: dict[str, int]  #: per agent, grid ticks without its own state message
     lead_ticks: dict[str, int]  #: of those, the ticks before its first state message
+    heard: int = 0  #: the first index at which every agent on the grid has published a state
+    start: int | None = None  #: tick 0 of the flight: the first state in a flight mode (None: never flew)
+    start_command_tick: int | None = None  #: the first tick at or after the earliest start command's stamp
+    fault_end_ticks: int = 0  #: the mission's last timed fault ends this many ticks after tick 0
+    formation: int | None = None  #: the first index counted as in formation (None: not reached)
+
+    def tick(self, index: int | None) -> int | None:
+        """The grid tick of an index (None stays None)."""
+        return None if index is None else self.first_tick + index
 
 
 def _hold(n: int, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -332,11 +369,26 @@ def _plan_arrays(rec: Recording, ids: tuple[str, ...], k0: int, steps: int) -> t
     return cmd, fb, solve
 
 
+def start_command(rec: Recording) -> dict[str, Any] | None:
+    """The earliest start command of the recording (by its stamp), or None."""
+    starts = [c for c in rec.commands if c.get("command") == "start"]
+    return min(starts, key=lambda c: c["t_s"]) if starts else None
+
+
+def flight_start_tick(rec: Recording, ids) -> int | None:
+    """Tick 0 of the flight: the first tick of a state message of one of ``ids`` in a
+    flight mode (:data:`agentd.wire.FLIGHT_MODES`), None when none flew."""
+    ticks = [k for i in ids for k, mode in zip(rec.agents[i].state_ticks, rec.agents[i].modes) if mode in FLIGHT_MODES]
+    return min(ticks) if ticks else None
+
+
 def build_trial(rec: Recording):
     """The recording on the common tick grid as a :class:`sim.result.TrialResult`
     (positions (G, N, 3) with the last known position held over a missing tick) and its
     :class:`Grid`. The formation error uses each tick's offsets from the state messages;
-    ``offsets_m`` of the result are the last tick's."""
+    ``offsets_m`` of the result are the last tick's. The result's ``reached_step`` is the
+    grid index of the formation tick counted as the module docstring says (the plots'
+    iteration axis starts at the grid's first tick)."""
     from sim.result import TrialResult, pairwise_distances_3d
 
     m = rec.mission
@@ -357,7 +409,18 @@ def build_trial(rec: Recording):
     z = pos - offs
     err = pairwise_distances_3d(z).max(axis=(1, 2)) if len(ids) > 1 else np.zeros(G)
     tol = m.sim.formation_tolerance_m
-    hit = np.flatnonzero(err <= tol)
+    lead = {i: int(series[i]["tick"][0]) - k0 for i in ids}
+    heard = max(lead.values())
+    k_start = flight_start_tick(rec, ids)
+    start = None if k_start is None else k_start - k0
+    fault_end = int(math.ceil(m.faults.last_end_s() / m.mpc.controller.T - 1e-9))
+    formation = None
+    if start is not None:
+        first = max(start + fault_end, heard)
+        hit = np.flatnonzero(err[first:] <= tol)
+        formation = first + int(hit[0]) if hit.size else None
+    cmd_msg = start_command(rec)
+    cmd_tick = None if cmd_msg is None else int(math.ceil(cmd_msg["t_s"] / m.mpc.controller.T - 1e-9))
     cmd, fb, solve = _plan_arrays(rec, ids, k0, G - 1)
     index = {i: n for n, i in enumerate(ids)}
     spec = {a.id: a for a in m.agents}
@@ -366,13 +429,13 @@ def build_trial(rec: Recording):
         listens_to=tuple(tuple(index[j] for j in spec[i].listens_to if j in index) for i in ids),
         controlled=tuple(spec[i].controlled for i in ids), obstacles=m.mpc.obstacles, D_m=m.mpc.avoidance.D,
         E_m=m.mpc.connectivity.E if m.mpc.connectivity.mode != "none" else None, tolerance_m=tol,
-        formation_error_m=err, reached_step=int(hit[0]) if hit.size else None, fallbacks=fb,
+        formation_error_m=err, reached_step=formation, fallbacks=fb,
         slack_active=np.zeros_like(fb), tick_time_s=np.full(fb.shape, np.nan), solve_time_s=solve,
     )
     held = {i: G - len(series[i]["tick"]) for i in ids}
-    lead = {i: int(series[i]["tick"][0]) - k0 for i in ids}
     grid = Grid(ids=ids, missing=tuple(a.id for a in m.agents if a.id not in series), first_tick=k0, ticks=G,
-                offsets_m=offs, held_ticks=held, lead_ticks=lead)
+                offsets_m=offs, held_ticks=held, lead_ticks=lead, heard=heard, start=start,
+                start_command_tick=cmd_tick, fault_end_ticks=fault_end, formation=formation)
     return result, grid
 
 
@@ -406,6 +469,8 @@ def _links(i: str, status: StatusMsg) -> dict[str, dict[str, Any]]:
 
 
 def _agent_metrics(rec: Recording, result, grid: Grid, n: int, pair_m: np.ndarray, notes: list[str]) -> dict[str, Any]:
+    """One agent's figures; ``pair_m``: (W, N, N) the pair distances of the ticks from
+    ``grid.heard`` on."""
     i = grid.ids[n]
     t = rec.agents[i]
     st = t.last_status
@@ -444,11 +509,12 @@ def _truth_metrics(rec: Recording, notes: list[str]) -> dict[str, Any]:
 
     m = rec.mission
     ws = m.mpc.workspace
-    # the flight: from the first start command to the last state of an agent under control
-    starts = [c["t_s"] for c in rec.commands if c.get("command") == "start"]
+    # the flight: from the earliest start command to the last state of a mission agent in a flight mode
+    start = start_command(rec)
     ref = StreamReferee(m.ids, m.mpc.avoidance.D, m.mpc.obstacles, ws if ws.bounded else None,
-                        start_s=min(starts) if starts else None)
-    flying = [t for a in rec.agents.values() for t, mode in zip(a.state_stamps_s, a.modes) if mode in ("flying", "hold", "fallback")]
+                        start_s=start["t_s"] if start else None)
+    flying = [t for i in m.ids if i in rec.agents
+              for t, mode in zip(rec.agents[i].state_stamps_s, rec.agents[i].modes) if mode in FLIGHT_MODES]
     if flying:
         ref.end_s = max(flying)
     for i in m.ids:
@@ -465,16 +531,55 @@ def _truth_metrics(rec: Recording, notes: list[str]) -> dict[str, Any]:
     return {k: snap[k] for k in keys}
 
 
-def _fleet_metrics(rec: Recording, result, grid: Grid, notes: list[str]) -> dict[str, Any]:
+def _window_figures(result, grid: Grid, pair_m: np.ndarray) -> dict[str, Any]:
+    """The tick figures over the ticks from ``grid.heard`` on (``pair_m``: (W, N, N))."""
+    from sim.result import pairwise_distances_3d
+
+    w = grid.heard
+    n = len(grid.ids)
+    out: dict[str, Any] = {"min_distance_m": math.inf, "closest_pair": None}
+    if n >= 2:
+        iu = np.triu_indices(n, 1)
+        d = pair_m[:, iu[0], iu[1]]  # (W, P): the first smallest, tick by tick, pair by pair
+        k = int(np.argmin(d))
+        out["min_distance_m"] = float(d.flat[k])
+        p = k % d.shape[1]
+        out["closest_pair"] = [grid.ids[iu[0][p]], grid.ids[iu[1][p]]]
+    clear = result.obstacle_clearances_m()[w:]
+    out["min_obstacle_clearance_m"] = float(clear.min()) if clear.size else math.inf
+    out["steps_below_D"] = int(result.violation_mask()[w:].sum())
+    if result.E_m is None:
+        out["steps_above_E"] = None
+    else:
+        d3 = pairwise_distances_3d(result.positions_m[w:])
+        bad = np.zeros(d3.shape[0], dtype=bool)
+        for a, nbrs in enumerate(result.listens_to):
+            for b in nbrs:
+                bad |= d3[:, a, b] > result.E_m
+        out["steps_above_E"] = int(bad.sum())
+    out["min_formation_error_m"] = float(result.formation_error_m[w:].min())
+    return out
+
+
+def _fleet_metrics(rec: Recording, result, grid: Grid, pair_m: np.ndarray, notes: list[str]) -> dict[str, Any]:
     m = rec.mission
     T = result.T_s
-    step = result.reached_step
+    start, formation = grid.start, grid.formation
+    steps = None if start is None or formation is None else formation - start
     partial = bool(grid.missing)
     if partial:
         notes.append(f"mission agents without any state message: {', '.join(grid.missing)}: the formation figures are null, "
                      "the distance figures cover the other agents only")
-    elif step is None:
-        notes.append("the formation was not reached within the recording: reached_tick and reached_time_s are null")
+    elif start is None:
+        notes.append(f"no state message of a mission agent in a flight mode ({', '.join(FLIGHT_MODES)}): the fleet never "
+                     "flew, so ticks_to_formation and time_to_formation_s are null")
+    elif formation is None:
+        notes.append("the formation was not reached within the recording: ticks_to_formation and time_to_formation_s are null")
+    if start_command(rec) is None:
+        notes.append("no start command in the recording: the true motion is judged from the first instant every vehicle has a sample")
+    if grid.heard:
+        notes.append(f"the tick figures cover the ticks from grid.all_heard_tick on (every agent had published a state), "
+                     f"not the first {grid.heard} of the grid")
     statuses = [rec.agents[i].last_status for i in grid.ids]
     misses = [s.deadline_misses for s in statuses if s is not None]
     no_status = [i for i, s in zip(grid.ids, statuses) if s is None]
@@ -483,19 +588,22 @@ def _fleet_metrics(rec: Recording, result, grid: Grid, notes: list[str]) -> dict
     E = result.E_m
     if E is None:
         notes.append("connectivity.mode is none: steps_above_E is null")
+    win = _window_figures(result, grid, pair_m)
     return {
         "agents": list(grid.ids), "agents_missing": list(grid.missing),
-        "reached": None if partial else step is not None,
-        "reached_tick": None if partial or step is None else grid.first_tick + step,
-        "reached_step": None if partial else step,
-        "reached_time_s": None if partial or step is None else step * T,
+        "formation_reached": None if partial or start is None else formation is not None,
+        "ticks_to_formation": None if partial else steps,
+        "time_to_formation_s": None if partial or steps is None else steps * T,
+        "fault_end_s": grid.fault_end_ticks * T,
+        "time_to_reform_s": None if partial or steps is None else (steps - grid.fault_end_ticks) * T,
         "formation_tolerance_m": m.sim.formation_tolerance_m,
         "final_formation_error_m": None if partial else float(result.formation_error_m[-1]),
-        "min_formation_error_m": None if partial else float(result.formation_error_m.min()),
-        "min_distance_m": _finite(result.min_pair_distance_m(), notes, "min_distance_m: fewer than two agents on the grid"),
-        "min_obstacle_clearance_m": _finite(result.min_obstacle_clearance_m(), notes, "min_obstacle_clearance_m: the mission has no obstacle"),
-        "D_m": result.D_m, "steps_below_D": result.violation_steps(),
-        "E_m": E, "steps_above_E": result.connectivity_violation_steps() if E is not None else None,
+        "min_formation_error_m": None if partial else win["min_formation_error_m"],
+        "min_distance_m": _finite(win["min_distance_m"], notes, "min_distance_m: fewer than two agents on the grid"),
+        "closest_pair": win["closest_pair"],
+        "min_obstacle_clearance_m": _finite(win["min_obstacle_clearance_m"], notes, "min_obstacle_clearance_m: the mission has no obstacle"),
+        "D_m": result.D_m, "steps_below_D": win["steps_below_D"],
+        "E_m": E, "steps_above_E": win["steps_above_E"],
         **_truth_metrics(rec, notes),
         "fallbacks": sum(rec.agents[i].plan_status.count("fallback") for i in grid.ids),
         "plans": sum(len(rec.agents[i].plan_ticks) for i in grid.ids),
@@ -520,7 +628,7 @@ def _recording_info(rec: Recording) -> dict[str, Any]:
 def metrics(rec: Recording, result, grid: Grid) -> dict[str, Any]:
     """The metrics document (JSON-able) of a recording on its grid."""
     notes: list[str] = []
-    pair_m = result.pair_distances_m()
+    pair_m = result.pair_distances_m()[grid.heard:]
     if rec.decode_failures:
         notes.append("some messages failed validation and were left out (see recording.decode_failures)")
     notes.append("steps_below_D counts ticks with a pair (horizontal) or an agent and an obstacle's surface closer than D; "
@@ -528,8 +636,10 @@ def metrics(rec: Recording, result, grid: Grid) -> dict[str, Any]:
     out = {
         "recording": _recording_info(rec),
         "grid": {"T_s": result.T_s, "first_tick": grid.first_tick, "last_tick": grid.first_tick + grid.ticks - 1,
-                 "ticks": grid.ticks, "duration_s": (grid.ticks - 1) * result.T_s},
-        "fleet": _fleet_metrics(rec, result, grid, notes),
+                 "ticks": grid.ticks, "duration_s": (grid.ticks - 1) * result.T_s,
+                 "all_heard_tick": grid.tick(grid.heard), "start_tick": grid.tick(grid.start),
+                 "start_command_tick": grid.start_command_tick, "formation_tick": grid.tick(grid.formation)},
+        "fleet": _fleet_metrics(rec, result, grid, pair_m, notes),
         "agents": {i: _agent_metrics(rec, result, grid, n, pair_m, notes) for n, i in enumerate(grid.ids)},
         "links": {},
         "notes": notes,

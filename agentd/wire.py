@@ -38,6 +38,7 @@ from agentd.mission import is_valid_name
 
 __all__ = [
     "COMMANDS",
+    "FLIGHT_MODES",
     "MAX_AGENTS",
     "MAX_PAYLOAD_BYTES",
     "MAX_PLAN_LEN",
@@ -77,6 +78,11 @@ MAX_AGENTS = 256  #: entries of CmdMsg.offsets
 _MAX_INT = 2**63 - 1
 
 MODES = ("idle", "flying", "hold", "land", "fallback")
+#: the modes of a daemon in flight under the fleet's control: a daemon starts idle and flies
+#: from the fleet's start command on, until it is stopped or told to land. The flight that
+#: `agentd launch` and the replay report judge runs from the first state message of a mission
+#: agent in one of these modes to the last one.
+FLIGHT_MODES = ("flying", "hold", "fallback")
 COMMANDS = ("start", "hold", "land", "formation")
 #: a plan's status: the controller's ("kept": no plan made for that grid time, the plan in
 #: force flies on, its inputs from that tick on; agentd/daemon.py)

@@ -108,9 +108,9 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
 
     metrics = json.loads((report / "metrics.json").read_text())
     fleet = metrics["fleet"]
-    assert fleet["reached"] is True
+    assert fleet["formation_reached"] is True
     assert fleet["steps_below_D"] == 0
-    assert fleet["reached_tick"] == live["formation_grid_tick"]
+    assert metrics["grid"]["formation_tick"] == live["formation_grid_tick"]
     # The live watcher closes a tick LAG ticks after the newest; an agent whose state of it
     # came later is placed at its older state. The recording holds every state, so the two
     # agree exactly when no tick closed stale; otherwise each of a pair moved at most

@@ -1,9 +1,10 @@
 """`agentd replay`: the report (metrics JSON and plots) of a recording, and republishing
 it on the bus.
 
-The flights are synthesised: three agents of swap-square-3 converge on a formation
-(after a formation change, so their offsets differ from the mission's) along straight
-lines, with known gaps in one agent's sequence numbers and known missing ticks. The
+The flights are synthesised: three agents of swap-square-3 tick idle for a few ticks,
+are started, and converge on a formation (after a formation change, so their offsets
+differ from the mission's) along straight lines, with known gaps in one agent's sequence
+numbers and known missing ticks. The
 expected figures are computed here from what was published, independently of the
 report's code. One flight goes through real Zenoh and the `agentd record` process; the
 others are written with McapRecorder directly.
@@ -41,6 +42,7 @@ pytestmark = pytest.mark.timeout(60)
 
 K0 = 7_000  #: first global tick of the fake flights
 STEPS = 100
+IDLE = 6  #: ticks the agents tick idle, on the ground, before the start
 REACH_STEPS = 60  #: the straight lines end here
 A2_SEQ_GAPS = {10: 3, 40: 1}  #: before a2's state at these steps, this many seq numbers are skipped
 A3_MISSING = range(80, 85)  #: steps at which a3 publishes no state
@@ -92,13 +94,16 @@ def fake_flight(mission, t0_s: float = 1.7e9, with_config: bool = True) -> tuple
         for i in ids:
             out.append((config_key(fleet, i), encode(ConfigMsg(sender=i, seq=0, stamp_s=t0_s, driver="kinematic",
                                                                mission=mission_to_dict(mission)))))
-    out.append((cmd_key(fleet, "start"), encode(CmdMsg(sender="op", seq=0, stamp_s=t0_s, command="start"))))
     seqs = {i: [] for i in ids}
     nxt = {i: 1 for i in ids}
     truth = np.zeros((STEPS, len(ids), 3))
+    start_s = (K0 + IDLE - 0.5) * T  # on the ticks' clock: between the last idle tick and the first flying one
     for k in range(STEPS):
-        s = min(1.0, k / REACH_STEPS)
-        vel = 0.0 if k >= REACH_STEPS else 1.0 / (REACH_STEPS * T)
+        if k == IDLE:
+            out.append((cmd_key(fleet, "start"), encode(CmdMsg(sender="op", seq=0, stamp_s=start_s, command="start"))))
+        s = min(1.0, max(0, k - IDLE) / REACH_STEPS)
+        vel = 0.0 if not IDLE <= k < IDLE + REACH_STEPS else 1.0 / (REACH_STEPS * T)
+        mode = "idle" if k < IDLE else "flying"
         for n, i in enumerate(ids):
             e = np.array(START_ERR_M[i])
             x = center + offs[i] + (1 - s) * e
@@ -109,7 +114,7 @@ def fake_flight(mission, t0_s: float = 1.7e9, with_config: bool = True) -> tuple
             if not (i == "a3" and k in A3_MISSING):
                 seqs[i].append(nxt[i])
                 out.append((state_key(fleet, i), encode(StateMsg(sender=i, seq=nxt[i], tick=K0 + k, stamp_s=t_s, position_m=x,
-                                                                 velocity_m_s=-e * vel, offset_m=offs[i], mode="flying", controlled=True))))
+                                                                 velocity_m_s=-e * vel, offset_m=offs[i], mode=mode, controlled=True))))
                 nxt[i] += 1
             status = "fallback" if (i == "a2" and k in A2_FALLBACKS) else "solved"
             u = np.tile(-e * vel, (10, 1))
@@ -124,9 +129,11 @@ def fake_flight(mission, t0_s: float = 1.7e9, with_config: bool = True) -> tuple
     # what the report must find, from what was published
     z = truth - np.array([offs[i] for i in ids])[None]
     err = np.array([max(np.linalg.norm(z[k, a] - z[k, b]) for a in range(3) for b in range(3)) for k in range(STEPS)])
-    step = int(np.flatnonzero(err <= mission.sim.formation_tolerance_m)[0])
-    pair = [np.linalg.norm(truth[:, a, :2] - truth[:, b, :2], axis=1).min() for a in range(3) for b in range(a + 1, 3)]
-    expect = {"reached_step": step, "reached_tick": K0 + step, "reached_time_s": step * T, "min_distance_m": min(pair),
+    step = IDLE + int(np.flatnonzero(err[IDLE:] <= mission.sim.formation_tolerance_m)[0])
+    pair = {(ids[a], ids[b]): np.linalg.norm(truth[:, a, :2] - truth[:, b, :2], axis=1).min() for a in range(3) for b in range(a + 1, 3)}
+    expect = {"ticks_to_formation": step - IDLE, "formation_tick": K0 + step, "start_tick": K0 + IDLE,
+              "start_command_tick": K0 + IDLE, "time_to_formation_s": (step - IDLE) * T,
+              "min_distance_m": min(pair.values()), "closest_pair": list(min(pair, key=pair.get)),
               "final_formation_error_m": err[-1], "a2_lost": sum(A2_SEQ_GAPS.values()), "a2_expected": seqs["a2"][-1] - seqs["a2"][0] + 1,
               "counts": {}}
     for key, _p in out:
@@ -148,10 +155,15 @@ def write_recording(path: Path, messages: list[tuple[str, bytes]], spacing_ns: i
 
 def check_report(doc: dict, expect: dict) -> None:
     fleet = doc["fleet"]
-    assert fleet["reached"] is True
-    assert fleet["reached_step"] == expect["reached_step"] and fleet["reached_tick"] == expect["reached_tick"]
-    assert fleet["reached_time_s"] == pytest.approx(expect["reached_time_s"])
+    assert fleet["formation_reached"] is True
+    assert fleet["ticks_to_formation"] == expect["ticks_to_formation"]  # from the start, not from the first tick
+    assert fleet["time_to_formation_s"] == pytest.approx(expect["time_to_formation_s"])
+    assert not any(k.endswith("_tick") for k in fleet), "grid ticks belong in the grid section"
+    grid = doc["grid"]
+    assert grid["formation_tick"] == expect["formation_tick"] and grid["start_tick"] == expect["start_tick"]
+    assert grid["start_command_tick"] == expect["start_command_tick"]
     assert fleet["min_distance_m"] == pytest.approx(expect["min_distance_m"], abs=1e-9)
+    assert fleet["closest_pair"] == expect["closest_pair"]
     assert fleet["final_formation_error_m"] == pytest.approx(expect["final_formation_error_m"], abs=1e-9)
     assert fleet["fallbacks"] == len(A2_FALLBACKS) and fleet["deadline_misses"] == sum(LAST_MISSES.values())
     assert fleet["min_obstacle_clearance_m"] is None and any("no obstacle" in n for n in doc["notes"])
@@ -249,7 +261,7 @@ def test_obstacle_clearance_and_missing_agents(tmp_path):
     fleet_m = doc["fleet"]
     assert fleet_m["min_obstacle_clearance_m"] == pytest.approx(0.7)  # a3, 0.7 m south of the post
     assert fleet_m["steps_below_D"] == 0
-    assert fleet_m["agents_missing"] == ["a4"] and fleet_m["reached"] is None and fleet_m["final_formation_error_m"] is None
+    assert fleet_m["agents_missing"] == ["a4"] and fleet_m["formation_reached"] is None and fleet_m["final_formation_error_m"] is None
     assert fleet_m["min_distance_m"] == pytest.approx(np.hypot(1.0, 0.7))
     assert fleet_m["deadline_misses"] is None and doc["agents"]["a1"]["deadline_misses"] is None
     assert any("a4" in n for n in doc["notes"])
