@@ -72,6 +72,12 @@ class RecordingError(ValueError):
 # --------------------------------------------------------------------------- keys and schemas
 
 
+def is_derived_topic(topic: str) -> bool:
+    """A channel derived for Foxglove (``record --foxglove``: ``/scene``, ``/tf``, ...), not
+    bus traffic: their topics start with '/', which no Zenoh key does."""
+    return topic.startswith("/")
+
+
 def message_kind(key: str) -> str:
     """The message type a key carries: one of :data:`KINDS` ("unknown" when no type fits)."""
     parsed = parse_agent_key(key)

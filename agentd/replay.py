@@ -53,7 +53,7 @@ import numpy as np
 
 from agentd.machine_settings import ZenohSettings
 from agentd.mission import Mission, MissionError, mission_to_dict, parse_mission
-from agentd.recorder import MCAP_MAGIC, RecordingError, check_mcap_magic, message_kind
+from agentd.recorder import MCAP_MAGIC, RecordingError, check_mcap_magic, is_derived_topic, message_kind
 from agentd.wire import FLIGHT_MODES, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
 
 __all__ = ["AgentTrack", "Recording", "build_trial", "load_recording", "report", "republish"]
@@ -165,6 +165,7 @@ class _Loader:
         self.missions: list[tuple[dict, list[str]]] = []
         self.first_ns: int | None = None
         self.last_ns: int | None = None
+        self.derived = 0  #: messages of the derived Foxglove channels, skipped
 
     def track(self, agent_id: str) -> AgentTrack:
         if agent_id not in self.agents:
@@ -256,6 +257,9 @@ def _read_all(path: str, loader: _Loader) -> dict[str, dict[str, str]]:
         try:
             reader = make_reader(f)
             for _schema, channel, msg in reader.iter_messages(log_time_order=True):
+                if is_derived_topic(channel.topic):  # `record --foxglove`'s channels: made from these, not bus traffic
+                    loader.derived += 1
+                    continue
                 loader.take(channel.topic, msg.data, msg.log_time)
             for m in reader.iter_metadata():
                 meta.setdefault(m.name, dict(m.metadata))
@@ -760,7 +764,7 @@ def republish(path: str, zenoh: ZenohSettings, *, speed: float = 1.0, stop: thre
         raise ValueError(f"speed must be a finite number > 0, not {speed!r}")
     counts: dict[str, int] = {}
     late = array.array("d")
-    skipped, stopped = 0, False
+    skipped, skipped_derived, stopped = 0, 0, False
     with _open_finished(str(path)) as f:
         reader = make_reader(f)
         try:
@@ -777,6 +781,9 @@ def republish(path: str, zenoh: ZenohSettings, *, speed: float = 1.0, stop: thre
             for _schema, channel, msg in reader.iter_messages(log_time_order=True):
                 if message_kind(channel.topic) == "alive":
                     skipped += 1
+                    continue
+                if is_derived_topic(channel.topic):  # Foxglove's channels were never on the bus
+                    skipped_derived += 1
                     continue
                 if t0_wall is None:
                     t0_wall, t0_log = time.perf_counter(), msg.log_time
@@ -796,7 +803,7 @@ def republish(path: str, zenoh: ZenohSettings, *, speed: float = 1.0, stop: thre
     lateness = np.frombuffer(late, dtype=float) if len(late) else np.zeros(0)
     return {
         "file": str(path), "messages": sum(counts.values()), "per_key": dict(sorted(counts.items())),
-        "skipped_alive": skipped, "failed": putter.failed, "speed": float(speed),
+        "skipped_alive": skipped, "skipped_foxglove": skipped_derived, "failed": putter.failed, "speed": float(speed),
         "duration_s": round(time.perf_counter() - t_start, 3),
         "timing_error_p99_s": float(np.percentile(lateness, 99)) if lateness.size else None,
         "timing_error_max_s": float(lateness.max()) if lateness.size else None,

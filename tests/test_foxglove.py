@@ -165,6 +165,8 @@ def test_record_foxglove_keeps_the_raw_channels_and_matches_the_export(flight):
 
     rec = load_recording(str(again))
     assert set(rec.agents) == {a.id for a in load_mission(MISSION).agents}
+    # the report reads the bus traffic only, not the derived channels beside it
+    assert not [k for k in load_recording(str(flight["recording"])).message_counts if not k.startswith("dmpc/")]
 
 
 # --------------------------------------------------------------------------- bad input
