@@ -23,6 +23,7 @@ import tempfile
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -495,8 +496,33 @@ def _wait_file(path: Path, procs: list[_Proc], timeout_s: float, what: str) -> N
         time.sleep(0.05)
 
 
+def _interrupt_on_sigterm() -> Callable[[], None]:
+    """SIGTERM stops a launch as SIGINT does (KeyboardInterrupt in the main thread, so the
+    fleet it started is stopped in its ``finally``): without it a SIGTERM ended the
+    launcher at once and left the router, the vehicles and the daemons flying. Returns the
+    function that puts the old handler back (nothing outside the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: a second one must not cut the clean-up short
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
 def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
-    """Run the fleet; returns (exit status, summary)."""
+    """Run the fleet; returns (exit status, summary). SIGTERM and SIGINT stop it, and
+    everything it started, as KeyboardInterrupt."""
+    restore = _interrupt_on_sigterm()
+    try:
+        return _launch(opt, mission)
+    finally:
+        restore()
+
+
+def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
     from agentd.machine import write_machine_file
     from agentd.transport import open_session, tool_settings
 
