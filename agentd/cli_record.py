@@ -55,13 +55,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise _usage(f"--out {out}: is a directory, expected a file name such as run.mcap")
     if not out.parent.is_dir():
         raise _usage(f"--out {out}: the directory {out.parent} does not exist")
-    mission = None
-    if args.mission is not None:
-        if not args.foxglove:
-            raise _usage("--mission: only with --foxglove (the raw recording needs no mission)")
-        from agentd.mission import load_mission
-
-        mission = load_mission(args.mission)
+    if args.mission is not None and not args.foxglove:
+        raise _usage("--mission: only with --foxglove (the raw recording needs no mission)")
+    mission = _mission(args)
     z = _zenoh(args, "agentd record")
     summary = run_record(args.fleet, str(out), z, duration_s=args.duration, stop=None,
                          ready_file=args.ready_file, progress=not args.quiet, foxglove=args.foxglove, mission=mission)
@@ -145,6 +141,17 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mission(args: argparse.Namespace):
+    """--mission FILE with its --mission-set overrides, or None."""
+    if args.mission is None:
+        if args.mission_set:
+            raise _usage("--mission-set: only with --mission")
+        return None
+    from agentd.mission import load_mission
+
+    return load_mission(args.mission, args.mission_set or ())
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from agentd.view import run_view
 
@@ -152,11 +159,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise _usage("--duration must be a number of seconds > 0")
     if not 0 <= args.port <= 65535:
         raise _usage(f"--port {args.port}: expected 0 (any free port) to 65535")
-    mission = None
-    if args.mission is not None:
-        from agentd.mission import load_mission
-
-        mission = load_mission(args.mission)
+    mission = _mission(args)
     z = _zenoh(args, "agentd view")
     summary = run_view(args.fleet, z, host=args.host, port=args.port, mission=mission, duration_s=args.duration,
                        ready_file=args.ready_file, progress=not args.quiet)
@@ -180,6 +183,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--foxglove", action="store_true",
                    help="also write the Foxglove channels of `agentd export` (scene, poses, metrics, log) into the same file")
     r.add_argument("--mission", default=None, help="--foxglove: the mission to draw (default: the first valid config message heard)")
+    r.add_argument("--mission-set", action="append", default=[], metavar="KEY=VALUE", help="--mission: override a mission key (repeatable)")
     r.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     r.set_defaults(func=cmd_record)
 
@@ -218,6 +222,7 @@ def add_parsers(sub) -> None:
     v.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (default 127.0.0.1)")
     v.add_argument("--port", type=int, default=8765, help="its port (default 8765, Foxglove's; 0: any free port)")
     v.add_argument("--mission", default=None, help="the mission to draw (default: the first valid config message heard)")
+    v.add_argument("--mission-set", action="append", default=[], metavar="KEY=VALUE", help="--mission: override a mission key (repeatable)")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
     v.add_argument("--ready-file", default=None, metavar="F", help="write the bound port to F once serving")
     v.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -564,7 +564,8 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         if opt.record:
             ready = work / "recorder.ready"
             argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet",
-                           *(("--foxglove",) if opt.record_foxglove else ()))
+                           *(("--foxglove", "--mission", mission_abs) if opt.record_foxglove else ()),
+                           *(x for ov in opt.mission_overrides if opt.record_foxglove for x in ("--mission-set", ov)))
             for ep in tool_eps:
                 argv += ["--connect", ep]
             if opt.zenoh == "mesh":
@@ -578,7 +579,10 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         view_listen = f"tcp/127.0.0.1:{free_port()}"
         if opt.view:
             ready = work / "view.ready"
-            argv = _agentd("view", "--fleet", mission.fleet, "--port", str(opt.view_port), "--ready-file", str(ready), "--quiet")
+            # the mission given: the channels are advertised at once, so a client subscribed
+            # before the fleet flies gets every frame (else they wait for a config message)
+            argv = _agentd("view", "--fleet", mission.fleet, "--port", str(opt.view_port), "--ready-file", str(ready), "--quiet",
+                           "--mission", mission_abs, *(x for ov in opt.mission_overrides for x in ("--mission-set", ov)))
             for ep in tool_eps:
                 argv += ["--connect", ep]
             if opt.zenoh == "mesh":
