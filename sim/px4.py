@@ -16,9 +16,18 @@ last sender, i.e. this socket. As PX4 does:
 - On the ground it neither slides nor turns: only climbing moves it (in OFFBOARD or by
   NAV_TAKEOFF). A touchdown disarms it ``land_disarm_delay_s`` later (COM_DISARM_LAND).
 - Hold brakes (a first-order plant stops at ``p + v tau``) and keeps that point.
+- Parameters (:mod:`sim.px4_params`, a few real PX4 names whose values are true of it):
+  PARAM_REQUEST_LIST is answered with one PARAM_VALUE each, PARAM_REQUEST_READ by name or
+  index, PARAM_SET with the stored value (a flown one, e.g. COM_OF_LOSS_T, takes effect
+  at once: :attr:`PX4Emulator.settings` is replaced). An unknown name, or a PARAM_SET of
+  the wrong type, gets no answer; an unknown index gets the STATUSTEXT "[pm] unknown
+  param ID: N", as in PX4 1.x releases (some log it only; PX4 main since late 2025
+  answers both with PARAM_ERROR, in no release yet). Unlike PX4, a value the settings
+  refuse (say COM_OF_LOSS_T <= 0) is not stored: the answer is the unchanged value.
 
 Left out: RC, GPS, global position and home (NAV_TAKEOFF's param7 is metres above the
-power-on ground: home AMSL is 0 here), missions, parameters, pre-flight auto-disarm
+power-on ground: home AMSL is 0 here), missions, the rest of PX4's parameters and the
+_HASH_CHECK pseudo-parameter of QGroundControl's cache, pre-flight auto-disarm
 (COM_DISARM_PRFLT), link-loss failsafes, battery, position/attitude setpoints, signing.
 The plant (:class:`Plant`, default :class:`sim.kinematic.KinematicPlant`; with
 ``plant="dynamic"`` the 12-state quadrotor of :mod:`sim.dynamic`, whose true roll and
@@ -45,6 +54,7 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from drivers.frames import enu_to_ned, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu  # noqa: E402
 from sim.kinematic import KinematicPlant  # noqa: E402
 from sim.plant import Plant  # noqa: E402  (what the emulator flies; it writes position/velocity back to keep it above the ground)
+from sim import px4_params  # noqa: E402  (the parameters it serves)
 
 __all__ = ["EmulatorError", "EmulatorSettings", "InvalidEmulatorSettings", "Plant", "PX4Emulator",
            "MODE_HOLD", "MODE_LAND", "MODE_OFFBOARD", "MODE_TAKEOFF", "VELOCITY_TYPE_MASKS"]
@@ -71,7 +81,7 @@ HOLD_GAIN_1_S = 1.5  #: position loop of Hold / Takeoff / Land (1/s)
 YAW_GAIN_1_S = 4.0  #: yaw setpoint tracking (1/s)
 SETPOINT_LOG_MAXLEN = 100_000
 COUNTERS = ("datagrams", "setpoints", "setpoints_ignored", "commands", "denied", "unsupported",
-            "unknown_messages", "wrong_target", "bad_frames", "send_errors")
+            "unknown_messages", "wrong_target", "bad_frames", "send_errors", "param_requests", "param_refused")
 _STREAMS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
             mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
 
@@ -101,9 +111,11 @@ class EmulatorSettings:
     ext_state_rate_hz: float = 5.0  #: EXTENDED_SYS_STATE (Hz)
     heartbeat_rate_hz: float = 1.0  #: HEARTBEAT (Hz)
     velocity_tau_s: float = 0.15  #: first-order velocity response of the default plant (s)
-    max_speed_m_s: float = 5.0  #: horizontal and vertical speed limit of any command (m/s)
-    takeoff_altitude_m: float = 2.5  #: MAV_CMD_NAV_TAKEOFF with param7 NaN climbs this high above the ground (m)
-    land_speed_m_s: float = 0.7  #: descent speed of LAND (m/s)
+    max_speed_m_s: float = 5.0  #: horizontal speed limit of any command (MPC_XY_VEL_MAX, m/s)
+    max_climb_speed_m_s: float = 5.0  #: climb speed limit of any command (MPC_Z_VEL_MAX_UP, m/s)
+    max_descent_speed_m_s: float = 5.0  #: descent speed limit of any command (MPC_Z_VEL_MAX_DN, m/s)
+    takeoff_altitude_m: float = 2.5  #: MIS_TAKEOFF_ALT: MAV_CMD_NAV_TAKEOFF with param7 NaN climbs this high above the ground (m)
+    land_speed_m_s: float = 0.7  #: descent speed of LAND (MPC_LAND_SPEED, m/s)
     deny_arm: bool = False  #: refuse arming (COMMAND_ACK DENIED), for tests of refused commands
     deny_offboard: bool = False  #: refuse OFFBOARD (COMMAND_ACK DENIED)
     start_yaw_enu_rad: float = 0.0  #: power-on heading, ENU (rad; 0 = facing east)
@@ -135,7 +147,8 @@ class EmulatorSettings:
             raise bad("start_enu_m", "3 finite numbers")
         object.__setattr__(self, "start_enu_m", tuple(float(c) for c in p))  # a list from a file is fine too
         positive = ("offboard_loss_timeout_s", "offboard_min_rate_hz", "position_rate_hz", "attitude_rate_hz",
-                    "ext_state_rate_hz", "heartbeat_rate_hz", "max_speed_m_s", "takeoff_altitude_m",
+                    "ext_state_rate_hz", "heartbeat_rate_hz", "max_speed_m_s", "max_climb_speed_m_s",
+                    "max_descent_speed_m_s", "takeoff_altitude_m",
                     "land_speed_m_s", "takeoff_speed_m_s", "max_yaw_rate_rad_s")
         nonnegative = ("velocity_tau_s", "land_disarm_delay_s")
         for name in positive + nonnegative + ("start_yaw_enu_rad",):
@@ -179,6 +192,10 @@ class PX4Emulator:
     Two threads: *rx* (blocking receive with :data:`RX_TIMEOUT_S`, decodes and executes)
     and *step* (plant at :data:`STEP_RATE_HZ`, failsafes, telemetry at the configured
     rates). Both stop within one second of :meth:`close`. Shared state is locked.
+
+    :attr:`settings` is what it flies by now: the given settings, replaced by a copy with
+    one field changed when a PARAM_SET changes a parameter that is flown (validated as
+    when built).
     """
 
     def __init__(self, settings: EmulatorSettings, *, plant: Plant | None = None):
@@ -200,6 +217,7 @@ class PX4Emulator:
         self._stepped_wall_s = time.time()  # wall time of the newest plant step
         self._log: collections.deque = collections.deque(maxlen=SETPOINT_LOG_MAXLEN)
         self._counters = dict.fromkeys(COUNTERS, 0)
+        self._params = px4_params.initial_values(s)  # name -> value (REAL32 as float32, INT32 as int)
         self._texts: list[tuple[int, str]] = []  # STATUSTEXTs to send once the lock is released
         # vehicle
         self._armed, self._mode, self._in_air = False, MODE_HOLD, False
@@ -296,6 +314,7 @@ class PX4Emulator:
                 "mode": _MODE_NAMES.get(self._mode, str(self._mode)), "landed_state": self._landed_state(),
                 "in_air": self._in_air, "last_setpoint": dict(self._last_setpoint) if self._last_setpoint else None,
                 "counters": dict(self._counters), "max_setpoint_gap_s": self._max_gap_s, "failsafes": self._failsafes,
+                "parameters": dict(self._params),
             }
 
     def _bump(self, counter: str) -> None:
@@ -339,7 +358,8 @@ class PX4Emulator:
         if msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return self._tx.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
             version = (1 << 24) | (15 << 16) | (0 << 8) | mav.FIRMWARE_VERSION_TYPE_OFFICIAL  # reported as PX4 1.15.0
             return self._tx.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                                      self.settings.sysid)
@@ -396,8 +416,51 @@ class PX4Emulator:
             if m.target_system != s.sysid or m.target_component not in (0, s.compid):
                 return self._bump("wrong_target")
             self._on_setpoint(m, now)
+        elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if m.target_system != s.sysid or m.target_component not in (0, s.compid):
+                return self._bump("wrong_target")
+            self._on_param(m)
         else:
             self._bump("unknown_messages")
+
+    def _on_param(self, m) -> None:
+        """The parameter protocol, as PX4's ``mavlink_parameters.cpp`` (see the module docstring)."""
+        t, table = m.get_type(), px4_params.PARAMS
+        with self._lock:
+            self._counters["param_requests"] += 1
+            if t == "PARAM_REQUEST_LIST":
+                out = list(range(len(table)))
+            elif t == "PARAM_REQUEST_READ" and m.param_index >= 0:
+                out = [m.param_index] if m.param_index < len(table) else []
+                if not out:
+                    self._say(mav.MAV_SEVERITY_INFO, f"[pm] unknown param ID: {m.param_index}")
+            else:
+                i = px4_params.INDEX.get(m.param_id)
+                out = [] if i is None else [i]
+                if i is not None and t == "PARAM_SET":
+                    p = table[i]
+                    if m.param_type != p.param_type:
+                        out = []
+                    else:
+                        value = px4_params.from_wire(p, m.param_value)
+                        try:
+                            self.settings = px4_params.accept(p, value, self.settings)
+                            self._params[p.name] = value
+                        except ValueError as e:  # not stored: the answer is the unchanged value
+                            log.info("px4 emulator: PARAM_SET refused: %s", e)
+                            self._counters["param_refused"] += 1
+            if not out:
+                self._counters["param_refused"] += 1
+            replies = [self._param_value(i) for i in out]
+        self._flush_texts()
+        for r in replies:
+            self._send(r)
+
+    def _param_value(self, i: int):
+        """PARAM_VALUE of the parameter at index ``i`` (lock held)."""
+        p, table = px4_params.PARAMS[i], px4_params.PARAMS
+        return self._tx.param_value_encode(p.name.encode("ascii"), px4_params.to_wire(p, self._params[p.name]),
+                                           p.param_type, len(table), i)
 
     def _on_command(self, m, command: int, p: list[float], now: float) -> None:
         extra: list[int] = []
@@ -587,7 +650,7 @@ class PX4Emulator:
         horizontal = math.hypot(cmd[0], cmd[1])
         if horizontal > s.max_speed_m_s:
             cmd[:2] *= s.max_speed_m_s / horizontal
-        cmd[2] = _clamp(cmd[2], s.max_speed_m_s)
+        cmd[2] = max(-s.max_descent_speed_m_s, min(s.max_climb_speed_m_s, cmd[2]))
         return cmd, _clamp(rate, s.max_yaw_rate_rad_s)
 
     def _step(self, now: float, dt: float) -> None:

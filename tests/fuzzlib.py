@@ -961,7 +961,8 @@ def check_handshake(data: bytes, _wd: Path) -> str | None:
 _HANDLED = [mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT,
             mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
             mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mav.MAVLINK_MSG_ID_COMMAND_ACK,
-            mav.MAVLINK_MSG_ID_STATUSTEXT, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION]
+            mav.MAVLINK_MSG_ID_STATUSTEXT, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+            mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mav.MAVLINK_MSG_ID_PARAM_SET]
 _ALL_IDS = sorted(mav.mavlink_map)
 _COMMANDS = [mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
              mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mav.MAV_CMD_SET_MESSAGE_INTERVAL]
@@ -976,10 +977,17 @@ _FIELD_VALUES = {
     "frame": st.sampled_from([mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_NED, 0, 6, 255]),
     "autopilot": st.sampled_from([mav.MAV_AUTOPILOT_PX4, mav.MAV_AUTOPILOT_INVALID, 3, 255]),
     "custom_mode": st.sampled_from([(4 << 16) | (3 << 24), 6 << 16, 0, 2**32 - 1]) | st.integers(0, 2**32 - 1),
+    "param_type": st.sampled_from([mav.MAV_PARAM_TYPE_REAL32, mav.MAV_PARAM_TYPE_INT32, 0, 255]),
+    "param_index": st.sampled_from([-1, -1, 0, 9, 10, -32768]) | st.integers(-32768, 65535),
 }
+#: names the PX4 emulator serves (and QGroundControl's _HASH_CHECK, which it does not)
+_PARAM_IDS = [b"COM_OF_LOSS_T", b"MC_YAWRATE_MAX", b"MIS_TAKEOFF_ALT", b"MPC_Z_VEL_MAX_DN", b"MAV_SYS_ID",
+              b"SYS_AUTOSTART", b"_HASH_CHECK"]
 
 
 def _field_strategy(name: str, code: str, count: int) -> st.SearchStrategy:
+    if name == "param_id":
+        return st.sampled_from(_PARAM_IDS) | st.binary(max_size=count or 1)
     if code in ("s", "c"):
         return st.binary(max_size=count or 1)
     if name in _FIELD_VALUES and count <= 1 and code in _INT_RANGES:
