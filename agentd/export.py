@@ -26,7 +26,7 @@ import msgpack
 from agentd.foxglove_scene import Derived, FleetScene, Topic
 from agentd.mission import Mission, MissionError, parse_mission
 from agentd.recorder import LIBRARY, RecordingError, message_kind
-from agentd.wire import SCHEMA_VERSION, WireError, decode, parse_agent_key
+from agentd.wire import WireError, decode, parse_agent_key
 
 __all__ = ["Deriver", "DerivedWriter", "export_foxglove", "foxglove_available", "layout_path"]
 
@@ -264,6 +264,6 @@ def layout_path(dst: str) -> str:
 
 
 def _version_text(src: str, d: Deriver) -> str:
-    seen = ", ".join(str(v) for v in sorted(d.versions, key=str))
-    return (f"{src}: its messages are of wire version {seen}; this agentd reads version {SCHEMA_VERSION}: "
-            f"export it with the agentd that recorded it")
+    from agentd.replay import version_text
+
+    return version_text(src, d.versions)

@@ -54,7 +54,7 @@ import numpy as np
 from agentd.machine_settings import ZenohSettings
 from agentd.mission import Mission, MissionError, mission_to_dict, parse_mission
 from agentd.recorder import MCAP_MAGIC, RecordingError, check_mcap_magic, is_derived_topic, message_kind
-from agentd.wire import FLIGHT_MODES, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
+from agentd.wire import FLIGHT_MODES, SCHEMA_VERSION, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
 
 __all__ = ["AgentTrack", "Recording", "build_trial", "load_recording", "report", "republish"]
 
@@ -122,6 +122,7 @@ class Recording:
     metadata: dict[str, dict[str, str]]
     first_log_ns: int | None
     last_log_ns: int | None
+    versions: frozenset = frozenset()  #: wire versions of messages refused as bad_version (another agentd's)
 
     @property
     def duration_s(self) -> float | None:
@@ -166,6 +167,7 @@ class _Loader:
         self.first_ns: int | None = None
         self.last_ns: int | None = None
         self.derived = 0  #: messages of the derived Foxglove channels, skipped
+        self.versions: set = set()  #: the wire versions of the messages refused as bad_version
 
     def track(self, agent_id: str) -> AgentTrack:
         if agent_id not in self.agents:
@@ -197,6 +199,8 @@ class _Loader:
                 t.truth_positions_m.append(m.position_m)
         except WireError as e:
             self.fail(key, e.reason)
+            if e.reason == "bad_version":
+                self.versions.add(_version_of(data))
 
     @staticmethod
     def _state(t: AgentTrack, m: StateMsg) -> None:
@@ -248,6 +252,23 @@ class _Loader:
         t.alive_events.append((log_ns, d["alive"]))
 
 
+def _version_of(data: bytes):
+    """The "v" of a msgpack map payload, or None."""
+    try:
+        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    v = d.get("v") if isinstance(d, dict) else None
+    return v if isinstance(v, (int, float, str)) and not isinstance(v, bool) else None
+
+
+def version_text(path: str, versions) -> str:
+    """The one line for a recording whose messages are of another wire version."""
+    seen = ", ".join(sorted(str(v) for v in versions))
+    return (f"{path}: its messages are of wire version {seen}; this agentd reads version {SCHEMA_VERSION}: "
+            "read it with the agentd that recorded it")
+
+
 def _read_all(path: str, loader: _Loader) -> dict[str, dict[str, str]]:
     """Feed every message (log-time order) to ``loader``; returns the metadata records."""
     from mcap.reader import make_reader
@@ -293,6 +314,8 @@ def _pick_mission(path: str, loader: _Loader, mission: Mission | None, warnings:
         elif raw != ref:
             others += [s for s in senders if s not in others]
     if chosen is None:
+        if loader.versions:
+            raise RecordingError(version_text(path, loader.versions))
         raise RecordingError(f"{path}: no valid config message in the recording, so no mission: pass the mission file (--mission FILE)")
     if others:
         warnings.append(f"agent(s) {', '.join(others)} fly a different mission than the one used ({source})")
@@ -320,7 +343,8 @@ def load_recording(path: str, mission: Mission | None = None) -> Recording:
     agents.update({i: loader.agents[i] for i in extra})
     return Recording(path=path, mission=chosen, mission_source=source, agents=agents, commands=loader.commands,
                      message_counts=dict(sorted(loader.counts.items())), decode_failures=loader.failures,
-                     warnings=warnings, metadata=meta, first_log_ns=loader.first_ns, last_log_ns=loader.last_ns)
+                     warnings=warnings, metadata=meta, first_log_ns=loader.first_ns, last_log_ns=loader.last_ns,
+                     versions=frozenset(loader.versions))
 
 
 # --------------------------------------------------------------------------- the tick grid
@@ -399,6 +423,8 @@ def build_trial(rec: Recording):
     series = {a.id: rec.agents[a.id].states() for a in m.agents if a.id in rec.agents and rec.agents[a.id].state_ticks}
     ids = tuple(a.id for a in m.agents if a.id in series)
     if not ids:
+        if rec.versions:
+            raise RecordingError(version_text(rec.path, rec.versions))
         raise RecordingError(f"{rec.path}: no valid state message of a mission agent: nothing to report")
     k0 = min(int(s["tick"][0]) for s in series.values())
     G = max(int(s["tick"][-1]) for s in series.values()) - k0 + 1

@@ -210,6 +210,11 @@ def test_export_refuses_an_unknown_wire_version(tmp_path):
     # the same file with a good mission given: still nothing of this version to draw
     with pytest.raises(RecordingError, match="wire version 99"):
         export_foxglove(path, tmp_path / "o.mcap", mission=m)
+    # and the replay report says the same, in one line
+    for extra in ((), ("--mission", str(MISSION))):
+        p = _agentd("replay", str(path), "--report", str(tmp_path / "r"), *extra, timeout=60)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert "wire version 99" in p.stderr and str(path) in p.stderr, p.stderr
 
 
 def test_export_never_overwrites_without_force(flight, tmp_path):
