@@ -244,6 +244,7 @@ class Daemon:
         self._fly_on = bool(m.mpc.avoidance.planes)
         self._published_stamp_s = -math.inf  # measurement time of the newest state published
         self._withheld = False  # the vehicle's measurement is too old to publish (logged on change)
+        self._tick_t0: float | None = None  # the start of the tick under way (daemon clock)
         # The commands to the driver, from the loop and the plan watchdog (module docstring):
         # one at a time, and one per grid time. The lock guards the fields below and the stats' plan counters.
         self._cmd_lock = threading.RLock()
@@ -486,6 +487,7 @@ class Daemon:
         """The plan for grid time ``tick`` (the next one), made during the grid time before
         it, which began at most a moment ago at ``t0``; it must be in force by
         ``deadline_s``, the grid time of ``tick``."""
+        self._tick_t0 = t0  # the plan published says how long its tick worked
         vs = self.driver.state()
         for cmd in self.bus.take_commands():
             self._command(cmd, tick)
@@ -739,12 +741,14 @@ class Daemon:
                 c = self.mission.mpc.controller
                 result = uncontrolled_result(start_m, c.Hu, c.Hp)
             self._published_stamp_s = max(self._published_stamp_s, vs.stamp_s)
+            slack = float(result.slack_max) if math.isfinite(result.slack_max) else 0.0
             self._publish_state(tick, start_m, start_v, mode, result.plan_u_m_s, result.predicted_m, result.status.value,
-                                max(0.0, result.solve_time_s), max(0, int(result.iterations)), now)
+                                max(0.0, result.solve_time_s), max(0, int(result.iterations)), now,
+                                work_s=now - self._tick_t0 if self._tick_t0 is not None else 0.0, slack_max=slack)
         self._publish_periodic(now, mode)
 
     def _publish_state(self, tick: int, position_m, velocity_m_s, mode: str, plan_u, predicted, status: str,
-                       solve_time_s: float, iterations: int, now: float) -> bool:
+                       solve_time_s: float, iterations: int, now: float, work_s: float = 0.0, slack_max: float = 0.0) -> bool:
         """The state (the plan's start) and the plan of ``tick``; False if that tick was
         published already (kept, by the watchdog): one publication per tick."""
         with self._cmd_lock:
@@ -762,7 +766,7 @@ class Daemon:
             wire.PlanMsg(
                 sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
                 plan_u_m_s=plan_u, predicted_m=predicted, status=status,
-                solve_time_s=solve_time_s, iterations=iterations,
+                solve_time_s=solve_time_s, iterations=iterations, work_s=max(0.0, work_s), slack_max=max(0.0, slack_max),
             )
         )
         return True

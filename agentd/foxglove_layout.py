@@ -2,8 +2,8 @@
 
 Built with the SDK's typed layout classes (``foxglove.layouts``): a 3D panel on the
 ``world`` frame with the scene, the poses and the transforms; plots of the formation
-error, the closest pair against D and the clearance to the posts; the agents' modes
-and solve times; the log. ``deploy/foxglove/fleet.json`` is :func:`fleet_layout` with
+error, the closest pair against D and the clearance to the posts; the agents' tick work,
+solve times, slack and modes; the log. ``deploy/foxglove/fleet.json`` is :func:`fleet_layout` with
 no agent (the fleet's panels only); `agentd export` writes one for the mission's
 agents beside its output (``OUT.layout.json``). Import it in Foxglove with Layouts ->
 Import from file.
@@ -39,12 +39,18 @@ def fleet_layout(agent_ids: Sequence[str] = ()) -> str:
         L.PlotSeries(value="/fleet/metrics.D_m", label="D", color=_COLOURS[2], line_style="dashed")]))
     solve = L.PlotPanel(title="solve time (ms)", config=L.PlotConfig(show_legend=True, paths=[
         L.PlotSeries(value=f"{agent_metrics_topic(i)}.solve_time_ms", label=i, color=_COLOURS[k % len(_COLOURS)]) for k, i in enumerate(shown)]))
+    work = L.PlotPanel(title="tick work (ms)", config=L.PlotConfig(show_legend=True, paths=[
+        L.PlotSeries(value=f"{agent_metrics_topic(i)}.tick_work_ms", label=i, color=_COLOURS[k % len(_COLOURS)]) for k, i in enumerate(shown)]))
+    slack = L.PlotPanel(title="slack", config=L.PlotConfig(show_legend=True, paths=[
+        L.PlotSeries(value=f"{agent_metrics_topic(i)}.slack", label=i, color=_COLOURS[k % len(_COLOURS)]) for k, i in enumerate(shown)]))
     modes = L.StateTransitionsPanel(title="modes", config=L.StateTransitionsConfig(paths=[
         L.StateTransitionsSeries(value=f"{agent_metrics_topic(i)}.mode", label=i) for i in shown]))
     log = L.LogPanel(title="events", config=L.LogConfig(topic_to_render="/log", show_level=True, show_time=True))
     plots = [L.SplitItem(content=err), L.SplitItem(content=clear)]
     if shown:
-        plots.append(L.SplitItem(content=L.TabContainer(tabs=[L.TabItem(title="solve time", content=solve),
+        plots.append(L.SplitItem(content=L.TabContainer(tabs=[L.TabItem(title="tick work", content=work),
+                                                              L.TabItem(title="solve time", content=solve),
+                                                              L.TabItem(title="slack", content=slack),
                                                               L.TabItem(title="modes", content=modes)])))
     right = L.SplitContainer(direction="column", items=[*plots, L.SplitItem(content=log)])
     layout = L.Layout(content=L.SplitContainer(direction="row", items=[L.SplitItem(proportion=1.4, content=scene),

@@ -22,7 +22,7 @@ topic                  schema (encoding)                what
 ``/fleet/metrics``     agentd.FleetMetrics (json)       formation error, closest pair,
                                                         clearance to the posts, agents flying
 ``/agent/<id>/metrics`` agentd.AgentMetrics (json)      mode, plan status, solve time,
-                                                        iterations, speed, command, own
+                                                        iterations, tick work, slack, speed, command, own
                                                         formation error, nearest neighbour
 ``/log``               foxglove.Log (protobuf)          mode changes, plan fallbacks and
                                                         kept plans, lost neighbours, fleet
@@ -36,9 +36,7 @@ time; its log time is the latest log time of the tick's states. Distances follow
 replay report: pairs and posts horizontal (x-y, the avoidance's metric), the formation
 error the largest 3-D distance between the agents' formation points x_i - d_i.
 
-World frame ENU, metres, as everywhere in agentd. The tick work and the slack of a
-solve are not on the wire, so they are not here: the plan's solve time and iterations
-are. Nothing here does I/O: the caller feeds messages and writes what comes out
+World frame ENU, metres, as everywhere in agentd. Nothing here does I/O: the caller feeds messages and writes what comes out
 (:mod:`agentd.export` to MCAP, :mod:`agentd.view` to a live WebSocket server).
 """
 
@@ -107,6 +105,8 @@ AGENT_METRICS_SCHEMA = {
         "plan_status_code": {"type": "integer", "description": ", ".join(f"{v} {k}" for k, v in STATUS_CODES.items())},
         "solve_time_ms": _num("the QP backend's solve time of the latest plan (ms)"),
         "iterations": {"type": "integer", "description": "the QP backend's iterations of the latest plan"},
+        "tick_work_ms": _num("the daemon's work on the latest plan's tick up to publishing it (ms); 0 for a kept plan"),
+        "slack": _num("the largest slack the latest plan used on a safety row (0: every hard row held)"),
         "speed_m_s": _num("horizontal speed (m/s)"),
         "command_m_s": {"type": "array", "items": {"type": "number"}, "description": "u(k|k) of the latest plan, world ENU (m/s)"},
         "slot_error_m": _num("distance from the agent to its formation slot (the fleet's mean formation point + its offset) (m)"),
@@ -391,7 +391,8 @@ class FleetScene:
             }
             if p is not None:
                 rec.update(plan_status=p.status, plan_status_code=STATUS_CODES.get(p.status, -1),
-                           solve_time_ms=p.solve_time_s * 1e3, iterations=p.iterations)
+                           solve_time_ms=p.solve_time_s * 1e3, iterations=p.iterations, tick_work_ms=p.work_s * 1e3,
+                           slack=p.slack_max)
             out.append(Derived(self._agent_topic(i), json.dumps(rec).encode(), ns))
         self._frame_ns = 0
         return out

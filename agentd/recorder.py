@@ -11,7 +11,7 @@ Layout of a recording (one file per run):
   epoch), publish_time = the payload's ``"t"`` in ns when it is a finite number (else the
   log time), sequence = its ``"seq"`` when an int in [0, 2**32) (else 0);
 - liveliness changes as the synthetic topic ``dmpc/<fleet>/agent/<id>/alive``, payload
-  ``{"type": "alive", "v": 1, "from": id, "alive": bool, "t": wall time s}``;
+  ``{"type": "alive", "v": SCHEMA_VERSION, "from": id, "alive": bool, "t": wall time s}``;
 - metadata ``agentd`` (fleet, start time, tool) at the start and ``agentd.end``
   (stop time, messages, dropped) when the file is finished.
 
@@ -131,6 +131,8 @@ _FIELDS: dict[str, dict[str, dict]] = {
         "st": {"enum": list(PLAN_STATUSES)},
         "solve": _num("solver time (s)"),
         "it": _int("solver iterations"),
+        "work": _num("the daemon's work on this tick up to publishing it (s); 0 for a kept plan"),
+        "slack": _num("largest slack used on a safety row (m-like units of the row; 0: every hard row held)"),
     },
     "status": {
         "mode": {"enum": list(MODES)},

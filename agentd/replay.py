@@ -58,6 +58,7 @@ from agentd.wire import FLIGHT_MODES, SCHEMA_VERSION, CmdMsg, ConfigMsg, PlanMsg
 
 __all__ = ["AgentTrack", "Recording", "build_trial", "load_recording", "report", "republish"]
 
+SLACK_IN_USE = 1e-3  #: a plan used a slack when its largest is above this (ControlResult.slack_active)
 #: a report's tick grid may hold at most this many (tick, agent, agent) cells
 MAX_GRID_CELLS = 25_000_000
 LIVELINESS_NOTE = "liveliness is not replayed: the synthetic alive topic is skipped (tokens cannot be re-declared from a file)"
@@ -82,6 +83,8 @@ class AgentTrack:
     plan_u0_m_s: list[np.ndarray] = field(default_factory=list)  #: each (3,): row 0 of the plan
     plan_status: list[str] = field(default_factory=list)
     plan_solve_time_s: list[float] = field(default_factory=list)
+    plan_work_s: list[float] = field(default_factory=list)  #: the daemon's work on each tick (0: a kept plan)
+    plan_slack: list[float] = field(default_factory=list)  #: the largest slack of each plan
     plan_iterations: list[int] = field(default_factory=list)
     last_status: StatusMsg | None = None
     status_messages: int = 0
@@ -218,6 +221,8 @@ class _Loader:
         t.plan_u0_m_s.append(m.plan_u_m_s[0])
         t.plan_status.append(m.status)
         t.plan_solve_time_s.append(m.solve_time_s)
+        t.plan_work_s.append(m.work_s)
+        t.plan_slack.append(m.slack_max)
         t.plan_iterations.append(m.iterations)
 
     @staticmethod
@@ -383,18 +388,23 @@ def _hold(n: int, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     return values[src]
 
 
-def _plan_arrays(rec: Recording, ids: tuple[str, ...], k0: int, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """commands (K, N, 3) m/s (NaN where no plan), fallbacks (K, N) bool, solve time (K, N) s."""
+def _plan_arrays(rec: Recording, ids: tuple[str, ...], k0: int, steps: int):
+    """commands (K, N, 3) m/s (NaN where no plan), fallbacks (K, N) bool, solve time (K, N) s,
+    the daemon's work (K, N) s (NaN where no plan or a kept one) and slack in use (K, N) bool."""
     cmd = np.full((steps, len(ids), 3), np.nan)
     fb = np.zeros((steps, len(ids)), bool)
     solve = np.full((steps, len(ids)), np.nan)
+    work = np.full((steps, len(ids)), np.nan)
+    slack = np.zeros((steps, len(ids)), bool)
     for n, i in enumerate(ids):
         t = rec.agents[i]
-        for tick, u0, st, s in zip(t.plan_ticks, t.plan_u0_m_s, t.plan_status, t.plan_solve_time_s):
+        for tick, u0, st, s, w, sl in zip(t.plan_ticks, t.plan_u0_m_s, t.plan_status, t.plan_solve_time_s, t.plan_work_s, t.plan_slack):
             k = tick - k0
             if 0 <= k < steps:
-                cmd[k, n], fb[k, n], solve[k, n] = u0, st == "fallback", s
-    return cmd, fb, solve
+                cmd[k, n], fb[k, n], solve[k, n], slack[k, n] = u0, st == "fallback", s, sl > SLACK_IN_USE
+                if st != "kept":
+                    work[k, n] = w
+    return cmd, fb, solve, work, slack
 
 
 def start_command(rec: Recording) -> dict[str, Any] | None:
@@ -451,7 +461,7 @@ def build_trial(rec: Recording):
         formation = first + int(hit[0]) if hit.size else None
     cmd_msg = start_command(rec)
     cmd_tick = None if cmd_msg is None else int(math.ceil(cmd_msg["t_s"] / m.mpc.controller.T - 1e-9))
-    cmd, fb, solve = _plan_arrays(rec, ids, k0, G - 1)
+    cmd, fb, solve, work, slack = _plan_arrays(rec, ids, k0, G - 1)
     index = {i: n for n, i in enumerate(ids)}
     spec = {a.id: a for a in m.agents}
     result = TrialResult(
@@ -460,7 +470,7 @@ def build_trial(rec: Recording):
         controlled=tuple(spec[i].controlled for i in ids), obstacles=m.mpc.obstacles, D_m=m.mpc.avoidance.D,
         E_m=m.mpc.connectivity.E if m.mpc.connectivity.mode != "none" else None, tolerance_m=tol,
         formation_error_m=err, reached_step=formation, fallbacks=fb,
-        slack_active=np.zeros_like(fb), tick_time_s=np.full(fb.shape, np.nan), solve_time_s=solve,
+        slack_active=slack, tick_time_s=work, solve_time_s=solve,
     )
     held = {i: G - len(series[i]["tick"]) for i in ids}
     grid = Grid(ids=ids, missing=tuple(a.id for a in m.agents if a.id not in series), first_tick=k0, ticks=G,
@@ -522,6 +532,8 @@ def _agent_metrics(rec: Recording, result, grid: Grid, n: int, pair_m: np.ndarra
         "ticks": st.ticks if st else None, "deadline_misses": st.deadline_misses if st else None,
         "fallbacks": statuses.get("fallback", 0), "status_fallbacks": st.fallbacks if st else None, "plan_statuses": statuses,
         "solve_time_s": _stats_s(t.plan_solve_time_s),
+        "tick_work_s": _stats_s([w for w, st in zip(t.plan_work_s, t.plan_status) if st != "kept"]),
+        "slack_plans": sum(1 for x in t.plan_slack if x > SLACK_IN_USE),
         "iterations_median": float(np.median(t.plan_iterations)) if t.plan_iterations else None,
         "min_distance_m": _finite(float(others.min()) if others.size else math.inf, notes, f"agent {i}: min distance: no other agent on the grid"),
         "final_consensus_error_m": float(np.linalg.norm(z[n] - z.mean(axis=0))),
@@ -637,6 +649,7 @@ def _fleet_metrics(rec: Recording, result, grid: Grid, pair_m: np.ndarray, notes
         **_truth_metrics(rec, notes),
         "fallbacks": sum(rec.agents[i].plan_status.count("fallback") for i in grid.ids),
         "plans": sum(len(rec.agents[i].plan_ticks) for i in grid.ids),
+        "slack_plans": sum(sum(1 for x in rec.agents[i].plan_slack if x > SLACK_IN_USE) for i in grid.ids),
         "deadline_misses": sum(misses) if misses else None,
         "commands": len(rec.commands),
     }
@@ -662,7 +675,7 @@ def metrics(rec: Recording, result, grid: Grid) -> dict[str, Any]:
     if rec.decode_failures:
         notes.append("some messages failed validation and were left out (see recording.decode_failures)")
     notes.append("steps_below_D counts ticks with a pair (horizontal) or an agent and an obstacle's surface closer than D; "
-                 "slack use and controller tick time are not on the wire")
+                 "tick_work_s is each daemon's work on a tick up to publishing its plan (kept plans excluded)")
     out = {
         "recording": _recording_info(rec),
         "grid": {"T_s": result.T_s, "first_tick": grid.first_tick, "last_tick": grid.first_tick + grid.ticks - 1,

@@ -70,7 +70,8 @@ __all__ = [
     "truth_key",
 ]
 
-SCHEMA_VERSION = 1
+#: 2: a plan carries its tick's work and the largest slack it used (``work``, ``slack``)
+SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 64 * 1024
 MAX_PLAN_LEN = 64  #: rows of PlanMsg.plan_u_m_s (Hu)
 MAX_PREDICTED_LEN = 256  #: rows of PlanMsg.predicted_m (Hp)
@@ -402,6 +403,8 @@ class PlanMsg(_Msg):
     status: str  #: a SolveStatus value
     solve_time_s: float  #: >= 0
     iterations: int  #: >= 0
+    work_s: float = 0.0  #: the daemon's work on this tick up to publishing it (s); 0 for a kept plan
+    slack_max: float = 0.0  #: the largest slack the solve used on a safety row (0: every hard row held)
 
     TYPE = "plan"
 
@@ -413,6 +416,8 @@ class PlanMsg(_Msg):
         _choice("status", self.status, PLAN_STATUSES)
         _set(self, "solve_time_s", _float("solve_time_s", self.solve_time_s, nonneg=True))
         _set(self, "iterations", _int("iterations", self.iterations))
+        _set(self, "work_s", _float("work_s", self.work_s, nonneg=True))
+        _set(self, "slack_max", _float("slack_max", self.slack_max, nonneg=True))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -618,7 +623,7 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
         PlanMsg,
         _HEADER
         + (("tick", "tick"), ("stamp_s", "t"), ("plan_u_m_s", "u"), ("predicted_m", "pred"),
-           ("status", "st"), ("solve_time_s", "solve"), ("iterations", "it")),
+           ("status", "st"), ("solve_time_s", "solve"), ("iterations", "it"), ("work_s", "work"), ("slack_max", "slack")),
     ),
     "cmd": (CmdMsg, _HEADER + (("stamp_s", "t"), ("command", "cmd"), ("offsets", "offs"))),
     "status": (

@@ -189,7 +189,7 @@ msgpack_values = st.recursive(_mp_leaf, lambda ch: st.lists(ch, max_size=6) | st
                               max_leaves=24)
 #: maps that pass the header checks, so that the field validators see the values
 _message_shaped = st.builds(
-    lambda kind, fields, extra: {"type": kind, "v": 1, **fields, **extra},
+    lambda kind, fields, extra: {"type": kind, "v": wire.SCHEMA_VERSION, **fields, **extra},
     st.sampled_from(_WIRE_KINDS),
     st.fixed_dictionaries({}, optional={k: msgpack_values for k in _ALL_WIRE_KEYS if k not in ("type", "v")}),
     st.dictionaries(_mp_key, msgpack_values, max_size=2),

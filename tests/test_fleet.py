@@ -236,7 +236,7 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
 
 def _garbage(fleet: str) -> list[tuple[str, bytes]]:
     now = time.time()
-    good = dict(type="state", v=1, seq=10**6, tick=1, t=now, p=[0.0, 0.0, 1.0], vel=[0.0, 0.0, 0.0], off=[0.0, 0.0, 0.0],
+    good = dict(type="state", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, p=[0.0, 0.0, 1.0], vel=[0.0, 0.0, 0.0], off=[0.0, 0.0, 0.0],
                 mode="flying", ctl=True)
     k2 = wire.state_key(fleet, "a2")
     plan = wire.plan_key(fleet, "a3")
@@ -250,13 +250,13 @@ def _garbage(fleet: str) -> list[tuple[str, bytes]]:
         (k2, msgpack.packb({**good, "from": "a3"})),  # the id does not match the key
         (k2, msgpack.packb({**good, "from": "a2", "v": 99})),
         (k2, b"\x00" * (wire.MAX_PAYLOAD_BYTES + 10)),
-        (plan, msgpack.packb(dict(type="plan", v=1, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0, 0.0]] * 5000,
+        (plan, msgpack.packb(dict(type="plan", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0, 0.0]] * 5000,
                                   pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
-        (plan, msgpack.packb(dict(type="plan", v=1, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0]],
+        (plan, msgpack.packb(dict(type="plan", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0]],
                                   pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
         (wire.state_key(fleet, "zz"), msgpack.packb({**good, "from": "zz"})),  # not an agent of the mission
         (wire.cmd_key(fleet, "land"), b"\x01\x02"),  # a broken command must not land anybody
-        (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=1, seq=1, t=now, cmd="start", offs={}, **{"from": "x"}))),
+        (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=wire.SCHEMA_VERSION, seq=1, t=now, cmd="start", offs={}, **{"from": "x"}))),
     ]
     return out
 

@@ -99,6 +99,13 @@ def test_every_derived_message_decodes_with_the_official_schemas(flight):
         else:
             assert menc == "json" and senc == "jsonschema"
             jsonschema.validate(json.loads(data), schemas[topic])
+    # the plan's tick work and slack come through (wire version 2): every flying tick worked a while, under the deadline
+    works = [json.loads(m[5]).get("tick_work_ms") for m in msgs if m[0].startswith("/agent/")]
+    flying = [w for w in works if w]
+    assert len(flying) > 100 and all(0.0 < w < 1000.0 for w in flying)
+    assert all(json.loads(m[5]).get("slack", 0.0) >= 0.0 for m in msgs if m[0].startswith("/agent/"))
+    for a in flight["report"]["agents"].values():
+        assert a["tick_work_s"]["median"] is not None and 0.0 < a["tick_work_s"]["median"] < 1.0
     frames = flight["export_summary"]["frames"]
     assert counts["/scene"] == counts["/poses"] == counts["/tf"] == counts["/fleet/metrics"] == frames > 50
     # the scene holds every agent with its D-cylinder, and the posts
@@ -201,11 +208,11 @@ def test_export_refuses_an_unknown_wire_version(tmp_path):
     path = tmp_path / "v99.mcap"
     with McapRecorder(str(path)) as rec:
         cfg = encode(ConfigMsg(sender="a1", seq=1, stamp_s=1.0, driver="kinematic", mission=mission_to_dict(m)))
-        rec.add(config_key(m.fleet, "a1"), cfg.replace(b"\xa1v\x01", b"\xa1v\x63"), 1_000_000_000)
+        rec.add(config_key(m.fleet, "a1"), cfg.replace(b"\xa1v\x02", b"\xa1v\x63"), 1_000_000_000)
         st = encode(StateMsg(sender="a1", seq=1, tick=1, stamp_s=1.0, position_m=np.zeros(3), velocity_m_s=np.zeros(3),
                              offset_m=np.zeros(3), mode="idle", controlled=True))
-        rec.add(state_key(m.fleet, "a1"), st.replace(b"\xa1v\x01", b"\xa1v\x63"), 1_000_000_001)
-    with pytest.raises(RecordingError, match=r"wire version 99.*reads version 1"):
+        rec.add(state_key(m.fleet, "a1"), st.replace(b"\xa1v\x02", b"\xa1v\x63"), 1_000_000_001)
+    with pytest.raises(RecordingError, match=r"wire version 99.*reads version 2"):
         export_foxglove(path, tmp_path / "o.mcap")
     # the same file with a good mission given: still nothing of this version to draw
     with pytest.raises(RecordingError, match="wire version 99"):

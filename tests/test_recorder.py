@@ -133,7 +133,7 @@ def sample_messages(t0_s: float) -> dict[str, list[bytes]]:
                                                      lag99_s=0.0, age50_s=0.0, age99_s=0.0, links={"a1": (k, 0, k)})) for k in range(n)]
     out[config_key(FLEET, "a2")] = [encode(ConfigMsg(sender="a2", seq=k, stamp_s=t0_s + k, driver="kinematic", mission=mission)) for k in range(n)]
     out[cmd_key(FLEET, "start")] = [encode(CmdMsg(sender="op", seq=k, stamp_s=t0_s + k, command="start")) for k in range(n)]
-    out[mocap_key(FLEET, "a1")] = [msgpack.packb({"type": "mocap", "v": 1, "from": "a1", "seq": k, "t": t0_s + k}) for k in range(n)]
+    out[mocap_key(FLEET, "a1")] = [msgpack.packb({"type": "mocap", "v": wire.SCHEMA_VERSION, "from": "a1", "seq": k, "t": t0_s + k}) for k in range(n)]
     out[wire.truth_key(FLEET, "a1")] = [wire.encode(wire.TruthMsg(sender="a1", seq=k, stamp_s=t0_s + k, position_m=[k, 0.0, 1.0],
                                                                   velocity_m_s=[1.0, 0.0, 0.0], yaw_rad=0.0)) for k in range(n)]
     out[f"dmpc/{FLEET}/agent/a3/state"] = [b"\xc1garbage" + bytes([k]) for k in range(n)]  # not msgpack at all
@@ -222,7 +222,7 @@ def test_record_every_message_type_exactly(bus, tmp_path):
     # liveliness as the synthetic alive topic
     alive = [msgpack.unpackb(m.data) for t, m in msgs if t == alive_topic]
     assert [a["alive"] for a in alive] == [True, False]
-    assert all(a["type"] == "alive" and a["v"] == 1 and a["from"] == "a9" and abs(a["t"] - t0_s) < 30 for a in alive)
+    assert all(a["type"] == "alive" and a["v"] == wire.SCHEMA_VERSION and a["from"] == "a9" and abs(a["t"] - t0_s) < 30 for a in alive)
     assert meta["agentd"]["fleet"] == FLEET and int(meta["agentd"]["start_time_ns"]) > 0
     assert meta["agentd.end"]["messages"] == str(sum(counts.values()))
     assert not any(str(tmp_path) in v for m in meta.values() for v in m.values())  # no machine paths in the file

@@ -184,7 +184,7 @@ def test_not_a_map():
 
 def test_bad_version():
     d = raw(make_state())
-    for v in [2, 0, "1", 1.0, True, None]:
+    for v in [SCHEMA_VERSION + 1, SCHEMA_VERSION - 1, 0, str(SCHEMA_VERSION), float(SCHEMA_VERSION), True, None]:
         assert reason_of(pack({**d, "v": v})) == "bad_version"
     del d["v"]
     assert reason_of(pack(d)) == "bad_version"
@@ -284,7 +284,7 @@ def test_constructor_validates_too():
     with pytest.raises(WireError, match="bad_field"):
         make_state(position_m=np.array([True, False, True]))
     with pytest.raises(WireError, match="bad_version"):
-        make_state(v=2)
+        make_state(v=SCHEMA_VERSION + 1)
     with pytest.raises(WireError, match="non_finite"):
         make_plan(solve_time_s=float("inf"))
 
@@ -508,7 +508,7 @@ def test_config_non_finite_stamp():
 @pytest.mark.parametrize("kind", ["status", "config"])
 def test_status_and_config_header_checks(kind):
     d = raw(MAKERS[kind]())
-    for v in [2, "1", True, None]:
+    for v in [SCHEMA_VERSION + 1, str(SCHEMA_VERSION), True, None]:
         assert reason_of(pack({**d, "v": v}), kind) == "bad_version"
     assert reason_of(encode(make_state()), kind) == "wrong_type"
     assert reason_of(encode(MAKERS[kind]()), "state") == "wrong_type"
