@@ -315,3 +315,13 @@ def test_the_missions_faults_are_logged_at_their_flight_times():
     assert [text.split(": ", 1)[1] for _, text in faults] == [
         f"link {ids[0]} - {ids[1]} cut", f"link {ids[0]} - {ids[1]} restored", f"{ids[2]}: driver drops out", f"{ids[2]}: driver back"]
     assert [ns for ns, _ in faults] == [1_000_000_000, 1_500_000_000, 2_000_000_000, 3_000_000_000]
+
+
+def test_the_shipped_layout_is_the_generated_one():
+    from agentd.foxglove_layout import fleet_layout
+
+    shipped = json.loads((ROOT / "deploy" / "foxglove" / "fleet.json").read_text())
+    assert shipped == json.loads(fleet_layout()), "regenerate deploy/foxglove/fleet.json from agentd.foxglove_layout.fleet_layout()"
+    text = json.dumps(json.loads(fleet_layout(["a1", "a2"])))
+    for want in ('"ThreeDee"', '"/scene"', "/fleet/metrics.closest_pair_m", "/agent/a2/metrics.tick_work_ms", '"/log"'):
+        assert want in text, want
