@@ -560,37 +560,32 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
         rec_listen = f"tcp/127.0.0.1:{free_port()}"
         watch_listen = f"tcp/127.0.0.1:{free_port()}"
 
-        # ---- recorder
-        if opt.record:
-            ready = work / "recorder.ready"
-            argv = _agentd("record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()), "--ready-file", str(ready), "--quiet",
-                           *(("--foxglove", "--mission", mission_abs) if opt.record_foxglove else ()),
-                           *(x for ov in opt.mission_overrides if opt.record_foxglove for x in ("--mission-set", ov)))
+        # ---- recorder, and the live view (a Foxglove WebSocket server fed from the bus); both
+        # get the mission, so their Foxglove channels are advertised before the fleet flies
+        mission_args = ["--mission", mission_abs, *(x for ov in opt.mission_overrides for x in ("--mission-set", ov))]
+
+        def start_tool(name: str, args: list[str], listen_ep: str, what: str) -> Path:
+            """Start one bus tool of the launch (connected to the router, or listening for the
+            daemons of a mesh); returns its ready file once it is there."""
+            ready = work / f"{name}.ready"
+            argv = _agentd(*args, "--ready-file", str(ready), "--quiet")
             for ep in tool_eps:
                 argv += ["--connect", ep]
             if opt.zenoh == "mesh":
-                argv += ["--listen", rec_listen]
-            rec = _Proc("recorder", argv, work / "recorder.log")
-            rec.start(env)
-            procs.append(rec)
-            _wait_file(ready, [rec], 20.0, "the recorder")
+                argv += ["--listen", listen_ep]
+            p = _Proc(name, argv, work / f"{name}.log")
+            p.start(env)
+            procs.append(p)
+            _wait_file(ready, [p], 20.0, what)
+            return ready
 
-        # ---- live view (a Foxglove WebSocket server fed from the bus)
+        if opt.record:
+            start_tool("recorder", ["record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()),
+                                    *(["--foxglove", *mission_args] if opt.record_foxglove else [])], rec_listen, "the recorder")
         view_listen = f"tcp/127.0.0.1:{free_port()}"
         if opt.view:
-            ready = work / "view.ready"
-            # the mission given: the channels are advertised at once, so a client subscribed
-            # before the fleet flies gets every frame (else they wait for a config message)
-            argv = _agentd("view", "--fleet", mission.fleet, "--port", str(opt.view_port), "--ready-file", str(ready), "--quiet",
-                           "--mission", mission_abs, *(x for ov in opt.mission_overrides for x in ("--mission-set", ov)))
-            for ep in tool_eps:
-                argv += ["--connect", ep]
-            if opt.zenoh == "mesh":
-                argv += ["--listen", view_listen]
-            vp = _Proc("view", argv, work / "view.log")
-            vp.start(env)
-            procs.append(vp)
-            _wait_file(ready, [vp], 20.0, "the live view")
+            ready = start_tool("view", ["view", "--fleet", mission.fleet, "--port", str(opt.view_port), *mission_args],
+                               view_listen, "the live view")
             summary["view"] = {"url": f"ws://127.0.0.1:{ready.read_text().strip()}"}
             if opt.progress:
                 print(f"agentd launch: live view on {summary['view']['url']} (Foxglove: Open connection -> Foxglove WebSocket)",

@@ -40,14 +40,23 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
+import struct
 import threading
 import time
 
-import pytest
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: the PX4 emulator speaks MAVLink 2
 
-from drivers import bebop_proto as bp
-from sim.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from fleetlib import wait_for  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+from drivers import bebop_proto as bp  # noqa: E402
+from sim.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError  # noqa: E402
+from sim.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
 
 try:
     import pyparrot.networking.wifiConnection as pyparrot_wifi
@@ -61,18 +70,6 @@ pytestmark = pytest.mark.timeout(60)
 PYPARROT_TCP_PORT = 44444  #: pyparrot 1.5.20 dials this whenever ip_address is given
 LOOPBACK_HOSTS = ("127.0.0.1",) + tuple(f"127.44.44.{i}" for i in range(1, 9))
 SOCKET_TIMEOUT_S = 5.0  #: bounds pyparrot's own blocking socket calls
-
-
-def wait_for(cond, timeout_s: float, what: str, period_s: float = 0.02):
-    """Poll ``cond`` until it returns something truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        got = cond()
-        if got:
-            return got
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(period_s)
 
 
 def bounded(timeout_s: float, what: str, fn, *args, client: str = "pyparrot"):
@@ -237,17 +234,6 @@ def test_pyparrot_connects_takes_off_flies_a_pcmd_and_lands(pyparrot_bebop):
 # The PX4 emulator in this process on 127.0.0.1; the client binds a free UDP port there
 # and the emulator sends to it, as PX4 SITL sends to 14540.
 
-import os  # noqa: E402
-import struct  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
-
-from sim.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
 
 try:
     import dronekit
@@ -531,7 +517,7 @@ def test_dronekit_reads_and_sets_a_parameter_arms_and_flies_the_px4_emulator_off
         streamer.join(1.0)
         assert not streamer.is_alive()
         last_wall_s = emu.setpoint_log[-1][0]
-        wait_for(lambda: emu.snapshot()["mode"] == "Hold", 2.0, "Hold after the offboard loss", period_s=0.005)
+        wait_for(lambda: emu.snapshot()["mode"] == "Hold", 2.0, "Hold after the offboard loss", poll_s=0.005)
         lag_s = time.time() - last_wall_s
         assert 0.45 < lag_s < 0.9, lag_s
         snap = emu.snapshot()
