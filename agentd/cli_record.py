@@ -161,8 +161,10 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise _usage(f"--port {args.port}: expected 0 (any free port) to 65535")
     mission = _mission(args)
     z = _zenoh(args, "agentd view")
+    if not 0 <= args.nice <= 19:
+        raise _usage(f"--nice {args.nice}: expected 0 (the caller's priority) to 19 (the lowest)")
     summary = run_view(args.fleet, z, host=args.host, port=args.port, mission=mission, duration_s=args.duration,
-                       ready_file=args.ready_file, progress=not args.quiet)
+                       ready_file=args.ready_file, progress=not args.quiet, nice=args.nice)
     _print_json(summary)
     return 0
 
@@ -224,6 +226,8 @@ def add_parsers(sub) -> None:
     v.add_argument("--mission", default=None, help="the mission to draw (default: the first valid config message heard)")
     v.add_argument("--mission-set", action="append", default=[], metavar="KEY=VALUE", help="--mission: override a mission key (repeatable)")
     v.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    v.add_argument("--nice", type=int, default=10, metavar="N",
+                   help="lower the view's CPU priority by N (0-19, default 10): beside daemons it takes only the CPU they leave")
     v.add_argument("--ready-file", default=None, metavar="F", help="write the bound port to F once serving")
     v.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     v.set_defaults(func=cmd_view)

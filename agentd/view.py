@@ -17,6 +17,7 @@ the CLI reports with exit status 4.
 from __future__ import annotations
 
 import collections
+import os
 import sys
 import threading
 import time
@@ -142,8 +143,11 @@ class FleetView:
 
 
 def run_view(fleet: str, zenoh, *, host: str = "127.0.0.1", port: int = 8765, mission=None, duration_s: float | None = None,
-             ready_file: str | None = None, progress: bool = True, stop: threading.Event | None = None) -> dict:
-    """Serve the fleet until SIGINT/SIGTERM, ``duration_s`` or ``stop``; returns the counts."""
+             ready_file: str | None = None, progress: bool = True, stop: threading.Event | None = None,
+             nice: int = 0) -> dict:
+    """Serve the fleet until SIGINT/SIGTERM, ``duration_s`` or ``stop``; returns the counts.
+    ``nice``: lower this process's CPU priority by that much first (os.nice), so that on a
+    computer it shares with daemons the view takes only the CPU they leave."""
     import zenoh as z
 
     from agentd.signals import StopSignals
@@ -151,6 +155,11 @@ def run_view(fleet: str, zenoh, *, host: str = "127.0.0.1", port: int = 8765, mi
 
     if not is_valid_name(fleet):
         raise UsageError(f"--fleet {fleet!r}: 1 to 64 characters of [A-Za-z0-9_.-], not starting with '-' or '.'")
+    if nice > 0:
+        try:
+            os.nice(nice)
+        except OSError:  # not permitted here: serve at the priority we have
+            pass
     view = FleetView(fleet, host=host, port=port, mission=mission).start()
     halt = threading.Event()
     t0 = time.monotonic()
