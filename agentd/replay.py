@@ -425,8 +425,9 @@ def build_trial(rec: Recording):
     (positions (G, N, 3) with the last known position held over a missing tick) and its
     :class:`Grid`. The formation error uses each tick's offsets from the state messages;
     ``offsets_m`` of the result are the last tick's. The result's ``reached_step`` is the
-    grid index of the formation tick counted as the module docstring says (the plots'
-    iteration axis starts at the grid's first tick)."""
+    grid index of the formation tick counted as the module docstring says, and its
+    ``start_step`` the grid index of tick 0: the plots' iteration axis starts at the grid's
+    first tick, and their "reached" label counts from the start, as ticks_to_formation."""
     from sim.result import TrialResult, pairwise_distances_3d
 
     m = rec.mission
@@ -470,7 +471,7 @@ def build_trial(rec: Recording):
         controlled=tuple(spec[i].controlled for i in ids), obstacles=m.mpc.obstacles, D_m=m.mpc.avoidance.D,
         E_m=m.mpc.connectivity.E if m.mpc.connectivity.mode != "none" else None, tolerance_m=tol,
         formation_error_m=err, reached_step=formation, fallbacks=fb,
-        slack_active=slack, tick_time_s=work, solve_time_s=solve,
+        slack_active=slack, tick_time_s=work, solve_time_s=solve, start_step=start or 0,
     )
     held = {i: G - len(series[i]["tick"]) for i in ids}
     grid = Grid(ids=ids, missing=tuple(a.id for a in m.agents if a.id not in series), first_tick=k0, ticks=G,

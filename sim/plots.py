@@ -64,7 +64,8 @@ def _iteration_label(ax, T_s: float) -> None:
 def _mark_reached(ax, result: TrialResult, legend: bool = True) -> None:
     """Vertical dotted line at the first iteration in formation, if it was reached."""
     if result.reached_step is not None:
-        label = f"reached (k={result.reached_step})" if legend else None
+        k = result.reached_step - result.start_step  # from the flight's start, as the report's ticks_to_formation
+        label = (f"reached (k={k})" if not result.start_step else f"reached ({k} ticks from the start at k={result.start_step})") if legend else None
         ax.axvline(result.reached_step, color="k", ls=":", lw=1.2, label=label)
 
 

@@ -80,6 +80,7 @@ class TrialResult:
     messages_dropped: int | None = None  #: of those, dropped by loss or partition
     workspace: Workspace | None = None  #: the room the agents must stay in (None: open)
     settle_steps: int = 0  #: steps flown on after first reaching the formation (they count)
+    start_step: int = 0  #: the step the flight starts at (a recording's idle ticks before it); steps count from there
     pair_min_between_m: np.ndarray | None = None  #: (K,) closest horizontal pair over [k, k+1], true motion
     clearance_min_between_m: np.ndarray | None = None  #: (K,) closest approach to a post's surface over [k, k+1]
     excursion_between_m: np.ndarray | None = None  #: (K,) farthest outside the workspace over [k, k+1] (0 inside)

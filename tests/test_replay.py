@@ -245,6 +245,11 @@ def test_report_in_process_matches_and_counts_bad_messages(tmp_path):
     check_report({**doc, "recording": {**doc["recording"], "decode_failures_total": 0}}, expect)
     assert doc["recording"]["decode_failures_total"] == 3
     assert sorted(doc["files"]) == sorted(["metrics.json"] + PLOTS)
+    # the plots' "reached" label counts from the start too, as ticks_to_formation
+    from agentd.replay import build_trial
+
+    result, _grid = build_trial(rec)
+    assert result.start_step == IDLE and result.reached_step - result.start_step == doc["fleet"]["ticks_to_formation"]
 
 
 def test_obstacle_clearance_and_missing_agents(tmp_path):
