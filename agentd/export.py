@@ -25,7 +25,7 @@ import msgpack
 
 from agentd.foxglove_scene import Derived, FleetScene, Topic
 from agentd.mission import Mission, MissionError, parse_mission
-from agentd.recorder import LIBRARY, RecordingError, message_kind
+from agentd.recorder import LIBRARY, RecordingError, is_derived_topic, message_kind
 from agentd.wire import WireError, decode, parse_agent_key
 
 __all__ = ["Deriver", "DerivedWriter", "export_foxglove", "foxglove_available", "layout_path"]
@@ -160,19 +160,13 @@ class DerivedWriter:
             self.written += 1
 
 
-def _open(path: str):
-    from agentd.replay import _open_finished
-
-    if not os.path.exists(path):
-        raise RecordingError(f"{path}: no such file")
-    return _open_finished(path)
-
-
 def _messages(path: str) -> Iterator[tuple[str, bytes, int, object]]:
     """(topic, payload, log ns, channel) in log-time order; RecordingError on a damaged file."""
     from mcap.reader import make_reader
 
-    with _open(path) as f:
+    from agentd.replay import open_finished
+
+    with open_finished(path) as f:
         try:
             reader = make_reader(f)
             for schema, channel, msg in reader.iter_messages(log_time_order=True):
@@ -226,7 +220,7 @@ def export_foxglove(src: str | Path, dst: str | Path, *, mission: Mission | None
         next_note = t0 + 2.0
         for topic, data, ns, rec in _messages(src):
             raw_in += 1
-            if raw and topic.startswith("dmpc/"):  # (a recording made with --foxglove: its derived channels are made anew)
+            if raw and not is_derived_topic(topic):  # (a recording made with --foxglove: its derived channels are made anew)
                 schema, channel, msg = rec
                 if channel.id not in raw_channels:
                     if schema is not None and schema.id not in raw_schemas:

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,7 +52,7 @@ import numpy as np
 from agentd.mission import Mission
 from agentd.wire import CmdMsg, PlanMsg, StateMsg
 
-__all__ = ["AGENT_METRICS_SCHEMA", "FLEET_METRICS_SCHEMA", "Derived", "FleetScene", "Topic", "TOPICS", "agent_metrics_topic"]
+__all__ = ["AGENT_METRICS_SCHEMA", "FLEET_METRICS_SCHEMA", "Derived", "FleetScene", "Topic", "agent_metrics_topic"]
 
 MODE_CODES = {"idle": 0, "flying": 1, "hold": 2, "land": 3, "fallback": 4}  #: plottable mode
 STATUS_CODES = {"solved": 0, "solved_inaccurate": 1, "kept": 2, "fallback": 3, "uncontrolled": 4}
@@ -163,9 +162,6 @@ def _topics() -> dict[str, Topic]:
     }
 
 
-TOPICS = ("/scene", "/scene/static", "/tf", "/poses", "/fleet/metrics", "/log")  #: besides /agent/<id>/metrics
-
-
 def agent_metrics_topic(agent_id: str) -> str:
     return f"/agent/{agent_id}/metrics"
 
@@ -214,7 +210,6 @@ def _fault_events(m: Mission) -> list[tuple[float, int, str]]:
 @dataclass
 class _Agent:
     state: StateMsg | None = None
-    state_ns: int = 0
     plan: PlanMsg | None = None
     mode: str | None = None
     status: str | None = None
@@ -244,8 +239,8 @@ class FleetScene:
         self._D = float(m.mpc.avoidance.D)
         self._E = float(m.mpc.connectivity.E)
         self._edges = sorted({tuple(sorted((a.id, j))) for a in m.agents for j in a.listens_to})
-        self._post_xy = np.array([o.center_xy_m for o in m.mpc.obstacles], float).reshape(-1, 2)
-        self._post_r = np.array([o.radius_m for o in m.mpc.obstacles], float)
+        self._post_xy = np.array([o.center_xy_m for o in m.mpc.obstacles], float).reshape(-1, 2)  # (P, 2) m, world ENU
+        self._post_r = np.array([o.radius_m for o in m.mpc.obstacles], float)  # (P,) m
         self._faults = _fault_events(m)  # (flight time s, level, text), in time order
         self._flight_ns: int | None = None  # log time of the first flying state: flight time 0
 
@@ -271,7 +266,7 @@ class FleetScene:
         if a.mode is not None and msg.mode != a.mode:
             out.append(self._log(log_ns, 2 if msg.mode != "fallback" else 4, f"{msg.sender}: mode {a.mode} -> {msg.mode}"))
         a.mode = msg.mode
-        a.state, a.state_ns = msg, log_ns
+        a.state = msg
         if self._flight_ns is None and msg.mode == "flying":
             self._flight_ns = log_ns
         if self._frame_tick is None or msg.tick > self._frame_tick:
@@ -463,14 +458,3 @@ class FleetScene:
                                            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=0.02, points=pts,
                                                                    color=fm.Color(r=0.8, g=0.8, b=0.2, a=0.8))]))
         return fm.SceneUpdate(entities=entities)
-
-    def frames_of(self, messages: Iterator[tuple[str, Any, int]]) -> Iterator[Derived]:
-        """Feed (kind, decoded message, log ns) in order; yield every derived message, then the last frame."""
-        for kind, msg, ns in messages:
-            if kind == "state":
-                yield from self.take_state(msg, ns)
-            elif kind == "plan":
-                yield from self.take_plan(msg, ns)
-            elif kind == "cmd":
-                yield from self.take_cmd(msg, ns)
-        yield from self.flush()

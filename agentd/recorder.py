@@ -421,8 +421,11 @@ def _write_ready_file(path: str, fleet: str) -> None:
     os.replace(tmp, path)
 
 
-def subscribe_fleet(session, fleet: str, rec: McapRecorder) -> list:
-    """Declare the bus subscriber and the liveliness subscriber; returns both."""
+def subscribe_fleet(session, fleet: str, rec) -> list:
+    """Declare the bus subscriber and the liveliness subscriber of ``dmpc/<fleet>``; returns
+    both. ``rec`` is a :class:`McapRecorder`, or anything with its ``add(key, payload,
+    log_time_ns)`` (the live view): each sample and each token change (as the synthetic
+    alive payload) is handed to it with its arrival time."""
     import zenoh
 
     def on_sample(sample) -> None:

@@ -142,7 +142,7 @@ def _recover_hint(path: str) -> str:
     return f"run `agentd recover {path} OUT.mcap` first and read OUT.mcap"
 
 
-def _open_finished(path: str):
+def open_finished(path: str):
     """Open a finished MCAP (magic at both ends) for reading; RecordingError otherwise."""
     size = check_mcap_magic(path)
     f = open(path, "rb")
@@ -279,7 +279,7 @@ def _read_all(path: str, loader: _Loader) -> dict[str, dict[str, str]]:
     from mcap.reader import make_reader
 
     meta: dict[str, dict[str, str]] = {}
-    with _open_finished(path) as f:
+    with open_finished(path) as f:
         try:
             reader = make_reader(f)
             for _schema, channel, msg in reader.iter_messages(log_time_order=True):
@@ -805,7 +805,7 @@ def republish(path: str, zenoh: ZenohSettings, *, speed: float = 1.0, stop: thre
     counts: dict[str, int] = {}
     late = array.array("d")
     skipped, skipped_derived, stopped = 0, 0, False
-    with _open_finished(str(path)) as f:
+    with open_finished(str(path)) as f:
         reader = make_reader(f)
         try:
             summary = reader.get_summary()

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from agentd.errors import UsageError
 from agentd.export import Deriver, foxglove_available
 from agentd.foxglove_scene import Derived, Topic
-from agentd.recorder import alive_payload
+from agentd.recorder import subscribe_fleet
 from agentd.transport import TransportError
-from agentd.wire import is_valid_name, parse_agent_key
+from agentd.wire import is_valid_name
 
 __all__ = ["FleetView", "ViewError", "run_view"]
 
@@ -52,7 +52,7 @@ class ViewStats:
 class FleetView:
     """A Foxglove WebSocket server fed from one fleet's bus messages (see the module text).
 
-    ``start()`` binds the server and starts the worker; ``take(key, payload, log_ns)`` is
+    ``start()`` binds the server and starts the worker; ``add(key, payload, log_ns)`` is
     what the bus callbacks call; ``close()`` stops both. ``port`` is the bound port."""
 
     def __init__(self, fleet: str, *, host: str = "127.0.0.1", port: int = 8765, mission=None):
@@ -87,8 +87,9 @@ class FleetView:
         self._thread.start()
         return self
 
-    def take(self, key: str, payload: bytes, log_ns: int) -> None:
-        """Queue one bus message (any thread; never blocks)."""
+    def add(self, key: str, payload: bytes, log_ns: int) -> None:
+        """Queue one bus message (any thread; never blocks); the recorder's signature, so
+        that :func:`agentd.recorder.subscribe_fleet` feeds a view as it feeds a recorder."""
         if len(self._queue) >= MAX_QUEUED:
             self.stats.dropped += 1
             return
@@ -148,8 +149,6 @@ def run_view(fleet: str, zenoh, *, host: str = "127.0.0.1", port: int = 8765, mi
     """Serve the fleet until SIGINT/SIGTERM, ``duration_s`` or ``stop``; returns the counts.
     ``nice``: lower this process's CPU priority by that much first (os.nice), so that on a
     computer it shares with daemons the view takes only the CPU they leave."""
-    import zenoh as z
-
     from agentd.signals import StopSignals
     from agentd.transport import open_session
 
@@ -166,17 +165,7 @@ def run_view(fleet: str, zenoh, *, host: str = "127.0.0.1", port: int = 8765, mi
     try:
         session = open_session(zenoh, what="agentd view")
         try:
-            def on_sample(sample) -> None:
-                view.take(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-
-            def on_token(sample) -> None:
-                now_ns = time.time_ns()
-                key = str(sample.key_expr)
-                parsed = parse_agent_key(key)
-                view.take(key, alive_payload(parsed[1] if parsed else key, sample.kind == z.SampleKind.PUT, now_ns / 1e9), now_ns)
-
-            subs = [session.declare_subscriber(f"dmpc/{fleet}/**", on_sample),
-                    session.liveliness().declare_subscriber(f"dmpc/{fleet}/agent/*/alive", on_token, history=True)]
+            subs = subscribe_fleet(session, fleet, view)
             if progress:
                 print(f"agentd view: serving fleet {fleet} on ws://{host}:{view.port} (Foxglove: Open connection -> "
                       "Foxglove WebSocket; layout deploy/foxglove/fleet.json)", file=sys.stderr, flush=True)
