@@ -64,7 +64,7 @@ faults: bytecode
 
 # the dynamic-plant table of the README: the post missions with every plant (about 3 minutes)
 dynamic: bytecode
-	$(BIN)/python -m sim.dynamic_table --out out/dynamic
+	$(BIN)/python -m sim.batch.dynamic_table --out out/dynamic
 
 # the daemon timing figures of the README: 4 daemons at T = 0.1 and 0.02 for 60 s each,
 # then 30 daemons at T = 0.1 (about 5 minutes in all)
@@ -75,13 +75,13 @@ fleet-bench: bytecode
 
 # table 4.1 of the thesis, 18 cells x 200 trials, in both formulations (about 10 min each on 2 cores)
 table: bytecode
-	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation ours --out docs/results
-	$(BIN)/python -m sim.table41 --trials 200 --jobs 2 --formulation thesis --out docs/results
+	$(BIN)/python -m sim.batch.table41 --trials 200 --jobs 2 --formulation ours --out docs/results
+	$(BIN)/python -m sim.batch.table41 --trials 200 --jobs 2 --formulation thesis --out docs/results
 
 # the generalization benchmark: the controller's defaults on generated missions (5 families,
 # N = 4..20, kinematic and dynamic plants) next to ORCA on the same geometries (about 35 min on 2 cores)
 generalization: bytecode
-	$(BIN)/python -m sim.generalization --jobs 2 --out out/generalization
+	$(BIN)/python -m sim.batch.generalization --jobs 2 --out out/generalization
 
 # the committed result plots under docs/
 plots: bytecode

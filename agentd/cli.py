@@ -45,9 +45,9 @@ from agentd.errors import UsageError  # noqa: E402  (one class object under pyth
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from agentd.mission import load_mission, mission_to_dict
-    from sim.batch import run_trial, trial_summary
-    from sim.montecarlo import aggregate, run_trials
+    from agentd.config.mission import load_mission, mission_to_dict
+    from sim.batch.trial import run_trial, trial_summary
+    from sim.batch.montecarlo import aggregate, run_trials
 
     if args.trials < 1:
         raise UsageError("--trials must be >= 1")
@@ -105,7 +105,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if args.trials > 1:
             (d / "trials.json").write_text(_dump(summaries) + "\n")
         if result is not None:
-            from sim.plots import write_trial_plots
+            from sim.batch.plots import write_trial_plots
 
             c = mission.mpc.controller
             files = write_trial_plots(result, d, u_min=c.u_min, u_max=c.u_max)
@@ -118,7 +118,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def _plant_spec(args: argparse.Namespace):
     from agentd.control.errors import InvalidSettings
-    from sim.plant import PlantSpec
+    from sim.plants import PlantSpec
 
     rate = args.plant_rate if args.plant_rate is not None else (1000.0 if args.plant == "dynamic" else 200.0)
     if not (rate > 0):
@@ -126,11 +126,11 @@ def _plant_spec(args: argparse.Namespace):
     try:
         spec = PlantSpec(kind=args.plant, vehicle=args.vehicle, rate_hz=rate)
         if spec.kind == "dynamic":
-            from sim.dynamic import DynamicPlant, vehicle_params
+            from sim.plants.dynamic import DynamicPlant, vehicle_params
 
             DynamicPlant(vehicle_params(spec.vehicle), rate_hz=rate)  # validates the vehicle and the rate
         elif spec.kind == "rotorpy":
-            import sim.rotorpy_plant  # noqa: F401  (a clear error now when the extra is missing)
+            import sim.plants.rotorpy_plant  # noqa: F401  (a clear error now when the extra is missing)
     except InvalidSettings as e:
         raise UsageError(f"--plant {args.plant}: {e}") from None
     return spec
@@ -153,7 +153,7 @@ def _parse_kill(text: str, mission) -> tuple[str, float, float]:
 
 
 def cmd_fault_matrix(args: argparse.Namespace) -> int:
-    from agentd.faultmatrix import CASES, MISSIONS, run_matrix, table
+    from agentd.tools.fault_matrix import CASES, MISSIONS, run_matrix, table
 
     missions = list(MISSIONS) if not args.mission else args.mission
     cases = list(CASES) if not args.case else args.case
@@ -183,7 +183,7 @@ def cmd_fault_matrix(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_plant(args: argparse.Namespace) -> int:
-    from sim.bench_plant import run_plant_bench
+    from sim.batch.bench_plant import run_plant_bench
 
     if args.agents < 1:
         raise UsageError("--agents must be >= 1")
@@ -239,8 +239,8 @@ def _backend_list(text: str, flag: str) -> list[str]:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from agentd.bench import run_bench
-    from sim.scenarios import parse_n_list
+    from agentd.tools.bench import run_bench
+    from sim.batch.scenarios import parse_n_list
 
     counts = parse_n_list(args.neighbors, "--neighbors", 1, 63)
     if args.ticks < 1:
@@ -263,8 +263,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_qp(args: argparse.Namespace) -> int:
-    from agentd.mission import load_mission
-    from agentd.qpbench import default_sources, generated_missions, load, run_bench_qp
+    from agentd.config.mission import load_mission
+    from agentd.tools.bench_qp import default_sources, generated_missions, load, run_bench_qp
 
     if args.steps < 1:
         raise UsageError("--steps must be >= 1")
@@ -296,25 +296,12 @@ def cmd_bench_qp(args: argparse.Namespace) -> int:
     return 0
 
 
-def setup_logging(level: str, name: str, file: str = "") -> None:
-    import logging
-
-    fmt = logging.Formatter(f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(name)s: %(message)s", "%H:%M:%S")
-    root = logging.getLogger()
-    root.handlers.clear()
-    root.setLevel(level.upper())
-    h = logging.StreamHandler(sys.stderr)
-    h.setFormatter(fmt)
-    root.addHandler(h)
-    if file:
-        fh = logging.FileHandler(file)
-        fh.setFormatter(fmt)
-        root.addHandler(fh)
+from agentd.runtime.logs import setup_logging  # noqa: E402
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from agentd.daemon import run_daemon
-    from agentd.machine import load_machine, machine_to_dict
+    from agentd.runtime.daemon import run_daemon
+    from agentd.config.machine import load_machine, machine_to_dict
 
     cfg = load_machine(args.config, agent_id=args.id, driver=args.driver, overrides=args.set or (),
                        mission_overrides=args.mission_set or ())
@@ -331,7 +318,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from agentd.fleetcmd import run_router
+    from agentd.tools.cmd import run_router
 
     if args.tls_dir is None:
         if args.fleet is not None:
@@ -339,9 +326,9 @@ def cmd_router(args: argparse.Namespace) -> int:
         setup_logging("info", "agentd-router")
         run_router(args.listen or ["tcp/127.0.0.1:7447"], args.connect or (), ready_file=args.ready_file)
         return 0
-    from agentd.acl import run_fleet_router
-    from agentd.certs import CertsError
-    from agentd.machine_settings import check_endpoint
+    from agentd.tools.acl import run_fleet_router
+    from agentd.tools.certs import CertsError
+    from agentd.config.machine_settings import check_endpoint
 
     listen = args.listen or ["tls/127.0.0.1:7447"]
     for flag, eps in (("--listen", listen), ("--connect", args.connect or ())):
@@ -363,7 +350,7 @@ def _id_list(text: str) -> list[str]:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from agentd.certs import CertsError, make_certs
+    from agentd.tools.certs import CertsError, make_certs
 
     try:
         out = make_certs(args.out, args.fleet, _id_list(args.agents), _id_list(args.operators), _id_list(args.tools),
@@ -375,7 +362,7 @@ def cmd_certs(args: argparse.Namespace) -> int:
 
 
 def cmd_cmd(args: argparse.Namespace) -> int:
-    from agentd.fleetcmd import load_offsets, send_command
+    from agentd.tools.cmd import load_offsets, send_command
 
     offsets = None
     if args.command_name == "formation":
@@ -403,8 +390,8 @@ def cmd_cmd(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from agentd.launch import LaunchOptions, launch
-    from agentd.mission import load_mission
+    from agentd.tools.launch import LaunchOptions, launch
+    from agentd.config.mission import load_mission
 
     mission = load_mission(args.mission, args.set or ())
     if args.timeout <= 0:
@@ -423,7 +410,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     if args.driver not in known_drivers():
         raise UsageError(f"--driver {args.driver!r}: unknown driver; known drivers: {', '.join(known_drivers())}")
-    from agentd.launch import EMULATED, PLANT_DRIVERS
+    from agentd.tools.launch import EMULATED, PLANT_DRIVERS
 
     if args.emulate and args.driver not in EMULATED:
         raise UsageError(f"--emulate: no emulator for driver {args.driver!r}; emulated drivers: {', '.join(sorted(EMULATED))}")
@@ -452,7 +439,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_link(args: argparse.Namespace) -> int:
-    from agentd.bench_link import run_bench_link
+    from agentd.tools.bench_link import run_bench_link
 
     if args.commands < 10:
         raise UsageError("--commands must be >= 10")
@@ -463,7 +450,7 @@ def cmd_bench_link(args: argparse.Namespace) -> int:
 
 
 def cmd_retime(args: argparse.Namespace) -> int:
-    from agentd.mission import load_mission, retime_overrides
+    from agentd.config.mission import load_mission, retime_overrides
 
     if not (math.isfinite(args.period) and 0 < args.period <= 10):
         raise UsageError("--period must be in (0, 10] s")
@@ -510,7 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     bq.add_argument("--missions", nargs="+", type=Path, default=None, metavar="FILE",
                     help="mission files to fly (default: every deploy/missions/*.toml)")
     bq.add_argument("--generated", type=int, default=None, metavar="N",
-                    help="also fly N generated scenarios (sim.scenarios; default 3, or 0 with --missions)")
+                    help="also fly N generated scenarios (sim.batch.scenarios; default 3, or 0 with --missions)")
     bq.add_argument("--steps", type=int, default=60, metavar="S", help="ticks flown per mission (default 60; fewer once the formation is reached)")
     bq.add_argument("--every", type=int, default=1, metavar="K", help="capture every K-th QP of each agent (default 1: the sequence mode sees every tick)")
     bq.add_argument("--agents", type=int, default=6, metavar="N",
@@ -617,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning", help="daemons' log level (default warning)")
     la.add_argument("--emulate", action="store_true", help="start one vehicle emulator per agent (PX4-like for --driver mavlink|mavsdk)")
     la.add_argument("--emulate-plant", choices=("simple", "dynamic"), default="simple",
-                    help="with --emulate: the emulators' own simple plant (default) or the 12-state quadrotor of sim.dynamic")
+                    help="with --emulate: the emulators' own simple plant (default) or the 12-state quadrotor of sim.plants.dynamic")
     la.add_argument("--kill", action="append", metavar="AGENT@S+DOWN",
                     help="fault injection: SIGKILL AGENT's daemon S seconds into the flight and restart it DOWN seconds "
                          "later (repeatable); a simulated vehicle flies on meanwhile")
@@ -630,10 +617,10 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--no-stagger", action="store_true", help="all daemons on one phase (the default)")
     la.add_argument("--quiet", action="store_true", help="no progress lines")
     la.set_defaults(func=cmd_launch)
-    from agentd.cli_record import add_parsers
+    from agentd.tools.record import add_parsers
 
     add_parsers(sub)
-    from sim.cli_emulate import add_parsers as add_emulate_parsers
+    from sim.emulators.cli import add_parsers as add_emulate_parsers
 
     emulators = add_emulate_parsers(sub)
     # the tools that open a session as one identity (the emulators publish ground truth, the Bebop's mocap poses)
@@ -642,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
         t.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",
                        help="mutual TLS: whose certificate to present, e.g. op or recorder (default: $AGENTD_TLS_ID)")
-    from sim.scenarios import add_parser as add_scenarios_parser  # numpy only when it runs
+    from sim.batch.scenarios import add_parser as add_scenarios_parser  # numpy only when it runs
 
     add_scenarios_parser(sub)
     return p
@@ -650,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _apply_tls_flags(args: argparse.Namespace) -> None:
     """--tls-dir/--tls-id of a tool: the same as AGENTD_TLS_DIR/AGENTD_TLS_ID (they win)."""
-    from agentd.transport import TLS_DIR_ENV, TLS_ID_ENV
+    from agentd.bus.transport import TLS_DIR_ENV, TLS_ID_ENV
 
     d, i = getattr(args, "tool_tls_dir", None), getattr(args, "tool_tls_id", None)
     if d is None and i is None:
@@ -666,13 +653,13 @@ def _user_errors() -> tuple[type[Exception], ...]:
     """Error classes of modules that may not be importable yet (machine files, recordings)."""
     out: list[type[Exception]] = []
     try:
-        from agentd.machine import MachineError
+        from agentd.config.machine import MachineError
 
         out.append(MachineError)
     except ImportError:
         pass
     try:
-        from agentd.recorder import RecordingError
+        from agentd.runtime.recorder import RecordingError
 
         out.append(RecordingError)
     except ImportError:
@@ -682,9 +669,9 @@ def _user_errors() -> tuple[type[Exception], ...]:
 
 def main(argv: list[str] | None = None) -> int:
     from agentd.control.errors import ControlError
-    from agentd.fleetcmd import OffsetsError
-    from agentd.mission import MissionError
-    from agentd.transport import TransportError
+    from agentd.tools.cmd import OffsetsError
+    from agentd.config.mission import MissionError
+    from agentd.bus.transport import TransportError
     from drivers.base import DriverError
 
     args = build_parser().parse_args(argv)

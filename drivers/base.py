@@ -12,7 +12,7 @@ policies decide, ``close()`` once (idempotent). A driver is a context manager.
 
 Threads: the commands (``send_velocity``, ``hold``, ``land``) come from the daemon's tick
 or from its plan watchdog (a grid time whose tick is late flies the published plan's
-input, agentd/daemon.py), never two at once (the daemon serialises them), while
+input, agentd/runtime/daemon.py), never two at once (the daemon serialises them), while
 ``state()`` may run on the tick meanwhile. So a driver guards what its commands and its
 state share with a lock of its own, as every driver here does.
 """
@@ -60,7 +60,7 @@ class Driver(abc.ABC):
 
     @classmethod
     def from_config(cls, cfg: Any) -> "Driver":
-        """Build the driver of this machine (an :class:`agentd.machine_settings.MachineConfig`)
+        """Build the driver of this machine (an :class:`agentd.config.machine_settings.MachineConfig`)
         from its ``driver_settings[name]`` (defaults when the table is absent) and the
         agent's start in the mission (a simulated plant starts there; a vehicle climbs to its
         altitude). Drivers that need more override this."""

@@ -62,11 +62,11 @@ import time
 
 import numpy as np
 
-from agentd.machine_settings import BebopDriverSettings
+from agentd.config.machine_settings import BebopDriverSettings
 
-from . import bebop_proto as bp
-from .base import Driver, DriverError, VehicleState, finite_velocity
-from .frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
+from drivers import bebop_proto as bp
+from drivers.base import Driver, DriverError, VehicleState, finite_velocity
+from drivers.frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
 __all__ = ["BebopDriver", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
 
@@ -171,7 +171,7 @@ class BebopDriver(Driver):
 
     # ----------------------------------------------------------------- the pose
     def attach(self, session, fleet: str, agent_id: str) -> None:
-        from agentd import wire  # the bus layer, only needed with a session
+        from agentd.bus import wire  # the bus layer, only needed with a session
 
         key = wire.mocap_key(fleet, agent_id)
         self._mocap_key = key

@@ -1,5 +1,5 @@
 """The ``dynamic`` driver: the thesis's 12-state quadrotor with its feedback-linearising
-velocity controller (:class:`sim.dynamic.DynamicPlant`), flown inside the daemon.
+velocity controller (:class:`sim.plants.dynamic.DynamicPlant`), flown inside the daemon.
 
 Like ``kinematic`` (same watchdog, landing and ``state_file``,
 :class:`drivers.plant_driver.PlantDriver`), but the vehicle has mass, inertia, rotor
@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from agentd.machine_settings import DynamicDriverSettings
-from sim.dynamic import DynamicPlant
+from agentd.config.machine_settings import DynamicDriverSettings
+from sim.plants.dynamic import DynamicPlant
 
-from .plant_driver import GROUND_Z_M, PlantDriver
+from drivers.plant_driver import GROUND_Z_M, PlantDriver
 
 __all__ = ["DynamicDriver"]
 

@@ -28,11 +28,11 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from agentd import wire
+from agentd.bus import wire
 
-from .base import Driver, VehicleState
-from .plant_driver import PlantDriver
-from .plant_link import PlantLink
+from drivers.base import Driver, VehicleState
+from drivers.plant_driver import PlantDriver
+from drivers.plant_link import PlantLink
 
 __all__ = ["FaultyDriver"]
 

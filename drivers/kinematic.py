@@ -1,6 +1,6 @@
 """The ``kinematic`` driver: the simulated first-order plant, flown inside the daemon.
 
-The plant is :class:`sim.kinematic.KinematicPlant` (the thesis's x(k+1) = x(k) + T u(k)
+The plant is :class:`sim.plants.kinematic.KinematicPlant` (the thesis's x(k+1) = x(k) + T u(k)
 with ``tau_s = 0``); the wall-clock stepping, the command watchdog, landing and the
 ``state_file`` that lets a restarted daemon find its vehicle where it left it are
 :class:`drivers.plant_driver.PlantDriver`'s.
@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from agentd.machine_settings import KinematicDriverSettings
-from sim.kinematic import KinematicPlant
+from agentd.config.machine_settings import KinematicDriverSettings
+from sim.plants.kinematic import KinematicPlant
 
-from .plant_driver import GROUND_Z_M, LAND_SPEED_M_S, PlantDriver
+from drivers.plant_driver import GROUND_Z_M, LAND_SPEED_M_S, PlantDriver
 
 __all__ = ["KinematicDriver"]
 

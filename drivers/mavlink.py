@@ -38,10 +38,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
+from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
 
-from .base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity  # noqa: E402
-from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
+from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity  # noqa: E402
+from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
 
 __all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "TYPE_MASK_VELOCITY_YAW_RATE"]
 

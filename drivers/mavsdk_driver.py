@@ -57,10 +57,10 @@ import time
 
 import numpy as np
 
-from agentd.machine_settings import MavsdkDriverSettings
+from agentd.config.machine_settings import MavsdkDriverSettings
 
-from .base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
-from .frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
+from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
+from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
 try:  # the registry reports a missing library as a DriverError naming it
     import mavsdk

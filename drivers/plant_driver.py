@@ -25,7 +25,7 @@ import numpy as np
 
 from typing import Any
 
-from .base import Driver, DriverError, VehicleState, finite_velocity
+from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 
 __all__ = ["GROUND_Z_M", "LAND_SPEED_M_S", "PlantDriver"]
 
@@ -63,7 +63,7 @@ class PlantDriver(Driver):
         :class:`drivers.plant_link.PlantLink` to the vehicle process that flies it."""
         settings = cfg.driver_settings.get(cls.name) or cls.settings_class()
         if getattr(settings, "vehicle_link", ""):
-            from .plant_link import PlantLink
+            from drivers.plant_link import PlantLink
 
             return PlantLink(cls.name, settings.vehicle_link, connect_timeout_s=settings.connect_timeout_s)
         return super().from_config(cfg)

@@ -2,7 +2,7 @@
 
 With ``vehicle_link = "udp/HOST:PORT"`` in ``[driver.kinematic]``, ``[driver.dynamic]`` or
 ``[driver.rotorpy]``, the plant does not fly inside the daemon: a vehicle process
-(`agentd emulate plant`, :mod:`sim.plant_vehicle`) flies it, and this driver only speaks
+(`agentd emulate plant`, :mod:`sim.emulators.plant_vehicle`) flies it, and this driver only speaks
 to it over UDP (the protocol is :mod:`drivers.plant_link_proto`). A SIGKILLed daemon
 then leaves its vehicle flying on its last command until the vehicle's own command
 timeout brakes it, as a real vehicle's offboard-loss failsafe would. The driver keeps no
@@ -30,8 +30,8 @@ import time
 
 import numpy as np
 
-from . import plant_link_proto as proto
-from .base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
+from drivers import plant_link_proto as proto
+from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
 
 __all__ = ["KEEPALIVE_S", "LINK_TIMEOUT_S", "PlantLink", "parse_link"]
 

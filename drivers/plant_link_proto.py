@@ -1,5 +1,5 @@
 """Pure codec of the plant link: a daemon's driver and a simulated vehicle process
-(`agentd emulate plant`, :mod:`sim.plant_vehicle`) over UDP. No sockets, no threads, no clock.
+(`agentd emulate plant`, :mod:`sim.emulators.plant_vehicle`) over UDP. No sockets, no threads, no clock.
 
 Protocol version 1. Every datagram is one msgpack map (string keys, at most
 :data:`MAX_DATAGRAM_BYTES` bytes) with a header::

@@ -1,5 +1,5 @@
 """The ``rotorpy`` driver: rotorpy's multirotor (the AscTec Hummingbird parameter set, in
-rotorpy's velocity abstraction; :class:`sim.rotorpy_plant.RotorpyPlant`) flown inside
+rotorpy's velocity abstraction; :class:`sim.plants.rotorpy_plant.RotorpyPlant`) flown inside
 the daemon, an independent physics model to fly the fleet against. Needs the optional
 extra ``[rotorpy]``: without it, choosing this driver is a DriverError naming the extra.
 
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from agentd.machine_settings import RotorpyDriverSettings
-from sim.rotorpy_plant import RotorpyPlant  # RotorpyMissing (an ImportError) when the extra is not installed
+from agentd.config.machine_settings import RotorpyDriverSettings
+from sim.plants.rotorpy_plant import RotorpyPlant  # RotorpyMissing (an ImportError) when the extra is not installed
 
-from .plant_driver import PlantDriver  # its GROUND_Z_M is 0, where rotorpy's ground plane is
+from drivers.plant_driver import PlantDriver  # its GROUND_Z_M is 0, where rotorpy's ground plane is
 
 __all__ = ["RotorpyDriver"]
 

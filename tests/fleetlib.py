@@ -1,8 +1,8 @@
 """A fleet of real daemon processes on 127.0.0.1 for the integration tests.
 
 Everything is real: `agentd router`, `agentd record`, one `agentd run` per agent (each
-from a machine file written by :func:`agentd.machine.write_machine_file`), free ports, and
-a watcher session of the test's own (:class:`agentd.launch.FleetWatch`). Every process is
+from a machine file written by :func:`agentd.config.machine.write_machine_file`), free ports, and
+a watcher session of the test's own (:class:`agentd.tools.launch.FleetWatch`). Every process is
 stopped (SIGTERM, then SIGKILL) by :meth:`LocalFleet.close`, which the fixtures call in
 a ``finally``.
 """
@@ -16,11 +16,11 @@ import sys
 import time
 from pathlib import Path
 
-from agentd import wire
-from agentd.launch import FleetWatch, free_port
-from agentd.machine import write_machine_file
-from agentd.mission import load_mission
-from agentd.transport import open_session, tool_settings
+from agentd.bus import wire
+from agentd.tools.launch import FleetWatch, free_port
+from agentd.config.machine import write_machine_file
+from agentd.config.mission import load_mission
+from agentd.bus.transport import open_session, tool_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ROOT / "deploy" / "missions"

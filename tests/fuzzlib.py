@@ -43,12 +43,12 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
-from agentd import wire  # noqa: E402
-from agentd.bus import FleetBus  # noqa: E402
-from agentd.machine import MachineError, known_machine_keys, load_machine, machine_to_dict  # noqa: E402
-from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
-from agentd.mission import MissionError, known_keys, load_mission, mission_to_dict, parse_mission  # noqa: E402
-from agentd.wire import (  # noqa: E402
+from agentd.bus import wire  # noqa: E402
+from agentd.bus.fleet import FleetBus  # noqa: E402
+from agentd.config.machine import MachineError, known_machine_keys, load_machine, machine_to_dict  # noqa: E402
+from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
+from agentd.config.mission import MissionError, known_keys, load_mission, mission_to_dict, parse_mission  # noqa: E402
+from agentd.bus.wire import (  # noqa: E402
     COMMANDS as WIRE_COMMANDS,
     MAX_PAYLOAD_BYTES,
     MAX_PLAN_LEN,
@@ -71,8 +71,8 @@ from agentd.wire import (  # noqa: E402
 )
 from drivers import bebop_proto as bp  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
-from sim.px4 import COUNTERS as PX4_COUNTERS  # noqa: E402
-from sim.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
+from sim.emulators.px4 import COUNTERS as PX4_COUNTERS  # noqa: E402
+from sim.emulators.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION_FILE = ROOT / "deploy" / "missions" / "formation-4-post.toml"

@@ -2,14 +2,14 @@
 
 A timing bound with a fixed spare breaks on a loaded machine (2 cores, other test
 processes, a hypervisor). The tests that check a period or a deadline measure instead how
-late the host woke a sleeping thread during the test (`agentd.launch.HostProbe`, the
+late the host woke a sleeping thread during the test (`agentd.tools.launch.HostProbe`, the
 probe `agentd launch` runs beside a fleet), and allow that on top of their own bound.
 A stall seen by the probe is the host's, not the code's under test.
 """
 
 from __future__ import annotations
 
-from agentd.launch import HostProbe
+from agentd.tools.launch import HostProbe
 
 
 class StallMeter:

@@ -1,4 +1,4 @@
-"""One tick ahead, one publication per tick (agentd/daemon.py; docs/safety.md, "Ticks that
+"""One tick ahead, one publication per tick (agentd/runtime/daemon.py; docs/safety.md, "Ticks that
 miss their deadline"): a plan drawn while a neighbour's plan in force is unknown keeps
 clear of everything that neighbour can fly, or keeps the plan in force; the start one
 tick ahead; the bounded wait for a neighbour's data on a real Zenoh session; the keys'
@@ -12,15 +12,15 @@ import time
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.bus import FleetBus
+from agentd.bus import wire
+from agentd.bus.fleet import FleetBus
 from agentd.control.mpc import AgentController
 from agentd.control.prediction import lag_step
 from agentd.control.settings import ControllerSettings, MpcSettings
 from agentd.control.types import NeighborInfo, SolveStatus
-from agentd.launch import free_port
-from agentd.machine_settings import DaemonSettings, InvalidSettings, ZenohSettings
-from agentd.transport import open_session
+from agentd.tools.launch import free_port
+from agentd.config.machine_settings import DaemonSettings, InvalidSettings, ZenohSettings
+from agentd.bus.transport import open_session
 
 
 def _flown_with_a_plan(ctl: AgentController, x: np.ndarray, nbr: NeighborInfo, ticks: int) -> np.ndarray:

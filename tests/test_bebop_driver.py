@@ -1,5 +1,5 @@
 """The Bebop driver (drivers/bebop.py) over real sockets on 127.0.0.1: against the Bebop
-emulator (sim/bebop.py) for start-up, velocity tracking with a rotated heading, command
+emulator (sim/emulators/bebop.py) for start-up, velocity tracking with a rotated heading, command
 timeout, landing, health and the PCMD period; against a tiny fake drone written here for
 the link details (acks of repeats, pongs, retries, garbage)."""
 
@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from agentd.machine_settings import BebopDriverSettings
+from agentd.config.machine_settings import BebopDriverSettings
 from drivers import bebop_proto as bp
 from drivers.base import DriverError, driver_class
 from drivers.bebop import BebopDriver, velocity_to_pcmd
@@ -24,7 +24,7 @@ from hoststall import StallMeter
 
 pytestmark = pytest.mark.timeout(60)
 
-emu_mod = pytest.importorskip("sim.bebop")
+emu_mod = pytest.importorskip("sim.emulators.bebop")
 BebopEmulator, BebopEmulatorSettings = emu_mod.BebopEmulator, emu_mod.BebopEmulatorSettings
 
 
@@ -214,7 +214,7 @@ def test_emulator_gone_is_unhealthy_within_the_link_timeout(rig_factory):
 
 
 def test_attach_reads_mocap_from_the_session():
-    from agentd.wire import MocapMsg, encode
+    from agentd.bus.wire import MocapMsg, encode
 
     class Sample:
         def __init__(self, b):

@@ -1,4 +1,4 @@
-"""The Bebop 2 emulator (:mod:`sim.bebop`) over real TCP/UDP sockets on 127.0.0.1.
+"""The Bebop 2 emulator (:mod:`sim.emulators.bebop`) over real TCP/UDP sockets on 127.0.0.1.
 
 The controller here is written from :mod:`drivers.bebop_proto` only (no driver): TCP
 handshake, then a UDP socket with a receive thread that keeps pings, navdata, events and
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from drivers import bebop_proto as bp
-from sim.bebop import BebopEmulator, BebopEmulatorSettings, InvalidEmulatorSettings, ZenohMocap
+from sim.emulators.bebop import BebopEmulator, BebopEmulatorSettings, InvalidEmulatorSettings, ZenohMocap
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -410,7 +410,7 @@ def test_pose_callback_gets_the_true_pose_and_zenoh_mocap_encodes():
     finally:
         emu.close()
 
-    from agentd.wire import decode
+    from agentd.bus.wire import decode
 
     class Pub:
         def __init__(self):
@@ -482,8 +482,8 @@ def test_cli_runs_with_ready_file_duration_and_rejects_bad_flags(tmp_path):
 
 
 def test_cli_publishes_the_mocap_pose_over_zenoh(tmp_path):
-    from agentd.transport import open_session, tool_settings
-    from agentd.wire import decode
+    from agentd.bus.transport import open_session, tool_settings
+    from agentd.bus.wire import decode
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

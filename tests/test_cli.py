@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from agentd.mission import load_mission, mission_to_dict
+from agentd.config.mission import load_mission, mission_to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS_DIR = ROOT / "deploy" / "missions"

@@ -533,7 +533,7 @@ def test_the_velocity_lag_is_learned_from_the_measured_velocity(tau):
     """A first-order plant of time constant tau, flown back and forth past a neighbour:
     the model takes tau from the measured velocity alone (0 stays exactly 0, the
     thesis's model), and the tube is zero on the lag-free point."""
-    from sim.kinematic import KinematicPlant
+    from sim.plants.kinematic import KinematicPlant
 
     s = MpcSettings(avoidance=AvoidanceSettings(D=0.5))
     assert s.controller.identify_velocity_lag and s.controller.velocity_tau_s == 0.0  # the defaults
@@ -689,8 +689,8 @@ def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(monkeyp
     the pair's order decides: "a" (the smaller id) steers for a sub-goal behind it, "b"
     takes no sub-goal and goes through, then "a" follows. Before, both steered right into
     the posts at the same tick and met again a second later (84 steps, this one 66)."""
-    from agentd.mission import parse_mission
-    from sim.batch import run_trial
+    from agentd.config.mission import parse_mission
+    from sim.batch.trial import run_trial
 
     mission = parse_mission({
         "mission": {"name": "gate"},

@@ -11,13 +11,13 @@ import time
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.bus import FleetBus, Heard
-from agentd.daemon import Daemon, grid_after
-from agentd.launch import free_port
-from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
-from agentd.mission import load_mission
-from agentd.transport import open_session
+from agentd.bus import wire
+from agentd.bus.fleet import FleetBus, Heard
+from agentd.runtime.daemon import Daemon, grid_after
+from agentd.tools.launch import free_port
+from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.config.mission import load_mission
+from agentd.bus.transport import open_session
 from drivers.base import DriverError, VehicleState, driver_class, known_drivers
 from drivers.kinematic import LAND_SPEED_M_S, KinematicDriver
 from fleetlib import MISSIONS, PX4_TEST_HEARTBEAT_HZ
@@ -277,7 +277,7 @@ def _agentd(*args, timeout_s=60):
 
 
 def test_run_with_an_unreachable_endpoint_says_so_in_one_line(tmp_path):
-    from agentd.machine import write_machine_file
+    from agentd.config.machine import write_machine_file
 
     cfg = tmp_path / "a1.toml"
     write_machine_file(cfg, mission_path=MISSIONS / "formation-4-post.toml", agent_id="a1",
@@ -306,7 +306,7 @@ def test_launch_rejects_an_unknown_driver_and_cmd_without_offsets():
 
 
 def test_an_offsets_file_is_checked(tmp_path):
-    from agentd.fleetcmd import OffsetsError, load_offsets
+    from agentd.tools.cmd import OffsetsError, load_offsets
 
     good = tmp_path / "ok.toml"
     good.write_text("[offsets]\na1 = [0, 0, 0]\na2 = [1.5, 0, 0]\n")
@@ -338,9 +338,9 @@ def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
     still ticking and publishing."""
     import socket as _socket
 
-    from agentd.machine_settings import MavlinkDriverSettings
+    from agentd.config.machine_settings import MavlinkDriverSettings
     from drivers.mavlink import MavlinkDriver
-    from sim.px4 import EmulatorSettings, PX4Emulator
+    from sim.emulators.px4 import EmulatorSettings, PX4Emulator
 
     with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -390,7 +390,7 @@ def _px4_machine_file(tmp_path, **mavlink) -> tuple:
     its vehicle must send to); ``mavlink``: more keys of its [driver.mavlink] table."""
     import socket as _socket
 
-    from agentd.machine import write_machine_file
+    from agentd.config.machine import write_machine_file
 
     with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -405,7 +405,7 @@ def _px4_machine_file(tmp_path, **mavlink) -> tuple:
 def test_run_refuses_to_fly_when_the_vehicle_denies_arming(tmp_path):
     """`agentd run` against an emulator that denies arming: exit 1, one line with the
     vehicle's reason, and the vehicle never armed."""
-    from sim.px4 import EmulatorSettings, PX4Emulator
+    from sim.emulators.px4 import EmulatorSettings, PX4Emulator
 
     cfg, port = _px4_machine_file(tmp_path)
     with PX4Emulator(EmulatorSettings(port=port, deny_arm=True, heartbeat_rate_hz=PX4_TEST_HEARTBEAT_HZ)) as emu:
@@ -425,7 +425,7 @@ def test_sigterm_during_the_px4_take_off_cancels_it_and_lands(tmp_path):
     import subprocess
 
     from fleetlib import ROOT, agentd_argv
-    from sim.px4 import EmulatorSettings, PX4Emulator
+    from sim.emulators.px4 import EmulatorSettings, PX4Emulator
 
     cfg, port = _px4_machine_file(tmp_path, takeoff_altitude_m=3.0, climb_speed_m_s=0.3)
     with PX4Emulator(EmulatorSettings(port=port, heartbeat_rate_hz=PX4_TEST_HEARTBEAT_HZ)) as emu:
@@ -460,7 +460,7 @@ def test_a_hung_shutdown_ends_the_process_after_its_limit():
 
     from fleetlib import ROOT
 
-    code = ("import logging, time; logging.basicConfig(); from agentd.daemon import _ShutdownWatchdog; "
+    code = ("import logging, time; logging.basicConfig(); from agentd.runtime.daemon import _ShutdownWatchdog; "
             "w = _ShutdownWatchdog({limit}); w.stage('closing the Zenoh session'); time.sleep({hang}); w.done(); "
             "time.sleep(0.5); print('finished')")
     t0 = time.monotonic()

@@ -14,8 +14,8 @@ import math
 import pytest
 
 from agentd.control.settings import AvoidanceSettings, ConnectivitySettings, ControllerSettings, SolverSettings, Workspace
-from agentd.machine import load_machine
-from agentd.machine_settings import (
+from agentd.config.machine import load_machine
+from agentd.config.machine_settings import (
     BebopDriverSettings,
     DaemonSettings,
     DynamicDriverSettings,
@@ -25,7 +25,7 @@ from agentd.machine_settings import (
     RotorpyDriverSettings,
     ZenohSettings,
 )
-from agentd.mission import FaultSettings, SimSettings, load_mission
+from agentd.config.mission import FaultSettings, SimSettings, load_mission
 
 # --------------------------------------------------------------------------- the mission's defaults
 
@@ -139,8 +139,8 @@ def test_bebop_driver_defaults():
 
 
 def test_emulated_vehicles_blind_flight():
-    px4 = pytest.importorskip("sim.px4")
-    bebop = pytest.importorskip("sim.bebop")
+    px4 = pytest.importorskip("sim.emulators.px4")
+    bebop = pytest.importorskip("sim.emulators.bebop")
     e = px4.EmulatorSettings()
     assert e.offboard_loss_timeout_s == 1.0  # PX4's COM_OF_LOSS_T: an emulated PX4 flies its last setpoint this long (s)
     assert e.offboard_min_rate_hz == 2.0  # OFFBOARD is refused below this setpoint rate (Hz)
@@ -214,7 +214,7 @@ def test_a_machine_file_with_only_the_required_keys_gets_these_policies(required
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_defaults_fly_the_square_swap_safely(required_only, seed):
-    from sim.batch import run_trial
+    from sim.batch.trial import run_trial
 
     m = load_mission(required_only)
     r = run_trial(m, seed)  # max_steps and the settle period from the mission's defaults

@@ -37,9 +37,9 @@ from pathlib import Path
 import pytest
 
 from agentd.cli import build_parser
-from agentd.machine import MachineError, load_machine
-from agentd.mission import load_mission, mission_to_dict, retime_overrides
-from sim.batch import run_trial
+from agentd.config.machine import MachineError, load_machine
+from agentd.config.mission import load_mission, mission_to_dict, retime_overrides
+from sim.batch.trial import run_trial
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB = ROOT / "deploy" / "fleet-lab"

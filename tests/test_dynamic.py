@@ -1,4 +1,4 @@
-"""The dynamic plant (sim/quadrotor.py, sim/fbl.py, sim/dynamic.py) and the `dynamic`
+"""The dynamic plant (sim/plants/quadrotor.py, sim/plants/fbl.py, sim/plants/dynamic.py) and the `dynamic`
 driver: known answers (the placed poles, conservation laws, numerical derivatives),
 symmetries, the singularity guard, and the 4-agent post mission flown with dynamics."""
 
@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 
 from agentd.control.errors import InvalidSettings
-from agentd.machine_settings import DynamicDriverSettings
-from agentd.mission import load_mission
+from agentd.config.machine_settings import DynamicDriverSettings
+from agentd.config.mission import load_mission
 from drivers.base import driver_class
 from drivers.dynamic import DynamicDriver
 from fleetlib import MISSIONS, ROOT, agentd_argv
-from sim.batch import run_trial
-from sim.dynamic import DynamicPlant, vehicle_params
-from sim.fbl import FblGains, VelocityController, decoupling
-from sim.plant import PlantSpec, make_plant
-from sim.result import pairwise_distances_3d
-from sim.quadrotor import VEHICLES, Mixer, QuadrotorParams, derivative, rk4_step, rk4_step_generic, rotation_columns
+from sim.batch.trial import run_trial
+from sim.plants.dynamic import DynamicPlant, vehicle_params
+from sim.plants.fbl import FblGains, VelocityController, decoupling
+from sim.plants import PlantSpec, make_plant
+from sim.batch.result import pairwise_distances_3d
+from sim.plants.quadrotor import VEHICLES, Mixer, QuadrotorParams, derivative, rk4_step, rk4_step_generic, rotation_columns
 
 VEHICLE_NAMES = sorted(VEHICLES)
 P_V = FblGains().velocity_poles_rad_s[0]  # the default triple pole

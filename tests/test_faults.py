@@ -10,18 +10,18 @@ import time
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.bus import FleetBus
-from agentd.faultmatrix import CASES, MISSIONS, recording_gaps, run_case
-from agentd.faults import FaultSettings, LinkFaults, Partition
-from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, ZenohSettings
-from agentd.mission import MissionError, load_mission, mission_to_dict, parse_mission
-from agentd.transport import open_session
+from agentd.bus import wire
+from agentd.bus.fleet import FleetBus
+from agentd.tools.fault_matrix import CASES, MISSIONS, recording_gaps, run_case
+from agentd.config.faults import FaultSettings, LinkFaults, Partition
+from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, ZenohSettings
+from agentd.config.mission import MissionError, load_mission, mission_to_dict, parse_mission
+from agentd.bus.transport import open_session
 from drivers.faulty import FaultyDriver
 from drivers.kinematic import KinematicDriver
 from fleetlib import MISSIONS as MISSION_DIR
 from fleetlib import wait_for
-from sim.batch import run_trial
+from sim.batch.trial import run_trial
 
 POST = MISSION_DIR / "formation-4-post.toml"
 
@@ -219,7 +219,7 @@ def test_both_stale_policies_keep_a_blind_pair_apart_in_the_swap():
 
 
 def test_the_aged_clearance_grows_past_the_first_tick():
-    from agentd.policies import aged_clearance_m
+    from agentd.agent.neighbors import aged_clearance_m
 
     assert aged_clearance_m(0, 0.05) == aged_clearance_m(1, 0.05) == 0.0  # every message is a tick old
     assert aged_clearance_m(3, 0.05) == pytest.approx(0.1)
@@ -236,7 +236,7 @@ def test_no_faults_is_the_perfect_link():
 
 
 def test_recording_gaps_counts_missing_and_restarts(tmp_path):
-    from agentd.recorder import McapRecorder
+    from agentd.runtime.recorder import McapRecorder
 
     path = tmp_path / "r.mcap"
     rec = McapRecorder(str(path), metadata={"fleet": "f"})

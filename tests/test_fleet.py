@@ -15,8 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.mission import load_mission
+from agentd.bus import wire
+from agentd.config.mission import load_mission
 from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
 from hoststall import StallMeter
 
@@ -150,7 +150,7 @@ def test_launch_mesh_needs_no_router(tmp_path):
     text = (tmp_path / "a3.toml").read_text()
     assert "multicast_scouting" not in text or "multicast_scouting = false" in text
     assert not (tmp_path / "router.log").exists()
-    from agentd.replay import load_recording
+    from agentd.tools.replay import load_recording
 
     counts = load_recording(str(rec)).message_counts
     assert all(counts.get(f"dmpc/{live['fleet']}/agent/{a}/state", 0) > 0 for a in ("a1", "a2", "a3", "a4")), counts
@@ -398,7 +398,7 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     the daemons' formation error follows the batch simulator's at the same time, no tick
     and no instant of the true motion below D or outside the room, and the PCMD stream at
     25 ms under the daemons' load."""
-    from sim.batch import run_trial
+    from sim.batch.trial import run_trial
 
     work = tmp_path / "work"
     mission = MISSIONS / "bebop-3-anchor.toml"

@@ -1,6 +1,6 @@
 """The pre-flight formation check of the mission loader (issue 13, "Bad input").
 
-A mission whose formation cannot be flown safely fails in :func:`agentd.mission.load_mission`
+A mission whose formation cannot be flown safely fails in :func:`agentd.config.mission.load_mission`
 with one :class:`MissionError` line naming the file, the agents and the distance: offsets
 closer than avoidance.D (x-y), a required edge longer than connectivity.E (3-D), a slot
 (formation centre + offset) within D of a post's surface or outside the workspace, starts
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from agentd.mission import MissionError, load_mission
+from agentd.config.mission import MissionError, load_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSIONS = sorted((ROOT / "deploy" / "missions").glob("*.toml"))

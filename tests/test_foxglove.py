@@ -23,11 +23,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from agentd.export import export_foxglove, layout_path
-from agentd.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
-from agentd.mission import load_mission
-from agentd.recorder import McapRecorder, RecordingError
-from agentd.wire import ConfigMsg, StateMsg, config_key, encode, state_key
+from agentd.tools.export import export_foxglove, layout_path
+from agentd.tools.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
+from agentd.config.mission import load_mission
+from agentd.runtime.recorder import McapRecorder, RecordingError
+from agentd.bus.wire import ConfigMsg, StateMsg, config_key, encode, state_key
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
@@ -125,7 +125,7 @@ def test_scene_positions_are_the_recorded_states(flight):
     """Each scene frame draws every agent at its latest recorded state (log time <= the frame's)."""
     states = defaultdict(list)  # id -> [(log ns, position)]
     with open(flight["recording"], "rb") as f:
-        from agentd.wire import decode
+        from agentd.bus.wire import decode
 
         for _s, ch, msg in make_reader(f).iter_messages(log_time_order=True):
             if ch.topic.endswith("/state"):
@@ -168,7 +168,7 @@ def test_record_foxglove_keeps_the_raw_channels_and_matches_the_export(flight):
     # and exporting the --foxglove recording again with --raw gives a file replay still reads
     again = flight["dir"] / "again.mcap"
     export_foxglove(flight["recording"], again, raw=True)
-    from agentd.replay import load_recording
+    from agentd.tools.replay import load_recording
 
     rec = load_recording(str(again))
     assert set(rec.agents) == {a.id for a in load_mission(MISSION).agents}
@@ -203,7 +203,7 @@ def test_export_refuses_a_truncated_recording_naming_recover(flight, tmp_path):
 
 def test_export_refuses_an_unknown_wire_version(tmp_path):
     m = load_mission(MISSION)
-    from agentd.mission import mission_to_dict
+    from agentd.config.mission import mission_to_dict
 
     path = tmp_path / "v99.mcap"
     with McapRecorder(str(path)) as rec:
@@ -291,7 +291,7 @@ def test_the_missions_faults_are_logged_at_their_flight_times():
     import foxglove.messages as fm
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-    from agentd.faults import FaultSettings, Outage, Partition
+    from agentd.config.faults import FaultSettings, Outage, Partition
 
     m = load_mission(MISSION)
     ids = [a.id for a in m.agents]
@@ -318,10 +318,10 @@ def test_the_missions_faults_are_logged_at_their_flight_times():
 
 
 def test_the_shipped_layout_is_the_generated_one():
-    from agentd.foxglove_layout import fleet_layout
+    from agentd.tools.foxglove_layout import fleet_layout
 
     shipped = json.loads((ROOT / "deploy" / "foxglove" / "fleet.json").read_text())
-    assert shipped == json.loads(fleet_layout()), "regenerate deploy/foxglove/fleet.json from agentd.foxglove_layout.fleet_layout()"
+    assert shipped == json.loads(fleet_layout()), "regenerate deploy/foxglove/fleet.json from agentd.tools.foxglove_layout.fleet_layout()"
     text = json.dumps(json.loads(fleet_layout(["a1", "a2"])))
     for want in ('"ThreeDee"', '"/scene"', "/fleet/metrics.closest_pair_m", "/agent/a2/metrics.tick_work_ms", '"/log"'):
         assert want in text, want

@@ -81,8 +81,8 @@ def test_the_toml_writer_round_trips(doc):
 
 def test_the_checks_catch_what_they_should(workdir):
     """The properties are not vacuous: a vague error, an unnamed file, a crash are caught."""
-    from agentd.mission import MissionError
-    from agentd.wire import WireError
+    from agentd.config.mission import MissionError
+    from agentd.bus.wire import WireError
 
     with pytest.raises(fz.Unclear):
         fz._check_wire_error(WireError("bad_field", "something is wrong"), b"", "state")
@@ -159,7 +159,7 @@ def test_a_running_px4_emulator_survives_garbage():
 
 
 def test_a_wire_error_must_name_the_mutated_key():
-    from agentd.wire import WireError
+    from agentd.bus.wire import WireError
 
     e = WireError("bad_field", "seq: expected an int, found str", "seq")
     assert fz._names(e, "seq", "state") and not fz._names(e, "p", "state")

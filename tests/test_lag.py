@@ -12,8 +12,8 @@ from agentd.control.mpc import AgentController
 from agentd.control.prediction import input_to_position, lag_prediction, lag_step
 from agentd.control.settings import AvoidanceSettings, MpcSettings
 from agentd.control.types import NeighborInfo, SolveStatus
-from agentd.mission import load_mission
-from sim.batch import run_trial
+from agentd.config.mission import load_mission
+from sim.batch.trial import run_trial
 
 
 def _fine_rollout(T, tau_cmd, tau_vel, v0, w0, U, Hp, sub=4000):
@@ -110,7 +110,7 @@ def test_the_fit_predicts_the_quadrotor_better_than_any_first_order_lag():
     """The 12-state quadrotor under its velocity controller (three poles at 10 rad/s): the
     chosen pair predicts its path over 1 s at least twice as well as the best first-order
     lag of the grid does (the measured gain behind the model, agentd/control/lag.py)."""
-    from sim.dynamic import DynamicPlant
+    from sim.plants.dynamic import DynamicPlant
 
     T, H, n = 0.1, 10, 300
     plant = DynamicPlant.at([0.0, 0.0, 1.0])
@@ -155,7 +155,7 @@ def test_the_controller_learns_the_quadrotor_and_its_tube_stays_small():
     """One agent flown through the 12-state quadrotor back and forth past a neighbour: the
     model takes a command lag, and the tube (what the model misses) stays within 3 cm once
     learned, where the first-order model left 5-10 cm (docs/safety.md, "Vehicles that lag")."""
-    from sim.dynamic import DynamicPlant
+    from sim.plants.dynamic import DynamicPlant
 
     ctl = AgentController(MpcSettings(avoidance=AvoidanceSettings(D=0.5)), "a", np.zeros(3), 1)
     plant = DynamicPlant.at([0.0, 0.0, 1.0])
@@ -229,8 +229,8 @@ def test_a_model_switch_that_leaves_the_qp_infeasible_is_solved_again_not_a_fall
     tight the QP was infeasible (DAQP and OSQP agreed): the agent fell back and the fleet
     never formed. Solved again without the rest rows and with the shifted plan's rate
     bounds, the tick flies a plan (the planes in full) and says so."""
-    from sim.plant import PlantSpec
-    from sim.scenarios import write_scenarios
+    from sim.plants import PlantSpec
+    from sim.batch.scenarios import write_scenarios
 
     (path,) = write_scenarios(["row-gates"], [8], [2], tmp_path)
     m = load_mission(path, overrides=["sim.max_steps=12"])

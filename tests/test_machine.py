@@ -17,8 +17,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import agentd.machine as machine
-from agentd.machine import (
+import agentd.config.machine as machine
+from agentd.config.machine import (
     DRIVER_SETTINGS,
     MachineError,
     known_machine_keys,
@@ -26,14 +26,14 @@ from agentd.machine import (
     machine_to_dict,
     write_machine_file,
 )
-from agentd.machine_settings import (
+from agentd.config.machine_settings import (
     DaemonSettings,
     KinematicDriverSettings,
     LogSettings,
     MachineConfig,
     ZenohSettings,
 )
-from agentd.mission import MissionError, load_mission
+from agentd.config.mission import MissionError, load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 MACHINES_DIR = ROOT / "deploy" / "machines"

@@ -1,4 +1,4 @@
-"""The pymavlink driver against the PX4-like emulator (sim/px4.py), over real UDP sockets
+"""The pymavlink driver against the PX4-like emulator (sim/emulators/px4.py), over real UDP sockets
 on 127.0.0.1: start-up (heartbeat, arm, offboard, climb), world ENU in and out, yaw,
 landing, health when the vehicle goes away, refusals with the vehicle's reason, the
 latency of a command, and malformed traffic."""
@@ -15,12 +15,12 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from agentd.machine_settings import MavlinkDriverSettings  # noqa: E402
+from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
 from drivers.base import DriverError  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
 from fleetlib import PX4_TEST_HEARTBEAT_HZ, wait_for  # noqa: E402
 from hoststall import StallMeter  # noqa: E402
-from sim.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
+from sim.emulators.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,4 +1,4 @@
-"""The ``mavsdk`` driver against the PX4 emulator (:mod:`sim.px4`) over real UDP sockets.
+"""The ``mavsdk`` driver against the PX4 emulator (:mod:`sim.emulators.px4`) over real UDP sockets.
 
 Each test powers on one emulated vehicle that sends to a free port of 127.0.0.1, where
 the driver's MAVSDK listens (``udpin://127.0.0.1:PORT``). The emulator's local NED origin
@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agentd.machine_settings import MachineConfig, MavsdkDriverSettings
-from agentd.mission import load_mission
+from agentd.config.machine_settings import MachineConfig, MavsdkDriverSettings
+from agentd.config.mission import load_mission
 from drivers.base import DriverError, driver_class
 from drivers.mavsdk_driver import MavsdkDriver
 from fleetlib import PX4_TEST_HEARTBEAT_HZ
 from hoststall import StallMeter
-from sim.px4 import MODE_OFFBOARD, EmulatorSettings, PX4Emulator
+from sim.emulators.px4 import MODE_OFFBOARD, EmulatorSettings, PX4Emulator
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # noqa: E402

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agentd.control.settings import Obstacle
-from agentd.mission import (
+from agentd.config.mission import (
     AgentSpec,
     Mission,
     MissionError,

@@ -1,5 +1,5 @@
 """Overload stays safe (issue 14, item 5): a grid time whose tick cannot command the vehicle
-in time flies the published plan's input for it (agentd/daemon.py, module docstring).
+in time flies the published plan's input for it (agentd/runtime/daemon.py, module docstring).
 
 Two fast tests of the daemon in this process, on the real kinematic plant driver and a real
 Zenoh session on 127.0.0.1 (a free port): the bookkeeping grid time by grid time on a
@@ -23,13 +23,13 @@ import time
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.bus import FleetBus
-from agentd.daemon import REST_M_S, Daemon
-from agentd.launch import free_port
-from agentd.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
-from agentd.mission import load_mission
-from agentd.transport import open_session
+from agentd.bus import wire
+from agentd.bus.fleet import FleetBus
+from agentd.runtime.daemon import REST_M_S, Daemon
+from agentd.tools.launch import free_port
+from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.config.mission import load_mission
+from agentd.bus.transport import open_session
 from drivers.base import VehicleState
 from drivers.kinematic import KinematicDriver
 from fleetlib import MISSIONS, ROOT, agentd_argv
@@ -401,8 +401,8 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     assert all(s["plan_steps"] > 0 for s in live["per_agent"].values()), per
 
     # (c) no pair came closer than D on the vehicles' true motion, judged from the recording
-    from agentd.referee import StreamReferee
-    from agentd.replay import load_recording
+    from agentd.agent.referee import StreamReferee
+    from agentd.tools.replay import load_recording
 
     recd = load_recording(str(rec))
     m = recd.mission

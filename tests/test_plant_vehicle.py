@@ -1,6 +1,6 @@
 """Simulated vehicles outside their daemons (`agentd emulate plant`: one per process;
 `agentd emulate plants`: many in one process, what `agentd launch` starts; both
-sim/plant_vehicle.py) and the driver that speaks to them (drivers/plant_link.py): real
+sim/emulators/plant_vehicle.py) and the driver that speaks to them (drivers/plant_link.py): real
 processes, real UDP on 127.0.0.1, real Zenoh (the ground truth on
 dmpc/<fleet>/truth/<id>), free ports. Every wait is bounded and every process started is
 stopped in a ``finally``."""
@@ -20,10 +20,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from agentd import wire
-from agentd.launch import free_port, free_udp_port
-from agentd.machine import write_machine_file
-from agentd.transport import open_session, tool_settings
+from agentd.bus import wire
+from agentd.tools.launch import free_port, free_udp_port
+from agentd.config.machine import write_machine_file
+from agentd.bus.transport import open_session, tool_settings
 from drivers import plant_link_proto as proto
 from drivers.base import DriverError
 from drivers.plant_link import PlantLink
@@ -188,7 +188,7 @@ def test_codec_round_trips_and_names_what_is_wrong():
 
 
 def test_machine_keys_are_validated_naming_the_dotted_key(tmp_path):
-    from agentd.machine import MachineError, load_machine
+    from agentd.config.machine import MachineError, load_machine
 
     mission = tmp_path / "two.toml"
     mission.write_text(TWO_AGENTS)
@@ -485,7 +485,7 @@ def test_a_host_of_three_vehicles_flies_each_on_its_own_commands(tmp_path, procs
 def test_a_host_fails_at_once_in_one_line_naming_the_vehicle(tmp_path):
     """A port in use, a malformed spec: exit 2 before anything flies, one line on stderr
     naming the vehicle and the endpoint or the field; no other vehicle is left bound."""
-    from sim.plant_vehicle import InvalidVehicleSettings, vehicles_from_spec
+    from sim.emulators.plant_vehicle import InvalidVehicleSettings, vehicles_from_spec
 
     ok = {"id": "a", "port": 0, "start_enu_m": [0, 0, 1]}
     for spec, want in (({}, "non-empty JSON list"), ([], "non-empty JSON list"), ([ok, 3], "vehicle 2: must be an object"),

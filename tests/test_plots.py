@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from agentd.control.settings import Obstacle
-from sim import plots
-from sim.result import TrialResult, formation_errors
+from sim.batch import plots
+from sim.batch.result import TrialResult, formation_errors
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 NAMES = ["paths.png", "distances.png", "inputs.png", "formation_error.png"]

@@ -1,4 +1,4 @@
-"""The PX4-like emulator (:mod:`sim.px4`) over real UDP sockets on 127.0.0.1.
+"""The PX4-like emulator (:mod:`sim.emulators.px4`) over real UDP sockets on 127.0.0.1.
 
 Companions: a raw pymavlink one (``udpin``, system 191), MAVSDK's own client (the
 third-party proof that the emulator looks like PX4), and the `agentd emulate px4`
@@ -27,7 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
-from sim.px4 import EmulatorSettings, InvalidEmulatorSettings, PX4Emulator  # noqa: E402
+from sim.emulators.px4 import EmulatorSettings, InvalidEmulatorSettings, PX4Emulator  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPANION_SYSID = 191

@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agentd.control import qp as qpmod
+from agentd.control import backends as backends_mod
 from agentd.control.errors import InvalidSettings
 from agentd.control.qp import BACKENDS, OsqpQp, Pattern, installed_backends, make_qp
 from agentd.control.settings import SolverSettings
-from agentd.mission import MissionError, load_mission, parse_mission
+from agentd.config.mission import MissionError, load_mission, parse_mission
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -57,7 +57,7 @@ def captured():
     """Real QPs: 25 ticks of the thesis's square swap (per-step rows, soft and hard
     avoidance) and of a generated scatter-ring of 6 (the default planes: equality rows that
     come and go, infinite bounds, posts none)."""
-    from agentd import qpbench
+    from agentd.tools import bench_qp as qpbench
 
     square = load_mission(ROOT / "deploy" / "missions" / "swap-square-4.toml")
     ring = qpbench.generated_missions(1)[0]
@@ -317,7 +317,7 @@ def test_an_unknown_backend_names_the_key_and_the_installed_ones():
 
 
 def test_a_backend_not_installed_is_refused(monkeypatch):
-    monkeypatch.setattr(qpmod, "_installed", lambda: ("osqp",))
+    monkeypatch.setattr(backends_mod, "_installed", lambda: ("osqp",))
     with pytest.raises(InvalidSettings) as e:
         SolverSettings(backend="daqp")
     assert e.value.field == "controller.solver.backend"
@@ -374,7 +374,7 @@ def test_a_bad_backend_in_a_mission_file_is_a_clear_error(tmp_path):
 
 
 def test_capture_copies_save_and_load_round_trip(captured, tmp_path):
-    from agentd import qpbench
+    from agentd.tools import bench_qp as qpbench
 
     a, b = [r for r in captured if r.stream == captured[0].stream][:2]
     assert a.q is not b.q and b.tick == a.tick + 1 and not np.array_equal(a.q, b.q)
@@ -394,7 +394,7 @@ def test_capture_copies_save_and_load_round_trip(captured, tmp_path):
 
 
 def test_compare_and_the_command_line(captured, tmp_path, capsys):
-    from agentd import qpbench
+    from agentd.tools import bench_qp as qpbench
     from agentd.cli import main
 
     few = [r for r in captured if r.tick < 5]

@@ -23,11 +23,11 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from agentd import wire
-from agentd.mission import load_mission, mission_to_dict
-from agentd.recorder import KINDS, McapRecorder, RecordingError, message_kind, recover
-from agentd.transport import open_session, tool_settings
-from agentd.wire import (
+from agentd.bus import wire
+from agentd.config.mission import load_mission, mission_to_dict
+from agentd.runtime.recorder import KINDS, McapRecorder, RecordingError, message_kind, recover
+from agentd.bus.transport import open_session, tool_settings
+from agentd.bus.wire import (
     CmdMsg,
     ConfigMsg,
     PlanMsg,
@@ -330,7 +330,7 @@ def test_recover_of_a_complete_file_copies_everything(tmp_path):
 
 
 def test_run_record_in_process_stops_on_event(bus, tmp_path):
-    from agentd.recorder import run_record
+    from agentd.tools.recording import run_record
 
     session, ep = bus
     stop = threading.Event()

@@ -1,4 +1,4 @@
-"""The referee's geometry (agentd/referee.py) against known answers and dense sampling, and
+"""The referee's geometry (agentd/agent/referee.py) against known answers and dense sampling, and
 the batch simulator's use of it: closest approaches between ticks, the settle period, one
 neighbour policy for the daemon and the simulator."""
 
@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from agentd.control.settings import Obstacle, Workspace
-from agentd.mission import load_mission
-from agentd.policies import judge_neighbour
-from agentd.machine_settings import DaemonSettings
-from agentd.referee import Referee, closest_on_segments, path_minima, workspace_excursion_m
-from sim.batch import run_trial
-from sim.plant import PlantSpec
+from agentd.config.mission import load_mission
+from agentd.agent.neighbors import judge_neighbour
+from agentd.config.machine_settings import DaemonSettings
+from agentd.agent.referee import Referee, closest_on_segments, path_minima, workspace_excursion_m
+from sim.batch.trial import run_trial
+from sim.plants import PlantSpec
 
 MISSIONS = Path(__file__).resolve().parent.parent / "deploy" / "missions"
 
@@ -127,7 +127,7 @@ def test_batch_lost_policy_land_lands_the_agent():
 def test_stream_referee_on_unsynchronised_truth_streams():
     # a1 flies east along y = 0 at 1 m/s, a2 west along y = 0.3: they pass 0.3 m apart at
     # t = 1 s. Samples at 100 Hz with phases 0 and 3.7 ms, fed in chunks as a bus delivers them.
-    from agentd.referee import StreamReferee
+    from agentd.agent.referee import StreamReferee
 
     ref = StreamReferee(["a1", "a2"], 0.5)
     assert not ref.started and ref.silent() == ["a1", "a2"]
@@ -150,7 +150,7 @@ def test_stream_referee_on_unsynchronised_truth_streams():
 
 
 def test_stream_referee_waits_for_every_vehicle_and_counts_a_gap():
-    from agentd.referee import StreamReferee
+    from agentd.agent.referee import StreamReferee
 
     ref = StreamReferee(["a1", "a2"], 0.5, gap_s=0.2)
     for t in np.arange(0, 1, 0.01):
@@ -168,7 +168,7 @@ def test_stream_referee_waits_for_every_vehicle_and_counts_a_gap():
 
 
 def test_stream_referee_judges_only_the_flight_window():
-    from agentd.referee import StreamReferee
+    from agentd.agent.referee import StreamReferee
 
     ref = StreamReferee(["a1", "a2"], 0.5, start_s=math.inf)
     for t in np.arange(0, 1, 0.01):  # on the ground, side by side 0.2 m apart, before the start

@@ -25,11 +25,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from agentd.mission import load_mission, mission_to_dict
-from agentd.recorder import McapRecorder, RecordingError
-from agentd.replay import load_recording, report
-from agentd.transport import open_session, tool_settings
-from agentd.wire import CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, cmd_key, config_key, encode, plan_key, state_key, status_key
+from agentd.config.mission import load_mission, mission_to_dict
+from agentd.runtime.recorder import McapRecorder, RecordingError
+from agentd.tools.replay import load_recording, report
+from agentd.bus.transport import open_session, tool_settings
+from agentd.bus.wire import CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, cmd_key, config_key, encode, plan_key, state_key, status_key
 from hoststall import StallMeter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -246,7 +246,7 @@ def test_report_in_process_matches_and_counts_bad_messages(tmp_path):
     assert doc["recording"]["decode_failures_total"] == 3
     assert sorted(doc["files"]) == sorted(["metrics.json"] + PLOTS)
     # the plots' "reached" label counts from the start too, as ticks_to_formation
-    from agentd.replay import build_trial
+    from agentd.tools.replay import build_trial
 
     result, _grid = build_trial(rec)
     assert result.start_step == IDLE and result.reached_step - result.start_step == doc["fleet"]["ticks_to_formation"]

@@ -121,8 +121,8 @@ def test_launch_summary_and_replay_report_agree(tmp_path):
     else:
         # a late state: the launch placed that agent at its older state, at most
         # max_stale_ticks old, over which it moved at most |u|max T per tick and axis
-        from agentd.mission import load_mission
-        from agentd.replay import build_trial, load_recording
+        from agentd.config.mission import load_mission
+        from agentd.tools.replay import build_trial, load_recording
 
         result, g = build_trial(load_recording(str(rec)))
         flown = load_mission(POST).mpc.controller

@@ -16,12 +16,12 @@ import pytest
 pytest.importorskip("rotorpy", reason="needs the [rotorpy] extra: pip install '.[rotorpy]'")
 
 from agentd.control.errors import InvalidSettings  # noqa: E402
-from agentd.machine_settings import RotorpyDriverSettings  # noqa: E402
+from agentd.config.machine_settings import RotorpyDriverSettings  # noqa: E402
 from drivers.base import driver_class  # noqa: E402
 from drivers.rotorpy_driver import RotorpyDriver  # noqa: E402
-from sim.dynamic import DynamicPlant  # noqa: E402
-from sim.plant import PlantSpec, make_plant  # noqa: E402
-from sim.rotorpy_plant import RotorpyPlant, hover_rotor_speeds  # noqa: E402
+from sim.plants.dynamic import DynamicPlant  # noqa: E402
+from sim.plants import PlantSpec, make_plant  # noqa: E402
+from sim.plants.rotorpy_plant import RotorpyPlant, hover_rotor_speeds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 START = (1.0, -2.0, 1.5)
@@ -242,7 +242,7 @@ def test_without_rotorpy_the_error_names_the_extra():
 import sys
 sys.modules["rotorpy"] = None  # as if it were not installed
 from drivers.base import DriverError, driver_class
-from sim.plant import PlantSpec, make_plant
+from sim.plants import PlantSpec, make_plant
 from agentd.control.errors import InvalidSettings
 try:
     driver_class("rotorpy")

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agentd.mission import load_mission
-from sim.batch import run_trial
+from agentd.config.mission import load_mission
+from sim.batch.trial import run_trial
 
 
 def _random_mission(rng: np.random.Generator, n: int, T: float, post: bool) -> str:

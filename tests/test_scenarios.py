@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agentd.mission import Mission, load_mission
-from sim.batch import run_trial
-from sim.result import TrialResult
+from agentd.config.mission import Mission, load_mission
+from sim.batch.trial import run_trial
+from sim.batch.result import TrialResult
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS_DIR = ROOT / "deploy" / "missions"
@@ -220,8 +220,8 @@ def test_retime_keeps_the_per_tick_problem_and_a_bare_T_change_does_not():
     the same ticks and stays put; with only T changed the formed fleet drifts off."""
     import numpy as np
 
-    from agentd.mission import load_mission, retime_overrides
-    from sim.batch import run_trial
+    from agentd.config.mission import load_mission, retime_overrides
+    from sim.batch.trial import run_trial
 
     path = ROOT / "deploy" / "missions" / "formation-4-post.toml"
     base = load_mission(path)
@@ -239,7 +239,7 @@ def test_retime_keeps_the_per_tick_problem_and_a_bare_T_change_does_not():
 
 
 def test_retime_reproduces_the_slow_clock_polygon_file():
-    from agentd.mission import load_mission, retime_overrides
+    from agentd.config.mission import load_mission, retime_overrides
 
     fast = load_mission(ROOT / "deploy" / "missions" / "swap-polygon-30.toml")
     slow = load_mission(ROOT / "deploy" / "missions" / "swap-polygon-30-t100.toml")

@@ -1,5 +1,5 @@
-"""The mission generator (sim/scenarios.py, `agentd scenarios`), the generalization
-benchmark's smoke run (sim/generalization.py) and ORCA's guarantee (sim/orca.py)."""
+"""The mission generator (sim/batch/scenarios.py, `agentd scenarios`), the generalization
+benchmark's smoke run (sim/batch/generalization.py) and ORCA's guarantee (sim/batch/orca.py)."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pytest
 
 from agentd.cli import main as agentd_main
 from agentd.control.settings import AvoidanceSettings
-from agentd.mission import load_mission, parse_mission
-from sim.scenarios import FAMILIES, MIN_STEPS, generate, goals_of, write_scenarios
+from agentd.config.mission import load_mission, parse_mission
+from sim.batch.scenarios import FAMILIES, MIN_STEPS, generate, goals_of, write_scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 D = AvoidanceSettings().D
@@ -121,7 +121,7 @@ def test_cli_bad_directory(tmp_path, capsys):
 
 
 def test_module_entry_point_bad_input(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "sim.scenarios", "--family", "nope", "--out", str(tmp_path)],
+    r = subprocess.run([sys.executable, "-m", "sim.batch.scenarios", "--family", "nope", "--out", str(tmp_path)],
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--family" in r.stderr
 
@@ -130,7 +130,7 @@ def test_generalization_quick_smoke_run(tmp_path):
     """A real run: one generated grid-line mission of 4 agents, the MPC and ORCA."""
     pytest.importorskip("pyrvo")
     out = tmp_path / "gen"
-    r = subprocess.run([sys.executable, "-m", "sim.generalization", "--quick", "--families", "grid-line", "--n", "4",
+    r = subprocess.run([sys.executable, "-m", "sim.batch.generalization", "--quick", "--families", "grid-line", "--n", "4",
                         "--plants", "kinematic", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr
     doc = json.loads((out / "generalization.json").read_text())
@@ -168,7 +168,7 @@ def _two_agents(dy: float) -> object:
 @pytest.mark.parametrize("dy", [0.0, 0.05, -0.2])
 def test_orca_crosses_two_agents_head_on_never_closer_than_D(dy):
     pytest.importorskip("pyrvo")
-    from sim.orca import fly_orca
+    from sim.batch.orca import fly_orca
 
     r = fly_orca(_two_agents(dy))
     if dy != 0.0:
@@ -184,7 +184,7 @@ def test_orca_crosses_two_agents_head_on_never_closer_than_D(dy):
 
 def test_orca_keeps_D_from_a_post_and_its_speed_limit():
     pytest.importorskip("pyrvo")
-    from sim.orca import OrcaSetup, fly_orca
+    from sim.batch.orca import OrcaSetup, fly_orca
 
     m = parse_mission({
         "mission": {"name": "post"}, "controller": {"T": 0.1, "Hp": 15, "Hu": 10}, "sim": {"max_steps": 300},

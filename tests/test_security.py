@@ -2,7 +2,7 @@
 
 Everything is real: the certificates come from `agentd certs` run as a process, the
 router is an `agentd router --tls-dir` process on a free 127.0.0.1 port, and every client
-is a Zenoh session opened by :func:`agentd.transport.open_session`. Negative checks
+is a Zenoh session opened by :func:`agentd.bus.transport.open_session`. Negative checks
 ("not delivered") wait for a later message that is delivered on the same path, so they
 need no long sleeps. Every session is closed and every process killed in a finally.
 """
@@ -24,12 +24,12 @@ from pathlib import Path
 
 import pytest
 
-from agentd import wire
-from agentd.acl import fleet_acl
-from agentd.certs import CertsError, load_fleet_certs, make_certs
-from agentd.machine import MachineError, load_machine
-from agentd.machine_settings import ZenohSettings
-from agentd.transport import TransportError, open_session, zenoh_config
+from agentd.bus import wire
+from agentd.tools.acl import fleet_acl
+from agentd.tools.certs import CertsError, load_fleet_certs, make_certs
+from agentd.config.machine import MachineError, load_machine
+from agentd.config.machine_settings import ZenohSettings
+from agentd.bus.transport import TransportError, open_session, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "swap-square-2.toml"

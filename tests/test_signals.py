@@ -1,4 +1,4 @@
-"""SIGTERM/SIGINT turned into an Event without a lock in the handler (agentd/signals.py).
+"""SIGTERM/SIGINT turned into an Event without a lock in the handler (agentd/runtime/signals.py).
 
 A handler that sets the Event itself deadlocks when the signal lands while the main thread
 is inside that Event's wait (seen in a daemon, stack in the README's failure table). Each
@@ -16,7 +16,7 @@ from fleetlib import ROOT
 
 CHILD = """
 import sys, threading, time
-from agentd.signals import StopSignals
+from agentd.runtime.signals import StopSignals
 ev = threading.Event()
 once = sys.argv[1] == "once"
 calls = []

@@ -14,8 +14,8 @@ from agentd.control.mpc import AgentController, slot_plan
 from agentd.control.qp import OsqpQp
 from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings, SolverSettings
 from agentd.control.types import NeighborInfo
-from agentd.mission import MissionError, load_mission
-from sim.batch import run_trial
+from agentd.config.mission import MissionError, load_mission
+from sim.batch.trial import run_trial
 
 
 def _greedy_packing(rng: np.random.Generator, radius: float, spacing: float, tries: int) -> int:

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from agentd.mission import load_mission
-from sim import table41
-from sim.batch import run_trial
+from agentd.config.mission import load_mission
+from sim.batch import table41
+from sim.batch.trial import run_trial
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 

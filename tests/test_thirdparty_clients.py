@@ -1,6 +1,6 @@
 """Third-party clients against our emulators, over real sockets on loopback.
 
-The Bebop emulator (:mod:`sim.bebop`) is flown by pyparrot 1.5.20 (``pyparrot.Bebop``,
+The Bebop emulator (:mod:`sim.emulators.bebop`) is flown by pyparrot 1.5.20 (``pyparrot.Bebop``,
 unmodified): connect, the states it asks for, a setting, take-off, a PCMD, landing, and
 the checks are on the emulator's side. What pyparrot needs, read from its source:
 
@@ -18,7 +18,7 @@ the checks are on the emulator's side. What pyparrot needs, read from its source
   event without a bound: the test sets a default socket timeout and runs every pyparrot
   call in a thread joined with a deadline.
 
-The PX4 emulator (:mod:`sim.px4`), beyond MAVSDK and pymavlink (tests/test_px4_emulator.py),
+The PX4 emulator (:mod:`sim.emulators.px4`), beyond MAVSDK and pymavlink (tests/test_px4_emulator.py),
 is flown by dronekit2 3.0.0 (the maintained fork of DroneKit-Python; ``import dronekit``),
 unmodified, in the PX4 section at the end: its parameter protocol is also checked with
 pymavlink alone. What dronekit needs, read from its source:
@@ -55,8 +55,8 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from drivers import bebop_proto as bp  # noqa: E402
-from sim.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError  # noqa: E402
-from sim.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
+from sim.emulators.bebop import BebopEmulator, BebopEmulatorSettings, EmulatorError  # noqa: E402
+from sim.emulators.px4 import EmulatorSettings, PX4Emulator  # noqa: E402
 
 try:
     import pyparrot.networking.wifiConnection as pyparrot_wifi

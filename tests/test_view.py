@@ -23,9 +23,9 @@ from pathlib import Path
 
 import pytest
 
-from agentd.launch import free_port
-from agentd.mission import load_mission
-from agentd.replay import load_recording
+from agentd.tools.launch import free_port
+from agentd.config.mission import load_mission
+from agentd.tools.replay import load_recording
 from fleetlib import MISSIONS, ROOT, agentd_argv
 
 pytestmark = [pytest.mark.timeout(180)]

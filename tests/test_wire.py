@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from agentd.mission import load_mission, mission_to_dict
-from agentd.wire import (
+from agentd.config.mission import load_mission, mission_to_dict
+from agentd.bus.wire import (
     MAX_AGENTS,
     MAX_PAYLOAD_BYTES,
     MODES,

@@ -529,7 +529,7 @@ class AgentController:
         """Where the vehicle will be one period after the measurement of grid tick ``k``
         (``position_m``, ``velocity_m_s``), flying the command ``u_m_s`` sent for that
         period: the start of the plan a daemon computes during the period, for tick k + 1
-        (agentd/daemon.py, "One tick ahead"). Returns (position, velocity) at k + 1, the
+        (agentd/runtime/daemon.py, "One tick ahead"). Returns (position, velocity) at k + 1, the
         velocity None when the model has no lag.
 
         The kinematic point is exact: x + T u. A model with a velocity lag steps its state

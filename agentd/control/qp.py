@@ -17,7 +17,6 @@ importable here.
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import math
 import time
@@ -27,6 +26,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from .backends import BACKEND_MODULES, installed_backends
 from .settings import SolverSettings
 
 
@@ -541,21 +541,9 @@ class PiqpQp(_DenseQp):
 
 #: every backend by name, with the module it needs and its class
 BACKENDS: dict[str, tuple[str, type]] = {
-    "osqp": ("osqp", OsqpQp),
-    "daqp": ("daqp", DaqpQp),
-    "proxsuite": ("proxsuite", ProxsuiteQp),
-    "piqp": ("piqp", PiqpQp),
+    name: (BACKEND_MODULES[name], cls)
+    for name, cls in (("osqp", OsqpQp), ("daqp", DaqpQp), ("proxsuite", ProxsuiteQp), ("piqp", PiqpQp))
 }
-
-
-@functools.lru_cache(maxsize=1)
-def _installed() -> tuple[str, ...]:
-    return tuple(name for name, (module, _cls) in BACKENDS.items() if importlib.util.find_spec(module) is not None)
-
-
-def installed_backends() -> list[str]:
-    """The backends whose solver module can be imported here, in :data:`BACKENDS` order."""
-    return list(_installed())
 
 
 def make_qp(P: Pattern, A: Pattern, settings: SolverSettings):
@@ -563,6 +551,6 @@ def make_qp(P: Pattern, A: Pattern, settings: SolverSettings):
     name = settings.backend
     if name not in BACKENDS:
         raise ValueError(f"unknown QP backend {name!r}; known: {', '.join(BACKENDS)}")
-    if name not in _installed():
-        raise ValueError(f"QP backend {name!r} is not installed (pip install {BACKENDS[name][0]}); installed: {', '.join(_installed())}")
+    if name not in installed_backends():
+        raise ValueError(f"QP backend {name!r} is not installed (pip install {BACKENDS[name][0]}); installed: {', '.join(installed_backends())}")
     return BACKENDS[name][1](P, A, settings)

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from .backends import BACKEND_MODULES, installed_backends
 from .errors import InvalidSettings
 
 Architecture = Literal["decentralized", "distributed"]
@@ -87,19 +88,17 @@ class SolverSettings:
     accept_inaccurate: bool = True  #: use a "solved inaccurate" result instead of braking
     accept_residual: float = 1e-2  #: use an iteration/time-limited iterate whose primal residual is below this (normalised rows, ~m); else brake
     #: QP solver: osqp (ADMM, sparse), daqp (dual active set, dense), proxsuite (ProxQP,
-    #: dense), piqp (proximal interior point, dense); see agentd/control/qp.py. Must be installed
+    #: dense), piqp (proximal interior point, dense); see agentd.control.qp. Must be installed
     backend: str = "daqp"
 
     def __post_init__(self) -> None:
-        from .qp import BACKENDS, installed_backends  # (qp imports this module)
-
         installed = installed_backends()
-        if not isinstance(self.backend, str) or self.backend not in BACKENDS:
+        if not isinstance(self.backend, str) or self.backend not in BACKEND_MODULES:
             raise InvalidSettings("controller.solver.backend",
-                                  f"must be one of {', '.join(BACKENDS)} (installed here: {', '.join(installed)}); got {self.backend!r}")
+                                  f"must be one of {', '.join(BACKEND_MODULES)} (installed here: {', '.join(installed)}); got {self.backend!r}")
         if self.backend not in installed:
             raise InvalidSettings("controller.solver.backend",
-                                  f"{self.backend!r} is not installed here (pip install {BACKENDS[self.backend][0]}); "
+                                  f"{self.backend!r} is not installed here (pip install {BACKEND_MODULES[self.backend]}); "
                                   f"installed: {', '.join(installed)}")
         _positive("controller.solver.eps_abs", self.eps_abs)
         _positive("controller.solver.eps_rel", self.eps_rel, allow_zero=True)

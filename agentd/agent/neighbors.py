@@ -1,0 +1,102 @@
+"""The neighbour policies of a daemon, in one place: what an agent does about a neighbour
+whose data is old (stale) or whose daemon is gone (lost), and how much room it keeps.
+
+The daemon (:mod:`agentd.runtime.daemon`) and the batch simulator (:mod:`sim.batch.trial`) both call
+:func:`judge_neighbour`, so what is measured in simulation is what flies. Pure: settings
+and numbers in, a verdict out.
+
+The policies (``[daemon]`` keys, :class:`agentd.config.machine_settings.DaemonSettings`):
+
+- a neighbour is *lost* when its liveliness token vanished (its daemon died or left);
+  it is *stale* when its newest state is more than ``stale_limit_ticks`` old;
+- ``lost_policy`` / ``stale_policy`` = "obstacle": keep avoiding it at its last position,
+  with the silent clearance (below), and stop using its plan; "hold": hover in place until
+  every neighbour is fresh again; "land" (lost only): land where you are, for good.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "judge_neighbour", "neighbor_clearance_m",
+           "plan_known", "silent_clearance_m"]
+
+
+@dataclass(frozen=True)
+class NeighbourVerdict:
+    """What to do about one neighbour this tick."""
+
+    policy: str | None  #: None (fresh enough), "obstacle", "hold" or "land"
+    reason: str  #: "" (fresh), "stale" or "lost"
+    clearance_m: float  #: extra distance (m) on top of D to keep from it (when it is avoided)
+
+    @property
+    def avoid(self) -> bool:
+        """It enters the QP (fresh, or taken for an obstacle)."""
+        return self.policy in (None, "obstacle")
+
+    @property
+    def use_plan(self) -> bool:
+        """Its published plan may be trusted for its prediction."""
+        return self.policy is None
+
+
+def judge_neighbour(lost: bool, age_ticks: int, daemon, m_per_tick: float, T_s: float) -> NeighbourVerdict:
+    """The verdict on a neighbour whose newest data is ``age_ticks`` old and whose
+    liveliness token is gone (``lost``). ``daemon``: the DaemonSettings; ``m_per_tick``:
+    :func:`aged_m_per_tick` of the mission's controller; ``T_s``: the period."""
+    stale = age_ticks > daemon.stale_limit_ticks
+    reason = "lost" if lost else "stale" if stale else ""
+    policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
+    return NeighbourVerdict(policy, reason, neighbor_clearance_m(policy, age_ticks, m_per_tick, T_s, daemon))
+
+
+def plan_known(verdict: NeighbourVerdict, distributed: bool, age_ticks: int, plan_heard: bool) -> bool:
+    """Whether a neighbour's plan in force at the tick before is known: its message of that
+    tick came (``age_ticks`` <= 1) with its plan (``plan_heard``). Only a distributed fleet
+    whose verdict trusts the plan asks; otherwise the plan is not used and nothing is
+    unknown. An unknown plan is kept clear of as a whole box (NeighborInfo.known,
+    docs/safety.md "Ticks that miss their deadline"); the daemon and the batch simulator
+    both ask here."""
+    return not (distributed and verdict.use_plan) or (age_ticks <= 1 and plan_heard)
+
+
+def aged_m_per_tick(controller) -> float:
+    """How far (m) per tick a neighbour may stray from the plan it sent: T times the largest
+    horizontal input component of ``controller`` (a ControllerSettings)."""
+    c = controller
+    return c.T * max(abs(x) for x in (*c.u_min[:2], *c.u_max[:2]))
+
+
+def neighbor_clearance_m(policy: str | None, age_ticks: int, m_per_tick: float, T_s: float, daemon) -> float:
+    """Extra distance (m) on top of D kept from one neighbour, by the policy applied to it:
+    None (fresh enough) the aged clearance, "obstacle" (stale or lost, taken for an
+    obstacle) the silent clearance; ``daemon`` is the DaemonSettings (the daemon and the
+    batch simulator both call this)."""
+    if policy == "obstacle":
+        return silent_clearance_m(age_ticks, m_per_tick, daemon, T_s)
+    return aged_clearance_m(age_ticks, m_per_tick)
+
+
+def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
+    """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
+    one tick every message is, it may have left the plan it sent by up to one tick of the
+    largest horizontal input component per tick (measured: with 20 % loss in the square
+    swap a pair came to 0.48 m < D without it). A margin, not a worst case: that would be
+    |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, and with even sqrt(2) |u|max (the
+    norm over x and y) the cut swap re-formed in 4 of 7 runs within 60 s instead of 7 of 8."""
+    return max(0, age_ticks - 1) * m_per_tick
+
+
+def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T_s: float) -> float:
+    """Extra distance kept from a stale or lost neighbour taken for an obstacle at its last
+    position (``stale_policy``/``lost_policy`` = "obstacle"): ``stale_clearance_m``, plus
+    the aged clearance grown until its vehicle's blind flight is over. A daemon that died,
+    or lost its link, leaves its vehicle on its last setpoint until the vehicle's own
+    timeout (``blind_flight_s``) brakes it; until then it may be anywhere within
+    |u|max times that of where it was last heard of (measured in the batch simulator, the
+    square swap with a2 crashed at 0.5 s and a 0.5 s vehicle timeout: 0.39 m < D without
+    the growth, 0.52 m with it)."""
+    cap = int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
+    return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)

@@ -1,0 +1,361 @@
+"""The daemon's view of its fleet on Zenoh: what it publishes, and the latest of what it hears.
+
+Zenoh callbacks run on Zenoh's threads and stay small: decode and validate the payload
+(:func:`agentd.bus.wire.decode`), keep the newest message per neighbour under a lock, count
+what is dropped. The control tick never waits on the network: it takes a
+:meth:`FleetBus.snapshot` of what has arrived.
+
+Membership comes from liveliness tokens (``dmpc/<fleet>/agent/<id>/alive``): a neighbour
+whose token vanishes (its process died, or its link lease expired) is *lost* until the
+token reappears.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from agentd.bus import wire
+from agentd.bus.wire import CmdMsg, DropCounter, PlanMsg, StateMsg, WireError
+
+__all__ = ["FleetBus", "Heard", "LinkStats"]
+
+log = logging.getLogger("agentd.bus")
+
+_KEEP_STATES = 4  #: states (and plans) kept per neighbour, to pair a plan with the state of its tick
+
+
+@dataclass
+class LinkStats:
+    """Valid state messages received from one neighbour (for loss per link)."""
+
+    received: int = 0
+    first_seq: int = -1
+    last_seq: int = -1
+
+
+@dataclass
+class Heard:
+    """What this daemon holds of one neighbour. Messages are read-only; the lists are copies."""
+
+    states: list[StateMsg] = field(default_factory=list)  #: newest last, at most a few
+    plans: list[PlanMsg] = field(default_factory=list)  #: newest last, at most a few
+    state_rx_s: float = 0.0  #: wall time the newest state arrived
+    alive: bool = False  #: its liveliness token is present
+    lost_at_s: float | None = None  #: when its token vanished (None: never lost, or back)
+
+    @property
+    def state(self) -> StateMsg | None:
+        return self.states[-1] if self.states else None
+
+    @property
+    def plan(self) -> PlanMsg | None:
+        return self.plans[-1] if self.plans else None
+
+    def pair(self, before_tick: int | None = None) -> tuple[StateMsg | None, PlanMsg | None]:
+        """The newest state (of a tick before ``before_tick``, when given) and the plan
+        published with it, if it arrived (else None: the neighbour is then predicted to
+        stay where it is)."""
+        states = self.states if before_tick is None else [m for m in self.states if m.tick < before_tick]
+        if not states:
+            return None, None
+        st = max(states, key=lambda m: m.tick)  # a late publication may arrive after a newer one
+        for pl in reversed(self.plans):
+            if pl.tick == st.tick:
+                return st, pl
+        return st, None
+
+
+class FleetBus:
+    """Publishers, subscribers and the liveliness token of one daemon.
+
+    ``peers``: the other agent ids of the mission; messages from any other id are dropped
+    (reason ``unknown_sender``), as are messages claiming this daemon's own id
+    (``own_id``). Use as a context manager, or call :meth:`open` and :meth:`close`."""
+
+    def __init__(self, session, fleet: str, me: str, peers, *, plans: bool = True, clock=time.time):
+        self.session = session
+        self.fleet = fleet
+        self.me = me
+        self.peers = frozenset(peers) - {me}
+        self.drops = DropCounter()
+        self._clock = clock
+        self._want_plans = plans  # the decentralized architecture never uses them
+        self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # notified on every state or plan kept
+        self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
+        self._links: dict[str, LinkStats] = {p: LinkStats() for p in self.peers}
+        self._cmds: deque[CmdMsg] = deque(maxlen=64)
+        self._cmd_seen: dict[str, int] = {}
+        self._entities: list = []
+        self._pubs: dict[str, object] = {}
+        self._token = None
+        self.published = {"state": 0, "plan": 0, "status": 0, "config": 0}
+        self._faults = None  # agentd.config.faults.LinkFaults, with the daemon's flight clock
+        self._flight_time = None
+        self._held: list = []  # delayed messages: (release wall time, n, kind, sender, msg, key)
+        self._held_n = itertools.count()
+
+    def inject(self, faults, flight_time) -> None:
+        """Apply the mission's network faults (:class:`agentd.config.faults.LinkFaults`) to the
+        neighbours' state and plan messages from now on; ``flight_time()`` is the seconds
+        since the fleet started (None before)."""
+        self._faults, self._flight_time = faults, flight_time
+
+    # ----------------------------------------------------------------- lifecycle
+    def open(self) -> "FleetBus":
+        import zenoh
+
+        s, f = self.session, self.fleet
+        cc = zenoh.CongestionControl.DROP  # the tick never blocks on a congested link
+        for kind, key in (
+            ("state", wire.state_key(f, self.me)),
+            ("plan", wire.plan_key(f, self.me)),
+            ("status", wire.status_key(f, self.me)),
+            ("config", wire.config_key(f, self.me)),
+        ):
+            self._pubs[kind] = s.declare_publisher(key, congestion_control=cc)
+        remote = zenoh.Locality.REMOTE
+        self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state, allowed_origin=remote))
+        if self._want_plans:
+            self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/plan", self._on_plan, allowed_origin=remote))
+        self._entities.append(s.declare_subscriber(f"dmpc/{f}/cmd/**", self._on_cmd))
+        self._entities.append(s.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True))
+        self._token = s.liveliness().declare_token(wire.alive_key(f, self.me))
+        return self
+
+    def close(self) -> None:
+        for e in [self._token, *self._entities, *self._pubs.values()]:
+            if e is None:
+                continue
+            try:
+                e.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+        self._entities.clear()
+        self._pubs.clear()
+        self._token = None
+
+    def __enter__(self) -> "FleetBus":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- publish
+    def publish(self, msg) -> None:
+        """Put a validated message on its key (never blocks: congestion drops it)."""
+        kind = msg.TYPE
+        self._pubs[kind].put(wire.encode(msg))
+        self.published[kind] += 1
+
+    # ----------------------------------------------------------------- read
+    def snapshot(self) -> dict[str, Heard]:
+        """A consistent copy of what is known of every peer (all peers of the mission)."""
+        with self._lock:
+            if self._held:
+                self._release(self._clock())
+            return {
+                p: Heard(list(sl.states), list(sl.plans), sl.state_rx_s, sl.alive, sl.lost_at_s) for p, sl in self._heard.items()
+            }
+
+    def wait_for(self, peers, tick: int, until_s: float) -> bool:
+        """Wait until every peer in ``peers`` has a state of ``tick`` or later with the plan
+        of that state's tick, or until ``until_s`` on this bus's clock. True if they all
+        have. The daemon waits so for the data its plan must be drawn from (agentd/runtime/daemon.py,
+        "One tick ahead"); the wait is bounded and short of the deadline."""
+        peers = [p for p in peers if p in self._heard]
+        with self._arrived:
+            while True:
+                now = self._clock()
+                if self._held:
+                    self._release(now)
+                if all(self._has(self._heard[p], tick) for p in peers):
+                    return True
+                left = until_s - now
+                if left <= 0:
+                    return False
+                # held-back (fault-injected) messages are released by time, not by an arrival
+                self._arrived.wait(min(left, 0.002) if self._held else left)
+
+    @staticmethod
+    def _has(sl: "_Slot", tick: int) -> bool:
+        for st in reversed(sl.states):
+            if st.tick >= tick and any(pl.tick == st.tick for pl in sl.plans):
+                return True
+        return False
+
+    def links(self) -> dict[str, tuple[int, int, int]]:
+        with self._lock:
+            return {p: (ls.received, max(ls.first_seq, 0), max(ls.last_seq, 0)) for p, ls in self._links.items() if ls.received}
+
+    def take_commands(self) -> list[CmdMsg]:
+        out = []
+        while self._cmds:
+            try:
+                out.append(self._cmds.popleft())
+            except IndexError:
+                break
+        return out
+
+    # ----------------------------------------------------------------- callbacks
+    def _sender(self, sample, kind: str) -> str | None:
+        key = str(sample.key_expr)
+        parsed = wire.parse_agent_key(key)
+        if parsed is None or parsed[0] != self.fleet or parsed[2] != kind:
+            self.drops.add(key[:120], "bad_key")
+            return None
+        sender = parsed[1]
+        if sender == self.me:
+            self.drops.add(key, "own_id")
+            return None
+        if sender not in self.peers:
+            self.drops.add(key, "unknown_sender")
+            return None
+        return sender
+
+    def _decoded(self, sample, kind: str):
+        """(sender, message) of a valid sample from a peer, else None (counted)."""
+        sender = self._sender(sample, kind)
+        if sender is None:
+            return None
+        try:
+            return sender, wire.decode(sample.payload.to_bytes(), kind, sender)
+        except WireError as e:
+            self.drops.add(str(sample.key_expr), e)
+            return None
+
+    def _keep(self, history: deque, msg, key: str) -> bool:
+        """Append ``msg`` to a neighbour's short history (under the lock). A lower seq at
+        an older or equal tick is a duplicate or reordered message (dropped, "old_tick");
+        a lower seq at a newer tick means the sender restarted (the history starts anew)."""
+        if history and msg.seq <= history[-1].seq:
+            if msg.tick <= history[-1].tick:
+                self.drops.add(key, "old_tick")
+                return False
+            history.clear()
+        history.append(msg)
+        if len(history) > _KEEP_STATES:
+            history.popleft()
+        return True
+
+    def _injected(self, kind: str, sender: str, msg, key: str, now: float) -> bool:
+        """Apply the injected network faults (lock held): True when the message was dropped
+        or held back for later."""
+        t = self._flight_time() if self._flight_time is not None else None
+        if t is None:
+            return False
+        verdict, x = self._faults.admit(sender, t)
+        if verdict == "drop":
+            self.drops.add(key, x)
+            return True
+        if x > 0:
+            heapq.heappush(self._held, (now + x, next(self._held_n), kind, sender, msg, key))
+            return True
+        return False
+
+    def _release(self, now: float) -> None:
+        """Deliver the held-back messages that are due (lock held)."""
+        while self._held and self._held[0][0] <= now:
+            t, _, kind, sender, msg, key = heapq.heappop(self._held)
+            if kind == "state":
+                self._accept_state(sender, msg, key, t)
+            elif self._keep(self._heard[sender].plans, msg, key):
+                self._arrived.notify_all()
+
+    def _accept_state(self, sender: str, msg, key: str, now: float) -> None:
+        sl = self._heard[sender]
+        if not self._keep(sl.states, msg, key):
+            return
+        self._arrived.notify_all()
+        sl.state_rx_s = now
+        ls = self._links[sender]
+        if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
+            ls.received = 0
+            ls.first_seq = msg.seq
+        ls.received += 1
+        ls.last_seq = msg.seq
+
+    def _on_state(self, sample) -> None:
+        try:
+            got = self._decoded(sample, "state")
+            if got is None:
+                return
+            sender, msg = got
+            now = self._clock()
+            key = str(sample.key_expr)
+            with self._lock:
+                if self._faults is not None and self._injected("state", sender, msg, key, now):
+                    return
+                self._accept_state(sender, msg, key, now)
+        except Exception:  # never let a bad sample kill Zenoh's callback thread
+            log.exception("state callback")
+
+    def _on_plan(self, sample) -> None:
+        try:
+            got = self._decoded(sample, "plan")
+            if got is None:
+                return
+            sender, msg = got
+            key = str(sample.key_expr)
+            with self._lock:
+                if self._faults is not None and self._injected("plan", sender, msg, key, self._clock()):
+                    return
+                if self._keep(self._heard[sender].plans, msg, key):
+                    self._arrived.notify_all()
+        except Exception:
+            log.exception("plan callback")
+
+    def _on_cmd(self, sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "cmd")
+            except WireError as e:
+                self.drops.add(key, e)
+                return
+            if key.rsplit("/", 1)[-1] != msg.command:
+                self.drops.add(key, "bad_key")
+                return
+            last = self._cmd_seen.get(msg.sender)
+            if last is not None and msg.seq == last:
+                return  # a repeat of the command just taken
+            self._cmd_seen[msg.sender] = msg.seq
+            self._cmds.append(msg)
+        except Exception:
+            log.exception("cmd callback")
+
+    def _on_alive(self, sample) -> None:
+        try:
+            import zenoh
+
+            parsed = wire.parse_agent_key(str(sample.key_expr))
+            if parsed is None or parsed[0] != self.fleet or parsed[2] != "alive" or parsed[1] not in self.peers:
+                return
+            pid = parsed[1]
+            now = self._clock()
+            with self._lock:
+                sl = self._heard[pid]
+                if sample.kind == zenoh.SampleKind.PUT:
+                    sl.alive = True
+                    sl.lost_at_s = None
+                else:
+                    sl.alive = False
+                    sl.lost_at_s = now
+            log.info("neighbour %s %s", pid, "is alive" if sample.kind == zenoh.SampleKind.PUT else "is LOST (token gone)")
+        except Exception:
+            log.exception("liveliness callback")
+
+
+@dataclass
+class _Slot:
+    states: deque = field(default_factory=deque)
+    plans: deque = field(default_factory=deque)
+    state_rx_s: float = 0.0
+    alive: bool = False
+    lost_at_s: float | None = None

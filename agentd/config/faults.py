@@ -1,0 +1,190 @@
+"""Fault injection: what a mission's ``[faults]`` table asks the daemons (and the batch
+simulator) to do to themselves, so that loss, delay, partitions, clock offsets, driver
+dropouts and crashes can be flown on purpose and measured.
+
+Times are seconds of flight: from the moment the fleet is started (the daemon's first
+flying tick; step 0 in the batch simulator). The network faults act on the receiving
+side, per message of the neighbours' ``state`` and ``plan`` streams: each receiver drops
+a message with probability ``drop_rate`` (its own seeded generator, so runs repeat), holds
+it back ``delay_s`` plus a uniform jitter in [-``jitter_s``, ``jitter_s``], and drops
+every message of a partitioned link. Liveliness and fleet commands are left alone (a
+partition here is of the data, as a lossy radio link would be before its lease expires).
+
+This module is pure (no clock, no I/O); :mod:`agentd.bus.fleet`, :mod:`agentd.runtime.daemon` and
+:mod:`sim.batch.trial` apply it.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agentd.control.errors import InvalidSettings
+
+__all__ = ["ClockOffset", "FaultSettings", "LinkFaults", "Outage", "Partition"]
+
+
+def _num(key: str, v, low: float = 0.0, high: float = math.inf) -> None:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and low <= v <= high
+    if not ok:
+        rng = f"in [{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
+        raise InvalidSettings(key, f"must be a finite number {rng}; got {v!r}")
+
+
+@dataclass(frozen=True)
+class Partition:
+    """``[[faults.partitions]]``: the link between agents ``a`` and ``b`` carries nothing,
+    either way, from ``start_s`` for ``duration_s``."""
+
+    a: str
+    b: str
+    start_s: float = 0.0
+    duration_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.a == self.b:
+            raise InvalidSettings("faults.partitions.b", f"a link needs two agents; got {self.a!r} twice")
+        _num("faults.partitions.start_s", self.start_s)
+        _num("faults.partitions.duration_s", self.duration_s)
+
+    def cuts(self, x: str, y: str, t_s: float) -> bool:
+        return {x, y} == {self.a, self.b} and self.start_s <= t_s < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """``[[faults.clock_offsets]]``: this agent's clock runs ``offset_s`` ahead (negative:
+    behind) of the others; its tick grid and stamps move with it."""
+
+    agent: str
+    offset_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _num("faults.clock_offsets.offset_s", self.offset_s, -10.0, 10.0)
+
+
+@dataclass(frozen=True)
+class Outage:
+    """``[[faults.driver_dropouts]]`` / ``[[faults.crashes]]``: an agent's driver (or, in the
+    batch simulator, its whole daemon) is gone from ``start_s`` for ``duration_s``."""
+
+    agent: str
+    start_s: float = 0.0
+    duration_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _num("faults.driver_dropouts.start_s", self.start_s)
+        _num("faults.driver_dropouts.duration_s", self.duration_s)
+
+    def covers(self, t_s: float) -> bool:
+        return self.start_s <= t_s < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class FaultSettings:
+    """Table ``[faults]`` of a mission; all off by default."""
+
+    drop_rate: float = 0.0  #: probability that a received state or plan message is dropped
+    delay_s: float = 0.0  #: added delay of every received state and plan message (s)
+    jitter_s: float = 0.0  #: the delay varies uniformly by +- this (s); never below 0
+    start_s: float = 0.0  #: loss and delay begin at this flight time (s)
+    duration_s: float = 0.0  #: and last this long (s); 0 = until the end of the flight
+    seed: int = 0  #: seed of the drop and jitter draws (each receiver adds its index)
+    partitions: tuple[Partition, ...] = field(default_factory=tuple)
+    clock_offsets: tuple[ClockOffset, ...] = field(default_factory=tuple)
+    driver_dropouts: tuple[Outage, ...] = field(default_factory=tuple)
+    crashes: tuple[Outage, ...] = field(default_factory=tuple)  #: batch simulator only (a daemon is SIGKILLed from outside)
+
+    def __post_init__(self) -> None:
+        _num("faults.drop_rate", self.drop_rate, 0.0, 1.0)
+        _num("faults.delay_s", self.delay_s, 0.0, 60.0)
+        _num("faults.jitter_s", self.jitter_s, 0.0, 60.0)
+        if self.jitter_s > self.delay_s:
+            raise InvalidSettings("faults.jitter_s", f"must be <= delay_s ({self.delay_s:g}): a message cannot arrive before it is sent; got {self.jitter_s!r}")
+        _num("faults.start_s", self.start_s)
+        _num("faults.duration_s", self.duration_s)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise InvalidSettings("faults.seed", f"must be an integer >= 0; got {self.seed!r}")
+        seen = set()
+        for i, c in enumerate(self.clock_offsets):
+            if c.agent in seen:
+                raise InvalidSettings(f"faults.clock_offsets[{i}].agent", f"{c.agent!r} has two clock offsets")
+            seen.add(c.agent)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def network(self) -> bool:
+        """Any loss, delay or partition at all."""
+        return self.drop_rate > 0 or self.delay_s > 0 or bool(self.partitions)
+
+    @property
+    def any(self) -> bool:
+        return self.network or any(c.offset_s for c in self.clock_offsets) or bool(self.driver_dropouts) or bool(self.crashes)
+
+    def agents_named(self) -> list[tuple[str, str]]:
+        """(key, agent id) of every agent the table names, for the mission's id check."""
+        out = []
+        for i, p in enumerate(self.partitions):
+            out += [(f"faults.partitions[{i}].a", p.a), (f"faults.partitions[{i}].b", p.b)]
+        out += [(f"faults.clock_offsets[{i}].agent", c.agent) for i, c in enumerate(self.clock_offsets)]
+        out += [(f"faults.driver_dropouts[{i}].agent", o.agent) for i, o in enumerate(self.driver_dropouts)]
+        out += [(f"faults.crashes[{i}].agent", o.agent) for i, o in enumerate(self.crashes)]
+        return out
+
+    def network_on(self, t_s: float) -> bool:
+        return t_s >= self.start_s and (self.duration_s == 0 or t_s < self.start_s + self.duration_s)
+
+    def partitioned(self, a: str, b: str, t_s: float) -> bool:
+        return any(p.cuts(a, b, t_s) for p in self.partitions)
+
+    def clock_offset_s(self, agent: str) -> float:
+        return next((c.offset_s for c in self.clock_offsets if c.agent == agent), 0.0)
+
+    def driver_out(self, agent: str, t_s: float) -> bool:
+        return any(o.agent == agent and o.covers(t_s) for o in self.driver_dropouts)
+
+    def crashed(self, agent: str, t_s: float) -> bool:
+        return any(o.agent == agent and o.covers(t_s) for o in self.crashes)
+
+    def last_end_s(self) -> float:
+        """When the last timed fault ends (s of flight); 0 if none is timed. Loss and delay
+        without a duration never end: they count from 0 (the formation must be reached
+        under them)."""
+        ends = [p.start_s + p.duration_s for p in self.partitions]
+        ends += [o.start_s + o.duration_s for o in self.driver_dropouts + self.crashes]
+        if self.network and (self.drop_rate > 0 or self.delay_s > 0) and self.duration_s > 0:
+            ends.append(self.start_s + self.duration_s)
+        return max(ends, default=0.0)
+
+
+class LinkFaults:
+    """The network faults as one receiver sees them. ``admit(sender, t)`` says what happens
+    to one message: ``("drop", reason)`` or ``("deliver", delay_s)``."""
+
+    def __init__(self, faults: FaultSettings, receiver: str, receiver_index: int = 0):
+        self.faults = faults
+        self.receiver = receiver
+        # one stream per receiver, the same in every run (str hash is salted per process)
+        self._rng = np.random.default_rng([faults.seed, receiver_index, zlib.crc32(receiver.encode())])
+        self.dropped = {"fault_loss": 0, "fault_partition": 0}
+        self.delayed = 0
+
+    def admit(self, sender: str, t_s: float) -> tuple[str, object]:
+        f = self.faults
+        if f.partitioned(sender, self.receiver, t_s):
+            self.dropped["fault_partition"] += 1
+            return "drop", "fault_partition"
+        if not f.network_on(t_s):
+            return "deliver", 0.0
+        if f.drop_rate > 0 and self._rng.random() < f.drop_rate:
+            self.dropped["fault_loss"] += 1
+            return "drop", "fault_loss"
+        d = f.delay_s
+        if f.jitter_s > 0:
+            d += self._rng.uniform(-f.jitter_s, f.jitter_s)
+        if d > 0:
+            self.delayed += 1
+        return "deliver", max(0.0, d)
