@@ -265,3 +265,35 @@ def test_bench_runs_every_count_and_backend_and_refuses_an_unknown_one():
     assert [(r["neighbors"], r["setup"]["backend"]) for r in runs] == [(2, "daqp"), (2, "osqp"), (3, "daqp"), (3, "osqp")]
     p = agentd("bench", "--backend", "gurobi", "--ticks", "5")
     assert p.returncode == 2 and "installed backends are" in p.stderr and "osqp" in p.stderr
+
+
+# --------------------------------------------------------------------------- the table of subcommands
+
+
+def test_help_lists_every_subcommand_once_under_its_group():
+    from agentd.cli import GROUPS, build_parser
+
+    proc = agentd("--help")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    heads = [i for i, line in enumerate(lines) if any(line.startswith(f"  {g}: ") for g, _w, _n in GROUPS)]
+    assert [lines[i].split(":")[0].strip() for i in heads] == [g for g, _w, _n in GROUPS]
+    listed: dict[str, str] = {}
+    for k, i in enumerate(heads):
+        group = lines[i].split(":")[0].strip()
+        for line in lines[i + 1: heads[k + 1] if k + 1 < len(heads) else len(lines)]:
+            if line.startswith("    ") and line.split():
+                name = line.split()[0]
+                assert name not in listed, f"{name} listed twice"
+                listed[name] = group
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert sorted(listed) == sorted(sub.choices), "every registered subcommand is listed, and only those"
+    assert listed["run"] == "fly" and listed["sim"] == "simulate" and listed["certs"] == "deploy"
+
+
+def test_a_subcommand_missing_from_the_groups_is_a_programming_error(monkeypatch):
+    import agentd.cli as cli
+
+    monkeypatch.setattr(cli, "GROUPS", tuple((g, w, tuple(n for n in names if n != "bench")) for g, w, names in cli.GROUPS))
+    with pytest.raises(RuntimeError, match="GROUPS"):
+        cli.build_parser()

@@ -29,7 +29,7 @@ from typing import Any
 from agentd.control.errors import InvalidSettings
 from agentd.config.machine_settings import ZenohSettings
 
-__all__ = ["TLS_DIR_ENV", "TLS_ID_ENV", "TransportError", "open_session", "router_settings", "tool_settings",
+__all__ = ["TLS_DIR_ENV", "TLS_ID_ENV", "TransportError", "add_tls_flags", "apply_tls_flags", "open_session", "router_settings", "tool_settings",
            "zenoh_config"]
 
 TLS_DIR_ENV = "AGENTD_TLS_DIR"  #: tools: the certificate directory (from `agentd certs`)
@@ -126,3 +126,27 @@ def router_settings(listen: tuple[str, ...] | list[str], connect: tuple[str, ...
                     **tls: str) -> ZenohSettings:
     """Settings of a router session; ``tls``: the ``tls_*`` fields (mutual TLS only)."""
     return replace(ZenohSettings(), listen=tuple(listen), connect=tuple(connect), **tls)
+
+
+# --------------------------------------------------------------------------- the tools' flags
+
+
+def add_tls_flags(parser) -> None:
+    """--tls-dir/--tls-id on an argparse ``parser`` of a tool that opens a session as one identity."""
+    parser.add_argument("--tls-dir", dest="tool_tls_dir", default=None, metavar="DIR",
+                        help="mutual TLS: the certificate directory written by `agentd certs` (default: $AGENTD_TLS_DIR)")
+    parser.add_argument("--tls-id", dest="tool_tls_id", default=None, metavar="ID",
+                        help="mutual TLS: whose certificate to present, e.g. op or recorder (default: $AGENTD_TLS_ID)")
+
+
+def apply_tls_flags(args) -> None:
+    """--tls-dir/--tls-id of a tool: the same as AGENTD_TLS_DIR/AGENTD_TLS_ID (they win).
+    Raises ValueError when only one of the two is known."""
+    d, i = getattr(args, "tool_tls_dir", None), getattr(args, "tool_tls_id", None)
+    if d is None and i is None:
+        return
+    d = d if d is not None else os.environ.get(TLS_DIR_ENV)
+    i = i if i is not None else os.environ.get(TLS_ID_ENV)
+    if not d or not i:
+        raise ValueError("--tls-dir and --tls-id go together (or with AGENTD_TLS_DIR / AGENTD_TLS_ID)")
+    os.environ[TLS_DIR_ENV], os.environ[TLS_ID_ENV] = str(d), str(i)

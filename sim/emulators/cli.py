@@ -21,6 +21,7 @@ import os
 import threading
 import time
 
+from agentd.bus.transport import add_tls_flags
 from agentd.errors import UsageError
 from agentd.runtime.signals import StopSignals
 
@@ -487,6 +488,8 @@ def add_parsers(sub) -> dict:
                    help="keep this process's scheduling weight (default: nice -log1.25(N), weighed like N vehicle processes)")
     h.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: until SIGTERM/SIGINT)")
     h.set_defaults(func=cmd_emulate_plants)
+    for parser in (p, b, v, h):  # each publishes ground truth (the Bebop its mocap poses) as one identity
+        add_tls_flags(parser)
     return {"px4": p, "bebop": b, "plant": v, "plants": h}
 
 

@@ -13,6 +13,7 @@ import math
 import sys
 from pathlib import Path
 
+from agentd.bus.transport import add_tls_flags
 from agentd.errors import UsageError
 
 __all__ = ["add_parsers", "default_recovered_path"]
@@ -175,7 +176,7 @@ def _endpoints(p: argparse.ArgumentParser) -> None:
 
 
 def add_parsers(sub) -> None:
-    """Register record, recover and replay on the sub-parsers object of `agentd`."""
+    """Register `record`, `recover`, `replay`, `export` and `view` on the sub-parsers of `agentd`."""
     r = sub.add_parser("record", help="record a fleet's bus traffic (and liveliness) to an MCAP file")
     r.add_argument("--fleet", required=True, help="fleet name: records dmpc/<fleet>/**")
     r.add_argument("--out", required=True, help="output file, e.g. run.mcap")
@@ -188,6 +189,7 @@ def add_parsers(sub) -> None:
     r.add_argument("--mission-set", action="append", default=[], metavar="KEY=VALUE", help="--mission: override a mission key (repeatable)")
     r.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     r.set_defaults(func=cmd_record)
+    add_tls_flags(r)
 
     c = sub.add_parser("recover", help="rewrite a truncated recording (a killed recorder) into a valid MCAP file")
     c.add_argument("file", help="the damaged recording")
@@ -204,6 +206,7 @@ def add_parsers(sub) -> None:
     _endpoints(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=cmd_replay)
+    add_tls_flags(p)
 
     e = sub.add_parser("export", help="a recording as Foxglove reads it: 3D scene, poses, plottable metrics, log",
                        description="Write the derived Foxglove channels of an agentd recording (a 3D scene in the ENU 'world' "
@@ -231,3 +234,4 @@ def add_parsers(sub) -> None:
     v.add_argument("--ready-file", default=None, metavar="F", help="write the bound port to F once serving")
     v.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     v.set_defaults(func=cmd_view)
+    add_tls_flags(v)
