@@ -1,37 +1,49 @@
-"""The controllers of a mission, built the same way for the daemon and the batch simulator.
+"""An agent's controller built from the mission, the same way for the daemon and the batch
+simulator: what is simulated is what flies, and neither imports the other.
 
-Below both: the daemon (agentd.runtime.daemon) and the batch simulator (sim.batch.trial) call
-:func:`build_controllers`, so what is simulated is what flies, and neither imports the other.
+The daemon builds its own agent's with :func:`build_controller`; the batch simulator all of
+them with :func:`build_controllers` (one consensus path shared by all, which is the same
+deterministic path each agent would compute on its own).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from agentd.config.mission import Mission
 from agentd.control.consensus import ConsensusPath
 from agentd.control.mpc import AgentController
-from agentd.config.mission import Mission
 
-__all__ = ["build_controllers"]
+__all__ = ["build_controller", "build_controllers"]
+
+
+def _path(mission: Mission) -> ConsensusPath | None:
+    """The predefined consensus path (thesis (4.2)) when the mission's reference asks for it."""
+    if mission.mpc.controller.reference != "predefined_path":
+        return None
+    index = {a.id: i for i, a in enumerate(mission.agents)}
+    return ConsensusPath(
+        mission.mpc.controller.T,
+        np.array([a.start_m for a in mission.agents]),
+        np.array([a.offset_m for a in mission.agents]),
+        [[index[j] for j in a.listens_to] for a in mission.agents],
+    )
+
+
+def build_controller(mission: Mission, agent_id: str, *, path: ConsensusPath | None = None) -> AgentController | None:
+    """The controller of agent ``agent_id`` (None for an anchor, which is not controlled).
+    ``path``: a consensus path already built for this mission (else built when needed)."""
+    i = mission.index(agent_id)
+    a = mission.agents[i]
+    if not a.controlled:
+        return None
+    if path is None:
+        path = _path(mission)
+    return AgentController(mission.mpc, a.id, a.offset_m, len(mission.agents) - 1, path=path, agent_index=i,
+                           consensus_neighbors=len(a.listens_to))
 
 
 def build_controllers(mission: Mission) -> list[AgentController | None]:
-    """One controller per controlled agent (None for anchors), as the daemon builds them."""
-    ids = [a.id for a in mission.agents]
-    index = {a: i for i, a in enumerate(ids)}
-    path = None
-    if mission.mpc.controller.reference == "predefined_path":
-        path = ConsensusPath(
-            mission.mpc.controller.T,
-            np.array([a.start_m for a in mission.agents]),
-            np.array([a.offset_m for a in mission.agents]),
-            [[index[j] for j in a.listens_to] for a in mission.agents],
-        )
-    out: list[AgentController | None] = []
-    for i, a in enumerate(mission.agents):
-        if not a.controlled:
-            out.append(None)
-            continue
-        out.append(AgentController(mission.mpc, a.id, a.offset_m, len(ids) - 1, path=path, agent_index=i,
-                                   consensus_neighbors=len(a.listens_to)))
-    return out
+    """One controller per agent of the mission, in its order (None for anchors)."""
+    path = _path(mission)
+    return [build_controller(mission, a.id, path=path) for a in mission.agents]

@@ -1,9 +1,10 @@
 """The neighbour policies of a daemon, in one place: what an agent does about a neighbour
-whose data is old (stale) or whose daemon is gone (lost), and how much room it keeps.
+whose data is old (stale) or whose daemon is gone (lost), how much room it keeps, and the
+controller input (:class:`agentd.control.types.NeighborInfo`) a heard neighbour becomes.
 
-The daemon (:mod:`agentd.runtime.daemon`) and the batch simulator (:mod:`sim.batch.trial`) both call
-:func:`judge_neighbour`, so what is measured in simulation is what flies. Pure: settings
-and numbers in, a verdict out.
+The daemon (:mod:`agentd.runtime.daemon`) and the batch simulator (:mod:`sim.batch.trial`)
+both turn what they heard into controller inputs with :func:`neighbour_input`, so what is
+measured in simulation is what flies. Pure: settings and numbers in, a verdict out.
 
 The policies (``[daemon]`` keys, :class:`agentd.config.machine_settings.DaemonSettings`):
 
@@ -19,8 +20,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from agentd.control.types import NeighborInfo
+
 __all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "judge_neighbour", "neighbor_clearance_m",
-           "plan_known", "silent_clearance_m"]
+           "neighbour_input", "plan_known", "silent_clearance_m"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,46 @@ def plan_known(verdict: NeighbourVerdict, distributed: bool, age_ticks: int, pla
     docs/safety.md "Ticks that miss their deadline"); the daemon and the batch simulator
     both ask here."""
     return not (distributed and verdict.use_plan) or (age_ticks <= 1 and plan_heard)
+
+
+def neighbour_input(
+    neighbour_id: str,
+    position_m: np.ndarray,
+    offset_m: np.ndarray,
+    plan_u_m_s: np.ndarray | None,
+    age_ticks: int,
+    *,
+    lost: bool,
+    daemon,
+    m_per_tick: float,
+    T_s: float,
+    distributed: bool,
+    consensus: bool,
+    controlled: bool = True,
+    plan_heard: bool = True,
+) -> tuple[NeighbourVerdict, NeighborInfo | None]:
+    """What one heard neighbour is to the controller this tick: the policy's verdict, and
+    the controller input when the verdict keeps it in the QP (None when it asks to hold or
+    land instead). ``position_m``, ``offset_m``, ``plan_u_m_s``: its newest message (the plan
+    None when none came with it); ``age_ticks``: how old that message is; ``lost``: its
+    liveliness token is gone; ``daemon``: the DaemonSettings; ``m_per_tick``:
+    :func:`aged_m_per_tick`; ``consensus``: this agent listens to it; ``controlled``: it is
+    not an anchor (an anchor's position is its plan); ``plan_heard``: its message of the
+    tick before came with a plan (a daemon publishes one every tick it flies)."""
+    v = judge_neighbour(lost, age_ticks, daemon, m_per_tick, T_s)
+    if not v.avoid:
+        return v, None
+    use_plan = distributed and v.use_plan
+    return v, NeighborInfo(
+        id=neighbour_id,
+        position_m=position_m,
+        offset_m=offset_m,
+        plan_u_m_s=plan_u_m_s if (plan_u_m_s is not None and use_plan) else None,
+        age_ticks=age_ticks,
+        consensus=consensus,
+        clearance_m=v.clearance_m,
+        known=not controlled or plan_known(v, distributed, age_ticks, plan_heard),
+    )
 
 
 def aged_m_per_tick(controller) -> float:

@@ -45,6 +45,9 @@ SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this 
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
 QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
+#: the swirl (avoidance.swirl_deg) turns the repulsion while the formation error is above this
+#: many D: the fleet's length scale, so that a formation within reach of its slots is left untouched
+SWIRL_ERROR_IN_D = 1.0
 
 
 def _finite_vec(v, shape: tuple[int, ...], who: str, field: str) -> np.ndarray:
@@ -80,6 +83,39 @@ class _NotSolved(NamedTuple):
 
 
 _NOT_SOLVED = _NotSolved()
+
+
+class _AvoidanceTerm(NamedTuple):
+    """What collision avoidance adds to one tick's QP besides its rows."""
+
+    grad_xy: np.ndarray | None  #: (Hu, 2) the repulsive field's gradient on x and y (None without one)
+    quad_terms: list  #: (coefficient, g (Hu, 3)): the field's rank-one curvatures
+    dropped: int  #: targets beyond the slots
+    kept_why: str | None = None  #: no plan may be drawn this tick: the plan in force flies on
+
+
+def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: bool,
+                   path: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, float, float]:
+    """The tracking reference of one tick: (cvec (Hp, 3), alpha, err).
+
+    The tracking cost is |alpha M U + cvec|^2 over the horizon: ``cvec`` is the error of
+    the agent's formation point z = x - d from its reference when it does not move, ``alpha``
+    the share of that error its own motion removes, ``err`` (m) its formation error now.
+    ``Zc``: the graph neighbours' formation points (C, Hp+1, 3) from k (None: none);
+    ``path``: the predefined consensus path's window (Hp, 3) and its point now (3,), or None
+    for the consensus of the neighbours' plans (thesis (4.1)); ``distributed``: their
+    plans are known over the horizon, so the reference moves with them."""
+    if path is not None:
+        window, now = path
+        return z[None, :] - window, 1.0, float(np.linalg.norm(z - now))
+    n = 0 if Zc is None else len(Zc)
+    q_now = (z + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
+    dz = z - q_now
+    err = math.sqrt(float(dz @ dz))
+    if distributed and n:
+        A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (n + 1)
+        return z[None, :] - A_i, n / (n + 1), err
+    return np.repeat((z - q_now)[None, :], Hp, axis=0), 0.0 if (distributed and not n) else 1.0, err
 
 
 def _slot_geometry(settings: MpcSettings) -> tuple[float, float]:
@@ -564,24 +600,18 @@ class AgentController:
         """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k).
 
         ``velocity_m_s``: the vehicle's measured velocity, used when the model has a velocity
-        lag (controller.velocity_tau_s > 0); without it the model's own estimate is used."""
+        lag (controller.velocity_tau_s > 0); without it the model's own estimate is used.
+
+        The QP is assembled term by term, each from one method: the tracking reference
+        (:func:`reference_term`, then :meth:`_tracking_cost`), collision avoidance
+        (:meth:`_avoidance_term`), connectivity (:meth:`_connectivity_term`) and the workspace
+        (:meth:`_workspace_bounds`); each returns its cost contribution and writes its rows
+        in the fixed pattern."""
         t0 = time.perf_counter()
         self._relaxed_m = 0.0
         self._relaxed_rows = False
         x = _finite_vec(position_m, (3,), f"agent {self.id}", "position_m")
-        if self._lag:
-            v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
-            if self._identify and velocity_m_s is not None and not self._ahead:
-                # u(k-1) is the command this controller gave last tick, which the batch simulator flies
-                self._identify_lag(k, v0, self._last_cmd)
-            if self._last_k is None or self._last_k != k - 1:
-                # no chain of commands to filter (the first tick, after a hold): as in steady flight
-                self._w_est = v0.copy()
-            s0 = np.array([v0, self._w_est])  # (2, 3): v(k), w(k)
-            self._w_step = self._w_est.copy()
-            fv = self._pred.F @ s0  # (Hp, 3) where the vehicle coasts with no new input
-        else:
-            v0, fv = np.zeros(3), 0.0
+        v0, fv, s0 = self._free_response(k, velocity_m_s)
         base = x[None, :] + fv  # (Hp, 3) or (1, 3): the free response
         # the previous plan shifted by one tick: the warm start, the linearisation point, and
         # (flown on from where the vehicle is) the path the planes' recursive feasibility rests on
@@ -590,6 +620,81 @@ class AgentController:
         gone = 1 if self._pub is None else max(1, k - self._pub[0])
         shifted = hold_plan(self._prev_plan, self.Hu, gone)  # (Hu, 3)
         own_shifted = base + self.M @ shifted  # (Hp, 3)
+        self._update_tube(k, x, own_shifted)
+        nbrs = self._check_neighbors(neighbors)
+        s, c = self.settings, self.settings.controller
+        Hu = self.Hu
+
+        # ---- neighbour predictions: (J, Hp+1, 3) rows k..k+Hp
+        distributed = c.architecture == "distributed"
+        futures = self._neighbor_futures(nbrs, distributed)
+        cons = [i for i, nb in enumerate(nbrs) if nb.consensus]
+
+        # ---- tracking reference and its cost
+        path = (self.path.window(self.agent_index, k, self.Hp), self.path.at(k)[self.agent_index]) \
+            if c.reference == "predefined_path" else None
+        Zc = None
+        if cons:  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
+            Zc = futures[np.asarray(cons, dtype=np.int64)] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
+        cvec, alpha, err = reference_term(x - self.offset_m, Zc, self.Hp, distributed, path)
+        if self._escape_until is not None and k < self._escape_until:
+            # deadlock: steer for the sub-goal on the right of the plane that holds us back
+            cvec = np.repeat((x - self._escape_goal)[None, :], self.Hp, axis=0)
+            alpha = 1.0
+        if self._lag:
+            cvec = cvec + alpha * fv  # the tracking error of the free response
+        beta, H_axis, f = self._tracking_cost(cvec, alpha, err, len(cons))
+
+        # ---- linearisation point
+        if s.avoidance.linearization == "shifted_plan":
+            U0, own = shifted, own_shifted  # (Hp, 3) predicted own positions at U0
+        else:
+            U0 = np.zeros((Hu, 3))
+            own = np.broadcast_to(base, (self.Hp, 3))
+
+        # ---- avoidance, connectivity, workspace
+        av_term = self._avoidance_term(k, x, base, nbrs, futures, own, own_shifted, U0, err)
+        if av_term.kept_why is not None:
+            return self._finish(None, k, x, base, v0, shifted, t0, beta, err, len(nbrs), av_term.dropped,
+                                kept_why=av_term.kept_why)
+        if av_term.grad_xy is not None:
+            f[:, _XY] += av_term.grad_xy
+        quad_terms = list(av_term.quad_terms)
+        cn_grad = self._connectivity_term(futures, cons, own, U0, quad_terms)
+        if cn_grad is not None:
+            f += cn_grad
+        self._workspace_bounds(base)
+
+        # ---- the objective, the input bounds, the solve
+        update_P = self._objective(H_axis, quad_terms, f)
+        self._input_bounds(s0, shifted)
+        sol = self._solve(shifted, update_P)
+        if s.avoidance.planes and s.avoidance.deadlock_s > 0:
+            self._watch_deadlock(k, x, err, sol)
+        return self._finish(sol, k, x, base, v0, shifted, t0, beta, err, len(nbrs), av_term.dropped)
+
+    # ----------------------------------------------------------------- the terms of one tick
+    def _free_response(self, k: int, velocity_m_s) -> tuple[np.ndarray, np.ndarray | float, np.ndarray | None]:
+        """(v0, fv, s0): the velocity the model starts from, where the vehicle coasts with no
+        new input relative to where it is ((Hp, 3), or 0.0 without a lag model), and the lag
+        model's state (v, w) ((2, 3), None without one). Updates the lag estimates."""
+        if not self._lag:
+            return np.zeros(3), 0.0, None
+        v0 = self._v_est if velocity_m_s is None else _finite_vec(velocity_m_s, (3,), f"agent {self.id}", "velocity_m_s")
+        if self._identify and velocity_m_s is not None and not self._ahead:
+            # u(k-1) is the command this controller gave last tick, which the batch simulator flies
+            self._identify_lag(k, v0, self._last_cmd)
+        if self._last_k is None or self._last_k != k - 1:
+            # no chain of commands to filter (the first tick, after a hold): as in steady flight
+            self._w_est = v0.copy()
+        s0 = np.array([v0, self._w_est])  # (2, 3): v(k), w(k)
+        self._w_step = self._w_est.copy()
+        return v0, self._pred.F @ s0, s0
+
+    def _update_tube(self, k: int, x: np.ndarray, own_shifted: np.ndarray) -> None:
+        """tracking_error_m, the tube the planes keep clear of: how far the vehicle strayed
+        from what it promised, remembered over about 2 s, and how far the old plan flown on
+        from where the vehicle really is strays from the path it promised."""
         gap_m = 0.0
         if self._expect is not None and self._expect[0] == k:
             prev_path = self._expect[1]  # (Hp, 3): x(k|k-1) ... x(k+Hp-1|k-1)
@@ -614,42 +719,12 @@ class AgentController:
         # capped: a vehicle that strays further from its plan (a position fix that jumps) is
         # beyond what a tube can cover (docs/safety.md), and a wider one only stalls the fleet
         self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(self._stray_m, gap_m))
-        nbrs = self._check_neighbors(neighbors)
+
+    def _tracking_cost(self, cvec: np.ndarray, alpha: float, err: float, n_cons: int) -> tuple[float, np.ndarray, np.ndarray]:
+        """(beta, H_axis, f): the tracking weight, the tracking Hessian per axis (Hu, Hu) and
+        the linear term (Hu, 3) of alpha^2 beta |M U + cvec / alpha|_W^2 + gamma |U|^2 + the
+        move suppression."""
         s, c = self.settings, self.settings.controller
-        Hp, Hu, M = self.Hp, self.Hu, self.M
-        z = x - self.offset_m
-
-        # ---- neighbour predictions: (J, Hp+1, 3) rows k..k+Hp
-        distributed = c.architecture == "distributed"
-        futures = self._neighbor_futures(nbrs, distributed)
-        cons = [i for i, nb in enumerate(nbrs) if nb.consensus]
-        cons_a = np.asarray(cons, dtype=np.int64)
-        if len(cons):  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
-            Zc = futures[cons_a] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
-
-        # ---- tracking reference
-        if c.reference == "predefined_path":
-            ref = self.path.window(self.agent_index, k, Hp)  # (Hp, 3)
-            cvec = z[None, :] - ref
-            alpha = 1.0
-            err = float(np.linalg.norm(z - self.path.at(k)[self.agent_index]))
-        else:
-            q_now = (z + (Zc[:, 0].sum(axis=0) if cons else 0.0)) / (len(cons) + 1)
-            dz = z - q_now
-            err = math.sqrt(float(dz @ dz))
-            if distributed and cons:
-                A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (len(cons) + 1)
-                cvec = z[None, :] - A_i
-                alpha = len(cons) / (len(cons) + 1)
-            else:
-                cvec = np.repeat((z - q_now)[None, :], Hp, axis=0)
-                alpha = 0.0 if (distributed and not cons) else 1.0
-        if self._escape_until is not None and k < self._escape_until:
-            # deadlock: steer for the sub-goal on the right of the plane that holds us back
-            cvec = np.repeat((x - self._escape_goal)[None, :], Hp, axis=0)
-            alpha = 1.0
-        if self._lag:
-            cvec = cvec + alpha * fv  # the tracking error of the free response
         beta = c.adaptive_beta.beta(err) if c.adaptive_beta.enabled else c.beta
         beta_own = beta  # the weight on the error the agent's own motion removes (move suppression's scale)
         if c.weights_tau_s > 0 and not c.adaptive_beta.enabled and 0.0 < alpha < 1.0:
@@ -659,10 +734,11 @@ class AgentController:
             if self._model_lags:
                 # a vehicle that lags cannot fly the fleet's loop at that rate without its commands
                 # outrunning it (measured: 1 of 100 dynamic generated missions came to 0.468 m)
-                beta = still_target_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes)
+                beta = still_target_share_weight(c.T, self.Hp, self.Hu, c.Hw, c.weights_tau_s, n_cons,
+                                                 at_rest=s.avoidance.planes)
             else:
-                beta = consensus_share_weight(c.T, Hp, Hu, c.Hw, c.weights_tau_s, len(cons), at_rest=s.avoidance.planes,
-                                              smooth_factor=self._smooth_factor)
+                beta = consensus_share_weight(c.T, self.Hp, self.Hu, c.Hw, c.weights_tau_s, n_cons,
+                                              at_rest=s.avoidance.planes, smooth_factor=self._smooth_factor)
             beta_own = beta * alpha * alpha
         lam = beta_own * self._smooth_factor  # move suppression: lam sum_s |u(s) - u(s-1)|^2, u(-1) the last command
         MtW = self._Mt * (beta * self.window)[None, :]  # (Hu, Hp)
@@ -670,16 +746,16 @@ class AgentController:
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
         if self._DtD is not None:
             f[0] -= 2.0 * lam * self._last_cmd
+        return beta, H_axis, f
 
-        # ---- linearisation point
-        if s.avoidance.linearization == "shifted_plan":
-            U0, own = shifted, own_shifted  # (Hp, 3) predicted own positions at U0
-        else:
-            U0 = np.zeros((Hu, 3))
-            own = np.broadcast_to(base, (Hp, 3))
-
-        # ---- avoidance targets: neighbours (all heard, or graph neighbours) and obstacles
-        av = s.avoidance
+    def _avoidance_term(self, k, x, base, nbrs, futures, own, own_shifted, U0, err) -> _AvoidanceTerm:
+        """Collision avoidance with the neighbours (all heard, or the graph's) and the posts:
+        the thesis's repulsive field (its gradient on x, y and its rank-one curvatures) and
+        rows, or the planes' rows. ``kept_why`` is set when no plan may be drawn this tick."""
+        av = self.settings.avoidance
+        Hp, Hu, M = self.Hp, self.Hu, self.M
+        grad = None
+        quad_terms: list[tuple[float, np.ndarray]] = []  # (coef, g (Hu, 3)) -> coef * g g'
         avoid_idx = [i for i, nb in enumerate(nbrs) if av.avoid == "heard" or nb.consensus]
         dropped = 0
         if len(avoid_idx) > self._k and not av.planes:  # the planes fill their slots step by step
@@ -687,82 +763,93 @@ class AgentController:
             order = np.argsort(dist)
             dropped = len(avoid_idx) - self._k
             avoid_idx = [avoid_idx[j] for j in order[: self._k]]
-        quad_terms: list[tuple[float, np.ndarray]] = []  # (coef, g (Hu, 3)) -> coef * g g'
-        if av.mode != "none":
-            targets = [futures[i][1:, :2] for i in avoid_idx]
-            safe = [av.D + av.margin + nbrs[i].clearance_m for i in avoid_idx]
-            slot = list(range(len(avoid_idx)))
-            for o_i, ob in enumerate(self.obstacles):
-                targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
-                safe.append(av.D + av.margin + ob.radius_m)
-                slot.append(self._k + o_i)
-            if av.planes:  # every row rewritten, none where no target is in reach
-                dropped = self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
-                if self._blocked:
-                    return self._finish(None, k, x, base, v0, shifted, t0, beta, err, len(nbrs), dropped,
-                                        kept_why=f"plan in force kept: {', '.join(self._blocked)} may fly a plan "
-                                                 "not heard of, which the shifted plan alone keeps clear of")
-            rows = av.hard and not av.planes
-            if targets and ((av.soft and av.k_d > 0) or rows):  # the thesis's field and rows, linearised at own
-                Ot = np.stack(targets)  # (J, Hp, 2)
-                Ds = np.asarray(safe)  # (J,)
-                a = own[None, :, _XY] - Ot  # (J, Hp, 2)
-                h2 = (a * a).sum(axis=(1, 2)) / Hp
-                Mta = self._Mt @ a  # (J, Hu, 2): M' a per target
-                if av.soft and av.k_d > 0:
-                    pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap, Mta)
-                    if av.swirl_deg and err > av.D:
-                        # while still far from its reference (err > D), turn the repulsion of the
-                        # targets within reach; a formation that is reached is left untouched
-                        turn = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < Ds + 2.0 * self._reach_m
-                        g_j = -pen.gain[:, None, None] * pen.Mta  # (J, Hu, 2) per-target gradients
-                        f[:, _XY] += g_j[~turn].sum(axis=0) + g_j[turn].sum(axis=0) @ self._swirl.T
-                    else:
-                        f[:, _XY] += pen.grad
-                    if av.quadratic:
-                        for j in range(len(targets)):
-                            g = np.zeros((Hu, 3))
-                            g[:, _XY] = pen.Mta[j]
-                            quad_terms.append((float(pen.rank_one[j]), g))
-                if rows:
-                    # Rows only for targets that can come within D during the horizon: beyond
-                    # reach (both at full speed, towards each other) a row can never bind.
-                    reach = Ds + self._reach_m + np.where(np.asarray(slot) < self._k, self._reach_m, 0.0)
-                    near = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < reach
-                    idx = np.flatnonzero(near)
-                    self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
-            elif rows and self._n_av:
-                self._clear_rows(self._row_av, self._n_av)
+        if av.mode == "none":
+            return _AvoidanceTerm(grad, quad_terms, dropped)
+        targets = [futures[i][1:, :2] for i in avoid_idx]
+        safe = [av.D + av.margin + nbrs[i].clearance_m for i in avoid_idx]
+        slot = list(range(len(avoid_idx)))
+        for o_i, ob in enumerate(self.obstacles):
+            targets.append(np.repeat(np.asarray(ob.center_xy_m, float)[None, :], Hp, axis=0))
+            safe.append(av.D + av.margin + ob.radius_m)
+            slot.append(self._k + o_i)
+        if av.planes:  # every row rewritten, none where no target is in reach
+            dropped = self._fill_plane_rows(k, x, base, nbrs, futures, avoid_idx, own_shifted)
+            if self._blocked:
+                return _AvoidanceTerm(grad, quad_terms, dropped,
+                                      kept_why=f"plan in force kept: {', '.join(self._blocked)} may fly a plan "
+                                               "not heard of, which the shifted plan alone keeps clear of")
+        rows = av.hard and not av.planes
+        if targets and ((av.soft and av.k_d > 0) or rows):  # the thesis's field and rows, linearised at own
+            Ot = np.stack(targets)  # (J, Hp, 2)
+            Ds = np.asarray(safe)  # (J,)
+            a = own[None, :, _XY] - Ot  # (J, Hp, 2)
+            h2 = (a * a).sum(axis=(1, 2)) / Hp
+            Mta = self._Mt @ a  # (J, Hu, 2): M' a per target
+            if av.soft and av.k_d > 0:
+                pen = avoidance_penalty(M, a, Ds, av.k_d, av.gain_eps, av.gain_cap, Mta)
+                if av.swirl_deg and err > SWIRL_ERROR_IN_D * av.D:
+                    # while still far from its reference, turn the repulsion of the targets
+                    # within reach; a formation that is reached is left untouched
+                    turn = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < Ds + 2.0 * self._reach_m
+                    g_j = -pen.gain[:, None, None] * pen.Mta  # (J, Hu, 2) per-target gradients
+                    grad = g_j[~turn].sum(axis=0) + g_j[turn].sum(axis=0) @ self._swirl.T
+                else:
+                    grad = pen.grad
+                if av.quadratic:
+                    for j in range(len(targets)):
+                        g = np.zeros((Hu, 3))
+                        g[:, _XY] = pen.Mta[j]
+                        quad_terms.append((float(pen.rank_one[j]), g))
+            if rows:
+                # Rows only for targets that can come within D during the horizon: beyond
+                # reach (both at full speed, towards each other) a row can never bind.
+                reach = Ds + self._reach_m + np.where(np.asarray(slot) < self._k, self._reach_m, 0.0)
+                near = np.linalg.norm(x[None, :2] - Ot[:, 0], axis=1) < reach
+                idx = np.flatnonzero(near)
+                self._fill_avoidance_rows(a[idx], Mta[idx], h2[idx], Ds[idx], own, Ot[idx], U0, [slot[j] for j in idx])
+        elif rows and self._n_av:
+            self._clear_rows(self._row_av, self._n_av)
+        return _AvoidanceTerm(grad, quad_terms, dropped)
 
-        # ---- connectivity with graph neighbours (3D)
-        cn = s.connectivity
-        if cn.mode != "none":
-            cn_idx = cons[: self.max_neighbors]
-            if cn_idx:
-                Xj = futures[np.asarray(cn_idx, dtype=np.int64), 1:]  # (J, Hp, 3)
-                a = own[None] - Xj
-                h2 = (a * a).sum(axis=(1, 2)) / Hp
-                Mta = self._Mt @ a  # (J, Hu, 3)
-                if cn.soft and cn.k_c > 0:
-                    pen = connectivity_penalty(M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap, Mta)
-                    f += pen.grad
-                    for j in range(len(cn_idx) if cn.quadratic else 0):
-                        if pen.rank_one[j] > 0:
-                            quad_terms.append((float(pen.rank_one[j]), pen.Mta[j]))
-                if cn.hard:
-                    self._fill_connectivity_rows(Mta, h2, U0)
-            elif cn.hard:
+    def _connectivity_term(self, futures, cons, own, U0, quad_terms: list) -> np.ndarray | None:
+        """Connectivity with the graph neighbours (3D): the field's gradient (Hu, 3) (None
+        without one); its rank-one curvatures are appended to ``quad_terms``, its rows written."""
+        cn, Hp = self.settings.connectivity, self.Hp
+        if cn.mode == "none":
+            return None
+        cn_idx = cons[: self.max_neighbors]
+        if not cn_idx:
+            if cn.hard:
                 self._clear_rows(self._row_cn, self._n_cn)
+            return None
+        grad = None
+        Xj = futures[np.asarray(cn_idx, dtype=np.int64), 1:]  # (J, Hp, 3)
+        a = own[None] - Xj
+        h2 = (a * a).sum(axis=(1, 2)) / Hp
+        Mta = self._Mt @ a  # (J, Hu, 3)
+        if cn.soft and cn.k_c > 0:
+            pen = connectivity_penalty(self.M, a, cn.E, cn.k_c, cn.gain_eps, cn.gain_cap, Mta)
+            grad = pen.grad
+            for j in range(len(cn_idx) if cn.quadratic else 0):
+                if pen.rank_one[j] > 0:
+                    quad_terms.append((float(pen.rank_one[j]), pen.Mta[j]))
+        if cn.hard:
+            self._fill_connectivity_rows(Mta, h2, U0)
+        return grad
 
-        # ---- workspace bounds (rows constant, bounds move with x)
-        if self._ws_rows:
-            b_ws = np.broadcast_to(base, (Hp, 3))[self._ws_t, self._ws_axis]  # (R,) the free response at each row
-            r0, r1 = self._row_ws, self._row_ws + len(self._ws_rows)
-            bound = (self._ws_limit - b_ws) * self._ws_scale
-            self._l[r0:r1] = np.where(self._ws_lower, bound, -np.inf)
-            self._u[r0:r1] = np.where(self._ws_lower, np.inf, bound)
+    def _workspace_bounds(self, base: np.ndarray) -> None:
+        """The workspace rows: constant, their bounds move with the free response."""
+        if not self._ws_rows:
+            return
+        b_ws = np.broadcast_to(base, (self.Hp, 3))[self._ws_t, self._ws_axis]  # (R,) the free response at each row
+        r0, r1 = self._row_ws, self._row_ws + len(self._ws_rows)
+        bound = (self._ws_limit - b_ws) * self._ws_scale
+        self._l[r0:r1] = np.where(self._ws_lower, bound, -np.inf)
+        self._u[r0:r1] = np.where(self._ws_lower, np.inf, bound)
 
-        # ---- P values
+    def _objective(self, H_axis: np.ndarray, quad_terms: list, f: np.ndarray) -> bool:
+        """P's values and q, normalised; True when P changed (the solver must take it)."""
+        Hu = self.Hu
         iu, ju = self._P_idx
         # Normalise the objective so its Hessian has unit mean diagonal: OSQP converges
         # better, and the slack weight is then relative to the cost's own scale.
@@ -785,11 +872,17 @@ class AgentController:
         else:
             update_P = False
         self._q[: self.nU] = f.ravel() * scale
+        return update_P
 
+    def _input_bounds(self, s0: np.ndarray | None, shifted: np.ndarray) -> None:
+        """The rate rows (u within a_max T of the last command), the rest rows (the lag
+        model's velocity and its filter at rest at the horizon's end) and the trust region
+        around the shifted plan."""
+        c, Hu = self.settings.controller, self.Hu
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
             a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self._model_lags else math.inf)  # m/s^2
             step = np.full(3, a_now * c.T)  # (3,) m/s per tick, per axis (inf: no bound this tick)
-            if s.avoidance.planes:  # widened where the plan could not come to rest in time
+            if self.settings.avoidance.planes:  # widened where the plan could not come to rest in time
                 step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)
             self._l[:3] = np.maximum(self._u_min[:3], self._last_cmd - step)
             self._u[:3] = np.minimum(self._u_max[:3], self._last_cmd + step)
@@ -809,6 +902,11 @@ class AgentController:
             half = np.repeat(np.where(self._dev_m > self._rho_m, self._rho_m / self._M_norm, np.inf), 2)
             self._l[r0 : r0 + self._n_tr] = centre - half
             self._u[r0 : r0 + self._n_tr] = centre + half
+
+    def _solve(self, shifted: np.ndarray, update_P: bool):
+        """Solve from the shifted plan; where the model has just changed, once more without
+        the rest rows and with the rate bounds of the shifted plan (see below)."""
+        s, Hu = self.settings, self.Hu
         x0 = np.concatenate([shifted.ravel(), np.zeros(self.n_slack)])
         if self._n_av and s.avoidance.planes:  # the shifted plan with the slacks it needs: a feasible start
             x0[self._col_av : self._col_av + self._n_av_slack] = self._u[self._col_av : self._col_av + self._n_av_slack]
@@ -836,9 +934,7 @@ class AgentController:
             again = self._qp.solve(self._P_vals, self._q, self._A_vals, self._l, self._u, x0, update_P=False)
             if again.x is not None:
                 sol, self._relaxed_rows = again, True
-        if s.avoidance.planes and s.avoidance.deadlock_s > 0:
-            self._watch_deadlock(k, x, err, sol)
-        return self._finish(sol, k, x, base, v0, shifted, t0, beta, err, len(nbrs), dropped)
+        return sol
 
     def _watch_deadlock(self, k: int, x: np.ndarray, err: float, sol) -> None:
         """Progress: the error fell by 5 % (or 1 cm) below its best. None for deadlock_s
@@ -1268,8 +1364,8 @@ class AgentController:
             if planes:  # the planes' width given up is relaxed_m, not a slack (see below)
                 slack[self._col_av - self.nU : self._col_av - self.nU + self._n_av_slack] = 0.0
             slack_max = float(slack.max()) if slack.size else 0.0
-            status = SolveStatus.SOLVED if sol.status_val == 1 else SolveStatus.SOLVED_INACCURATE
-            reason = sol.status if sol.status_val in (1, 2) else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
+            status = sol.solve_status
+            reason = sol.status if sol.converged else f"{sol.status} (iterate used: primal residual {sol.primal_residual:.1e})"
             if self._relaxed_rows:
                 reason += " (solved again without the rest rows and with the rate bounds of the shifted plan)"
         # a plane row may give up its shortfall and no more: an iterate beyond that (a cut-short

@@ -28,6 +28,7 @@ import scipy.sparse as sp
 
 from .backends import BACKEND_MODULES, installed_backends
 from .settings import SolverSettings
+from .types import SolveStatus
 
 
 class Pattern:
@@ -92,6 +93,20 @@ class QpSolution:
     iterations: int
     run_time_s: float
     primal_residual: float = float("nan")
+
+    @property
+    def solve_status(self) -> SolveStatus:
+        """What the controller reports of a usable answer (``x`` not None): solved, or
+        solved inaccurately (which includes an iterate cut short by a limit); a failure is
+        FALLBACK. The one place solver status codes become :class:`SolveStatus`."""
+        if self.x is None:
+            return SolveStatus.FALLBACK
+        return SolveStatus.SOLVED if self.status_val == SOLVED else SolveStatus.SOLVED_INACCURATE
+
+    @property
+    def converged(self) -> bool:
+        """The solver finished (solved, or solved inaccurately), rather than being cut short."""
+        return self.status_val in (SOLVED, SOLVED_INACCURATE)
 
 
 _LIMITS = {7: "maximum iterations reached", 8: "run time limit reached"}

@@ -84,13 +84,13 @@ import numpy as np
 
 from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
-from agentd.agent.build import build_controllers
+from agentd.agent.build import build_controller
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
 from agentd.control.prediction import rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
 from agentd.config.machine_settings import MachineConfig
 from agentd.runtime.signals import StopSignals
-from agentd.agent.neighbors import aged_m_per_tick, judge_neighbour, plan_known
+from agentd.agent.neighbors import aged_m_per_tick, judge_neighbour, neighbour_input, plan_known
 from agentd.config.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
@@ -216,7 +216,7 @@ class Daemon:
         self.distributed = m.mpc.controller.architecture == "distributed"
         self.controller: AgentController | None = None
         if self.spec.controlled:
-            self.controller = build_controllers(_with_time_limit(m, cfg.daemon.solve_budget))[m.index(self.me)]
+            self.controller = build_controller(_with_time_limit(m, cfg.daemon.solve_budget), self.me)
         self.offset_m = np.asarray(self.spec.offset_m, float)
         self.listens = frozenset(self.spec.listens_to)
         self.peers = [a.id for a in m.agents if a.id != self.me]
@@ -608,29 +608,20 @@ class Daemon:
             if st is None:
                 continue
             age = max(0, tick - st.tick)
-            v = judge_neighbour(h.lost_at_s is not None, age, d, self._aged_m_per_tick, self.T)
-            if not v.avoid:
+            # its plan in force at the tick before is known when its message of that tick came
+            # (a daemon publishes every tick: a plan made, or the plan in force kept)
+            v, info = neighbour_input(pid, st.position_m, st.offset_m, plan.plan_u_m_s if plan is not None else None, age,
+                                      lost=h.lost_at_s is not None, daemon=d, m_per_tick=self._aged_m_per_tick, T_s=self.T,
+                                      distributed=self.distributed, consensus=pid in self.listens,
+                                      controlled=st.controlled, plan_heard=plan is not None)
+            if info is None:
                 holding.append(f"{pid} {v.reason}: {v.policy}")
                 if v.policy == "land":
                     self._set_mode("land", f"neighbour {pid} {v.reason} ({v.reason}_policy = land)")
                 continue
             if v.use_plan:
                 self.stats.age_s.append(now - st.stamp_s)
-            # its plan in force at the tick before is known when its message of that tick came
-            # (a daemon publishes every tick: a plan made, or the plan in force kept)
-            known = not st.controlled or plan_known(v, self.distributed, age, plan is not None)
-            out.append(
-                NeighborInfo(
-                    id=pid,
-                    position_m=st.position_m,
-                    offset_m=st.offset_m,
-                    plan_u_m_s=plan.plan_u_m_s if (plan is not None and self.distributed and v.use_plan) else None,
-                    age_ticks=age,
-                    consensus=pid in self.listens,
-                    clearance_m=v.clearance_m,
-                    known=known,
-                )
-            )
+            out.append(info)
         return out
 
     # ----------------------------------------------------------------- commands and policies

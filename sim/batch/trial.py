@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from agentd.control.mpc import uncontrolled_result
-from agentd.control.types import NeighborInfo, SolveStatus
+from agentd.control.types import SolveStatus
 from agentd.agent.build import build_controllers
 from agentd.config.mission import Mission
 
@@ -134,7 +134,7 @@ def run_trial(
     plant the exact closest approach of straight segments, for the dynamic plants every
     internal step."""
     from agentd.config.machine_settings import DaemonSettings
-    from agentd.agent.neighbors import aged_m_per_tick, judge_neighbour, plan_known
+    from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
     from agentd.agent.referee import Referee
 
     rng = np.random.default_rng(seed)
@@ -228,28 +228,18 @@ def run_trial(
                     if j == i:
                         continue
                     msg, age = links.heard(i, j, k)
-                    # a crashed daemon's token vanishes at once: lost; old data: stale
-                    v = judge_neighbour(down[j], age, daemon, aged, c.T)
-                    if not v.avoid:
+                    # a crashed daemon's token vanishes at once: lost; old data: stale. A
+                    # message here carries its sender's plan whole (None: it holds, at rest)
+                    v, info = neighbour_input(agents[j].id, msg.position_m, offsets[j], msg.plan_u_m_s, age, lost=down[j],
+                                              daemon=daemon, m_per_tick=aged, T_s=c.T, distributed=distributed,
+                                              consensus=j in listens[i], controlled=agents[j].controlled)
+                    if info is None:
                         hold = True  # "hold": hover until every neighbour is fresh; "land": for good
                         landing[i] = landing[i] or v.policy == "land"
                         continue
-                    p = msg.position_m
-                    if sigma > 0:
-                        p = p + rng.normal(0.0, sigma, 3)
-                    nbrs.append(
-                        NeighborInfo(
-                            id=agents[j].id,
-                            position_m=p,
-                            offset_m=offsets[j],
-                            plan_u_m_s=msg.plan_u_m_s if (distributed and v.use_plan) else None,
-                            age_ticks=age,
-                            consensus=j in listens[i],
-                            clearance_m=v.clearance_m,
-                            # a message here carries its sender's plan whole (None: it holds, at rest)
-                            known=plan_known(v, distributed, age, plan_heard=True),
-                        )
-                    )
+                    if sigma > 0:  # the perceived position: what a real vehicle's estimate would be
+                        info = replace(info, position_m=msg.position_m + rng.normal(0.0, sigma, 3))
+                    nbrs.append(info)
                 if hold:
                     cmd[k, i] = _land_command(x_i, c.T) if landing[i] else 0.0
                     last_cmd[i], last_cmd_k[i] = cmd[k, i], k
