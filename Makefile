@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 NODE_DIR   := tests/node
 NODE_STAMP := $(NODE_DIR)/node_modules/.installed
 
-.PHONY: bytecode demo test bench bench-qp fleet-bench faults dynamic table generalization plots clean
+.PHONY: bytecode demo test docs bench bench-qp fleet-bench faults dynamic table generalization plots clean
 
 # the node packages are an order-only prerequisite: installed when missing or older than the
 # lockfile, without making the Python install out of date
@@ -43,6 +43,11 @@ demo: bytecode
 
 test: bytecode
 	$(BIN)/python -m pytest -q -rs --durations=25
+
+# the documentation site: mkdocs (Material theme) from docs/ into out/site, strict (a warning
+# fails the build); the CLI reference page is generated from the argument parser as it builds
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict
 
 bench: bytecode
 	mkdir -p out
