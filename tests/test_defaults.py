@@ -3,7 +3,7 @@
 Every number and policy here is written out literally, so that changing a default that
 decides how close vehicles may come, how long a silent one may fly on, or what a daemon
 does when something fails is a deliberate edit of this file, not a side effect. Then the
-defaults are flown: a mission with only the keys the README marks required (the thesis's
+defaults are flown: a mission with only the keys the mission reference (docs/reference/mission.md) marks required (the thesis's
 square swap of four) in the batch simulator.
 """
 
@@ -150,7 +150,7 @@ def test_emulated_vehicles_blind_flight():
 
 # --------------------------------------------------------------------------- the files resolve to them
 
-#: the thesis's square swap of four (swap-square-4) with only the keys the README marks
+#: the thesis's square swap of four (swap-square-4) with only the keys the mission reference marks
 #: required: a 2 m square at z = 1, each agent to the opposite corner, T = 0.1, Hp 15, Hu 10
 REQUIRED_ONLY_SWAP = """\
 [mission]

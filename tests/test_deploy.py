@@ -12,10 +12,11 @@ temporary directory and runs the `agentd certs` line of its README there. Then:
 - the units verify with `systemd-analyze verify` (skipped without it), their ExecStart lines
   name real subcommands and flags (in `agentd SUB --help`, and accepted by the parser);
 - install.sh is valid sh and names only files that exist;
-- every `agentd ...` command of the README section and of deploy/fleet-lab/README.md parses;
+- every `agentd ...` command of the procedure (docs/guides/machines.md, "Putting a fleet on N
+  machines") and of deploy/fleet-lab/README.md parses;
 - live, on 127.0.0.1: the router, the recorder and one daemon (kinematic driver) started with
   the units' own command lines on the /etc/agentd layout of each machine, and the
-  operator's `agentd cmd start` of the README; the recording holds the daemon and the command.
+  operator's `agentd cmd start` of the procedure; the recording holds the daemon and the command.
 """
 
 from __future__ import annotations
@@ -73,9 +74,12 @@ def wait_for(cond, timeout_s: float, what: str) -> None:
 
 
 def readme_section() -> str:
-    text = (ROOT / "README.md").read_text()
-    start = text.index("### Putting a fleet on N machines")
-    return text[start:text.index("\n### ", start + 1)]
+    """The procedure of docs/guides/machines.md: its section "Putting a fleet on N machines",
+    up to the next section of the page or its end."""
+    text = (ROOT / "docs" / "guides" / "machines.md").read_text()
+    start = text.index("\n## Putting a fleet on N machines\n")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end >= 0 else None]
 
 
 def agentd_commands(text: str) -> list[tuple[dict[str, str], list[str]]]:
@@ -414,7 +418,7 @@ def test_router_recorder_daemon_and_operator_with_the_units_command_lines(units,
         wait_for(lambda: f"agent a1 of fleet {FLEET}" in log("a1") or daemon.poll() is not None, 20, "the daemon")
         assert daemon.poll() is None, log("a1")
 
-        # the operator's start command of the README, with its certificate and the router here
+        # the operator's start command of the procedure, with its certificate and the router here
         (cmd_env, cmd), = [(e, a) for e, a in agentd_commands(readme_section()) if a[1] == "cmd"]
         cmd_env = {k: v.replace("deploy/fleet-lab/certs", str(lab / "certs")) for k, v in cmd_env.items()}
         cmd = [w if not w.startswith("tls/") else ep for w in cmd]

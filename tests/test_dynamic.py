@@ -361,8 +361,7 @@ def test_make_plant_and_the_kinematic_one_ignores_yaw():
 # --------------------------------------------------------------------------- the missions with dynamics
 
 # The post missions on a 0.05 s clock (`agentd retime --period 0.05`): at the committed
-# T = 0.01 the thesis's tuning needs a plant that reaches 5 m/s at once (README, "Dynamic
-# simulation").
+# T = 0.01 the thesis's tuning needs a plant that reaches 5 m/s at once (docs/results/dynamic.md).
 T50 = ("controller.T=0.05", "controller.gamma=75.0", "controller.u_min=-1", "controller.u_max=1")
 
 

@@ -289,7 +289,7 @@ def test_fault_matrix(tmp_path, mission, case):
         # Safe, but not re-formed within the timeout: the soft avoidance field's local minimum
         # in the square swap (about 1 run in 8 after a fault). Not retried and not hidden: it
         # shows as xfailed with this reason, and `agentd fault-matrix --repeat N` measures the
-        # rate (README, "Faults survived"). Issue 13 (deadlock resolution) owns it.
+        # rate (docs/results/faults.md). Issue 13 (deadlock resolution) owns it.
         pytest.xfail(f"swap / {case} stalled safely without re-forming (known local minimum, issue 13)")
     assert r.formation_reached and r.time_to_reform_s is not None, r.problems
     assert r.passed, r.problems

@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MACHINES_DIR = ROOT / "deploy" / "machines"
 MACHINES = sorted(MACHINES_DIR.rglob("*.toml"))
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
-DOC = ROOT / "README.md"
+DOC = ROOT / "docs" / "reference" / "machine.md"  # the machine file reference page
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -757,21 +757,12 @@ def test_random_files_give_a_config_or_a_machine_error(fleet):
 
 
 def _machine_section() -> str:
-    doc = DOC.read_text()
-    begin, end = doc.index("<!-- machine:begin -->"), doc.index("<!-- machine:end -->")
-    assert begin < end
-    return doc[begin:end]
+    return DOC.read_text()
 
 
-def test_readme_section_is_right_before_the_mission_files():
-    doc = DOC.read_text()
+def test_reference_page_is_the_machine_files():
     sec = _machine_section()
-    assert sec.splitlines()[1] == "## Machine files"
-    after = doc[doc.index("<!-- machine:end -->") + len("<!-- machine:end -->"):]
-    # only other marked sections (<!-- name:begin --> ... <!-- name:end -->) may come in between
-    after = re.sub(r"<!-- ([a-z]+):begin -->.*?<!-- \1:end -->", "", after, flags=re.S)
-    assert after.lstrip("\n").startswith("## Mission files\n")
-    assert doc.index("## Mission files\n") > doc.index("<!-- machine:end -->")
+    assert sec.splitlines()[0] == "# Machine files"
     assert "## Example" not in sec  # tests/test_mission.py finds the mission example by that heading
 
 
@@ -779,16 +770,16 @@ def test_readme_documents_every_machine_key():
     sec = _machine_section()
     for dotted in known_machine_keys():
         table, _, leaf = dotted.rpartition(".")
-        heading = "### Top level" if not table else f"### Table `[{table}]`"
+        heading = "## Top level" if not table else f"## Table `[{table}]`"
         assert re.search(rf"^{re.escape(heading)}$", sec, re.M), heading
         part = sec[sec.index(heading + "\n") + len(heading):]
-        part = part[: min(i for i in (part.find("\n### "), part.find("\n## "), len(part)) if i >= 0)]
+        part = part[: min(i for i in (part.find("\n## "), part.find("\n# "), len(part)) if i >= 0)]
         assert f"| `{leaf}` |" in part, dotted
 
 
 def test_readme_example_loads_and_shows_the_defaults(fleet):
     sec = _machine_section()
-    start = sec.index("```toml\n", sec.index("### A complete machine file")) + len("```toml\n")
+    start = sec.index("```toml\n", sec.index("## A complete machine file")) + len("```toml\n")
     text = sec[start: sec.index("```", start)]
     cfg = load_machine(write(fleet, text), overrides=[f"mission={MISSION}"])
     assert cfg.agent_id == "a1" and cfg.driver == "kinematic"

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSIONS_DIR = ROOT / "deploy" / "missions"
 MISSIONS = sorted(MISSIONS_DIR.glob("*.toml"))
 SWAPS = [p for p in MISSIONS if p.name.startswith("swap-")]
-DOC = ROOT / "README.md"  # the mission file reference is the README's last section
+DOC = ROOT / "docs" / "reference" / "mission.md"  # the mission file reference page
 
 
 def by_name(name: str) -> Mission:

@@ -1,7 +1,7 @@
 """SIGTERM/SIGINT turned into an Event without a lock in the handler (agentd/signals.py).
 
 A handler that sets the Event itself deadlocks when the signal lands while the main thread
-is inside that Event's wait (seen in a daemon, stack in the README's failure table). Each
+is inside that Event's wait (seen in a daemon, stack in the failure table of docs/guides/fleet.md). Each
 test runs a real child process and signals it from here."""
 
 from __future__ import annotations
