@@ -14,7 +14,7 @@ mutual TLS (the ids of `agentd certs`); everything not allowed below is denied:
 - another **router** of the fleet (common name ``router``) may exchange everything under
   ``dmpc/<fleet>/**``: the router it comes from has checked its own sessions.
 
-Which message kinds each of these needs was measured (README, "Security: certificates and
+Which message kinds each of these needs was measured (docs/guides/machines.md, "Security: certificates and
 access control"): under default deny a publication passes only if the publisher's
 ``put`` is allowed on ingress, the subscriber's ``declare_subscriber`` on ingress, the
 ``put`` to the subscriber on egress, and the subscriber's declaration towards the

@@ -211,7 +211,7 @@ def _worst(values, pick):
 
 
 def table(results: list[CaseResult]) -> str:
-    """The Markdown table of the README: one row per case (its runs pooled), safety at the
+    """The Markdown table of docs/results/faults.md: one row per case (its runs pooled), safety at the
     ticks and on the true motion side by side, and what became of every run."""
     def f(x, nd=2):
         return "-" if x is None else f"{x:.{nd}f}"

@@ -67,7 +67,7 @@ def run_table(trials: int, jobs: int, seed: int, formulation: str, progress: boo
 
 
 def markdown(cells: list[dict]) -> str:
-    """The README's table: success against the thesis's, then safety judged at the ticks and
+    """The table of docs/results/table41.md: success against the thesis's, then safety judged at the ticks and
     on the true motion between ticks (the referee; the settle period after the formation
     included), per avoidance mode."""
     head = ("| agents | architecture | hard: ours (thesis) | soft: ours (thesis) | both: ours (thesis) | "

@@ -13,7 +13,7 @@ of 11 states (2.13) fully linearisable. Differentiating the outputs::
     psi'' = b_psi + [0, 0, sin(phi) / (cos(theta) Iy), cos(phi) / (cos(theta) Iz)] (...)
 
 which is (2.10) with the decoupling matrix Delta of (2.17) (r_k are the columns of R).
-Two entries of the printed (2.17) differ from this derivation (README, "Where we
+Two entries of the printed (2.17) differ from this derivation (docs/controller/thesis.md, "Where we
 differ"): row 1 column 3 should read cos(psi) cos(theta), row 3 column 2
 sin(phi) cos(theta) (the r1 and r2 entries); :func:`decoupling` is checked against
 numerical differentiation in the tests. The factor d of (2.17) is absent because u2, u3

@@ -13,7 +13,7 @@ are the total thrust u1 (N) and the body torques u2, u3, u4 (N m)::
     (phi', theta', psi') = E(phi, theta) w                      Euler kinematics
     I w' = tau - w x (I w)                                      Euler's equations
 
-Where we read the thesis differently (README, "Where we differ"):
+Where we read the thesis differently (docs/controller/thesis.md):
 
 - (2.4) multiplies u2 and u3 by the arm length d, while the rotor map of 2.1 already
   gives them with d in it: the arm would count twice. Here u2..u4 are torques, w' = I^-1
