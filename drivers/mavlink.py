@@ -28,26 +28,23 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav  # MAVLink 2's common messages: what PX4 speaks
 
-from pymavlink import mavutil  # noqa: E402
+from agentd.config.machine_settings import MavlinkDriverSettings
 
-from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
-
-from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity  # noqa: E402
-from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
+from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
+from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu
 
 __all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "TYPE_MASK_VELOCITY_YAW_RATE"]
 
 log = logging.getLogger("agentd.driver.mavlink")
 
-mav = mavutil.mavlink
 TYPE_MASK_VELOCITY_YAW_RATE = 1479  #: ignore position, acceleration, force, yaw: fly velocity and yaw rate
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO, PX4_SUB_LOITER, PX4_SUB_LAND = 4, 3, 6
@@ -76,6 +73,16 @@ class _PinnedUdp:
 def _result_name(code: int) -> str:
     name = _RESULTS.get(code, str(code))
     return name.replace("MAV_RESULT_", "")
+
+
+def _speak_mavlink2(conn) -> None:
+    """Give a pymavlink connection MAVLink 2's common dialect. pymavlink picks its wire
+    protocol from the MAVLINK20 environment variable when it is imported; rather than set
+    that for the whole process as a side effect of importing this driver, the connection is
+    handed the MAVLink 2 parser and packer itself."""
+    conn.mav = mav.MAVLink(conn, srcSystem=conn.source_system, srcComponent=conn.source_component)
+    conn.mav.robust_parsing = conn.robust_parsing
+    conn.WIRE_PROTOCOL_VERSION = mav.WIRE_PROTOCOL_VERSION
 
 
 class MavlinkDriver(Driver):
@@ -125,6 +132,7 @@ class MavlinkDriver(Driver):
             if not s.url.startswith(("udp", "tcp")):
                 kw["baud"] = s.baud
             self._conn = mavutil.mavlink_connection(s.url, **kw)
+            _speak_mavlink2(self._conn)
         except Exception as e:  # a bad URL, a port in use, a missing serial device
             raise DriverError(f"mavlink: cannot open {s.url}: {e}") from None
         self._spawn(self._rx_loop, "mavlink-rx")

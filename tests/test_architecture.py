@@ -211,3 +211,24 @@ def test_the_checker_finds_an_arrow_the_wrong_way(tmp_path, src, dst, line):
             files.setdefault(str(Path(*parts[: k + 1]) / "__init__.py"), "")
     bad = wrong_arrows(graph(_tree(tmp_path, files)))
     assert len(bad) == 1 and dst in bad[0], bad
+
+
+def test_importing_the_project_changes_no_environment():
+    """No side effect at import time: importing every module of the project leaves the
+    process environment as it was (the MAVLink driver used to set MAVLINK20). Third-party
+    libraries are imported before the baseline is taken: what they do is theirs."""
+    import subprocess
+    import sys
+
+    names = sorted(m for m in modules() if not m.endswith("__main__"))
+    # pymavlink's own import sets MAVLINK_DIALECT (not ours to change): loaded before the baseline
+    code = ("import os, importlib, json, sys\nimport pymavlink.mavutil\nbefore = dict(os.environ)\n"
+            f"for n in {names!r}:\n"
+            "    try:\n        importlib.import_module(n)\n"
+            "    except ImportError as e:\n        print('skip', n, e, file=sys.stderr)\n"
+            "changed = {k: os.environ.get(k) for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)}\n"
+            "print(json.dumps(changed))\n")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "MAVLINK20"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "{}", f"environment changed on import: {out.stdout}"

@@ -265,6 +265,64 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     assert bus.published["config"] == 1
 
 
+class CountingDriver(KinematicDriver):
+    """The kinematic plant, counting what the daemon asks of it."""
+
+    name = "counting"
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.holds = self.lands = 0
+
+    def hold(self) -> None:
+        self.holds += 1
+        super().hold()
+
+    def land(self) -> None:
+        self.lands += 1
+        super().land()
+
+
+def test_failing_ticks_are_counted_held_logged_sparingly_and_land_the_vehicle(caplog):
+    """A bug in the controller (here its step raises on every tick: nothing else is replaced)
+    must not take the daemon down: every tick is counted as failed and held, the failure
+    is logged once with its traceback and then at most every 5 s, and a second of failures
+    in a row lands the vehicle. The daemon keeps running to its last tick."""
+    from agentd.runtime.daemon import FAILED_TICKS_LAND_S
+
+    mission = load_mission(MISSIONS / "formation-4-post.toml", ["controller.T=0.05"])
+    T = mission.mpc.controller.T
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    cfg = MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="now"))
+    driver = CountingDriver(KinematicDriverSettings(), mission.agents[0].start_m)
+    session = open_session(z)
+    calls = []
+
+    def broken_step(*args, **kw):
+        calls.append(args[0])
+        raise ZeroDivisionError("a bug in the controller")
+
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus, caplog.at_level("INFO", logger="agentd.daemon"):
+            driver.start()
+            daemon = Daemon(cfg, driver, bus)
+            daemon.controller.step = broken_step
+            stats = daemon.run(threading.Event(), max_ticks=30)
+    finally:
+        session.close()
+    limit = max(3, int(np.ceil(FAILED_TICKS_LAND_S / T - 1e-9)))
+    assert limit < 30
+    assert len(calls) == limit, "the controller is asked until the daemon lands, then no more"
+    assert stats.ticks == 30 and stats.failed_ticks == limit
+    assert stats.summary()["failed_ticks"] == limit
+    assert daemon.mode == "land" and driver.lands >= 1
+    assert driver.holds >= limit - 1  # each failed tick before the last held the vehicle
+    failures = [r for r in caplog.records if "failed" in r.getMessage() and r.levelname == "ERROR"]
+    assert failures and failures[0].exc_info is not None, "the first failure is logged with its traceback"
+    assert len(failures) <= 1 + int(limit * T / 5.0) + 1, [r.getMessage() for r in failures]
+    assert any("ticks in a row failed" in r.getMessage() for r in caplog.records)
+
+
 # --------------------------------------------------------------------------- bad input at the command line
 
 

@@ -135,8 +135,8 @@ class FleetBus:
                 continue
             try:
                 e.undeclare()
-            except Exception:  # the session may already be closed
-                pass
+            except Exception as err:  # the session may already be closed: nothing left to undeclare
+                log.debug("undeclaring %r on close: %s", e, err)
         self._entities.clear()
         self._pubs.clear()
         self._token = None

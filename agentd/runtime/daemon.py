@@ -101,6 +101,9 @@ log = logging.getLogger("agentd.daemon")
 CONFIG_PERIOD_S = 5.0  #: how often the config message is repeated (late recorders still get it)
 WINDOW = 1000  #: ticks (and neighbour uses) the status message's percentiles cover
 _MISS_LOG_EVERY_S = 5.0
+#: this long (s) of ticks failing in a row, at least 3 of them: the daemon lands (a bug that
+#: does not go away leaves the vehicle no better than held where it is, and a hold needs a tick)
+FAILED_TICKS_LAND_S = 1.0
 #: a plan's last input at most this large on every axis (m/s) is at rest: held past the plan's end
 REST_M_S = 1e-3
 #: grid index of a time that far (in ticks) before a grid time counts as that grid time (float rounding)
@@ -164,6 +167,7 @@ class TickStats:
     #: before them that much longer. (A late tick's own grid time also has no command: it is
     #: counted in late_results, not here.)
     starved_grid_times: int = 0
+    failed_ticks: int = 0  #: ticks that raised (a bug): held instead, and landed after FAILED_TICKS_LAND_S of them in a row
 
     def percentiles(self, values, window: int | None = None) -> dict[str, float | None]:
         """Median, p99 and max of the newest ``window`` values (all kept values if None)."""
@@ -179,6 +183,7 @@ class TickStats:
         return {
             "ticks": self.ticks,
             "deadline_misses": self.deadline_misses,
+            "failed_ticks": self.failed_ticks,
             "skipped_ticks": self.skipped_ticks,
             "ahead_uses": self.ahead_uses,
             "fallbacks": self.fallbacks,
@@ -228,6 +233,8 @@ class Daemon:
         self._next_status_s = 0.0
         self._next_config_s = 0.0
         self._last_miss_log_s = -1e9
+        self._failing = 0  # ticks failed in a row
+        self._last_fail_log_s = -1e9
         self._reasons: dict[str, str] = {}  # active hold/land reasons, for logging transitions
         self._mission_dict = mission_to_dict(m)
         self._driver_ok = True
@@ -309,9 +316,9 @@ class Daemon:
             self.stats.lag_s.append(t0 - grid)
             try:
                 self._tick(tick + 1, t0, grid + self.T)
+                self._failing = 0
             except Exception:  # a bug in one tick must not take the vehicle down with it
-                log.exception("tick %d failed; holding", tick)
-                self._safe_hold()
+                self._tick_failed(tick)
             nxt = grid + self.T
             with self._cmd_lock:
                 self._busy_tick = None
@@ -689,6 +696,26 @@ class Daemon:
             if k not in now:
                 log.info("no longer holding for %s", k)
         self._reasons = now
+
+    def _tick_failed(self, tick: int) -> None:
+        """A tick raised: hold, count it, say so (the first with its traceback, then at most
+        every _MISS_LOG_EVERY_S), and land once the failures in a row cover
+        FAILED_TICKS_LAND_S."""
+        self.stats.failed_ticks += 1
+        self._failing += 1
+        now = self.clock()
+        if self.stats.failed_ticks == 1:
+            log.exception("tick %d failed; holding", tick)
+        elif now - self._last_fail_log_s > _MISS_LOG_EVERY_S:
+            log.error("tick %d failed (%d failed ticks, %d in a row); holding", tick, self.stats.failed_ticks, self._failing)
+        else:
+            now = self._last_fail_log_s
+        self._last_fail_log_s = now
+        limit = max(3, math.ceil(FAILED_TICKS_LAND_S / self.T - 1e-9))
+        if self._failing >= limit and self.mode != "land":
+            self._set_mode("land", f"{self._failing} ticks in a row failed (a bug: see the first traceback above)")
+        else:
+            self._safe_hold()
 
     def _safe_hold(self) -> None:
         with self._cmd_lock:

@@ -39,7 +39,6 @@ from __future__ import annotations
 import collections
 import logging
 import math
-import os
 import socket
 import threading
 import time
@@ -47,14 +46,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mav
 
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
-
-from drivers.frames import enu_to_ned, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu  # noqa: E402
-from sim.plants.kinematic import KinematicPlant  # noqa: E402
-from sim.plants import Plant  # noqa: E402  (what the emulator flies; it writes position/velocity back to keep it above the ground)
-from sim.emulators import px4_params  # noqa: E402  (the parameters it serves)
+from drivers.frames import enu_to_ned, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu
+from sim.plants.kinematic import KinematicPlant
+from sim.plants import Plant  # (what the emulator flies; it writes position/velocity back to keep it above the ground)
+from sim.emulators import px4_params  # (the parameters it serves)
 
 __all__ = ["EmulatorError", "EmulatorSettings", "InvalidEmulatorSettings", "Plant", "PX4Emulator",
            "MODE_HOLD", "MODE_LAND", "MODE_OFFBOARD", "MODE_TAKEOFF", "VELOCITY_TYPE_MASKS"]
