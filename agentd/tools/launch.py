@@ -31,6 +31,7 @@ import numpy as np
 
 from agentd.bus import wire
 from agentd.config.mission import Mission
+from sim.batch.result import formation_errors, obstacle_clearances, pairwise_horizontal_distances
 
 __all__ = ["FleetWatch", "LaunchOptions", "free_port", "launch"]
 
@@ -90,7 +91,7 @@ class FleetWatch:
         self.D = mission.mpc.avoidance.D
         self.T_s = mission.mpc.controller.T
         self.tol = mission.sim.formation_tolerance_m
-        self._obst = [(np.asarray(o.center_xy_m, float), o.radius_m) for o in mission.mpc.obstacles]
+        self._obstacles = tuple(mission.mpc.obstacles)
         ws = mission.mpc.workspace
         self._room = (np.asarray(ws.min_m, float), np.asarray(ws.max_m, float)) if ws.bounded else None
         self.max_excursion_m = 0.0  #: farthest a published position was outside the workspace
@@ -271,13 +272,12 @@ class FleetWatch:
         off = np.array([m.offset_m for m in st])
         if any(m.mode == "fallback" for m in msgs.values()):
             self.fallback_ticks += 1
-        xy = pos[:, :2]
-        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        # the batch simulator's own metrics (sim.batch.result), on this one tick
+        d = pairwise_horizontal_distances(pos[None])[0]
         iu = np.triu_indices(len(st), 1)
         dmin = float(d[iu].min()) if iu[0].size else float("inf")
-        cmin = float("inf")
-        for c, r in self._obst:
-            cmin = min(cmin, float((np.linalg.norm(xy - c, axis=1) - r).min()))
+        clear = obstacle_clearances(pos[None], self._obstacles)[0]
+        cmin = float(clear.min()) if clear.size else float("inf")
         if dmin < self.min_distance_m:
             k = int(np.argmin(d[iu]))
             self.min_distance_m = dmin
@@ -290,8 +290,7 @@ class FleetWatch:
             self.max_excursion_m = max(self.max_excursion_m, float(np.maximum(np.maximum(lo - pos, pos - hi), 0).max()))
         if dmin < self.D or cmin < self.D:
             self.violation_ticks += 1
-        z = pos - off
-        err = float(np.linalg.norm(z[:, None] - z[None], axis=-1).max()) if len(st) > 1 else 0.0
+        err = float(formation_errors(pos[None], off)[0])
         self.formation_error_m = err
         if flying and self.reached_tick is None and err <= self.tol and t - self.start_tick >= self.fault_end_ticks:
             self.reached_tick = t - self.start_tick
@@ -523,108 +522,154 @@ def launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
 
 
 def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
-    from agentd.config.machine import write_machine_file
-    from agentd.bus.transport import open_session, tool_settings
+    return _Launch(opt, mission).run()
 
-    work = Path(opt.workdir) if opt.workdir else Path(tempfile.mkdtemp(prefix="agentd-launch-"))
-    work.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ)
-    env["PYTHONUNBUFFERED"] = "1"
-    mission_abs = str(Path(opt.mission_path).resolve())
-    ids = mission.ids
-    procs: list[_Proc] = []
-    daemons: dict[str, _Proc] = {}
-    status = EXIT_OK
-    problems: list[str] = []
-    watch = None
-    session = None
-    host: _Proc | None = None  # the process of the simulated vehicles (`agentd emulate plants`)
-    t_start = time.time()
-    summary: dict = {"mission": mission.name, "fleet": mission.fleet, "agents": len(ids), "driver": opt.driver,
-                     "T_s": mission.mpc.controller.T, "zenoh": opt.zenoh, "workdir": str(work)}
-    try:
-        # ---- transport layout
-        ports = {a: free_port() for a in ids}
+
+class _Launch:
+    """One launch, phase by phase: the transport, the tools, the watcher, the vehicles, the
+    daemons, the start, the flight, the shutdown, then the figures and the verdict."""
+
+    def __init__(self, opt: LaunchOptions, mission: Mission):
+        self.opt, self.mission = opt, mission
+        self.work = Path(opt.workdir) if opt.workdir else Path(tempfile.mkdtemp(prefix="agentd-launch-"))
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ)
+        self.env["PYTHONUNBUFFERED"] = "1"
+        self.mission_abs = str(Path(opt.mission_path).resolve())
+        self.ids = mission.ids
+        self.procs: list[_Proc] = []
+        self.daemons: dict[str, _Proc] = {}
+        self.status = EXIT_OK
+        self.problems: list[str] = []
+        self.watch: FleetWatch | None = None
+        self.session = None
+        self.host: _Proc | None = None  # the process of the simulated vehicles (`agentd emulate plants`)
+        self.t_start = time.time()
+        self.summary: dict = {"mission": mission.name, "fleet": mission.fleet, "agents": len(self.ids), "driver": opt.driver,
+                              "T_s": mission.mpc.controller.T, "zenoh": opt.zenoh, "workdir": str(self.work)}
+
+    def run(self) -> tuple[int, dict]:
+        try:
+            self._transport()
+            self._tools()
+            self._watcher()
+            tables, vehicles = self._vehicles()
+            self._daemons(tables, vehicles)
+            self._start()
+            self._fly()
+        except RuntimeError as e:
+            self.status = EXIT_FAILED
+            self.problems.append(str(e))
+        finally:
+            self._shutdown()
+        self._figures()
+        self._verdict()
+        self._report()
+        self.summary["problems"] = self.problems
+        self.summary["exit_status"] = self.status
+        return self.status, self.summary
+
+    # ----------------------------------------------------------------- start-up
+    def _transport(self) -> None:
+        """The router (or, for a mesh, nothing yet) and the endpoints every part uses."""
+        opt, work = self.opt, self.work
+        self.ports = {a: free_port() for a in self.ids}
         if opt.zenoh == "router":
             router_ep = f"tcp/127.0.0.1:{free_port()}"
             ready = work / "router.ready"
             r = _Proc("router", _agentd("router", "--listen", router_ep, "--ready-file", str(ready)), work / "router.log")
-            r.start(env)
-            procs.append(r)
+            r.start(self.env)
+            self.procs.append(r)
             _wait_file(ready, [r], 20.0, "the router")
-            tool_eps = [router_ep]
+            self.tool_eps = [router_ep]
         else:
             # mesh: the daemons do not exist yet, so the tools listen and every daemon
             # connects to them (and to the daemons started before it)
-            tool_eps = []
-        rec_listen = f"tcp/127.0.0.1:{free_port()}"
-        watch_listen = f"tcp/127.0.0.1:{free_port()}"
+            self.tool_eps = []
+        self.rec_listen = f"tcp/127.0.0.1:{free_port()}"
+        self.watch_listen = f"tcp/127.0.0.1:{free_port()}"
+        self.view_listen = f"tcp/127.0.0.1:{free_port()}"
 
-        # ---- recorder, and the live view (a Foxglove WebSocket server fed from the bus); both
-        # get the mission, so their Foxglove channels are advertised before the fleet flies
-        mission_args = ["--mission", mission_abs, *(x for ov in opt.mission_overrides for x in ("--mission-set", ov))]
+    def _start_tool(self, name: str, args: list[str], listen_ep: str, what: str) -> Path:
+        """Start one bus tool of the launch (connected to the router, or listening for the
+        daemons of a mesh); returns its ready file once it is there."""
+        ready = self.work / f"{name}.ready"
+        argv = _agentd(*args, "--ready-file", str(ready), "--quiet")
+        for ep in self.tool_eps:
+            argv += ["--connect", ep]
+        if self.opt.zenoh == "mesh":
+            argv += ["--listen", listen_ep]
+        p = _Proc(name, argv, self.work / f"{name}.log")
+        p.start(self.env)
+        self.procs.append(p)
+        _wait_file(ready, [p], 20.0, what)
+        return ready
 
-        def start_tool(name: str, args: list[str], listen_ep: str, what: str) -> Path:
-            """Start one bus tool of the launch (connected to the router, or listening for the
-            daemons of a mesh); returns its ready file once it is there."""
-            ready = work / f"{name}.ready"
-            argv = _agentd(*args, "--ready-file", str(ready), "--quiet")
-            for ep in tool_eps:
-                argv += ["--connect", ep]
-            if opt.zenoh == "mesh":
-                argv += ["--listen", listen_ep]
-            p = _Proc(name, argv, work / f"{name}.log")
-            p.start(env)
-            procs.append(p)
-            _wait_file(ready, [p], 20.0, what)
-            return ready
-
+    def _tools(self) -> None:
+        """The recorder, and the live view (a Foxglove WebSocket server fed from the bus); both
+        get the mission, so their Foxglove channels are advertised before the fleet flies."""
+        opt, mission = self.opt, self.mission
+        mission_args = ["--mission", self.mission_abs, *(x for ov in opt.mission_overrides for x in ("--mission-set", ov))]
         if opt.record:
-            start_tool("recorder", ["record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()),
-                                    *(["--foxglove", *mission_args] if opt.record_foxglove else [])], rec_listen, "the recorder")
-        view_listen = f"tcp/127.0.0.1:{free_port()}"
+            self._start_tool("recorder", ["record", "--fleet", mission.fleet, "--out", str(Path(opt.record).resolve()),
+                                          *(["--foxglove", *mission_args] if opt.record_foxglove else [])],
+                             self.rec_listen, "the recorder")
         if opt.view:
-            ready = start_tool("view", ["view", "--fleet", mission.fleet, "--port", str(opt.view_port), *mission_args],
-                               view_listen, "the live view")
-            summary["view"] = {"url": f"ws://127.0.0.1:{ready.read_text().strip()}"}
+            ready = self._start_tool("view", ["view", "--fleet", mission.fleet, "--port", str(opt.view_port), *mission_args],
+                                     self.view_listen, "the live view")
+            self.summary["view"] = {"url": f"ws://127.0.0.1:{ready.read_text().strip()}"}
             if opt.progress:
-                print(f"agentd launch: live view on {summary['view']['url']} (Foxglove: Open connection -> Foxglove WebSocket)",
+                print(f"agentd launch: live view on {self.summary['view']['url']} (Foxglove: Open connection -> Foxglove WebSocket)",
                       file=sys.stderr, flush=True)
 
-        # ---- the launcher's own session (watching, and sending start)
+    def _watcher(self) -> None:
+        """The launcher's own session (watching, and sending start)."""
+        from agentd.bus.transport import open_session, tool_settings
+
+        opt = self.opt
         if opt.zenoh == "router":
-            session = open_session(tool_settings(tool_eps), what="agentd launch")
+            self.session = open_session(tool_settings(self.tool_eps), what="agentd launch")
         else:
-            session = open_session(tool_settings((), listen=[watch_listen]), what="agentd launch")
-        watch = FleetWatch(session, mission)
+            self.session = open_session(tool_settings((), listen=[self.watch_listen]), what="agentd launch")
+        self.watch = FleetWatch(self.session, self.mission)
         if opt.kills:  # a killed daemon's fault ends when it is restarted
-            T = mission.mpc.controller.T
+            T = self.mission.mpc.controller.T
             last = max(at + d for _, at, d in opt.kills)
-            watch.fault_end_ticks = max(watch.fault_end_ticks, int(math.ceil(last / T - 1e-9)))
+            self.watch.fault_end_ticks = max(self.watch.fault_end_ticks, int(math.ceil(last / T - 1e-9)))
 
-        # ---- vehicle emulators (one per agent), when the driver speaks to a vehicle; the
-        # simulated plants fly outside the daemons, all in one vehicle process, unless in_process_plant
-        tables: dict[str, dict] = {}
-        bus_eps = tool_eps if opt.zenoh == "router" else [watch_listen]
+    def _vehicles(self) -> tuple[dict[str, dict], bool]:
+        """Vehicle emulators (one per agent), when the driver speaks to a vehicle; the
+        simulated plants fly outside the daemons, all in one vehicle process, unless
+        in_process_plant. Returns each agent's driver tables and whether that process is due."""
+        opt = self.opt
+        self.bus_eps = self.tool_eps if opt.zenoh == "router" else [self.watch_listen]
         vehicles = opt.driver in PLANT_DRIVERS and not opt.in_process_plant and not opt.emulate
+        tables: dict[str, dict] = {}
         if opt.emulate:
-            tables = _start_emulators(opt, mission, work, env, procs, bus_eps)
+            tables = _start_emulators(opt, self.mission, self.work, self.env, self.procs, self.bus_eps)
         elif vehicles:
-            tables = {a: {opt.driver: {"vehicle_link": f"udp/127.0.0.1:{port}"}} for a, port in zip(ids, free_udp_ports(len(ids)))}
+            tables = {a: {opt.driver: {"vehicle_link": f"udp/127.0.0.1:{port}"}}
+                      for a, port in zip(self.ids, free_udp_ports(len(self.ids)))}
+        return tables, vehicles
 
-        # ---- daemons (their machine files first: a vehicle process flies what its daemon's file says)
+    def _daemons(self, tables: dict[str, dict], vehicles: bool) -> None:
+        """The daemons, their machine files first (a vehicle process flies what its daemon's
+        file says)."""
+        from agentd.config.machine import write_machine_file
+
+        opt, work, ids = self.opt, self.work, self.ids
         to_start: list[tuple[str, list[str]]] = []
         for k, a in enumerate(ids):
             cfg_path = work / f"{a}.toml"
             if opt.zenoh == "router":
-                listen, connect, mode = (), tool_eps, "client"
+                listen, connect, mode = (), self.tool_eps, "client"
             else:
-                listen = (f"tcp/127.0.0.1:{ports[a]}",)
-                connect = tuple(f"tcp/127.0.0.1:{ports[b]}" for b in ids[:k]) + (watch_listen,)
+                listen = (f"tcp/127.0.0.1:{self.ports[a]}",)
+                connect = tuple(f"tcp/127.0.0.1:{self.ports[b]}" for b in ids[:k]) + (self.watch_listen,)
                 if opt.record:
-                    connect += (rec_listen,)
+                    connect += (self.rec_listen,)
                 if opt.view:
-                    connect += (view_listen,)
+                    connect += (self.view_listen,)
                 mode = "peer"
             dtables = tables.get(a)
             if opt.kills and opt.driver in ("kinematic", "dynamic") and dtables is None:
@@ -632,8 +677,9 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 # vehicle process needs no file: it simply flies on)
                 dtables = {opt.driver: {"state_file": str(work / f"{a}.plant.json")}}
             write_machine_file(
-                cfg_path, mission_path=mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
-                mode=mode, daemon={"start": "command", "tick_offset_s": _phase(k, len(ids), mission.mpc.controller.T, opt.stagger)},
+                cfg_path, mission_path=self.mission_abs, agent_id=a, driver=opt.driver, listen=listen, connect=connect,
+                mode=mode, daemon={"start": "command",
+                                   "tick_offset_s": _phase(k, len(ids), self.mission.mpc.controller.T, opt.stagger)},
                 log={"level": opt.log_level}, driver_tables=dtables,
             )
             argv = _agentd("run", "--config", str(cfg_path), "--stats", str(work / f"{a}.stats.json"))
@@ -643,106 +689,127 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
                 argv += ["--set", ov]
             to_start.append((a, argv))
         if vehicles:
-            host = _start_plant_vehicles(opt, mission, work, env, procs, bus_eps)
+            self.host = _start_plant_vehicles(opt, self.mission, work, self.env, self.procs, self.bus_eps)
         for a, argv in to_start:
             p = _Proc(a, argv, work / f"{a}.log")
-            p.start(env)
-            procs.append(p)
-            daemons[a] = p
+            p.start(self.env)
+            self.procs.append(p)
+            self.daemons[a] = p
 
-        # ---- wait for everyone, start
+    def _start(self) -> None:
+        """Wait for every daemon to tick (its driver started), then send start."""
+        opt, watch = self.opt, self.watch
         deadline = time.monotonic() + opt.startup_timeout_s
-        while set(ids) - set(watch.modes):  # every daemon ticking (its driver started)
-            dead = [p for p in procs if not p.alive()]
+        while set(self.ids) - set(watch.modes):
+            dead = [p for p in self.procs if not p.alive()]
             if dead:
                 raise RuntimeError(f"{dead[0].name} exited (status {dead[0].popen.returncode}) during start-up:\n{dead[0].tail()}")
             if time.monotonic() > deadline:
-                missing = sorted(set(ids) - set(watch.modes))
+                missing = sorted(set(self.ids) - set(watch.modes))
                 raise RuntimeError(f"daemons not up within {opt.startup_timeout_s:.0f} s: {', '.join(missing)}")
             time.sleep(0.05)
-        time.sleep(max(0.3, 3 * mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
-        for p in [*daemons.values(), *([host] if host is not None else [])]:
+        time.sleep(max(0.3, 3 * self.mission.mpc.controller.T))  # a few ticks: every daemon hears every other once
+        for p in [*self.daemons.values(), *([self.host] if self.host is not None else [])]:
             p.mark_cpu()
-        watch.mark_start(_send(session, mission.fleet, "start"))
-        t_fly = time.time()
-        probe = HostProbe().start()
-        summary["startup_s"] = round(t_fly - t_start, 3)
+        watch.mark_start(_send(self.session, self.mission.fleet, "start"))
+        self.t_fly = time.time()
+        self.probe = HostProbe().start()
+        self.summary["startup_s"] = round(self.t_fly - self.t_start, 3)
         if opt.progress:
-            print(f"agentd launch: {len(ids)} daemons up in {t_fly - t_start:.1f} s; started", file=sys.stderr)
+            print(f"agentd launch: {len(self.ids)} daemons up in {self.t_fly - self.t_start:.1f} s; started", file=sys.stderr)
 
-        # ---- fly
+    # ----------------------------------------------------------------- the flight
+    def _fly(self) -> None:
+        """Fly until formation (and the settle time), the duration, the timeout or a dead
+        process; SIGKILL and restart the daemons of --kill on their times."""
+        self._kills = sorted(self.opt.kills, key=lambda x: x[1])
+        self._down: dict[str, tuple[_Proc, float]] = {}  # agent -> (killed process, restart at flight time)
+        self._restarted: list[tuple[str, float]] = []  # (agent, wall time), until its new daemon is started
+        self.summary["kills"] = []
         reached_at = None
         next_print = time.monotonic() + 2.0
-        kills = sorted(opt.kills, key=lambda x: x[1])
-        down: dict[str, tuple[_Proc, float]] = {}  # agent -> (killed process, restart at flight time)
-        restarted: list[tuple[str, float]] = []  # (agent, wall time), until its new daemon is started
-        summary["kills"] = []
         while True:
             now = time.time()
-            snap = watch.snapshot()
-            while kills and now - t_fly >= kills[0][1]:
-                a, at_s, down_s = kills.pop(0)
-                p = daemons[a]
-                p.sample_usage()
-                p.kill()
-                down[a] = (p, at_s + down_s)
-                summary["kills"].append({"agent": a, "at_s": round(now - t_fly, 3), "down_s": down_s})
-                if opt.progress:
-                    print(f"agentd launch: t = {now - t_fly:5.1f} s, SIGKILL {a} (restart in {down_s:g} s)", file=sys.stderr)
-            for a, (old, when) in list(down.items()):
-                if now - t_fly >= when:
-                    del down[a]
-                    p = _Proc(a, old.argv, work / f"{a}.restart.log")
-                    p.start(env)
-                    procs[procs.index(old)] = p
-                    daemons[a] = p
-                    restarted.append((a, now))
-            for a, since in list(restarted):  # a restarted daemon ticks idle until it gets a start
-                if watch.modes.get(a) == "idle":
-                    _send(session, mission.fleet, "start")  # the flying daemons ignore it
-                    restarted.remove((a, since))
-                elif now - since > opt.startup_timeout_s:
-                    raise RuntimeError(f"{a} restarted but not ticking within {opt.startup_timeout_s:.0f} s:\n{daemons[a].tail()}")
-            dead = [p for p in procs if not p.alive() and p.name not in down]
-            if dead:
-                status = EXIT_FAILED
-                for p in dead:
-                    problems.append(f"{p.name} exited with status {p.popen.returncode} while flying:\n{p.tail()}")
+            snap = self.watch.snapshot()
+            self._kill_and_restart(now)
+            if self._dead_while_flying():
                 break
             if snap["formation_reached"] and reached_at is None:
                 reached_at = now
-            if opt.until_formation and reached_at is not None and now - reached_at >= opt.settle_s:
+            if self._done(now, snap, reached_at):
                 break
-            if opt.duration_s is not None and now - t_fly >= opt.duration_s:
-                break
-            if now - t_fly >= opt.timeout_s:
-                if opt.until_formation or opt.duration_s is None:
-                    status = EXIT_TIMEOUT
-                    problems.append(f"timeout after {opt.timeout_s:.0f} s" + ("" if snap["formation_reached"] else " without reaching the formation"))
-                break
-            if opt.progress and time.monotonic() >= next_print:
+            if self.opt.progress and time.monotonic() >= next_print:
                 next_print += 2.0
-                print(f"agentd launch: t = {now - t_fly:5.1f} s, formation error {snap['formation_error_m']} m, "
+                print(f"agentd launch: t = {now - self.t_fly:5.1f} s, formation error {snap['formation_error_m']} m, "
                       f"min distance {snap['min_distance_m']} m", file=sys.stderr)
             time.sleep(0.05)
-        summary["flight_s"] = round(time.time() - t_fly, 3)
-        summary.update(probe.stop())
-    except RuntimeError as e:
-        status = EXIT_FAILED
-        problems.append(str(e))
-    finally:
-        for p in [*daemons.values(), *([host] if host is not None else [])]:
+        self.summary["flight_s"] = round(time.time() - self.t_fly, 3)
+        self.summary.update(self.probe.stop())
+
+    def _kill_and_restart(self, now: float) -> None:
+        opt, t_fly = self.opt, self.t_fly
+        while self._kills and now - t_fly >= self._kills[0][1]:
+            a, at_s, down_s = self._kills.pop(0)
+            p = self.daemons[a]
+            p.sample_usage()
+            p.kill()
+            self._down[a] = (p, at_s + down_s)
+            self.summary["kills"].append({"agent": a, "at_s": round(now - t_fly, 3), "down_s": down_s})
+            if opt.progress:
+                print(f"agentd launch: t = {now - t_fly:5.1f} s, SIGKILL {a} (restart in {down_s:g} s)", file=sys.stderr)
+        for a, (old, when) in list(self._down.items()):
+            if now - t_fly >= when:
+                del self._down[a]
+                p = _Proc(a, old.argv, self.work / f"{a}.restart.log")
+                p.start(self.env)
+                self.procs[self.procs.index(old)] = p
+                self.daemons[a] = p
+                self._restarted.append((a, now))
+        for a, since in list(self._restarted):  # a restarted daemon ticks idle until it gets a start
+            if self.watch.modes.get(a) == "idle":
+                _send(self.session, self.mission.fleet, "start")  # the flying daemons ignore it
+                self._restarted.remove((a, since))
+            elif now - since > opt.startup_timeout_s:
+                raise RuntimeError(f"{a} restarted but not ticking within {opt.startup_timeout_s:.0f} s:\n{self.daemons[a].tail()}")
+
+    def _dead_while_flying(self) -> bool:
+        dead = [p for p in self.procs if not p.alive() and p.name not in self._down]
+        if dead:
+            self.status = EXIT_FAILED
+            for p in dead:
+                self.problems.append(f"{p.name} exited with status {p.popen.returncode} while flying:\n{p.tail()}")
+        return bool(dead)
+
+    def _done(self, now: float, snap: dict, reached_at: float | None) -> bool:
+        opt, flown = self.opt, now - self.t_fly
+        if opt.until_formation and reached_at is not None and now - reached_at >= opt.settle_s:
+            return True
+        if opt.duration_s is not None and flown >= opt.duration_s:
+            return True
+        if flown >= opt.timeout_s:
+            if opt.until_formation or opt.duration_s is None:
+                self.status = EXIT_TIMEOUT
+                self.problems.append(f"timeout after {opt.timeout_s:.0f} s"
+                                     + ("" if snap["formation_reached"] else " without reaching the formation"))
+            return True
+        return False
+
+    def _shutdown(self) -> None:
+        """SIGTERM the daemons (all at once), then the other processes; the watcher's last
+        figures include the ticks still open when the daemons stopped."""
+        watch, summary = self.watch, self.summary
+        for p in [*self.daemons.values(), *([self.host] if self.host is not None else [])]:
             p.sample_usage()
         in_flight = watch.snapshot() if watch is not None else {}
         if watch is not None:
             watch.mark_end()
-        for p in daemons.values():  # SIGTERM to all at once, then wait
+        for p in self.daemons.values():
             p.terminate()
-        for p in daemons.values():
+        for p in self.daemons.values():
             p.stop(15.0)
         time.sleep(0.3)  # the last status messages reach the recorder
-        for p in procs:
-            if p.name not in daemons:
+        for p in self.procs:
+            if p.name not in self.daemons:
                 p.stop(15.0)
         if watch is not None:
             watch.flush()  # the daemons have stopped: the ticks still open close now
@@ -751,61 +818,69 @@ def _launch(opt: LaunchOptions, mission: Mission) -> tuple[int, dict]:
             summary["lost_events"] = in_flight.get("lost_events", [])  # tokens lost during the flight
             summary["modes"] = in_flight.get("modes", {})
             watch.close()
-        if session is not None:
-            session.close()
+        if self.session is not None:
+            self.session.close()
 
-    # ---- figures from the daemons' own stats
-    per_agent = {}
-    for a, p in daemons.items():
-        st = None
-        try:
-            st = json.loads((work / f"{a}.stats.json").read_text())
-        except (OSError, ValueError):
-            problems.append(f"{a}: no stats file (exit status {p.returncode})")
-        per_agent[a] = {
-            "exit_status": p.returncode,
-            "cpu_s": p.cpu_s,
-            "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
-            **({k: st[k] for k in ("ticks", "deadline_misses", "plan_steps", "plan_brakes", "late_results",
-                                   "unknown_ticks", "waits", "kept_published", "starved_grid_times", "fallbacks",
-                                   "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms", "drops")
-                if k in st} if st else {}),
-        }
-        if p.returncode not in (0, None) and status == EXIT_OK:
-            status = EXIT_FAILED
-            problems.append(f"{a} exited with status {p.returncode}:\n{p.tail(80 if p.returncode == -9 else 15)}")
-    summary["per_agent"] = per_agent
-    emus = _emulator_figures(procs, problems)
-    if emus:
-        summary["emulators"] = emus
-    if host is not None and host.cpu_s is not None and summary.get("flight_s"):
-        # every simulated vehicle in one process: its share of a core while the fleet flew
-        summary["vehicle_host_cpu_percent"] = round(100.0 * host.cpu_s / summary["flight_s"], 1)
-    summary.update(_fleet_figures(per_agent, summary.get("flight_s")))
-    if summary.get("violation_ticks"):
-        status = EXIT_FAILED
-        problems.append(f"{summary['violation_ticks']} ticks with a pair closer than D = {mission.mpc.avoidance.D} m or an agent within D of an obstacle")
-    if summary.get("violation_s_continuous"):
-        status = EXIT_FAILED
-        problems.append(f"the vehicles' true motion came closer than D = {mission.mpc.avoidance.D} m (pairs or posts) for "
-                        f"{summary['violation_s_continuous']} s, closest {summary.get('min_distance_continuous_m')} m "
-                        f"({', '.join(summary.get('closest_pair_continuous') or [])})")
-    excursion_m = max(summary.get("workspace_excursion_continuous_m") or 0.0, summary.get("workspace_excursion_m") or 0.0)
-    if excursion_m > WORKSPACE_SLACK_M:
-        status = EXIT_FAILED
-        problems.append(f"a vehicle left the workspace by {excursion_m} m")
-    if opt.record:
-        summary["record"] = str(opt.record)
+    # ----------------------------------------------------------------- figures and verdict
+    def _figures(self) -> None:
+        """Figures from the daemons' own stats, the emulators and the vehicle host."""
+        per_agent = {}
+        for a, p in self.daemons.items():
+            st = None
+            try:
+                st = json.loads((self.work / f"{a}.stats.json").read_text())
+            except (OSError, ValueError):
+                self.problems.append(f"{a}: no stats file (exit status {p.returncode})")
+            per_agent[a] = {
+                "exit_status": p.returncode,
+                "cpu_s": p.cpu_s,
+                "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
+                **({k: st[k] for k in ("ticks", "deadline_misses", "failed_ticks", "plan_steps", "plan_brakes", "late_results",
+                                       "unknown_ticks", "waits", "kept_published", "starved_grid_times", "fallbacks",
+                                       "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms", "drops")
+                    if k in st} if st else {}),
+            }
+            if p.returncode not in (0, None) and self.status == EXIT_OK:
+                self.status = EXIT_FAILED
+                self.problems.append(f"{a} exited with status {p.returncode}:\n{p.tail(80 if p.returncode == -9 else 15)}")
+        self.summary["per_agent"] = per_agent
+        emus = _emulator_figures(self.procs, self.problems)
+        if emus:
+            self.summary["emulators"] = emus
+        host = self.host
+        if host is not None and host.cpu_s is not None and self.summary.get("flight_s"):
+            # every simulated vehicle in one process: its share of a core while the fleet flew
+            self.summary["vehicle_host_cpu_percent"] = round(100.0 * host.cpu_s / self.summary["flight_s"], 1)
+        self.summary.update(_fleet_figures(per_agent, self.summary.get("flight_s")))
+
+    def _verdict(self) -> None:
+        """A pair or a post closer than D, or a vehicle outside the workspace, fails the launch."""
+        summary, D = self.summary, self.mission.mpc.avoidance.D
+        if summary.get("violation_ticks"):
+            self.status = EXIT_FAILED
+            self.problems.append(f"{summary['violation_ticks']} ticks with a pair closer than D = {D} m or an agent within D of an obstacle")
+        if summary.get("violation_s_continuous"):
+            self.status = EXIT_FAILED
+            self.problems.append(f"the vehicles' true motion came closer than D = {D} m (pairs or posts) for "
+                                 f"{summary['violation_s_continuous']} s, closest {summary.get('min_distance_continuous_m')} m "
+                                 f"({', '.join(summary.get('closest_pair_continuous') or [])})")
+        excursion_m = max(summary.get("workspace_excursion_continuous_m") or 0.0, summary.get("workspace_excursion_m") or 0.0)
+        if excursion_m > WORKSPACE_SLACK_M:
+            self.status = EXIT_FAILED
+            self.problems.append(f"a vehicle left the workspace by {excursion_m} m")
+
+    def _report(self) -> None:
+        opt = self.opt
+        if not opt.record:
+            return
+        self.summary["record"] = str(opt.record)
         if opt.report:
             try:
                 from agentd.tools.replay import load_recording, report
 
-                summary["report"] = {"dir": opt.report, "metrics": report(load_recording(opt.record), opt.report)["fleet"]}
+                self.summary["report"] = {"dir": opt.report, "metrics": report(load_recording(opt.record), opt.report)["fleet"]}
             except Exception as e:  # the flight's verdict stands; say why the report is missing
-                problems.append(f"replay report failed: {type(e).__name__}: {e}")
-    summary["problems"] = problems
-    summary["exit_status"] = status
-    return status, summary
+                self.problems.append(f"replay report failed: {type(e).__name__}: {e}")
 
 
 #: driver -> the emulator it flies (`agentd emulate KIND`)

@@ -123,7 +123,7 @@ def run_trial(
     ``plant`` picks what the agents fly (default: the kinematic point model with
     ``tau_s``); the controllers see only positions. ``daemon`` (an
     :class:`agentd.config.machine_settings.DaemonSettings`, default its defaults) gives the
-    neighbour policies (:func:`agentd.agent.neighbors.judge_neighbour`, the daemon's own) applied
+    neighbour policies (:func:`agentd.agent.neighbors.neighbour_input`, the daemon's own) applied
     when the mission's faults make messages old or daemons crash. ``vehicle_timeout_s``
     (default: the simulated drivers' ``command_timeout_s``) is how long a vehicle whose
     daemon crashed or lost its driver flies on, blind, on its last command before its own
@@ -133,177 +133,216 @@ def run_trial(
     the plant's own resolution (:meth:`sim.plants.PlantSpec.substeps`): for the kinematic
     plant the exact closest approach of straight segments, for the dynamic plants every
     internal step."""
-    from agentd.config.machine_settings import DaemonSettings
-    from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
-    from agentd.agent.referee import Referee
-
-    rng = np.random.default_rng(seed)
-    agents = mission.agents
-    n = len(agents)
-    c = mission.mpc.controller
-    index = {a.id: i for i, a in enumerate(agents)}
-    listens = [tuple(index[j] for j in a.listens_to) for a in agents]
-    offsets = np.array([a.offset_m for a in agents], float)
-    controllers = build_controllers(mission)
+    trial = _Trial(mission, seed, settle_steps, plant if plant is not None else PlantSpec(kind="kinematic", tau_s=tau_s),
+                   daemon, vehicle_timeout_s)
     if on_controllers is not None:
-        on_controllers(controllers)
-    spec = plant if plant is not None else PlantSpec(kind="kinematic", tau_s=tau_s)
-    plants = [make_plant(spec, a.start_m) for a in agents]
-    distributed = c.architecture == "distributed"
-    sigma = mission.sim.neighbor_noise_std_m
-    tol = mission.sim.formation_tolerance_m
-    settle = settle_steps if settle_steps is not None else int(math.ceil(mission.sim.settle_s / c.T - 1e-9))
-    if settle < 0:
-        raise ValueError(f"settle_steps must be >= 0; got {settle}")
-    workspace = mission.mpc.workspace if mission.mpc.workspace.bounded else None
-    referee = Referee(n, mission.mpc.avoidance.D, tuple(mission.mpc.obstacles), workspace)
-    n_sub = spec.substeps(c.T)
-    h_s = c.T / n_sub
-
-    K = mission.sim.max_steps
-    cap = K + settle  # a trial that reaches the formation at step K still flies its settle period
-    pos = np.zeros((cap + 1, n, 3))
-    vel = np.zeros((cap + 1, n, 3))
-    cmd = np.zeros((cap, n, 3))
-    fallbacks = np.zeros((cap, n), bool)
-    slack = np.zeros((cap, n), bool)
-    tick_t = np.zeros((cap, n))
-    solve_t = np.zeros((cap, n))
-    pair_between = np.full(cap, np.inf)  # (K,) closest pair over [k, k+1] on the true motion
-    clear_between = np.full(cap, np.inf)  # (K,) closest approach to a post's surface over [k, k+1]
-    out_between = np.zeros(cap)  # (K,) farthest outside the workspace over [k, k+1]
-    pos[0] = [p.position_m for p in plants]
-    vel[0] = [p.velocity_m_s for p in plants]
-    # Before the first tick every agent has heard every other's initial state (age 0).
-    first = [_Message(pos[0, j].copy(), None, 0) for j in range(n)]
-    faults = mission.faults
-    links = _FaultyLinks(first, mission) if faults.any else _Links(first)
-    ids = mission.ids
-    daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's own policies
-    after = int(math.ceil(faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
-    aged = aged_m_per_tick(c)
-    err0 = formation_errors(pos[:1], offsets)[0]
-    reached = 0 if err0 <= tol and after == 0 else None
-    stop_at = K if reached is None else min(cap, settle)
-    down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
-    landing = [False] * n  # a neighbour policy landed it (lost_policy = "land"), for good
-    if vehicle_timeout_s is None:
-        from agentd.config.machine_settings import KinematicDriverSettings
-
-        vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
-    last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
-    last_cmd_k = [0] * n  # and the step it was told at
-    sub = np.zeros((n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
+        on_controllers(trial.controllers)
     k = 0
-    while k < stop_at:
-        t_s = k * c.T
-        for i in range(n):
-            ctl = controllers[i]
-            x_i = plants[i].position_m
-            crashed = faults.crashed(ids[i], t_s)
-            if crashed or faults.driver_out(ids[i], t_s):
-                # Nobody commands the vehicle: it flies on its last command until its own
-                # watchdog brakes it. Nobody publishes where it is either: a crashed daemon
-                # is silent (its token vanishes: lost_policy); one whose driver is out
-                # withholds its state (the neighbours age the last one: stale_policy).
-                down[i] = down[i] or crashed
-                blind_s = (k - last_cmd_k[i]) * c.T
-                cmd[k, i] = last_cmd[i] if blind_s < vehicle_timeout_s - 1e-9 else 0.0
-                continue
-            if down[i]:  # restarted: a new daemon, no plan of its own yet
-                down[i] = False
-                if ctl is not None:
-                    ctl.reset()
-            if landing[i]:
-                cmd[k, i] = _land_command(x_i, c.T)
-                last_cmd[i], last_cmd_k[i] = cmd[k, i], k
-                links.publish(i, _Message(x_i.copy(), None, k))
-                continue
-            if ctl is None:
-                res = uncontrolled_result(x_i, c.Hu, c.Hp)
-            else:
-                nbrs = []
-                hold = False
-                for j in range(n):
-                    if j == i:
-                        continue
-                    msg, age = links.heard(i, j, k)
-                    # a crashed daemon's token vanishes at once: lost; old data: stale. A
-                    # message here carries its sender's plan whole (None: it holds, at rest)
-                    v, info = neighbour_input(agents[j].id, msg.position_m, offsets[j], msg.plan_u_m_s, age, lost=down[j],
-                                              daemon=daemon, m_per_tick=aged, T_s=c.T, distributed=distributed,
-                                              consensus=j in listens[i], controlled=agents[j].controlled)
-                    if info is None:
-                        hold = True  # "hold": hover until every neighbour is fresh; "land": for good
-                        landing[i] = landing[i] or v.policy == "land"
-                        continue
-                    if sigma > 0:  # the perceived position: what a real vehicle's estimate would be
-                        info = replace(info, position_m=msg.position_m + rng.normal(0.0, sigma, 3))
-                    nbrs.append(info)
-                if hold:
-                    cmd[k, i] = _land_command(x_i, c.T) if landing[i] else 0.0
-                    last_cmd[i], last_cmd_k[i] = cmd[k, i], k
-                    links.publish(i, _Message(x_i.copy(), None, k))
-                    ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
-                    continue
-                res = ctl.step(k, x_i, nbrs, plants[i].velocity_m_s)
-            cmd[k, i] = res.command_m_s
-            last_cmd[i], last_cmd_k[i] = res.command_m_s, k
-            fallbacks[k, i] = res.status is SolveStatus.FALLBACK
-            slack[k, i] = res.slack_active
-            tick_t[k, i] = res.tick_time_s
-            solve_t[k, i] = res.solve_time_s
-            links.publish(i, _Message(x_i.copy(), res.plan_u_m_s if distributed else None, k))
-        sub[0] = pos[k]
-        for s in range(n_sub):
-            for i in range(n):
-                plants[i].step(cmd[k, i], h_s)
-                sub[s + 1, i] = plants[i].position_m
-        pair_between[k], clear_between[k] = referee.observe(sub)
-        if workspace is not None:
-            out_between[k] = referee.last_excursion_m
-        pos[k + 1] = sub[-1]
-        vel[k + 1] = [p.velocity_m_s for p in plants]
-        links.end_tick()
+    while k < trial.stop_at:
+        for i in range(trial.n):
+            trial.agent_tick(k, i)
+        err = trial.advance(k)
         k += 1
-        err = formation_errors(pos[k : k + 1], offsets)[0]
         if on_step is not None:
             on_step(k, float(err))
-        if reached is None and err <= tol and k >= after:
-            reached = k
-            stop_at = min(cap, k + settle)
+        trial.judge(k, err)
+    return trial.result(k)
 
-    steps = k
-    return TrialResult(
-        mission=mission.name,
-        ids=tuple(a.id for a in agents),
-        T_s=c.T,
-        positions_m=pos[: steps + 1],
-        commands_m_s=cmd[:steps],
-        velocities_m_s=vel[: steps + 1],
-        plant=spec.kind,
-        fault_end_step=after,
-        messages_sent=getattr(links, "sent", None),
-        messages_dropped=getattr(links, "dropped", None),
-        offsets_m=offsets,
-        listens_to=tuple(listens),
-        controlled=tuple(a.controlled for a in agents),
-        obstacles=mission.mpc.obstacles,
-        D_m=mission.mpc.avoidance.D,
-        E_m=mission.mpc.connectivity.E if mission.mpc.connectivity.mode != "none" else None,
-        tolerance_m=tol,
-        formation_error_m=formation_errors(pos[: steps + 1], offsets),
-        reached_step=reached,
-        fallbacks=fallbacks[:steps],
-        slack_active=slack[:steps],
-        tick_time_s=tick_t[:steps],
-        solve_time_s=solve_t[:steps],
-        workspace=workspace,
-        settle_steps=settle,
-        pair_min_between_m=pair_between[:steps],
-        clearance_min_between_m=clear_between[:steps],
-        excursion_between_m=out_between[:steps],
-    )
+
+class _Trial:
+    """One batch trial's state: the controllers, the plants, the links between the agents,
+    the referee and the arrays the result is made of."""
+
+    def __init__(self, mission: Mission, seed: int, settle_steps: int | None, spec: PlantSpec, daemon,
+                 vehicle_timeout_s: float | None):
+        from agentd.agent.neighbors import aged_m_per_tick
+        from agentd.agent.referee import Referee
+        from agentd.config.machine_settings import DaemonSettings
+
+        self.mission, self.spec = mission, spec
+        self.rng = np.random.default_rng(seed)
+        self.agents = agents = mission.agents
+        self.n = n = len(agents)
+        self.c = c = mission.mpc.controller
+        index = {a.id: i for i, a in enumerate(agents)}
+        self.listens = [tuple(index[j] for j in a.listens_to) for a in agents]
+        self.offsets = np.array([a.offset_m for a in agents], float)
+        self.controllers = build_controllers(mission)
+        self.plants = [make_plant(spec, a.start_m) for a in agents]
+        self.distributed = c.architecture == "distributed"
+        self.sigma = mission.sim.neighbor_noise_std_m
+        self.tol = mission.sim.formation_tolerance_m
+        self.settle = settle_steps if settle_steps is not None else int(math.ceil(mission.sim.settle_s / c.T - 1e-9))
+        if self.settle < 0:
+            raise ValueError(f"settle_steps must be >= 0; got {self.settle}")
+        self.workspace = mission.mpc.workspace if mission.mpc.workspace.bounded else None
+        self.referee = Referee(n, mission.mpc.avoidance.D, tuple(mission.mpc.obstacles), self.workspace)
+        self.n_sub = spec.substeps(c.T)
+        self.h_s = c.T / self.n_sub
+
+        K = mission.sim.max_steps
+        self.cap = cap = K + self.settle  # a trial that reaches the formation at step K still flies its settle period
+        self.pos = np.zeros((cap + 1, n, 3))
+        self.vel = np.zeros((cap + 1, n, 3))
+        self.cmd = np.zeros((cap, n, 3))
+        self.fallbacks = np.zeros((cap, n), bool)
+        self.slack = np.zeros((cap, n), bool)
+        self.tick_t = np.zeros((cap, n))
+        self.solve_t = np.zeros((cap, n))
+        self.pair_between = np.full(cap, np.inf)  # (K,) closest pair over [k, k+1] on the true motion
+        self.clear_between = np.full(cap, np.inf)  # (K,) closest approach to a post's surface over [k, k+1]
+        self.out_between = np.zeros(cap)  # (K,) farthest outside the workspace over [k, k+1]
+        self.pos[0] = [p.position_m for p in self.plants]
+        self.vel[0] = [p.velocity_m_s for p in self.plants]
+        # Before the first tick every agent has heard every other's initial state (age 0).
+        first = [_Message(self.pos[0, j].copy(), None, 0) for j in range(n)]
+        self.faults = mission.faults
+        self.links = _FaultyLinks(first, mission) if self.faults.any else _Links(first)
+        self.ids = mission.ids
+        self.daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's own policies
+        self.after = int(math.ceil(self.faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
+        self.aged = aged_m_per_tick(c)
+        err0 = formation_errors(self.pos[:1], self.offsets)[0]
+        self.reached = 0 if err0 <= self.tol and self.after == 0 else None
+        self.stop_at = K if self.reached is None else min(cap, self.settle)
+        self.down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
+        self.landing = [False] * n  # a neighbour policy landed it (lost_policy = "land"), for good
+        if vehicle_timeout_s is None:
+            from agentd.config.machine_settings import KinematicDriverSettings
+
+            vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
+        self.vehicle_timeout_s = vehicle_timeout_s
+        self.last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
+        self.last_cmd_k = [0] * n  # and the step it was told at
+        self.sub = np.zeros((self.n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
+
+    def _told(self, k: int, i: int, command) -> None:
+        """Agent i's vehicle is told ``command`` at step k."""
+        self.cmd[k, i] = command
+        self.last_cmd[i], self.last_cmd_k[i] = self.cmd[k, i], k
+
+    def agent_tick(self, k: int, i: int) -> None:
+        """Agent i's tick at step k, as its daemon would do it: a crashed daemon or a driver
+        that is out commands nothing; a landing one lands; one whose neighbour policy says
+        hold holds; else its controller (or, for an anchor, nothing) decides."""
+        c, ctl = self.c, self.controllers[i]
+        x_i = self.plants[i].position_m
+        t_s = k * c.T
+        crashed = self.faults.crashed(self.ids[i], t_s)
+        if crashed or self.faults.driver_out(self.ids[i], t_s):
+            # Nobody commands the vehicle: it flies on its last command until its own
+            # watchdog brakes it. Nobody publishes where it is either: a crashed daemon
+            # is silent (its token vanishes: lost_policy); one whose driver is out
+            # withholds its state (the neighbours age the last one: stale_policy).
+            self.down[i] = self.down[i] or crashed
+            blind_s = (k - self.last_cmd_k[i]) * c.T
+            self.cmd[k, i] = self.last_cmd[i] if blind_s < self.vehicle_timeout_s - 1e-9 else 0.0
+            return
+        if self.down[i]:  # restarted: a new daemon, no plan of its own yet
+            self.down[i] = False
+            if ctl is not None:
+                ctl.reset()
+        if self.landing[i]:
+            self._told(k, i, _land_command(x_i, c.T))
+            self.links.publish(i, _Message(x_i.copy(), None, k))
+            return
+        if ctl is None:
+            res = uncontrolled_result(x_i, c.Hu, c.Hp)
+        else:
+            nbrs, hold = self._neighbours(k, i)
+            if hold:
+                self._told(k, i, _land_command(x_i, c.T) if self.landing[i] else 0.0)
+                self.links.publish(i, _Message(x_i.copy(), None, k))
+                ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
+                return
+            res = ctl.step(k, x_i, nbrs, self.plants[i].velocity_m_s)
+        self.cmd[k, i] = res.command_m_s
+        self.last_cmd[i], self.last_cmd_k[i] = res.command_m_s, k
+        self.fallbacks[k, i] = res.status is SolveStatus.FALLBACK
+        self.slack[k, i] = res.slack_active
+        self.tick_t[k, i] = res.tick_time_s
+        self.solve_t[k, i] = res.solve_time_s
+        self.links.publish(i, _Message(x_i.copy(), res.plan_u_m_s if self.distributed else None, k))
+
+    def _neighbours(self, k: int, i: int) -> tuple[list, bool]:
+        """What agent i heard, as controller inputs, and whether a neighbour policy holds it."""
+        from agentd.agent.neighbors import neighbour_input
+
+        nbrs, hold = [], False
+        for j in range(self.n):
+            if j == i:
+                continue
+            msg, age = self.links.heard(i, j, k)
+            # a crashed daemon's token vanishes at once: lost; old data: stale. A
+            # message here carries its sender's plan whole (None: it holds, at rest)
+            v, info = neighbour_input(self.agents[j].id, msg.position_m, self.offsets[j], msg.plan_u_m_s, age,
+                                      lost=self.down[j], daemon=self.daemon, m_per_tick=self.aged, T_s=self.c.T,
+                                      distributed=self.distributed, consensus=j in self.listens[i],
+                                      controlled=self.agents[j].controlled)
+            if info is None:
+                hold = True  # "hold": hover until every neighbour is fresh; "land": for good
+                self.landing[i] = self.landing[i] or v.policy == "land"
+                continue
+            if self.sigma > 0:  # the perceived position: what a real vehicle's estimate would be
+                info = replace(info, position_m=msg.position_m + self.rng.normal(0.0, self.sigma, 3))
+            nbrs.append(info)
+        return nbrs, hold
+
+    def advance(self, k: int) -> float:
+        """Fly every plant over step k in its substeps, judged by the referee; returns the
+        formation error at k + 1."""
+        sub, plants, cmd = self.sub, self.plants, self.cmd
+        sub[0] = self.pos[k]
+        for s in range(self.n_sub):
+            for i in range(self.n):
+                plants[i].step(cmd[k, i], self.h_s)
+                sub[s + 1, i] = plants[i].position_m
+        self.pair_between[k], self.clear_between[k] = self.referee.observe(sub)
+        if self.workspace is not None:
+            self.out_between[k] = self.referee.last_excursion_m
+        self.pos[k + 1] = sub[-1]
+        self.vel[k + 1] = [p.velocity_m_s for p in plants]
+        self.links.end_tick()
+        return formation_errors(self.pos[k + 1 : k + 2], self.offsets)[0]
+
+    def judge(self, k: int, err: float) -> None:
+        """The formation first reached at step k (after the faults): fly the settle period, then stop."""
+        if self.reached is None and err <= self.tol and k >= self.after:
+            self.reached = k
+            self.stop_at = min(self.cap, k + self.settle)
+
+    def result(self, steps: int) -> TrialResult:
+        mission, pos = self.mission, self.pos
+        return TrialResult(
+            mission=mission.name,
+            ids=tuple(a.id for a in self.agents),
+            T_s=self.c.T,
+            positions_m=pos[: steps + 1],
+            commands_m_s=self.cmd[:steps],
+            velocities_m_s=self.vel[: steps + 1],
+            plant=self.spec.kind,
+            fault_end_step=self.after,
+            messages_sent=getattr(self.links, "sent", None),
+            messages_dropped=getattr(self.links, "dropped", None),
+            offsets_m=self.offsets,
+            listens_to=tuple(self.listens),
+            controlled=tuple(a.controlled for a in self.agents),
+            obstacles=mission.mpc.obstacles,
+            D_m=mission.mpc.avoidance.D,
+            E_m=mission.mpc.connectivity.E if mission.mpc.connectivity.mode != "none" else None,
+            tolerance_m=self.tol,
+            formation_error_m=formation_errors(pos[: steps + 1], self.offsets),
+            reached_step=self.reached,
+            fallbacks=self.fallbacks[:steps],
+            slack_active=self.slack[:steps],
+            tick_time_s=self.tick_t[:steps],
+            solve_time_s=self.solve_t[:steps],
+            workspace=self.workspace,
+            settle_steps=self.settle,
+            pair_min_between_m=self.pair_between[:steps],
+            clearance_min_between_m=self.clear_between[:steps],
+            excursion_between_m=self.out_between[:steps],
+        )
 
 
 def _land_command(x_m: np.ndarray, T_s: float) -> np.ndarray:
