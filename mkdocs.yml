@@ -70,6 +70,7 @@ nav:
   - The controller:
       - The controller: controller/controller.md
       - Where we differ from the thesis: controller/thesis.md
+      - Measurements behind design choices: controller/measurements.md
       - Safety, the separating planes: safety.md
   - Reference:
       - Mission files: reference/mission.md

@@ -127,10 +127,9 @@ def neighbor_clearance_m(policy: str | None, age_ticks: int, m_per_tick: float, 
 def aged_clearance_m(age_ticks: int, m_per_tick: float) -> float:
     """Extra distance kept from a neighbour whose newest data is ``age_ticks`` old: past the
     one tick every message is, it may have left the plan it sent by up to one tick of the
-    largest horizontal input component per tick (measured: with 20 % loss in the square
-    swap a pair came to 0.48 m < D without it). A margin, not a worst case: that would be
-    |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, and with even sqrt(2) |u|max (the
-    norm over x and y) the cut swap re-formed in 4 of 7 runs within 60 s instead of 7 of 8."""
+    largest horizontal input component per tick. A margin, not a worst case: that would be
+    |u_true - u_plan| up to 2 sqrt(2) |u|max per tick, which keeps a fleet with a cut link
+    from re-forming (the figures behind both: docs/controller/measurements.md)."""
     return max(0, age_ticks - 1) * m_per_tick
 
 
@@ -140,8 +139,6 @@ def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T_s: float) ->
     the aged clearance grown until its vehicle's blind flight is over. A daemon that died,
     or lost its link, leaves its vehicle on its last setpoint until the vehicle's own
     timeout (``blind_flight_s``) brakes it; until then it may be anywhere within
-    |u|max times that of where it was last heard of (measured in the batch simulator, the
-    square swap with a2 crashed at 0.5 s and a 0.5 s vehicle timeout: 0.39 m < D without
-    the growth, 0.52 m with it)."""
+    |u|max times that of where it was last heard of (docs/controller/measurements.md)."""
     cap = int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
     return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)

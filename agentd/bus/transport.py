@@ -7,8 +7,8 @@ knows the controller; :mod:`agentd.bus.fleet` builds the daemon's view of the fl
 Peers find each other only through the endpoints given (multicast scouting is off unless
 asked for): on one machine, every daemon (mode "peer") listens on its own port and
 connects to the others, or every daemon connects to one ``agentd router`` in mode
-"client" (measured: peers without a listen endpoint that connect to a router receive
-nothing from each other; clients do).
+"client" (a peer without a listen endpoint that connects to a router hears nothing from
+the other peers; a client does: docs/controller/measurements.md).
 
 With the ``tls_*`` files of :class:`ZenohSettings` set, the session speaks mutual TLS only
 (its certificate both when it listens and when it connects, and the fleet CA to check the

@@ -733,7 +733,7 @@ class AgentController:
             # T, horizon and fleet size
             if self._model_lags:
                 # a vehicle that lags cannot fly the fleet's loop at that rate without its commands
-                # outrunning it (measured: 1 of 100 dynamic generated missions came to 0.468 m)
+                # outrunning it (docs/controller/measurements.md)
                 beta = still_target_share_weight(c.T, self.Hp, self.Hu, c.Hw, c.weights_tau_s, n_cons,
                                                  at_rest=s.avoidance.planes)
             else:

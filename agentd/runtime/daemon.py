@@ -398,8 +398,8 @@ class Daemon:
 
     def _brake_locked(self, k: int) -> bool:
         """The thesis's formulations: no plan of theirs is known safe to fly on open loop
-        (measured: 30 daemons flying their old plans on came to 0.06 m), so a grid time
-        without a plan of its own brakes. The plan in force becomes the vehicle at rest from
+        (nothing in their rows covers a plan flown on: docs/controller/measurements.md), so a
+        grid time without a plan of its own brakes. The plan in force becomes the vehicle at rest from
         grid time ``k`` on, where the plan before put it, and is published as tick ``k``'s
         (kept) unless that tick was published (True if it was now). The caller holds ``_cmd_lock``."""
         k_pub, plan, start = self._in_force

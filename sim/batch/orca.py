@@ -24,8 +24,8 @@ How ORCA is set up against the MPC of the same mission (:func:`orca_setup`):
   of the MPC's own unconstrained closed loop (``controller.convergence_time_s``, 0.5 s;
   0.5 s where the controller has no such setting). Landing on the goal in one tick
   (tau = T) makes the dynamic quadrotor, which lags its command, circle its goal and its
-  neighbours for good (measured: 1 of 10 quick trials reached the formation, 9 with
-  tau = 0.5 s); on the kinematic point tau costs about half a second of arrival;
+  neighbours for good; on the kinematic point tau costs about half a second of arrival
+  (docs/controller/measurements.md);
 - time horizons 2 s against agents and 1 s against posts, every other agent a neighbour
   within ``2 vmax tau + D`` (all that can reach it within the horizon).
 
