@@ -333,8 +333,8 @@ class BebopDriver(Driver):
         if self._mocap_sub is not None:
             try:
                 self._mocap_sub.undeclare()
-            except Exception:
-                pass
+            except Exception as e:  # the session may already be closed: nothing left to undeclare
+                log.debug("mocap subscriber not undeclared on close: %s", e)
         if self._sock is not None:
             try:
                 self._sock.close()

@@ -111,6 +111,6 @@ class FaultyDriver(Driver):
         if self._truth_pub is not None:
             try:
                 self._truth_pub.undeclare()
-            except Exception:
-                pass
+            except Exception as e:  # the session may already be closed: nothing left to undeclare
+                log.debug("truth publisher not undeclared on close: %s", e)
         self.inner.close()

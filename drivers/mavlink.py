@@ -185,8 +185,8 @@ class MavlinkDriver(Driver):
         if self._conn is not None:
             try:
                 self._conn.close()
-            except Exception:
-                pass
+            except Exception as e:  # a link already gone: nothing left to close
+                log.debug("mavlink connection not closed cleanly: %s", e)
 
     # ----------------------------------------------------------------- the daemon's calls
     def state(self) -> VehicleState:

@@ -150,8 +150,8 @@ class FleetWatch:
         for s in self._subs:
             try:
                 s.undeclare()
-            except Exception:
-                pass
+            except Exception as e:  # the session may already be closed: nothing left to undeclare
+                log.debug("watch subscriber not undeclared on close: %s", e)
 
     def _on_alive(self, sample) -> None:
         p = wire.parse_agent_key(str(sample.key_expr))
