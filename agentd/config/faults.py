@@ -16,102 +16,79 @@ This module is pure (no clock, no I/O); :mod:`agentd.bus.fleet`, :mod:`agentd.ru
 
 from __future__ import annotations
 
-import math
 import zlib
-from dataclasses import dataclass, field
 
 import numpy as np
 
+from agentd.config.schema import Name
 from agentd.control.errors import InvalidSettings
+from agentd.control.keys import Float, Int, key, settings
 
 __all__ = ["ClockOffset", "FaultSettings", "LinkFaults", "Outage", "Partition"]
 
 
-def _num(key: str, v, low: float = 0.0, high: float = math.inf) -> None:
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and low <= v <= high
-    if not ok:
-        rng = f"in [{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
-        raise InvalidSettings(key, f"must be a finite number {rng}; got {v!r}")
-
-
-@dataclass(frozen=True)
+@settings("faults.partitions")
 class Partition:
     """``[[faults.partitions]]``: the link between agents ``a`` and ``b`` carries nothing,
     either way, from ``start_s`` for ``duration_s``."""
 
-    a: str
-    b: str
-    start_s: float = 0.0
-    duration_s: float = 5.0
+    a: Name = key(doc="one agent of the link")
+    b: Name = key(doc="the other agent")
+    start_s: Float = key(0.0, ge=0, unit="s", doc="flight time the cut begins at")
+    duration_s: Float = key(5.0, ge=0, unit="s", doc="how long it lasts")
 
     def __post_init__(self) -> None:
         if self.a == self.b:
-            raise InvalidSettings("faults.partitions.b", f"a link needs two agents; got {self.a!r} twice")
-        _num("faults.partitions.start_s", self.start_s)
-        _num("faults.partitions.duration_s", self.duration_s)
+            raise InvalidSettings("b", f"a link needs two agents; got {self.a!r} twice")
 
     def cuts(self, x: str, y: str, t_s: float) -> bool:
         return {x, y} == {self.a, self.b} and self.start_s <= t_s < self.start_s + self.duration_s
 
 
-@dataclass(frozen=True)
+@settings("faults.clock_offsets")
 class ClockOffset:
     """``[[faults.clock_offsets]]``: this agent's clock runs ``offset_s`` ahead (negative:
     behind) of the others; its tick grid and stamps move with it."""
 
-    agent: str
-    offset_s: float = 0.0
-
-    def __post_init__(self) -> None:
-        _num("faults.clock_offsets.offset_s", self.offset_s, -10.0, 10.0)
+    agent: Name = key(doc="the agent")
+    offset_s: Float = key(0.0, ge=-10, le=10, unit="s", doc="how far its clock is ahead")
 
 
-@dataclass(frozen=True)
+@settings("faults.driver_dropouts")
 class Outage:
     """``[[faults.driver_dropouts]]`` / ``[[faults.crashes]]``: an agent's driver (or, in the
     batch simulator, its whole daemon) is gone from ``start_s`` for ``duration_s``."""
 
-    agent: str
-    start_s: float = 0.0
-    duration_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        _num("faults.driver_dropouts.start_s", self.start_s)
-        _num("faults.driver_dropouts.duration_s", self.duration_s)
+    agent: Name = key(doc="the agent")
+    start_s: Float = key(0.0, ge=0, unit="s", doc="flight time it goes at")
+    duration_s: Float = key(1.0, ge=0, unit="s", doc="how long it stays away")
 
     def covers(self, t_s: float) -> bool:
         return self.start_s <= t_s < self.start_s + self.duration_s
 
 
-@dataclass(frozen=True)
+@settings("faults")
 class FaultSettings:
     """Table ``[faults]`` of a mission; all off by default."""
 
-    drop_rate: float = 0.0  #: probability that a received state or plan message is dropped
-    delay_s: float = 0.0  #: added delay of every received state and plan message (s)
-    jitter_s: float = 0.0  #: the delay varies uniformly by +- this (s); never below 0
-    start_s: float = 0.0  #: loss and delay begin at this flight time (s)
-    duration_s: float = 0.0  #: and last this long (s); 0 = until the end of the flight
-    seed: int = 0  #: seed of the drop and jitter draws (each receiver adds its index)
-    partitions: tuple[Partition, ...] = field(default_factory=tuple)
-    clock_offsets: tuple[ClockOffset, ...] = field(default_factory=tuple)
-    driver_dropouts: tuple[Outage, ...] = field(default_factory=tuple)
-    crashes: tuple[Outage, ...] = field(default_factory=tuple)  #: batch simulator only (a daemon is SIGKILLed from outside)
+    drop_rate: Float = key(0.0, ge=0, le=1, doc="probability that a received state or plan message is dropped")
+    delay_s: Float = key(0.0, ge=0, le=60, unit="s", doc="added delay of every received state and plan message")
+    jitter_s: Float = key(0.0, ge=0, le=60, unit="s", doc="the delay varies uniformly by +- this; never below 0")
+    start_s: Float = key(0.0, ge=0, unit="s", doc="loss and delay begin at this flight time")
+    duration_s: Float = key(0.0, ge=0, unit="s", doc="and last this long; 0 = until the end of the flight")
+    seed: Int = key(0, ge=0, doc="seed of the drop and jitter draws (each receiver adds its index)")
+    partitions: tuple[Partition, ...] = ()
+    clock_offsets: tuple[ClockOffset, ...] = ()
+    driver_dropouts: tuple[Outage, ...] = ()
+    crashes: tuple[Outage, ...] = key((), doc="batch simulator only (a daemon is SIGKILLed from outside)")
 
     def __post_init__(self) -> None:
-        _num("faults.drop_rate", self.drop_rate, 0.0, 1.0)
-        _num("faults.delay_s", self.delay_s, 0.0, 60.0)
-        _num("faults.jitter_s", self.jitter_s, 0.0, 60.0)
         if self.jitter_s > self.delay_s:
-            raise InvalidSettings("faults.jitter_s", f"must be <= delay_s ({self.delay_s:g}): a message cannot arrive before it is sent; got {self.jitter_s!r}")
-        _num("faults.start_s", self.start_s)
-        _num("faults.duration_s", self.duration_s)
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise InvalidSettings("faults.seed", f"must be an integer >= 0; got {self.seed!r}")
+            raise InvalidSettings("jitter_s", f"must be <= delay_s ({self.delay_s:g}): a message cannot arrive before it is sent; got {self.jitter_s!r}")
         seen = set()
         for i, c in enumerate(self.clock_offsets):
             if c.agent in seen:
-                raise InvalidSettings(f"faults.clock_offsets[{i}].agent", f"{c.agent!r} has two clock offsets")
+                raise InvalidSettings(f"clock_offsets[{i}].agent", f"{c.agent!r} has two clock offsets")
             seen.add(c.agent)
 
     # ------------------------------------------------------------------ queries

@@ -1,0 +1,412 @@
+"""One strict loader behind every configuration file (missions and machine files).
+
+A file is declared by a class whose fields are its tables (settings classes of
+:mod:`agentd.control.keys`: each key once, with type, unit, default, bounds and meaning).
+From that declaration come, here: reading the TOML (:func:`read_toml`), checking it
+(:func:`validate`: pydantic, its first error worded as ``<file>: <key>: <expected, found>``),
+the ``--set KEY=VALUE`` overrides (:func:`apply_overrides`), the resolved JSON
+(:func:`to_dict`), the list of keys (:func:`known_keys`), the reference tables of the docs
+(:func:`reference_markdown`), and TOML text for the machine files written by the tools
+(:func:`toml_text`).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, Strict, ValidationError, ValidationInfo
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+from agentd.control.keys import Kind, dotted, entries, found, problem, show, suggest, unknown
+
+__all__ = ["ConfigError", "Name", "Path", "apply_overrides", "known_keys", "read_toml", "reference_markdown", "to_dict",
+           "toml_text", "validate"]
+
+#: Agent ids and fleet names become Zenoh key chunks (``dmpc/<fleet>/agent/<id>/state``).
+NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")  # use with fullmatch: "$" would let a trailing newline in
+NAME_RULE = "1 to 64 characters out of letters, digits, '_', '-', '.', not starting with '-' or '.'"
+
+
+def is_valid_name(name: object) -> bool:
+    """Whether ``name`` may be an agent id or fleet name (it becomes a Zenoh key chunk)."""
+    return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
+
+
+def _name(v: str) -> str:
+    if not is_valid_name(v):
+        raise ValueError(f"expected {NAME_RULE}, found {show(v)}")
+    return v
+
+
+def _path(v: str, info: ValidationInfo) -> str:
+    """A path; relative to ``context["base_dir"]`` (the file's directory) when validated with one."""
+    if "\0" in v:
+        raise ValueError("expected a path, found a string with a NUL character")
+    base = (info.context or {}).get("base_dir")
+    return os.path.abspath(os.path.join(base, os.path.expanduser(v))) if base and v else v
+
+
+Name = Annotated[str, Strict(), AfterValidator(_name), Kind("name", "a string")]
+Path = Annotated[str, Strict(), AfterValidator(_path), Kind("path", "a path string")]
+
+
+class ConfigError(ValueError):
+    """A configuration file (or an override) is wrong: ``str()`` is ``"<file>: <key>: <what
+    was expected, what was found>"``; ``key`` is the dotted key inside the file or ``""`` for
+    the file as a whole (missing, not TOML)."""
+
+    EXAMPLE = "table.key=value"  #: an override, for the errors of malformed ones
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key, self.message = str(source), str(key), str(message)
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        return ": ".join(p for p in (self.source, self.key, self.message) if p)
+
+    def __reduce__(self):  # picklable (worker processes of the Monte Carlo runner)
+        return (type(self), (self.source, self.key, self.message))
+
+
+def read_toml(path: Any, error: type[ConfigError], what: str) -> dict:
+    """The TOML document of the ``what`` file at ``path`` ("mission file", "machine file")."""
+    src = os.fspath(path) if isinstance(path, os.PathLike) else str(path)
+    try:
+        with open(src, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise error(src, "", f"no such {what}") from None
+    except IsADirectoryError:
+        raise error(src, "", f"is a directory, not a {what}") from None
+    except (OSError, ValueError) as e:  # ValueError: a NUL in the path
+        raise error(src, "", f"cannot read the {what}: {getattr(e, 'strerror', None) or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(src, "", f"not UTF-8 text (byte {e.start})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = re.match(r"^(.*) \(at line (\d+), column (\d+)\)$", str(e), re.S)
+        if m:
+            raise error(src, "", f"TOML syntax error at line {m.group(2)}, column {m.group(3)}: {m.group(1)}") from None
+        m = re.match(r"^(.*) \(at end of document\)$", str(e), re.S)
+        at = f" at the end of the file (line {text.count(chr(10)) + 1})" if m else ""
+        raise error(src, "", f"TOML syntax error{at}: {m.group(1) if m else e}") from None
+    except RecursionError:
+        raise error(src, "", "TOML nested too deeply") from None
+    except ValueError as e:  # tomllib lets int()'s limit through: an integer of more than 4300 digits
+        raise error(src, "", f"not readable TOML: TOML value out of range: {str(e).split(';')[0]}") from None
+
+
+def _required(cls: type, data: Any, path: list) -> tuple[list, str] | None:
+    """The first key that a file must give but ``data`` lacks, or an internal key it gives."""
+    if not isinstance(data, Mapping):
+        return None
+    for e in entries(cls):
+        if e.extra("internal") and e.key in data:
+            return [*path, e.key], "internal"
+        if e.extra("required") and e.key not in data:
+            return [*path, e.key], f"required key is missing; expected {e.kind.expect}"
+        sub = data.get(e.key)
+        items = list(enumerate(sub)) if e.array and isinstance(sub, list) else [(None, sub)] if e.table and not e.array else []
+        for i, item in items:
+            hit = e.table is not None and _required(e.table, item, [*path, e.key] + ([] if i is None else [i]))
+            if hit:
+                return hit
+    return None
+
+
+def validate(cls: type, data: Any, source: str, error: type[ConfigError], *, context: dict | None = None, root: Any = None) -> Any:
+    """``data`` (a TOML document) checked and built as ``cls``; the first problem is an ``error``
+    naming the file and the key. ``root()``: the file's full class, for the hints of an error
+    (default ``cls``)."""
+    if not isinstance(data, Mapping):
+        raise error(source, "", f"expected a table of tables, {found(data)}")
+    try:
+        hit = _required(cls, data, [])
+        if hit:
+            where, message = hit
+            if message == "internal":
+                node = data
+                for p in where[:-1]:
+                    node = node[p]
+                owner = _class_at(cls, where[:-1])
+                message = unknown(owner, where[-1], node[where[-1]], (root or (lambda: cls))())
+            raise error(source, dotted(where), message)
+        return _adapter(cls).validate_python(data, context=context)
+    except ValidationError as e:
+        where, message = problem((root or (lambda: cls))() if _needs_root(e) else cls, data, e)
+        raise error(source, where, message) from None
+    except RecursionError:
+        raise error(source, "", "data nested too deeply") from None
+
+
+def _needs_root(e: ValidationError) -> bool:
+    return any(x["type"] in ("unexpected_keyword_argument", "extra_forbidden") for x in e.errors(include_url=False))
+
+
+_ADAPTERS: dict = {}
+
+
+def _adapter(cls: type):
+    from pydantic import TypeAdapter
+
+    if cls not in _ADAPTERS:
+        _ADAPTERS[cls] = TypeAdapter(cls)
+    return _ADAPTERS[cls]
+
+
+def _class_at(cls: type, path: Sequence) -> type:
+    for p in path:
+        if isinstance(p, str):
+            cls = next(e.table for e in entries(cls) if e.key == p)
+    return cls
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def parse_value(text: str) -> Any:
+    """A TOML value (``5``, ``1e-3``, ``true``, ``[1, 2, 3]``, ``"s"``), else the bare string."""
+    try:
+        parsed = tomllib.loads("v = " + text)
+    except (ValueError, RecursionError):  # TOMLDecodeError, int()'s digit limit, deep nesting
+        return text
+    return parsed["v"] if set(parsed) == {"v"} else text
+
+
+def _override_path(root: type, key: str, ov: str, source: str, error: type[ConfigError]) -> list:
+    parts = [p.strip() for p in re.sub(r"\[\s*(\d+)\s*\]", r".\1", key).split(".")]
+    if not key or any(not p for p in parts):
+        raise error(source, key, f"override {ov!r}: expected dotted.key=value (like {error.EXAMPLE})")
+    cls, path, i = root, [], 0
+    while i < len(parts):
+        p, here = parts[i], dotted(path)
+        e = next((x for x in entries(cls) if x.key == p and not x.extra("internal")), None) if cls is not None else None
+        if cls is None:
+            raise error(source, key, f"override {ov!r}: {here} is a value, not a table")
+        if e is None:
+            allowed = [x.key for x in entries(cls) if not x.extra("internal")]
+            where = f"[{dotted([x for x in path if isinstance(x, str)])}]" if path else "the top level"
+            raise error(source, key, f"override {ov!r}: unknown key {p!r} in {where}{suggest(p, allowed)} (known: {', '.join(allowed)})")
+        path.append(p)
+        cls = e.table
+        if e.array and i + 1 < len(parts):
+            i += 1
+            if not parts[i].isdigit():
+                rest = parts[i:] if any(x.key == parts[i] for x in entries(e.table)) else parts[i + 1:] or [entries(e.table)[0].key]
+                raise error(source, key, f"override {ov!r}: {dotted(path)} is an array of tables; address an entry by its index, "
+                                         f"like {'.'.join(str(x) for x in path)}.0.{'.'.join(rest)}")
+            path.append(int(parts[i]))
+        elif e.array:
+            cls = None
+        i += 1
+    return path
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str] | str, source: str, root: type,
+                    error: type[ConfigError]) -> dict:
+    """``dotted.key=value`` overrides applied to a copy of a raw document of class ``root``.
+
+    Tables that are missing are created; entries of arrays of tables must exist
+    (``agents.0.controlled=false`` or ``agents[0].controlled=false``). Values are TOML
+    values; what does not parse is taken as a bare string."""
+    if not isinstance(data, Mapping):
+        raise error(source, "", f"expected a table of tables, {found(data)}")
+    out = copy.deepcopy(dict(data))
+    for ov in (overrides,) if isinstance(overrides, str) else overrides:
+        if not isinstance(ov, str) or "=" not in ov:
+            raise error(source, str(ov), f"override {ov!r}: expected dotted.key=value (like {error.EXAMPLE})")
+        key, _, text = ov.partition("=")
+        path = _override_path(root, key.strip(), ov, source, error)
+        node: Any = out
+        for depth, p in enumerate(path[:-1]):
+            here, nxt = dotted(path[: depth + 1]), path[depth + 1]
+            if isinstance(p, int):
+                if p >= len(node):
+                    raise error(source, here, f"override {ov!r}: there is no entry {p} (the file has {len(node)})")
+                child = node[p]
+            else:
+                if p not in node and isinstance(nxt, int):
+                    raise error(source, here, f"override {ov!r}: the file has no [[{p}]] entries")
+                child = node.setdefault(p, {})
+            if isinstance(nxt, int) and not isinstance(child, list):
+                raise error(source, here, f"override {ov!r}: expected an array of tables here, {found(child)}")
+            if not isinstance(nxt, int) and not isinstance(child, dict):
+                raise error(source, here, f"override {ov!r}: expected a table here, {found(child)}")
+            node = child
+        if isinstance(path[-1], int) and path[-1] >= len(node):
+            raise error(source, dotted(path), f"override {ov!r}: there is no entry {path[-1]} (the file has {len(node)})")
+        node[path[-1]] = parse_value(text.strip())
+    return out
+
+
+def override_keys(overrides: Sequence[str] | str) -> list[tuple[str, str]]:
+    """(dotted key as the errors name it, the override) of each well-formed override."""
+    out = []
+    for ov in (overrides,) if isinstance(overrides, str) else overrides:
+        if isinstance(ov, str) and "=" in ov:
+            k = ".".join(p.strip() for p in ov.partition("=")[0].strip().split("."))
+            out.append((re.sub(r"\.(\d+)(?=\.|$)", r"[\1]", k), ov))
+    return out
+
+
+def annotate(e: ConfigError, overrides: Sequence[str] | str) -> ConfigError:
+    """``e`` with ``(set by override '...')`` when an override set its key."""
+    for k, ov in override_keys(overrides):
+        if e.key == k or e.key.startswith((k + ".", k + "[")):
+            return type(e)(e.source, e.key, f"{e.message} (set by override {ov!r})")
+    return e
+
+
+# --------------------------------------------------------------------------- writers
+
+
+def to_dict(obj: Any) -> Any:
+    """The resolved settings as plain JSON-able data in the file's layout: every key (internal
+    ones left out), tuples as lists, infinite bounds as ``"inf"`` / ``"-inf"``."""
+    if dataclasses.is_dataclass(obj) and hasattr(type(obj), "__pydantic_fields__"):
+        return {e.key: to_dict(getattr(obj, e.name)) for e in entries(type(obj)) if not e.extra("internal")}
+    if isinstance(obj, Mapping):
+        return {k: to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, float) and math.isinf(obj):
+        return "inf" if obj > 0 else "-inf"
+    return obj
+
+
+def known_keys(root: type) -> list[str]:
+    """Every key a file of class ``root`` may hold, dotted (``controller.solver.max_iter``,
+    ``agents[].start``), in file order: a table's keys, then its tables."""
+    out: list[str] = []
+
+    def walk(cls: type, prefix: str) -> None:
+        es = [e for e in entries(cls) if not e.extra("internal")]
+        out.extend(prefix + e.key for e in es if e.table is None)
+        for e in es:
+            if e.table is not None:
+                walk(e.table, f"{prefix}{e.key}{'[].' if e.array else '.'}")
+
+    walk(root, "")
+    return out
+
+
+def reference_markdown(kind: str) -> str:
+    """The key reference of ``"mission"`` or ``"machine"`` files as Markdown: one table per
+    TOML table (key, type, unit, default, bounds, meaning)."""
+    if kind == "mission":
+        from agentd.config.mission import MissionFile as root
+    elif kind == "machine":
+        from agentd.config.machine import machine_file_class
+
+        root = machine_file_class()
+    else:
+        raise ValueError(f"kind must be 'mission' or 'machine', not {kind!r}")
+    out: list[str] = []
+
+    def cell(v: Any) -> str:
+        return str(v).replace("|", "\\|").replace("\n", " ")
+
+    def walk(cls: type, path: str, array: bool) -> None:
+        es = [e for e in entries(cls) if not e.extra("internal")]
+        keys = [e for e in es if e.table is None]
+        if keys:
+            title = "Top level" if not path else f"`[[{path}]]`" if array else f"`[{path}]`"
+            doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ") if path else ""
+            out.extend(["", f"### {title}", "", *([doc, ""] if doc else []),
+                        "| key | type | unit | default | bounds | meaning |", "| --- | --- | --- | --- | --- | --- |"])
+            for e in keys:
+                d = None if e.info.is_required() else e.info.get_default(call_default_factory=True)
+                default = "required" if e.extra("required") or e.info.is_required() else "unset" if d is None else f"`{_toml_value(d, e.key)}`"
+                out.append("| " + " | ".join(cell(c) for c in (f"`{e.key}`", e.kind.name if e.kind else "", e.extra("unit"),
+                                                                 default, e.bounds, e.doc)) + " |")
+        for e in es:
+            if e.table is not None:
+                walk(e.table, f"{path}.{e.key}" if path else e.key, e.array)
+
+    walk(root, "", False)
+    return "\n".join(out).lstrip("\n") + "\n"
+
+
+class Unwritable(Exception):
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key, self.message = key, message
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def _toml_string(s: str, key: str) -> str:
+    out = []
+    for ch in s:
+        o = ord(ch)
+        if 0xD800 <= o <= 0xDFFF:
+            raise Unwritable(key, f"cannot write a string with a lone surrogate (U+{o:04X})")
+        out.append(_ESCAPES.get(ch) or (f"\\u{o:04X}" if o < 0x20 or o == 0x7F else ch))
+    return '"' + "".join(out) + '"'
+
+
+def _toml_key(k: Any, where: str) -> str:
+    if not isinstance(k, str):
+        raise Unwritable(where, f"table keys must be strings, found {show(k)}")
+    return k if _BARE_KEY.fullmatch(k) else _toml_string(k, where)
+
+
+def _toml_value(v: Any, key: str) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        if not -(2**63) <= v < 2**63:
+            raise Unwritable(key, f"integer {show(v)} is outside TOML's 64-bit range")
+        return str(v)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+    if isinstance(v, str):
+        return _toml_string(v, key)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(c, key) for c in v) + "]"
+    raise Unwritable(key, f"cannot write a value of type {type(v).__name__} ({show(v)})")
+
+
+def toml_text(data: Mapping[str, Any], header: str = "") -> str:
+    """TOML text for nested tables of str / bool / int / float / arrays of those (a key whose
+    value is None is left out: TOML has no null); ``header`` as a comment. Scalars of a table
+    come before its sub-tables; a table with no scalars gets a header only if it has no
+    sub-tables either (so an empty table is kept)."""
+    header = "".join(c if c == "\n" or (ord(c) >= 0x20 and ord(c) != 0x7F) else " " for c in header)
+    lines = [f"# {ln}".rstrip() for ln in header.split("\n")] if header else []
+
+    def table(path: tuple[str, ...], t: Mapping[str, Any]) -> None:
+        dotted_path = ".".join(path)
+        rows, subs = [], []
+        for k, v in t.items():
+            where = f"{dotted_path}.{k}" if path else k
+            if isinstance(v, Mapping):
+                subs.append((k, v))
+            elif v is not None:
+                rows.append(f"{_toml_key(k, where)} = {_toml_value(v, where)}")
+        if path and (rows or not subs):
+            lines.extend(([""] if lines else []) + ["[" + ".".join(_toml_key(p, dotted_path) for p in path) + "]"])
+        elif rows and lines:
+            lines.append("")
+        lines.extend(rows)
+        for k, v in subs:
+            table((*path, k), v)
+
+    table((), data)
+    return "\n".join(lines) + "\n"
