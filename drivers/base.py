@@ -15,19 +15,29 @@ or from its plan watchdog (a grid time whose tick is late flies the published pl
 input, agentd/runtime/daemon.py), never two at once (the daemon serialises them), while
 ``state()`` may run on the tick meanwhile. So a driver guards what its commands and its
 state share with a lock of its own, as every driver here does.
+
+A driver is one module: a :class:`Driver` subclass with a ``name`` and a ``settings_class``
+(the keys of its ``[driver.<name>]`` table). The registry finds them by itself (lazily, see
+:func:`find`): the modules of this package, and the entry points of group
+``agentd.drivers`` (``name = "module"`` or ``"module:Class"``) of other installed packages.
+The machine loader (:mod:`agentd.config.machine`, a layer below) asks it by name.
 """
 
 from __future__ import annotations
 
 import abc
 import importlib
+import importlib.metadata
+import importlib.util
+import inspect
+import pkgutil
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["DRIVERS", "Driver", "DriverError", "StartCancelled", "VehicleState", "driver_class", "finite_velocity",
-           "known_drivers"]
+__all__ = ["Driver", "DriverError", "StartCancelled", "VehicleState", "driver_class", "find", "finite_velocity",
+           "known_drivers", "refresh", "settings_class"]
 
 
 class DriverError(RuntimeError):
@@ -56,7 +66,8 @@ class Driver(abc.ABC):
     """One vehicle. Subclasses set ``name`` and implement every abstract method."""
 
     name: ClassVar[str] = ""
-    settings_class: ClassVar[type]  #: the dataclass of its ``[driver.<name>]`` table
+    settings_class: ClassVar[type]  #: the settings class of its ``[driver.<name>]`` table (agentd.control.keys.settings)
+    unavailable: ClassVar[str] = ""  #: why it cannot fly here (a library missing); "" = it can
 
     @classmethod
     def from_config(cls, cfg: Any) -> "Driver":
@@ -126,29 +137,90 @@ def finite_velocity(who: str, velocity_world_m_s: Any, yaw_rate_rad_s: Any = 0.0
     return u.copy(), r
 
 
-#: name -> "module:Class". Modules are imported only when their driver is chosen, so a
-#: driver whose library is missing does not stop the others from working.
-DRIVERS: dict[str, str] = {
-    "kinematic": "drivers.kinematic:KinematicDriver",
-    "dynamic": "drivers.dynamic:DynamicDriver",
-    "rotorpy": "drivers.rotorpy_driver:RotorpyDriver",
-    "mavlink": "drivers.mavlink:MavlinkDriver",
-    "mavsdk": "drivers.mavsdk_driver:MavsdkDriver",
-    "bebop": "drivers.bebop:BebopDriver",
-}
+ENTRY_POINTS = "agentd.drivers"  #: the entry-point group of the drivers of other packages
+
+_found: dict[str, type[Driver]] = {}  #: name -> driver class, as discovered
+_scanned = False
+
+
+def _drivers_in(obj: Any) -> list[type[Driver]]:
+    """The drivers a module defines (or the one class an entry point names)."""
+    if isinstance(obj, type):
+        return [obj] if issubclass(obj, Driver) and obj.name else []
+    return [c for c in vars(obj).values() if isinstance(c, type) and issubclass(c, Driver) and c.name
+            and c.__module__ == obj.__name__ and not inspect.isabstract(c)]
+
+
+def _add(obj: Any) -> None:
+    for c in _drivers_in(obj):
+        _found.setdefault(c.name, c)  # a name met first (this package's modules, then the entry points) wins
+
+
+def _scan() -> None:
+    """Every driver: this package's modules, then the entry points of group ``agentd.drivers``."""
+    global _scanned
+    import drivers
+
+    for info in pkgutil.iter_modules(drivers.__path__, "drivers."):
+        try:
+            _add(importlib.import_module(info.name))
+        except ImportError:  # a module whose own library is missing (a driver says so in ``unavailable``)
+            continue
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINTS):
+        try:
+            _add(ep.load())
+        except Exception:  # a broken third-party plugin does not stop the others
+            continue
+    _scanned = True
+
+
+def find(name: str) -> type[Driver] | None:
+    """The driver class called ``name``, or None. Lazy: the module named after the driver
+    (``drivers.<name>``, ``drivers.<name>_driver``), then an entry point of that name, are
+    tried before every module is imported, so that a drone flying one driver imports only it."""
+    if not isinstance(name, str):
+        return None
+    for module in (f"drivers.{name}", f"drivers.{name}_driver") if name not in _found and name.isidentifier() else ():
+        try:
+            if importlib.util.find_spec(module) is not None:
+                _add(importlib.import_module(module))
+        except ImportError:
+            pass
+    if name not in _found:
+        for ep in importlib.metadata.entry_points(group=ENTRY_POINTS, name=name):
+            _add(ep.load())
+    if name not in _found and not _scanned:
+        _scan()
+    return _found.get(name)
 
 
 def known_drivers() -> list[str]:
-    return sorted(DRIVERS)
+    """The names of every driver, sorted (imports every driver module)."""
+    if not _scanned:
+        _scan()
+    return sorted(_found)
+
+
+def settings_class(name: str) -> type | None:
+    """The settings class of the ``[driver.<name>]`` table, or None for no such driver."""
+    cls = find(name)
+    return None if cls is None else cls.settings_class
+
+
+def refresh() -> None:
+    """Forget what was discovered (after a package with drivers was installed or put on sys.path)."""
+    global _scanned
+    _found.clear()
+    _scanned = False
+    importlib.invalidate_caches()
 
 
 def driver_class(name: str) -> type[Driver]:
-    """The driver class registered under ``name``; DriverError listing the known names."""
-    if name not in DRIVERS:
+    """The driver class registered under ``name``; DriverError listing the known names, or
+    naming the library a driver needs."""
+    cls = find(name)
+    if cls is None:
         raise DriverError(f"unknown driver {name!r}; known drivers: {', '.join(known_drivers())}")
-    module, _, cls = DRIVERS[name].partition(":")
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as e:
-        raise DriverError(f"driver {name!r} needs a library that is not installed: {e}") from None
-    return getattr(mod, cls)
+    if cls.unavailable:
+        raise DriverError(f"driver {name!r} needs a library that is not installed: {cls.unavailable}")
+    return cls

@@ -62,13 +62,33 @@ import time
 
 import numpy as np
 
-from agentd.config.machine_settings import BebopDriverSettings
+from agentd.control.keys import Float, Int, Str, key, settings
 
 from drivers import bebop_proto as bp
 from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 from drivers.frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
-__all__ = ["BebopDriver", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
+__all__ = ["BebopDriver", "BebopDriverSettings", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
+
+
+@settings("driver.bebop")
+class BebopDriverSettings:
+    """Table ``[driver.bebop]``: a Parrot Bebop 2 over its ARSDK3 Wi-Fi protocol, with its
+    position from a motion-capture pose on ``dmpc/<fleet>/mocap/<id>``."""
+
+    host: Str = key("192.168.42.1", min_length=1, doc="the drone's address (its own Wi-Fi); the emulator: 127.0.0.1")
+    discovery_port: Int = key(44444, ge=1, le=65535, doc="TCP port of the JSON handshake")
+    d2c_port: Int = key(43210, ge=0, le=65535, doc="UDP port this driver listens on for the drone (0 = any free port)")
+    pcmd_rate_hz: Float = key(40.0, gt=0, unit="Hz", doc="rate of the PCMD stream")
+    command_timeout_s: Float = key(0.2, gt=0, unit="s", doc="a velocity older than this is sent as zeros")
+    max_tilt_deg: Float = key(10.0, gt=0, unit="deg", doc="MaxTilt set at start")
+    max_vertical_speed_m_s: Float = key(0.7, gt=0, unit="m/s", doc="MaxVerticalSpeed set at start")
+    max_rotation_speed_deg_s: Float = key(60.0, gt=0, unit="deg/s", doc="MaxRotationSpeed set at start")
+    velocity_gain: Float = key(1.5, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of velocity error")
+    mocap_timeout_s: Float = key(0.3, gt=0, unit="s", doc="no motion-capture pose for this long: unhealthy")
+    link_timeout_s: Float = key(1.0, gt=0, unit="s", doc="nothing from the drone for this long: unhealthy")
+    takeoff_altitude_m: Float = key(0.0, ge=0, unit="m", doc="hover at this world z after take-off; 0 = the mission start z")
+    connect_timeout_s: Float = key(10.0, gt=0, unit="s", doc="handshake and first telemetry within this")
 
 log = logging.getLogger("agentd.driver.bebop")
 

@@ -10,12 +10,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from agentd.config.machine_settings import KinematicDriverSettings
+from agentd.config.schema import Path
+from agentd.control.keys import Float, key, settings
 from sim.plants.kinematic import KinematicPlant
 
-from drivers.plant_driver import GROUND_Z_M, LAND_SPEED_M_S, PlantDriver
+from drivers.plant_driver import GROUND_Z_M, LAND_SPEED_M_S, PlantDriver, PlantSettings, StartM, VehicleLink
 
-__all__ = ["KinematicDriver"]
+__all__ = ["KinematicDriver", "KinematicDriverSettings"]
+
+
+@settings("driver.kinematic")
+class KinematicDriverSettings(PlantSettings):
+    """Table ``[driver.kinematic]``: the simulated first-order plant inside the daemon."""
+
+    tau_s: Float = key(0.0, ge=0, unit="s", doc="velocity time constant; 0 = ideal velocity tracking (the thesis's model)")
+    start_m: StartM = PlantSettings.start_m()
+    state_file: Path = key("", doc="if set, the plant's position is saved here and resumed from it on restart")
+    command_timeout_s: Float = PlantSettings.command_timeout_s()
+    vehicle_link: VehicleLink = PlantSettings.vehicle_link()
+    connect_timeout_s: Float = PlantSettings.connect_timeout_s()
 
 
 class KinematicDriver(PlantDriver):

@@ -38,12 +38,23 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
+from agentd.control.keys import Int, key, settings  # noqa: E402
 
 from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity  # noqa: E402
 from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, yaw_ned_to_enu  # noqa: E402
+from drivers.px4 import PX4Settings  # noqa: E402
 
-__all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "TYPE_MASK_VELOCITY_YAW_RATE"]
+__all__ = ["PX4_MAIN_OFFBOARD", "MavlinkDriver", "MavlinkDriverSettings", "TYPE_MASK_VELOCITY_YAW_RATE"]
+
+
+@settings("driver.mavlink")
+class MavlinkDriverSettings(PX4Settings):
+    """Table ``[driver.mavlink]``: PX4 through pymavlink. ``url`` is a pymavlink connection
+    string: ``udpin:HOST:PORT`` (listen; PX4 SITL's offboard link arrives on 14540),
+    ``udpout:HOST:PORT``, or a serial device ``/dev/ttyACM0`` with ``baud``."""
+
+    baud: Int = key(921600, ge=1, doc="serial links only")
+    own_sysid: Int = key(191, ge=1, le=255, doc="this companion's MAVLink system id")
 
 log = logging.getLogger("agentd.driver.mavlink")
 

@@ -57,10 +57,11 @@ import time
 
 import numpy as np
 
-from agentd.config.machine_settings import MavsdkDriverSettings
+from agentd.control.keys import Str, key, settings
 
 from drivers.base import Driver, DriverError, StartCancelled, VehicleState, finite_velocity
 from drivers.frames import ned_to_enu, vel_enu_to_ned, vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
+from drivers.px4 import PX4Settings
 
 try:  # the registry reports a missing library as a DriverError naming it
     import mavsdk
@@ -71,7 +72,15 @@ try:  # the registry reports a missing library as a DriverError naming it
 except ImportError as e:  # pragma: no cover - depends on the installation
     raise ImportError(f"the mavsdk driver needs the 'mavsdk' package (>= 4): {e}") from e
 
-__all__ = ["MavsdkDriver"]
+__all__ = ["MavsdkDriver", "MavsdkDriverSettings"]
+
+
+@settings("driver.mavsdk")
+class MavsdkDriverSettings(PX4Settings):
+    """Table ``[driver.mavsdk]``: PX4 through MAVSDK. ``url`` is a MAVSDK connection URL:
+    ``udpin://0.0.0.0:14540``, ``udpout://HOST:PORT``, ``serial:///dev/ttyACM0:921600``."""
+
+    url: Str = key("udpin://127.0.0.1:14540", min_length=1, doc="where the vehicle's offboard link is (a MAVSDK connection URL)")
 
 log = logging.getLogger("agentd.driver.mavsdk")
 lib_log = logging.getLogger("agentd.driver.mavsdk.lib")

@@ -23,11 +23,54 @@ import time
 
 import numpy as np
 
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import AfterValidator
+
+from agentd.config.machine_settings import endpoint_ok
+from agentd.control.errors import InvalidSettings
+from agentd.control.keys import Float, Kind, Str, Vec3, key
 
 from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 
-__all__ = ["GROUND_Z_M", "LAND_SPEED_M_S", "PlantDriver"]
+__all__ = ["GROUND_Z_M", "LAND_SPEED_M_S", "PlantDriver", "PlantSettings"]
+
+
+def _link(v: str) -> str:
+    if v and not endpoint_ok(v, ("udp",), low=1):
+        raise ValueError('expected "" (the plant flies inside this daemon) or the endpoint of a vehicle process like '
+                         f'"udp/127.0.0.1:5555"; got {v!r}')
+    return v
+
+
+class PlantSettings:
+    """The keys every simulated plant's table has (each class declares them in its own order)."""
+
+    @staticmethod
+    def start_m() -> Any:
+        return key(None, unit="m", doc="start position, world ENU; default: the mission's")
+
+    @staticmethod
+    def command_timeout_s() -> Any:
+        return key(0.5, ge=0, unit="s", doc="a command older than this is replaced by zero velocity; 0 = never")
+
+    @staticmethod
+    def vehicle_link() -> Any:
+        return key("", doc='"" = the plant flies inside this daemon; "udp/HOST:PORT" = a vehicle process there flies it')
+
+    @staticmethod
+    def connect_timeout_s() -> Any:
+        return key(5.0, gt=0, unit="s", doc="with vehicle_link: the vehicle process must answer within this")
+
+    def __post_init__(self) -> None:
+        if self.vehicle_link and getattr(self, "state_file", ""):
+            raise InvalidSettings("state_file", "must be empty when vehicle_link is set: the vehicle process keeps its own state "
+                                                "(it flies on when the daemon dies)")
+
+
+StartM = Vec3 | None
+VehicleLink = Annotated[Str, AfterValidator(_link), Kind("endpoint", "a string")]
+Timeout = Float
 
 LAND_SPEED_M_S = 0.5  #: descent speed of land()
 GROUND_Z_M = 0.0

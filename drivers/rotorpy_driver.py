@@ -16,12 +16,30 @@ from __future__ import annotations
 
 import numpy as np
 
-from agentd.config.machine_settings import RotorpyDriverSettings
-from sim.plants.rotorpy_plant import RotorpyPlant  # RotorpyMissing (an ImportError) when the extra is not installed
+from agentd.control.keys import Float, key, settings
 
-from drivers.plant_driver import PlantDriver  # its GROUND_Z_M is 0, where rotorpy's ground plane is
+from drivers.plant_driver import PlantDriver, PlantSettings, StartM, VehicleLink  # its GROUND_Z_M is 0, rotorpy's ground plane
 
-__all__ = ["RotorpyDriver"]
+try:
+    from sim.plants.rotorpy_plant import RotorpyPlant
+except ImportError as e:  # sim.plants.rotorpy_plant.RotorpyMissing names the extra: choosing this driver says so
+    RotorpyPlant, _MISSING = None, str(e)
+else:
+    _MISSING = ""
+
+__all__ = ["RotorpyDriver", "RotorpyDriverSettings"]
+
+
+@settings("driver.rotorpy")
+class RotorpyDriverSettings(PlantSettings):
+    """Table ``[driver.rotorpy]``: the rotorpy simulator's quadrotor in its velocity
+    abstraction (the optional extra ``[rotorpy]``), an independent physics model."""
+
+    rate_hz: Float = key(200.0, ge=10, le=5000, unit="Hz", doc="rotorpy integration steps per simulated second")
+    start_m: StartM = PlantSettings.start_m()
+    command_timeout_s: Float = PlantSettings.command_timeout_s()
+    vehicle_link: VehicleLink = PlantSettings.vehicle_link()
+    connect_timeout_s: Float = PlantSettings.connect_timeout_s()
 
 LAND_CHUNK_S = 0.05  #: landing is integrated in pieces this long (s), to stop at the touchdown
 
@@ -29,6 +47,7 @@ LAND_CHUNK_S = 0.05  #: landing is integrated in pieces this long (s), to stop a
 class RotorpyDriver(PlantDriver):
     name = "rotorpy"
     settings_class = RotorpyDriverSettings
+    unavailable = _MISSING
 
     def _new_plant(self, start_m: np.ndarray) -> RotorpyPlant:
         return RotorpyPlant.at(start_m, rate_hz=self.settings.rate_hz, ground=True)

@@ -46,7 +46,7 @@ from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 from agentd.bus import wire  # noqa: E402
 from agentd.bus.fleet import FleetBus  # noqa: E402
 from agentd.config.machine import MachineError, known_machine_keys, load_machine, machine_to_dict  # noqa: E402
-from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
+from drivers.mavlink import MavlinkDriverSettings  # noqa: E402
 from agentd.config.mission import MissionError, known_keys, load_mission, mission_to_dict, parse_mission  # noqa: E402
 from agentd.bus.wire import (  # noqa: E402
     COMMANDS as WIRE_COMMANDS,

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from agentd.config.machine_settings import BebopDriverSettings
+from drivers.bebop import BebopDriverSettings
 from drivers import bebop_proto as bp
 from drivers.base import DriverError, driver_class
 from drivers.bebop import BebopDriver, velocity_to_pcmd

@@ -15,7 +15,8 @@ from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
 from agentd.runtime.daemon import Daemon, grid_after
 from agentd.tools.launch import free_port
-from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+from drivers.kinematic import KinematicDriverSettings
 from agentd.config.mission import load_mission
 from agentd.bus.transport import open_session
 from drivers.base import DriverError, VehicleState, driver_class, known_drivers
@@ -338,7 +339,7 @@ def test_a_daemon_lands_when_its_px4_vehicle_goes_away_and_keeps_running():
     still ticking and publishing."""
     import socket as _socket
 
-    from agentd.config.machine_settings import MavlinkDriverSettings
+    from drivers.mavlink import MavlinkDriverSettings
     from drivers.mavlink import MavlinkDriver
     from sim.emulators.px4 import EmulatorSettings, PX4Emulator
 

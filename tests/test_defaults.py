@@ -15,16 +15,13 @@ import pytest
 
 from agentd.control.settings import AvoidanceSettings, ConnectivitySettings, ControllerSettings, SolverSettings, Workspace
 from agentd.config.machine import load_machine
-from agentd.config.machine_settings import (
-    BebopDriverSettings,
-    DaemonSettings,
-    DynamicDriverSettings,
-    KinematicDriverSettings,
-    MavlinkDriverSettings,
-    MavsdkDriverSettings,
-    RotorpyDriverSettings,
-    ZenohSettings,
-)
+from agentd.config.machine_settings import DaemonSettings, ZenohSettings
+from drivers.bebop import BebopDriverSettings
+from drivers.dynamic import DynamicDriverSettings
+from drivers.kinematic import KinematicDriverSettings
+from drivers.mavlink import MavlinkDriverSettings
+from drivers.mavsdk_driver import MavsdkDriverSettings
+from drivers.rotorpy_driver import RotorpyDriverSettings
 from agentd.config.mission import FaultSettings, SimSettings, load_mission
 
 # --------------------------------------------------------------------------- the mission's defaults

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from agentd.control.errors import InvalidSettings
-from agentd.config.machine_settings import DynamicDriverSettings
+from drivers.dynamic import DynamicDriverSettings
 from agentd.config.mission import load_mission
 from drivers.base import driver_class
 from drivers.dynamic import DynamicDriver

@@ -14,7 +14,8 @@ from agentd.bus import wire
 from agentd.bus.fleet import FleetBus
 from agentd.tools.fault_matrix import CASES, MISSIONS, recording_gaps, run_case
 from agentd.config.faults import FaultSettings, LinkFaults, Partition
-from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, ZenohSettings
+from agentd.config.machine_settings import DaemonSettings, ZenohSettings
+from drivers.kinematic import KinematicDriverSettings
 from agentd.config.mission import MissionError, load_mission, mission_to_dict, parse_mission
 from agentd.bus.transport import open_session
 from drivers.faulty import FaultyDriver

@@ -19,21 +19,20 @@ from hypothesis import strategies as st
 
 import agentd.config.machine as machine
 from agentd.config.machine import (
-    DRIVER_SETTINGS,
     MachineError,
     known_machine_keys,
     load_machine,
     machine_to_dict,
     write_machine_file,
 )
-from agentd.config.machine_settings import (
-    DaemonSettings,
-    KinematicDriverSettings,
-    LogSettings,
-    MachineConfig,
-    ZenohSettings,
-)
+from agentd.config.machine_settings import DaemonSettings, LogSettings, MachineConfig, ZenohSettings
+from agentd.config.schema import Path as Path_
+from agentd.control.keys import Floats, Int, Str, key
+from agentd.control.keys import settings as settings_class_of
+from drivers.kinematic import KinematicDriver, KinematicDriverSettings
 from agentd.config.mission import MissionError, load_mission
+from drivers import base as driver_registry
+from drivers.base import known_drivers, settings_class
 
 ROOT = Path(__file__).resolve().parents[1]
 MACHINES_DIR = ROOT / "deploy" / "machines"
@@ -58,7 +57,7 @@ def test_every_machine_file_loads(path):
     assert isinstance(cfg, MachineConfig)
     assert cfg.source == str(path)
     assert cfg.agent_id in cfg.mission.ids
-    assert cfg.driver in cfg.driver_settings and cfg.driver in DRIVER_SETTINGS
+    assert cfg.driver in cfg.driver_settings and cfg.driver in known_drivers()
     assert os.path.isabs(cfg.mission.source)
     json.dumps(machine_to_dict(cfg), allow_nan=False)  # strict JSON
 
@@ -168,7 +167,7 @@ BAD = [
     ("unknown agent key", edit('id = "a1"', 'id = "a1"\nname = "x"'), "agent.name", "unknown key"),
     ("driver setting in [driver]", edit('name = "kinematic"', 'name = "kinematic"\ntau_s = 0.1'), "driver.tau_s", "[driver.kinematic]"),
     ("unknown driver key", edit('name = "kinematic"', 'name = "kinematic"\nspeed = 2'), "driver.speed", "kinematic"),
-    ("unknown driver table", BASE + "[driver.mavlinkk]\nx = 1\n", "driver.mavlinkk", "known drivers: " + ", ".join(sorted(DRIVER_SETTINGS))),
+    ("unknown driver table", BASE + "[driver.mavlinkk]\nx = 1\n", "driver.mavlinkk", "known drivers: " + ", ".join(known_drivers())),
     ("unknown driver name", edit('name = "kinematic"', 'name = "kinematc"'), "driver.name", "'kinematic'"),
     ("driver name not a string", edit('name = "kinematic"', "name = 3"), "driver.name", "string"),
     ("driver table not a table", edit("[driver.kinematic]\ntau_s = 0.0\n", "").replace('name = "kinematic"', 'name = "kinematic"\nkinematic = 3'),
@@ -343,7 +342,7 @@ def test_overrides_create_tables_and_replace_them(fleet):
 @pytest.mark.parametrize("override, key, word", [
     ("zenoh.listn=[]", "zenoh.listn", "'listen'"),
     ("zenho.listen=[]", "zenho.listen", "'zenoh'"),
-    ("driver.warp.port=3", "driver.warp.port", "known drivers: " + ", ".join(sorted(DRIVER_SETTINGS))),
+    ("driver.warp.port=3", "driver.warp.port", "known drivers: " + ", ".join(known_drivers())),
     ("driver.kinematic.tauu=1", "driver.kinematic.tauu", "'tau_s'"),
     ("zenoh.listen.x=1", "zenoh.listen.x", "not a table"),
     ("mission.name=x", "mission.name", "not a table"),
@@ -395,26 +394,27 @@ def test_an_error_caused_by_an_override_elsewhere_is_still_named(fleet):
 # --------------------------------------------------------------------------- --id and --driver
 
 
-@dataclass(frozen=True)
+@settings_class_of("driver.fake")
 class FakeDriverSettings:
-    """A second driver for the tests (the registry has only kinematic for now)."""
+    """A driver made up for the tests."""
 
-    port: int = 14550
-    address: str = "udp://:14550"
-    params_file: str = ""
-    gains: tuple[float, ...] = ()
-    mode: str = "offboard"
+    port: Int = key(14550, ge=1, le=65535)
+    address: Str = key("udp://:14550")
+    params_file: Path_ = key("")
+    gains: Floats = key(())
+    mode: Str = key("offboard")
 
-    def __post_init__(self) -> None:
-        from agentd.control.errors import InvalidSettings
 
-        if not 0 < self.port < 65536:
-            raise InvalidSettings("port", f"must be a port 1-65535; got {self.port!r}")
+class FakeDriver(KinematicDriver):
+    name = "fake"
+    settings_class = FakeDriverSettings
 
 
 @pytest.fixture
 def fake_driver(monkeypatch):
-    monkeypatch.setitem(DRIVER_SETTINGS, "fake", FakeDriverSettings)
+    """The registry as if a module defined FakeDriver (tests/test_driver_plugin.py adds a real one)."""
+    known_drivers()
+    monkeypatch.setitem(driver_registry._found, "fake", FakeDriver)
     return FakeDriverSettings
 
 
@@ -453,7 +453,7 @@ def test_a_table_of_another_driver_is_still_checked(fleet, fake_driver):
     path = write(fleet, BASE + "\n[driver.fake]\nport = 0\n")
     with pytest.raises(MachineError) as info:
         load_machine(path)
-    assert info.value.key == "driver.fake.port" and "1-65535" in info.value.message
+    assert info.value.key == "driver.fake.port" and "in [1, 65535]" in info.value.message
     path = write(fleet, BASE + "\n[driver.fake]\nprot = 1\n")
     with pytest.raises(MachineError, match=r"driver\.fake\.prot: unknown key; did you mean 'port'"):
         load_machine(path)
@@ -465,7 +465,7 @@ def test_unknown_driver_lists_the_known_ones(fleet, fake_driver):
         load_machine(path, driver="warp")
     e = info.value
     assert e.key == "driver.name" and "(from --driver)" in e.message
-    assert f"known drivers: {', '.join(sorted(DRIVER_SETTINGS))}" in e.message and "fake" in e.message
+    assert f"known drivers: {', '.join(known_drivers())}" in e.message and "fake" in e.message
     with pytest.raises(MachineError, match=r"driver\.name: expected a driver name"):
         load_machine(path, driver=5)  # type: ignore[arg-type]
     with pytest.raises(MachineError, match=r"driver\.warp: unknown driver 'warp'"):
@@ -473,17 +473,21 @@ def test_unknown_driver_lists_the_known_ones(fleet, fake_driver):
 
 
 def test_registry_mistakes_are_programming_errors(monkeypatch):
-    monkeypatch.setitem(DRIVER_SETTINGS, "name", KinematicDriverSettings)
-    with pytest.raises(TypeError):
+    known_drivers()
+    monkeypatch.setitem(driver_registry._found, "name", KinematicDriver)  # "name" is the key of [driver]
+    with pytest.raises(TypeError, match="cannot be a driver name"):
         known_machine_keys()
-    monkeypatch.delitem(DRIVER_SETTINGS, "name")
+    monkeypatch.delitem(driver_registry._found, "name")
 
     @dataclass(frozen=True)
     class Odd:
         table: dict = None  # type: ignore[assignment]
 
-    monkeypatch.setitem(DRIVER_SETTINGS, "odd", Odd)
-    with pytest.raises(TypeError, match="cannot map"):
+    class OddDriver(KinematicDriver):
+        name, settings_class = "odd", Odd
+
+    monkeypatch.setitem(driver_registry._found, "odd", OddDriver)
+    with pytest.raises(TypeError, match="agentd.control.keys.settings"):
         known_machine_keys()
 
 
@@ -527,7 +531,7 @@ def _leaves(d, prefix=""):
 
 
 def test_machine_to_dict_covers_every_known_key(fleet, fake_driver):
-    tables = "".join(f"[driver.{n}]\n" for n in DRIVER_SETTINGS if n != "kinematic")
+    tables = "".join(f"[driver.{n}]\n" for n in known_drivers() if n != "kinematic")
     cfg = load_machine(write(fleet, BASE + tables))
     d = machine_to_dict(cfg)
     assert sorted(_leaves(d)) == sorted(known_machine_keys())
@@ -794,7 +798,7 @@ def test_readme_example_loads_and_shows_the_defaults(fleet):
     assert cfg.agent_id == "a1" and cfg.driver == "kinematic"
     assert cfg.zenoh == ZenohSettings(listen=("tcp/127.0.0.1:7451",))
     assert cfg.driver_settings["kinematic"] == KinematicDriverSettings(start_m=(0.0, 0.0, 1.0))
-    for name, cls in DRIVER_SETTINGS.items():  # every other driver's table shows its defaults
+    for name, cls in ((n, settings_class(n)) for n in known_drivers()):  # every other driver's table shows its defaults
         if name != "kinematic":  # (a simulated plant's start_m defaults to the mission's: the example shows one)
             want = cls() if not hasattr(cls(), "start_m") else dataclasses.replace(cls(), start_m=(0.0, 0.0, 1.0))
             assert cfg.driver_settings[name] == want, name
@@ -802,10 +806,10 @@ def test_readme_example_loads_and_shows_the_defaults(fleet):
     assert sorted(_leaves(tomllib.loads(text))) == sorted(known_machine_keys())  # every key is shown
 
 
-def test_every_driver_has_settings_and_every_settings_entry_a_driver():
-    from drivers.base import DRIVERS
-
-    assert sorted(DRIVER_SETTINGS) == sorted(DRIVERS)  # the two registries name the same drivers
+def test_every_driver_declares_its_table_in_its_own_module():
+    for name in known_drivers():  # Driver.settings_class is the only registry
+        cls = settings_class(name)
+        assert cls.TABLE == f"driver.{name}" and cls.__module__ == driver_registry.find(name).__module__, name
 
 
 def test_fuzz_findings_are_clear_errors(fleet):
@@ -814,7 +818,8 @@ def test_fuzz_findings_are_clear_errors(fleet):
     that says where."""
     huge = "0x" + "f" * 4000
     for text, key, words in (
-        (BASE + f"\n[driver.mavlink]\nsysid = {huge}\n", "driver.mavlink.sysid", "64-bit range"),
+        (BASE + f"\n[driver.mavlink]\nsysid = {huge}\n", "driver.mavlink.sysid", "expected an integer in [1, 255], found <4817-digit integer>"),
+        (BASE + f"\n[driver.mavlink]\nbaud = {huge}\n", "driver.mavlink.baud", "64-bit range"),
         (BASE.replace('[agent]\nid = "a1"', '[agent]\nid = "a1"\n"" = 1'), 'agent.""', "unknown key"),
     ):
         with pytest.raises(MachineError) as e:

@@ -15,7 +15,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from agentd.config.machine_settings import MavlinkDriverSettings  # noqa: E402
+from drivers.mavlink import MavlinkDriverSettings  # noqa: E402
 from drivers.base import DriverError  # noqa: E402
 from drivers.mavlink import MavlinkDriver  # noqa: E402
 from fleetlib import PX4_TEST_HEARTBEAT_HZ, wait_for  # noqa: E402

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agentd.config.machine_settings import MachineConfig, MavsdkDriverSettings
+from agentd.config.machine_settings import MachineConfig
+from drivers.mavsdk_driver import MavsdkDriverSettings
 from agentd.config.mission import load_mission
 from drivers.base import DriverError, driver_class
 from drivers.mavsdk_driver import MavsdkDriver

@@ -27,7 +27,8 @@ from agentd.bus import wire
 from agentd.bus.fleet import FleetBus
 from agentd.runtime.daemon import REST_M_S, Daemon
 from agentd.tools.launch import free_port
-from agentd.config.machine_settings import DaemonSettings, KinematicDriverSettings, MachineConfig, ZenohSettings
+from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+from drivers.kinematic import KinematicDriverSettings
 from agentd.config.mission import load_mission
 from agentd.bus.transport import open_session
 from drivers.base import VehicleState

@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("rotorpy", reason="needs the [rotorpy] extra: pip install '.[rotorpy]'")
 
 from agentd.control.errors import InvalidSettings  # noqa: E402
-from agentd.config.machine_settings import RotorpyDriverSettings  # noqa: E402
+from drivers.rotorpy_driver import RotorpyDriverSettings  # noqa: E402
 from drivers.base import driver_class  # noqa: E402
 from drivers.rotorpy_driver import RotorpyDriver  # noqa: E402
 from sim.plants.dynamic import DynamicPlant  # noqa: E402

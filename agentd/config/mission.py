@@ -22,13 +22,13 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Annotated, Any
 
 from agentd.config import schema
 from agentd.config.faults import FaultSettings
 from agentd.config.schema import NAME_RULE, Name, is_valid_name
 from agentd.control.errors import InvalidSettings
-from agentd.control.keys import Bool, Float, Int, Str, Vec3, key, settings, suggest
+from agentd.control.keys import Bool, Float, Int, Kind, Str, Vec3, key, settings, suggest
 from agentd.control.settings import (AvoidanceSettings, ConnectivitySettings, ControllerSettings, MpcSettings, Obstacle,
                                      Workspace)
 
@@ -36,6 +36,7 @@ __all__ = ["AgentSpec", "FaultSettings", "Mission", "MissionError", "SimSettings
            "known_keys", "load_mission", "mission_to_dict", "parse_mission", "retime_overrides"]
 
 Vec3T = tuple[float, float, float]
+Ids = Annotated[tuple[Str, ...], Kind("array of agent ids", "an array of agent ids (strings)")]
 
 
 class MissionError(schema.ConfigError):
@@ -52,7 +53,7 @@ class AgentSpec:
     id: Name = key(doc="unique name, also its Zenoh key chunk")
     start_m: Vec3 = key(alias="start", unit="m", doc="world ENU start position")
     offset_m: Vec3 = key(alias="offset", unit="m", doc="formation offset d_i")
-    listens_to: tuple[Str, ...] | None = key(None, doc="ids whose messages enter its consensus; default: every other agent")
+    listens_to: Ids | None = key(None, doc="ids whose messages enter its consensus; default: every other agent")
     controlled: Bool = key(True, doc="false = anchor: publishes its state, never moves")
 
     def __post_init__(self) -> None:

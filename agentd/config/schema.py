@@ -21,6 +21,7 @@ import sys
 from collections.abc import Mapping, Sequence
 from typing import Annotated, Any
 
+import tomli_w
 from pydantic import AfterValidator, Strict, ValidationError, ValidationInfo
 
 if sys.version_info >= (3, 11):
@@ -49,7 +50,7 @@ def _name(v: str) -> str:
     return v
 
 
-def _path(v: str, info: ValidationInfo) -> str:
+def resolve(v: str, info: ValidationInfo) -> str:
     """A path; relative to ``context["base_dir"]`` (the file's directory) when validated with one."""
     if "\0" in v:
         raise ValueError("expected a path, found a string with a NUL character")
@@ -58,7 +59,7 @@ def _path(v: str, info: ValidationInfo) -> str:
 
 
 Name = Annotated[str, Strict(), AfterValidator(_name), Kind("name", "a string")]
-Path = Annotated[str, Strict(), AfterValidator(_path), Kind("path", "a path string")]
+Path = Annotated[str, Strict(), AfterValidator(resolve), Kind("path", "a path string")]
 
 
 class ConfigError(ValueError):
@@ -320,6 +321,9 @@ def reference_markdown(kind: str) -> str:
     def cell(v: Any) -> str:
         return str(v).replace("|", "\\|").replace("\n", " ")
 
+    def literal(v: Any) -> str:
+        return "[" + ", ".join(literal(c) for c in v) + "]" if isinstance(v, (list, tuple)) else tomli_w.dumps({"v": v})[4:].strip()
+
     def walk(cls: type, path: str, array: bool) -> None:
         es = [e for e in entries(cls) if not e.extra("internal")]
         keys = [e for e in es if e.table is None]
@@ -330,7 +334,7 @@ def reference_markdown(kind: str) -> str:
                         "| key | type | unit | default | bounds | meaning |", "| --- | --- | --- | --- | --- | --- |"])
             for e in keys:
                 d = None if e.info.is_required() else e.info.get_default(call_default_factory=True)
-                default = "required" if e.extra("required") or e.info.is_required() else "unset" if d is None else f"`{_toml_value(d, e.key)}`"
+                default = "required" if e.extra("required") or e.info.is_required() else "unset" if d is None else f"`{literal(d)}`"
                 out.append("| " + " | ".join(cell(c) for c in (f"`{e.key}`", e.kind.name if e.kind else "", e.extra("unit"),
                                                                  default, e.bounds, e.doc)) + " |")
         for e in es:
@@ -342,71 +346,34 @@ def reference_markdown(kind: str) -> str:
 
 
 class Unwritable(Exception):
+    """A value that TOML cannot hold, at ``key``."""
+
     def __init__(self, key: str, message: str):
         super().__init__(message)
         self.key, self.message = key, message
 
 
-_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
-_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
-
-
-def _toml_string(s: str, key: str) -> str:
-    out = []
-    for ch in s:
-        o = ord(ch)
-        if 0xD800 <= o <= 0xDFFF:
-            raise Unwritable(key, f"cannot write a string with a lone surrogate (U+{o:04X})")
-        out.append(_ESCAPES.get(ch) or (f"\\u{o:04X}" if o < 0x20 or o == 0x7F else ch))
-    return '"' + "".join(out) + '"'
-
-
-def _toml_key(k: Any, where: str) -> str:
-    if not isinstance(k, str):
-        raise Unwritable(where, f"table keys must be strings, found {show(k)}")
-    return k if _BARE_KEY.fullmatch(k) else _toml_string(k, where)
-
-
-def _toml_value(v: Any, key: str) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        if not -(2**63) <= v < 2**63:
-            raise Unwritable(key, f"integer {show(v)} is outside TOML's 64-bit range")
-        return str(v)
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
-    if isinstance(v, str):
-        return _toml_string(v, key)
+def _writable(v: Any, key: str) -> Any:
+    """``v`` without its None values (TOML has no null); Unwritable naming the key of what TOML cannot hold."""
+    if isinstance(v, Mapping):
+        bad = next((k for k in v if not isinstance(k, str)), None)
+        if bad is not None:
+            raise Unwritable(key, f"table keys must be strings, found {show(bad)}")
+        return {k: _writable(c, f"{key}.{k}" if key else k) for k, c in v.items() if c is not None}
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(c, key) for c in v) + "]"
-    raise Unwritable(key, f"cannot write a value of type {type(v).__name__} ({show(v)})")
+        return [_writable(c, key) for c in v]
+    if isinstance(v, str) and any(0xD800 <= ord(c) <= 0xDFFF for c in v):
+        raise Unwritable(key, "cannot write a string with a lone surrogate")
+    if isinstance(v, int) and not isinstance(v, bool) and not -(2**63) <= v < 2**63:
+        raise Unwritable(key, f"integer {show(v)} is outside TOML's 64-bit range")
+    if not isinstance(v, (bool, int, float, str)):
+        raise Unwritable(key, f"cannot write a value of type {type(v).__name__} ({show(v)})")
+    return v
 
 
 def toml_text(data: Mapping[str, Any], header: str = "") -> str:
-    """TOML text for nested tables of str / bool / int / float / arrays of those (a key whose
-    value is None is left out: TOML has no null); ``header`` as a comment. Scalars of a table
-    come before its sub-tables; a table with no scalars gets a header only if it has no
-    sub-tables either (so an empty table is kept)."""
+    """TOML text (tomli_w) of nested tables of str / bool / int / float / arrays of those (a
+    key whose value is None is left out), after ``header`` as a comment."""
     header = "".join(c if c == "\n" or (ord(c) >= 0x20 and ord(c) != 0x7F) else " " for c in header)
-    lines = [f"# {ln}".rstrip() for ln in header.split("\n")] if header else []
-
-    def table(path: tuple[str, ...], t: Mapping[str, Any]) -> None:
-        dotted_path = ".".join(path)
-        rows, subs = [], []
-        for k, v in t.items():
-            where = f"{dotted_path}.{k}" if path else k
-            if isinstance(v, Mapping):
-                subs.append((k, v))
-            elif v is not None:
-                rows.append(f"{_toml_key(k, where)} = {_toml_value(v, where)}")
-        if path and (rows or not subs):
-            lines.extend(([""] if lines else []) + ["[" + ".".join(_toml_key(p, dotted_path) for p in path) + "]"])
-        elif rows and lines:
-            lines.append("")
-        lines.extend(rows)
-        for k, v in subs:
-            table((*path, k), v)
-
-    table((), data)
-    return "\n".join(lines) + "\n"
+    head = "".join(f"# {ln}".rstrip() + "\n" for ln in header.split("\n")) + "\n" if header else ""
+    return head + tomli_w.dumps(_writable(data, ""))

@@ -27,7 +27,7 @@ from pydantic.types import AllowInfNan
 
 from .errors import InvalidSettings
 
-__all__ = ["Bool", "Bounds3", "Float", "Int", "Kind", "Str", "Vec2", "Vec3", "Vec3Axes", "entries", "key", "problem", "settings"]
+__all__ = ["Bool", "Bounds3", "Float", "Floats", "Int", "Kind", "Str", "Strs", "Vec2", "Vec3", "Vec3Axes", "entries", "key", "problem", "settings"]
 
 CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False, validate_by_name=True, validate_by_alias=True)
 
@@ -69,6 +69,8 @@ Vec3 = Annotated[tuple[Float, Float, Float], Kind("3 numbers", "an array of 3 fi
 Vec3Axes = Annotated[tuple[Float, Float, Float], BeforeValidator(_spread),
                      Kind("3 numbers, or 1 for all", "an array of 3 finite numbers [x, y, z] or one number for every axis")]
 Bounds3 = Annotated[tuple[_Bound, _Bound, _Bound], Kind("3 numbers (inf allowed)", "an array of 3 numbers [x, y, z]")]
+Strs = Annotated[tuple[Str, ...], Kind("array of strings", "an array of strings")]
+Floats = Annotated[tuple[Float, ...], Kind("array of numbers", "an array of finite numbers")]
 
 
 def key(default: Any = dataclasses.MISSING, *, unit: str = "", doc: str = "", factory: Any = None, required: bool = False,
@@ -165,7 +167,7 @@ def entries(cls: type) -> tuple[Entry, ...]:
         inner = _unwrap(typing.get_args(tp)[0])[0] if array else tp
         table = inner if dataclasses.is_dataclass(inner) else None
         choices = typing.get_args(tp) if typing.get_origin(tp) is Literal else ()
-        kind = next((m for m in metas if isinstance(m, Kind)), None)
+        kind = next((m for m in reversed(metas) if isinstance(m, Kind)), None)
         if choices:
             kind = Kind("one of " + ", ".join(f"`{c}`" for c in choices), "one of " + ", ".join(repr(c) for c in choices))
         out.append(Entry(info.alias or name, name, info, table, array and table is not None, kind, choices))

@@ -26,7 +26,8 @@ def _udp_port() -> int:
 
 
 def _driver(name: str, port: int):
-    from agentd.config.machine_settings import MavlinkDriverSettings, MavsdkDriverSettings
+    from drivers.mavlink import MavlinkDriverSettings
+    from drivers.mavsdk_driver import MavsdkDriverSettings
 
     if name == "mavlink":
         from drivers.mavlink import MavlinkDriver

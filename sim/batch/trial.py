@@ -188,7 +188,7 @@ def run_trial(
     down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
     landing = [False] * n  # a neighbour policy landed it (lost_policy = "land"), for good
     if vehicle_timeout_s is None:
-        from agentd.config.machine_settings import KinematicDriverSettings
+        from drivers.kinematic import KinematicDriverSettings
 
         vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
     last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)

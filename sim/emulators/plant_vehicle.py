@@ -125,7 +125,9 @@ class PlantVehicleSettings:
 def _flight_model(s: PlantVehicleSettings, log_name: str = ""):
     """The in-daemon plant driver that flies the plant (its watchdog and landing); its
     settings' errors name our fields."""
-    from agentd.config.machine_settings import DynamicDriverSettings, KinematicDriverSettings, RotorpyDriverSettings
+    from drivers.dynamic import DynamicDriverSettings
+    from drivers.kinematic import KinematicDriverSettings
+    from drivers.rotorpy_driver import RotorpyDriverSettings
 
     start = np.asarray(s.start_enu_m, float)
     try:
@@ -139,10 +141,10 @@ def _flight_model(s: PlantVehicleSettings, log_name: str = ""):
 
             return DynamicDriver(DynamicDriverSettings(vehicle=s.vehicle, rate_hz=s.rate_hz or 1000.0,
                                                        command_timeout_s=s.command_timeout_s), start, log_name=log_name)
-        try:
-            from drivers.rotorpy_driver import RotorpyDriver
-        except ImportError as e:  # sim.plants.rotorpy_plant.RotorpyMissing names the extra
-            raise EmulatorError(str(e)) from None
+        from drivers.rotorpy_driver import RotorpyDriver
+
+        if RotorpyDriver.unavailable:  # sim.plants.rotorpy_plant.RotorpyMissing names the extra
+            raise EmulatorError(RotorpyDriver.unavailable)
         return RotorpyDriver(RotorpyDriverSettings(rate_hz=s.rate_hz or 200.0, command_timeout_s=s.command_timeout_s), start,
                              log_name=log_name)
     except InvalidSettings as e:  # rate_hz out of the plant's range
