@@ -256,23 +256,23 @@ def _names(e: WireError, key: Any, kind: str) -> bool:
 @st.composite
 def wire_mutations(draw) -> tuple[str, str, dict, str, Any]:
     """(kind, sender, raw map, operation, wire key): a valid message with one thing wrong."""
-    msg = draw(wire_messages, label="message")
+    msg = draw(wire_messages)
     kind = msg.TYPE
     d = msgpack.unpackb(encode(msg), raw=False, strict_map_key=False)
     keys = sorted(_ATTR[kind])
     op = draw(st.sampled_from(["delete", "extra", "replace", "replace", "range", "element", "shape", "huge", "entry"]))
-    key: Any = draw(st.sampled_from(keys), label="key")
+    key: Any = draw(st.sampled_from(keys))
     if op == "delete":
         del d[key]
     elif op == "extra":
-        key = draw(st.text(max_size=50) | st.sampled_from(_ALL_WIRE_KEYS) | st.integers(-(2**63), 2**64 - 1), label="new key")
+        key = draw(st.text(max_size=50) | st.sampled_from(_ALL_WIRE_KEYS) | st.integers(-(2**63), 2**64 - 1))
         if key in d:
             op = "replace"
         d[key] = draw(msgpack_values)
     elif op == "replace":
-        d[key] = draw(msgpack_values, label="value")
+        d[key] = draw(msgpack_values)
     elif op == "range":
-        d[key] = draw(st.sampled_from(_EDGE_INTS + _SPECIAL_FLOATS + [-1.5, True, False, "", "x" * 300]), label="value")
+        d[key] = draw(st.sampled_from(_EDGE_INTS + _SPECIAL_FLOATS + [-1.5, True, False, "", "x" * 300]))
     elif op in ("element", "shape") and key not in _ARRAY_KEYS:
         key = draw(st.sampled_from(sorted(_ARRAY_KEYS & set(d)) or ["t"]))
         if key == "t":
@@ -291,11 +291,11 @@ def wire_mutations(draw) -> tuple[str, str, dict, str, Any]:
         d[key] = draw(st.sampled_from([
             [], [[]], flat[:2], flat + [0.0], [flat], [flat[:2]] * 2, [[x] for x in flat], [[[0.0, 0.0, 0.0]]],
             [flat[:3], flat[:2]], [[0.0] * 4], {"0": flat}, tuple(flat),
-        ]), label="shape")
+        ]))
     elif op == "huge":
-        n = draw(st.sampled_from([4, 65, 256, 257, 1000, 2400, 5000]), label="length")
+        n = draw(st.sampled_from([4, 65, 256, 257, 1000, 2400, 5000]))
         d[key] = draw(st.sampled_from([[[0.5, 0.5, 0.5]] * n, [0.5] * n, ["a"] * n, {f"a{i}": [0.0] * 3 for i in range(n)},
-                                       "x" * (n * 20)]), label="huge value")
+                                       "x" * (n * 20)]))
     elif op == "entry":
         if not (_MAP_KEYS & set(d)):
             d["t"] = INF
@@ -571,33 +571,33 @@ def mutated_documents(base: dict, new_keys: list[str]) -> st.SearchStrategy:
     def build(draw):
         d = copy.deepcopy(base)
         changed: list[str] = []
-        for _ in range(draw(st.sampled_from([1, 1, 1, 2, 3]), label="changes")):
+        for _ in range(draw(st.sampled_from([1, 1, 1, 2, 3]))):
             paths = list(_paths(d))
             if not paths:
                 break
-            path = draw(st.sampled_from(paths), label="at")
+            path = draw(st.sampled_from(paths))
             parent, key = _get(d, path[:-1]), path[-1]
             target = parent[key]
-            op = draw(st.sampled_from(["delete", "rename", "replace", "replace", "number", "add", "shape"]), label="op")
+            op = draw(st.sampled_from(["delete", "rename", "replace", "replace", "number", "add", "shape"]))
             if op == "delete":
                 del parent[key]
             elif op == "rename" and isinstance(key, str):
                 new = draw(st.sampled_from([key.upper(), key.lower(), key + "s", key[:-1], " " + key, key.replace("_", "-")])
-                           | st.sampled_from(new_keys) | st.text(max_size=8), label="new name")
+                           | st.sampled_from(new_keys) | st.text(max_size=8))
                 if new in parent:
                     continue
                 parent[new] = parent.pop(key)
                 path = (*path[:-1], new)
             elif op == "number" and isinstance(target, (int, float)) and not isinstance(target, bool):
                 parent[key] = draw(st.sampled_from([-target, 0, 0.0, -1, target * 10**6, target + 0.5, float(target),
-                                                    NAN, INF, -INF, 10**19, -(10**19), 10**400]), label="number")
+                                                    NAN, INF, -INF, 10**19, -(10**19), 10**400]))
                 if isinstance(parent[key], int) and abs(parent[key]) > 10**300:
                     parent[key] = RawToml(str(parent[key])[:5000])  # 401 digits: beyond any float
             elif op == "add" and isinstance(target, dict):
-                new = draw(st.sampled_from(new_keys) | st.text(max_size=8), label="new key")
+                new = draw(st.sampled_from(new_keys) | st.text(max_size=8))
                 if new in target:
                     continue
-                target[new] = draw(toml_values, label="value")
+                target[new] = draw(toml_values)
                 path = (*path, new)
             elif op == "shape":
                 if isinstance(target, dict):
@@ -608,7 +608,7 @@ def mutated_documents(base: dict, new_keys: list[str]) -> st.SearchStrategy:
                 else:
                     parent[key] = draw(st.sampled_from([[target], {"value": target}, [[target]], {}]))
             else:
-                parent[key] = draw(toml_values, label="value")
+                parent[key] = draw(toml_values)
             changed.append(location(path))
         return d, tuple(changed)
 
@@ -1048,11 +1048,11 @@ def mavlink_datagrams(draw) -> bytes:
         return b"\xfd" + draw(st.binary(max_size=60))
     out = bytearray()
     for _ in range(draw(st.integers(1, 3))):
-        msgid = draw(st.sampled_from(_HANDLED) | st.sampled_from(_ALL_IDS) | st.integers(0, 2**24 - 1), label="msgid")
+        msgid = draw(st.sampled_from(_HANDLED) | st.sampled_from(_ALL_IDS) | st.integers(0, 2**24 - 1))
         if msgid in mav.mavlink_map and draw(st.integers(0, 3)):
-            payload = draw(_payload_strategy(msgid), label="payload")
+            payload = draw(_payload_strategy(msgid))
         else:
-            payload = draw(st.binary(max_size=255), label="payload")
+            payload = draw(st.binary(max_size=255))
         cut = draw(st.sampled_from([None, None, None, 0, 1, 5]) | st.integers(0, 255))
         if cut is not None:
             payload = payload[:cut]

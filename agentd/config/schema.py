@@ -5,9 +5,9 @@ A file is declared by a class whose fields are its tables (settings classes of
 From that declaration come, here: reading the TOML (:func:`read_toml`), checking it
 (:func:`validate`: pydantic, its first error worded as ``<file>: <key>: <expected, found>``),
 the ``--set KEY=VALUE`` overrides (:func:`apply_overrides`), the resolved JSON
-(:func:`to_dict`), the list of keys (:func:`known_keys`), the reference tables of the docs
-(:func:`reference_markdown`), and TOML text for the machine files written by the tools
-(:func:`toml_text`).
+(:func:`to_dict`), the list of keys (:func:`known_keys`) and TOML text for the machine files
+written by the tools (:func:`toml_text`); the reference tables of the docs are made by
+:func:`agentd.config.reference.reference_markdown`.
 """
 
 from __future__ import annotations
@@ -31,8 +31,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 from agentd.control.keys import Kind, dotted, entries, found, problem, show, suggest, unknown
 
-__all__ = ["ConfigError", "Name", "Path", "apply_overrides", "known_keys", "read_toml", "reference_markdown", "to_dict",
-           "toml_text", "validate"]
+__all__ = ["ConfigError", "Name", "Path", "apply_overrides", "known_keys", "read_toml", "to_dict", "toml_text", "validate"]
 
 #: Agent ids and fleet names become Zenoh key chunks (``dmpc/<fleet>/agent/<id>/state``).
 NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")  # use with fullmatch: "$" would let a trailing newline in
@@ -303,46 +302,6 @@ def known_keys(root: type) -> list[str]:
 
     walk(root, "")
     return out
-
-
-def reference_markdown(kind: str) -> str:
-    """The key reference of ``"mission"`` or ``"machine"`` files as Markdown: one table per
-    TOML table (key, type, unit, default, bounds, meaning)."""
-    if kind == "mission":
-        from agentd.config.mission import MissionFile as root
-    elif kind == "machine":
-        from agentd.config.machine import machine_file_class
-
-        root = machine_file_class()
-    else:
-        raise ValueError(f"kind must be 'mission' or 'machine', not {kind!r}")
-    out: list[str] = []
-
-    def cell(v: Any) -> str:
-        return str(v).replace("|", "\\|").replace("\n", " ")
-
-    def literal(v: Any) -> str:
-        return "[" + ", ".join(literal(c) for c in v) + "]" if isinstance(v, (list, tuple)) else tomli_w.dumps({"v": v})[4:].strip()
-
-    def walk(cls: type, path: str, array: bool) -> None:
-        es = [e for e in entries(cls) if not e.extra("internal")]
-        keys = [e for e in es if e.table is None]
-        if keys:
-            title = "Top level" if not path else f"`[[{path}]]`" if array else f"`[{path}]`"
-            doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ") if path else ""
-            out.extend(["", f"### {title}", "", *([doc, ""] if doc else []),
-                        "| key | type | unit | default | bounds | meaning |", "| --- | --- | --- | --- | --- | --- |"])
-            for e in keys:
-                d = None if e.info.is_required() else e.info.get_default(call_default_factory=True)
-                default = "required" if e.extra("required") or e.info.is_required() else "unset" if d is None else f"`{literal(d)}`"
-                out.append("| " + " | ".join(cell(c) for c in (f"`{e.key}`", e.kind.name if e.kind else "", e.extra("unit"),
-                                                                 default, e.bounds, e.doc)) + " |")
-        for e in es:
-            if e.table is not None:
-                walk(e.table, f"{path}.{e.key}" if path else e.key, e.array)
-
-    walk(root, "", False)
-    return "\n".join(out).lstrip("\n") + "\n"
 
 
 class Unwritable(Exception):
