@@ -400,7 +400,7 @@ GENERATED = (("scatter-ring", 6), ("row-gates", 6), ("circle-swap-post", 8), ("g
 
 def default_sources() -> list[Path]:
     """Every shipped mission (deploy/missions/*.toml of this checkout)."""
-    root = Path(__file__).resolve().parent.parent / "deploy" / "missions"
+    root = Path(__file__).resolve().parents[2] / "deploy" / "missions"
     return sorted(root.glob("*.toml"))
 
 

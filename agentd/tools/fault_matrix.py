@@ -30,7 +30,7 @@ from pathlib import Path
 
 __all__ = ["CASES", "MISSIONS", "Case", "recording_gaps", "run_case", "run_matrix", "table"]
 
-_ROOT = Path(__file__).resolve().parent.parent
+_ROOT = Path(__file__).resolve().parents[2]
 MISSION_DIR = _ROOT / "deploy" / "missions"
 
 #: the two missions of the matrix on a 0.05 s clock, retimed as `agentd retime --period

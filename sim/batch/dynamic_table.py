@@ -17,7 +17,7 @@ from agentd.config.mission import load_mission, retime_overrides
 from sim.batch.trial import run_trial
 from sim.plants import PlantSpec
 
-MISSIONS = Path(__file__).resolve().parent.parent / "deploy" / "missions"
+MISSIONS = Path(__file__).resolve().parents[2] / "deploy" / "missions"
 NAMES = ("formation-4-post", "formation-4-post-connectivity")
 
 

@@ -60,7 +60,7 @@ PLANTS = ("kinematic", "dynamic")
 
 def git_state() -> dict:
     """The commit the measurement ran on, and whether the controller's files differ from it."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
 
     def git(*a: str) -> str:
         try:

@@ -23,7 +23,7 @@ from agentd.config.mission import load_mission
 
 from sim.batch.montecarlo import aggregate, run_trials
 
-MISSIONS = Path(__file__).resolve().parent.parent / "deploy" / "missions"
+MISSIONS = Path(__file__).resolve().parents[2] / "deploy" / "missions"
 THESIS = {  # table 4.1, success %: (n agents, architecture, mode)
     (2, "decentralized", "hard"): 100, (2, "decentralized", "soft"): 0.6, (2, "decentralized", "both"): 100,
     (3, "decentralized", "hard"): 0, (3, "decentralized", "soft"): 100, (3, "decentralized", "both"): 100,
