@@ -100,7 +100,7 @@ class ZenohSettings:
                 raise InvalidSettings(k, f"must be set too, since zenoh.{given[0]} is: mutual TLS needs the fleet CA, this "
                                          "session's certificate and its private key")
         for k, marker in zip(_TLS if given else (), (b"CERTIFICATE", b"CERTIFICATE", b"PRIVATE KEY")):
-            _check_pem(f"zenoh.{k}", getattr(self, k), marker)
+            _check_pem(k, getattr(self, k), marker)
         for name in ("listen", "connect") if given else ():
             for ep in getattr(self, name):
                 if not ep.startswith("tls/"):
@@ -133,10 +133,10 @@ class DaemonSettings:
     unhealthy_policy: Literal[UNHEALTHY_POLICIES] = key("land", doc="the driver reports unhealthy")
     status_period_s: Float = key(1.0, gt=0, unit="s", doc="period of the status message")
     tick_offset_s: Float = key(0.0, ge=0, unit="s", doc="phase of this daemon's ticks within the period (0 <= offset < T)")
-    solve_budget: Float = key(0.5, ge=0, le=1, doc="fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit")
-    publish_lead: Float = key(0.25, ge=0, doc="fraction of T before its grid time by which a tick's plan must be published; past "
+    solve_budget: Float = key(0.5, ge=0, le=1, unit="fraction of T", doc="fraction of T one OSQP solve may take (its time limit); 0 = the mission's own limit")
+    publish_lead: Float = key(0.25, ge=0, unit="fraction of T", doc="fraction of T before its grid time by which a tick's plan must be published; past "
                                               "it the plan in force is published, kept")
-    neighbor_wait: Float = key(0.25, ge=0, doc="fraction of T after its start a tick may wait for a neighbour's data of the tick before")
+    neighbor_wait: Float = key(0.25, ge=0, unit="fraction of T", doc="fraction of T after its start a tick may wait for a neighbour's data of the tick before")
     same_tick: Bool = key(False, doc="also use a neighbour's message of the current tick (fresher, but its age then varies)")
     state_max_age_s: Float = key(0.1, ge=0, unit="s", doc="a vehicle measurement older than this that is not newer than the last "
                                                           "one published is not published again: the neighbours age it instead")
