@@ -66,7 +66,9 @@ class Driver(abc.ABC):
     """One vehicle. Subclasses set ``name`` and implement every abstract method."""
 
     name: ClassVar[str] = ""
-    settings_class: ClassVar[type]  #: the settings class of its ``[driver.<name>]`` table (agentd.control.keys.settings)
+    #: the keys of its ``[driver.<name>]`` table: a class made with :func:`agentd.control.keys.settings`
+    #: (a key typed :data:`agentd.config.schema.Path` is resolved against the machine file's directory)
+    settings_class: ClassVar[type]
     unavailable: ClassVar[str] = ""  #: why it cannot fly here (a library missing); "" = it can
 
     @classmethod
