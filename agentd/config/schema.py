@@ -110,19 +110,18 @@ def read_toml(path: Any, error: type[ConfigError], what: str) -> dict:
         raise error(src, "", f"not readable TOML: TOML value out of range: {str(e).split(';')[0]}") from None
 
 
-def _required(cls: type, data: Any, path: list) -> tuple[list, str] | None:
-    """The first key that a file must give but ``data`` lacks, or an internal key it gives."""
+def _required(cls: type, data: Any, path: list, hints: Any) -> tuple[list, str] | None:
+    """The first key that a file must give but ``data`` lacks, or an internal key it gives: (path, message)."""
     if not isinstance(data, Mapping):
         return None
     for e in entries(cls):
         if e.extra("internal") and e.key in data:
-            return [*path, e.key], "internal"
+            return [*path, e.key], unknown(cls, e.key, data[e.key], hints())
         if e.extra("required") and e.key not in data:
             return [*path, e.key], f"required key is missing; expected {e.kind.expect}"
         sub = data.get(e.key)
-        items = list(enumerate(sub)) if e.array and isinstance(sub, list) else [(None, sub)] if e.table and not e.array else []
-        for i, item in items:
-            hit = e.table is not None and _required(e.table, item, [*path, e.key] + ([] if i is None else [i]))
+        for i, item in (enumerate(sub) if isinstance(sub, list) else ()) if e.array else [(None, sub)] if e.table else ():
+            hit = _required(e.table, item, [*path, e.key] + ([] if i is None else [i]), hints)
             if hit:
                 return hit
     return None
@@ -130,49 +129,21 @@ def _required(cls: type, data: Any, path: list) -> tuple[list, str] | None:
 
 def validate(cls: type, data: Any, source: str, error: type[ConfigError], *, context: dict | None = None, root: Any = None) -> Any:
     """``data`` (a TOML document) checked and built as ``cls``; the first problem is an ``error``
-    naming the file and the key. ``root()``: the file's full class, for the hints of an error
-    (default ``cls``)."""
+    naming the file and the key. ``root()``: the file's full class, for the hints of an unknown
+    key (default ``cls``)."""
     if not isinstance(data, Mapping):
         raise error(source, "", f"expected a table of tables, {found(data)}")
+    hints = root or (lambda: cls)
     try:
-        hit = _required(cls, data, [])
+        hit = _required(cls, data, [], hints)
         if hit:
-            where, message = hit
-            if message == "internal":
-                node = data
-                for p in where[:-1]:
-                    node = node[p]
-                owner = _class_at(cls, where[:-1])
-                message = unknown(owner, where[-1], node[where[-1]], (root or (lambda: cls))())
-            raise error(source, dotted(where), message)
-        return _adapter(cls).validate_python(data, context=context)
+            raise error(source, dotted(hit[0]), hit[1])
+        return cls.__pydantic_validator__.validate_python(data, context=context)
     except ValidationError as e:
-        where, message = problem((root or (lambda: cls))() if _needs_root(e) else cls, data, e)
-        raise error(source, where, message) from None
+        unknown_key = any(x["type"] in ("unexpected_keyword_argument", "extra_forbidden") for x in e.errors(include_url=False))
+        raise error(source, *problem(hints() if unknown_key else cls, data, e)) from None
     except RecursionError:
         raise error(source, "", "data nested too deeply") from None
-
-
-def _needs_root(e: ValidationError) -> bool:
-    return any(x["type"] in ("unexpected_keyword_argument", "extra_forbidden") for x in e.errors(include_url=False))
-
-
-_ADAPTERS: dict = {}
-
-
-def _adapter(cls: type):
-    from pydantic import TypeAdapter
-
-    if cls not in _ADAPTERS:
-        _ADAPTERS[cls] = TypeAdapter(cls)
-    return _ADAPTERS[cls]
-
-
-def _class_at(cls: type, path: Sequence) -> type:
-    for p in path:
-        if isinstance(p, str):
-            cls = next(e.table for e in entries(cls) if e.key == p)
-    return cls
 
 
 # --------------------------------------------------------------------------- overrides
