@@ -29,7 +29,7 @@ from pydantic import AfterValidator
 
 from agentd.config.machine_settings import endpoint_ok
 from agentd.control.errors import InvalidSettings
-from agentd.control.keys import Float, Kind, Str, Vec3, key
+from agentd.control.keys import Kind, Str, Vec3, key
 
 from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 
@@ -70,7 +70,6 @@ class PlantSettings:
 
 StartM = Vec3 | None
 VehicleLink = Annotated[Str, AfterValidator(_link), Kind("endpoint", "a string")]
-Timeout = Float
 
 LAND_SPEED_M_S = 0.5  #: descent speed of land()
 GROUND_Z_M = 0.0

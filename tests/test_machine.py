@@ -27,8 +27,7 @@ from agentd.config.machine import (
 )
 from agentd.config.machine_settings import DaemonSettings, LogSettings, MachineConfig, ZenohSettings
 from agentd.config.schema import Path as Path_
-from agentd.control.keys import Floats, Int, Str, key
-from agentd.control.keys import settings as settings_class_of
+from agentd.control import keys
 from drivers.kinematic import KinematicDriver, KinematicDriverSettings
 from agentd.config.mission import MissionError, load_mission
 from drivers import base as driver_registry
@@ -394,15 +393,15 @@ def test_an_error_caused_by_an_override_elsewhere_is_still_named(fleet):
 # --------------------------------------------------------------------------- --id and --driver
 
 
-@settings_class_of("driver.fake")
+@keys.settings("driver.fake")
 class FakeDriverSettings:
     """A driver made up for the tests."""
 
-    port: Int = key(14550, ge=1, le=65535)
-    address: Str = key("udp://:14550")
-    params_file: Path_ = key("")
-    gains: Floats = key(())
-    mode: Str = key("offboard")
+    port: keys.Int = keys.key(14550, ge=1, le=65535)
+    address: keys.Str = keys.key("udp://:14550")
+    params_file: Path_ = keys.key("")
+    gains: keys.Floats = keys.key(())
+    mode: keys.Str = keys.key("offboard")
 
 
 class FakeDriver(KinematicDriver):
