@@ -208,7 +208,7 @@ class _Trial:
         self.down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
         self.landing = [False] * n  # a neighbour policy landed it (lost_policy = "land"), for good
         if vehicle_timeout_s is None:
-            from agentd.config.machine_settings import KinematicDriverSettings
+            from drivers.kinematic import KinematicDriverSettings
 
             vehicle_timeout_s = KinematicDriverSettings().command_timeout_s
         self.vehicle_timeout_s = vehicle_timeout_s
