@@ -34,6 +34,7 @@ plugins:
 
 hooks:
   - docs/hooks/cli_reference.py
+  - docs/hooks/config_reference.py
 
 exclude_docs: |
   hooks/

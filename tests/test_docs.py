@@ -188,3 +188,11 @@ def test_readme_keeps_the_quick_start_that_ci_runs():
     text = README.read_text()
     assert "make test" in text and "make demo" in text
     assert "make test" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_a_key_table_marker_naming_no_table_fails_the_build_with_its_name():
+    from agentd.config.reference import expand_markers
+
+    assert "| `T` |" in expand_markers("mission", "<!-- keys: controller -->\n")
+    with pytest.raises(ValueError, match="controlr"):
+        expand_markers("mission", "<!-- keys: controlr -->\n")

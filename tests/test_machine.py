@@ -760,7 +760,9 @@ def test_random_files_give_a_config_or_a_machine_error(fleet):
 
 
 def _machine_section() -> str:
-    return DOC.read_text()
+    from agentd.config.reference import expand_markers  # the key tables, as the docs build expands them
+
+    return expand_markers("machine", DOC.read_text())
 
 
 def test_reference_page_is_the_machine_files():

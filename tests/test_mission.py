@@ -507,7 +507,13 @@ def test_bad_value_through_an_override_names_the_key(path):
 
 
 def test_docs_describe_every_key_and_their_example_loads(tmp_path):
-    doc = DOC.read_text()
+    """The reference page, with its key tables expanded as the docs build does, has a row
+    for every key under its table's heading; its example loads."""
+    from agentd.config.reference import MARKER, expand_markers
+
+    raw = DOC.read_text()
+    assert MARKER.search(raw), "the page's key tables come from the declarations (<!-- keys: TABLE -->)"
+    doc = expand_markers("mission", raw)
     for dotted in known_keys():
         table, _, leaf = dotted.rpartition(".")
         name = f"`[[{table[:-2]}]]`" if table.endswith("[]") else f"`[{table}]`"

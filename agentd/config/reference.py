@@ -11,7 +11,7 @@ from agentd.config.machine import machine_file_class
 from agentd.config.mission import MissionFile
 from agentd.control.keys import entries
 
-__all__ = ["reference_markdown"]
+__all__ = ["MARKER", "expand_markers", "key_tables", "reference_markdown"]
 
 
 def reference_markdown(kind: str) -> str:
@@ -48,3 +48,35 @@ def reference_markdown(kind: str) -> str:
 
     walk(root, "", False)
     return "\n".join(out).lstrip("\n") + "\n"
+
+
+_HEADING = re.compile(r"^### (?:Top level|`\[\[?([\w.]+)\]\]?`)$", re.M)
+
+
+def key_tables(kind: str) -> dict[str, str]:
+    """The key table (Markdown, header and rows) of each TOML table of ``kind`` files, by
+    its dotted path ("" for the top level, "obstacles" for ``[[obstacles]]``)."""
+    text = reference_markdown(kind)
+    marks = list(_HEADING.finditer(text))
+    out = {}
+    for m, nxt in zip(marks, marks[1:] + [None]):
+        block = text[m.end(): nxt.start() if nxt else len(text)]
+        out[m.group(1) or ""] = block[block.index("| key |"):].strip() + "\n"
+    return out
+
+
+MARKER = re.compile(r"^<!-- keys: ([\w.]*) -->$", re.M)
+
+
+def expand_markers(kind: str, page: str) -> str:
+    """``page`` with each ``<!-- keys: TABLE -->`` line replaced by that table's key table
+    (a docs hook does this at build time: the tables come from the declarations alone).
+    An unknown table raises ValueError naming it."""
+    tables = key_tables(kind)
+
+    def table(m: re.Match) -> str:
+        if m.group(1) not in tables:
+            raise ValueError(f"<!-- keys: {m.group(1)} -->: no such table in {kind} files; known: {', '.join(sorted(tables))}")
+        return tables[m.group(1)].rstrip("\n")
+
+    return MARKER.sub(table, page)
