@@ -328,6 +328,8 @@ def _leaf(entry: Entry, t: str, ctx: dict, v: Any, rest: list) -> str:
             return f"expected {expect}, {found(v)}{hint}"
         if rest and isinstance(rest[0], int) and t != "missing" and rest[0] < len(v):
             i, el = rest[0], v[rest[0]]
+            if t == "value_error":  # the element's own check says what it expected and found
+                return f"element {i}: {_error_text(ctx['error'])}"
             why = ("is not finite" if t == "finite_number" else f": {_error_text(ctx['error'])}" if t == "value_error"
                    else "is out of float range" if type_name(el) == "integer" else f"is a {type_name(el)}")
             return f"expected {expect}, found {show(v)}: element {i}{'' if why.startswith(':') else ' '}{why}"
