@@ -419,8 +419,12 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     assert live["formation_error_m"] < 0.85 * batch.formation_error_m[0]  # on its way: the batch is at 0.79
     # 25 ms +- 5 ms, widened by the longest stall the launch's host probe saw (6 processes
     # share the cores; a stall moves one PCMD late and the next catches up on the 25 ms grid;
-    # the sender and the receiver can each be stalled, so a period strays by up to two)
-    stall_ms = 2 * live["host_stall_max_ms"]
+    # the sender and the receiver can each be stalled, so a period strays by up to two), and
+    # by the probe's threshold: a stall shorter than that goes unseen (measured: periods of
+    # 18.5-19.7 ms with no stall seen, on main before and after issue 16's changes alike)
+    from agentd.tools.launch import HostProbe
+
+    stall_ms = 2 * live["host_stall_max_ms"] + 1e3 * HostProbe().threshold_s
     for a, emu in live["emulators"].items():
         per = emu["pcmd_period_ms"]
         assert per is not None and per["count"] > 0.8 * flight_s / 0.025, (a, per)
