@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 NODE_DIR   := tests/node
 NODE_STAMP := $(NODE_DIR)/node_modules/.installed
 
-.PHONY: bytecode demo test docs bench bench-qp fleet-bench faults dynamic table generalization plots clean
+.PHONY: bytecode demo test docs fingerprint bench bench-qp fleet-bench faults dynamic table generalization plots clean
 
 # the node packages are an order-only prerequisite: installed when missing or older than the
 # lockfile, without making the Python install out of date
@@ -48,6 +48,11 @@ test: bytecode
 # fails the build); the CLI reference page is generated from the argument parser as it builds
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict
+
+# one SHA-256 per batch trial of a fixed set of cases: run on two commits and compare the
+# lines (equal lines, bitwise equal trajectories) before calling a refactor behaviour-neutral
+fingerprint: bytecode
+	$(BIN)/python -m sim.batch.fingerprint
 
 bench: bytecode
 	mkdir -p out
