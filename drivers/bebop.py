@@ -1,7 +1,7 @@
 """The ``bebop`` driver: a Parrot Bebop 2 over its ARSDK3 Wi-Fi protocol, positioned by motion capture.
 
-Every byte goes through :mod:`drivers.bebop_proto` (see ``/work/shared/reference/protocols.md``,
-"Parrot Bebop 2, ARSDK3 over Wi-Fi").
+Every byte goes through :mod:`drivers.bebop_proto`, which documents the ARSDK3 framing
+it speaks (Parrot's ARSDK3 protocol over Wi-Fi).
 
 Start-up (:meth:`BebopDriver.start`, blocking, bounded by timeouts): bind the UDP socket
 the drone will send to (``d2c_port``, 0 = any free port; the real port goes into the

@@ -1,6 +1,6 @@
 """Pure codec for Parrot's ARSDK3 protocol as a Bebop 2 speaks it over Wi-Fi: no sockets, no threads, no clock.
 
-Layers (see docs in ``/work/shared/reference/protocols.md``, "Parrot Bebop 2, ARSDK3 over Wi-Fi"):
+Layers of Parrot's ARSDK3 protocol over Wi-Fi, as the Bebop 2 speaks it:
 
 - *Handshake* (TCP JSON to drone:44444): :func:`handshake_request`, :func:`parse_handshake_reply`,
   and :func:`handshake_reply` for an emulator.
