@@ -659,7 +659,7 @@ class AgentController:
                                 kept_why=av_term.kept_why)
         if av_term.grad_xy is not None:
             f[:, _XY] += av_term.grad_xy
-        quad_terms = list(av_term.quad_terms)
+        quad_terms = av_term.quad_terms  # the connectivity term appends its own
         cn_grad = self._connectivity_term(futures, cons, own, U0, quad_terms)
         if cn_grad is not None:
             f += cn_grad

@@ -706,11 +706,10 @@ class Daemon:
         now = self.clock()
         if self.stats.failed_ticks == 1:
             log.exception("tick %d failed; holding", tick)
+            self._last_fail_log_s = now
         elif now - self._last_fail_log_s > _MISS_LOG_EVERY_S:
             log.error("tick %d failed (%d failed ticks, %d in a row); holding", tick, self.stats.failed_ticks, self._failing)
-        else:
-            now = self._last_fail_log_s
-        self._last_fail_log_s = now
+            self._last_fail_log_s = now
         limit = max(3, math.ceil(FAILED_TICKS_LAND_S / self.T - 1e-9))
         if self._failing >= limit and self.mode != "land":
             self._set_mode("land", f"{self._failing} ticks in a row failed (a bug: see the first traceback above)")

@@ -19,6 +19,9 @@ import numpy as np
 from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import SolveStatus
 from agentd.agent.build import build_controllers
+from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
+from agentd.agent.referee import Referee
+from agentd.config.machine_settings import DaemonSettings
 from agentd.config.mission import Mission
 
 from sim.plants import PlantSpec, make_plant
@@ -155,10 +158,6 @@ class _Trial:
 
     def __init__(self, mission: Mission, seed: int, settle_steps: int | None, spec: PlantSpec, daemon,
                  vehicle_timeout_s: float | None):
-        from agentd.agent.neighbors import aged_m_per_tick
-        from agentd.agent.referee import Referee
-        from agentd.config.machine_settings import DaemonSettings
-
         self.mission, self.spec = mission, spec
         self.rng = np.random.default_rng(seed)
         self.agents = agents = mission.agents
@@ -217,7 +216,7 @@ class _Trial:
         self.sub = np.zeros((self.n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
 
     def _told(self, k: int, i: int, command) -> None:
-        """Agent i's vehicle is told ``command`` at step k."""
+        """Agent i's vehicle is told ``command`` ((3,) m/s world ENU, or a scalar for all axes) at step k."""
         self.cmd[k, i] = command
         self.last_cmd[i], self.last_cmd_k[i] = self.cmd[k, i], k
 
@@ -256,8 +255,7 @@ class _Trial:
                 ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
                 return
             res = ctl.step(k, x_i, nbrs, self.plants[i].velocity_m_s)
-        self.cmd[k, i] = res.command_m_s
-        self.last_cmd[i], self.last_cmd_k[i] = res.command_m_s, k
+        self._told(k, i, res.command_m_s)
         self.fallbacks[k, i] = res.status is SolveStatus.FALLBACK
         self.slack[k, i] = res.slack_active
         self.tick_t[k, i] = res.tick_time_s
@@ -266,8 +264,6 @@ class _Trial:
 
     def _neighbours(self, k: int, i: int) -> tuple[list, bool]:
         """What agent i heard, as controller inputs, and whether a neighbour policy holds it."""
-        from agentd.agent.neighbors import neighbour_input
-
         nbrs, hold = [], False
         for j in range(self.n):
             if j == i:
