@@ -336,38 +336,31 @@ SWAP = MISSIONS / "swap-square-4.toml"
 FLIGHT_S = 12.0
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity and /proc: Linux")
-def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
-    """Four daemons of the square swap at T = 0.01 s need about 1.3 cores (a third of a core
-    each, measured unloaded on a 2-core machine); here they are confined to one core, which
-    a CPU hog burns too. The router, the recorder, the vehicle process and the launcher keep
-    the other cores. Each daemon then has about an eighth of a core, a tick takes about
-    9 ms of wall time against the 10 ms period, and many plans are not ready by their
-    deadline or are kept for a neighbour whose plan is unknown: the vehicles fly the plans
-    in force, told again as kept (docs/safety.md, "Ticks that miss their deadline"). The
-    true motion keeps D, and what each vehicle flew is what it published (measured: the
-    fleet formed in 3 of 3 runs, closest pair 0.77-0.79 m; progress is not asserted, it
-    depends on the machine)."""
+def _fly_on_one_busy_core(tmp_path, hogs: int):
+    """Launch the square swap with its four daemons pinned to one core that ``hogs`` CPU hogs
+    burn too; everything else of the fleet keeps the other cores. Returns the launcher's
+    summary, the recording's path and the pids seen running."""
     cpus = sorted(os.sched_getaffinity(0))
     core = {cpus[-1]}
     rest = set(cpus[:-1]) or core
-    work = tmp_path / "work"
-    rec = tmp_path / "fleet.mcap"
+    work = tmp_path / f"work-{hogs}"
+    rec = tmp_path / f"fleet-{hogs}.mcap"
     sets = [a for ov in DEFAULT_PLANES for a in ("--set", ov)]
     argv = agentd_argv("launch", str(SWAP), *sets, "--duration", str(FLIGHT_S), "--timeout", "60",
                        "--workdir", str(work), "--record", str(rec))
-    hog = launch = None
+    burners: list[subprocess.Popen] = []
+    launch = None
     seen_running: set[int] = set()
     try:
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
-                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        os.sched_setaffinity(hog.pid, core)
+        for _ in range(hogs):
+            burners.append(subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True,
+                                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.DEVNULL))
+            os.sched_setaffinity(burners[-1].pid, core)
         launch = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   stdin=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         os.sched_setaffinity(launch.pid, rest)  # the launcher (and, inherited, the router, recorder and vehicles)
-        deadline = time.monotonic() + 150
+        deadline = time.monotonic() + 110
         while launch.poll() is None and time.monotonic() < deadline:
             for pid in _procs_with(str(work)):
                 seen_running.add(pid)
@@ -376,15 +369,43 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
             time.sleep(0.2)
         out, err = launch.communicate(timeout=max(1.0, deadline - time.monotonic()))
     finally:
-        for p in (launch, hog):
+        for p in (launch, *burners):
             if p is not None and p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(5)
     assert launch.returncode == 0, err[-4000:]
-    live = json.loads(out)
     # (d) every process of the fleet has exited: none is left with the work directory in its command line
     assert len(seen_running) >= 7, seen_running  # 4 daemons, the router, the recorder, the vehicle process
     assert _procs_with(str(work)) == []
+    return json.loads(out), rec
+
+
+def _overloaded(live: dict) -> bool:
+    """Deadlines were missed at one grid time in ten or more."""
+    return live["deadline_misses"] >= 0.1 * 4 * FLIGHT_S / 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity and /proc: Linux")
+def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
+    """Four daemons of the square swap at T = 0.01 s need about 1.3 cores (a third of a core
+    each, measured unloaded on a 2-core machine); here they are confined to one core, which
+    CPU hogs burn too. The router, the recorder, the vehicle process and the launcher keep
+    the other cores. With one hog each daemon has about a fifth of a core, a tick takes about
+    9 ms of wall time against the 10 ms period, and many plans are not ready by their
+    deadline or are kept for a neighbour whose plan is unknown: the vehicles fly the plans
+    in force, told again as kept (docs/safety.md, "Ticks that miss their deadline"). The
+    true motion keeps D, and what each vehicle flew is what it published (measured: the
+    fleet formed in 3 of 3 runs, closest pair 0.77-0.79 m; progress is not asserted, it
+    depends on the machine).
+
+    A faster machine serves the fleet on a fifth of a core (a CI machine missed 258 deadlines
+    where this test needs 480): the flight is then flown again with four hogs, an eighth of a
+    core each, so that the overload the test is about does happen."""
+    live, rec = _fly_on_one_busy_core(tmp_path, hogs=1)
+    if not _overloaded(live):
+        live, rec = _fly_on_one_busy_core(tmp_path, hogs=4)
 
     # (a) the daemons were overloaded: many deadlines missed, many grid times without a tick of their own
     grid_times = sum(a["ticks"] for a in live["per_agent"].values()) + live["plan_steps"]
@@ -396,7 +417,7 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
                                         "cpu_percent_per_daemon", "formation_error_m")}
     expected = 4 * FLIGHT_S / 0.01
     assert grid_times >= 0.8 * expected, (grid_times, figures, per)
-    assert live["deadline_misses"] >= 0.1 * expected, (figures, per)
+    assert _overloaded(live), (figures, per)
     # (b) and flew the plan they had published: about one grid time in four or more
     assert live["plan_steps"] >= 0.25 * grid_times, (figures, per)
     assert all(s["plan_steps"] > 0 for s in live["per_agent"].values()), per
