@@ -13,8 +13,16 @@ import numpy as np
 from agentd.config.mission import Mission
 from agentd.control.consensus import ConsensusPath
 from agentd.control.mpc import AgentController
+from agentd.control.path import FormationPath
 
-__all__ = ["build_controller", "build_controllers"]
+__all__ = ["build_controller", "build_controllers", "formation_path"]
+
+
+def formation_path(mission: Mission, start_k: float = 0.0) -> FormationPath | None:
+    """The mission's moving formation reference from tick ``start_k`` (None: it has no path)."""
+    if not mission.path.moves:
+        return None
+    return FormationPath.from_settings(mission.path, mission.mpc.controller.T, start_k)
 
 
 def _path(mission: Mission) -> ConsensusPath | None:
@@ -40,7 +48,8 @@ def build_controller(mission: Mission, agent_id: str, *, path: ConsensusPath | N
     if path is None:
         path = _path(mission)
     return AgentController(mission.mpc, a.id, a.offset_m, len(mission.agents) - 1, path=path, agent_index=i,
-                           consensus_neighbors=len(a.listens_to))
+                           consensus_neighbors=len(a.listens_to), moving=formation_path(mission),
+                           tracks_path=a.id in mission.path_trackers)
 
 
 def build_controllers(mission: Mission) -> list[AgentController | None]:

@@ -29,6 +29,7 @@ from agentd.config.faults import FaultSettings
 from agentd.config.schema import NAME_RULE, Name, is_valid_name
 from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Bool, Float, Int, Kind, Str, Vec3, key, settings, suggest
+from agentd.control.path import FormationPath, PathSettings, path_problem
 from agentd.control.settings import (AvoidanceSettings, ConnectivitySettings, ControllerSettings, MpcSettings, Obstacle,
                                      Workspace)
 
@@ -95,6 +96,7 @@ class MissionFile:
     connectivity: ConnectivitySettings = key(factory=ConnectivitySettings)
     workspace: Workspace = key(factory=Workspace)
     obstacles: tuple[Obstacle, ...] = ()
+    path: PathSettings = key(factory=PathSettings)
     sim: SimSettings = key(factory=SimSettings)
     faults: FaultSettings = key(factory=FaultSettings)
     agents: tuple[AgentSpec, ...] = key(min_length=1)
@@ -112,6 +114,7 @@ class Mission:
     sim: SimSettings = field(default_factory=SimSettings)
     source: str = "<memory>"  #: the file path as given
     faults: FaultSettings = field(default_factory=FaultSettings)  #: fault injection (all off by default)
+    path: PathSettings = field(default_factory=PathSettings)  #: the formation's moving reference (none by default)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -133,10 +136,24 @@ class Mission:
         for where, j in named + self.faults.agents_named():
             if j not in first:
                 raise InvalidSettings(where, f"{j!r} is not an agent id of this mission (ids: {ids}){suggest(j, first)}")
+        for j in self.path.agents or ():
+            if j not in first:
+                raise InvalidSettings("path.agents", f"{j!r} is not an agent id of this mission (ids: {ids}){suggest(j, first)}")
+        if self.path.agents and not self.path.moves:
+            raise InvalidSettings("path.agents", "names the path's leaders, but the path has no waypoints")
         for i, a in enumerate(self.agents):
-            if a.controlled and not a.listens_to and len(self.agents) > 1:
+            if a.controlled and not a.listens_to and len(self.agents) > 1 and a.id not in self.path_trackers:
                 raise InvalidSettings(f"agents[{i}].listens_to", f"controlled agent {a.id!r} listens to nobody, so it can never "
                                       "reach the formation; list at least one id, or set controlled = false to make it an anchor")
+
+    @property
+    def path_trackers(self) -> frozenset[str]:
+        """The agents whose consensus tracks the moving reference (path.agents, default every controlled agent)."""
+        if not self.path.moves:
+            return frozenset()
+        if self.path.agents is not None:
+            return frozenset(self.path.agents)
+        return frozenset(a.id for a in self.agents if a.controlled)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -179,7 +196,8 @@ def parse_mission(data: Mapping[str, Any], source: str = "<memory>", overrides: 
                                                      f"({NAME_RULE}); set fleet")
         try:
             mpc = MpcSettings(f.controller, f.avoidance, f.connectivity, f.workspace, f.obstacles)
-            return Mission(f.mission.name, f.mission.fleet or f.mission.name, f.mission.description, mpc, f.agents, f.sim, src, f.faults)
+            return Mission(f.mission.name, f.mission.fleet or f.mission.name, f.mission.description, mpc, f.agents, f.sim, src,
+                           f.faults, f.path)
         except InvalidSettings as e:
             raise MissionError(src, e.field, e.message) from None
     except MissionError as e:
@@ -193,7 +211,23 @@ def load_mission(path: str | os.PathLike[str], overrides: Sequence[str] = ()) ->
     src = os.fspath(path) if isinstance(path, os.PathLike) else str(path)
     mission = parse_mission(schema.read_toml(src, MissionError, "mission file"), src, overrides)
     _check_formation(mission, overrides)  # a formation that cannot be flown safely fails here, before anything runs
+    _check_path(mission)
     return mission
+
+
+def _check_path(m: Mission) -> None:
+    """Refuse a path the formation cannot fly (agentd.control.path.path_problem), naming the waypoint."""
+    ps = m.path
+    if not ps.moves:
+        return
+    if m.mpc.controller.reference == "predefined_path":
+        raise MissionError(m.source, "path", "a moving formation reference needs controller.reference = 'local_consensus' "
+                                             "(the predefined path is the thesis's static one)")
+    one = FormationPath.from_settings(replace(ps, hold_s=0.0, laps=1), m.mpc.controller.T)
+    names = [f"path.waypoints[{i}]" for i in range(len(ps.waypoints_m))]
+    found = path_problem(one, [a.offset_m for a in m.agents if a.controlled], m.mpc, names)
+    if found is not None:
+        raise MissionError(m.source, *found)
 
 
 def mission_to_dict(m: Mission) -> dict[str, Any]:
@@ -211,7 +245,7 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
         c = replace(c, beta=0.0, gamma=0.0)
     p = m.mpc
     return schema.to_dict(MissionFile(MissionTable(m.name, m.fleet, m.description), c, p.avoidance, p.connectivity, p.workspace,
-                                      p.obstacles, m.sim, m.faults, m.agents))
+                                      p.obstacles, m.path, m.sim, m.faults, m.agents))
 
 
 def retime_overrides(m: Mission, period_s: float) -> list[str]:

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .consensus import ConsensusPath
+from .path import FormationPath, rotate_offsets
 from .errors import InvalidSettings, InvalidState
 from .geometry import closest_on_segments, packing_bound, packing_radius
 from .lag import LagFit
@@ -43,6 +44,9 @@ PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowe
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
 SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
+#: a moving formation: the share of a pair's spare room (beyond 2 w0) that moves from the
+#: agent ahead to the agent behind, along the reference's motion (docs/controller/moving.md)
+PLANE_SHARE_MOVING = 0.45
 SLACK_QUADRATIC = 1.0  #: curvature on each slack (normalised cost units), see _build_pattern
 QUAD_CAP = 100.0  #: largest rank-one penalty curvature, in units of the tracking Hessian's mean diagonal
 #: the swirl (avoidance.swirl_deg) turns the repulsion while the formation error is above this
@@ -71,6 +75,7 @@ class _Neighbor(NamedTuple):
     consensus: bool
     clearance_m: float
     known: bool = True
+    path_seq: int = 0
 
 
 class _NotSolved(NamedTuple):
@@ -108,6 +113,8 @@ def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: b
     if path is not None:
         window, now = path
         return z[None, :] - window, 1.0, float(np.linalg.norm(z - now))
+    if z.ndim == 2:  # a moving reference: z (Hp+1, 3) per step, in the moving frame
+        return _moving_reference_term(z, Zc, distributed)
     n = 0 if Zc is None else len(Zc)
     q_now = (z + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
     dz = z - q_now
@@ -116,6 +123,21 @@ def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: b
         A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (n + 1)
         return z[None, :] - A_i, n / (n + 1), err
     return np.repeat((z - q_now)[None, :], Hp, axis=0), 0.0 if (distributed and not n) else 1.0, err
+
+
+def _moving_reference_term(z: np.ndarray, Zc: np.ndarray | None, distributed: bool) -> tuple[np.ndarray, float, float]:
+    """:func:`reference_term` in the frame of a moving reference (docs/controller/moving.md):
+    ``z`` (Hp+1, 3) is the agent's formation point x(k) - R_t d_i - p_t at steps t = 0..Hp
+    if it did not move, ``Zc`` (C, Hp+1, 3) its neighbours' the same way (the path itself,
+    when the agent tracks it, is one more whose point is 0 at every step)."""
+    n = 0 if Zc is None else len(Zc)
+    q_now = (z[0] + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
+    dz = z[0] - q_now
+    err = math.sqrt(float(dz @ dz))
+    if distributed and n:
+        A_i = (Zc[:, 1:].sum(axis=0) + z[1:]) / (n + 1)
+        return z[1:] - A_i, n / (n + 1), err
+    return z[1:] - q_now[None, :], 0.0 if (distributed and not n) else 1.0, err
 
 
 def _slot_geometry(settings: MpcSettings) -> tuple[float, float]:
@@ -177,6 +199,8 @@ class AgentController:
         path: ConsensusPath | None = None,
         agent_index: int = 0,
         consensus_neighbors: int | None = None,
+        moving: FormationPath | None = None,
+        tracks_path: bool = False,
     ):
         self.settings = settings
         self.id = agent_id
@@ -185,6 +209,10 @@ class AgentController:
         if c.reference == "predefined_path" and path is None:
             raise InvalidSettings("controller.reference", "predefined_path needs the mission's consensus path")
         self.path, self.agent_index = path, agent_index
+        self.moving: FormationPath | None = None  #: the moving formation reference (set_path)
+        self.tracks_path = False  #: the path is one of this agent's consensus neighbours
+        self.path_lag_m = 0.0  #: m: how far this agent's formation point is from the moving reference now
+        self.path_seq = 0
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
         # positions x(k+t) = x(k) + F_t (v(k), w(k)) + M_t U, the velocity v behind the
         # command's lag and the velocity's (agentd/control/lag.py); with both 0, F = 0 (the
@@ -261,10 +289,12 @@ class AgentController:
         self._rh_cos, self._rh_sin = math.cos(th), math.sin(th)
         self._plan_slots(av, c)
         self._build_pattern()
+        self.set_path(moving, tracks_path)
         if consensus_neighbors and c.weights_tau_s > 0 and not c.adaptive_beta.enabled and c.architecture == "distributed":
             # the weights from the convergence time are a root search, cached per fleet size:
             # done now for the graph this agent flies, not on its first tick (a deadline)
             n = int(consensus_neighbors)
+            n += max(1, n) if self.tracks_path else 0  # the path weighs as much as the neighbours (_moving_points)
             consensus_share_weight(c.T, c.Hp, c.Hu, c.Hw, c.weights_tau_s, n, at_rest=av.planes, smooth_factor=self._smooth_factor)
             if self._lag:
                 still_target_share_weight(c.T, c.Hp, c.Hu, c.Hw, c.weights_tau_s, n, at_rest=av.planes)
@@ -595,6 +625,62 @@ class AgentController:
     def set_offset(self, offset_m: Sequence[float]) -> None:
         self.offset_m = _finite_vec(offset_m, (3,), f"agent {self.id}", "offset_m")
 
+    def set_path(self, path: FormationPath | None, tracks: bool | None = None, seq: int = 0) -> None:
+        """Fly the formation along ``path`` (None: a formation that stays where it forms).
+        ``tracks``: this agent's consensus holds the path as one more neighbour (a leader);
+        otherwise it follows its neighbours in the path's frame. None keeps the choice."""
+        if path is not None and self.settings.controller.reference == "predefined_path":
+            raise InvalidSettings("controller.reference", "a moving formation reference needs local_consensus "
+                                                          "(the predefined path is the thesis's static one)")
+        self.moving = path
+        self.path_seq = int(seq)  #: which path this is (0: the mission's; NeighborInfo.path_seq)
+        if tracks is not None:
+            self.tracks_path = bool(tracks)
+        self.path_lag_m = 0.0
+        self._path_dirs = np.zeros((self.Hp, 2))  # (Hp, 2): the reference's horizontal direction at steps 1..Hp
+
+    def _moving_points(self, k: int, x: np.ndarray, futures: np.ndarray, nbrs: Sequence[_Neighbor],
+                       cons: list[int]) -> tuple[np.ndarray, np.ndarray | None]:
+        """(z (Hp+1, 3), Zc (C', Hp+1, 3) or None): this agent's and its graph neighbours'
+        formation points x - R(theta_t) d - p_t at ticks k..k+Hp in the moving frame; the
+        path, when this agent tracks it, is one more neighbour whose point is 0."""
+        P0, th0 = self.moving.frame(k - 1, 2)
+        before = P0 + rotate_offsets(self.offset_m, th0)  # the slot at k-1 and k
+        self._slot_velocity_before = (before[1] - before[0]) / self.T  # (3,) m/s: the slot's motion into tick k
+        P, th = self.moving.frame(k, self.Hp + 1)
+        step = P[1:, :2] - P[:-1, :2]  # (Hp, 2) m: the reference's motion into steps 1..Hp
+        norm = np.sqrt((step * step).sum(axis=1))
+        self._path_dirs = np.where(norm[:, None] > 1e-12, step / np.maximum(norm, 1e-12)[:, None], 0.0)
+        steps = np.arange(self.Hp + 1)
+        rest = self.settings.avoidance.planes  # plans of the planes come to rest at their step Hu-1
+        # A plan that comes to rest is compared with its reference brought to rest with it,
+        # else it would run ahead to meet a reference that moves on beyond its rest (0.15 m
+        # at 1 m/s, measured); a neighbour's plan of `age` ticks ago rests `age` steps sooner
+        held = np.minimum(steps, self.Hu - 1) if rest else steps
+        slot = P[held] + rotate_offsets(self.offset_m, th[held])  # (Hp+1, 3) m: this agent's slot at k..k+Hp
+        z = x[None, :] - slot
+        self._slot_velocity = (slot[1 : self.Hu + 1] - slot[: self.Hu]) / self.T  # (Hu, 3) m/s
+        self.path_lag_m = float(np.linalg.norm(z[0]))
+        rows = []
+        if cons:
+            off = np.array([nbrs[i].offset_m for i in cons])  # (C, 3)
+            if rest:
+                ages = np.array([nbrs[i].age_ticks if nbrs[i].plan_u_m_s is not None else self.Hu for i in cons])
+                idx = np.minimum(steps[None, :], np.maximum(self.Hu - 1 - ages, 0)[:, None])  # (C, Hp+1)
+            else:
+                idx = np.broadcast_to(steps, (len(cons), self.Hp + 1))
+            th_c = th[idx]  # (C, Hp+1)
+            c_, s_ = np.cos(th_c), np.sin(th_c)
+            turned = np.stack([c_ * off[:, 0:1] - s_ * off[:, 1:2], s_ * off[:, 0:1] + c_ * off[:, 1:2],
+                               np.broadcast_to(off[:, 2:3], th_c.shape)], axis=2)  # (C, Hp+1, 3)
+            rows.append(futures[np.asarray(cons, dtype=np.int64)] - turned - P[idx])
+        if self.tracks_path:
+            # the path weighs as much as the neighbours together: a leader of many is not
+            # held to their lag (as one neighbour among n, 1/(n+1) of its pull, the fleet
+            # fell behind a 1 m/s reference by 0.5 m and more, measured)
+            rows.append(np.zeros((max(1, len(cons)), self.Hp + 1, 3)))
+        return z, (np.concatenate(rows) if rows else None)
+
     def step(self, k: int, position_m: Sequence[float], neighbors: Sequence[NeighborInfo],
              velocity_m_s: Sequence[float] | None = None) -> ControlResult:
         """One control tick: build the QP for x_i(k) and the neighbours, solve, return u(k|k).
@@ -634,16 +720,20 @@ class AgentController:
         path = (self.path.window(self.agent_index, k, self.Hp), self.path.at(k)[self.agent_index]) \
             if c.reference == "predefined_path" else None
         Zc = None
-        if cons:  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
-            Zc = futures[np.asarray(cons, dtype=np.int64)] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
-        cvec, alpha, err = reference_term(x - self.offset_m, Zc, self.Hp, distributed, path)
+        if self.moving is not None:  # formation points in the moving reference's frame, k..k+Hp
+            z, Zc = self._moving_points(k, x, futures, nbrs, cons)
+        else:
+            z = x - self.offset_m
+            if cons:  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
+                Zc = futures[np.asarray(cons, dtype=np.int64)] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
+        cvec, alpha, err = reference_term(z, Zc, self.Hp, distributed, path)
         if self._escape_until is not None and k < self._escape_until:
             # deadlock: steer for the sub-goal on the right of the plane that holds us back
             cvec = np.repeat((x - self._escape_goal)[None, :], self.Hp, axis=0)
             alpha = 1.0
         if self._lag:
             cvec = cvec + alpha * fv  # the tracking error of the free response
-        beta, H_axis, f = self._tracking_cost(cvec, alpha, err, len(cons))
+        beta, H_axis, f = self._tracking_cost(cvec, alpha, err, 0 if Zc is None else len(Zc))
 
         # ---- linearisation point
         if s.avoidance.linearization == "shifted_plan":
@@ -744,8 +834,19 @@ class AgentController:
         MtW = self._Mt * (beta * self.window)[None, :]  # (Hu, Hp)
         H_axis = self._tracking_hessian(alpha, beta, lam)  # (Hu, Hu)
         f = 2.0 * alpha * (MtW @ cvec)  # (Hu, 3)
+        if self.moving is None:
+            if self._DtD is not None:
+                f[0] -= 2.0 * lam * self._last_cmd
+            return beta, H_axis, f
+        # a moving reference: the input and its changes are weighed relative to the slot's
+        # own motion (Vf, m/s), gamma |U - Vf|^2 + lam |D (U - Vf)|^2, so that flying with
+        # the formation costs nothing and a plan that comes to rest with its reference is
+        # not charged for it (docs/controller/moving.md)
+        Vf = self._slot_velocity  # (Hu, 3)
+        f -= 2.0 * c.gamma * Vf
         if self._DtD is not None:
-            f[0] -= 2.0 * lam * self._last_cmd
+            f -= 2.0 * lam * (self._DtD @ Vf)
+            f[0] -= 2.0 * lam * (self._last_cmd - self._slot_velocity_before)
         return beta, H_axis, f
 
     def _avoidance_term(self, k, x, base, nbrs, futures, own, own_shifted, U0, err) -> _AvoidanceTerm:
@@ -1157,12 +1258,12 @@ class AgentController:
             if any_unknown:  # the plane at the box's far side, not the pair's shared one
                 u3 = unknown[:, None, None]
                 N = np.where(u3, n, N)
-                O_all[:k_used] = np.where(u3, Pj, 0.5 * (Pi + Pj))[sel]
+                O_all[:k_used] = np.where(u3, Pj, self._plane_origins(Pi, Pj, N, avoid_idx, nbrs))[sel]
                 W_all[:k_used] = np.where(unknown[:, None], 2.0 * w[:, None] + np.abs(n).sum(axis=2) * box, w[:, None])[sel]
                 unk_rows = np.zeros((n_tg, Hp), bool)
                 unk_rows[:k_used] = unknown[order] & taken
             else:
-                O_all[:k_used] = 0.5 * (Pi + Pj)[sel]
+                O_all[:k_used] = self._plane_origins(Pi, Pj, N, avoid_idx, nbrs)[sel]
                 W_all[:k_used] = w[order]
             N_all[:k_used] = N[sel]
             on[:k_used] = taken
@@ -1220,6 +1321,22 @@ class AgentController:
         self._u[c0 : c0 + self._n_av_slack] = S
         self._q[c0 : c0 + self._n_av_slack] = PLANE_SLACK_WEIGHT * coef.sum(axis=1)
         return dropped
+
+    def _plane_origins(self, Pi: np.ndarray, Pj: np.ndarray, N: np.ndarray, avoid_idx: list[int],
+                       nbrs: list[_Neighbor]) -> np.ndarray:
+        """(J, Hp, 2): a point of each pair's plane at each step. The midpoint of the two
+        plans; a formation whose reference moves shares the pair's spare room (the width
+        beyond 2 w0 along the normal) by that motion: the agent behind takes
+        PLANE_SHARE_MOVING of it from the agent ahead, so that a column is not held to
+        (gap / 2 - w) / T (docs/controller/moving.md). Both agents draw the same plane: the
+        same published plans, the same path (``path_seq``), w0 the mission's."""
+        mid = 0.5 * (Pi + Pj)
+        if self.moving is None or not self._path_dirs.any():
+            return mid
+        same = np.array([nbrs[i].path_seq == self.path_seq for i in avoid_idx], float)  # (J,)
+        room = np.maximum(0.0, (N * (Pi - Pj)).sum(axis=2) - 2.0 * self._w0_m)  # (J, Hp) m
+        share = -PLANE_SHARE_MOVING * (N * self._path_dirs[None]).sum(axis=2) * room * same[:, None]  # (J, Hp) m
+        return mid - share[:, :, None] * N
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
         """Normals (..., 2) turned counter-clockwise by the right-hand angle, or by less
@@ -1329,8 +1446,8 @@ class AgentController:
         ages = aux[:, 0].astype(int).tolist()
         clears = aux[:, 1].tolist()
         self._nbr_pos = pos  # (J, 3), for the rollouts (_neighbor_futures)
-        return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j], bool(nb.known))
-                for j, nb in enumerate(neighbors)]
+        return [_Neighbor(nb.id, pos[j], off[j], plans[j], ages[j], bool(nb.consensus), clears[j], bool(nb.known),
+                          int(nb.path_seq)) for j, nb in enumerate(neighbors)]
 
     def _check_neighbor(self, nb: NeighborInfo) -> _Neighbor:
         pos = _finite_vec(nb.position_m, (3,), f"neighbour {nb.id}", "position_m")
@@ -1348,7 +1465,7 @@ class AgentController:
         clear = float(nb.clearance_m)
         if not (math.isfinite(clear) and clear >= 0.0):
             raise InvalidState(f"neighbour {nb.id} clearance_m must be finite and >= 0; got {nb.clearance_m}")
-        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear, bool(nb.known))
+        return _Neighbor(nb.id, pos, off, plan, age, bool(nb.consensus), clear, bool(nb.known), int(nb.path_seq))
 
     def _finish(self, sol, k, x, base, v0, shifted, t0, beta, err, n_nbrs, dropped, kept_why: str | None = None) -> ControlResult:
         c = self.settings.controller
@@ -1429,6 +1546,7 @@ class AgentController:
             neighbors_used=n_nbrs - dropped,
             neighbors_dropped=dropped,
             relaxed_m=self._relaxed_m,
+            path_lag_m=self.path_lag_m,
         )
 
 

@@ -31,6 +31,9 @@ class NeighborInfo:
     #: and all). False: it may fly a plan this agent has not heard of, and the planes keep
     #: clear of everything it can fly since its last plan heard (docs/safety.md)
     known: bool = True
+    #: the moving formation reference it flies (0: the mission's; each path command numbers
+    #: its own): the planes share a pair's room by the reference's motion only when both fly the same
+    path_seq: int = 0
 
 
 class SolveStatus(enum.Enum):
@@ -67,6 +70,8 @@ class ControlResult:
     neighbors_dropped: int = 0  #: neighbours left out because all avoidance slots were taken
     #: planes: how far (m) a separating row's half-width was lowered to what the shifted plan keeps (0 when all held in full)
     relaxed_m: float = 0.0
+    #: a moving formation reference: how far (m) this agent's formation point is from it now
+    path_lag_m: float = 0.0
 
     @property
     def fallback(self) -> bool:

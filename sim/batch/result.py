@@ -42,10 +42,11 @@ def obstacle_clearances(positions_m: np.ndarray, obstacles: tuple[Obstacle, ...]
 def formation_errors(positions_m: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
     """Largest pairwise distance between virtual agents z_i = x_i - d_i at each step.
 
-    positions_m: (K, N, 3), offsets_m: (N, 3) -> (K,). Zero exactly when the agents
-    are in formation (up to a common translation).
+    positions_m: (K, N, 3), offsets_m: (N, 3), or (K, N, 3) for offsets that turn with a
+    moving formation's heading -> (K,). Zero exactly when the agents are in formation (up
+    to a common translation).
     """
-    z = positions_m - offsets_m[None]
+    z = positions_m - (offsets_m[None] if offsets_m.ndim == 2 else offsets_m)
     if z.shape[1] < 2:
         return np.zeros(z.shape[0])
     return pairwise_distances_3d(z).max(axis=(1, 2))
@@ -84,6 +85,18 @@ class TrialResult:
     pair_min_between_m: np.ndarray | None = None  #: (K,) closest horizontal pair over [k, k+1], true motion
     clearance_min_between_m: np.ndarray | None = None  #: (K,) closest approach to a post's surface over [k, k+1]
     excursion_between_m: np.ndarray | None = None  #: (K,) farthest outside the workspace over [k, k+1] (0 inside)
+    reference_m: np.ndarray | None = None  #: (K+1, 3) the moving formation reference p(k), world ENU (None: no path)
+    heading_rad: np.ndarray | None = None  #: (K+1,) its heading theta(k), the offsets turned about z by it
+    moving: np.ndarray | None = None  #: (K+1,) bool: the reference moves at step k
+    path_trackers: tuple[bool, ...] = ()  #: per agent: its consensus tracks the path (a leader)
+
+    def slots_m(self) -> np.ndarray | None:
+        """(K+1, N, 3): each agent's slot p(k) + R(theta(k)) d_i on the moving reference (None: no path)."""
+        if self.reference_m is None:
+            return None
+        from agentd.control.path import rotate_offsets
+
+        return self.reference_m[:, None, :] + rotate_offsets(self.offsets_m, self.heading_rad)
 
     @property
     def steps(self) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import SolveStatus
-from agentd.agent.build import build_controllers
+from agentd.agent.build import build_controllers, formation_path
 from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
 from agentd.agent.referee import Referee
 from agentd.config.machine_settings import DaemonSettings
@@ -200,8 +200,17 @@ class _Trial:
         self.ids = mission.ids
         self.daemon = daemon if daemon is not None else DaemonSettings()  # the daemon's own policies
         self.after = int(math.ceil(self.faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
+        self.path = formation_path(mission)
+        self.turned = self.offsets  # (N, 3), or (cap+1, N, 3) offsets turned with a moving formation's heading
+        if self.path is not None:
+            self.after = max(self.after, int(math.ceil(self.path.end_k - 1e-9)))  # formed where the path ends
+            self.ref, self.heading = self.path.frame(0, cap + 1)
+            if np.any(self.heading != 0.0):
+                from agentd.control.path import rotate_offsets
+
+                self.turned = rotate_offsets(self.offsets, self.heading)
         self.aged = aged_m_per_tick(c)
-        err0 = formation_errors(self.pos[:1], self.offsets)[0]
+        err0 = formation_errors(self.pos[:1], self._offsets(0, 1))[0]
         self.reached = 0 if err0 <= self.tol and self.after == 0 else None
         self.stop_at = K if self.reached is None else min(cap, self.settle)
         self.down = [False] * n  # crashed (batch simulator's stand-in for a SIGKILLed daemon)
@@ -299,7 +308,11 @@ class _Trial:
         self.pos[k + 1] = sub[-1]
         self.vel[k + 1] = [p.velocity_m_s for p in plants]
         self.links.end_tick()
-        return formation_errors(self.pos[k + 1 : k + 2], self.offsets)[0]
+        return formation_errors(self.pos[k + 1 : k + 2], self._offsets(k + 1, k + 2))[0]
+
+    def _offsets(self, a: int, b: int) -> np.ndarray:
+        """The formation's offsets at steps a..b-1 ((N, 3) when they do not turn)."""
+        return self.turned if self.turned.ndim == 2 else self.turned[a:b]
 
     def judge(self, k: int, err: float) -> None:
         """The formation first reached at step k (after the faults): fly the settle period, then stop."""
@@ -327,7 +340,7 @@ class _Trial:
             D_m=mission.mpc.avoidance.D,
             E_m=mission.mpc.connectivity.E if mission.mpc.connectivity.mode != "none" else None,
             tolerance_m=self.tol,
-            formation_error_m=formation_errors(pos[: steps + 1], self.offsets),
+            formation_error_m=formation_errors(pos[: steps + 1], self._offsets(0, steps + 1)),
             reached_step=self.reached,
             fallbacks=self.fallbacks[:steps],
             slack_active=self.slack[:steps],
@@ -338,6 +351,10 @@ class _Trial:
             pair_min_between_m=self.pair_between[:steps],
             clearance_min_between_m=self.clear_between[:steps],
             excursion_between_m=self.out_between[:steps],
+            reference_m=None if self.path is None else self.ref[: steps + 1],
+            heading_rad=None if self.path is None else self.heading[: steps + 1],
+            moving=None if self.path is None else np.array([self.path.moving_at(j) for j in range(steps + 1)]),
+            path_trackers=tuple(a.id in mission.path_trackers for a in self.agents),
         )
 
 
