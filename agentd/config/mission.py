@@ -24,12 +24,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Annotated, Any
 
+import numpy as np
+
 from agentd.config import schema
 from agentd.config.faults import FaultSettings
 from agentd.config.schema import NAME_RULE, Name, is_valid_name
 from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Bool, Float, Int, Kind, Str, Vec3, key, settings, suggest
-from agentd.control.path import FormationPath, PathSettings, path_problem
+from agentd.control.path import FormationPath, PathSettings, offsets_at, path_problem
 from agentd.control.settings import (AvoidanceSettings, ConnectivitySettings, ControllerSettings, MpcSettings, Obstacle,
                                      Workspace)
 
@@ -56,6 +58,8 @@ class AgentSpec:
     offset_m: Vec3 = key(alias="offset", unit="m", doc="formation offset d_i")
     listens_to: Ids | None = key(None, doc="ids whose messages enter its consensus; default: every other agent")
     controlled: Bool = key(True, doc="false = anchor: publishes its state, never moves")
+    shares_plan: Bool = key(True, doc="false: its neighbours are told a constant-velocity prediction from its recent "
+                                      "states instead of its plan, as for a vehicle flown by someone else")
 
     def __post_init__(self) -> None:
         for i, j in enumerate(self.listens_to or ()):
@@ -139,6 +143,20 @@ class Mission:
         for j in self.path.agents or ():
             if j not in first:
                 raise InvalidSettings("path.agents", f"{j!r} is not an agent id of this mission (ids: {ids}){suggest(j, first)}")
+        D = self.mpc.avoidance.D
+        for f_i, f in enumerate(self.path.formations):
+            where = f"path.formations[{f_i}].offsets"
+            if len(f.offsets_m) != len(self.agents):
+                raise InvalidSettings(where, f"needs one offset per agent ({len(self.agents)}, in the order of [[agents]]); "
+                                             f"found {len(f.offsets_m)}")
+            for a in range(len(f.offsets_m)):
+                for b in range(a):
+                    gap = math.dist(f.offsets_m[a][:2], f.offsets_m[b][:2])
+                    if gap < D - 1e-9:
+                        raise InvalidSettings(where, f"the offsets of {self.agents[a].id} and {self.agents[b].id} are "
+                                                     f"{gap:.3f} m apart (horizontally), closer than avoidance.D = {D:g} m")
+        if self.path.formations and not self.path.moves:
+            raise InvalidSettings("path.formations", "formation changes along a path need the path's waypoints")
         if self.path.agents and not self.path.moves:
             raise InvalidSettings("path.agents", "names the path's leaders, but the path has no waypoints")
         for i, a in enumerate(self.agents):
@@ -225,7 +243,9 @@ def _check_path(m: Mission) -> None:
                                              "(the predefined path is the thesis's static one)")
     one = FormationPath.from_settings(replace(ps, hold_s=0.0, laps=1), m.mpc.controller.T)
     names = [f"path.waypoints[{i}]" for i in range(len(ps.waypoints_m))]
-    found = path_problem(one, [a.offset_m for a in m.agents if a.controlled], m.mpc, names)
+    controlled = [i for i, a in enumerate(m.agents) if a.controlled]
+    first = np.array([a.offset_m for a in m.agents], float)
+    found = path_problem(one, lambda t: offsets_at(ps, first, t + ps.hold_s)[controlled], m.mpc, names)
     if found is not None:
         raise MissionError(m.source, *found)
 

@@ -1550,13 +1550,17 @@ class AgentController:
         )
 
 
-def uncontrolled_result(position_m: Sequence[float], Hu: int, Hp: int) -> ControlResult:
-    """The 'result' of an anchor, which never moves: zero command, its position held."""
+def uncontrolled_result(position_m: Sequence[float], Hu: int, Hp: int, velocity_m_s: Sequence[float] | None = None,
+                        T: float = 0.0) -> ControlResult:
+    """The 'result' of an agent whose plan nobody knows: an anchor, which never moves (zero
+    command, its position held), or, with ``velocity_m_s``, a vehicle flown by someone else,
+    predicted at that constant velocity (its plan the velocity held, period ``T``)."""
     x = np.asarray(position_m, float)
+    v = np.zeros(3) if velocity_m_s is None else np.asarray(velocity_m_s, float)
     return ControlResult(
         command_m_s=np.zeros(3),
-        plan_u_m_s=np.zeros((Hu, 3)),
-        predicted_m=np.repeat(x[None, :], Hp, axis=0),
+        plan_u_m_s=np.repeat(v[None, :], Hu, axis=0),
+        predicted_m=x[None, :] + T * np.arange(1.0, Hp + 1.0)[:, None] * v[None, :],
         status=SolveStatus.UNCONTROLLED,
         solver_status="uncontrolled",
         iterations=0,

@@ -27,10 +27,18 @@ import numpy as np
 from .errors import InvalidSettings
 from .keys import Float, Floats, Int, Kind, Str, Vec3, key, settings
 
-__all__ = ["FormationPath", "PathSettings", "path_problem", "rotate_offsets"]
+__all__ = ["FormationPath", "PathFormation", "PathSettings", "offsets_at", "path_problem", "rotate_offsets"]
 
 Points = Annotated[tuple[Vec3, ...], Kind("array of [x, y, z]", "an array of points [x, y, z]")]
 Ids = Annotated[tuple[Str, ...], Kind("array of agent ids", "an array of agent ids (strings)")]
+
+
+@settings("path.formations")
+class PathFormation:
+    """One formation change along the path: from ``at_s`` on, the agents fly these offsets."""
+
+    at_s: Float = key(ge=0, le=86400, unit="s", doc="when, from the fleet's start (hold_s included)")
+    offsets_m: Points = key(alias="offsets", unit="m", doc="the new offset d_i of every agent, in the order of [[agents]]")
 
 
 @settings("path")
@@ -50,6 +58,7 @@ class PathSettings:
     agents: Ids | None = key(None, doc="the agents whose consensus tracks the path (leaders); default: every controlled agent")
     max_lag_m: Float = key(0.0, ge=0, unit="m",
                            doc="a tracking agent farther than this from its moving slot for 1 s holds the fleet; 0: 2 D")
+    formations: tuple[PathFormation, ...] = key((), doc="formation changes while the fleet flies the path")
 
     def __post_init__(self) -> None:
         n = len(self.waypoints_m)
@@ -72,6 +81,10 @@ class PathSettings:
                                                    f"after waypoint {i - 1} at {self.times_s[i - 1]:g} s")
         if self.headings_deg and len(self.headings_deg) != n:
             raise InvalidSettings("headings", f"needs one heading per waypoint ({n}); found {len(self.headings_deg)}")
+        for i in range(1, len(self.formations)):
+            if self.formations[i].at_s <= self.formations[i - 1].at_s:
+                raise InvalidSettings(f"formations[{i}].at_s", f"must come after formations[{i - 1}].at_s "
+                                                               f"({self.formations[i - 1].at_s:g} s)")
         if self.laps > 1 and self.waypoints_m[-1] != self.waypoints_m[0]:
             raise InvalidSettings("laps", f"{self.laps} laps need a closed path: its last waypoint {list(self.waypoints_m[-1])} "
                                           f"must be its first {list(self.waypoints_m[0])}")
@@ -216,7 +229,17 @@ class FormationPath:
         return np.concatenate(out)
 
 
-def path_problem(path: FormationPath, offsets_m: np.ndarray, mpc, waypoint_names: Sequence[str],
+def offsets_at(ps: PathSettings, offsets_m: np.ndarray, t_s: float) -> np.ndarray:
+    """The fleet's offsets (N, 3) at ``t_s`` from its start: the mission's, or those of the
+    last of ``ps.formations`` begun by then."""
+    out = np.asarray(offsets_m, float)
+    for f in ps.formations:
+        if f.at_s <= t_s + 1e-9:
+            out = np.asarray(f.offsets_m, float)
+    return out
+
+
+def path_problem(path: FormationPath, offsets_m, mpc, waypoint_names: Sequence[str],
                  first: int = 0) -> tuple[str, str] | None:
     """The first reason ``path`` cannot be flown by a formation of ``offsets_m`` (N, 3) under
     ``mpc`` (an MpcSettings), as (the waypoint's name, why), or None.
@@ -240,19 +263,24 @@ def path_problem(path: FormationPath, offsets_m: np.ndarray, mpc, waypoint_names
             if gap < D - 1e-9:
                 return name(i), (f"{_fmt(pts[i])} is {max(gap, 0.0):.3f} m from the surface of obstacles[{o}] "
                                  f"(centre {_fmt(ob.center_xy_m)}, radius {ob.radius_m:g} m): inside the post grown by D = {D:g} m")
-    d = np.asarray(offsets_m, float).reshape(-1, 3)
+    at = offsets_m if callable(offsets_m) else (lambda _t, d=np.asarray(offsets_m, float).reshape(-1, 3): d)
+    d = np.asarray(at(0.0), float).reshape(-1, 3)
     if ws.bounded and len(d):
         lo, hi = np.asarray(ws.min_m, float), np.asarray(ws.max_m, float)
         for i in range(max(first - 1, 0), len(pts)):
             if i == 0:
-                P, th = pts[:1], path.headings_rad[:1]
+                P, th, ts = pts[:1], path.headings_rad[:1], path.times_s[:1]
             else:
                 L = float(np.linalg.norm(pts[i] - pts[i - 1]))
                 n = max(2, int(math.ceil(L / 0.05)) + 1)
                 w = np.linspace(0.0, 1.0, n)[:, None]
                 P = pts[i - 1][None, :] * (1 - w) + pts[i][None, :] * w
                 th = path.headings_rad[i - 1] * (1 - w[:, 0]) + path.headings_rad[i] * w[:, 0]
-            slots = P[:, None, :] + rotate_offsets(d, th)  # (n, N, 3)
+                ts = path.times_s[i - 1] * (1 - w[:, 0]) + path.times_s[i] * w[:, 0]
+            offs = np.stack([np.asarray(at(float(t)), float).reshape(-1, 3) for t in ts])  # (n, N, 3)
+            c_, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
+            turned = np.stack([c_ * offs[..., 0] - s_ * offs[..., 1], s_ * offs[..., 0] + c_ * offs[..., 1], offs[..., 2]], axis=2)
+            slots = P[:, None, :] + turned  # (n, N, 3)
             out = (slots < lo - 1e-9) | (slots > hi + 1e-9)
             if out.any():
                 s_i, a_i, ax = (int(v[0]) for v in np.nonzero(out))
@@ -260,8 +288,9 @@ def path_problem(path: FormationPath, offsets_m: np.ndarray, mpc, waypoint_names
                 return name(i), (f"the formation leaves the workspace {where}{_fmt(pts[i])}: agent {a_i}'s slot "
                                  f"{_fmt(slots[s_i, a_i])} is outside {'xyz'[ax]} in [{lo[ax]:g}, {hi[ax]:g}] m")
     bound = np.minimum(np.abs(np.asarray(c.u_min, float)), np.abs(np.asarray(c.u_max, float)))
-    r = float(np.hypot(d[:, 0], d[:, 1]).max()) if len(d) else 0.0
     for i in range(max(first, 1), len(pts)):
+        d = np.asarray(at(float(path.times_s[i - 1])), float).reshape(-1, 3)
+        r = float(np.hypot(d[:, 0], d[:, 1]).max()) if len(d) else 0.0
         dt = path.times_s[i] - path.times_s[i - 1]
         v = np.abs(pts[i] - pts[i - 1]) / dt
         w = abs(path.headings_rad[i] - path.headings_rad[i - 1]) / dt * r

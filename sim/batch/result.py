@@ -89,11 +89,15 @@ class TrialResult:
     heading_rad: np.ndarray | None = None  #: (K+1,) its heading theta(k), the offsets turned about z by it
     moving: np.ndarray | None = None  #: (K+1,) bool: the reference moves at step k
     path_trackers: tuple[bool, ...] = ()  #: per agent: its consensus tracks the path (a leader)
+    #: (K+1, N, 3) the offsets of each step, turned by the heading, when they change along the path (None: offsets_m)
+    offsets_by_step_m: np.ndarray | None = None
 
     def slots_m(self) -> np.ndarray | None:
         """(K+1, N, 3): each agent's slot p(k) + R(theta(k)) d_i on the moving reference (None: no path)."""
         if self.reference_m is None:
             return None
+        if self.offsets_by_step_m is not None:
+            return self.reference_m[:, None, :] + self.offsets_by_step_m
         from agentd.control.path import rotate_offsets
 
         return self.reference_m[:, None, :] + rotate_offsets(self.offsets_m, self.heading_rad)

@@ -19,6 +19,7 @@ import numpy as np
 from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import SolveStatus
 from agentd.agent.build import build_controllers, formation_path
+from agentd.agent.moving import ConstantVelocity
 from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
 from agentd.agent.referee import Referee
 from agentd.config.machine_settings import DaemonSettings
@@ -202,13 +203,19 @@ class _Trial:
         self.after = int(math.ceil(self.faults.last_end_s() / c.T - 1e-9))  # the formation counts from here
         self.path = formation_path(mission)
         self.turned = self.offsets  # (N, 3), or (cap+1, N, 3) offsets turned with a moving formation's heading
+        self.schedule = None  # (cap+1, N, 3): the offsets of each step when the path changes the formation
         if self.path is not None:
             self.after = max(self.after, int(math.ceil(self.path.end_k - 1e-9)))  # formed where the path ends
             self.ref, self.heading = self.path.frame(0, cap + 1)
-            if np.any(self.heading != 0.0):
+            if mission.path.formations:
+                from agentd.control.path import offsets_at
+
+                self.schedule = np.stack([offsets_at(mission.path, self.offsets, j * c.T) for j in range(cap + 1)])
+            if np.any(self.heading != 0.0) or self.schedule is not None:
                 from agentd.control.path import rotate_offsets
 
-                self.turned = rotate_offsets(self.offsets, self.heading)
+                base = self.schedule if self.schedule is not None else np.broadcast_to(self.offsets, (cap + 1, n, 3))
+                self.turned = np.stack([rotate_offsets(base[j], self.heading[j : j + 1])[0] for j in range(cap + 1)])
         self.aged = aged_m_per_tick(c)
         err0 = formation_errors(self.pos[:1], self._offsets(0, 1))[0]
         self.reached = 0 if err0 <= self.tol and self.after == 0 else None
@@ -223,6 +230,8 @@ class _Trial:
         self.last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
         self.last_cmd_k = [0] * n  # and the step it was told at
         self.sub = np.zeros((self.n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
+        # agents whose plan is not told (anchors, shares_plan = false): a constant-velocity plan from their states
+        self.cv = [ConstantVelocity(c.T) if (not a.controlled or not a.shares_plan) else None for a in agents]
 
     def _told(self, k: int, i: int, command) -> None:
         """Agent i's vehicle is told ``command`` ((3,) m/s world ENU, or a scalar for all axes) at step k."""
@@ -254,8 +263,13 @@ class _Trial:
             self._told(k, i, _land_command(x_i, c.T))
             self.links.publish(i, _Message(x_i.copy(), None, k))
             return
+        if self.schedule is not None and k > 0 and np.any(self.schedule[k, i] != self.schedule[k - 1, i]):
+            self.offsets[i] = self.schedule[k, i]  # a formation change along the path: told from this tick on
+            if ctl is not None:
+                ctl.set_offset(self.offsets[i])
+        v_cv = None if self.cv[i] is None else self.cv[i].add(k, x_i)
         if ctl is None:
-            res = uncontrolled_result(x_i, c.Hu, c.Hp)
+            res = uncontrolled_result(x_i, c.Hu, c.Hp, v_cv, c.T)
         else:
             nbrs, hold = self._neighbours(k, i)
             if hold:
@@ -269,7 +283,8 @@ class _Trial:
         self.slack[k, i] = res.slack_active
         self.tick_t[k, i] = res.tick_time_s
         self.solve_t[k, i] = res.solve_time_s
-        self.links.publish(i, _Message(x_i.copy(), res.plan_u_m_s if self.distributed else None, k))
+        told = res.plan_u_m_s if v_cv is None else uncontrolled_result(x_i, c.Hu, c.Hp, v_cv, c.T).plan_u_m_s
+        self.links.publish(i, _Message(x_i.copy(), told if self.distributed else None, k))
 
     def _neighbours(self, k: int, i: int) -> tuple[list, bool]:
         """What agent i heard, as controller inputs, and whether a neighbour policy holds it."""
@@ -355,6 +370,7 @@ class _Trial:
             heading_rad=None if self.path is None else self.heading[: steps + 1],
             moving=None if self.path is None else np.array([self.path.moving_at(j) for j in range(steps + 1)]),
             path_trackers=tuple(a.id in mission.path_trackers for a in self.agents),
+            offsets_by_step_m=None if self.turned.ndim == 2 else self.turned[: steps + 1],
         )
 
 
