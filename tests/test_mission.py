@@ -89,7 +89,11 @@ def test_the_slow_clock_polygon_is_the_same_problem_per_tick():
     assert slow.mpc.avoidance == fast.mpc.avoidance and slow.agents == fast.agents and slow.sim == fast.sim
 
 
-@pytest.mark.parametrize("path", [p for p in MISSIONS if p.stem not in ("bebop-3-anchor", "swap-polygon-30-t100")], ids=lambda p: p.name)
+#: shipped missions that are not the thesis's chapter 4 experiments (their own settings)
+NOT_CHAPTER_4 = ("bebop-3-anchor", "swap-polygon-30-t100", "hexagon-6-path", "bebop-3-leader", "reshape-12-moving")
+
+
+@pytest.mark.parametrize("path", [p for p in MISSIONS if p.stem not in NOT_CHAPTER_4], ids=lambda p: p.name)
 def test_chapter_4_missions_share_the_thesis_settings(path):
     m = load_mission(path)
     c = m.mpc.controller
@@ -390,6 +394,8 @@ def test_mission_to_dict_covers_every_known_key():
     m = by_name("bebop-3-anchor")
     with_faults = [f'faults.{t}=[{{{e}}}]' for t, e in (("partitions", 'a="a1", b="a2"'), ("clock_offsets", 'agent="a1"'),
                                                          ("driver_dropouts", 'agent="a1"'), ("crashes", 'agent="a1"'))]
+    offsets = ",".join("[" + ",".join(repr(x) for x in a.offset_m) + "]" for a in m.agents)
+    with_faults += ["path.waypoints=[[0.0,0.0,1.0]]", f"path.formations=[{{at_s=1.0, offsets=[{offsets}]}}]"]
     d = mission_to_dict(parse_mission(apply_overrides(mission_to_dict(m), with_faults, m.source), m.source))
     found = []
 
