@@ -12,7 +12,7 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["ConstantVelocity", "CV_WINDOW_S"]
+__all__ = ["BLOCKED_AFTER_S", "LEFT_BEHIND_AFTER_S", "PROGRESS_SHARE", "BlockedWatch", "ConstantVelocity", "CV_WINDOW_S", "lag_limit_m"]
 
 #: the positions of about this long (s) give the velocity: a least-squares slope, so that a
 #: position fix's noise is averaged over several ticks and a turn is seen within a third of a second
@@ -46,3 +46,61 @@ class ConstantVelocity:
         t = t - t.mean()
         X = np.asarray(self._x)
         return (t[:, None] * (X - X.mean(axis=0))).sum(axis=0) / float(t @ t)
+
+
+#: the window (s) over which a path-tracking agent judges the progress of the formation
+#: centre it sees: beyond the lag limit and with less than :data:`PROGRESS_SHARE` of the
+#: reference's motion made good, the fleet is held up
+BLOCKED_AFTER_S = 2.0
+#: the same window for the agent's own slot: longer, since an agent parting around a post
+#: falls behind for a while and catches up (its deadlock escape, 3 deadlock_s, included twice),
+#: and a stuck one stays stuck
+LEFT_BEHIND_AFTER_S = 8.0
+#: the agent's own lag is judged beyond this many times the limit: parting around a post, an
+#: agent strays from its slot by the post's size and D (1.2 m and more, measured) and comes back
+LEFT_BEHIND_LIMITS = 2.0
+#: the share of the reference's motion over the window that counts as progress
+PROGRESS_SHARE = 0.25
+
+
+def lag_limit_m(mission) -> float:
+    """path.max_lag_m, or (0) twice avoidance.D: how far a path-tracking agent's formation
+    may fall from the moving reference before the fleet holds."""
+    return mission.path.max_lag_m if mission.path.max_lag_m > 0 else 2.0 * mission.mpc.avoidance.D
+
+
+class BlockedWatch:
+    """Says when a path-tracking agent cannot follow, from each tick's result: beyond
+    ``limit_m`` from the moving reference and falling behind it, having made good less than
+    :data:`PROGRESS_SHARE` of the reference's motion over the last window. Judged for the
+    formation centre it sees (``path_lag_m``, over :data:`BLOCKED_AFTER_S`: a post or a
+    neighbour holds the fleet up) and for the agent itself (``slot_lag_m``, over
+    :data:`LEFT_BEHIND_AFTER_S`: it is left behind). A formation that squeezes past a post
+    slows down and catches up, and goes on; one that is stuck holds rather than stretch
+    after a reference that flies on (docs/controller/moving.md, "Blocked")."""
+
+    def __init__(self, T: float, limit_m: float):
+        self.T, self.limit_m = float(T), float(limit_m)
+        n = int(round(LEFT_BEHIND_AFTER_S / self.T)) + 1
+        self._hist: deque[tuple[int, float, float, float]] = deque(maxlen=n)  # (k, centre lag, own lag, reference travelled)
+        self._travel = 0.0
+
+    def update(self, k: int, path_lag_m: float, slot_lag_m: float, ref_speed_m_s: float, who: str) -> str | None:
+        """The reason to hold at tick k, or None. ``ref_speed_m_s``: the reference's speed at k."""
+        if self._hist and k != self._hist[-1][0] + 1:
+            self._hist.clear()  # a gap (a hold, a restart): judge afresh
+        self._travel += ref_speed_m_s * self.T
+        self._hist.append((k, path_lag_m, slot_lag_m, self._travel))
+        for col, window, limit, what in ((1, BLOCKED_AFTER_S, self.limit_m, "the formation centre it sees"),
+                                         (2, LEFT_BEHIND_AFTER_S, LEFT_BEHIND_LIMITS * self.limit_m, "its own slot")):
+            n = int(round(window / self.T))
+            if len(self._hist) <= n:
+                continue
+            old, now = self._hist[-1 - n], self._hist[-1]
+            moved = now[3] - old[3]  # m the reference flew over the window
+            fell = now[col] - old[col]  # m the lag grew by
+            if now[col] > limit and moved > 0 and fell >= (1.0 - PROGRESS_SHARE) * moved:
+                return (f"{who}: {now[col]:.2f} m from {what} on the moving reference, which flew {moved:.2f} m in "
+                        f"the last {window:.0f} s while the lag grew {fell:.2f} m (limit {limit:.2f} m, from "
+                        "path.max_lag_m): blocked, the fleet holds")
+        return None

@@ -211,7 +211,8 @@ class AgentController:
         self.path, self.agent_index = path, agent_index
         self.moving: FormationPath | None = None  #: the moving formation reference (set_path)
         self.tracks_path = False  #: the path is one of this agent's consensus neighbours
-        self.path_lag_m = 0.0  #: m: how far this agent's formation point is from the moving reference now
+        self.path_lag_m = 0.0  #: m: how far the formation centre it sees (its own and its neighbours' points) is from the moving reference
+        self.slot_lag_m = 0.0  #: m: how far this agent is from its own moving slot
         self.path_seq = 0
         self.T, self.Hp, self.Hu = c.T, c.Hp, c.Hu
         # positions x(k+t) = x(k) + F_t (v(k), w(k)) + M_t U, the velocity v behind the
@@ -636,7 +637,7 @@ class AgentController:
         self.path_seq = int(seq)  #: which path this is (0: the mission's; NeighborInfo.path_seq)
         if tracks is not None:
             self.tracks_path = bool(tracks)
-        self.path_lag_m = 0.0
+        self.path_lag_m = self.slot_lag_m = 0.0
         self._path_dirs = np.zeros((self.Hp, 2))  # (Hp, 2): the reference's horizontal direction at steps 1..Hp
 
     def _moving_points(self, k: int, x: np.ndarray, futures: np.ndarray, nbrs: Sequence[_Neighbor],
@@ -660,7 +661,8 @@ class AgentController:
         slot = P[held] + rotate_offsets(self.offset_m, th[held])  # (Hp+1, 3) m: this agent's slot at k..k+Hp
         z = x[None, :] - slot
         self._slot_velocity = (slot[1 : self.Hu + 1] - slot[: self.Hu]) / self.T  # (Hu, 3) m/s
-        self.path_lag_m = float(np.linalg.norm(z[0]))
+        lag_sum, lag_n = z[0].copy(), 1
+        self.slot_lag_m = float(np.linalg.norm(z[0]))
         rows = []
         if cons:
             off = np.array([nbrs[i].offset_m for i in cons])  # (C, 3)
@@ -674,6 +676,11 @@ class AgentController:
             turned = np.stack([c_ * off[:, 0:1] - s_ * off[:, 1:2], s_ * off[:, 0:1] + c_ * off[:, 1:2],
                                np.broadcast_to(off[:, 2:3], th_c.shape)], axis=2)  # (C, Hp+1, 3)
             rows.append(futures[np.asarray(cons, dtype=np.int64)] - turned - P[idx])
+            lag_sum, lag_n = lag_sum + rows[-1][:, 0].sum(axis=0), lag_n + len(cons)
+        # the formation centre this agent sees (its own and its graph neighbours' formation
+        # points) from the reference: a fleet parting around a post keeps it, a fleet held up
+        # by one falls behind (agentd.agent.moving.BlockedWatch)
+        self.path_lag_m = float(np.linalg.norm(lag_sum / lag_n))
         if self.tracks_path:
             # the path weighs as much as the neighbours together: a leader of many is not
             # held to their lag (as one neighbour among n, 1/(n+1) of its pull, the fleet
@@ -1547,6 +1554,7 @@ class AgentController:
             neighbors_dropped=dropped,
             relaxed_m=self._relaxed_m,
             path_lag_m=self.path_lag_m,
+            slot_lag_m=self.slot_lag_m,
         )
 
 

@@ -70,8 +70,11 @@ class ControlResult:
     neighbors_dropped: int = 0  #: neighbours left out because all avoidance slots were taken
     #: planes: how far (m) a separating row's half-width was lowered to what the shifted plan keeps (0 when all held in full)
     relaxed_m: float = 0.0
-    #: a moving formation reference: how far (m) this agent's formation point is from it now
+    #: a moving formation reference: how far (m) the formation centre this agent sees (its own
+    #: and its graph neighbours' formation points, averaged) is from it now
     path_lag_m: float = 0.0
+    #: a moving formation reference: how far (m) this agent is from its own moving slot now
+    slot_lag_m: float = 0.0
 
     @property
     def fallback(self) -> bool:

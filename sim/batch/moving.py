@@ -28,6 +28,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +49,9 @@ def moving_figures(r: TrialResult, mission: Mission) -> dict:
     slots = r.slots_m()
     if slots is None:
         raise ValueError(f"mission {mission.name} has no [path]")
-    mv = np.asarray(r.moving, bool)
+    mv = np.asarray(r.moving, bool).copy()
+    if r.held_step is not None:  # the fleet held (blocked): the figures are those of the flight until then
+        mv[r.held_step + 1 :] = False
     ctl = np.array(r.controlled, bool)
     e = np.linalg.norm(r.positions_m - slots, axis=2)[:, ctl]  # (K+1, N') m
     out = {
@@ -90,6 +93,8 @@ def moving_figures(r: TrialResult, mission: Mission) -> dict:
         out["lap_s"] = float((near[0] - start) * r.T_s) if near.size else None
     out["path_s"] = path_s
     out["lap_ratio"] = (out["lap_s"] / path_s) if path_s and out.get("lap_s") is not None else None
+    out["held_s"] = None if r.held_step is None else round(r.held_step * r.T_s, 3)
+    out["held_reason"] = r.held_reason
     out["fallbacks"] = int(r.fallbacks.sum())
     out["slack_ticks"] = int(r.slack_active.sum())
     out["steps"] = r.steps
@@ -132,6 +137,80 @@ def plot_flight(r: TrialResult, mission: Mission, out_png: Path, title: str) -> 
     plt.close(fig)
 
 
+def generated_mission(n: int, seed: int, *, posts: int = 2) -> Mission:
+    """A random moving-formation mission a user could write, with the controller's defaults:
+    ``n`` agents on a ring (neighbours 1.0-1.4 m apart) or a grid (spacing 1.0-1.4 m),
+    started in formation with 0.1 m of scatter around the first waypoint, flying 3-4
+    waypoints (legs of 4-8 m, turns up to 100 degrees) at 0.3-0.6 m/s after a 3 s hold,
+    heading fixed or turning with the legs, and ``posts`` posts (radius 0.1-0.3 m) near the
+    middle of random legs, up to 0.6 m off the path: the formation must part around them."""
+    from agentd.config.mission import parse_mission
+    from agentd.control.path import FormationPath, path_problem
+
+    for attempt in range(200):
+        rng = np.random.default_rng([seed, n, attempt])
+        if rng.random() < 0.5:
+            chord = rng.uniform(1.0, 1.4)
+            r = chord / (2 * math.sin(math.pi / n)) if n > 1 else 0.0
+            a = rng.uniform(0, 2 * math.pi) + 2 * math.pi * np.arange(n) / n
+            off = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+        else:
+            cols = int(math.ceil(math.sqrt(n)))
+            sp = rng.uniform(1.0, 1.4)
+            off = np.array([((i % cols) * sp, (i // cols) * sp) for i in range(n)], float)
+            off -= off.mean(axis=0)
+        wps = [np.zeros(2)]
+        ang = rng.uniform(0, 2 * math.pi)
+        for _ in range(int(rng.integers(2, 4))):
+            ang += rng.uniform(-1.75, 1.75)
+            wps.append(wps[-1] + rng.uniform(4.0, 8.0) * np.array([math.cos(ang), math.sin(ang)]))
+        wps = np.array(wps)
+        speed = float(rng.uniform(0.3, 0.6))
+        turn = rng.random() < 0.5
+        heads = None
+        if turn:  # the formation turns with each leg, its heading that of the leg it starts
+            legs = np.diff(wps, axis=0)
+            h = np.degrees(np.unwrap(np.arctan2(legs[:, 1], legs[:, 0])))
+            heads = [float(h[0])] + [float(x) for x in h]
+        obstacles = []
+        for _ in range(posts):
+            i = int(rng.integers(0, len(wps) - 1))
+            mid = wps[i] + rng.uniform(0.35, 0.65) * (wps[i + 1] - wps[i])
+            leg = (wps[i + 1] - wps[i]) / np.linalg.norm(wps[i + 1] - wps[i])
+            c = mid + rng.uniform(-0.6, 0.6) * np.array([-leg[1], leg[0]])
+            obstacles.append({"center": [float(c[0]), float(c[1])], "radius": float(rng.uniform(0.1, 0.3))})
+        span = float(np.abs(off).max()) + 2.5
+        lo, hi = wps.min(axis=0) - span, wps.max(axis=0) + span
+        start = off + wps[0] + rng.normal(0.0, 0.1, off.shape)
+        data = {
+            "mission": {"name": f"moving-n{n}-s{seed}"},
+            "controller": {"T": 0.1, "Hp": 15, "Hu": 10},
+            "path": {"waypoints": [[float(x), float(y), 1.0] for x, y in wps], "speed": speed, "hold_s": 3.0,
+                     **({"headings": heads} if heads else {})},
+            "workspace": {"min": [float(lo[0]), float(lo[1]), 0.2], "max": [float(hi[0]), float(hi[1]), 3.0]},
+            "obstacles": obstacles,
+            "sim": {"max_steps": int(math.ceil((3.0 + np.linalg.norm(np.diff(wps, axis=0), axis=1).sum() / speed) / 0.1)) + 100,
+                    "seed": seed},
+            "agents": [{"id": f"a{i + 1}", "start": [float(start[i, 0]), float(start[i, 1]), 1.0],
+                        "offset": [float(off[i, 0]), float(off[i, 1]), 0.0]} for i in range(n)],
+        }
+        try:
+            m = parse_mission(data, f"<generated moving n={n} seed={seed}>")
+        except MissionError:
+            continue
+        # what load_mission checks too: the path (posts on the waypoints, the room, the speed)
+        # and starts clear of each other and of the posts
+        one = FormationPath.from_settings(replace(m.path, hold_s=0.0, laps=1), 0.1)
+        if path_problem(one, off.tolist() and np.c_[off, np.zeros(n)], m.mpc, ["wp"]) is not None:
+            continue
+        d = np.linalg.norm(start[:, None] - start[None], axis=2) + np.eye(n) * 9
+        clear = all(np.linalg.norm(start - np.asarray(o["center"]), axis=1).min() > o["radius"] + m.mpc.avoidance.D + 0.1
+                    for o in obstacles)
+        if d.min() >= m.mpc.avoidance.D + 0.2 and clear:
+            return m
+    raise RuntimeError(f"no moving mission drawn for n={n} seed={seed}")
+
+
 def _cv_overrides(m: Mission) -> list[str]:
     return [f"agents[{i}].shares_plan=false" for i, a in enumerate(m.agents) if a.id in m.path_trackers
             and 0 < len(m.path_trackers) < len(m.agents)]
@@ -139,17 +218,37 @@ def _cv_overrides(m: Mission) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.batch.moving", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--missions", nargs="+", default=list(MISSIONS), help="mission names in deploy/missions or paths")
+    ap.add_argument("--missions", nargs="+", default=None,
+                    help=f"mission names in deploy/missions or paths (default: {', '.join(MISSIONS)}; none with --generated)")
     ap.add_argument("--plants", default="kinematic,dynamic", help="comma-separated plants (sim.plants)")
     ap.add_argument("--cv", action="store_true", help="also fly the leaders' plans replaced by constant-velocity predictions")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a mission key (repeatable)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--generated", type=int, default=0, metavar="S",
+                    help="also fly S generated missions per fleet size of --sizes (generated_mission), kinematic plant")
+    ap.add_argument("--sizes", default="3,6,9", help="fleet sizes of the generated missions")
     ap.add_argument("--out", default="out/moving", help="output directory")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name in args.missions:
+    gen = []
+    for n in [int(x) for x in args.sizes.split(",") if x] if args.generated else []:
+        for seed in range(args.generated):
+            m = generated_mission(n, seed)
+            print(f"{m.name}: flying ...", file=sys.stderr, flush=True)
+            fig = moving_figures(run_trial(m, 0), m)
+            fig.update(mission=m.name, plant="kinematic", prediction="-", n=n, seed=seed)
+            gen.append(fig)
+            print(f"  rms slot error {fig['rms_slot_error_m']:.3f} m, closest pair {fig['closest_pair_m']:.3f} m, "
+                  f"{fig['violation_steps']} steps below D, post clearance {_f(fig['min_post_clearance_m'])} m, lap / path "
+                  f"{_f(fig['lap_ratio'])}", file=sys.stderr, flush=True)
+    if gen:
+        (out / "generated.json").write_text(json.dumps(gen, indent=1))
+        (out / "generated.md").write_text(generated_table(gen))
+        print(generated_table(gen))
+    missions = args.missions if args.missions is not None else ([] if args.generated else list(MISSIONS))
+    for name in missions:
         path = Path(name) if name.endswith(".toml") else ROOT / "deploy" / "missions" / f"{name}.toml"
         try:
             base = load_mission(path, args.set)
@@ -173,10 +272,29 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  rms slot error {fig['rms_slot_error_m']:.3f} m, closest pair {fig['closest_pair_m']:.3f} m, "
                       f"{fig['violation_steps']} steps below D, lap {fig.get('lap_s')} s of {fig['path_s']:.1f} s "
                       f"({fig['wall_s']} s)", file=sys.stderr, flush=True)
-    (out / "moving.json").write_text(json.dumps(rows, indent=1))
-    (out / "moving.md").write_text(table(rows))
-    print(table(rows))
+    if rows:
+        (out / "moving.json").write_text(json.dumps(rows, indent=1))
+        (out / "moving.md").write_text(table(rows))
+        print(table(rows))
     return 0
+
+
+def generated_table(rows: list[dict]) -> str:
+    """One line per fleet size: flights, with a step below D, median and worst RMS slot error,
+    closest pair, closest to a post, lap / path (median, and flights that did not arrive)."""
+    out = ("| agents | flights | flights with a step below D | closest pair (m) | closest to a post's surface (m) | "
+           "RMS slot error, median / worst (m) | lap / path, median | held (blocked) | neither arrived nor held |\n|"
+           + "---|" * 9 + "\n")
+    for n in sorted({r["n"] for r in rows}):
+        rs = [r for r in rows if r["n"] == n]
+        laps = [r["lap_ratio"] for r in rs if r["lap_ratio"] is not None]
+        posts = [r["min_post_clearance_m"] for r in rs if r["min_post_clearance_m"] is not None]
+        rms = [r["rms_slot_error_m"] for r in rs]
+        out += (f"| {n} | {len(rs)} | {sum(r['violation_steps'] > 0 for r in rs)} | {min(r['closest_pair_m'] for r in rs):.3f} | "
+                f"{_f(min(posts) if posts else None)} | {np.median(rms):.3f} / {max(rms):.3f} | "
+                f"{_f(float(np.median(laps)) if laps else None)} | {sum(r['held_s'] is not None for r in rs)} | "
+                f"{sum(r['held_s'] is None and r['lap_ratio'] is None for r in rs)} |\n")
+    return out
 
 
 def _f(v, nd=3) -> str:

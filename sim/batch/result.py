@@ -91,6 +91,8 @@ class TrialResult:
     path_trackers: tuple[bool, ...] = ()  #: per agent: its consensus tracks the path (a leader)
     #: (K+1, N, 3) the offsets of each step, turned by the heading, when they change along the path (None: offsets_m)
     offsets_by_step_m: np.ndarray | None = None
+    held_step: int | None = None  #: a path-tracking agent could not follow: the fleet held from this step on
+    held_reason: str | None = None  #: and why
 
     def slots_m(self) -> np.ndarray | None:
         """(K+1, N, 3): each agent's slot p(k) + R(theta(k)) d_i on the moving reference (None: no path)."""

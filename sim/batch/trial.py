@@ -19,7 +19,7 @@ import numpy as np
 from agentd.control.mpc import uncontrolled_result
 from agentd.control.types import SolveStatus
 from agentd.agent.build import build_controllers, formation_path
-from agentd.agent.moving import ConstantVelocity
+from agentd.agent.moving import BlockedWatch, ConstantVelocity, lag_limit_m
 from agentd.agent.neighbors import aged_m_per_tick, neighbour_input
 from agentd.agent.referee import Referee
 from agentd.config.machine_settings import DaemonSettings
@@ -232,6 +232,9 @@ class _Trial:
         self.sub = np.zeros((self.n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
         # agents whose plan is not told (anchors, shares_plan = false): a constant-velocity plan from their states
         self.cv = [ConstantVelocity(c.T) if (not a.controlled or not a.shares_plan) else None for a in agents]
+        # a path-tracking agent that cannot follow holds the fleet, as the daemons do
+        self.blocked = [BlockedWatch(c.T, lag_limit_m(mission)) if a.id in mission.path_trackers else None for a in agents]
+        self.held: tuple[int, str] | None = None  # (step, why) the fleet held at
 
     def _told(self, k: int, i: int, command) -> None:
         """Agent i's vehicle is told ``command`` ((3,) m/s world ENU, or a scalar for all axes) at step k."""
@@ -259,6 +262,10 @@ class _Trial:
             self.down[i] = False
             if ctl is not None:
                 ctl.reset()
+        if self.held is not None and ctl is not None:  # the fleet holds where it is
+            self._told(k, i, 0.0)
+            self.links.publish(i, _Message(x_i.copy(), None, k))
+            return
         if self.landing[i]:
             self._told(k, i, _land_command(x_i, c.T))
             self.links.publish(i, _Message(x_i.copy(), None, k))
@@ -278,6 +285,12 @@ class _Trial:
                 ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
                 return
             res = ctl.step(k, x_i, nbrs, self.plants[i].velocity_m_s)
+            if self.blocked[i] is not None and self.path is not None and self.path.moving_at(k):
+                why = self.blocked[i].update(k, res.path_lag_m, res.slot_lag_m,
+                                             float(np.linalg.norm(self.path.velocity(k))), self.ids[i])
+                if why is not None and self.held is None:
+                    self.held = (k, why)  # the others hold from their next tick on; this one flies this tick's plan
+                    self.stop_at = min(self.stop_at, k + self.settle)
         self._told(k, i, res.command_m_s)
         self.fallbacks[k, i] = res.status is SolveStatus.FALLBACK
         self.slack[k, i] = res.slack_active
@@ -371,6 +384,8 @@ class _Trial:
             moving=None if self.path is None else np.array([self.path.moving_at(j) for j in range(steps + 1)]),
             path_trackers=tuple(a.id in mission.path_trackers for a in self.agents),
             offsets_by_step_m=None if self.turned.ndim == 2 else self.turned[: steps + 1],
+            held_step=None if self.held is None else self.held[0],
+            held_reason=None if self.held is None else self.held[1],
         )
 
 
