@@ -85,6 +85,11 @@ class BlockedWatch:
         self._hist: deque[tuple[int, float, float, float]] = deque(maxlen=n)  # (k, centre lag, own lag, reference travelled)
         self._travel = 0.0
 
+    def reset(self) -> None:
+        """Judge afresh from now: after a formation change the slots jump, and the lag that
+        follows is the new formation's to make good, not a block."""
+        self._hist.clear()
+
     def update(self, k: int, path_lag_m: float, slot_lag_m: float, ref_speed_m_s: float, who: str) -> str | None:
         """The reason to hold at tick k, or None. ``ref_speed_m_s``: the reference's speed at k."""
         if self._hist and k != self._hist[-1][0] + 1:

@@ -274,6 +274,8 @@ class _Trial:
             self.offsets[i] = self.schedule[k, i]  # a formation change along the path: told from this tick on
             if ctl is not None:
                 ctl.set_offset(self.offsets[i])
+            if self.blocked[i] is not None:
+                self.blocked[i].reset()
         v_cv = None if self.cv[i] is None else self.cv[i].add(k, x_i)
         if ctl is None:
             res = uncontrolled_result(x_i, c.Hu, c.Hp, v_cv, c.T)
