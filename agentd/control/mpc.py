@@ -645,13 +645,18 @@ class AgentController:
         """(z (Hp+1, 3), Zc (C', Hp+1, 3) or None): this agent's and its graph neighbours'
         formation points x - R(theta_t) d - p_t at ticks k..k+Hp in the moving frame; the
         path, when this agent tracks it, is one more neighbour whose point is 0."""
-        P0, th0 = self.moving.frame(k - 1, 2)
-        before = P0 + rotate_offsets(self.offset_m, th0)  # the slot at k-1 and k
+        P_wide, th_wide = self.moving.frame(k - 1, self.Hp + 3)  # ticks k-1 .. k+Hp+1
+        before = P_wide[:2] + rotate_offsets(self.offset_m, th_wide[:2])  # the slot at k-1 and k
         self._slot_velocity_before = (before[1] - before[0]) / self.T  # (3,) m/s: the slot's motion into tick k
-        P, th = self.moving.frame(k, self.Hp + 1)
-        step = P[1:, :2] - P[:-1, :2]  # (Hp, 2) m: the reference's motion into steps 1..Hp
+        P, th = P_wide[1:-1].copy(), th_wide[1:-1].copy()  # ticks k .. k+Hp
+        step = P_wide[1:, :2] - P_wide[:-1, :2]  # (Hp+2, 2) m: the reference's motion into ticks k .. k+Hp+1
         norm = np.sqrt((step * step).sum(axis=1))
-        self._path_dirs = np.where(norm[:, None] > 1e-12, step / np.maximum(norm, 1e-12)[:, None], 0.0)
+        dirs = np.where(norm[:, None] > 1e-12, step / np.maximum(norm, 1e-12)[:, None], 0.0)
+        # the planes share by the motion into steps 1..Hp, where it is the same a tick before
+        # and after: two agents whose clocks differ by less than a tick then share alike
+        # (at a corner, or a start or a stop, they draw the midpoint)
+        same = (np.abs(dirs[1:-1] - dirs[:-2]).max(axis=1) < 1e-9) & (np.abs(dirs[1:-1] - dirs[2:]).max(axis=1) < 1e-9)
+        self._path_dirs = np.where(same[:, None], dirs[1:-1], 0.0)  # (Hp, 2)
         steps = np.arange(self.Hp + 1)
         rest = self.settings.avoidance.planes  # plans of the planes come to rest at their step Hu-1
         # A plan that comes to rest is compared with its reference brought to rest with it,
