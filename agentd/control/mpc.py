@@ -653,8 +653,8 @@ class AgentController:
         norm = np.sqrt((step * step).sum(axis=1))
         dirs = np.where(norm[:, None] > 1e-12, step / np.maximum(norm, 1e-12)[:, None], 0.0)
         # the planes share by the motion into steps 1..Hp, where it is the same a tick before
-        # and after: two agents whose clocks differ by less than a tick then share alike
-        # (at a corner, or a start or a stop, they draw the midpoint)
+        # and after: two agents whose references are a tick apart (a start tick rounded the
+        # other way) still share alike; at a corner, a start or a stop they draw the midpoint
         same = (np.abs(dirs[1:-1] - dirs[:-2]).max(axis=1) < 1e-9) & (np.abs(dirs[1:-1] - dirs[2:]).max(axis=1) < 1e-9)
         self._path_dirs = np.where(same[:, None], dirs[1:-1], 0.0)  # (Hp, 2)
         steps = np.arange(self.Hp + 1)
