@@ -1546,6 +1546,7 @@ class AgentController:
         return ControlResult(
             command_m_s=U[0].copy(),
             plan_u_m_s=plan,
+            commands_m_s=U.copy() if self._model_lags else None,
             predicted_m=predicted,
             status=status,
             solver_status=reason,

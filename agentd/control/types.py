@@ -75,6 +75,15 @@ class ControlResult:
     path_lag_m: float = 0.0
     #: a moving formation reference: how far (m) this agent is from its own moving slot now
     slot_lag_m: float = 0.0
+    #: (Hu, 3) m/s: the commands the vehicle flies from this tick on, when they differ from
+    #: ``plan_u_m_s`` (what the neighbours are told): with a model that lags, the plan told is
+    #: the predicted path's velocities and the commands lead them. None: the same
+    commands_m_s: np.ndarray | None = None
+
+    @property
+    def flown_m_s(self) -> np.ndarray:
+        """(L, 3) m/s: what the vehicle is commanded from this tick on, one row per grid time."""
+        return self.plan_u_m_s if self.commands_m_s is None else self.commands_m_s
 
     @property
     def fallback(self) -> bool:

@@ -259,6 +259,9 @@ class Daemon:
         self._commanded_tick: int | None = None  # the newest grid tick a velocity command was sent for
         # (k_pub, plan (L, 3) m/s, its start (3,) m) the vehicle flies from grid time k_pub on; None: hold/land/idle
         self._in_force: tuple[int, np.ndarray, np.ndarray] | None = None
+        #: (L, 3) m/s: the commands of the plan in force, when they differ from the plan told
+        #: (a model that lags: the plan told is its predicted velocities); None: the plan itself
+        self._in_force_cmds: np.ndarray | None = None
         self._pub_stamp: int | None = None  # the newest tick whose state and plan were published (made or kept)
         self._last_sent_u: np.ndarray | None = None  # the last velocity command sent by a tick or the watchdog (m/s)
         self._ran_out_of: int | None = None  # k_pub of the plan whose end was met last
@@ -406,6 +409,7 @@ class Daemon:
         i = k - k_pub
         at = start + self.T * flown_inputs(plan, i).sum(axis=0)  # (3,) m, where the plan put it at k
         self._in_force = (k, np.zeros_like(plan), at)
+        self._in_force_cmds = None
         self.stats.plan_brakes += 1
         return self._publish_kept(k, 0)
 
@@ -419,16 +423,19 @@ class Daemon:
                 return False
             return self._fly_plan_locked(max(k, self._grid_index(self.clock())))
 
-    def _command_tick(self, stamp: int, plan: np.ndarray, start_m: np.ndarray) -> bool:
+    def _command_tick(self, stamp: int, plan: np.ndarray, start_m: np.ndarray, commands: np.ndarray | None = None) -> bool:
         """Put the tick's ``plan`` (its inputs from grid time ``stamp`` on, flown from
         ``start_m``) in force, if grid time ``stamp`` has not begun and nothing newer is in
         force or was commanded: it is then flown from that grid time on. Otherwise the
-        answer is late: not flown, and the caller does not publish it. True if in force."""
+        answer is late: not flown, and the caller does not publish it. True if in force.
+        ``commands``: what the vehicle is sent, when it differs from the plan told (a model
+        that lags: ControlResult.commands_m_s)."""
         with self._cmd_lock:
             now_k = self._grid_index(self.clock())
             if (now_k < stamp and (self._commanded_tick is None or self._commanded_tick < stamp)
                     and (self._pub_stamp is None or self._pub_stamp < stamp)):  # not kept already
                 self._in_force = (stamp, np.array(plan, dtype=float), np.array(start_m, dtype=float))
+                self._in_force_cmds = None if commands is None else np.array(commands, dtype=float)
                 return True
             self.stats.late_results += 1
             self._fly_plan_locked(now_k)
@@ -455,7 +462,8 @@ class Daemon:
             k_pub, plan, start = self._in_force
             i = 0
         braked = False
-        u = flown_inputs(plan, i + 1)[i]
+        # the vehicle is sent the plan's commands (a model that lags: they lead the velocities told)
+        u = flown_inputs(plan if self._in_force_cmds is None else self._in_force_cmds, i + 1)[i]
         if i >= len(plan):  # the plan ran out: its last input is held only if it is at rest
             last = plan[-1]
             braked = not at_rest(last)
@@ -545,7 +553,7 @@ class Daemon:
                     # withheld: nobody would know this plan, so it is not flown either; the
                     # plan in force flies on (the neighbours age its last publication)
                     self.controller.restore(cp, self._last_sent_u)
-                elif not self._command_tick(tick, result.plan_u_m_s, start_m):
+                elif not self._command_tick(tick, result.plan_u_m_s, start_m, result.commands_m_s):
                     # late: neither flown nor published (what the vehicle flies is the plan in
                     # force, which the neighbours hold); the controller forgets the tick
                     self.controller.restore(cp, self._last_sent_u)
@@ -667,7 +675,7 @@ class Daemon:
         self.mode = mode
         if mode == "land":
             with self._cmd_lock:
-                self._in_force = None  # the watchdog flies no plan over a landing
+                self._in_force = self._in_force_cmds = None  # the watchdog flies no plan over a landing
                 self.driver.land()
         elif mode == "hold":
             self._safe_hold()
@@ -718,7 +726,7 @@ class Daemon:
 
     def _safe_hold(self) -> None:
         with self._cmd_lock:
-            self._in_force = None  # the watchdog flies no plan over a hold
+            self._in_force = self._in_force_cmds = None  # the watchdog flies no plan over a hold
             try:
                 self.driver.hold()
             except Exception:
@@ -839,7 +847,7 @@ class Daemon:
         """On stop: a flying vehicle is landed (a simulated one too), then the final
         status goes out so that a recording holds the last counters."""
         with self._cmd_lock:
-            self._in_force = None
+            self._in_force = self._in_force_cmds = None
             if self.mode != "land":
                 log.info("stopping: landing")
                 try:
