@@ -325,3 +325,41 @@ def test_the_shipped_layout_is_the_generated_one():
     text = json.dumps(json.loads(fleet_layout(["a1", "a2"])))
     for want in ('"ThreeDee"', '"/scene"', "/fleet/metrics.closest_pair_m", "/agent/a2/metrics.tick_work_ms", '"/log"'):
         assert want in text, want
+
+
+def test_a_moving_formation_shows_its_path_its_reference_and_the_slots_on_it():
+    """hexagon-6-path: the static scene draws the mission's path; each frame the reference
+    at the tick counted from the start command (as the daemons count it), its trail, and
+    each agent's slot on it (p + R d_i)."""
+    import foxglove.messages as fm
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    from agentd.agent.build import formation_path
+    from agentd.bus.wire import CmdMsg
+
+    m = load_mission(Path(__file__).resolve().parents[1] / "deploy" / "missions" / "hexagon-6-path.toml")
+    scene = FleetScene(m)
+    T = m.mpc.controller.T
+    start_tick = 1000
+    scene.take_cmd(CmdMsg(sender="operator", seq=1, stamp_s=start_tick * T, command="start"), 1)
+    k = start_tick + 80  # 3 s after the 5 s hold
+    out = []
+    for t in (k, k + 1):
+        for a in m.agents:
+            out += scene.take_state(_state(a.id, t, (0.0, 0.0), a.offset_m[:2]), t * 1000)
+    fds = descriptor_pb2.FileDescriptorSet.FromString(fm.SceneUpdate.get_schema().data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.SceneUpdate"))
+    static = [cls.FromString(d.data) for d in out if d.topic.topic == "/scene/static"]
+    assert any(e.id == "path" and len(e.lines[0].points) > 20 for s in static for e in s.entities)
+    frame = [cls.FromString(d.data) for d in out if d.topic.topic == "/scene"][0]
+    ref = [e for e in frame.entities if e.id == "reference"][0].spheres[0].pose.position
+    want = formation_path(m).frame(80, 1)[0][0]
+    assert (ref.x, ref.y, ref.z) == pytest.approx(tuple(want))  # 3 m along the first leg
+    agent = [e for e in frame.entities if e.id == f"agent/{m.agents[0].id}"][0]
+    slot = agent.spheres[0].pose.position
+    assert (slot.x, slot.y) == pytest.approx((want[0] + m.agents[0].offset_m[0], want[1] + m.agents[0].offset_m[1]))
+    fleet = [json.loads(d.data) for d in out if d.topic.topic == "/fleet/metrics"][0]
+    assert fleet["reference_m"] == pytest.approx(list(want)) and fleet["slot_error_rms_m"] > 0

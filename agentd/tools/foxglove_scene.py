@@ -14,9 +14,9 @@ topic                  schema (encoding)                what
                                                         id, its planned path, its formation
                                                         slot, its velocity command as an
                                                         arrow; the connectivity edges
-``/scene/static``      foxglove.SceneUpdate (protobuf)  the posts and the workspace box,
-                                                        again every second (so a seek finds
-                                                        them)
+``/scene/static``      foxglove.SceneUpdate (protobuf)  the posts, the workspace box and the
+                                                        mission's path, again every second
+                                                        (so a seek finds them)
 ``/tf``                foxglove.FrameTransforms         ``world`` -> ``<agent id>``
 ``/poses``             foxglove.PosesInFrame            every agent's pose, in mission order
 ``/fleet/metrics``     agentd.FleetMetrics (json)       formation error, closest pair,
@@ -29,6 +29,11 @@ topic                  schema (encoding)                what
                                                         commands, the mission's faults at
                                                         their flight times
 =====================  ===============================  ===================================
+
+A mission with a ``[path]`` (a moving formation, docs/controller/moving.md) adds, on
+``/scene``, the moving reference point with its heading and its trail as flown (entity
+``reference``), and draws each slot on it, p + R(theta) d_i; the reference is the one the
+agents publish in their state when they do, else the mission's path from the start command.
 
 One tick is one frame. A frame is emitted when the first state of a later tick arrives
 (or at :meth:`FleetScene.flush`), with every agent's latest state and plan at that
@@ -49,8 +54,10 @@ from typing import Any
 
 import numpy as np
 
+from agentd.agent.build import formation_path
 from agentd.config.mission import Mission
 from agentd.bus.wire import CmdMsg, PlanMsg, StateMsg
+from agentd.control.path import rotate_offsets
 
 __all__ = ["AGENT_METRICS_SCHEMA", "FLEET_METRICS_SCHEMA", "Derived", "FleetScene", "Topic", "agent_metrics_topic"]
 
@@ -68,6 +75,7 @@ EDGE_ALERT = 0.95  #: and longer than this fraction, red
 STATIC_PERIOD_S = 1.0  #: the posts and the workspace are sent again this often
 BODY_HEIGHT_M = 0.15  #: height of the D-cylinder drawn around each agent
 POST_HEIGHT_M = 2.5  #: height the posts are drawn (they are infinite for the controller)
+TRAIL_POINTS = 3000  #: the moving reference's trail keeps this many frames
 
 
 def _num(desc: str) -> dict:
@@ -89,6 +97,9 @@ FLEET_METRICS_SCHEMA = {
         "closest_pair": {"type": "string", "description": "the two agents of closest_pair_m, 'a-b'"},
         "closest_post_m": _num_or_null("smallest horizontal distance from an agent to a post's surface (m); null without posts"),
         "D_m": _num("avoidance.D (m)"),
+        "reference_m": {"type": ["array", "null"], "items": {"type": "number"},
+                        "description": "the moving formation reference p, world ENU (m); null without a path"},
+        "slot_error_rms_m": _num_or_null("RMS over the agents of the distance to the slot on the moving reference (m); null without a path"),
         "agents_flying": {"type": "integer", "description": "agents whose mode is flying"},
         "agents_heard": {"type": "integer", "description": "agents with a state in this frame"},
     },
@@ -108,7 +119,8 @@ AGENT_METRICS_SCHEMA = {
         "slack": _num("the largest slack the latest plan used on a safety row (0: every hard row held)"),
         "speed_m_s": _num("horizontal speed (m/s)"),
         "command_m_s": {"type": "array", "items": {"type": "number"}, "description": "u(k|k) of the latest plan, world ENU (m/s)"},
-        "slot_error_m": _num("distance from the agent to its formation slot (the fleet's mean formation point + its offset) (m)"),
+        "slot_error_m": _num("distance from the agent to its formation slot: on the moving reference p + R d_i with a path, "
+                             "else the fleet's mean formation point + its offset (m)"),
         "nearest_m": _num_or_null("horizontal distance to the nearest other agent (m)"),
         "age_ms": _num("log time of the frame minus the state's own stamp (ms): how old the state is when shown"),
     },
@@ -243,6 +255,9 @@ class FleetScene:
         self._post_r = np.array([o.radius_m for o in m.mpc.obstacles], float)  # (P,) m
         self._faults = _fault_events(m)  # (flight time s, level, text), in time order
         self._flight_ns: int | None = None  # log time of the first flying state: flight time 0
+        self._path = formation_path(m)  # the mission's moving reference (None: a formation that stays)
+        self._start_tick: int | None = None  # tick 0 of the path: from the start command's stamp, as the daemons
+        self._trail: list[np.ndarray] = []  # (3,) m: the reference as flown, one point per frame
 
     # ------------------------------------------------------------------ intake
     def topics(self) -> list[Topic]:
@@ -287,6 +302,8 @@ class FleetScene:
         return out
 
     def take_cmd(self, msg: CmdMsg, log_ns: int) -> list[Derived]:
+        if msg.command == "start" and self._start_tick is None:  # every daemon's tick 0, from the stamp
+            self._start_tick = int(math.ceil(msg.stamp_s / self.mission.mpc.controller.T - 1e-9))
         what = msg.command
         if msg.offsets:
             what += " (" + ", ".join(f"{k} {np.round(v, 3).tolist()}" for k, v in sorted(msg.offsets.items())) + ")"
@@ -349,11 +366,15 @@ class FleetScene:
             d = np.linalg.norm(pos[:, None, :2] - self._post_xy[None], axis=2) - self._post_r[None]
             post = float(d.min())
         index = {i: k for k, i in enumerate(ids)}
+        ref = self._reference(st, tick)  # (p (3,), theta) or None
+        slots = centre + off if ref is None else ref[0][None, :] + rotate_offsets(off, np.array([ref[1]]))[0]
 
         entities = []
         for k, i in enumerate(ids):
             a = self._agents[i]
-            entities.append(self._agent_entity(fm, ts, i, a, pos[k], centre + off[k]))
+            entities.append(self._agent_entity(fm, ts, i, a, pos[k], slots[k]))
+        if ref is not None:
+            entities.append(self._reference_entity(fm, ts, ref))
         if self._edges:
             entities.append(self._edge_entity(fm, ts, pos, index))
         out.append(Derived(self._topics["scene"], fm.SceneUpdate(entities=entities).encode(), ns))
@@ -369,9 +390,11 @@ class FleetScene:
             "closest_pair_m": _finite_or_none(closest), "closest_pair": f"{ids[i0]}-{ids[j0]}" if n > 1 else "",
             "closest_post_m": _finite_or_none(post), "D_m": self._D,
             "agents_flying": sum(1 for s in st if s.mode == "flying"), "agents_heard": n,
+            "reference_m": None if ref is None else [float(c) for c in ref[0]],
+            "slot_error_rms_m": None if ref is None else float(np.sqrt((np.linalg.norm(pos - slots, axis=1) ** 2).mean())),
         }
         out.append(Derived(self._topics["fleet"], json.dumps(fleet).encode(), ns))
-        slot_err = np.linalg.norm(pos - (centre + off), axis=1).tolist()
+        slot_err = np.linalg.norm(pos - slots, axis=1).tolist()
         for k, i in enumerate(ids):
             a = self._agents[i]
             s, p = a.state, a.plan
@@ -391,6 +414,38 @@ class FleetScene:
             out.append(Derived(self._agent_topic(i), json.dumps(rec).encode(), ns))
         self._frame_ns = 0
         return out
+
+    def _reference(self, states: list[StateMsg], tick: int) -> tuple[np.ndarray, float] | None:
+        """The moving reference of this frame: as the agents publish it (the first state
+        that carries one), else the mission's path at the tick counted from the start
+        command; None without a path (or before the start is heard)."""
+        for s in states:
+            r = getattr(s, "reference_m", None)
+            if r is not None and getattr(s, "path_seq", -1) >= 0:
+                return np.asarray(r, float), float(getattr(s, "heading_rad", 0.0))
+        if self._path is None or self._start_tick is None:
+            return None
+        P, th = self._path.frame(tick - self._start_tick, 1)
+        return P[0], float(th[0])
+
+    def _reference_entity(self, fm, ts, ref: tuple[np.ndarray, float]):
+        p, theta = ref
+        self._trail.append(p.copy())
+        del self._trail[:-TRAIL_POINTS]
+        ident = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        pos = fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+        mark = fm.SpherePrimitive(pose=fm.Pose(position=pos, orientation=ident), size=fm.Vector3(x=0.2, y=0.2, z=0.2),
+                                  color=fm.Color(r=0.95, g=0.3, b=0.9, a=0.9))
+        half = 0.5 * theta  # the heading: an arrow along +x turned about z
+        head = fm.ArrowPrimitive(pose=fm.Pose(position=pos, orientation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))),
+                                 shaft_length=0.4, shaft_diameter=0.03, head_length=0.1, head_diameter=0.09,
+                                 color=fm.Color(r=0.95, g=0.3, b=0.9, a=1.0))
+        lines = []
+        if len(self._trail) > 1:
+            lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02, scale_invariant=False,
+                                          points=[fm.Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in self._trail],
+                                          color=fm.Color(r=0.95, g=0.3, b=0.9, a=0.6)))
+        return fm.SceneEntity(timestamp=ts, frame_id="world", id="reference", spheres=[mark], arrows=[head], lines=lines)
 
     def _agent_entity(self, fm, ts, agent_id: str, a: _Agent, p: np.ndarray, slot: np.ndarray):
         s, plan = a.state, a.plan
@@ -444,6 +499,11 @@ class FleetScene:
                                       color=fm.Color(r=0.45, g=0.45, b=0.5, a=0.9))
                  for c, r in zip(self._post_xy, self._post_r)]
         entities = [fm.SceneEntity(timestamp=ts, frame_id="world", id="posts", cylinders=posts)]
+        if self._path is not None:  # the mission's path as written (a goto or path command shows in the reference's trail)
+            pts = [fm.Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in self._path.polyline(0.25)]
+            entities.append(fm.SceneEntity(timestamp=ts, frame_id="world", id="path",
+                                           lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                                                   points=pts, color=fm.Color(r=0.6, g=0.4, b=0.9, a=0.7))]))
         ws = self.mission.mpc.workspace
         lo, hi = np.asarray(ws.min_m, float), np.asarray(ws.max_m, float)
         if ws.bounded:
