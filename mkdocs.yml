@@ -73,6 +73,7 @@ nav:
       - Where we differ from the thesis: controller/thesis.md
       - Measurements behind design choices: controller/measurements.md
       - Safety, the separating planes: safety.md
+      - "The moving formation: paths, leaders, followers": controller/moving.md
   - Reference:
       - Mission files: reference/mission.md
       - Machine files: reference/machine.md
@@ -87,6 +88,7 @@ nav:
       - "Generalization: the whole table": results/generalization/table.md
       - "The thesis's missions: polygon, post, Bebops": results/thesis-missions.md
       - Dynamic simulation: results/dynamic.md
+      - Moving formations: results/moving.md
       - The daemons in real time: results/realtime.md
       - Latency and QP backends: results/latency.md
       - Fault matrix: results/faults.md
