@@ -133,7 +133,7 @@ _WIRE_KINDS = tuple(wire._WIRE)
 #: wire key -> dataclass field, per message type (the header included)
 _ATTR = {kind: {key: attr for attr, key in spec} | {"type": "type"} for kind, (_cls, spec) in wire._WIRE.items()}
 _ALL_WIRE_KEYS = sorted({k for m in _ATTR.values() for k in m})
-_ARRAY_KEYS = {"p", "vel", "off", "u", "pred"}  #: (3,) or (L, 3) arrays
+_ARRAY_KEYS = {"p", "vel", "off", "u", "pred", "ref", "pts"}  #: (3,) or (L, 3) arrays ("pts" empty but for goto/path)
 _MAP_KEYS = {"offs", "links", "drops", "mission"}
 
 _ids = st.sampled_from(["cf1", "a1", "a2", "ground", "drone_7", "A.b-c_9"]) | st.from_regex(
@@ -160,16 +160,40 @@ def _mission_dict() -> dict:
 
 _MISSION_DICT = _mission_dict()
 
+_path_seqs = st.sampled_from([-1, 0, 1, 2**62 - 1]) | _u63
+_reasons = st.sampled_from(["", "a2: 0.83 m behind its moving slot for 1.0 s (blocked?)", "x" * wire.MAX_REASON_LEN, "é ✈"]) | \
+    st.text(alphabet=st.characters(categories=("L", "N", "P", "Zs")), max_size=40).filter(str.isprintable)
+
+
+@st.composite
+def _path_cmds(draw) -> CmdMsg:
+    """A valid "goto" or "path": waypoints with a speed or increasing times, headings or none."""
+    c = draw(st.sampled_from(wire.PATH_COMMANDS))
+    n = 1 if c == "goto" else draw(st.integers(1, wire.MAX_WAYPOINTS))
+    pts = draw(hnp.arrays(np.float64, (n, 3), elements=_fin))
+    if draw(st.booleans()):
+        speed, times = draw(st.floats(1e-6, wire.MAX_SPEED_M_S)), ()
+    else:
+        steps = draw(st.lists(st.floats(1e-3, 100.0), min_size=n, max_size=n))
+        speed, times = 0.0, tuple(np.cumsum(steps).tolist())
+    hd = draw(st.just(()) | st.lists(st.floats(-720.0, 720.0), min_size=n, max_size=n).map(tuple))
+    return CmdMsg(sender=draw(_ids), seq=draw(_u63), stamp_s=draw(_fin), command=c, points_m=pts, speed_m_s=speed,
+                  times_s=times, headings_deg=hd)
+
+
 wire_messages = st.one_of(
     st.builds(StateMsg, sender=_ids, seq=_u63, tick=_u63, stamp_s=_fin, position_m=_vec3, velocity_m_s=_vec3,
-              offset_m=_vec3, mode=st.sampled_from(MODES), controlled=st.booleans()),
+              offset_m=_vec3, mode=st.sampled_from(MODES), controlled=st.booleans(), path_seq=_path_seqs,
+              reference_m=_vec3, heading_rad=_fin),
     st.builds(PlanMsg, sender=_ids, seq=_u63, tick=_u63, stamp_s=_fin, plan_u_m_s=_rows(MAX_PLAN_LEN),
               predicted_m=_rows(MAX_PREDICTED_LEN), status=st.sampled_from(PLAN_STATUSES),
               solve_time_s=_nonneg, iterations=_u63),
     st.builds(CmdMsg, sender=_ids, seq=_u63, stamp_s=_fin, command=st.just("formation"),
               offsets=st.dictionaries(_ids, _vec3, min_size=1, max_size=12)),
-    st.builds(CmdMsg, sender=_ids, seq=_u63, stamp_s=_fin, command=st.sampled_from([c for c in WIRE_COMMANDS if c != "formation"]),
+    st.builds(CmdMsg, sender=_ids, seq=_u63, stamp_s=_fin, command=st.sampled_from([c for c in WIRE_COMMANDS if c not in ("formation", *wire.PATH_COMMANDS)]),
               offsets=st.just({})),
+    st.builds(CmdMsg, sender=_ids, seq=_u63, stamp_s=_fin, command=st.sampled_from(["hold", "land"]), reason=_reasons),
+    _path_cmds(),
     st.builds(StatusMsg, sender=_ids, seq=_u63, stamp_s=_fin, mode=st.sampled_from(MODES), driver=_ids,
               driver_healthy=st.booleans(), ticks=_u63, deadline_misses=_u63, fallbacks=_u63, lag99_s=_nonneg,
               age50_s=_nonneg, age99_s=_nonneg, links=st.dictionaries(_ids, st.tuples(_u63, _u63, _u63), max_size=8),
@@ -273,8 +297,8 @@ def wire_mutations(draw) -> tuple[str, str, dict, str, Any]:
         d[key] = draw(msgpack_values)
     elif op == "range":
         d[key] = draw(st.sampled_from(_EDGE_INTS + _SPECIAL_FLOATS + [-1.5, True, False, "", "x" * 300]))
-    elif op in ("element", "shape") and key not in _ARRAY_KEYS:
-        key = draw(st.sampled_from(sorted(_ARRAY_KEYS & set(d)) or ["t"]))
+    elif op in ("element", "shape") and (key not in _ARRAY_KEYS or not d[key]):
+        key = draw(st.sampled_from(sorted(k for k in _ARRAY_KEYS & set(d) if d[k]) or ["t"]))
         if key == "t":
             d[key] = NAN
     if op == "element" and key in _ARRAY_KEYS:

@@ -237,7 +237,7 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
 def _garbage(fleet: str) -> list[tuple[str, bytes]]:
     now = time.time()
     good = dict(type="state", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, p=[0.0, 0.0, 1.0], vel=[0.0, 0.0, 0.0], off=[0.0, 0.0, 0.0],
-                mode="flying", ctl=True)
+                mode="flying", ctl=True, pseq=-1, ref=[0.0, 0.0, 1.0], hdg=0.0)
     k2 = wire.state_key(fleet, "a2")
     plan = wire.plan_key(fleet, "a3")
     out = [
@@ -256,7 +256,8 @@ def _garbage(fleet: str) -> list[tuple[str, bytes]]:
                                   pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
         (wire.state_key(fleet, "zz"), msgpack.packb({**good, "from": "zz"})),  # not an agent of the mission
         (wire.cmd_key(fleet, "land"), b"\x01\x02"),  # a broken command must not land anybody
-        (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=wire.SCHEMA_VERSION, seq=1, t=now, cmd="start", offs={}, **{"from": "x"}))),
+        (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=wire.SCHEMA_VERSION, seq=1, t=now, cmd="start", offs={}, pts=[], speed=0.0,
+                                                                  times=[], hdgs=[], why="", **{"from": "x"}))),
     ]
     return out
 

@@ -17,6 +17,8 @@ from agentd.config.mission import load_mission, mission_to_dict
 from agentd.bus.wire import (
     MAX_AGENTS,
     MAX_PAYLOAD_BYTES,
+    MAX_REASON_LEN,
+    MAX_WAYPOINTS,
     MODES,
     REASONS,
     SCHEMA_VERSION,
@@ -35,6 +37,7 @@ from agentd.bus.wire import (
     is_valid_name,
     mocap_key,
     parse_agent_key,
+    path_seq_of,
     plan_key,
     state_key,
     status_key,
@@ -81,6 +84,19 @@ def make_config(**kw) -> ConfigMsg:
     d = dict(sender="cf1", seq=0, stamp_s=1713.0, driver="kinematic", mission=MISSION_DICT)
     d.update(kw)
     return ConfigMsg(**d)
+
+
+def make_goto(**kw) -> CmdMsg:
+    d = dict(sender="op", seq=9, stamp_s=20.0, command="goto", points_m=[[3.0, 1.0, 1.5]], speed_m_s=0.5)
+    d.update(kw)
+    return CmdMsg(**d)
+
+
+def make_path(**kw) -> CmdMsg:
+    d = dict(sender="op", seq=10, stamp_s=21.0, command="path", points_m=[[1.0, 0.0, 1.0], [2.0, 1.0, 1.0], [0.0, 0.0, 1.0]],
+             times_s=(2.0, 4.0, 7.5), headings_deg=(0.0, 90.0, 180.0))
+    d.update(kw)
+    return CmdMsg(**d)
 
 
 MAKERS = {"state": make_state, "plan": make_plan, "cmd": make_cmd, "status": make_status, "config": make_config}
@@ -343,9 +359,9 @@ _leaf = st.one_of(
 )
 _tree = st.recursive(_leaf, lambda ch: st.lists(ch, max_size=5) | st.dictionaries(st.text(max_size=5), ch, max_size=5),
                      max_leaves=20)
-_WIRE_KEYS = ["type", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl", "u", "pred", "st",
-              "solve", "it", "cmd", "offs", "drv", "drv_ok", "ticks", "miss", "fb", "lag99", "age50", "age99",
-              "links", "drops", "alive", "mission"]
+_WIRE_KEYS = ["type", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl", "pseq", "ref", "hdg", "u",
+              "pred", "st", "solve", "it", "work", "slack", "cmd", "offs", "pts", "speed", "times", "hdgs", "why", "drv",
+              "drv_ok", "ticks", "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive", "mission"]
 
 
 @FUZZ
@@ -639,3 +655,156 @@ def test_config_mission_nesting_is_limited_whatever_the_stack():
     for _ in range(20):
         ok = [ok]
     assert decode(pack({**raw(make_config()), "mission": {"x": ok}}), "config").mission["x"] == ok
+
+
+# --------------------------------------------------------------------------- the formation's path (schema 3)
+
+
+@pytest.mark.parametrize("msg", [
+    make_state(path_seq=0, reference_m=[2.0, 1.0, 1.0], heading_rad=0.5),
+    make_state(path_seq=2**63 - 1, reference_m=np.array([0, 0, 1]), heading_rad=-3.0),
+    make_goto(), make_goto(headings_deg=(45.0,)), make_goto(speed_m_s=0.0, times_s=(3.0,)),
+    make_path(), make_path(times_s=(), speed_m_s=1.0, headings_deg=()),
+    make_path(points_m=np.zeros((64, 3)), times_s=tuple(float(i + 1) for i in range(64)), headings_deg=()),
+    make_cmd(command="hold", offsets={}, reason="a2: 0.83 m behind its moving slot for 1.0 s (blocked?)"),
+    make_cmd(command="land", offsets={}, reason="é" * 200),
+], ids=lambda m: f"{type(m).__name__}-{getattr(m, 'command', '')}")
+def test_path_fields_round_trip(msg):
+    payload = encode(msg)
+    back = decode(payload, type(msg).TYPE, msg.sender)
+    assert back == msg and encode(back) == payload
+    if isinstance(msg, CmdMsg):
+        assert back.points_m.dtype == np.float64 and not back.points_m.flags.writeable
+        assert type(back.times_s) is tuple and type(back.headings_deg) is tuple and type(back.speed_m_s) is float
+    else:
+        assert not back.reference_m.flags.writeable and type(back.path_seq) is int
+
+
+def test_path_fields_default_to_no_path():
+    """Code that builds a state or a command without them (every sender before schema 3) gets
+    no path: path_seq -1, the reference at the position, heading 0; a command with empty
+    waypoints, timing and reason. On the wire every key is still given."""
+    st = make_state()
+    assert st.path_seq == -1 and np.array_equal(st.reference_m, st.position_m) and st.heading_rad == 0.0
+    d = raw(st)
+    assert d["pseq"] == -1 and d["ref"] == [1.0, 2.0, 0.5] and d["hdg"] == 0.0
+    c = make_cmd(command="start", offsets={})
+    assert c.points_m.shape == (0, 3) and c.speed_m_s == 0.0 and c.times_s == () and c.headings_deg == () and c.reason == ""
+    d = raw(c)
+    assert (d["pts"], d["speed"], d["times"], d["hdgs"], d["why"]) == ([], 0.0, [], [], "")
+    for kind, msg, key in (("state", st, "ref"), ("cmd", c, "pts")):
+        assert reason_of(pack({**raw(msg), key: None}), kind) == "bad_field"  # None is the code's default, not a wire value
+        short = raw(msg)
+        del short[key]
+        assert reason_of(pack(short), kind) == "missing_field"
+
+
+def test_path_seq_of_is_the_same_everywhere_and_never_none_or_the_missions():
+    a, b = make_goto(), make_goto()
+    assert path_seq_of(a) == path_seq_of(b) == path_seq_of(decode(encode(a), "cmd"))
+    assert path_seq_of(make_goto(seq=10)) != path_seq_of(a) != path_seq_of(make_goto(sender="op2"))
+    seqs = {path_seq_of(make_goto(seq=i)) for i in range(2000)}
+    assert len(seqs) == 2000 and min(seqs) >= 1 and max(seqs) < 2**62
+    make_state(path_seq=max(seqs))  # a state can carry it
+
+
+CMD_PATH_BAD = [
+    # (maker, wire key, value, the field the error names)
+    (make_goto, "pts", [], "points_m"),  # goto needs its waypoint
+    (make_goto, "pts", [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], "points_m"),  # ... exactly one
+    (make_goto, "pts", [0.0, 0.0, 1.0], "points_m"),  # rows, not a vector
+    (make_goto, "pts", [[0.0, 1.0]], "points_m"),
+    (make_goto, "pts", [[0.0, True, 1.0]], "points_m"),
+    (make_goto, "speed", 0.0, "speed_m_s"),  # neither speed nor times
+    (make_goto, "speed", -1.0, "speed_m_s"),
+    (make_goto, "speed", 51.0, "speed_m_s"),
+    (make_goto, "speed", "fast", "speed_m_s"),
+    (make_goto, "times", [2.0], "speed_m_s"),  # both speed and times
+    (make_goto, "hdgs", [0.0, 1.0], "headings_deg"),  # one heading per waypoint
+    (make_goto, "hdgs", [1e9], "headings_deg"),
+    (make_goto, "hdgs", "north", "headings_deg"),
+    (make_goto, "why", "because", "reason"),  # only hold and land carry a reason
+    (make_goto, "offs", {"a1": [0.0, 0.0, 0.0]}, "offsets"),
+    (make_path, "times", [2.0, 4.0], "times_s"),  # one per waypoint
+    (make_path, "times", [0.0, 4.0, 7.5], "times_s"),  # after the command
+    (make_path, "times", [2.0, 2.0, 7.5], "times_s"),  # increasing
+    (make_path, "times", [2.0, 4.0, 1e6], "times_s"),  # within a day
+    (make_path, "times", [2.0, "4", 7.5], "times_s"),
+    (make_path, "times", {"0": 1.0}, "times_s"),
+    (make_path, "hdgs", [0.0], "headings_deg"),
+    (make_path, "cmd", "start", "points_m"),  # a start has no waypoints
+    (make_cmd, "pts", [[0.0, 0.0, 1.0]], "points_m"),  # a formation change neither
+    (make_cmd, "speed", 1.0, "speed_m_s"),
+    (make_cmd, "times", [1.0], "times_s"),
+    (make_cmd, "hdgs", [1.0], "headings_deg"),
+    (make_cmd, "why", "x", "reason"),
+    (make_cmd, "why", 5, "reason"),
+]
+
+
+@pytest.mark.parametrize("make,key,value,field", CMD_PATH_BAD, ids=repr)
+def test_path_command_rejections_name_the_field(make, key, value, field):
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make()), key: value}), "cmd")
+    assert e.value.reason == "bad_field" and e.value.field.split("[")[0] == field, str(e.value)
+
+
+def test_path_command_limits_and_non_finite_values():
+    n = MAX_WAYPOINTS + 1
+    for key, value, field in (("pts", [[0.0, 0.0, 1.0]] * n, "points_m"), ("times", [float(i + 1) for i in range(n)], "times_s"),
+                              ("hdgs", [0.0] * n, "headings_deg")):
+        with pytest.raises(WireError) as e:
+            decode(pack({**raw(make_path()), key: value}), "cmd")
+        assert (e.value.reason, e.value.field) == ("too_large", field)
+    hold = make_cmd(command="hold", offsets={})
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(hold), "why": "x" * (MAX_REASON_LEN + 1)}), "cmd")
+    assert (e.value.reason, e.value.field) == ("too_large", "reason")
+    for bad in ("line one\nforged line two", "tab\there", "\x1b[31mred", "nul\0"):  # nothing that would forge a log line
+        with pytest.raises(WireError) as e:
+            decode(pack({**raw(hold), "why": bad}), "cmd")
+        assert (e.value.reason, e.value.field) == ("bad_field", "reason")
+    for key, value, field in (("pts", [[0.0, float("nan"), 1.0]], "points_m"), ("speed", float("inf"), "speed_m_s"),
+                              ("times", [float("nan")], "times_s"), ("hdgs", [float("-inf")], "headings_deg")):
+        with pytest.raises(WireError) as e:
+            decode(pack({**raw(make_goto()), key: value}), "cmd")
+        assert e.value.reason == "non_finite" and e.value.field.split("[")[0] == field, str(e.value)
+
+
+@pytest.mark.parametrize("key,value,reason", [
+    ("pseq", -2, "bad_field"), ("pseq", 2**63, "bad_field"), ("pseq", 1.0, "bad_field"), ("pseq", True, "bad_field"),
+    ("pseq", None, "bad_field"), ("ref", [1.0, 2.0], "bad_field"), ("ref", "here", "bad_field"),
+    ("ref", [0.0, float("nan"), 1.0], "non_finite"), ("hdg", float("inf"), "non_finite"), ("hdg", "north", "bad_field"),
+    ("hdg", False, "bad_field"),
+])
+def test_state_path_fields_rejected(key, value, reason):
+    with pytest.raises(WireError) as e:
+        decode(pack({**raw(make_state(path_seq=0)), key: value}), "state")
+    assert e.value.reason == reason and e.value.field in ("path_seq", "reference_m", "heading_rad"), str(e.value)
+
+
+def test_every_wire_key_is_in_the_recordings_schema():
+    """The JSON Schema a recording stores per channel lists exactly the keys on the wire."""
+    import json
+
+    from agentd.bus import wire
+    from agentd.runtime.recorder import schema_text
+
+    for kind in ("state", "plan", "cmd", "status", "config", "truth"):
+        doc = json.loads(schema_text(kind))
+        assert set(doc["properties"]) == wire._KEYS[kind] == set(doc["required"]), kind
+
+
+@FUZZ
+@given(st.integers(1, MAX_WAYPOINTS), st.data())
+def test_fuzz_path_command_round_trip(n, data):
+    pts = data.draw(hnp.arrays(np.float64, (n, 3), elements=_fin))
+    if data.draw(st.booleans()):
+        timing = dict(speed_m_s=data.draw(st.floats(1e-9, 50.0)))
+    else:
+        steps = data.draw(st.lists(st.floats(1e-3, 1000.0), min_size=n, max_size=n))
+        timing = dict(times_s=tuple(np.cumsum(steps).tolist()))
+    hd = data.draw(st.just(()) | st.lists(st.floats(-36000.0, 36000.0), min_size=n, max_size=n).map(tuple))
+    m = make_path(points_m=pts, headings_deg=hd, **{"times_s": (), "speed_m_s": 0.0, **timing})
+    back = decode(encode(m), "cmd")
+    assert back == m and back.points_m.shape == (n, 3)

@@ -5,16 +5,20 @@ drop counter. Everything is world ENU, SI units (the unit is in each field name)
 
 A payload is a msgpack map with short string keys::
 
-    state: {"type": "state", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl"}
-    plan:  {"type": "plan",  "v", "from", "seq", "tick", "t", "u", "pred", "st", "solve", "it"}
-    cmd:   {"type": "cmd",   "v", "from", "seq", "t", "cmd", "offs"}
+    state: {"type": "state", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl",
+            "pseq", "ref", "hdg"}
+    plan:  {"type": "plan",  "v", "from", "seq", "tick", "t", "u", "pred", "st", "solve", "it", "work", "slack"}
+    cmd:   {"type": "cmd",   "v", "from", "seq", "t", "cmd", "offs", "pts", "speed", "times", "hdgs", "why"}
     status: {"type": "status", "v", "from", "seq", "t", "mode", "drv", "drv_ok", "ticks",
              "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive"}
     config: {"type": "config", "v", "from", "seq", "t", "drv", "mission"}
     mocap: {"type": "mocap", "v", "from", "seq", "t", "p", "yaw"}
     truth: {"type": "truth", "v", "from", "seq", "t", "p", "vel", "yaw"}
 
-Arrays are nested lists of floats. ``decode`` validates strictly and raises
+Arrays are nested lists of floats. Every key of a message type is required, also those a
+command does not use (they are then empty or zero), and no other key is accepted. A change
+of the keys or of their meaning is a new :data:`SCHEMA_VERSION`: a daemon drops every
+message of another version, so a fleet (and a recording) speaks one. ``decode`` validates strictly and raises
 :class:`WireError` with a short ``reason`` (see :data:`REASONS`); a receiver drops the
 message and counts it in a :class:`DropCounter`. Nothing else ever escapes ``decode``.
 """
@@ -43,7 +47,10 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MAX_PLAN_LEN",
     "MAX_PREDICTED_LEN",
+    "MAX_REASON_LEN",
+    "MAX_WAYPOINTS",
     "MODES",
+    "PATH_COMMANDS",
     "PLAN_STATUSES",
     "REASONS",
     "SCHEMA_VERSION",
@@ -64,18 +71,26 @@ __all__ = [
     "is_valid_name",
     "mocap_key",
     "parse_agent_key",
+    "path_seq_of",
     "plan_key",
     "state_key",
     "status_key",
     "truth_key",
 ]
 
-#: 2: a plan carries its tick's work and the largest slack it used (``work``, ``slack``)
-SCHEMA_VERSION = 2
+#: 2: a plan carries its tick's work and the largest slack it used (``work``, ``slack``);
+#: 3: a state carries the formation path in force (``pseq``, ``ref``, ``hdg``), a command the
+#: "goto" and "path" commands' waypoints and timing (``pts``, ``speed``, ``times``, ``hdgs``)
+#: and a reason (``why``)
+SCHEMA_VERSION = 3
 MAX_PAYLOAD_BYTES = 64 * 1024
 MAX_PLAN_LEN = 64  #: rows of PlanMsg.plan_u_m_s (Hu)
 MAX_PREDICTED_LEN = 256  #: rows of PlanMsg.predicted_m (Hp)
 MAX_AGENTS = 256  #: entries of CmdMsg.offsets
+MAX_WAYPOINTS = 64  #: rows of CmdMsg.points_m (and entries of its times_s, headings_deg)
+MAX_REASON_LEN = 200  #: characters of CmdMsg.reason
+MAX_TIME_S = 86400.0  #: CmdMsg.times_s: a waypoint at most a day after the command
+MAX_SPEED_M_S = 50.0  #: CmdMsg.speed_m_s (what any vehicle link of the project accepts)
 _MAX_INT = 2**63 - 1
 
 MODES = ("idle", "flying", "hold", "land", "fallback")
@@ -84,7 +99,9 @@ MODES = ("idle", "flying", "hold", "land", "fallback")
 #: `agentd launch` and the replay report judge runs from the first state message of a mission
 #: agent in one of these modes to the last one.
 FLIGHT_MODES = ("flying", "hold", "fallback")
-COMMANDS = ("start", "hold", "land", "formation")
+COMMANDS = ("start", "hold", "land", "formation", "goto", "path")
+#: the commands that give the formation a new path (CmdMsg.points_m and its timing)
+PATH_COMMANDS = ("goto", "path")
 #: a plan's status: the controller's ("kept": no plan made for that grid time, the plan in
 #: force flies on, its inputs from that tick on; agentd/runtime/daemon.py)
 PLAN_STATUSES = tuple(s.value for s in SolveStatus)
@@ -214,6 +231,29 @@ def _int(name: str, v: Any) -> int:
     if not 0 <= i <= _MAX_INT:
         raise WireError("bad_field", f"{name}: must be in [0, 2**63), found {i}", name)
     return i
+
+
+def _path_seq(name: str, v: Any) -> int:
+    """A path number: -1 (no path), 0 (the mission's) or a command's (:func:`path_seq_of`)."""
+    if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)):
+        raise WireError("bad_field", f"{name}: expected an int, found {type(v).__name__}", name)
+    i = int(v)
+    if not -1 <= i <= _MAX_INT:
+        raise WireError("bad_field", f"{name}: must be in [-1, 2**63), found {i}", name)
+    return i
+
+
+def _floats(name: str, v: Any, max_len: int) -> tuple[float, ...]:
+    """A list of at most ``max_len`` finite numbers (empty allowed)."""
+    if isinstance(v, np.ndarray):
+        if v.ndim != 1 or v.dtype.kind not in "iuf":
+            raise WireError("bad_field", f"{name}: expected a list of numbers, found an array of shape {v.shape}", name)
+        v = v.tolist()
+    if not isinstance(v, (list, tuple)):
+        raise WireError("bad_field", f"{name}: expected a list of numbers, found {type(v).__name__}", name)
+    if len(v) > max_len:
+        raise WireError("too_large", f"{name}: {len(v)} entries, at most {max_len}", name)
+    return tuple(_float(f"{name}[{i}]", x) for i, x in enumerate(v))
 
 
 def _bool(name: str, v: Any) -> bool:
@@ -376,6 +416,13 @@ class StateMsg(_Msg):
     offset_m: np.ndarray  #: (3,) its formation offset
     mode: str  #: one of MODES
     controlled: bool  #: False for an anchor
+    #: the formation path in force: -1 none, 0 the mission's, else the number of the "goto" or
+    #: "path" command that gave it (:func:`path_seq_of`)
+    path_seq: int = -1
+    #: (3,) the path's reference point p at this tick (world ENU); the agent's position when
+    #: there is no path (None: the position)
+    reference_m: np.ndarray | None = None
+    heading_rad: float = 0.0  #: the path's heading theta at this tick (0 without a path)
 
     TYPE = "state"
 
@@ -387,6 +434,10 @@ class StateMsg(_Msg):
         _set(self, "offset_m", _array("offset_m", self.offset_m, None))
         _choice("mode", self.mode, MODES)
         _set(self, "controlled", _bool("controlled", self.controlled))
+        _set(self, "path_seq", _path_seq("path_seq", self.path_seq))
+        ref = self.position_m if self.reference_m is None else _array("reference_m", self.reference_m, None)
+        _set(self, "reference_m", ref)
+        _set(self, "heading_rad", _float("heading_rad", self.heading_rad))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -422,8 +473,17 @@ class PlanMsg(_Msg):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class CmdMsg(_Msg):
-    """A fleet command (``dmpc/<fleet>/cmd/<name>``). ``offsets`` (agent id -> (3,)) is
-    non-empty for "formation" and empty otherwise; it is stored read-only."""
+    """A fleet command (``dmpc/<fleet>/cmd/<name>``), its fields stored read-only.
+
+    ``offsets`` (agent id -> (3,)) is non-empty for "formation" and empty otherwise.
+    "goto" (one waypoint) and "path" (1 to :data:`MAX_WAYPOINTS`) give ``points_m`` (M, 3),
+    world ENU, and either ``speed_m_s`` > 0 (along the polyline from where the formation's
+    reference is at the command's tick) or ``times_s`` (M,), the arrival time at each
+    waypoint counted from that tick, increasing, the first > 0; ``headings_deg`` (M,) is
+    the formation's heading at each waypoint (empty: it keeps its heading). Every other
+    command has them empty (``points_m`` of shape (0, 3)) or zero. ``reason`` is a
+    human-readable line (at most :data:`MAX_REASON_LEN` printable characters) that "hold"
+    and "land" may carry (a daemon holding its fleet says why); empty for the others."""
 
     v: int = SCHEMA_VERSION
     sender: str
@@ -431,12 +491,17 @@ class CmdMsg(_Msg):
     stamp_s: float
     command: str  #: one of COMMANDS
     offsets: Mapping[str, np.ndarray] = field(default_factory=dict)
+    points_m: np.ndarray | None = None  #: (M, 3) waypoints of "goto" (M = 1) and "path"; None: (0, 3)
+    speed_m_s: float = 0.0  #: >= 0: the speed along the waypoints (0: times_s gives the timing)
+    times_s: tuple[float, ...] = ()  #: arrival time at each waypoint after the command's tick (s)
+    headings_deg: tuple[float, ...] = ()  #: heading at each waypoint (deg, counter-clockwise from east)
+    reason: str = ""  #: why ("hold", "land"), for the logs
 
     TYPE = "cmd"
 
     def __post_init__(self) -> None:
         self._check_header()
-        _choice("command", self.command, COMMANDS)
+        c = _choice("command", self.command, COMMANDS)
         offs = self.offsets
         if not isinstance(offs, Mapping):
             raise WireError("bad_field", f"offsets: expected a map, found {type(offs).__name__}", "offsets")
@@ -447,10 +512,81 @@ class CmdMsg(_Msg):
             if not is_valid_name(k):
                 raise WireError("bad_field", f"offsets: not a valid agent id: {k!r:.40}", "offsets")
             out[k] = _array(f"offsets[{k}]", val, None)
-        if (self.command == "formation") != bool(out):
-            need = "non-empty" if self.command == "formation" else "empty"
-            raise WireError("bad_field", f"offsets: must be {need} for command {self.command!r}", "offsets")
+        if (c == "formation") != bool(out):
+            need = "non-empty" if c == "formation" else "empty"
+            raise WireError("bad_field", f"offsets: must be {need} for command {c!r}", "offsets")
         _set(self, "offsets", types.MappingProxyType(out))
+        self._check_path(c)
+        r = self.reason
+        if not isinstance(r, str):
+            raise WireError("bad_field", f"reason: expected a string, found {type(r).__name__}", "reason")
+        if len(r) > MAX_REASON_LEN:
+            raise WireError("too_large", f"reason: {len(r)} characters, at most {MAX_REASON_LEN}", "reason")
+        if not r.isprintable():  # it goes into every daemon's log: no line breaks, no control characters
+            raise WireError("bad_field", "reason: must be printable characters only (no line breaks or control characters)",
+                            "reason")
+        if r and c not in ("hold", "land"):
+            raise WireError("bad_field", f"reason: must be empty for command {c!r} (only hold and land carry one)", "reason")
+
+    def _check_path(self, c: str) -> None:
+        pts = self.points_m
+        moving = c in PATH_COMMANDS
+        if pts is None or (isinstance(pts, (list, tuple, np.ndarray)) and len(pts) == 0):
+            if moving:
+                raise WireError("bad_field", f"points_m: command {c!r} needs {'one waypoint' if c == 'goto' else 'waypoints'}",
+                                "points_m")
+            empty = np.zeros((0, 3))
+            empty.setflags(write=False)
+            _set(self, "points_m", empty)
+        elif not moving:
+            raise WireError("bad_field", f"points_m: must be empty for command {c!r}", "points_m")
+        else:
+            a = _array("points_m", pts, 0, MAX_WAYPOINTS)
+            if c == "goto" and len(a) != 1:
+                raise WireError("bad_field", f"points_m: command 'goto' takes one waypoint, found {len(a)}", "points_m")
+            _set(self, "points_m", a)
+        n = len(self.points_m)
+        speed = _float("speed_m_s", self.speed_m_s, nonneg=True)
+        if speed > MAX_SPEED_M_S:
+            raise WireError("bad_field", f"speed_m_s: at most {MAX_SPEED_M_S:g} m/s, found {speed:g}", "speed_m_s")
+        _set(self, "speed_m_s", speed)
+        times = _floats("times_s", self.times_s, MAX_WAYPOINTS)
+        headings = _floats("headings_deg", self.headings_deg, MAX_WAYPOINTS)
+        _set(self, "times_s", times)
+        _set(self, "headings_deg", headings)
+        if not moving:
+            for name, v in (("speed_m_s", speed), ("times_s", times), ("headings_deg", headings)):
+                if v:
+                    raise WireError("bad_field", f"{name}: must be empty (zero) for command {c!r}", name)
+            return
+        if (speed > 0) == bool(times):
+            raise WireError("bad_field", "speed_m_s: give either speed_m_s > 0 or times_s, "
+                            f"{'not both' if times else 'one of them'} (command {c!r})", "speed_m_s")
+        if times:
+            if len(times) != n:
+                raise WireError("bad_field", f"times_s: {len(times)} times for {n} points_m rows (one each)", "times_s")
+            if times[0] <= 0 or times[-1] > MAX_TIME_S:
+                raise WireError("bad_field", f"times_s: must lie in (0, {MAX_TIME_S:g}] s after the command, "
+                                f"found {times[0]:g} .. {times[-1]:g}", "times_s")
+            for i in range(1, n):
+                if times[i] <= times[i - 1]:
+                    raise WireError("bad_field", f"times_s: must increase: times_s[{i}] = {times[i]:g} s after "
+                                    f"times_s[{i - 1}] = {times[i - 1]:g} s", "times_s")
+        if headings and len(headings) != n:
+            raise WireError("bad_field", f"headings_deg: {len(headings)} headings for {n} points_m rows (one each, or none)",
+                            "headings_deg")
+        if any(abs(h) > 36000.0 for h in headings):
+            raise WireError("bad_field", "headings_deg: each within +-36000 deg", "headings_deg")
+
+
+def path_seq_of(cmd: CmdMsg) -> int:
+    """The fleet-wide number of the path a "goto" or "path" command gives: the same on every
+    daemon and in the operator's tool (it depends on the sender and its sequence number
+    only), never -1 or 0 (none, the mission's). A state shows it once its agent flies it."""
+    import hashlib
+
+    h = hashlib.blake2b(f"{cmd.sender}\0{cmd.seq}".encode(), digest_size=8).digest()
+    return (int.from_bytes(h, "big") & (2**62 - 1)) or 1
 
 
 def _id_map(name: str, v: Any) -> dict[str, Any]:
@@ -617,7 +753,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
         StateMsg,
         _HEADER
         + (("tick", "tick"), ("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"),
-           ("offset_m", "off"), ("mode", "mode"), ("controlled", "ctl")),
+           ("offset_m", "off"), ("mode", "mode"), ("controlled", "ctl"), ("path_seq", "pseq"), ("reference_m", "ref"),
+           ("heading_rad", "hdg")),
     ),
     "plan": (
         PlanMsg,
@@ -625,7 +762,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
         + (("tick", "tick"), ("stamp_s", "t"), ("plan_u_m_s", "u"), ("predicted_m", "pred"),
            ("status", "st"), ("solve_time_s", "solve"), ("iterations", "it"), ("work_s", "work"), ("slack_max", "slack")),
     ),
-    "cmd": (CmdMsg, _HEADER + (("stamp_s", "t"), ("command", "cmd"), ("offsets", "offs"))),
+    "cmd": (CmdMsg, _HEADER + (("stamp_s", "t"), ("command", "cmd"), ("offsets", "offs"), ("points_m", "pts"),
+                               ("speed_m_s", "speed"), ("times_s", "times"), ("headings_deg", "hdgs"), ("reason", "why"))),
     "status": (
         StatusMsg,
         _HEADER
@@ -638,6 +776,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
     "mocap": (MocapMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("yaw_rad", "yaw"))),
     "truth": (TruthMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"), ("yaw_rad", "yaw"))),
 }
+#: fields whose default in code is None (filled in by the message): never None on the wire
+_NONE_IS_DEFAULT = {"state": (("reference_m", "ref"),), "cmd": (("points_m", "pts"),)}
 #: the keys of each message type on the wire ("type" included)
 _KEYS: dict[str, frozenset[str]] = {t: frozenset(key for _, key in spec) | {"type"} for t, (_cls, spec) in _WIRE.items()}
 
@@ -760,6 +900,9 @@ def decode(payload: bytes, expected_type: str, key_sender: str | None = None) ->
         missing = [key for _, key in spec if key not in d]
         if missing:
             raise WireError("missing_field", ", ".join(missing))
+    for attr, key in _NONE_IS_DEFAULT.get(expected_type, ()):
+        if d[key] is None:  # None stands for the default in code only; on the wire the value is given
+            raise WireError("bad_field", f"{attr}: expected an array, found None", attr)
     try:
         msg = cls(**{attr: d[key] for attr, key in spec})
     except WireError:

@@ -119,6 +119,10 @@ _FIELDS: dict[str, dict[str, dict]] = {
         "off": _vec3("current formation offset d_i (m)"),
         "mode": {"enum": list(MODES)},
         "ctl": {"type": "boolean", "description": "false for an anchor"},
+        "pseq": {"type": "integer", "minimum": -1,
+                 "description": "the formation path in force: -1 none, 0 the mission's, else the number of the goto/path command"},
+        "ref": _vec3("the path's reference point at this tick, world ENU (m); the position without a path"),
+        "hdg": _num("the path's heading at this tick (rad, counter-clockwise from east)"),
     },
     "plan": {
         "tick": _int("global tick index"),
@@ -157,6 +161,12 @@ _FIELDS: dict[str, dict[str, dict]] = {
     "cmd": {
         "cmd": {"enum": list(COMMANDS)},
         "offs": {"type": "object", "additionalProperties": _vec3("new offset (m)"), "description": "agent id -> offset, for \"formation\""},
+        "pts": {"type": "array", "items": _vec3("one waypoint (x, y, z), world ENU (m)"),
+                "description": "the waypoints of \"goto\" (one) and \"path\"; empty for the other commands"},
+        "speed": _num("goto/path: speed along the waypoints (m/s); 0: times gives the timing"),
+        "times": {"type": "array", "items": {"type": "number"}, "description": "goto/path: arrival time at each waypoint after the command's tick (s)"},
+        "hdgs": {"type": "array", "items": {"type": "number"}, "description": "goto/path: formation heading at each waypoint (deg); empty: kept"},
+        "why": {"type": "string", "description": "hold/land: why (a daemon holding its fleet says why); empty otherwise"},
     },
 }
 
