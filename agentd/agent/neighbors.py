@@ -82,6 +82,7 @@ def neighbour_input(
     consensus: bool,
     controlled: bool = True,
     plan_heard: bool = True,
+    path_seq: int = 0,
 ) -> tuple[NeighbourVerdict, NeighborInfo | None]:
     """What one heard neighbour is to the controller this tick: the policy's verdict, and
     the controller input when the verdict keeps it in the QP (None when it asks to hold or
@@ -90,7 +91,9 @@ def neighbour_input(
     liveliness token is gone; ``daemon``: the DaemonSettings; ``m_per_tick``:
     :func:`aged_m_per_tick`; ``consensus``: this agent listens to it; ``controlled``: it is
     not an anchor (an anchor's position is its plan); ``plan_heard``: its message of the
-    tick before came with a plan (a daemon publishes one every tick it flies)."""
+    tick before came with a plan (a daemon publishes one every tick it flies); ``path_seq``:
+    the formation path it flies, as its state says (0: the mission's, which is what the
+    batch simulator's agents all fly; -1: none; else a goto/path command's number)."""
     v = judge_neighbour(lost, age_ticks, daemon, m_per_tick, T_s)
     if not v.avoid:
         return v, None
@@ -104,6 +107,7 @@ def neighbour_input(
         consensus=consensus,
         clearance_m=v.clearance_m,
         known=not controlled or plan_known(v, distributed, age_ticks, plan_heard),
+        path_seq=int(path_seq),
     )
 
 

@@ -154,6 +154,16 @@ class FleetBus:
         self._pubs[kind].put(wire.encode(msg))
         self.published[kind] += 1
 
+    def publish_command(self, msg: CmdMsg) -> None:
+        """Put a fleet command on its key (a daemon that holds its fleet, with the reason). A
+        command must not be lost to congestion: it waits for room (a queue full for long is a
+        link that is down anyway). A router with the fleet's access control denies it: only
+        operators may command the fleet (agentd/tools/acl.py)."""
+        import zenoh
+
+        self.session.put(wire.cmd_key(self.fleet, msg.command), wire.encode(msg),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+
     # ----------------------------------------------------------------- read
     def snapshot(self) -> dict[str, Heard]:
         """A consistent copy of what is known of every peer (all peers of the mission)."""

@@ -84,7 +84,9 @@ import numpy as np
 
 from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
-from agentd.agent.build import build_controller
+from agentd.agent.build import build_controller, formation_path
+from agentd.agent.moving import ConstantVelocity
+from agentd.agent.steering import BLOCKED_HOLD_S, command_tick, continued_path, formation_point, max_lag_m, path_check, waypoint_names
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
 from agentd.control.prediction import rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
@@ -223,6 +225,9 @@ class Daemon:
         if self.spec.controlled:
             self.controller = build_controller(_with_time_limit(m, cfg.daemon.solve_budget), self.me)
         self.offset_m = np.asarray(self.spec.offset_m, float)
+        self._index = m.index(self.me)
+        self._ids = {a.id: i for i, a in enumerate(m.agents)}
+        self._init_path(m)
         self.listens = frozenset(self.spec.listens_to)
         self.peers = [a.id for a in m.agents if a.id != self.me]
         self.mode = "flying" if cfg.daemon.start == "now" else "idle"
@@ -273,6 +278,41 @@ class Daemon:
 
             bus.inject(LinkFaults(m.faults, self.me, m.index(self.me)), self.flight_time_s)
             log.warning("fault injection on: %s", _describe_network_faults(m.faults))
+
+    def _init_path(self, m) -> None:
+        """The formation's path (module docstring of agentd/agent/steering.py): the mission's,
+        the formation changes along it, and what a path command and the hold when blocked need."""
+        #: (the path in force, its number): the mission's is 0, none -1, a command's path_seq_of(cmd).
+        #: Ticks k of the path count from the fleet's start (start_tick); replaced whole (the watchdog reads it)
+        path = formation_path(m)
+        self._path: tuple = (path, 0 if path is not None else -1)
+        self._path_from_k = -math.inf  # the tick (from the start) the path in force was given from
+        #: this agent's consensus tracks the path (a leader): the mission's path.agents, else every
+        #: controlled agent (also for the path of a command to a fleet whose mission has none)
+        self._tracks = (self.me in m.path_trackers) if m.path.moves else self.spec.controlled
+        self._fleet_offsets = np.array([a.offset_m for a in m.agents], float)  # (N, 3): every agent's, as commanded
+        self._formations = list(m.path.formations)  # the changes along the mission's path still to come
+        self._max_lag_m = max_lag_m(m)
+        self._behind_since: int | None = None  # the first tick of the lag above _max_lag_m in a row
+        # an anchor and an agent that does not share its plan publish a constant-velocity plan
+        # from their recent states instead (as the batch simulator tells its neighbours)
+        self._cv = ConstantVelocity(self.T) if (not self.spec.controlled or not self.spec.shares_plan) else None
+        self._cv_v = np.zeros(3)  # its newest estimate (m/s), for the kept plans of the watchdog
+        self._own: deque = deque(maxlen=16)  # (tick, position (3,) m) of the states published
+
+    @property
+    def path_seq(self) -> int:
+        return self._path[1]
+
+    def reference(self, tick: int, position_m) -> tuple[np.ndarray, float, int]:
+        """(reference point (3,) m, heading rad, path_seq) at grid tick ``tick``: the path's,
+        or ``position_m`` and 0 without a path (before the start the path rests at its first point)."""
+        path, seq = self._path
+        if path is None:
+            return np.asarray(position_m, float), 0.0, seq
+        k = 0 if self.start_tick is None else tick - self.start_tick
+        p, th = path.frame(k, 1)
+        return p[0], float(th[0]), seq
 
     def flight_time_s(self) -> float | None:
         """Seconds since the fleet was started (grid time of k = 0), None before; the
@@ -521,6 +561,7 @@ class Daemon:
         result: ControlResult | None = None
         mode = self.mode
         if self.controller is None:  # an anchor publishes where it is and never moves
+            self._apply_formations(tick)
             result = uncontrolled_result(vs.position_m, self.mission.mpc.controller.Hu, self.mission.mpc.controller.Hp)
         elif self.mode == "flying" and not self._driver_ok:
             mode = "hold"  # the unhealthy policy was applied when it happened
@@ -547,9 +588,13 @@ class Daemon:
             else:
                 if self.start_tick is None:
                     self.start_tick = tick
+                self._apply_formations(tick)
                 cp = self.controller.checkpoint()
                 result = self.controller.step(max(tick - self.start_tick, 0), start_m, nbrs, start_v)
-                if not fresh:
+                blocked = self._blocked(tick, result)
+                if blocked is not None:  # far behind its moving slot for a second: the fleet holds
+                    self._hold_fleet(blocked)  # this plan is not flown: the vehicle brakes where it is
+                elif not fresh:
                     # withheld: nobody would know this plan, so it is not flown either; the
                     # plan in force flies on (the neighbours age its last publication)
                     self.controller.restore(cp, self._last_sent_u)
@@ -572,6 +617,9 @@ class Daemon:
                     mode = "fallback"
                 if result.slack_active:
                     self.stats.slack_ticks += 1
+                if blocked is not None:
+                    mode = "hold"
+                    result = uncontrolled_result(start_m, c.Hu, c.Hp)  # at rest, as every hold publishes
         self._note_reasons(holding)
         self._publish(tick, vs, start_m, start_v, mode, result, fresh)
 
@@ -630,7 +678,9 @@ class Daemon:
                                       distributed=self.distributed, consensus=pid in self.listens,
                                       controlled=st.controlled, plan_heard=plan is not None)
             if info is None:
-                holding.append(f"{pid} {v.reason}: {v.policy}")
+                what = ("its daemon is gone (its liveliness token vanished)" if v.reason == "lost" else
+                        f"its newest state is more than stale_limit_ticks = {d.stale_limit_ticks} ticks old")
+                holding.append(f"neighbour {pid} {v.reason}: {what}, {v.reason}_policy = {v.policy}")
                 if v.policy == "land":
                     self._set_mode("land", f"neighbour {pid} {v.reason} ({v.reason}_policy = land)")
                 continue
@@ -652,12 +702,20 @@ class Daemon:
                 log.warning("start from %s refused: landed or landing (restart the daemon to fly again)", cmd.sender)
         elif c == "hold":
             if self.mode in ("flying", "idle"):
-                self._set_mode("hold", f"hold from {cmd.sender}")
+                if cmd.reason:  # a daemon holding its fleet (or an operator) says why: every daemon logs it
+                    log.warning("holding: %s (hold from %s)", cmd.reason, cmd.sender)
+                self._set_mode("hold", f"hold from {cmd.sender}" + (f": {cmd.reason}" if cmd.reason else ""))
                 if self.controller is not None:
                     self.controller.reset()  # the old plan is stale when we fly on
         elif c == "land":
-            self._set_mode("land", f"land from {cmd.sender}")
+            if cmd.reason and self.mode != "land":
+                log.warning("landing: %s (land from %s)", cmd.reason, cmd.sender)
+            self._set_mode("land", f"land from {cmd.sender}" + (f": {cmd.reason}" if cmd.reason else ""))
         elif c == "formation":
+            for aid, off in cmd.offsets.items():
+                if aid in self._ids:
+                    self._fleet_offsets[self._ids[aid]] = off
+            self._end_formations(f"the formation change from {cmd.sender}")
             new = cmd.offsets.get(self.me)
             if new is None:
                 log.info("formation change from %s does not name %s; keeping offset %s", cmd.sender, self.me, self.offset_m.tolist())
@@ -666,7 +724,142 @@ class Daemon:
             if self.controller is not None:
                 self.controller.set_offset(self.offset_m)
                 self.controller.reset()
-            log.info("formation change from %s: offset now %s", cmd.sender, np.round(self.offset_m, 3).tolist())
+            log.info("formation change from %s: offset now %s%s", cmd.sender, np.round(self.offset_m, 3).tolist(),
+                     "" if self._path[0] is None else " (the formation's path goes on)")
+        elif c in wire.PATH_COMMANDS:
+            self._path_command(cmd, tick)
+
+    # ----------------------------------------------------------------- the formation's path
+    def _path_command(self, cmd: wire.CmdMsg, tick: int) -> None:
+        """A "goto" or "path": every daemon derives the same tick k from the command's stamp
+        (as for the start), continues the path in force from where its reference is at k (or,
+        without one, from where the formation is), and checks it against the mission and the
+        fleet's offsets. It flies it from tick k on (also when the command came later: the
+        path is a function of time), or refuses it in one log line naming the waypoint (the
+        fleet keeps its path). Its number (wire.path_seq_of) is the same on every daemon."""
+        who = f"{cmd.command} from {cmd.sender}"
+        seq = wire.path_seq_of(cmd)
+        path, cur = self._path
+        if seq == cur:
+            return  # this one, again
+        keeps = "the fleet keeps its path (" + ("none" if cur < 0 else "the mission's" if cur == 0 else f"path {cur}") + ")"
+        if self.start_tick is None or self.mode == "land":
+            why = "the fleet has not started (send start first)" if self.mode != "land" else "landed or landing"
+            log.warning("%s refused: %s; %s", who, why, keeps)
+            return
+        T = self.T
+        k_cmd = command_tick(cmd.stamp_s, T, self.offset_s)
+        k = k_cmd - self.start_tick  # on the path's clock: ticks from the fleet's start
+        if k < self._path_from_k:
+            log.warning("%s refused: its tick %d is before that of the path in force (%d): commands sent within a tick "
+                        "of each other fly in the order of their stamps; %s", who, k_cmd, int(self._path_from_k + self.start_tick),
+                        keeps)
+            return
+        rest = None
+        if path is None:
+            rest = self._formation_point(k_cmd)
+        new = continued_path(path, k, rest, T, cmd.points_m, speed_m_s=cmd.speed_m_s, times_s=cmd.times_s,
+                             headings_deg=cmd.headings_deg)
+        n = len(cmd.points_m)
+        problem = path_check(new, self.mission, self._fleet_offsets, waypoint_names(cmd.command, n), len(new.points_m) - n)
+        if problem is not None:
+            log.warning("%s refused: %s: %s; %s", who, problem[0], problem[1], keeps)
+            return
+        self._path = (new, seq)
+        self._path_from_k = float(k)
+        self._behind_since = None
+        self._end_formations(f"the {who}")
+        if self.controller is not None:
+            # without a path in the mission nobody tracked one: every controlled agent does now
+            self.controller.set_path(new, tracks=None if self.mission.path.moves else self._tracks, seq=seq)
+        p0, th0 = new.frame(k, 1)
+        late = tick - 1 - k_cmd
+        log.info("%s: path %d from tick %d%s, from %s (heading %.0f deg) through %s, %.1f s, %.1f m%s", who, seq, k_cmd,
+                 f" ({late} ticks ago)" if late > 0 else "", np.round(p0[0], 3).tolist(), math.degrees(th0[0]),
+                 np.round(cmd.points_m, 3).tolist(), new.duration_s, new.length_m,
+                 "" if self.mode == "flying" else f"; the fleet is in {self.mode}: it flies it after a start")
+
+    def _formation_point(self, k_cmd: int) -> np.ndarray:
+        """Where the formation is before tick ``k_cmd`` when no path is in force: the mean of
+        the controlled agents' x_j - d_j, each from its newest state of a tick before k_cmd
+        (the same data on every daemon that heard them all; this daemon's own from what it
+        published)."""
+        snap = self.bus.snapshot()
+        xs, ds = [], []
+        for a in self.mission.agents:
+            if not a.controlled:
+                continue
+            if a.id == self.me:
+                mine = [(t, x) for t, x in list(self._own) if t < k_cmd] or list(self._own)[-1:]
+                if mine:
+                    xs.append(max(mine, key=lambda e: e[0])[1])
+                    ds.append(self.offset_m)
+                continue
+            st, _ = snap[a.id].pair(before_tick=k_cmd)
+            st = st or snap[a.id].state
+            if st is not None:
+                xs.append(st.position_m)
+                ds.append(st.offset_m)
+        if not xs:  # nobody heard, nothing published yet: where this agent's slot would put it
+            return np.asarray(self.spec.start_m, float) - self.offset_m
+        return formation_point(xs, ds)
+
+    def _apply_formations(self, tick: int) -> None:
+        """The mission's [[path.formations]]: from its at_s on (from the fleet's start), the
+        fleet flies the new offsets; this agent's is told to its controller and published from
+        that tick on, as the batch simulator does."""
+        if not self._formations or self.start_tick is None:
+            return
+        t = (tick - self.start_tick) * self.T
+        done = None
+        while self._formations and self._formations[0].at_s <= t + 1e-9:
+            done = self._formations.pop(0)
+        if done is None:
+            return
+        self._fleet_offsets = np.array(done.offsets_m, float)
+        new = self._fleet_offsets[self._index]
+        if np.array_equal(new, self.offset_m):
+            return
+        self.offset_m = new.copy()
+        if self.controller is not None:
+            self.controller.set_offset(self.offset_m)
+        log.info("formation change along the path at %.1f s (tick %d): offset now %s", done.at_s, tick,
+                 np.round(self.offset_m, 3).tolist())
+
+    def _end_formations(self, by: str) -> None:
+        """An operator's command takes over: the mission's formation changes still to come are dropped."""
+        if self._formations:
+            log.info("%s ends the mission's %d formation change(s) along its path still to come", by, len(self._formations))
+            self._formations = []
+
+    def _blocked(self, tick: int, result: ControlResult) -> str | None:
+        """Why the fleet must hold, when this agent tracks the path and has been farther than
+        ``path.max_lag_m`` (0: 2 D) from its moving slot for BLOCKED_HOLD_S (a post or a
+        neighbour in the way); else None."""
+        path = self._path[0]
+        lag = float(result.path_lag_m)
+        if (not self._tracks or path is None or self.start_tick is None or not path.moving_at(tick - self.start_tick)
+                or not math.isfinite(lag) or lag <= self._max_lag_m):
+            self._behind_since = None
+            return None
+        if self._behind_since is None:
+            self._behind_since = tick
+        held_s = (tick - self._behind_since) * self.T
+        if held_s + 1e-9 < BLOCKED_HOLD_S:
+            return None
+        self._behind_since = None
+        return f"{self.me}: {lag:.2f} m behind its moving slot for {held_s:.1f} s (blocked?)"
+
+    def _hold_fleet(self, reason: str) -> None:
+        """Hold, and tell the fleet to hold, with the reason (every daemon logs it)."""
+        log.warning("holding the fleet: %s", reason)
+        try:
+            self.bus.publish_command(wire.CmdMsg(sender=self.me, seq=time.time_ns() & (2**62 - 1), stamp_s=self.clock(),
+                                                 command="hold", reason=reason[: wire.MAX_REASON_LEN]))
+        except Exception:
+            log.exception("the hold command was not published (this agent holds anyway)")
+        self._set_mode("hold", reason)
+        self.controller.reset()
 
     def _set_mode(self, mode: str, why: str) -> None:
         if mode == self.mode:
@@ -762,12 +955,20 @@ class Daemon:
                  result: ControlResult | None, fresh: bool) -> None:
         now = self.clock()
         if fresh:
+            c = self.mission.mpc.controller
             if result is None:
-                c = self.mission.mpc.controller
                 result = uncontrolled_result(start_m, c.Hu, c.Hp)
+            plan_u, predicted = result.plan_u_m_s, result.predicted_m
+            if self._cv is not None:
+                # an anchor, or an agent that does not share its plan: its neighbours are told
+                # the constant-velocity plan of its recent states (a hold's plan stays at rest)
+                self._cv_v = v = self._cv.add(tick, start_m)
+                if self.controller is None or result.status is not SolveStatus.UNCONTROLLED:
+                    told = uncontrolled_result(start_m, c.Hu, c.Hp, v, c.T)
+                    plan_u, predicted = told.plan_u_m_s, told.predicted_m
             self._published_stamp_s = max(self._published_stamp_s, vs.stamp_s)
             slack = float(result.slack_max) if math.isfinite(result.slack_max) else 0.0
-            self._publish_state(tick, start_m, start_v, mode, result.plan_u_m_s, result.predicted_m, result.status.value,
+            self._publish_state(tick, start_m, start_v, mode, plan_u, predicted, result.status.value,
                                 max(0.0, result.solve_time_s), max(0, int(result.iterations)), now,
                                 work_s=now - self._tick_t0 if self._tick_t0 is not None else 0.0, slack_max=slack)
         self._publish_periodic(now, mode)
@@ -780,11 +981,13 @@ class Daemon:
             if self._pub_stamp is not None and self._pub_stamp >= tick:
                 return False
             self._pub_stamp = tick
+        ref, heading, seq = self.reference(tick, position_m)
+        self._own.append((tick, np.array(position_m, float)))
         self.bus.publish(
             wire.StateMsg(
                 sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
                 position_m=position_m, velocity_m_s=velocity_m_s, offset_m=self.offset_m,
-                mode=mode, controlled=self.controller is not None,
+                mode=mode, controlled=self.controller is not None, path_seq=seq, reference_m=ref, heading_rad=heading,
             )
         )
         self.bus.publish(
@@ -810,9 +1013,13 @@ class Daemon:
         steps = flown_inputs(plan, i + max(len(plan), c.Hp))  # (n, 3) m/s from k_pub on, as they are flown
         pos = start + self.T * steps[:i].sum(axis=0)  # (3,) m at grid time k
         rest = steps[i:]
+        told = rest[: len(plan)]
         predicted = pos[None, :] + self.T * np.cumsum(rest[: c.Hp], axis=0)
+        if self._cv is not None:  # it does not share its plan: the constant-velocity one, kept
+            cv = uncontrolled_result(pos, c.Hu, c.Hp, self._cv_v, c.T)
+            told, predicted = cv.plan_u_m_s, cv.predicted_m
         try:
-            if self._publish_state(k, pos, steps[i - 1] if i > 0 else steps[0], "flying", rest[: len(plan)], predicted,
+            if self._publish_state(k, pos, steps[i - 1] if i > 0 else steps[0], "flying", told, predicted,
                                    "kept", 0.0, 0, self.clock()):
                 self.stats.kept_published += 1
                 return True

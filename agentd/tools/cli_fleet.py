@@ -124,30 +124,106 @@ def cmd_certs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _point(text: str) -> tuple[float, float, float]:
+    """``"2,0.5,1"`` -> (2.0, 0.5, 1.0): a goto's waypoint, 3 finite numbers in metres."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        xyz = tuple(float(p) for p in parts)
+    except ValueError:
+        xyz = ()
+    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        raise UsageError(f"goto {text!r}: expected X,Y,Z, 3 finite numbers in metres (world ENU), like 2,0.5,1 "
+                         "(a negative first one after --: goto -- -1,0,1)")
+    return xyz  # type: ignore[return-value]
+
+
+def _cmd_path_fields(args: argparse.Namespace):
+    """(the CmdMsg fields, the prefix that names its waypoints) of a goto or path from the command line."""
+    from agentd.tools.cmd import load_path_file, path_fields
+
+    if args.command_name == "goto":
+        if args.arg is None:
+            raise UsageError("goto needs a waypoint: agentd cmd --fleet NAME goto X,Y,Z [--speed V] [--heading DEG]")
+        if not (math.isfinite(args.speed) and 0 < args.speed <= 50):
+            raise UsageError(f"--speed {args.speed}: must be a number of m/s in (0, 50]")
+        if args.heading is not None and not (math.isfinite(args.heading) and abs(args.heading) <= 36000):
+            raise UsageError(f"--heading {args.heading}: must be a finite number of degrees")
+        hd = () if args.heading is None else (args.heading,)
+        return path_fields("goto", [_point(args.arg)], speed_m_s=args.speed, headings_deg=hd), ""
+    if args.arg is None:
+        raise UsageError("path needs a path file: agentd cmd --fleet NAME path PATH.toml (a [path] table of waypoints "
+                         "with a speed or times)")
+    if args.speed_given or args.heading is not None:
+        raise UsageError("path takes its speed and headings from its file ([path] speed, times, headings), not from "
+                         "--speed / --heading")
+    ps = load_path_file(str(args.arg))
+    return path_fields("path", ps.waypoints_m, speed_m_s=ps.speed_m_s, times_s=ps.times_s,
+                       headings_deg=ps.headings_deg), f"{args.arg}: path."
+
+
 def cmd_cmd(args: argparse.Namespace) -> int:
     from agentd.tools.cmd import load_offsets, send_command
 
-    offsets = None
-    if args.command_name == "formation":
-        if args.offsets is None:
+    mission = None
+    if args.mission is not None:
+        from agentd.config.mission import load_mission
+
+        mission = load_mission(args.mission, args.set or ())
+    elif args.set:
+        raise UsageError("--set needs --mission FILE (it overrides a key of that mission for the check)")
+    fleet = args.fleet or (mission.fleet if mission is not None else None)
+    if fleet is None:
+        raise UsageError("--fleet NAME is required (or --mission FILE, whose fleet it is)")
+    if mission is not None and fleet != mission.fleet:
+        raise UsageError(f"--fleet {fleet}: the mission {args.mission} is that of fleet {mission.fleet!r}")
+    args.speed_given = args.speed is not None
+    if args.speed is None:
+        args.speed = 0.5
+    offsets = path = check = None
+    name = args.command_name
+    if name not in ("goto", "path") and (args.speed_given or args.heading is not None):
+        raise UsageError(f"{name} takes no --speed or --heading (goto does)")
+    if name == "formation":
+        if args.arg is None:
             raise UsageError("formation needs an offsets file: agentd cmd --fleet NAME formation OFFSETS.toml")
-        offsets = load_offsets(str(args.offsets))
-    elif args.offsets is not None:
-        raise UsageError(f"{args.command_name} takes no offsets file")
+        offsets = load_offsets(str(args.arg), mission.ids if mission is not None else None)
+    elif name in ("goto", "path"):
+        path, prefix = _cmd_path_fields(args)
+        if mission is not None:
+            from agentd.tools.cmd import check_path_command, fleet_reference
+
+            # the waypoints and the legs between them, before anything is opened or sent ...
+            check_path_command(mission, name, path, prefix=prefix)
+
+            def check_from_states(states, mission=mission, name=name, path=path, prefix=prefix) -> None:
+                # ... and the leg from where the fleet is, as its states tell
+                start = fleet_reference(mission, states)
+                if start is not None:
+                    check_path_command(mission, name, path, start=start, prefix=prefix)
+                else:
+                    print(f"agentd cmd: warning: no state of fleet {fleet!r} heard: the leg from where it is to the first "
+                          "waypoint is left to the daemons to check", file=sys.stderr)
+
+            check = check_from_states
+    elif args.arg is not None:
+        raise UsageError(f"{name} takes no file or waypoint")
     if not (args.confirm >= 0 and math.isfinite(args.confirm)):
         raise UsageError(f"--confirm {args.confirm}: must be a number of seconds >= 0")
-    out = send_command(args.fleet, args.command_name, args.connect or ["tcp/127.0.0.1:7447"], offsets=offsets,
+    out = send_command(fleet, name, args.connect or ["tcp/127.0.0.1:7447"], offsets=offsets, path=path, check=check,
                        wait_s=args.wait, confirm_s=args.confirm)
     print(_dump(out))
     if not out["subscribers_matched"]:
-        print(f"agentd cmd: warning: no daemon of fleet {args.fleet!r} was subscribed within {args.wait} s; "
+        print(f"agentd cmd: warning: no daemon of fleet {fleet!r} was subscribed within {args.wait} s; "
               "the command was sent to nobody", file=sys.stderr)
         return 1
     if args.confirm > 0 and (out["agents_not_confirmed"] or not out["agents_confirmed"]):
         missing = ", ".join(out["agents_not_confirmed"]) or "every agent"
-        print(f"agentd cmd: {args.command_name}: no sign within {args.confirm:g} s that {missing} acted on it. "
-              "A router denies a command from a certificate that is not an operator's without telling the sender; "
-              "a landed daemon refuses a start (see its log)", file=sys.stderr)
+        why = ("a daemon refuses a path it cannot fly from where the fleet is, and one that has not started or has "
+               "landed refuses any (see its log: \"refused\")" if name in ("goto", "path") else
+               "a landed daemon refuses a start (see its log)")
+        print(f"agentd cmd: {name}: no sign within {args.confirm:g} s that {missing} acted on it. "
+              f"A router denies a command from a certificate that is not an operator's without telling the sender; {why}",
+              file=sys.stderr)
         return 1
     return 0
 
@@ -210,14 +286,28 @@ def add_parsers(sub) -> None:
     ce.add_argument("--force", action="store_true", help="replace an existing CA in DIR")
     ce.set_defaults(func=cmd_certs)
 
-    c = sub.add_parser("cmd", help="send a fleet command: start, hold, land, or formation OFFSETS.toml")
-    c.add_argument("--fleet", required=True, help="fleet name (the mission's fleet)")
+    c = sub.add_parser("cmd", help="send a fleet command: start, hold, land, formation OFFSETS.toml, goto X,Y,Z or path PATH.toml")
+    c.add_argument("--fleet", default=None, help="fleet name (the mission's fleet; default: that of --mission)")
     c.add_argument("--connect", action="append", metavar="EP", help="a router or daemon endpoint (repeatable; default tcp/127.0.0.1:7447)")
     c.add_argument("--wait", type=float, default=3.0, help="seconds to wait for a daemon to subscribe (default 3)")
     c.add_argument("--confirm", type=float, default=0.0, metavar="S",
                    help="then wait up to S seconds for every agent alive to show it acted on the command (its mode, "
                         "or its new offset); exit 1 if one does not (default 0: do not wait)")
-    c.add_argument("command_name", choices=("start", "hold", "land", "formation"), metavar="start|hold|land|formation")
-    c.add_argument("offsets", nargs="?", type=Path, default=None, help="formation: TOML file with [offsets] id = [x, y, z]")
+    c.add_argument("--mission", type=Path, default=None, metavar="FILE",
+                   help="the fleet's mission: a goto or path is checked against it before it is sent (the workspace, "
+                        "the posts grown by D, the input bounds, the formation along the way) and refused, naming the "
+                        "waypoint, when it cannot be flown; a formation file's ids are checked against its agents")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="with --mission: override a key of it, as the fleet was launched (repeatable)")
+    c.add_argument("--speed", type=float, default=None, metavar="V",
+                   help="goto: the formation's speed along the way, m/s (default 0.5)")
+    c.add_argument("--heading", type=float, default=None, metavar="DEG",
+                   help="goto: the formation's heading at the goal, degrees counter-clockwise from east (default: "
+                        "the one it has; it turns the short way)")
+    c.add_argument("command_name", choices=("start", "hold", "land", "formation", "goto", "path"),
+                   metavar="start|hold|land|formation|goto|path")
+    c.add_argument("arg", nargs="?", default=None, metavar="OFFSETS.toml|X,Y,Z|PATH.toml",
+                   help="formation: TOML file with [offsets] id = [x, y, z]; goto: the goal X,Y,Z (m, world ENU); "
+                        "path: TOML file with a [path] table (waypoints, speed or times, headings)")
     c.set_defaults(func=cmd_cmd)
     add_tls_flags(c)

@@ -1,0 +1,145 @@
+"""The operator's "goto" and "path" commands: a new path for a formation in flight, the same
+for every daemon and for the operator's tool (`agentd cmd`), so that what the tool checks
+before it sends is what the daemons check when it arrives.
+
+A command continues the path in force from where its reference is at the command's tick
+(:meth:`agentd.control.path.FormationPath.then`), or, when the formation has no path, from
+where it is: the mean of the controlled agents' formation points x_j - d_j
+(:func:`formation_point`). The new path is refused, naming the waypoint, when the formation
+cannot fly it (:func:`agentd.control.path.path_problem`: a waypoint within D of a post, a
+slot outside the workspace anywhere along it, a speed above the input bounds). Pure: no bus,
+no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from agentd.config.mission import Mission
+from agentd.control.errors import InvalidSettings
+from agentd.control.keys import Float, Floats, key, settings
+from agentd.control.path import FormationPath, Points, path_problem
+
+__all__ = ["BLOCKED_HOLD_S", "PathCommandFile", "PathCommandSettings", "command_tick", "continued_path", "formation_point", "max_lag_m",
+           "path_check", "unwrap_headings_rad", "waypoint_names"]
+
+#: a path-tracking agent farther than max_lag_m behind its moving slot for this long (s) holds the fleet
+BLOCKED_HOLD_S = 1.0
+
+
+@settings("path")
+class PathCommandSettings:
+    """The ``[path]`` table of a file for `agentd cmd path`: where the formation goes from where it is."""
+
+    waypoints_m: Points = key(alias="waypoints", unit="m", doc="world ENU points the reference passes, in order")
+    speed_m_s: Float = key(0.0, ge=0, le=50, alias="speed", unit="m/s",
+                           doc="speed along the polyline from where the reference is; 0 when times gives the timing")
+    times_s: Floats = key((), alias="times", unit="s",
+                          doc="arrival time at each waypoint, counted from the command (instead of speed)")
+    headings_deg: Floats = key((), alias="headings", unit="deg",
+                               doc="formation heading at each waypoint (empty: the heading it has)")
+
+    def __post_init__(self) -> None:
+        n = len(self.waypoints_m)
+        if not 1 <= n <= 64:
+            raise InvalidSettings("waypoints", f"needs 1 to 64 waypoints; found {n}")
+        if self.times_s and self.speed_m_s > 0:
+            raise InvalidSettings("times", "give either speed or times, not both")
+        if not self.times_s and self.speed_m_s <= 0:
+            raise InvalidSettings("speed", "must be > 0 (m/s), unless times are given")
+        if self.times_s:
+            if len(self.times_s) != n:
+                raise InvalidSettings("times", f"needs one time per waypoint ({n}); found {len(self.times_s)}")
+            if self.times_s[0] <= 0.0:
+                raise InvalidSettings("times", f"the first waypoint's time (from the command) must be > 0 s; found {self.times_s[0]:g}")
+            if self.times_s[-1] > 86400.0:
+                raise InvalidSettings("times", f"at most a day (86400 s) after the command; found {self.times_s[-1]:g}")
+            for i in range(1, n):
+                if self.times_s[i] <= self.times_s[i - 1]:
+                    raise InvalidSettings("times", f"must increase: waypoint {i} at {self.times_s[i]:g} s "
+                                                   f"after waypoint {i - 1} at {self.times_s[i - 1]:g} s")
+        if self.headings_deg and len(self.headings_deg) != n:
+            raise InvalidSettings("headings", f"needs one heading per waypoint ({n}); found {len(self.headings_deg)}")
+        if any(abs(h) > 36000.0 for h in self.headings_deg):
+            raise InvalidSettings("headings", "each within +-36000 deg")
+        for i in range(1, n):
+            if self.waypoints_m[i] == self.waypoints_m[i - 1] and not self.times_s:
+                raise InvalidSettings("waypoints", f"waypoint {i} repeats waypoint {i - 1}: at a speed it takes no time "
+                                                   "(give times to wait there)")
+
+
+@settings()
+class PathCommandFile:
+    """A file for `agentd cmd path`: one table [path]."""
+
+    path: PathCommandSettings
+
+
+def command_tick(stamp_s: float, T_s: float, offset_s: float = 0.0) -> int:
+    """The grid tick a command takes effect at: the first grid time at or after its stamp
+    (on the fleet's grid ``n T + offset``). Every daemon derives the same from the same
+    command, as for the start (agentd/runtime/daemon.py)."""
+    return int(math.ceil((stamp_s - offset_s) / T_s - 1e-9))
+
+
+def unwrap_headings_rad(headings_deg: Sequence[float], from_rad: float) -> np.ndarray:
+    """Headings (deg) as radians, each turned the short way from the one before (the first
+    from ``from_rad``): a formation at 350 deg told 10 deg turns by 20 deg, not by 340."""
+    out, prev = [], float(from_rad)
+    for h in headings_deg:
+        r = math.radians(float(h))
+        r = prev + math.remainder(r - prev, 2.0 * math.pi)
+        out.append(r)
+        prev = r
+    return np.asarray(out, float)
+
+
+def continued_path(current: FormationPath | None, k: float, rest_point_m: Sequence[float] | None, T_s: float,
+                   points_m, *, speed_m_s: float = 0.0, times_s: Sequence[float] = (),
+                   headings_deg: Sequence[float] = ()) -> FormationPath:
+    """The path a goto/path command gives from tick ``k`` (counted from the fleet's start):
+    ``current`` continued from where its reference is at k, or, without a path in force, a
+    path from ``rest_point_m`` (heading 0). ``speed_m_s`` > 0 or ``times_s`` (arrival times
+    after k); ``headings_deg`` empty keeps the heading at k."""
+    base = current if current is not None else FormationPath.resting(T_s, np.asarray(rest_point_m, float))
+    th0 = float(base.frame(k, 1)[1][0])
+    hd = unwrap_headings_rad(headings_deg, th0) if len(headings_deg) else None
+    pts = np.asarray(points_m, float).reshape(-1, 3)
+    if len(times_s):
+        return base.then(k, pts, times_s=np.asarray(times_s, float), headings_rad=hd)
+    return base.then(k, pts, speed_m_s=float(speed_m_s), headings_rad=hd)
+
+
+def waypoint_names(command: str, n: int, prefix: str = "") -> list[str]:
+    """What an error calls the waypoints of a command: ``goal`` for a goto, ``waypoints[i]``
+    for a path (``prefix`` before them: a file's ``path.``)."""
+    if command == "goto":
+        return [f"{prefix}goal"]
+    return [f"{prefix}waypoints[{i}]" for i in range(n)]
+
+
+def path_check(path: FormationPath, mission: Mission, offsets_m, names: Sequence[str], first: int = 1) -> tuple[str, str] | None:
+    """(waypoint name, why) if ``path`` cannot be flown by the formation of ``offsets_m``
+    (N, 3), every agent of the mission in its order (anchors are left out, as the mission's
+    own path check does), else None. ``first``: the index of the first point of the path
+    that ``names`` names (1: the path starts where the reference was, not named)."""
+    d = np.asarray(offsets_m, float).reshape(-1, 3)
+    controlled = [i for i, a in enumerate(mission.agents) if a.controlled]
+    return path_problem(path, d[controlled], mission.mpc, list(names), first)
+
+
+def formation_point(positions_m, offsets_m) -> np.ndarray:
+    """(3,) the formation's reference point where the agents are: the mean of their formation
+    points x_j - d_j (positions and offsets (n, 3), world ENU, heading 0)."""
+    x = np.asarray(positions_m, float).reshape(-1, 3)
+    d = np.asarray(offsets_m, float).reshape(-1, 3)
+    return (x - d).mean(axis=0)
+
+
+def max_lag_m(mission: Mission) -> float:
+    """How far (m) a path-tracking agent may be from its moving slot before it counts as
+    blocked: ``path.max_lag_m``, or 2 D when that is 0."""
+    return mission.path.max_lag_m if mission.path.max_lag_m > 0 else 2.0 * mission.mpc.avoidance.D
