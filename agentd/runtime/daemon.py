@@ -676,7 +676,7 @@ class Daemon:
             v, info = neighbour_input(pid, st.position_m, st.offset_m, plan.plan_u_m_s if plan is not None else None, age,
                                       lost=h.lost_at_s is not None, daemon=d, m_per_tick=self._aged_m_per_tick, T_s=self.T,
                                       distributed=self.distributed, consensus=pid in self.listens,
-                                      controlled=st.controlled, plan_heard=plan is not None)
+                                      controlled=st.controlled, plan_heard=plan is not None, path_seq=st.path_seq)
             if info is None:
                 what = ("its daemon is gone (its liveliness token vanished)" if v.reason == "lost" else
                         f"its newest state is more than stale_limit_ticks = {d.stale_limit_ticks} ticks old")

@@ -1,0 +1,191 @@
+"""The mission's moving formation in the daemon itself (issue 17): two daemons in this process,
+each on its own real Zenoh session (loopback, a free port) and its kinematic plant, started by
+a start command. The mission's path is followed from the start command's tick (the daemon
+steps its controller with the tick counted from the fleet's start), every state says which
+path and where its reference is, the formation changes along the path come on their tick,
+and an agent that does not share its plan, or an anchor, publishes the constant-velocity
+plan of its recent states (as the batch simulator tells its neighbours)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agentd.agent.build import formation_path
+from agentd.bus import wire
+from agentd.bus.fleet import FleetBus
+from agentd.bus.transport import open_session
+from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+from agentd.config.mission import load_mission
+from agentd.runtime.daemon import Daemon
+from agentd.tools.launch import free_port
+from drivers.kinematic import KinematicDriver, KinematicDriverSettings
+from fleetlib import wait_for
+
+pytestmark = pytest.mark.timeout(60)
+
+MISSION = """
+[mission]
+name = "path-2"
+description = "a leader that does not share its plan flies a path past an anchor (tests/test_daemon_path.py)"
+
+[controller]
+T = 0.1
+Hp = 15
+Hu = 10
+u_min = -1.0
+u_max = 1.0
+
+[path]
+waypoints = [[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]]
+speed = 0.5
+agents = ["a1"]
+
+[[path.formations]]
+at_s = 1.0
+offsets = [[0.0, 0.4, 0.0], [0.0, -5.0, 0.0]]
+
+[[agents]]
+id = "a1"
+start = [0.0, 0.0, 1.0]
+offset = [0.0, 0.0, 0.0]
+shares_plan = false
+listens_to = []
+
+[[agents]]
+id = "a2"
+start = [1.5, -5.0, 1.0]
+offset = [0.0, -5.0, 0.0]
+controlled = false
+"""
+
+
+class Recorder:
+    """What a FleetBus publishes, kept in order (the messages also go out on the bus)."""
+
+    def __init__(self, bus: FleetBus):
+        self.msgs: list = []
+        self._publish = bus.publish
+        bus.publish = self.publish
+
+    def publish(self, msg) -> None:
+        self.msgs.append(msg)
+        self._publish(msg)
+
+    def of(self, kind) -> list:
+        return [m for m in list(self.msgs) if isinstance(m, kind)]
+
+
+def test_the_missions_path_and_its_formation_changes_are_flown_and_told(tmp_path):
+    path_file = tmp_path / "path-2.toml"
+    path_file.write_text(MISSION)
+    mission = load_mission(path_file)
+    T = mission.mpc.controller.T
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    zs = {"a1": ZenohSettings(listen=(ep,)), "a2": ZenohSettings(connect=(ep,))}
+    sessions, buses, daemons, recs, threads = {}, {}, {}, {}, []
+    stop = threading.Event()
+    try:
+        for a in ("a1", "a2"):
+            sessions[a] = open_session(zs[a])
+            buses[a] = FleetBus(sessions[a], mission.fleet, a, mission.ids).open()
+            recs[a] = Recorder(buses[a])
+            driver = KinematicDriver(KinematicDriverSettings(), mission.agents[mission.index(a)].start_m)
+            driver.start()
+            cfg = MachineConfig(agent_id=a, mission=mission, zenoh=zs[a], daemon=DaemonSettings(start="command"))
+            daemons[a] = Daemon(cfg, driver, buses[a])
+            threads.append(threading.Thread(target=daemons[a].run, args=(stop,), daemon=True))
+        for th in threads:
+            th.start()
+        wait_for(lambda: all(recs[a].of(wire.StateMsg) for a in recs), 10, "both daemons ticking")
+        time.sleep(0.3)
+        start = wire.CmdMsg(sender="op", seq=1, stamp_s=time.time(), command="start")
+        buses["a1"].publish_command(start)  # the bus hears its own session's commands too
+        wait_for(lambda: all(d.mode == "flying" for d in daemons.values()), 5, "both flying")
+        time.sleep(2.5)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=10)
+        for b in buses.values():
+            b.close()
+        for s in sessions.values():
+            s.close()
+    k0 = int(np.ceil((start.stamp_s - daemons["a1"].offset_s) / T - 1e-9))
+    assert daemons["a1"].start_tick == daemons["a2"].start_tick == k0  # the start command's tick, on both
+    path = formation_path(mission)
+
+    flying = [m for m in recs["a1"].of(wire.StateMsg) if m.mode == "flying"]
+    assert len(flying) >= 20
+    for m in recs["a1"].of(wire.StateMsg) + recs["a2"].of(wire.StateMsg):
+        assert m.path_seq == 0  # the mission's path, from before the start on
+        p, th = path.frame(max(m.tick - k0, 0), 1)
+        np.testing.assert_allclose(m.reference_m, p[0], atol=1e-12)
+        assert m.heading_rad == th[0] == 0.0
+        # the formation change at 1.0 s comes on its tick (the state of tick k carries the offset its plan flew)
+        new = (m.tick - k0) * T >= 1.0 - 1e-9
+        want = mission.path.formations[0].offsets_m[mission.index(m.sender)] if new else \
+            mission.agents[mission.index(m.sender)].offset_m
+        np.testing.assert_array_equal(m.offset_m, want, err_msg=f"{m.sender} tick {m.tick - k0}")
+    # the leader tracks the moving slot: within a few cm of it at the end, having moved
+    last = flying[-1]
+    slot = last.reference_m + np.array([0.0, 0.4, 0.0])
+    assert last.reference_m[0] > 0.9 and np.linalg.norm(last.position_m - slot) < 0.12, (last.position_m, slot)
+
+    # a1 does not share its plan: it publishes the constant velocity of its recent states
+    states = {m.tick: m for m in recs["a1"].of(wire.StateMsg)}
+    plans = [p for p in recs["a1"].of(wire.PlanMsg) if p.tick in states and states[p.tick].mode == "flying"]
+    for p in plans[-5:]:
+        u = p.plan_u_m_s
+        assert np.all(u == u[0]), "a constant-velocity plan has one input"
+        ticks = sorted(t for t in states if p.tick - 3 <= t <= p.tick)
+        v = (states[ticks[-1]].position_m - states[ticks[0]].position_m) / ((ticks[-1] - ticks[0]) * T)
+        assert np.linalg.norm(u[0] - v) < 0.1, (u[0], v)
+        assert u[0][0] > 0.3 and p.status != "uncontrolled"  # it moves along the path; the status is its solver's
+        np.testing.assert_allclose(p.predicted_m, states[p.tick].position_m + T * np.arange(1, len(p.predicted_m) + 1)[:, None] * u[0])
+    # an anchor at rest publishes zeros
+    anchor = recs["a2"].of(wire.PlanMsg)
+    assert anchor and all(not p.plan_u_m_s.any() for p in anchor)
+
+
+def test_a_hold_for_a_lost_or_stale_neighbour_says_why_in_the_log(caplog):
+    """lost_policy / stale_policy = hold: the daemon holds, and its log says which neighbour,
+    what happened to it and which policy holds it (once, and once more when it ends)."""
+    from agentd.bus.fleet import Heard
+    from fleetlib import MISSIONS
+
+    mission = load_mission(MISSIONS / "formation-4-post.toml")
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    cfg = MachineConfig(agent_id="a1", mission=mission, zenoh=z,
+                        daemon=DaemonSettings(start="now", lost_policy="hold", stale_policy="hold"))
+    driver = KinematicDriver(KinematicDriverSettings(), mission.agents[0].start_m)
+    session = open_session(z)
+
+    def state(a: str, tick: int) -> wire.StateMsg:
+        return wire.StateMsg(sender=a, seq=tick, tick=tick, stamp_s=time.time(), position_m=[5.0, 5.0, 1.0],
+                             velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True)
+
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus, caplog.at_level("INFO", logger="agentd.daemon"):
+            driver.start()
+            daemon = Daemon(cfg, driver, bus)
+            snap = {"a2": Heard(states=[state("a2", 99)], alive=False, lost_at_s=time.time()),
+                    "a3": Heard(states=[state("a3", 50)], alive=True), "a4": Heard(states=[state("a4", 99)], alive=True)}
+            for _ in range(3):  # the same reasons tick after tick: logged once
+                holding: list[str] = []
+                daemon._neighbors(100, time.time(), snap, holding)
+                daemon._note_reasons(holding)
+            daemon._note_reasons([])
+            driver.close()
+    finally:
+        session.close()
+    lines = [r.getMessage() for r in caplog.records]
+    lost = [ln for ln in lines if ln.startswith("holding: neighbour a2 lost")]
+    stale = [ln for ln in lines if ln.startswith("holding: neighbour a3 stale")]
+    assert lost == ["holding: neighbour a2 lost: its daemon is gone (its liveliness token vanished), lost_policy = hold"]
+    assert len(stale) == 1 and f"more than stale_limit_ticks = {cfg.daemon.stale_limit_ticks} ticks old" in stale[0]
+    assert "stale_policy = hold" in stale[0]
+    assert sum(ln.startswith("no longer holding for neighbour a") for ln in lines) == 2
