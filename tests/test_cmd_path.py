@@ -209,22 +209,22 @@ def test_goto_moves_the_formation_to_the_goal_and_a_formation_change_on_the_way_
 
 def test_a_path_blocked_by_posts_holds_the_fleet_and_says_why(fleet):
     """A goto through the wall: the waypoints are clear of the posts, so it is accepted, but
-    the formation cannot pass. The agent that falls farther than 2 D behind its moving slot
-    for 1 s holds the fleet: every daemon holds and logs the reason it was told."""
+    the formation cannot pass. A path-tracking agent that falls farther than 2 D behind the
+    moving reference, making no progress (agentd.agent.moving.BlockedWatch, as in the batch
+    simulator), holds the fleet: every daemon holds and logs the reason it was told."""
     f = fleet
     r = _cmd(f, "--mission", f.mission_file, "--confirm", "5", "goto", "6,0,1", "--speed", "0.6")
     assert r.returncode == 0, r.stderr
     wait_for(lambda: set(_states(f)[a].mode for a in f.ids) == {"hold"}, 20.0, "the fleet to hold")
     reasons = [x for x in f.inbox.reasons() if x]
-    assert len(reasons) >= 1 and all("m behind its moving slot for 1.0 s (blocked?)" in x for x in reasons), reasons
-    who = reasons[0].split(":")[0]
-    assert who in f.ids
-    for a, p in f.daemons.items():
-        text = p.text()
-        if a == who:
-            assert f"holding the fleet: {reasons[0]}" in text
-        else:
-            assert f"holding: {reasons[0]} (hold from {who})" in text, text[-2000:]
+    assert len(reasons) >= 1 and all("blocked, the fleet holds" in x and "(limit 1.00 m" in x for x in reasons), reasons
+    by = {x.split(":")[0]: x for x in reasons}
+    assert set(by) <= set(f.ids)
+    for a, p in f.daemons.items():  # each says why it holds: its own finding (the same for all in a
+        text = p.text()  # fleet whose agents all see one another) or the one it was told
+        own = a in by and f"holding the fleet: {by[a]}" in text
+        told = any(f"holding: {x} (hold from {b})" in text for b, x in by.items() if b != a)
+        assert own or told, text[-2000:]
     st = _states(f)
     assert all(m.position_m[0] < 4.0 - 0.5 - 0.5 + 0.05 for m in st.values())  # nobody within D of the wall
     snap = f.watch.snapshot()

@@ -23,11 +23,8 @@ from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Float, Floats, key, settings
 from agentd.control.path import FormationPath, Points, path_problem
 
-__all__ = ["BLOCKED_HOLD_S", "PathCommandFile", "PathCommandSettings", "command_tick", "continued_path", "formation_point", "max_lag_m",
-           "path_check", "unwrap_headings_rad", "waypoint_names"]
-
-#: a path-tracking agent farther than max_lag_m behind its moving slot for this long (s) holds the fleet
-BLOCKED_HOLD_S = 1.0
+__all__ = ["PathCommandFile", "PathCommandSettings", "command_tick", "continued_path", "formation_point", "path_check",
+           "unwrap_headings_rad", "waypoint_names"]
 
 
 @settings("path")
@@ -137,9 +134,3 @@ def formation_point(positions_m, offsets_m) -> np.ndarray:
     x = np.asarray(positions_m, float).reshape(-1, 3)
     d = np.asarray(offsets_m, float).reshape(-1, 3)
     return (x - d).mean(axis=0)
-
-
-def max_lag_m(mission: Mission) -> float:
-    """How far (m) a path-tracking agent may be from its moving slot before it counts as
-    blocked: ``path.max_lag_m``, or 2 D when that is 0."""
-    return mission.path.max_lag_m if mission.path.max_lag_m > 0 else 2.0 * mission.mpc.avoidance.D

@@ -85,8 +85,8 @@ import numpy as np
 from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
 from agentd.agent.build import build_controller, formation_path
-from agentd.agent.moving import ConstantVelocity
-from agentd.agent.steering import BLOCKED_HOLD_S, command_tick, continued_path, formation_point, max_lag_m, path_check, waypoint_names
+from agentd.agent.moving import BlockedWatch, ConstantVelocity, lag_limit_m
+from agentd.agent.steering import command_tick, continued_path, formation_point, path_check, waypoint_names
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
 from agentd.control.prediction import rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
@@ -292,8 +292,9 @@ class Daemon:
         self._tracks = (self.me in m.path_trackers) if m.path.moves else self.spec.controlled
         self._fleet_offsets = np.array([a.offset_m for a in m.agents], float)  # (N, 3): every agent's, as commanded
         self._formations = list(m.path.formations)  # the changes along the mission's path still to come
-        self._max_lag_m = max_lag_m(m)
-        self._behind_since: int | None = None  # the first tick of the lag above _max_lag_m in a row
+        #: a path-tracking agent that cannot follow holds the fleet, as the batch simulator's do
+        self._watch = BlockedWatch(self.T, lag_limit_m(m)) if self._tracks else None
+        self._hold_next: str | None = None  # blocked: the reason this agent holds with from its next tick on
         # an anchor and an agent that does not share its plan publish a constant-velocity plan
         # from their recent states instead (as the batch simulator tells its neighbours)
         self._cv = ConstantVelocity(self.T) if (not self.spec.controlled or not self.spec.shares_plan) else None
@@ -544,6 +545,12 @@ class Daemon:
         ``deadline_s``, the grid time of ``tick``."""
         self._tick_t0 = t0  # the plan published says how long its tick worked
         vs = self.driver.state()
+        if self._hold_next is not None:  # blocked on the tick before, whose plan it flew: it holds now
+            why, self._hold_next = self._hold_next, None
+            if self.mode == "flying":
+                self._set_mode("hold", why)
+                if self.controller is not None:
+                    self.controller.reset()
         for cmd in self.bus.take_commands():
             self._command(cmd, tick)
         self._check_driver(vs)
@@ -592,9 +599,9 @@ class Daemon:
                 cp = self.controller.checkpoint()
                 result = self.controller.step(max(tick - self.start_tick, 0), start_m, nbrs, start_v)
                 blocked = self._blocked(tick, result)
-                if blocked is not None:  # far behind its moving slot for a second: the fleet holds
-                    self._hold_fleet(blocked)  # this plan is not flown: the vehicle brakes where it is
-                elif not fresh:
+                if blocked is not None:  # it cannot follow the moving reference: the fleet holds
+                    self._hold_fleet(blocked)  # (this tick's plan is flown, as in the batch simulator)
+                if not fresh:
                     # withheld: nobody would know this plan, so it is not flown either; the
                     # plan in force flies on (the neighbours age its last publication)
                     self.controller.restore(cp, self._last_sent_u)
@@ -617,9 +624,6 @@ class Daemon:
                     mode = "fallback"
                 if result.slack_active:
                     self.stats.slack_ticks += 1
-                if blocked is not None:
-                    mode = "hold"
-                    result = uncontrolled_result(start_m, c.Hu, c.Hp)  # at rest, as every hold publishes
         self._note_reasons(holding)
         self._publish(tick, vs, start_m, start_v, mode, result, fresh)
 
@@ -724,6 +728,8 @@ class Daemon:
             if self.controller is not None:
                 self.controller.set_offset(self.offset_m)
                 self.controller.reset()
+            if self._watch is not None:
+                self._watch.reset()
             log.info("formation change from %s: offset now %s%s", cmd.sender, np.round(self.offset_m, 3).tolist(),
                      "" if self._path[0] is None else " (the formation's path goes on)")
         elif c in wire.PATH_COMMANDS:
@@ -767,7 +773,8 @@ class Daemon:
             return
         self._path = (new, seq)
         self._path_from_k = float(k)
-        self._behind_since = None
+        if self._watch is not None:
+            self._watch.reset()  # judged afresh on the new path
         self._end_formations(f"the {who}")
         if self.controller is not None:
             # without a path in the mission nobody tracked one: every controlled agent does now
@@ -823,6 +830,8 @@ class Daemon:
         self.offset_m = new.copy()
         if self.controller is not None:
             self.controller.set_offset(self.offset_m)
+        if self._watch is not None:
+            self._watch.reset()  # the slots jumped: the lag that follows is the new formation's to make good
         log.info("formation change along the path at %.1f s (tick %d): offset now %s", done.at_s, tick,
                  np.round(self.offset_m, 3).tolist())
 
@@ -833,33 +842,29 @@ class Daemon:
             self._formations = []
 
     def _blocked(self, tick: int, result: ControlResult) -> str | None:
-        """Why the fleet must hold, when this agent tracks the path and has been farther than
-        ``path.max_lag_m`` (0: 2 D) from its moving slot for BLOCKED_HOLD_S (a post or a
-        neighbour in the way); else None."""
+        """Why the fleet must hold, when this agent tracks the path and cannot follow it
+        (:class:`agentd.agent.moving.BlockedWatch`: beyond ``path.max_lag_m``, 0: 2 D, and
+        making good less than a quarter of the reference's motion; a post or a neighbour in
+        the way), judged on the ticks the reference moves; else None."""
         path = self._path[0]
-        lag = float(result.path_lag_m)
-        if (not self._tracks or path is None or self.start_tick is None or not path.moving_at(tick - self.start_tick)
-                or not math.isfinite(lag) or lag <= self._max_lag_m):
-            self._behind_since = None
+        if self._watch is None or path is None or self.start_tick is None:
             return None
-        if self._behind_since is None:
-            self._behind_since = tick
-        held_s = (tick - self._behind_since) * self.T
-        if held_s + 1e-9 < BLOCKED_HOLD_S:
+        k = tick - self.start_tick
+        if not path.moving_at(k):
             return None
-        self._behind_since = None
-        return f"{self.me}: {lag:.2f} m behind its moving slot for {held_s:.1f} s (blocked?)"
+        return self._watch.update(k, float(result.path_lag_m), float(result.slot_lag_m),
+                                  float(np.linalg.norm(path.velocity(k))), self.me)
 
     def _hold_fleet(self, reason: str) -> None:
-        """Hold, and tell the fleet to hold, with the reason (every daemon logs it)."""
+        """Tell the fleet to hold, with the reason (every daemon logs it); this agent flies
+        this tick's plan and holds from its next tick on."""
         log.warning("holding the fleet: %s", reason)
+        self._hold_next = reason
         try:
             self.bus.publish_command(wire.CmdMsg(sender=self.me, seq=time.time_ns() & (2**62 - 1), stamp_s=self.clock(),
                                                  command="hold", reason=reason[: wire.MAX_REASON_LEN]))
         except Exception:
             log.exception("the hold command was not published (this agent holds anyway)")
-        self._set_mode("hold", reason)
-        self.controller.reset()
 
     def _set_mode(self, mode: str, why: str) -> None:
         if mode == self.mode:

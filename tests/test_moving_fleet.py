@@ -1,4 +1,5 @@
-"""The mission's moving formation in the daemon itself (issue 17): two daemons in this process,
+"""Moving formations in the daemons (issue 17; the batch simulator's side is in test_moving.py,
+the operator's goto and path with real daemon processes in test_cmd_path.py): two daemons in this process,
 each on its own real Zenoh session (loopback, a free port) and its kinematic plant, started by
 a start command. The mission's path is followed from the start command's tick (the daemon
 steps its controller with the tick counted from the fleet's start), every state says which
@@ -30,7 +31,7 @@ pytestmark = pytest.mark.timeout(60)
 MISSION = """
 [mission]
 name = "path-2"
-description = "a leader that does not share its plan flies a path past an anchor (tests/test_daemon_path.py)"
+description = "a leader that does not share its plan flies a path past an anchor (tests/test_moving_fleet.py)"
 
 [controller]
 T = 0.1
@@ -151,9 +152,10 @@ def test_the_missions_path_and_its_formation_changes_are_flown_and_told(tmp_path
     assert anchor and all(not p.plan_u_m_s.any() for p in anchor)
 
 
-def test_a_hold_for_a_lost_or_stale_neighbour_says_why_in_the_log(caplog):
+def test_a_hold_for_a_lost_or_stale_neighbour_or_from_a_blocked_one_says_why_in_the_log(caplog):
     """lost_policy / stale_policy = hold: the daemon holds, and its log says which neighbour,
-    what happened to it and which policy holds it (once, and once more when it ends)."""
+    what happened to it and which policy holds it (once, and once more when it ends). A hold
+    command with a reason (a daemon whose agent is blocked on the path) is logged with it."""
     from agentd.bus.fleet import Heard
     from fleetlib import MISSIONS
 
@@ -179,6 +181,10 @@ def test_a_hold_for_a_lost_or_stale_neighbour_says_why_in_the_log(caplog):
                 daemon._neighbors(100, time.time(), snap, holding)
                 daemon._note_reasons(holding)
             daemon._note_reasons([])
+            # a hold from another daemon (its agent blocked on the path): the reason is logged
+            why = "a3: 1.05 m from the formation centre it sees on the moving reference: blocked, the fleet holds"
+            daemon._command(wire.CmdMsg(sender="a3", seq=7, stamp_s=time.time(), command="hold", reason=why), 100)
+            assert daemon.mode == "hold"
             driver.close()
     finally:
         session.close()
@@ -189,3 +195,5 @@ def test_a_hold_for_a_lost_or_stale_neighbour_says_why_in_the_log(caplog):
     assert len(stale) == 1 and f"more than stale_limit_ticks = {cfg.daemon.stale_limit_ticks} ticks old" in stale[0]
     assert "stale_policy = hold" in stale[0]
     assert sum(ln.startswith("no longer holding for neighbour a") for ln in lines) == 2
+    assert f"holding: {why} (hold from a3)" in lines
+    assert any(ln.startswith("mode flying -> hold (hold from a3: a3: 1.05 m") for ln in lines)
