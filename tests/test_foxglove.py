@@ -27,7 +27,7 @@ from agentd.tools.export import export_foxglove, layout_path
 from agentd.tools.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
 from agentd.config.mission import load_mission
 from agentd.runtime.recorder import McapRecorder, RecordingError
-from agentd.bus.wire import ConfigMsg, StateMsg, config_key, encode, state_key
+from agentd.bus.wire import SCHEMA_VERSION, ConfigMsg, StateMsg, config_key, encode, state_key
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
@@ -206,13 +206,15 @@ def test_export_refuses_an_unknown_wire_version(tmp_path):
     from agentd.config.mission import mission_to_dict
 
     path = tmp_path / "v99.mcap"
+    here = b"\xa1v" + bytes([SCHEMA_VERSION])  # msgpack: the key "v", then the version (a positive fixint)
     with McapRecorder(str(path)) as rec:
         cfg = encode(ConfigMsg(sender="a1", seq=1, stamp_s=1.0, driver="kinematic", mission=mission_to_dict(m)))
-        rec.add(config_key(m.fleet, "a1"), cfg.replace(b"\xa1v\x02", b"\xa1v\x63"), 1_000_000_000)
+        assert here in cfg
+        rec.add(config_key(m.fleet, "a1"), cfg.replace(here, b"\xa1v\x63"), 1_000_000_000)
         st = encode(StateMsg(sender="a1", seq=1, tick=1, stamp_s=1.0, position_m=np.zeros(3), velocity_m_s=np.zeros(3),
                              offset_m=np.zeros(3), mode="idle", controlled=True))
-        rec.add(state_key(m.fleet, "a1"), st.replace(b"\xa1v\x02", b"\xa1v\x63"), 1_000_000_001)
-    with pytest.raises(RecordingError, match=r"wire version 99.*reads version 2"):
+        rec.add(state_key(m.fleet, "a1"), st.replace(here, b"\xa1v\x63"), 1_000_000_001)
+    with pytest.raises(RecordingError, match=rf"wire version 99.*reads version {SCHEMA_VERSION}"):
         export_foxglove(path, tmp_path / "o.mcap")
     # the same file with a good mission given: still nothing of this version to draw
     with pytest.raises(RecordingError, match="wire version 99"):
