@@ -105,6 +105,11 @@ def fleet(tmp_path_factory):
         f.close()
 
 
+def _cmd_start(f, *args) -> subprocess.Popen:
+    return subprocess.Popen(agentd_argv("cmd", "--fleet", f.fleet, "--connect", f.endpoint, *args), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def _cmd(f, *args, timeout_s=60):
     return _run(agentd_argv("cmd", "--fleet", f.fleet, "--connect", f.endpoint, *args), timeout_s)
 
@@ -124,20 +129,22 @@ def test_a_goto_or_path_the_mission_cannot_fly_is_refused_by_the_tool_and_by_the
         (["goto", "6.8,0,1"], "goal", "leaves the workspace"),  # a3's slot at x = 7.32
         (["goto", "4,0.1,1"], "goal", "inside the post grown by D"),
         (["--speed", "3", "goto", "2,0,1"], "goal", "above the input bound 1 m/s"),
+        (["goto", "2.9,-0.5,1"], "goal", "does not fit at [2.9, -0.5, 1]: a3's slot [3.42, -0.8, 1]"),  # near a post
     ]
-    for args, where, why in cases:
-        r = _cmd(f, "--mission", mission, *args)
-        assert r.returncode == 2 and "Traceback" not in r.stderr, (args, r.stderr)
-        line = r.stderr.strip()
-        assert line.count("\n") == 0 and f"error: {where}: " in line and why in line and "not sent" in line, (args, line)
     bad = tmp_path / "bad.toml"
     bad.write_text("[path]\nwaypoints = [[1.0, 0.0, 1.0], [4.0, 0.6, 1.0]]\nspeed = 0.5\n")
-    r = _cmd(f, "--mission", mission, "path", str(bad))
-    assert r.returncode == 2 and f"{bad}: path.waypoints[1]: " in r.stderr and "post grown by D" in r.stderr, r.stderr
     nonsense = tmp_path / "nonsense.toml"
     nonsense.write_text("[path]\nwaypoints = [[1.0, 0.0, 1.0]]\ntimes = [0.0]\n")
-    r = _cmd(f, "path", str(nonsense))
-    assert r.returncode == 2 and f"{nonsense}: path.times: " in r.stderr and "Traceback" not in r.stderr, r.stderr
+    cases += [(["path", str(bad)], f"{bad}: path.waypoints[1]", "post grown by D")]
+    runs = [_cmd_start(f, "--mission", mission, *args) for args, _w, _y in cases]  # at once: each is a process
+    runs.append(_cmd_start(f, "path", str(nonsense)))
+    done = [(p, *p.communicate(timeout=60)) for p in runs]
+    for (args, where, why), (p, _out, err) in zip(cases, done):
+        assert p.returncode == 2 and "Traceback" not in err, (args, err)
+        line = err.strip()
+        assert line.count("\n") == 0 and f"error: {where}: " in line and why in line and "not sent" in line, (args, line)
+    p, _out, err = done[-1]
+    assert p.returncode == 2 and f"{nonsense}: path.times: " in err and "Traceback" not in err, err
     time.sleep(0.3)
     assert f.inbox.commands() == ["start"], "the tool sent a command it refused"
 
@@ -146,6 +153,7 @@ def test_a_goto_or_path_the_mission_cannot_fly_is_refused_by_the_tool_and_by_the
     assert r.returncode == 1 and "refused" in r.stderr, r.stderr
     out = json.loads(r.stdout)
     assert out["agents_not_confirmed"] == ["a1", "a2", "a3"] and out["path_seq"] > 0
+
     def refused():
         return all(any("path from operator refused: waypoints[1]: [4, 0.6, 1]" in ln and "post grown by D" in ln
                        and "the fleet keeps its path (none)" in ln for ln in p.text().splitlines())

@@ -21,7 +21,7 @@ import numpy as np
 from agentd.config.mission import Mission
 from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Float, Floats, key, settings
-from agentd.control.path import FormationPath, Points, path_problem
+from agentd.control.path import FormationPath, Points, path_problem, rotate_offsets
 
 __all__ = ["PathCommandFile", "PathCommandSettings", "command_tick", "continued_path", "formation_point", "path_check",
            "unwrap_headings_rad", "waypoint_names"]
@@ -122,10 +122,33 @@ def path_check(path: FormationPath, mission: Mission, offsets_m, names: Sequence
     """(waypoint name, why) if ``path`` cannot be flown by the formation of ``offsets_m``
     (N, 3), every agent of the mission in its order (anchors are left out, as the mission's
     own path check does), else None. ``first``: the index of the first point of the path
-    that ``names`` names (1: the path starts where the reference was, not named)."""
+    that ``names`` names (1: the path starts where the reference was, not named).
+
+    Refused: what :func:`agentd.control.path.path_problem` refuses (a waypoint within D of a
+    post, a slot outside the workspace anywhere along the path, a speed above the input
+    bounds), and a formation that does not fit where the path ends: a slot within D of a
+    post's surface there (on the way the formation flies around a post)."""
     d = np.asarray(offsets_m, float).reshape(-1, 3)
     controlled = [i for i, a in enumerate(mission.agents) if a.controlled]
-    return path_problem(path, d[controlled], mission.mpc, list(names), first)
+    found = path_problem(path, d[controlled], mission.mpc, list(names), first)
+    if found is not None or not mission.mpc.obstacles:
+        return found
+    D = mission.mpc.avoidance.D
+    end = path.points_m[-1]
+    slots = end[None, :] + rotate_offsets(d[controlled], path.headings_rad[-1:])[0]  # (n, 3) m where it rests
+    for j, i in enumerate(controlled):
+        for o, ob in enumerate(mission.mpc.obstacles):
+            gap = math.dist(slots[j][:2], ob.center_xy_m) - ob.radius_m
+            if gap < D - 1e-9:
+                where = names[-1] if names else "path"
+                return where, (f"the formation does not fit at {_fmt(end)}: {mission.agents[i].id}'s slot {_fmt(slots[j])} "
+                               f"is {max(gap, 0.0):.3f} m from the surface of obstacles[{o}] (centre {_fmt(ob.center_xy_m)}, "
+                               f"radius {ob.radius_m:g} m): inside the post grown by D = {D:g} m")
+    return None
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{float(x):.3g}" for x in v) + "]"
 
 
 def formation_point(positions_m, offsets_m) -> np.ndarray:
