@@ -742,7 +742,7 @@ CMD_PATH_BAD = [
 ]
 
 
-@pytest.mark.parametrize("make,key,value,field", CMD_PATH_BAD, ids=repr)
+@pytest.mark.parametrize("make,key,value,field", CMD_PATH_BAD, ids=[f"{m.__name__[5:]}-{k}-{v!r:.30}" for m, k, v, _f in CMD_PATH_BAD])
 def test_path_command_rejections_name_the_field(make, key, value, field):
     with pytest.raises(WireError) as e:
         decode(pack({**raw(make()), key: value}), "cmd")
