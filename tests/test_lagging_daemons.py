@@ -26,4 +26,4 @@ def test_daemons_fly_the_commands_of_a_lagging_model_and_keep_their_slots(tmp_pa
     res, m = recording_result(str(rec_path))
     f = moving_figures(res, m)
     assert f["violation_steps"] == 0 and f["workspace_excursion_m"] == 0.0, f
-    assert f["rms_slot_error_m"] < 0.15, f  # measured 0.039 (1.57 m when the daemons flew the velocities told)
+    assert f["rms_slot_error_m"] < 0.15, f  # 1.57 m when the daemons flew the velocities told
