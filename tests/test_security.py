@@ -260,7 +260,7 @@ def test_fleet_acl_denies_by_default_and_scopes_agents_to_their_keys():
         return {k for rid in pol[policy]["rules"] for k in rules[rid]["key_exprs"]
                 if "ingress" in rules[rid]["flows"] and "put" in rules[rid]["messages"]}
 
-    assert ingress_puts("agent-a1") == {f"dmpc/{FLEET}/agent/a1/**"}
+    assert ingress_puts("agent-a1") == {f"dmpc/{FLEET}/agent/a1/**", f"dmpc/{FLEET}/cmd/hold"}
     assert ingress_puts("operators") == {f"dmpc/{FLEET}/cmd/**"}
     assert ingress_puts("mocap") == {f"dmpc/{FLEET}/mocap/**"}
     assert ingress_puts("tools") == set()
@@ -336,7 +336,7 @@ def test_an_agent_publishes_under_its_own_keys_only(router, certs, sessions):
     forged_token.undeclare()
 
 
-def test_only_the_operator_may_send_fleet_commands(router, certs, sessions):
+def test_only_the_operator_may_send_fleet_commands_and_agents_only_hold(router, certs, sessions):
     a1 = sessions(tls_settings(certs, "a1", router))
     a2 = sessions(tls_settings(certs, "a2", router))
     op = sessions(tls_settings(certs, "op", router))
@@ -344,16 +344,19 @@ def test_only_the_operator_may_send_fleet_commands(router, certs, sessions):
     cmds = Inbox(a1, f"dmpc/{FLEET}/cmd/**")
     everything = Inbox(rec, f"dmpc/{FLEET}/**")  # a tool may subscribe to the whole fleet
     agent_cmd, marker = ready_pub(a2, wire.cmd_key(FLEET, "land")), ready_pub(a2, wire.state_key(FLEET, "a2"))
+    agent_hold = ready_pub(a2, wire.cmd_key(FLEET, "hold"))
     op_cmd = ready_pub(op, wire.cmd_key(FLEET, "start"))
     rec.put(wire.cmd_key(FLEET, "hold"), b"from a tool")  # (the router tells a tool of no subscriber at all)
     rec.put(wire.state_key(FLEET, "a1"), b"from a tool")
     agent_cmd.put(b"from an agent")
-    marker.put(b"marker")  # same session, after the command
+    agent_hold.put(b"a blocked agent holds the fleet")  # the one command an agent may put
+    marker.put(b"marker")  # same session, after the commands
     op_cmd.put(b"from the operator")
-    wait_for(lambda: cmds.seen() and wire.state_key(FLEET, "a2") in everything.seen(), 5, "the operator's command")
+    wait_for(lambda: len(cmds.seen()) >= 2 and wire.state_key(FLEET, "a2") in everything.seen(), 5, "the commands")
     time.sleep(GRACE_S)
-    assert cmds.seen() == [wire.cmd_key(FLEET, "start")]
-    assert sorted(everything.seen()) == sorted([wire.cmd_key(FLEET, "start"), wire.state_key(FLEET, "a2")])
+    assert sorted(cmds.seen()) == sorted([wire.cmd_key(FLEET, "hold"), wire.cmd_key(FLEET, "start")])
+    assert sorted(everything.seen()) == sorted([wire.cmd_key(FLEET, "hold"), wire.cmd_key(FLEET, "start"),
+                                                wire.state_key(FLEET, "a2")])
 
 
 def test_agentd_cmd_sends_with_the_operator_certificate_from_the_environment(router, certs, sessions):

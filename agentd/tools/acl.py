@@ -7,7 +7,9 @@ mutual TLS (the ids of `agentd certs`); everything not allowed below is denied:
 - an **agent** ``<id>`` may put, delete and declare liveliness tokens under its own keys
   ``dmpc/<fleet>/agent/<id>/**`` (state, plan, status, config, its ``alive`` token), and
   read the fleet: subscribe to ``dmpc/<fleet>/**`` (data and liveliness) and receive
-  what is published there;
+  what is published there; of the fleet commands it may put only ``hold``, the safe one,
+  which a path-tracking agent that cannot follow tells the fleet (docs/controller/moving.md,
+  "Blocked");
 - an **operator** may put fleet commands (``dmpc/<fleet>/cmd/**``) and read the fleet;
 - a **mocap** source may put poses under ``dmpc/<fleet>/mocap/**`` and nothing else;
 - a **tool** (a recorder) may only read the fleet;
@@ -64,6 +66,7 @@ def fleet_acl(fleet: str, agents: Sequence[str], operators: Sequence[str] = (), 
         # a publisher's session sends only to subscribers it knows of: tell it about them
         _rule("publisher-egress", "egress", ["declare_subscriber"], [fk]),
         _rule("command", "ingress", ["put"], [f"dmpc/{fleet}/cmd/**"]),
+        _rule("hold", "ingress", ["put"], [f"dmpc/{fleet}/cmd/hold"]),
         _rule("mocap", "ingress", ["put", "delete"], [f"dmpc/{fleet}/mocap/**"]),
         _rule("router-ingress", "ingress", _ALL, [fk]),
         _rule("router-egress", "egress", _ALL, [fk]),
@@ -74,7 +77,7 @@ def fleet_acl(fleet: str, agents: Sequence[str], operators: Sequence[str] = (), 
         rules.append(_rule(f"own-{a}", "ingress", ["put", "delete", "liveliness_token"], [f"dmpc/{fleet}/agent/{a}/**"]))
         subjects.append({"id": f"agent-{a}", "cert_common_names": [a]})
         policies.append({"id": f"agent-{a}", "subjects": [f"agent-{a}"],
-                         "rules": [f"own-{a}", "read-ingress", "read-egress", "publisher-egress"]})
+                         "rules": [f"own-{a}", "hold", "read-ingress", "read-egress", "publisher-egress"]})
     for role, ids, rs in (
         ("operators", operators, ["command", "read-ingress", "read-egress", "publisher-egress"]),
         ("tools", tools, ["read-ingress", "read-egress"]),
