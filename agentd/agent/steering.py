@@ -21,7 +21,7 @@ import numpy as np
 from agentd.config.mission import Mission
 from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Float, Floats, key, settings
-from agentd.control.path import FormationPath, Points, path_problem, rotate_offsets
+from agentd.control.path import FormationPath, Points, check_timing, path_problem, rotate_offsets
 
 __all__ = ["PathCommandFile", "PathCommandSettings", "command_tick", "continued_path", "formation_point", "path_check",
            "unwrap_headings_rad", "waypoint_names"]
@@ -48,24 +48,13 @@ class PathCommandSettings:
         if not self.times_s and self.speed_m_s <= 0:
             raise InvalidSettings("speed", "must be > 0 (m/s), unless times are given")
         if self.times_s:
-            if len(self.times_s) != n:
-                raise InvalidSettings("times", f"needs one time per waypoint ({n}); found {len(self.times_s)}")
             if self.times_s[0] <= 0.0:
                 raise InvalidSettings("times", f"the first waypoint's time (from the command) must be > 0 s; found {self.times_s[0]:g}")
             if self.times_s[-1] > 86400.0:
                 raise InvalidSettings("times", f"at most a day (86400 s) after the command; found {self.times_s[-1]:g}")
-            for i in range(1, n):
-                if self.times_s[i] <= self.times_s[i - 1]:
-                    raise InvalidSettings("times", f"must increase: waypoint {i} at {self.times_s[i]:g} s "
-                                                   f"after waypoint {i - 1} at {self.times_s[i - 1]:g} s")
-        if self.headings_deg and len(self.headings_deg) != n:
-            raise InvalidSettings("headings", f"needs one heading per waypoint ({n}); found {len(self.headings_deg)}")
         if any(abs(h) > 36000.0 for h in self.headings_deg):
             raise InvalidSettings("headings", "each within +-36000 deg")
-        for i in range(1, n):
-            if self.waypoints_m[i] == self.waypoints_m[i - 1] and not self.times_s:
-                raise InvalidSettings("waypoints", f"waypoint {i} repeats waypoint {i - 1}: at a speed it takes no time "
-                                                   "(give times to wait there)")
+        check_timing(self.waypoints_m, self.times_s, self.headings_deg)
 
 
 @settings()

@@ -27,7 +27,7 @@ import numpy as np
 from .errors import InvalidSettings
 from .keys import Float, Floats, Int, Kind, Str, Vec3, key, settings
 
-__all__ = ["FormationPath", "PathFormation", "PathSettings", "offsets_at", "path_problem", "rotate_offsets"]
+__all__ = ["FormationPath", "PathFormation", "PathSettings", "check_timing", "offsets_at", "path_problem", "rotate_offsets"]
 
 Points = Annotated[tuple[Vec3, ...], Kind("array of [x, y, z]", "an array of points [x, y, z]")]
 Ids = Annotated[tuple[Str, ...], Kind("array of agent ids", "an array of agent ids (strings)")]
@@ -70,17 +70,9 @@ class PathSettings:
             raise InvalidSettings("times", "give either speed or times, not both")
         if n > 1 and not self.times_s and self.speed_m_s <= 0:
             raise InvalidSettings("speed", "must be > 0 (m/s) for a path of several waypoints, unless times are given")
-        if self.times_s:
-            if len(self.times_s) != n:
-                raise InvalidSettings("times", f"needs one time per waypoint ({n}); found {len(self.times_s)}")
-            if self.times_s[0] != 0.0:
-                raise InvalidSettings("times", f"the first waypoint's time must be 0 s; found {self.times_s[0]:g}")
-            for i in range(1, n):
-                if self.times_s[i] <= self.times_s[i - 1]:
-                    raise InvalidSettings("times", f"must increase: waypoint {i} at {self.times_s[i]:g} s "
-                                                   f"after waypoint {i - 1} at {self.times_s[i - 1]:g} s")
-        if self.headings_deg and len(self.headings_deg) != n:
-            raise InvalidSettings("headings", f"needs one heading per waypoint ({n}); found {len(self.headings_deg)}")
+        if self.times_s and self.times_s[0] != 0.0:
+            raise InvalidSettings("times", f"the first waypoint's time must be 0 s; found {self.times_s[0]:g}")
+        check_timing(self.waypoints_m, self.times_s, self.headings_deg)
         for i in range(1, len(self.formations)):
             if self.formations[i].at_s <= self.formations[i - 1].at_s:
                 raise InvalidSettings(f"formations[{i}].at_s", f"must come after formations[{i - 1}].at_s "
@@ -88,14 +80,30 @@ class PathSettings:
         if self.laps > 1 and self.waypoints_m[-1] != self.waypoints_m[0]:
             raise InvalidSettings("laps", f"{self.laps} laps need a closed path: its last waypoint {list(self.waypoints_m[-1])} "
                                           f"must be its first {list(self.waypoints_m[0])}")
-        for i in range(1, n):
-            if self.waypoints_m[i] == self.waypoints_m[i - 1] and not self.times_s:
-                raise InvalidSettings("waypoints", f"waypoint {i} repeats waypoint {i - 1}: at a speed it takes no time "
-                                                   "(give times to wait there)")
 
     @property
     def moves(self) -> bool:
         return len(self.waypoints_m) > 0
+
+
+def check_timing(waypoints_m, times_s, headings_deg) -> None:
+    """What a mission's path and a path command both ask of their waypoints (the keys named
+    relative to their table): one time per waypoint, increasing, one heading per waypoint,
+    no waypoint repeated at a speed (it would take no time)."""
+    n = len(waypoints_m)
+    if times_s:
+        if len(times_s) != n:
+            raise InvalidSettings("times", f"needs one time per waypoint ({n}); found {len(times_s)}")
+        for i in range(1, n):
+            if times_s[i] <= times_s[i - 1]:
+                raise InvalidSettings("times", f"must increase: waypoint {i} at {times_s[i]:g} s "
+                                               f"after waypoint {i - 1} at {times_s[i - 1]:g} s")
+    if headings_deg and len(headings_deg) != n:
+        raise InvalidSettings("headings", f"needs one heading per waypoint ({n}); found {len(headings_deg)}")
+    for i in range(1, n):
+        if waypoints_m[i] == waypoints_m[i - 1] and not times_s:
+            raise InvalidSettings("waypoints", f"waypoint {i} repeats waypoint {i - 1}: at a speed it takes no time "
+                                               "(give times to wait there)")
 
 
 def rotate_offsets(offsets_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:

@@ -291,9 +291,7 @@ def main(argv: list[str] | None = None) -> int:
             fig = moving_figures(run_trial(m, 0), m)
             fig.update(mission=m.name, plant="kinematic", prediction="-", n=n, seed=seed)
             gen.append(fig)
-            print(f"  rms slot error {fig['rms_slot_error_m']:.3f} m, closest pair {fig['closest_pair_m']:.3f} m, "
-                  f"{fig['violation_steps']} steps below D, post clearance {_f(fig['min_post_clearance_m'])} m, lap / path "
-                  f"{_f(fig['lap_ratio'])}", file=sys.stderr, flush=True)
+            _progress(fig)
     if gen:
         (out / "generated.json").write_text(json.dumps(gen, indent=1))
         (out / "generated.md").write_text(generated_table(gen))
@@ -313,16 +311,15 @@ def main(argv: list[str] | None = None) -> int:
             for label, extra in variants:
                 m = load_mission(path, [*args.set, *extra]) if extra else base
                 t0 = time.perf_counter()
-                print(f"{m.name} / {plant} / leader's {label}: flying ...", file=sys.stderr, flush=True)
+                told = f" / leader's {label}" if _cv_overrides(base) else ""
+                print(f"{m.name} / {plant}{told}: flying ...", file=sys.stderr, flush=True)
                 r = run_trial(m, args.seed, plant=PlantSpec(kind=plant))
                 fig = moving_figures(r, m)
                 fig.update(mission=m.name, plant=plant, prediction=label, wall_s=round(time.perf_counter() - t0, 1))
                 rows.append(fig)
                 stem = f"{m.name}-{plant}" + ("-cv" if extra else "")
                 plot_flight(r, m, out / f"{stem}.png", f"{m.name}, {plant} plant" + (", leader predicted at constant velocity" if extra else ""))
-                print(f"  rms slot error {fig['rms_slot_error_m']:.3f} m, closest pair {fig['closest_pair_m']:.3f} m, "
-                      f"{fig['violation_steps']} steps below D, lap {fig.get('lap_s')} s of {fig['path_s']:.1f} s "
-                      f"({fig['wall_s']} s)", file=sys.stderr, flush=True)
+                _progress(fig)
     if rows:
         (out / "moving.json").write_text(json.dumps(rows, indent=1))
         (out / "moving.md").write_text(table(rows))
@@ -346,6 +343,14 @@ def generated_table(rows: list[dict]) -> str:
                 f"{_f(float(np.median(laps)) if laps else None)} | {sum(r['held_s'] is not None for r in rs)} | "
                 f"{sum(r['held_s'] is None and r['lap_ratio'] is None for r in rs)} |\n")
     return out
+
+
+def _progress(fig: dict) -> None:
+    """One flight's figures on stderr, as it ends."""
+    held = f", held at {fig['held_s']} s" if fig.get("held_s") is not None else ""
+    print(f"  rms slot error {_f(fig['rms_slot_error_m'])} m, closest pair {_f(fig['closest_pair_m'])} m, "
+          f"{fig['violation_steps']} steps below D, post clearance {_f(fig['min_post_clearance_m'])} m, "
+          f"lap {_f(fig.get('lap_s'), 1)} s of {_f(fig['path_s'], 1)} s{held}", file=sys.stderr, flush=True)
 
 
 def _f(v, nd=3) -> str:
