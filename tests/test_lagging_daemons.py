@@ -21,7 +21,8 @@ def test_daemons_fly_the_commands_of_a_lagging_model_and_keep_their_slots(tmp_pa
     assert r.returncode == 0, r.stderr[-3000:]
     live = json.loads(r.stdout)
     assert live["violation_s_continuous"] == 0 and not live["workspace_excursion_continuous_m"], live.get("problems")
-    from sim.batch.moving import moving_figures, recording_result
+    from agentd.tools.moving import recording_result
+    from sim.batch.moving import moving_figures
 
     res, m = recording_result(str(rec_path))
     f = moving_figures(res, m)

@@ -215,37 +215,6 @@ def generated_mission(n: int, seed: int, *, posts: int = 2) -> Mission:
     raise RuntimeError(f"no moving mission drawn for n={n} seed={seed}")
 
 
-def recording_result(path: str) -> tuple[TrialResult, Mission]:
-    """A recorded flight (``agentd launch --record``) as a TrialResult on its tick grid with
-    the mission's moving reference, counted from the start command's tick as the daemons
-    count it (a flight steered by goto or path commands is not covered: the mission's path
-    is the one drawn). Raises ValueError when the mission has no path or no start was heard."""
-    from agentd.agent.build import formation_path
-    from agentd.control.path import offsets_at
-    from agentd.tools.replay import build_trial, load_recording
-
-    rec = load_recording(path)
-    r, grid = build_trial(rec)
-    m = rec.mission
-    p = formation_path(m)
-    if p is None:
-        raise ValueError(f"{path}: mission {m.name} has no [path]")
-    if grid.start_command_tick is None:
-        raise ValueError(f"{path}: no start command recorded: the path's tick 0 is unknown")
-    G = r.positions_m.shape[0]
-    ks = grid.first_tick + np.arange(G) - grid.start_command_tick  # the daemons' k = 0: the start command's tick
-    r.reference_m, r.heading_rad = p.frame(int(ks[0]), G)
-    r.moving = np.array([p.moving_at(int(k)) for k in ks])
-    r.path_trackers = tuple(a in m.path_trackers for a in r.ids)
-    index = [m.index(a) for a in r.ids]
-    base = np.array([a.offset_m for a in m.agents], float)
-    from agentd.control.path import rotate_offsets
-
-    r.offsets_by_step_m = np.stack([rotate_offsets(offsets_at(m.path, base, max(0, int(k)) * m.mpc.controller.T)[index],
-                                                   r.heading_rad[j : j + 1])[0] for j, k in enumerate(ks)])
-    return r, m
-
-
 def _cv_overrides(m: Mission) -> list[str]:
     return [f"agents[{i}].shares_plan=false" for i, a in enumerate(m.agents) if a.id in m.path_trackers
             and 0 < len(m.path_trackers) < len(m.agents)]
@@ -262,27 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--generated", type=int, default=0, metavar="S",
                     help="also fly S generated missions per fleet size of --sizes (generated_mission), kinematic plant")
     ap.add_argument("--sizes", default="3,6,9", help="fleet sizes of the generated missions")
-    ap.add_argument("--recording", nargs="+", default=None, metavar="MCAP",
-                    help="instead, the figures of recorded daemon flights (agentd launch --record)")
     ap.add_argument("--out", default="out/moving", help="output directory")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for f in args.recording or []:
-        try:
-            r, m = recording_result(f)
-        except (ValueError, OSError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        fig = moving_figures(r, m)
-        fig.update(mission=m.name, plant=f"daemons ({Path(f).name})", prediction="recorded")
-        rows.append(fig)
-        plot_flight(r, m, out / f"{Path(f).stem}.png", f"{m.name}, daemons ({Path(f).name})")
-    if args.recording:
-        (out / "recordings.json").write_text(json.dumps(rows, indent=1))
-        print(table(rows))
-        return 0
     gen = []
     for n in [int(x) for x in args.sizes.split(",") if x] if args.generated else []:
         for seed in range(args.generated):
