@@ -15,7 +15,7 @@ from fleetlib import MISSIONS, ROOT, agentd_argv
 
 def test_daemons_fly_the_commands_of_a_lagging_model_and_keep_their_slots(tmp_path):
     rec_path = tmp_path / "fleet.mcap"
-    argv = agentd_argv("launch", str(MISSIONS / "bebop-3-leader.toml"), "--duration", "20", "--machine-set",
+    argv = agentd_argv("launch", str(MISSIONS / "bebop-3-leader.toml"), "--duration", "16", "--machine-set",
                        "driver.kinematic.tau_s=0.5", "--workdir", str(tmp_path / "work"), "--record", str(rec_path), "--quiet")
     r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=150, stdin=subprocess.DEVNULL)
     assert r.returncode == 0, r.stderr[-3000:]
