@@ -197,3 +197,58 @@ def test_a_hold_for_a_lost_or_stale_neighbour_or_from_a_blocked_one_says_why_in_
     assert sum(ln.startswith("no longer holding for neighbour a") for ln in lines) == 2
     assert f"holding: {why} (hold from a3)" in lines
     assert any(ln.startswith("mode flying -> hold (hold from a3: a3: 1.05 m") for ln in lines)
+
+
+def test_a_start_after_a_fleet_hold_resumes_the_path_where_its_reference_stopped(tmp_path):
+    """hold, then start: the path goes on from where its reference was at the hold's tick
+    (later by the time the fleet held), not from where it flew on to meanwhile; its new
+    number is the start command's (wire.path_seq_of), the same on every daemon."""
+    f = tmp_path / "one.toml"
+    f.write_text(MISSION.split("[[path.formations]]")[0].replace('agents = ["a1"]', "") + """
+[[agents]]
+id = "a1"
+start = [0.0, 0.0, 1.0]
+offset = [0.0, 0.0, 0.0]
+""")
+    mission = load_mission(f)
+    T = mission.mpc.controller.T
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    session = open_session(z)
+    stop = threading.Event()
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            rec = Recorder(bus)
+            driver = KinematicDriver(KinematicDriverSettings(), mission.agents[0].start_m)
+            driver.start()
+            daemon = Daemon(MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="command")),
+                            driver, bus)
+            th = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+            th.start()
+            time.sleep(0.3)
+            bus.publish_command(wire.CmdMsg(sender="op", seq=1, stamp_s=time.time(), command="start"))
+            wait_for(lambda: daemon.mode == "flying", 5, "flying")
+            time.sleep(1.0)
+            hold = wire.CmdMsg(sender="op", seq=2, stamp_s=time.time(), command="hold")
+            bus.publish_command(hold)
+            wait_for(lambda: daemon.mode == "hold", 5, "holding")
+            time.sleep(1.0)
+            resume = wire.CmdMsg(sender="op", seq=3, stamp_s=time.time(), command="start")
+            bus.publish_command(resume)
+            wait_for(lambda: daemon.path_seq == wire.path_seq_of(resume), 5, "the path resumed")
+            time.sleep(0.5)
+            stop.set()
+            th.join(timeout=10)
+            driver.close()
+    finally:
+        session.close()
+    k0 = daemon.start_tick
+    k_hold = int(np.ceil((hold.stamp_s - daemon.offset_s) / T - 1e-9))
+    k_resume = int(np.ceil((resume.stamp_s - daemon.offset_s) / T - 1e-9))
+    states = {m.tick: m for m in rec.of(wire.StateMsg)}
+    at_hold = formation_path(mission).frame(k_hold - k0, 1)[0][0]
+    after = [m for t, m in sorted(states.items()) if t >= k_resume and m.path_seq == wire.path_seq_of(resume)]
+    assert after, sorted(states)[-5:]
+    first = after[0]
+    # the reference goes on from where it stopped: at most the ticks between the resume and that state away
+    assert np.linalg.norm(first.reference_m - at_hold) <= 0.5 * T * (first.tick - k_resume + 1) + 1e-9, (first.reference_m, at_hold)
+    assert at_hold[0] > 0.2 and first.reference_m[0] < formation_path(mission).frame(first.tick - k0, 1)[0][0][0] - 0.3

@@ -87,6 +87,7 @@ from agentd.bus.fleet import FleetBus, Heard
 from agentd.agent.build import build_controller, formation_path
 from agentd.agent.moving import BlockedWatch, ConstantVelocity, lag_limit_m
 from agentd.agent.steering import command_tick, continued_path, formation_point, path_check, waypoint_names
+from agentd.control.path import FormationPath
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
 from agentd.control.prediction import rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
@@ -287,6 +288,7 @@ class Daemon:
         path = formation_path(m)
         self._path: tuple = (path, 0 if path is not None else -1)
         self._path_from_k = -math.inf  # the tick (from the start) the path in force was given from
+        self._held_k: int | None = None  # the tick (from the start) a fleet hold stopped the path at
         #: this agent's consensus tracks the path (a leader): the mission's path.agents, else every
         #: controlled agent (also for the path of a command to a fleet whose mission has none)
         self._tracks = (self.me in m.path_trackers) if m.path.moves else self.spec.controlled
@@ -701,6 +703,8 @@ class Daemon:
                 if self.start_tick is None:
                     # every daemon derives the same k = 0 from the command's stamp
                     self.start_tick = int(math.ceil((cmd.stamp_s - self.offset_s) / self.T - 1e-9))
+                elif self.mode == "hold":
+                    self._resume_path(cmd)
                 self._set_mode("flying", f"start from {cmd.sender}")
             elif self.mode == "land":
                 log.warning("start from %s refused: landed or landing (restart the daemon to fly again)", cmd.sender)
@@ -711,6 +715,9 @@ class Daemon:
                 self._set_mode("hold", f"hold from {cmd.sender}" + (f": {cmd.reason}" if cmd.reason else ""))
                 if self.controller is not None:
                     self.controller.reset()  # the old plan is stale when we fly on
+                if self._path[0] is not None and self.start_tick is not None and self._held_k is None:
+                    # the path stops where its reference is at the hold's tick, the same on every daemon
+                    self._held_k = command_tick(cmd.stamp_s, self.T, self.offset_s) - self.start_tick
         elif c == "land":
             if cmd.reason and self.mode != "land":
                 log.warning("landing: %s (land from %s)", cmd.reason, cmd.sender)
@@ -736,6 +743,31 @@ class Daemon:
             self._path_command(cmd, tick)
 
     # ----------------------------------------------------------------- the formation's path
+    def _resume_path(self, cmd: wire.CmdMsg) -> None:
+        """A start after a fleet hold: the path goes on from where its reference was at the
+        hold's tick, later by the time the fleet held (rather than from where it has flown
+        on to meanwhile). Every daemon that heard the hold and the start shifts it alike, by
+        the ticks between the two commands' stamps, and numbers it from the start command."""
+        held, self._held_k = self._held_k, None
+        path = self._path[0]
+        if held is None or path is None:
+            return
+        k = command_tick(cmd.stamp_s, self.T, self.offset_s) - self.start_tick
+        shift = k - held
+        if shift <= 0 or not held < path.end_k:
+            return
+        new = FormationPath(self.T, path.points_m, path.times_s, path.headings_rad, path.start_k + shift)
+        seq = wire.path_seq_of(cmd)
+        self._path = (new, seq)
+        self._path_from_k = float(k)
+        if self._watch is not None:
+            self._watch.reset()
+        if self.controller is not None:
+            self.controller.set_path(new, seq=seq)
+        p0, _ = new.frame(k, 1)
+        log.info("start from %s after a hold: the path goes on from %s, where its reference was at the hold %.1f s ago "
+                 "(path %d)", cmd.sender, np.round(p0[0], 3).tolist(), shift * self.T, seq)
+
     def _path_command(self, cmd: wire.CmdMsg, tick: int) -> None:
         """A "goto" or "path": every daemon derives the same tick k from the command's stamp
         (as for the start), continues the path in force from where its reference is at k (or,
