@@ -124,7 +124,7 @@ def path_check(path: FormationPath, mission: Mission, offsets_m, names: Sequence
         return found
     D = mission.mpc.avoidance.D
     end = path.points_m[-1]
-    slots = end[None, :] + rotate_offsets(d[controlled], path.headings_rad[-1:])[0]  # (n, 3) m where it rests
+    slots = end[None, :] + rotate_offsets(d[controlled], path.headings_rad[-1])  # (n, 3) m where it rests
     for j, i in enumerate(controlled):
         for o, ob in enumerate(mission.mpc.obstacles):
             gap = math.dist(slots[j][:2], ob.center_xy_m) - ob.radius_m

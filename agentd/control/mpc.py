@@ -30,7 +30,7 @@ from .path import FormationPath, rotate_offsets
 from .errors import InvalidSettings, InvalidState
 from .geometry import closest_on_segments, packing_bound, packing_radius
 from .lag import LagFit
-from .prediction import hold_plan, lag_prediction, lag_step, rollout_plan
+from .prediction import hold_plan, lag_prediction, lag_step
 from .penalties import avoidance_penalty, connectivity_penalty
 from .qp import Pattern, make_qp
 from .settings import MpcSettings
@@ -106,6 +106,7 @@ def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: b
     The tracking cost is |alpha M U + cvec|^2 over the horizon: ``cvec`` is the error of
     the agent's formation point z = x - d from its reference when it does not move, ``alpha``
     the share of that error its own motion removes, ``err`` (m) its formation error now.
+    ``z``: (3,) m, or (Hp+1, 3) m per step for a moving reference (in its frame);
     ``Zc``: the graph neighbours' formation points (C, Hp+1, 3) from k (None: none);
     ``path``: the predefined consensus path's window (Hp, 3) and its point now (3,), or None
     for the consensus of the neighbours' plans (thesis (4.1)); ``distributed``: their
@@ -113,31 +114,17 @@ def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: b
     if path is not None:
         window, now = path
         return z[None, :] - window, 1.0, float(np.linalg.norm(z - now))
-    if z.ndim == 2:  # a moving reference: z (Hp+1, 3) per step, in the moving frame
-        return _moving_reference_term(z, Zc, distributed)
+    # a formation that stays: z (3,), the same at every step; a moving reference (in its
+    # frame, docs/controller/moving.md): z (Hp+1, 3), x(k) - R_t d_i - p_t at t = 0..Hp
+    z_now, z_t = (z, z[None, :]) if z.ndim == 1 else (z[0], z[1:])  # (3,), (1 or Hp, 3)
     n = 0 if Zc is None else len(Zc)
-    q_now = (z + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
-    dz = z - q_now
+    q_now = (z_now + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
+    dz = z_now - q_now
     err = math.sqrt(float(dz @ dz))
     if distributed and n:
-        A_i = (Zc[:, 1:].sum(axis=0) + z[None, :]) / (n + 1)
-        return z[None, :] - A_i, n / (n + 1), err
-    return np.repeat((z - q_now)[None, :], Hp, axis=0), 0.0 if (distributed and not n) else 1.0, err
-
-
-def _moving_reference_term(z: np.ndarray, Zc: np.ndarray | None, distributed: bool) -> tuple[np.ndarray, float, float]:
-    """:func:`reference_term` in the frame of a moving reference (docs/controller/moving.md):
-    ``z`` (Hp+1, 3) is the agent's formation point x(k) - R_t d_i - p_t at steps t = 0..Hp
-    if it did not move, ``Zc`` (C, Hp+1, 3) its neighbours' the same way (the path itself,
-    when the agent tracks it, is one more whose point is 0 at every step)."""
-    n = 0 if Zc is None else len(Zc)
-    q_now = (z[0] + (Zc[:, 0].sum(axis=0) if n else 0.0)) / (n + 1)
-    dz = z[0] - q_now
-    err = math.sqrt(float(dz @ dz))
-    if distributed and n:
-        A_i = (Zc[:, 1:].sum(axis=0) + z[1:]) / (n + 1)
-        return z[1:] - A_i, n / (n + 1), err
-    return z[1:] - q_now[None, :], 0.0 if (distributed and not n) else 1.0, err
+        A_i = (Zc[:, 1:].sum(axis=0) + z_t) / (n + 1)
+        return z_t - A_i, n / (n + 1), err
+    return np.repeat(z_t - q_now[None, :], Hp // len(z_t), axis=0), 0.0 if (distributed and not n) else 1.0, err
 
 
 def _slot_geometry(settings: MpcSettings) -> tuple[float, float]:
@@ -676,10 +663,7 @@ class AgentController:
                 idx = np.minimum(steps[None, :], np.maximum(self.Hu - 1 - ages, 0)[:, None])  # (C, Hp+1)
             else:
                 idx = np.broadcast_to(steps, (len(cons), self.Hp + 1))
-            th_c = th[idx]  # (C, Hp+1)
-            c_, s_ = np.cos(th_c), np.sin(th_c)
-            turned = np.stack([c_ * off[:, 0:1] - s_ * off[:, 1:2], s_ * off[:, 0:1] + c_ * off[:, 1:2],
-                               np.broadcast_to(off[:, 2:3], th_c.shape)], axis=2)  # (C, Hp+1, 3)
+            turned = rotate_offsets(off[:, None, :], th[idx])  # (C, Hp+1, 3) m
             rows.append(futures[np.asarray(cons, dtype=np.int64)] - turned - P[idx])
             lag_sum, lag_n = lag_sum + rows[-1][:, 0].sum(axis=0), lag_n + len(cons)
         # the formation centre this agent sees (its own and its graph neighbours' formation
@@ -1202,7 +1186,7 @@ class AgentController:
         instead would let the plan settle on the lowered plane, and a vehicle that strays
         the same way every tick would ratchet the pair together.
         """
-        av, Hp, Hu, M = self.settings.avoidance, self.Hp, self.Hu, self.M
+        av, Hp, Hu = self.settings.avoidance, self.Hp, self.Hu
         D = av.D + av.margin
         K = self._k
         pub = self._pub

@@ -106,13 +106,15 @@ def check_timing(waypoints_m, times_s, headings_deg) -> None:
                                                "(give times to wait there)")
 
 
-def rotate_offsets(offsets_m: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Offsets (..., 3) turned about z by each heading (n,): (n, ..., 3)."""
-    c, s = np.cos(theta_rad), np.sin(theta_rad)
+def rotate_offsets(offsets_m, theta_rad) -> np.ndarray:
+    """Offsets (..., 3) m turned about z (world ENU, counter-clockwise) by headings (rad),
+    broadcast as numpy does against the offsets' leading shape: offsets (3,) and headings
+    (n,) give (n, 3); offsets (N, 3) and headings (K, 1) give (K, N, 3)."""
     d = np.asarray(offsets_m, float)
-    shape = (len(theta_rad),) + (1,) * (d.ndim - 1)
-    c, s = c.reshape(shape), s.reshape(shape)
-    out = np.empty((len(theta_rad),) + d.shape)
+    th = np.asarray(theta_rad, float)
+    c, s = np.cos(th), np.sin(th)
+    shape = np.broadcast_shapes(th.shape, d.shape[:-1])
+    out = np.empty(shape + (3,))
     out[..., 0] = c * d[..., 0] - s * d[..., 1]
     out[..., 1] = s * d[..., 0] + c * d[..., 1]
     out[..., 2] = d[..., 2]
@@ -286,9 +288,7 @@ def path_problem(path: FormationPath, offsets_m, mpc, waypoint_names: Sequence[s
                 th = path.headings_rad[i - 1] * (1 - w[:, 0]) + path.headings_rad[i] * w[:, 0]
                 ts = path.times_s[i - 1] * (1 - w[:, 0]) + path.times_s[i] * w[:, 0]
             offs = np.stack([np.asarray(at(float(t)), float).reshape(-1, 3) for t in ts])  # (n, N, 3)
-            c_, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
-            turned = np.stack([c_ * offs[..., 0] - s_ * offs[..., 1], s_ * offs[..., 0] + c_ * offs[..., 1], offs[..., 2]], axis=2)
-            slots = P[:, None, :] + turned  # (n, N, 3)
+            slots = P[:, None, :] + rotate_offsets(offs, th[:, None])  # (n, N, 3) m
             out = (slots < lo - 1e-9) | (slots > hi + 1e-9)
             if out.any():
                 s_i, a_i, ax = (int(v[0]) for v in np.nonzero(out))

@@ -367,7 +367,7 @@ class FleetScene:
             post = float(d.min())
         index = {i: k for k, i in enumerate(ids)}
         ref = self._reference(st, tick)  # (p (3,), theta) or None
-        slots = centre + off if ref is None else ref[0][None, :] + rotate_offsets(off, np.array([ref[1]]))[0]
+        slots = centre + off if ref is None else ref[0][None, :] + rotate_offsets(off, ref[1])
 
         entities = []
         for k, i in enumerate(ids):

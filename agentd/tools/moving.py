@@ -50,8 +50,8 @@ def recording_result(path: str) -> tuple[TrialResult, Mission]:
     r.path_trackers = tuple(a in m.path_trackers for a in r.ids)
     index = [m.index(a) for a in r.ids]
     base = np.array([a.offset_m for a in m.agents], float)
-    r.offsets_by_step_m = np.stack([rotate_offsets(offsets_at(m.path, base, max(0, int(k)) * m.mpc.controller.T)[index],
-                                                   r.heading_rad[j : j + 1])[0] for j, k in enumerate(ks)])
+    by_step = np.stack([offsets_at(m.path, base, max(0, int(k)) * m.mpc.controller.T)[index] for k in ks])  # (G, N, 3) m
+    r.offsets_by_step_m = rotate_offsets(by_step, r.heading_rad[:, None])
     return r, m
 
 

@@ -102,7 +102,7 @@ class TrialResult:
             return self.reference_m[:, None, :] + self.offsets_by_step_m
         from agentd.control.path import rotate_offsets
 
-        return self.reference_m[:, None, :] + rotate_offsets(self.offsets_m, self.heading_rad)
+        return self.reference_m[:, None, :] + rotate_offsets(self.offsets_m, self.heading_rad[:, None])
 
     @property
     def steps(self) -> int:

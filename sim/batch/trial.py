@@ -214,8 +214,8 @@ class _Trial:
             if np.any(self.heading != 0.0) or self.schedule is not None:
                 from agentd.control.path import rotate_offsets
 
-                base = self.schedule if self.schedule is not None else np.broadcast_to(self.offsets, (cap + 1, n, 3))
-                self.turned = np.stack([rotate_offsets(base[j], self.heading[j : j + 1])[0] for j in range(cap + 1)])
+                base = self.schedule if self.schedule is not None else self.offsets
+                self.turned = rotate_offsets(base, self.heading[:, None])  # (cap+1, N, 3) m
         self.aged = aged_m_per_tick(c)
         err0 = formation_errors(self.pos[:1], self._offsets(0, 1))[0]
         self.reached = 0 if err0 <= self.tol and self.after == 0 else None
@@ -298,7 +298,8 @@ class _Trial:
         self.slack[k, i] = res.slack_active
         self.tick_t[k, i] = res.tick_time_s
         self.solve_t[k, i] = res.solve_time_s
-        told = res.plan_u_m_s if v_cv is None else uncontrolled_result(x_i, c.Hu, c.Hp, v_cv, c.T).plan_u_m_s
+        # an agent that does not share its plan tells the constant-velocity one (an anchor's result is that already)
+        told = res.plan_u_m_s if v_cv is None or ctl is None else uncontrolled_result(x_i, c.Hu, c.Hp, v_cv, c.T).plan_u_m_s
         self.links.publish(i, _Message(x_i.copy(), told if self.distributed else None, k))
 
     def _neighbours(self, k: int, i: int) -> tuple[list, bool]:
