@@ -757,3 +757,27 @@ def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
     for smoothing in (0.3, 0.0):
         times = {T: _time_to_close(T, n, smoothing_s=smoothing) for T in (0.1, 0.05, 0.02, 0.01)}
         assert all(t is not None and 0.45 <= t <= 0.56 for t in times.values()), (smoothing, times)
+
+
+def test_a_slot_inside_a_post_is_tracked_at_the_nearest_point_clear_of_it():
+    """The consensus puts a's slot 0.1 m from a post's centre, where no plan may go. a
+    tracks the slot's projection out of the post instead, as far as the post's rows keep
+    it (so that its formation point tells the consensus which way the formation must
+    move, as a wall does), and goes round the post to it. Pulled at the slot itself it
+    pressed against the post's plane 5 cm to the side of that point."""
+    post = Obstacle((0.0, 0.0), 0.2)
+    s = MpcSettings(controller=ControllerSettings(), obstacles=(post,))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    b = NeighborInfo("b", np.array([-1.0, 0.1, 1.0]), np.array([-1.0, 0.0, 0.0]), None, age_ticks=0)  # a's slot: (0, 0.1)
+    x = np.array([1.2, 0.0, 1.0])
+    for k in range(80):
+        res = ctl.step(k, x, [b])
+        assert res.status is SolveStatus.SOLVED, res.solver_status
+        x = x + s.controller.T * res.command_m_s
+        assert np.linalg.norm(x[:2]) - post.radius_m >= s.avoidance.D - 1e-6, (k, x)
+    av = s.avoidance
+    clear = post.radius_m + av.D + av.buffer_m  # (+ the between-ticks chord, below 4 mm here)
+    assert abs(x[0]) < 0.02 and clear - 1e-3 <= x[1] < clear + 0.02, x
+    shift = ctl._slot_clear_of_posts(np.array([0.0, 0.1, 1.0]))
+    np.testing.assert_allclose(np.linalg.norm([0.0, 0.1] + shift[:2]), ctl._post_keep_m()[0], atol=1e-12)
+    assert shift[2] == 0.0 and not ctl._slot_clear_of_posts(np.array([0.0, 2.0, 1.0])).any()

@@ -43,6 +43,7 @@ PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives 
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
 SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
+ESCAPE_HOLD = 3  #: a sub-goal is held at most this many deadlock_s (and an agent within D of its slot waits as long before one)
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 #: a moving formation: the share of a pair's spare room (beyond 2 w0) that moves from the
 #: agent ahead to the agent behind, along the reference's motion (docs/controller/moving.md)
@@ -722,6 +723,10 @@ class AgentController:
             z = x - self.offset_m
             if cons:  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
                 Zc = futures[np.asarray(cons, dtype=np.int64)] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
+                if len(self._post_r) and s.avoidance.planes:
+                    # a slot inside a post is tracked at the nearest point clear of it, and so
+                    # the consensus feels the post (docs/safety.md, "Deadlocks")
+                    z = z - self._slot_clear_of_posts(Zc[:, 0].mean(axis=0) + self.offset_m)
         cvec, alpha, err = reference_term(z, Zc, self.Hp, distributed, path)
         if self._escape_until is not None and k < self._escape_until:
             # deadlock: steer for the sub-goal on the right of the plane that holds us back
@@ -1045,9 +1050,10 @@ class AgentController:
         if not math.isfinite(self._best_err):  # the first tick (or after a reset): the error to beat
             self._best_err, self._best_k = err, k
             return
-        if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= av.D:
+        if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= max(av.buffer_m, 0.01):
+            # progress, or at the slot as far as the others can tell (within the buffer)
             self._best_err, self._best_k = err, k
-            self._escape_until = None  # progress: back to the formation
+            self._escape_until = None  # back to the formation
             return
         if self._escape_until is not None:
             reached = float(np.linalg.norm((x - self._escape_goal)[:2])) <= ESCAPE_DONE * (av.D + 2.0 * av.buffer_m)
@@ -1056,7 +1062,10 @@ class AgentController:
             # the escape is over: a full window to make progress from here before the next
             self._escape_until, self._best_k = None, k
             return
-        if sol.x is None or k - self._best_k < window:
+        # within D of its slot an agent waits as long as a sub-goal may last before it takes
+        # one: there a stop is mostly a neighbour settling, and an excursion of 2 (D + 2
+        # buffer) costs more than the wait (docs/safety.md, "Deadlocks")
+        if sol.x is None or k - self._best_k < (ESCAPE_HOLD * window if err <= av.D else window):
             return
         held = self._binding_normal(sol.x)
         if held is None:
@@ -1078,8 +1087,40 @@ class AgentController:
             lo, hi = np.asarray(ws.min_m, float) + 0.5 * av.D, np.asarray(ws.max_m, float) - 0.5 * av.D
             goal = np.where(lo <= hi, np.clip(goal, lo, hi), goal)
         self._escape_goal = goal
-        self._escape_until = k + 3 * window
+        self._escape_until = k + ESCAPE_HOLD * window
         self.escapes += 1
+
+    def _slot_clear_of_posts(self, slot: np.ndarray) -> np.ndarray:
+        """(3,) m: the shortest move that takes the slot (3,) m, world ENU, as far from every
+        post as the post rows keep a plan (:meth:`_post_keep_m`; zero when it is).
+
+        A wall holds an agent at the point of the workspace nearest its slot, so that its
+        formation point x - d tells the consensus which way the formation must go; a post,
+        which is not convex, holds it wherever it met the post, often on the far side.
+        Tracking the slot's projection out of the posts makes a post act on the consensus
+        as a wall does. Three projections cover posts whose grown discs overlap."""
+        keep = self._post_keep_m()  # (P,) m from the centres
+        p = slot[:2].copy()
+        for _ in range(3):
+            d = p[None, :] - self._post_xy
+            r = np.sqrt((d * d).sum(axis=1))
+            short = keep - r
+            j = int(np.argmax(short))
+            if short[j] <= 0.0:
+                break
+            p = self._post_xy[j] + keep[j] * (d[j] / r[j] if r[j] > 1e-9 else np.array([1.0, 0.0]))
+        out = np.zeros(3)
+        out[:2] = p - slot[:2]
+        return out
+
+    def _post_keep_m(self) -> np.ndarray:
+        """(P,) m: how far from each post's centre the post rows keep this agent's plan."""
+        av = self.settings.avoidance
+        # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
+        # against it (docs/safety.md, condition 4)
+        post_extra_m = av.buffer_m if self._model_lags else 0.0
+        D = av.D + av.margin
+        return self._post_r + D + av.buffer_m + post_extra_m + self._chord_post_m + self.tracking_error_m
 
     def _post_in_the_way(self, x: np.ndarray, goal: np.ndarray) -> bool:
         """A post keeps the straight way from x to goal (3,) m, world ENU, from clearing it by D + buffer."""
@@ -1186,8 +1227,7 @@ class AgentController:
         instead would let the plan settle on the lowered plane, and a vehicle that strays
         the same way every tick would ratchet the pair together.
         """
-        av, Hp, Hu = self.settings.avoidance, self.Hp, self.Hu
-        D = av.D + av.margin
+        Hp, Hu = self.Hp, self.Hu
         K = self._k
         pub = self._pub
         # this agent's plan in force as the neighbours hold it: published at pub[0] and told
@@ -1265,12 +1305,9 @@ class AgentController:
             on[:k_used] = taken
             self._slot_nbr[:k_used] = np.where(taken, order, -1)
         if self.obstacles:
-            # a post takes no share of a stray: a vehicle whose model lags keeps a second buffer
-            # against it (docs/safety.md, condition 4)
-            post_extra_m = av.buffer_m if self._model_lags else 0.0
             c = self._post_xy  # (P, 2)
             Pi = mine if mine is not None else still  # (Hp, 2)
-            w = self._post_r + D + av.buffer_m + post_extra_m + self._chord_post_m + self.tracking_error_m  # (P,)
+            w = self._post_keep_m()  # (P,)
             d = Pi[None] - c[:, None, :]  # (P, Hp, 2)
             dist = np.sqrt((d * d).sum(axis=2))
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], np.array([1.0, 0.0]))

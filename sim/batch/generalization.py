@@ -130,11 +130,12 @@ def _fly(job: tuple[dict, bool]) -> dict:
     mpc["wall_s"] = round(wall, 2)
     row["mpc"] = _finite(mpc)
     if with_orca:
-        from sim.batch.orca import fly_orca
+        from sim.batch.orca import OrcaSetup, fly_orca
 
-        o = fly_orca(mission, spec)
-        o["below_D"] = _below(o, D)
-        row["orca"] = _finite(o)
+        for key, rule in (("orca", "box"), ("orca_disc", "disc")):
+            o = fly_orca(mission, spec, setup=OrcaSetup(mission, rule))
+            o["below_D"] = _below(o, D)
+            row[key] = _finite(o)
     return row
 
 
@@ -215,14 +216,17 @@ def summarise(rows: list[dict], families, plants) -> list[dict]:
             if not sel:
                 continue
             row = {"family": fam, "plant": plant, "n": sorted({r["n"] for r in sel}),
-                   "mpc": _group(sel, "mpc", "time_to_formation_s"), "orca": _group(sel, "orca", "time_to_goal_s")}
-            # the must-reach's comparison: median times over the trials both formed
-            both = [r for r in sel if "orca" in r and r["mpc"]["success"] and r["orca"]["success"]]
-            row["both_formed"] = {
-                "trials": len(both),
-                "mpc_median_time_s": statistics.median(r["mpc"]["time_to_formation_s"] for r in both) if both else None,
-                "orca_median_time_s": statistics.median(r["orca"]["time_to_goal_s"] for r in both) if both else None,
-            }
+                   "mpc": _group(sel, "mpc", "time_to_formation_s"), "orca": _group(sel, "orca", "time_to_goal_s"),
+                   "orca_disc": _group(sel, "orca_disc", "time_to_goal_s")}
+            # the must-reach's comparison: median times over the trials both formed (ORCA
+            # heading for its goal at the box's speed; and at the corners' speed everywhere)
+            for key, okey in (("both_formed", "orca"), ("both_formed_disc", "orca_disc")):
+                both = [r for r in sel if okey in r and r["mpc"]["success"] and r[okey]["success"]]
+                row[key] = {
+                    "trials": len(both),
+                    "mpc_median_time_s": statistics.median(r["mpc"]["time_to_formation_s"] for r in both) if both else None,
+                    "orca_median_time_s": statistics.median(r[okey]["time_to_goal_s"] for r in both) if both else None,
+                }
             out.append(row)
     return out
 
@@ -237,7 +241,8 @@ def table_markdown(table: list[dict], with_orca: bool) -> str:
     head = ["family", "plant", "N", "trials", "success", "below D", "closest pair (m)", "closest post (m)", "median t (s)"]
     if with_orca:
         head += ["ORCA trials", "ORCA success", "ORCA below D", "ORCA closest pair (m)", "ORCA closest post (m)", "ORCA median t (s)",
-                 "both formed", "median t, both formed: MPC / ORCA (s)"]
+                 "both formed", "median t, both formed: MPC / ORCA (s)",
+                 "ORCA at the corner speed: success", "median t, both formed: MPC / ORCA (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         g, o = t["mpc"], t["orca"]
@@ -250,8 +255,12 @@ def table_markdown(table: list[dict], with_orca: bool) -> str:
                 cells += [str(o["trials"]), frac(o, "success"), frac(o, "below_D"), f(o["closest_pair_m"]),
                           f(o["closest_post_m"]), f(o["median_time_s"], 1), str(b["trials"]),
                           f"{f(b['mpc_median_time_s'], 1)} / {f(b['orca_median_time_s'], 1)}"]
+                od = t.get("orca_disc") or {"trials": 0}
+                bd = t.get("both_formed_disc") or {"trials": 0, "mpc_median_time_s": None, "orca_median_time_s": None}
+                cells += [frac(od, "success") if od["trials"] else "-",
+                          f"{f(bd['mpc_median_time_s'], 1)} / {f(bd['orca_median_time_s'], 1)}" if od["trials"] else "-"]
             else:
-                cells += ["-"] * 8
+                cells += ["-"] * 10
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -362,8 +371,9 @@ def main(argv: list[str] | None = None) -> int:
         s = OrcaSetup(first).as_dict()
         s.pop("max_neighbors")
         info["orca"] = s
-        line += (f"\nORCA (pyrvo/RVO2): max speed {s['max_speed_m_s']:.3f} m/s (the largest horizontal speed of the MPC's default "
-                 f"input box u in [{c.u_min[0]:g}, {c.u_max[0]:g}] x [{c.u_min[1]:g}, {c.u_max[1]:g}] m/s), radius D/2 = "
+        line += (f"\nORCA (pyrvo/RVO2): max speed the reach of the MPC's input box u in [{c.u_min[0]:g}, {c.u_max[0]:g}] x "
+                 f"[{c.u_min[1]:g}, {c.u_max[1]:g}] m/s in the direction of the goal (and, in the last columns, "
+                 f"{s['max_speed_m_s']:.3f} m/s in every direction, the box's corners), radius D/2 = "
                  f"{s['radius_m']:.3f} m, posts as {s['polygon_sides']}-gons around radius + D/2 (agent radius D/2 + polygon "
                  f"D/2 = D from the surface), time step T = {c.T:g} s, horizons {s['time_horizon_s']:g} s / "
                  f"{s['time_horizon_obst_s']:g} s (agents / posts), preferred velocity (goal - x) / "

@@ -8,9 +8,14 @@ Snape, Lin and Manocha behind pybind11; the optional extra ``[bench]``:
 
 How ORCA is set up against the MPC of the same mission (:func:`orca_setup`):
 
-- speed limit: the largest horizontal speed the mission's input box allows,
-  ``hypot(max|u_x|, max|u_y|)`` (sqrt(2) m/s for the default box of +-1 m/s per axis;
-  ORCA limits the speed to a disc, the MPC to the box);
+- speed limit: the MPC's is a box (u_min <= u <= u_max per axis), RVO2's a disc. By
+  default (``speed_rule="box"``) each agent's disc is set every tick to the box's reach in
+  the direction of its goal (1 m/s along an axis, sqrt(2) m/s along a diagonal for the
+  default box of +-1 m/s), so that ORCA heads for its goal no faster than the MPC could;
+  it may still exceed the box a little when it swerves. ``speed_rule="disc"``: the disc
+  through the box's corners, ``hypot(max|u_x|, max|u_y|)`` in every direction (sqrt(2)
+  m/s), up to 41 % faster than the MPC may fly along an axis (the comparison until commit
+  d726973);
 - agent radius D/2, D the mission's ``avoidance.D`` (the default when the mission says
   nothing): two ORCA agents keep their centres D apart, as the MPC's pair rows do;
 - posts: each cylinder is a regular 16-gon circumscribing the circle of radius
@@ -61,6 +66,7 @@ __all__ = ["OrcaSetup", "fly_orca", "orca_setup", "require_pyrvo", "speed_limit_
 TIME_HORIZON_S = 2.0
 TIME_HORIZON_OBST_S = 1.0
 POLYGON_SIDES = 16
+SPEED_RULES = ("box", "disc")
 
 
 def require_pyrvo():
@@ -83,8 +89,13 @@ def speed_limit_m_s(controller) -> float:
 class OrcaSetup:
     """The parameters ORCA flies a mission with (see the module docstring)."""
 
-    def __init__(self, mission):
+    def __init__(self, mission, speed_rule: str = "box"):
+        if speed_rule not in SPEED_RULES:
+            raise ValueError(f"speed_rule {speed_rule!r}: expected one of {', '.join(SPEED_RULES)}")
         c = mission.mpc.controller
+        self.speed_rule = speed_rule
+        self.box_min_m_s = (float(c.u_min[0]), float(c.u_min[1]))
+        self.box_max_m_s = (float(c.u_max[0]), float(c.u_max[1]))
         self.T_s = c.T
         self.D_m = mission.mpc.avoidance.D
         self.radius_m = self.D_m / 2.0
@@ -97,6 +108,18 @@ class OrcaSetup:
         tau = getattr(c, "convergence_time_s", None)
         self.arrival_time_constant_s = float(tau) if tau else 0.5
         self.polygon_sides = POLYGON_SIDES
+
+    def speed_cap_m_s(self, ux: float, uy: float) -> float:
+        """The speed limit (m/s) of an agent heading along the unit vector (ux, uy)."""
+        if self.speed_rule == "disc":
+            return self.max_speed_m_s
+        cap = math.inf
+        for c, lo, hi in ((ux, self.box_min_m_s[0], self.box_max_m_s[0]), (uy, self.box_min_m_s[1], self.box_max_m_s[1])):
+            if c > 1e-12:
+                cap = min(cap, hi / c)
+            elif c < -1e-12:
+                cap = min(cap, lo / c)
+        return min(cap, self.max_speed_m_s)
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -193,7 +216,9 @@ def fly_orca(mission, plant=None, *, goals_m: np.ndarray | None = None, setup: O
             sim.set_agent_velocity(i, (float(v[0]), float(v[1])))
             gx, gy = goals[i, 0] - x, goals[i, 1] - y
             dist = math.hypot(gx, gy)
-            speed = min(s.max_speed_m_s, dist / s.arrival_time_constant_s)
+            cap = s.speed_cap_m_s(gx / dist, gy / dist) if dist > 1e-9 else s.speed_cap_m_s(1.0, 0.0)
+            sim.set_agent_max_speed(i, cap)
+            speed = min(cap, dist / s.arrival_time_constant_s)
             sim.set_agent_pref_velocity(i, (gx / dist * speed, gy / dist * speed) if dist > 1e-9 else (0.0, 0.0))
         sim.do_step()
         for i, p in enumerate(plants):
