@@ -683,6 +683,34 @@ def test_a_held_agent_escapes_to_the_right_and_ends_the_escape_at_its_sub_goal()
     assert np.linalg.norm(x[:2] - np.array([1.5, 0.0])) < 0.05, x
 
 
+def test_an_agent_held_within_D_of_its_slot_takes_a_sub_goal_after_3_deadlock_s():
+    """Near the slot a stop is mostly a neighbour settling, so the watch waits 3 deadlock_s
+    there (not 1) before a sub-goal; but it does take one. a's slot is 0.3 m short of a
+    still neighbour b, inside the 0.6 m that their plane keeps: a stops at the plane 0.3 m
+    from its slot, and after 3 deadlock_s of that it steers for a sub-goal. Before, an
+    agent within D of its slot counted as making progress and never took one (generated
+    row-gates fleets stalled 0.3-0.6 m from their slots for good); within the buffer it
+    still does (test_an_agent_that_makes_progress_past_a_post_takes_no_deadlock_escape)."""
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(right_hand_deg=0.0))
+    window = round(s.avoidance.deadlock_s / s.controller.T)
+    ctl = AgentController(s, "a", np.array([-0.3, 0.0, 0.0]), 1)  # the slot: 0.3 m west of b
+    x = np.array([-1.5, 0.0, 1.0])
+    b = NeighborInfo("b", np.array([0.0, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+    stopped = taken = None
+    for k in range(80):
+        res = ctl.step(k, x, [b])
+        assert res.status is SolveStatus.SOLVED, res.solver_status
+        moved = float(np.linalg.norm(s.controller.T * res.command_m_s))
+        x = x + s.controller.T * res.command_m_s
+        if stopped is None and moved < 1e-3:
+            stopped = k
+            assert 0.25 < float(np.linalg.norm(x[:2] - [-0.3, 0.0])) < s.avoidance.D, x  # held within D of the slot
+        if taken is None and ctl.escapes:
+            taken = k
+    assert stopped is not None and taken is not None, (stopped, taken)
+    assert stopped + 3 * window - 10 <= taken <= stopped + 3 * window + 2, (stopped, taken)
+
+
 def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(monkeypatch):
     """Two agents meet head-on in a gate between two posts, too narrow for both (no
     right-hand turn to break the symmetry). Going right would take either into a post, so
@@ -758,26 +786,3 @@ def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
         times = {T: _time_to_close(T, n, smoothing_s=smoothing) for T in (0.1, 0.05, 0.02, 0.01)}
         assert all(t is not None and 0.45 <= t <= 0.56 for t in times.values()), (smoothing, times)
 
-
-def test_a_slot_inside_a_post_is_tracked_at_the_nearest_point_clear_of_it():
-    """The consensus puts a's slot 0.1 m from a post's centre, where no plan may go. a
-    tracks the slot's projection out of the post instead, as far as the post's rows keep
-    it (so that its formation point tells the consensus which way the formation must
-    move, as a wall does), and goes round the post to it. Pulled at the slot itself it
-    pressed against the post's plane 5 cm to the side of that point."""
-    post = Obstacle((0.0, 0.0), 0.2)
-    s = MpcSettings(controller=ControllerSettings(), obstacles=(post,))
-    ctl = AgentController(s, "a", np.zeros(3), 1)
-    b = NeighborInfo("b", np.array([-1.0, 0.1, 1.0]), np.array([-1.0, 0.0, 0.0]), None, age_ticks=0)  # a's slot: (0, 0.1)
-    x = np.array([1.2, 0.0, 1.0])
-    for k in range(80):
-        res = ctl.step(k, x, [b])
-        assert res.status is SolveStatus.SOLVED, res.solver_status
-        x = x + s.controller.T * res.command_m_s
-        assert np.linalg.norm(x[:2]) - post.radius_m >= s.avoidance.D - 1e-6, (k, x)
-    av = s.avoidance
-    clear = post.radius_m + av.D + av.buffer_m  # (+ the between-ticks chord, below 4 mm here)
-    assert abs(x[0]) < 0.02 and clear - 1e-3 <= x[1] < clear + 0.02, x
-    shift = ctl._slot_clear_of_posts(np.array([0.0, 0.1, 1.0]))
-    np.testing.assert_allclose(np.linalg.norm([0.0, 0.1] + shift[:2]), ctl._post_keep_m()[0], atol=1e-12)
-    assert shift[2] == 0.0 and not ctl._slot_clear_of_posts(np.array([0.0, 2.0, 1.0])).any()

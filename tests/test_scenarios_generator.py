@@ -198,3 +198,21 @@ def test_orca_keeps_D_from_a_post_and_its_speed_limit():
     assert r["success"]
     assert r["min_obstacle_clearance_continuous_m"] >= D - 1e-4
     assert r["time_to_goal_s"] >= 6.0 / math.sqrt(2)  # never faster than the speed limit
+
+
+def test_a_generated_gate_crossing_that_stalled_near_its_slots_forms():
+    """row-gates, N = 4, seed 13: the row crossing north waits at the gates, the consensus
+    drags the formation south, and two agents stall in a gate 0.3 m from their slots. Until
+    the deadlock watch counted an agent within D of its slot as making progress, they held
+    there for the rest of the flight (formation error 0.60 m from step 90 to 300); now the
+    watch sends one round after 3 deadlock_s and the fleet forms, never below D."""
+    from agentd.config.mission import parse_mission
+    from sim.batch.scenarios import generate
+    from sim.batch.trial import run_trial, trial_summary
+
+    sc = generate("row-gates", 4, 13)
+    m = parse_mission(tomllib.loads(sc.toml()), source="row-gates-n4-s13.toml")
+    s = trial_summary(run_trial(m, m.sim.seed), m.sim.seed)
+    assert s["success"], s["final_formation_error_m"]
+    assert s["min_distance_continuous_m"] >= m.mpc.avoidance.D - 1e-4
+    assert s["min_obstacle_clearance_continuous_m"] >= m.mpc.avoidance.D - 1e-4

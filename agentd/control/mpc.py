@@ -723,10 +723,6 @@ class AgentController:
             z = x - self.offset_m
             if cons:  # the graph neighbours' formation points z_j = x_j - offset_j, k..k+Hp: (C, Hp+1, 3)
                 Zc = futures[np.asarray(cons, dtype=np.int64)] - np.array([nbrs[i].offset_m for i in cons])[:, None, :]
-                if len(self._post_r) and s.avoidance.planes:
-                    # a slot inside a post is tracked at the nearest point clear of it, and so
-                    # the consensus feels the post (docs/safety.md, "Deadlocks")
-                    z = z - self._slot_clear_of_posts(Zc[:, 0].mean(axis=0) + self.offset_m)
         cvec, alpha, err = reference_term(z, Zc, self.Hp, distributed, path)
         if self._escape_until is not None and k < self._escape_until:
             # deadlock: steer for the sub-goal on the right of the plane that holds us back
@@ -1089,29 +1085,6 @@ class AgentController:
         self._escape_goal = goal
         self._escape_until = k + ESCAPE_HOLD * window
         self.escapes += 1
-
-    def _slot_clear_of_posts(self, slot: np.ndarray) -> np.ndarray:
-        """(3,) m: the shortest move that takes the slot (3,) m, world ENU, as far from every
-        post as the post rows keep a plan (:meth:`_post_keep_m`; zero when it is).
-
-        A wall holds an agent at the point of the workspace nearest its slot, so that its
-        formation point x - d tells the consensus which way the formation must go; a post,
-        which is not convex, holds it wherever it met the post, often on the far side.
-        Tracking the slot's projection out of the posts makes a post act on the consensus
-        as a wall does. Three projections cover posts whose grown discs overlap."""
-        keep = self._post_keep_m()  # (P,) m from the centres
-        p = slot[:2].copy()
-        for _ in range(3):
-            d = p[None, :] - self._post_xy
-            r = np.sqrt((d * d).sum(axis=1))
-            short = keep - r
-            j = int(np.argmax(short))
-            if short[j] <= 0.0:
-                break
-            p = self._post_xy[j] + keep[j] * (d[j] / r[j] if r[j] > 1e-9 else np.array([1.0, 0.0]))
-        out = np.zeros(3)
-        out[:2] = p - slot[:2]
-        return out
 
     def _post_keep_m(self) -> np.ndarray:
         """(P,) m: how far from each post's centre the post rows keep this agent's plan."""

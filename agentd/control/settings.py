@@ -142,8 +142,9 @@ class AvoidanceSettings:
     right_hand_deg: Float = key(20.0, ge=0, lt=90, unit="deg", doc="planes: turn every separating plane this much "
                                                                    "counter-clockwise where the pair has room (pass on the right)")
     deadlock_s: Float = key(1.0, ge=0, unit="s", doc="planes: an agent whose error has not fallen by 5 % (or 1 cm) for this long "
-                                                     "while a plane holds it back steers for a sub-goal on the right of that plane "
-                                                     "for as long again (0 = never)")
+                                                     "(3 times as long within D of its slot; within the buffer it is done) while a "
+                                                     "plane holds it back steers for a sub-goal on the right of that plane for up "
+                                                     "to 3 times as long (0 = never)")
     neighbor_slots: Int = key(0, ge=0, doc="planes: neighbour slots in each agent's QP, filled every step with the nearest "
                                            "neighbours in reach (0 = one for every other agent). Fewer than the fleet bounds how "
                                            "far a plan may move per tick (docs/safety.md, \"Neighbour slots\"); below the fewest "
