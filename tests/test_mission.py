@@ -409,7 +409,8 @@ def test_mission_to_dict_covers_every_known_key():
                 found.append(prefix + k)
 
     walk(d, "")
-    assert sorted(found) == sorted(known_keys())
+    # every key, but a horizon is written in one form: in steps here (Hp, Hu), as the file gives it
+    assert sorted(found) == sorted(set(known_keys()) - {"controller.horizon_s", "controller.control_horizon_s"})
 
 
 # --------------------------------------------------------------------------- overrides
@@ -685,3 +686,46 @@ def test_weights_from_the_convergence_time_survive_the_resolved_file_and_retime(
     tuned = parse_mission({**raw, "controller": {**raw["controller"], "beta": 300.0, "gamma": 0.9}})
     assert tuned.mpc.controller.weights_tau_s == 0.0
     assert "controller.gamma=0.036" in retime_overrides(tuned, 0.02)
+
+
+# --------------------------------------------------------------------------- horizons in seconds
+
+
+def _two_agents(**controller):
+    return {"mission": {"name": "h"}, "controller": {"T": 0.1, **controller},
+            "agents": [{"id": "a", "start": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]},
+                       {"id": "b", "start": [2.0, 0.0, 1.0], "offset": [1.0, 0.0, 0.0]}]}
+
+
+def test_horizons_in_seconds_keep_their_length_on_another_clock():
+    """horizon_s and control_horizon_s instead of Hp and Hu: the steps follow from T (the
+    nearest, halves up), so --set controller.T keeps the horizons' length in seconds; the
+    resolved mission writes the form the file gave and reads back equal; retime of a mission
+    with its own beta and gamma, which keeps every tick's problem, keeps the steps."""
+    d = _two_agents(horizon_s=1.5, control_horizon_s=1.0)
+    for T, steps in ((0.1, (15, 10)), (0.05, (30, 20)), (0.2, (8, 5)), (0.01, (150, 100))):
+        m = parse_mission(apply_overrides(d, [f"controller.T={T}"], "h.toml"), "h.toml")
+        assert (m.mpc.controller.Hp, m.mpc.controller.Hu) == steps, T
+        back = mission_to_dict(m)
+        assert "Hp" not in back["controller"] and back["controller"]["horizon_s"] == 1.5
+        assert parse_mission(back, "h.toml") == m
+    tuned = _two_agents(horizon_s=1.5, control_horizon_s=1.0, beta=300.0, gamma=0.9)
+    m = parse_mission(tuned, "h.toml")
+    re = parse_mission(apply_overrides(tuned, retime_overrides(m, 0.05), "h.toml"), "h.toml")
+    assert (re.mpc.controller.T, re.mpc.controller.Hp, re.mpc.controller.Hu) == (0.05, 15, 10)
+    # the shipped moving missions give theirs in seconds
+    hexagon = load_mission(MISSIONS_DIR / "hexagon-6-path.toml", overrides=["controller.T=0.05"])
+    assert (hexagon.mpc.controller.Hp, hexagon.mpc.controller.Hu) == (30, 20)
+
+
+@pytest.mark.parametrize("controller, where, words", [
+    ({"Hp": 15, "horizon_s": 1.5, "Hu": 10}, "controller.Hp", "give either Hp or horizon_s, not both"),
+    ({"Hp": 15, "Hu": 10, "control_horizon_s": 1.0}, "controller.Hu", "give either Hu or control_horizon_s, not both"),
+    ({"Hu": 10}, "controller.Hp", "required key is missing; expected an integer (or horizon_s)"),
+    ({"horizon_s": 0.04, "Hu": 1}, "controller.horizon_s", "0.04 s at T = 0.1 s is 0 steps; expected 1 to 100000"),
+    ({"horizon_s": 1.0, "control_horizon_s": 1.5}, "controller.Hu", "must be <= Hp (10); got 15"),
+])
+def test_a_horizon_given_twice_missing_or_too_short_is_refused_naming_the_key(controller, where, words):
+    with pytest.raises(MissionError) as e:
+        parse_mission(_two_agents(**controller), "h.toml")
+    assert str(e.value) == f"h.toml: {where}: {words}"

@@ -264,8 +264,11 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
     if c.weights_tau_s > 0:  # weights from convergence_time_s: solved per tick, so written as asked
         c = replace(c, beta=0.0, gamma=0.0)
     p = m.mpc
-    return schema.to_dict(MissionFile(MissionTable(m.name, m.fleet, m.description), c, p.avoidance, p.connectivity, p.workspace,
-                                      p.obstacles, m.path, m.sim, m.faults, m.agents))
+    out = schema.to_dict(MissionFile(MissionTable(m.name, m.fleet, m.description), c, p.avoidance, p.connectivity, p.workspace,
+                                     p.obstacles, m.path, m.sim, m.faults, m.agents))
+    for steps, secs in (("Hp", "horizon_s"), ("Hu", "control_horizon_s")):
+        out["controller"].pop(steps if getattr(c, secs) > 0 else secs, None)  # one of the two, as a file gives it
+    return out
 
 
 def retime_overrides(m: Mission, period_s: float) -> list[str]:
@@ -296,6 +299,9 @@ def retime_overrides(m: Mission, period_s: float) -> list[str]:
         return [f"controller.T={num(period_s)}"]
     out = [f"controller.T={num(period_s)}", f"controller.gamma={num(c.gamma * r * r)}",
            f"controller.u_min={vec(c.u_min)}", f"controller.u_max={vec(c.u_max)}"]
+    for secs in ("horizon_s", "control_horizon_s"):  # horizons in seconds: keep their steps
+        if getattr(c, secs) > 0:
+            out.append(f"controller.{secs}={num(getattr(c, secs) * r)}")
     if c.solver.time_limit_s > 0:
         out.append(f"controller.solver.time_limit_s={num(c.solver.time_limit_s * r)}")
     return out

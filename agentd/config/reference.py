@@ -40,6 +40,8 @@ def reference_markdown(kind: str) -> str:
             for e in keys:
                 d = None if e.info.is_required() else e.info.get_default(call_default_factory=True)
                 default = "required" if e.extra("required") or e.info.is_required() else "unset" if d is None else f"`{literal(d)}`"
+                if e.extra("unless"):
+                    default += f" (or `{e.extra('unless')}`)"
                 out.append("| " + " | ".join(cell(c) for c in (f"`{e.key}`", e.kind.name if e.kind else "", e.extra("unit"),
                                                                  default, e.bounds, e.doc)) + " |")
         for e in es:

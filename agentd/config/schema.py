@@ -117,8 +117,11 @@ def _required(cls: type, data: Any, path: list, hints: Any) -> tuple[list, str] 
     for e in entries(cls):
         if e.extra("internal") and e.key in data:
             return [*path, e.key], unknown(cls, e.key, data[e.key], hints())
-        if e.extra("required") and e.key not in data:
-            return [*path, e.key], f"required key is missing; expected {e.kind.expect}"
+        alt = e.extra("unless")
+        if alt and e.key in data and alt in data:
+            return [*path, e.key], f"give either {e.key} or {alt}, not both"
+        if e.extra("required") and e.key not in data and not (alt and alt in data):
+            return [*path, e.key], f"required key is missing; expected {e.kind.expect}" + (f" (or {alt})" if alt else "")
         sub = data.get(e.key)
         for i, item in (enumerate(sub) if isinstance(sub, list) else ()) if e.array else [(None, sub)] if e.table else ():
             hit = _required(e.table, item, [*path, e.key] + ([] if i is None else [i]), hints)

@@ -74,11 +74,12 @@ Floats = Annotated[tuple[Float, ...], Kind("array of numbers", "an array of fini
 
 
 def key(default: Any = dataclasses.MISSING, *, unit: str = "", doc: str = "", factory: Any = None, required: bool = False,
-        internal: bool = False, alias: str | None = None, **bounds: Any) -> Any:
+        unless: str = "", internal: bool = False, alias: str | None = None, **bounds: Any) -> Any:
     """One key: its default (or ``factory``), unit, meaning and bounds (``gt``, ``ge``, ``lt``,
-    ``le``). ``required``: a file must give it, though code may leave it to its default.
+    ``le``). ``required``: a file must give it, though code may leave it to its default;
+    ``unless``: the key of the same table a file may give instead (not both).
     ``internal``: set by the code, never a key of a file. ``alias``: its name in the file."""
-    extra = {k: v for k, v in (("unit", unit), ("required", required), ("internal", internal)) if v}
+    extra = {k: v for k, v in (("unit", unit), ("required", required), ("unless", unless), ("internal", internal)) if v}
     if factory is not None:
         bounds["default_factory"] = factory
     elif default is not dataclasses.MISSING:

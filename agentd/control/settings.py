@@ -10,6 +10,7 @@ batch simulator and for the daemon, so both run the very same controller. A bad 
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Annotated, Literal
 
@@ -79,8 +80,12 @@ class ControllerSettings:
     """The MPC of one agent: model, horizons, cost and input bounds."""
 
     T: Float = key(0.1, gt=0, unit="s", required=True, doc="sampling period")
-    Hp: Int = key(15, ge=1, unit="steps", required=True, doc="prediction horizon")
-    Hu: Int = key(10, ge=1, unit="steps", required=True, doc="control horizon, 1 <= Hu <= Hp")
+    Hp: Int = key(15, ge=1, unit="steps", required=True, unless="horizon_s", doc="prediction horizon")
+    Hu: Int = key(10, ge=1, unit="steps", required=True, unless="control_horizon_s", doc="control horizon, 1 <= Hu <= Hp")
+    horizon_s: Float = key(0.0, ge=0, le=3600, unit="s", doc="the prediction horizon in seconds instead of Hp: Hp = "
+                                                               "round(horizon_s / T), so that another T keeps it; 0 = Hp")
+    control_horizon_s: Float = key(0.0, ge=0, le=3600, unit="s", doc="the control horizon in seconds instead of Hu: Hu = "
+                                                                       "round(control_horizon_s / T); 0 = Hu")
     Hw: Int = key(1, ge=1, unit="steps", doc="first predicted step entering the tracking cost, 1 <= Hw <= Hp")
     architecture: Literal["decentralized", "distributed"] = key("distributed", doc="decentralized: neighbours' positions held "
                                                                 "constant over the horizon; distributed: their shared plans")
@@ -108,6 +113,13 @@ class ControllerSettings:
                                                         "the controller solves beta again for its share of the consensus reference)")
 
     def __post_init__(self) -> None:
+        for name, secs in (("Hp", "horizon_s"), ("Hu", "control_horizon_s")):
+            if getattr(self, secs) > 0:  # horizons in seconds: the steps follow from T
+                steps = math.floor(getattr(self, secs) / self.T + 0.5)  # the nearest step, halves up
+                if not 1 <= steps <= 100_000:
+                    raise InvalidSettings(secs, f"{getattr(self, secs):g} s at T = {self.T:g} s is {steps} steps; "
+                                                "expected 1 to 100000")
+                object.__setattr__(self, name, steps)
         for name in ("Hu", "Hw"):
             if getattr(self, name) > self.Hp:
                 raise InvalidSettings(name, f"must be <= Hp ({self.Hp}); got {getattr(self, name)}")
