@@ -84,7 +84,8 @@ class BebopDriverSettings:
     max_tilt_deg: Float = key(10.0, gt=0, unit="deg", doc="MaxTilt set at start")
     max_vertical_speed_m_s: Float = key(0.7, gt=0, unit="m/s", doc="MaxVerticalSpeed set at start")
     max_rotation_speed_deg_s: Float = key(60.0, gt=0, unit="deg/s", doc="MaxRotationSpeed set at start")
-    velocity_gain: Float = key(1.5, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of velocity error")
+    velocity_gain: Float = key(2.0, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of the drone's velocity error from the loop's reference")
+    response_tau_s: Float = key(0.3, gt=0, unit="s", doc="velocity loop: the first-order lag (unity gain) with which the drone's velocity is made to follow the command")
     mocap_timeout_s: Float = key(0.3, gt=0, unit="s", doc="no motion-capture pose for this long: unhealthy")
     link_timeout_s: Float = key(1.0, gt=0, unit="s", doc="nothing from the drone for this long: unhealthy")
     takeoff_altitude_m: Float = key(0.0, ge=0, unit="m", doc="hover at this world z after take-off; 0 = the mission start z")
@@ -97,9 +98,11 @@ ACK_TIMEOUT_S = 0.150  #: buffer 11: resend after this without an ACK
 ACK_RETRIES = 5  #: ... this many times
 VEL_WINDOW_S = 0.06  #: mocap velocity: least-squares slope over the poses of this window
 POSE_HISTORY_S = 0.5
-DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of commanded velocity (the drone's drag)
-INTEGRAL_GAIN_1_S2 = 0.6  #: integral of the velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
-INTEGRAL_LIMIT_M_S2 = 0.5
+DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of the reference velocity (a guess of the drone's drag)
+INTEGRAL_GAIN_1_S2 = 3.0  #: integral of the reference's velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
+INTEGRAL_LIMIT_M_S2 = 1.0
+RESPONSE_DELAY_S = 0.12  #: the drone's velocity trails the reference's by about this first-order lag (tilt, mocap)
+REF_ACCEL_FRACTION = 0.6  #: the reference's acceleration is bounded by this fraction of the tilt's, g tan(max_tilt)
 CLIMB_TOLERANCE_M = 0.05
 RX_BUFSIZE = 65535
 
@@ -179,6 +182,8 @@ class BebopDriver(Driver):
         self._cmd_yaw_rate = 0.0
         self._cmd_t: float | None = None
         self._integral = np.zeros(2)
+        self._v_ref: np.ndarray | None = None  # the velocity loop's reference (2,), world ENU; None: not running
+        self._v_seen = np.zeros(2)  # the reference as the drone's measured velocity can follow it (2,)
         self._landing = False
         self._expect_flying = False
         self._closed = False
@@ -614,6 +619,7 @@ class BebopDriver(Driver):
                 log.debug("velocity loop failed", exc_info=True)
                 roll = pitch = yaw = gaz = 0.0
                 self._integral[:] = 0.0
+                self._v_ref = None
             try:
                 self._send_pcmd(roll, pitch, yaw, gaz)
                 self.last_pcmd = tuple(int(round(x)) for x in (roll, pitch, yaw, gaz))
@@ -637,6 +643,7 @@ class BebopDriver(Driver):
             speed_ned, att = self._speed_ned, self._attitude
         if landing or cmd_t is None or now - cmd_t > s.command_timeout_s:
             self._integral[:] = 0.0
+            self._v_ref = None
             return 0.0, 0.0, 0.0, 0.0
         mocap_ok = pose_t is not None and now - pose_t <= s.mocap_timeout_s
         v = self._mocap_velocity() if mocap_ok else None
@@ -646,9 +653,39 @@ class BebopDriver(Driver):
             yaw = yaw_ned_to_enu(att[2])
         if v is None or (not mocap_ok and att is None):
             self._integral[:] = 0.0
+            self._v_ref = None
             return 0.0, 0.0, 0.0, 0.0  # no measurement to close the loop on: hover
-        err = cmd[:2] - v[:2]
-        self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
-                                 -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
-        a = s.velocity_gain * err + DRAG_FF_1_S * cmd[:2] + self._integral
+        a = self._reference_loop(cmd[:2], v[:2], dt)
         return velocity_to_pcmd(a, float(cmd[2]), yaw_rate, wrap_pi(yaw), s)
+
+    def _reference_loop(self, cmd_xy: np.ndarray, v_xy: np.ndarray, dt: float) -> np.ndarray:
+        """The horizontal velocity loop, one period: the desired world acceleration (2,).
+
+        The reference ``v_ref`` follows the command to first order with ``response_tau_s``,
+        its acceleration bounded by REF_ACCEL_FRACTION of the tilt's (``max_tilt_deg``);
+        the drone is flown onto it: ``a = v_ref' + DRAG_FF_1_S v_ref + velocity_gain (v_ref -
+        v) + integral``, the integral of ``v_ref - v`` (INTEGRAL_GAIN_1_S2) taking up the drag
+        and trim the feed-forward does not know. The error is that of the reference, not of
+        the command: a step does not wind the integral up, so the drone's velocity follows
+        the command as the first-order lag ``response_tau_s`` with unity gain, whatever its drag."""
+        s = self.s
+        if self._v_ref is None:
+            self._v_ref = v_xy.astype(float).copy()  # the loop starts from where the drone is
+            self._v_seen = self._v_ref.copy()
+        a_tilt = G_M_S2 * math.tan(math.radians(s.max_tilt_deg))
+        a_ref = (cmd_xy - self._v_ref) / s.response_tau_s
+        n = float(np.linalg.norm(a_ref))
+        a_lim = REF_ACCEL_FRACTION * a_tilt
+        if n > a_lim:
+            a_ref = a_ref * (a_lim / n)
+        self._v_ref = self._v_ref + a_ref * dt
+        # the drone's velocity trails the reference by its attitude's response and the
+        # measurement's delay: the error is taken against the reference so delayed
+        k = 1.0 - math.exp(-dt / RESPONSE_DELAY_S)
+        self._v_seen = self._v_seen + (self._v_ref - self._v_seen) * k
+        err = self._v_seen - v_xy
+        a = a_ref + DRAG_FF_1_S * self._v_ref + s.velocity_gain * err + self._integral
+        if float(np.linalg.norm(a)) < a_tilt:  # no integration while the tilt saturates (anti-windup)
+            self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
+                                     -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
+        return a
