@@ -96,7 +96,8 @@ log = logging.getLogger("agentd.driver.bebop")
 G_M_S2 = 9.81
 ACK_TIMEOUT_S = 0.150  #: buffer 11: resend after this without an ACK
 ACK_RETRIES = 5  #: ... this many times
-VEL_WINDOW_S = 0.06  #: mocap velocity: least-squares slope over the poses of this window
+VEL_WINDOW_S = 0.16  #: mocap position and velocity: a least-squares fit over the poses of this window
+MAX_EXTRAPOLATION_S = 0.1  #: the mocap fit is extrapolated from the newest pose to the read time, at most this far
 POSE_HISTORY_S = 0.5
 DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of the reference velocity (a guess of the drone's drag)
 INTEGRAL_GAIN_1_S2 = 3.0  #: integral of the reference's velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
@@ -234,8 +235,15 @@ class BebopDriver(Driver):
             self._pose_t = t
         self.counters["mocap"] += 1
 
-    def _mocap_velocity(self) -> np.ndarray | None:
-        """Least-squares slope of the positions of the last VEL_WINDOW_S (at least two poses)."""
+    def _mocap_now(self, now: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position, velocity) (3,) each, world ENU, at the wall time ``now``, from the
+        motion-capture poses of the last :data:`VEL_WINDOW_S` (at least two): a least-squares
+        fit of a constant acceleration (a constant velocity with two poses) extrapolated from
+        the newest pose to ``now``, at most :data:`MAX_EXTRAPOLATION_S`. Mocap comes at its
+        own rate (the emulator's at 20 Hz), not on the daemon's tick: the newest pose is
+        0 to one mocap period old when a tick reads it, and at 0.5 m/s a 50 ms old pose is
+        25 mm behind; extrapolated, the position and velocity of every tick are the vehicle's
+        at that tick."""
         with self._lock:
             if not self._poses:
                 return None
@@ -245,13 +253,21 @@ class BebopDriver(Driver):
                 pts = list(self._poses)[-2:]
         if len(pts) < 2:
             return None
-        ts = np.array([t for t, _ in pts])
+        ts = np.array([t for t, _ in pts]) - t_last
         ps = np.array([p for _, p in pts])
-        ts = ts - ts.mean()
-        den = float(ts @ ts)
+        h = min(max(now - t_last, 0.0), MAX_EXTRAPOLATION_S)
+        if len(pts) >= 3 and ts[0] < -1e-6:
+            X = np.stack([np.ones_like(ts), ts, 0.5 * ts * ts], axis=1)  # p = p0 + v t + a t^2 / 2
+            coef, *_ = np.linalg.lstsq(X, ps, rcond=None)
+            if np.all(np.isfinite(coef)):
+                p0, v0, a0 = coef
+                return p0 + v0 * h + 0.5 * a0 * h * h, v0 + a0 * h
+        tc = ts - ts.mean()
+        den = float(tc @ tc)
         if den <= 0:
             return None
-        return (ts @ (ps - ps.mean(axis=0))) / den
+        v = (tc @ (ps - ps.mean(axis=0))) / den
+        return ps.mean(axis=0) + v * (h - ts.mean()), v
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -369,10 +385,13 @@ class BebopDriver(Driver):
     # ----------------------------------------------------------------- the daemon's calls
     def state(self) -> VehicleState:
         now = self._clock()
-        v = self._mocap_velocity()
+        est = self._mocap_now(now)
+        v = None if est is None else est[1]
         with self._lock:
             pose_t = self._pose_t
             p = self._poses[-1][1].copy() if self._poses else np.array([0.0, 0.0, 0.0])
+        if est is not None:
+            p = est[0]
             yaw = self._pose_yaw
             rx_t, fs = self._rx_t, self._flying_state
             speed_ned, att = self._speed_ned, self._attitude
@@ -646,7 +665,8 @@ class BebopDriver(Driver):
             self._v_ref = None
             return 0.0, 0.0, 0.0, 0.0
         mocap_ok = pose_t is not None and now - pose_t <= s.mocap_timeout_s
-        v = self._mocap_velocity() if mocap_ok else None
+        est = self._mocap_now(now) if mocap_ok else None
+        v = None if est is None else est[1]
         if v is None and speed_ned is not None:
             v = vel_ned_to_enu(speed_ned)  # the drone's own estimate, world NED per the XML
         if not mocap_ok and att is not None:
