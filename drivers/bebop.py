@@ -186,6 +186,7 @@ class BebopDriver(Driver):
         self._v_ref: np.ndarray | None = None  # the velocity loop's reference (2,), world ENU; None: not running
         self._v_seen = np.zeros(2)  # the reference as the drone's measured velocity can follow it (2,)
         self._landing = False
+        self._holding = False  # hold(): zero velocity until the next command, no timeout
         self._expect_flying = False
         self._closed = False
         self.last_pcmd: tuple[int, int, int, int] = (0, 0, 0, 0)
@@ -420,9 +421,15 @@ class BebopDriver(Driver):
         u, r = finite_velocity("bebop", velocity_world_m_s, yaw_rate_rad_s)
         with self._lock:
             self._cmd, self._cmd_yaw_rate, self._cmd_t = u, r, self._clock()
+            self._holding = False
 
     def hold(self) -> None:
-        self.send_velocity(np.zeros(3))
+        """Brake to zero velocity and hover where the drone stops, until the next command:
+        the velocity loop keeps flying zero velocity (no command timeout), not the drone's
+        own hover alone, whose drift on optical flow the mocap loop does not have."""
+        with self._lock:
+            self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, self._clock()
+            self._holding = True
 
     def land(self) -> None:
         """Landing on buffer 11 (acked on a thread); the PCMD stream sends zeros from now on."""
@@ -484,6 +491,7 @@ class BebopDriver(Driver):
         acked buffer from a thread: the caller (the control tick) never waits for the ack."""
         with self._lock:
             self._landing = True
+            self._holding = False
             self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
         if self._sock is None or self._closed:
             return
@@ -627,10 +635,12 @@ class BebopDriver(Driver):
 
     def _pcmd_loop(self) -> None:
         period = 1.0 / self.s.pcmd_rate_hz
-        next_t = time.monotonic()
+        next_t = last_t = time.monotonic()
         while not self._stop.is_set():
+            t = time.monotonic()
+            dt, last_t = min(max(t - last_t, 0.2 * period), 4.0 * period), t  # the loop's own period, as flown
             try:
-                roll, pitch, yaw, gaz = self._loop_step(period)
+                roll, pitch, yaw, gaz = self._loop_step(dt)
                 if not all(math.isfinite(x) for x in (roll, pitch, yaw, gaz)):
                     raise ValueError(f"non-finite PCMD {(roll, pitch, yaw, gaz)}")
             except Exception:  # a bug in the loop must not stop the stream: send zeros
@@ -658,6 +668,8 @@ class BebopDriver(Driver):
         s = self.s
         with self._lock:
             cmd, yaw_rate, cmd_t, landing = self._cmd.copy(), self._cmd_yaw_rate, self._cmd_t, self._landing
+            if self._holding and cmd_t is not None:
+                cmd_t = now  # a hold does not time out
             pose_t, yaw = self._pose_t, self._pose_yaw
             speed_ned, att = self._speed_ned, self._attitude
         if landing or cmd_t is None or now - cmd_t > s.command_timeout_s:

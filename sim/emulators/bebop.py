@@ -45,7 +45,7 @@ Flight, tilt-commanded as a real Bebop (not a velocity loop):
   landed. Emergency (any buffer, normally 12): motors off, on the ground at once, state
   emergency, then landed :data:`EMERGENCY_TO_LANDED_S` later.
 - Hovering / flying: PCMD flag 1 sets roll / pitch targets ``pct/100 * max_tilt``
-  followed to first order with ``tilt_tau_s`` (flag 0: targets 0); body acceleration
+  followed to first order with ``tilt_tau_s``; body acceleration
   ``g tan(tilt)`` (pitch + = nose down = forward along the heading, roll + = right),
   rotated into world ENU by the heading, minus ``drag_1_s * v``; yaw rate
   ``yaw pct/100 * max rotation speed`` (+ = clockwise, so ENU yaw decreases); vertical
@@ -54,6 +54,11 @@ Flight, tilt-commanded as a real Bebop (not a velocity loop):
   With ``plant="dynamic"`` the same targets (tilt, yaw rate, vertical speed) go to the
   12-state quadrotor of :mod:`sim.plants.dynamic` (bebop2 parameters, ``drag_1_s`` as its linear
   drag) under a PD attitude loop, as the Bebop's own autopilot would fly them.
+  PCMD flag 0 (roll and pitch not to be used, as after zeros) is the drone's own hover,
+  as a real Bebop holds its place with its downward camera (bebop_autonomy: a zero
+  command hovers): the tilt targets brake the horizontal velocity to zero, a desired
+  acceleration of :data:`HOVER_BRAKE_1_S` times the velocity against it, within the max
+  tilt. Without it a drone sent zeros glided on its drag (0.5 m/s: 1 m).
   'flying' while a command is non-zero or it moves faster than
   :data:`MOVING_SPEED_M_S`, else 'hovering'.
 - **No watchdog**: without PCMDs it keeps flying the last one, as the Bebop does; the
@@ -104,6 +109,7 @@ TAKEOFF_DURATION_S = 2.0  #: take-off climbs to takeoff_altitude_m in this time
 LANDING_SPEED_M_S = 0.7  #: descent speed of Landing
 EMERGENCY_TO_LANDED_S = 1.0  #: emergency state this long, then landed
 VERTICAL_TAU_S = 0.2  #: first-order response of the vertical speed to gaz
+HOVER_BRAKE_1_S = 2.0  #: PCMD flag 0: the drone's own hover brakes its horizontal velocity at this rate (1/s)
 MOVING_SPEED_M_S = 0.05  #: faster than this (or a non-zero PCMD): 'flying', else 'hovering'
 EVENT_ACK_TIMEOUT_S = 0.150  #: an event without ack is resent after this
 EVENT_MAX_RETRIES = 5  #: resends of one event before it is dropped
@@ -638,6 +644,19 @@ class BebopEmulator:
         self._roll, self._pitch_fwd, yaw = d.attitude_rad
         self._yaw_enu = wrap_pi(yaw)
 
+    def _hover_tilt(self, max_tilt_rad: float) -> tuple[float, float]:
+        """(roll, pitch forward) targets of the drone's own hover (PCMD flag 0): a desired
+        world acceleration of -HOVER_BRAKE_1_S v, in the body frame, as tilt, within the
+        max tilt (lock held)."""
+        ax, ay = -HOVER_BRAKE_1_S * self._vel[0], -HOVER_BRAKE_1_S * self._vel[1]
+        c, sn = math.cos(self._yaw_enu), math.sin(self._yaw_enu)
+        fwd, right = ax * c + ay * sn, ax * sn - ay * c
+
+        def tilt(a: float) -> float:
+            return max(-max_tilt_rad, min(max_tilt_rad, math.atan(a / GRAVITY_M_S2)))
+
+        return tilt(right), tilt(fwd)
+
     def _step(self, now: float, dt: float) -> None:
         """Link check, flight-state machine, one integration step (lock held)."""
         s = self.settings
@@ -661,8 +680,10 @@ class BebopEmulator:
         mt = math.radians(self._settings["max_tilt_deg"])
         flag, roll_pct, pitch_pct, yaw_pct, gaz_pct = self._cmd
         if st in ("hovering", "flying"):
-            roll_t = roll_pct / 100.0 * mt if flag else 0.0
-            pitch_t = pitch_pct / 100.0 * mt if flag else 0.0
+            if flag:
+                roll_t, pitch_t = roll_pct / 100.0 * mt, pitch_pct / 100.0 * mt
+            else:  # the drone's own hover: it brakes its horizontal velocity to zero and holds
+                roll_t, pitch_t = self._hover_tilt(mt)
             yaw_rate = math.radians(yaw_pct / 100.0 * self._settings["max_rotation_speed_deg_s"])
             vz_t = gaz_pct / 100.0 * self._settings["max_vertical_speed_m_s"]
         else:  # taking off / landing: level, no yaw, the climb or descent of the manoeuvre
