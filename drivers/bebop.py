@@ -99,10 +99,13 @@ ACK_RETRIES = 5  #: ... this many times
 VEL_WINDOW_S = 0.16  #: mocap position and velocity: a least-squares fit over the poses of this window
 MAX_EXTRAPOLATION_S = 0.1  #: the mocap fit is extrapolated from the newest pose to the read time, at most this far
 POSE_HISTORY_S = 0.5
-DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of the reference velocity (a guess of the drone's drag)
+DRAG_FF_1_S = 0.3  #: the drag feed-forward's start (1/s): acceleration per m/s of the reference velocity, a guess the loop learns from
 INTEGRAL_GAIN_1_S2 = 3.0  #: integral of the reference's velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
 INTEGRAL_LIMIT_M_S2 = 1.0
-RESPONSE_DELAY_S = 0.12  #: the drone's velocity trails the reference's by about this first-order lag (tilt, mocap)
+RESPONSE_DELAY_S = 0.1  #: the drone's velocity trails the reference's by about this first-order lag (its attitude's response)
+DRAG_LEARN_GAIN = 60.0  #: the drag feed-forward's learning rate (1/s per (m/s)^2 of err . v_ref, per s)
+DRAG_MAX_1_S = 2.0  #: the learned drag stays within [0, this]
+DRAG_LEARN_MAX_ACCEL_M_S2 = 0.1  #: the drag is learned while the reference accelerates less than this
 REF_ACCEL_FRACTION = 0.6  #: the reference's acceleration is bounded by this fraction of the tilt's, g tan(max_tilt)
 CLIMB_TOLERANCE_M = 0.05
 RX_BUFSIZE = 65535
@@ -185,6 +188,7 @@ class BebopDriver(Driver):
         self._integral = np.zeros(2)
         self._v_ref: np.ndarray | None = None  # the velocity loop's reference (2,), world ENU; None: not running
         self._v_seen = np.zeros(2)  # the reference as the drone's measured velocity can follow it (2,)
+        self.drag_1_s = DRAG_FF_1_S  #: the velocity loop's drag feed-forward (1/s), learned in flight
         self._landing = False
         self._holding = False  # hold(): zero velocity until the next command, no timeout
         self._expect_flying = False
@@ -716,8 +720,13 @@ class BebopDriver(Driver):
         k = 1.0 - math.exp(-dt / RESPONSE_DELAY_S)
         self._v_seen = self._v_seen + (self._v_ref - self._v_seen) * k
         err = self._v_seen - v_xy
-        a = a_ref + DRAG_FF_1_S * self._v_ref + s.velocity_gain * err + self._integral
-        if float(np.linalg.norm(a)) < a_tilt:  # no integration while the tilt saturates (anti-windup)
+        a = a_ref + self.drag_1_s * self._v_ref + s.velocity_gain * err + self._integral
+        if float(np.linalg.norm(a)) < a_tilt:  # no integration nor learning while the tilt saturates (anti-windup)
             self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
                                      -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
+            # the drag, learned in steady flight (the reference's acceleration small: in a
+            # manoeuvre the error is the attitude's, not the drag's): a drone slower than
+            # the reference has more drag than the feed-forward knows (a gradient step on err . v_ref)
+            if float(np.linalg.norm(a_ref)) < DRAG_LEARN_MAX_ACCEL_M_S2:
+                self.drag_1_s = min(DRAG_MAX_1_S, max(0.0, self.drag_1_s + DRAG_LEARN_GAIN * float(err @ self._v_seen) * dt))
         return a
