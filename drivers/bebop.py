@@ -159,6 +159,7 @@ class BebopDriver(Driver):
         self._acked: dict[int, int] = {}  # buffer -> last seq acked by the drone
         self._ack_gen = 0
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a new command (or the stop): the PCMD thread runs its loop now
         self._threads: list[threading.Thread] = []
         self._sock: socket.socket | None = None
         self._drone_addr: tuple[str, int] | None = None
@@ -373,6 +374,7 @@ class BebopDriver(Driver):
             for _ in range(2):  # zeros, whatever the pcmd thread was doing
                 self._send_pcmd(0, 0, 0, 0)
         self._stop.set()
+        self._wake.set()
         for t in self._threads:
             if t is not threading.current_thread():
                 t.join(timeout=2.0)
@@ -426,6 +428,7 @@ class BebopDriver(Driver):
         with self._lock:
             self._cmd, self._cmd_yaw_rate, self._cmd_t = u, r, self._clock()
             self._holding = False
+        self._wake.set()
 
     def hold(self) -> None:
         """Brake to zero velocity and hover where the drone stops, until the next command:
@@ -641,6 +644,7 @@ class BebopDriver(Driver):
         period = 1.0 / self.s.pcmd_rate_hz
         next_t = last_t = time.monotonic()
         while not self._stop.is_set():
+            self._wake.clear()  # the command read below is the newest
             t = time.monotonic()
             dt, last_t = min(max(t - last_t, 0.2 * period), 4.0 * period), t  # the loop's own period, as flown
             try:
@@ -664,7 +668,12 @@ class BebopDriver(Driver):
             if delay < -period:  # fell far behind (a stall): restart the schedule
                 next_t = time.monotonic()
             elif delay > 0:
-                self._stop.wait(delay)
+                self._stop.wait(min(delay, 0.2 * period))  # at most five PCMDs a period
+                rest = next_t - time.monotonic()
+                if rest > 0 and self._wake.wait(rest):
+                    # a new command: flown now, not up to a period later (the controller's
+                    # model starts it at the tick), and the schedule goes on from here
+                    next_t = time.monotonic()
 
     def _loop_step(self, dt: float) -> tuple[float, float, float, float]:
         """One period of the velocity loop: (roll %, pitch %, yaw %, gaz %)."""
