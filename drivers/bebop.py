@@ -85,7 +85,7 @@ class BebopDriverSettings:
     max_vertical_speed_m_s: Float = key(0.7, gt=0, unit="m/s", doc="MaxVerticalSpeed set at start")
     max_rotation_speed_deg_s: Float = key(60.0, gt=0, unit="deg/s", doc="MaxRotationSpeed set at start")
     velocity_gain: Float = key(2.0, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of the drone's velocity error from the loop's reference")
-    response_tau_s: Float = key(0.3, gt=0, unit="s", doc="velocity loop: the first-order lag (unity gain) with which the drone's velocity is made to follow the command")
+    response_tau_s: Float = key(0.5, gt=0, unit="s", doc="velocity loop: the first-order lag (unity gain) with which the drone's velocity is made to follow the command")
     mocap_timeout_s: Float = key(0.3, gt=0, unit="s", doc="no motion-capture pose for this long: unhealthy")
     link_timeout_s: Float = key(1.0, gt=0, unit="s", doc="nothing from the drone for this long: unhealthy")
     takeoff_altitude_m: Float = key(0.0, ge=0, unit="m", doc="hover at this world z after take-off; 0 = the mission start z")
