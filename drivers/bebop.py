@@ -23,19 +23,33 @@ Threads (daemon threads, stopped by :meth:`BebopDriver.close`):
   AttitudeChanged, AltitudeChanged, battery). Garbage, truncated frames, impossible
   sizes and unknown commands are counted in :attr:`BebopDriver.counters` and ignored.
 - *pcmd*: every ``1 / pcmd_rate_hz`` (25 ms) one PCMD on buffer 10 (type DATA), on an
-  absolute schedule. It runs the velocity loop each period; a daemon command older than
-  ``command_timeout_s`` (the Bebop has no watchdog of its own), a landing, or no velocity
-  measurement give zeros.
+  absolute schedule. It runs the velocity loop each period, on the time since its last run; a daemon
+  command older than ``command_timeout_s`` (the Bebop has no watchdog of its own), a
+  landing, or no velocity measurement give zeros. :meth:`BebopDriver.hold` does not time
+  out: the loop flies zero velocity until the next command.
 
 The velocity loop (conventions of protocols.md, "PCMD semantics"):
 
-- measured world-ENU velocity ``v``: the least-squares slope of the motion-capture
-  positions of the last :data:`VEL_WINDOW_S` (mocap is world-framed, fast and precise;
-  SpeedChanged comes at navdata rate, and its axes are flagged uncertain in the
-  reference: NED per the XML, bebop_autonomy negates y and z). SpeedChanged, read as
-  world NED, is only the fallback while the mocap pose is stale.
-- desired world acceleration ``a = velocity_gain * (v_cmd - v) + DRAG_FF_1_S * v_cmd``
-  plus a small integral of the error (:data:`INTEGRAL_GAIN_1_S2`, bounded), horizontally.
+- measured world-ENU position and velocity: a least-squares fit of a constant
+  acceleration to the motion-capture positions of the last :data:`VEL_WINDOW_S`,
+  extrapolated from the newest pose to the moment they are read (at most
+  :data:`MAX_EXTRAPOLATION_S`): mocap comes at its own rate, not on the daemon's tick
+  (mocap is world-framed, fast and precise; SpeedChanged comes at navdata rate, and its
+  axes are flagged uncertain in the reference: NED per the XML, bebop_autonomy negates y
+  and z). SpeedChanged, read as world NED, is only the fallback while the mocap pose is stale.
+- horizontally, a reference ``v_ref`` follows the command to first order with
+  ``response_tau_s`` (its acceleration bounded by :data:`REF_ACCEL_FRACTION` of the
+  tilt's); the desired world acceleration is ``a = v_ref' + drag v_ref + velocity_gain
+  (v_seen - v) + integral``, ``v_seen`` being ``v_ref`` delayed by the attitude's response
+  (:data:`RESPONSE_DELAY_S`, first order), the integral that of ``v_seen - v``
+  (:data:`INTEGRAL_GAIN_1_S2`, bounded), and ``drag`` (1/s, from :data:`DRAG_FF_1_S`)
+  learned in steady flight from the same error. The error is the reference's, not the
+  command's: a step does not wind the integral up, and the drone's velocity follows the
+  command as two lags in cascade (about 0.1 s and ``response_tau_s``) with unity gain,
+  which the controller's lag model (agentd/control/lag.py) can fit. The loop it replaced
+  (``a = 1.5 (v_cmd - v) + 0.3 v_cmd`` plus a slow integral of the command's error) gave
+  90 % of the command at first and then, as the integral caught up, overshot by 5 % and
+  crept back over seconds.
 - heading ``psi`` (ENU, counter-clockwise from east) from the mocap yaw, else the drone's
   AttitudeChanged yaw (NED, clockwise from north) converted; body axes forward =
   ``(cos psi, sin psi)``, right = ``(sin psi, -cos psi)``.
@@ -68,7 +82,8 @@ from drivers import bebop_proto as bp
 from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 from drivers.frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
-__all__ = ["BebopDriver", "BebopDriverSettings", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
+__all__ = ["BebopDriver", "BebopDriverSettings", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "RESPONSE_DELAY_S", "VEL_WINDOW_S",
+           "velocity_to_pcmd"]
 
 
 @settings("driver.bebop")
@@ -159,7 +174,6 @@ class BebopDriver(Driver):
         self._acked: dict[int, int] = {}  # buffer -> last seq acked by the drone
         self._ack_gen = 0
         self._stop = threading.Event()
-        self._wake = threading.Event()  # a new command (or the stop): the PCMD thread runs its loop now
         self._threads: list[threading.Thread] = []
         self._sock: socket.socket | None = None
         self._drone_addr: tuple[str, int] | None = None
@@ -374,7 +388,6 @@ class BebopDriver(Driver):
             for _ in range(2):  # zeros, whatever the pcmd thread was doing
                 self._send_pcmd(0, 0, 0, 0)
         self._stop.set()
-        self._wake.set()
         for t in self._threads:
             if t is not threading.current_thread():
                 t.join(timeout=2.0)
@@ -428,7 +441,6 @@ class BebopDriver(Driver):
         with self._lock:
             self._cmd, self._cmd_yaw_rate, self._cmd_t = u, r, self._clock()
             self._holding = False
-        self._wake.set()
 
     def hold(self) -> None:
         """Brake to zero velocity and hover where the drone stops, until the next command:
@@ -644,7 +656,6 @@ class BebopDriver(Driver):
         period = 1.0 / self.s.pcmd_rate_hz
         next_t = last_t = time.monotonic()
         while not self._stop.is_set():
-            self._wake.clear()  # the command read below is the newest
             t = time.monotonic()
             dt, last_t = min(max(t - last_t, 0.2 * period), 4.0 * period), t  # the loop's own period, as flown
             try:
@@ -668,12 +679,7 @@ class BebopDriver(Driver):
             if delay < -period:  # fell far behind (a stall): restart the schedule
                 next_t = time.monotonic()
             elif delay > 0:
-                self._stop.wait(min(delay, 0.2 * period))  # at most five PCMDs a period
-                rest = next_t - time.monotonic()
-                if rest > 0 and self._wake.wait(rest):
-                    # a new command: flown now, not up to a period later (the controller's
-                    # model starts it at the tick), and the schedule goes on from here
-                    next_t = time.monotonic()
+                self._stop.wait(delay)
 
     def _loop_step(self, dt: float) -> tuple[float, float, float, float]:
         """One period of the velocity loop: (roll %, pitch %, yaw %, gaz %)."""

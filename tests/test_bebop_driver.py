@@ -135,14 +135,68 @@ def test_start_hovers_at_the_mission_altitude_and_tracks_east_and_north(rig_fact
                 break
         else:
             raise AssertionError(f"not at rest: {r.emu.snapshot()['velocity_enu_m_s']}")
-        v = track(r, v_cmd, 1.0)
+        # the loop's response is two lags, about 0.1 s and response_tau_s (0.5 s): 98 % at 2 s
+        v = track(r, v_cmd, 2.0)
         err = np.linalg.norm(v - v_cmd) / 0.5
-        print(f"command {v_cmd}: true velocity after 1 s {np.round(v, 3)}, error {100 * err:.1f} % of 0.5 m/s")
-        assert err < 0.10, (v_cmd, v)
+        print(f"command {v_cmd}: true velocity after 2 s {np.round(v, 3)}, error {100 * err:.1f} % of 0.5 m/s")
+        assert err < 0.06, (v_cmd, v)
         est = r.drv.state().velocity_m_s
         assert np.linalg.norm(est - v) < 0.1, (est, v)
     r.drv.hold()
     assert r.drv.counters["garbage"] == 0 and r.drv.counters["pongs"] >= 1
+
+
+def test_velocity_follows_a_step_as_the_lag_it_is_set_to_whatever_the_drag(rig_factory):
+    """The velocity loop makes the drone's velocity follow a command as two lags in cascade
+    (its attitude's, about 0.1 s, and ``response_tau_s``) with unity gain, on a drone with
+    twice the emulator's default drag (1.0 1/s; the feed-forward starts at 0.3): the
+    controller's lag model (agentd/control/lag.py) can fit that. The loop before gave
+    (1.5 + 0.3) / (1.5 + drag) of the command at first (here 72 %) and a slow integral
+    crept up the rest, overshooting on the emulator's default drag by 5 % for seconds
+    (docs/results/moving.md). And the measured position is the drone's now, not the newest
+    mocap pose's (20 Hz here: up to 50 ms, 20 mm at 0.4 m/s, behind)."""
+    r = rig_factory(start=(0.0, 0.0, 0.0), mission_z=1.0, drag_1_s=1.0)
+    r.drv.start()
+    track(r, (0.0, 0.0, 0.0), 0.5)
+    tau = r.drv.s.response_tau_s
+    t0 = time.monotonic()
+    rows, pos_err = [], []
+    while time.monotonic() - t0 < 4.0:
+        r.drv.send_velocity(np.array([0.3, 0.0, 0.0]))
+        st = r.drv.state()
+        snap = r.emu.snapshot()
+        rows.append((time.monotonic() - t0, snap["velocity_enu_m_s"][0]))
+        if time.monotonic() - t0 > 1.0:
+            pos_err.append(float(np.linalg.norm(np.asarray(st.position_m[:2]) - np.asarray(snap["position_enu_m"][:2]))))
+        time.sleep(0.02)
+    t, v = np.array(rows).T
+    t63 = float(t[np.argmax(v >= 0.632 * 0.3)])
+    late = v[t > 3.0]
+    print(f"\nstep 0.3 m/s, drag 1.0 1/s: t63 {t63:.2f} s (set {tau:g} + about 0.1), peak {v.max():.3f}, "
+          f"after 3 s {late.min():.3f}-{late.max():.3f} m/s, learned drag {r.drv.drag_1_s:.2f} 1/s; "
+          f"position from mocap p95 {np.percentile(pos_err, 95) * 1e3:.1f} mm from the truth")
+    assert tau - 0.1 < t63 < tau + 0.35, t63
+    assert v.max() < 0.3 * 1.03, v.max()  # no overshoot
+    assert np.all(np.abs(late - 0.3) < 0.3 * 0.04), late  # unity gain
+    assert np.percentile(pos_err, 95) < 0.006, np.percentile(pos_err, 95)
+
+
+def test_hold_brakes_and_stays_without_a_timeout(rig_factory):
+    """hold() (the daemon's hold, said once) keeps the loop on zero velocity until the next
+    command, past command_timeout_s: the drone stops and stays. Before, the command timed
+    out after 0.2 s, the driver sent zeros and the emulated drone glided on its drag."""
+    r = rig_factory(start=(0.0, 0.0, 0.0), mission_z=1.0)
+    r.drv.start()
+    track(r, (0.4, 0.0, 0.0), 2.0)
+    r.drv.hold()
+    time.sleep(1.5)
+    s1 = r.emu.snapshot()
+    time.sleep(1.0)
+    s2 = r.emu.snapshot()
+    moved = float(np.linalg.norm(np.array(s2["position_enu_m"]) - np.array(s1["position_enu_m"])))
+    print(f"\nheld: {np.linalg.norm(s1['velocity_enu_m_s']):.3f} m/s 1.5 s on, then {moved * 1e3:.1f} mm in 1 s")
+    assert np.linalg.norm(s1["velocity_enu_m_s"]) < 0.03
+    assert moved < 0.01
 
 
 def test_command_timeout_sends_zeros_and_land_lands(rig_factory):
