@@ -410,11 +410,11 @@ class BebopDriver(Driver):
         with self._lock:
             pose_t = self._pose_t
             p = self._poses[-1][1].copy() if self._poses else np.array([0.0, 0.0, 0.0])
-        if est is not None:
-            p = est[0]
             yaw = self._pose_yaw
             rx_t, fs = self._rx_t, self._flying_state
             speed_ned, att = self._speed_ned, self._attitude
+        if est is not None:
+            p = est[0]  # the fit, at now
         s = self.s
         healthy, detail = True, _state_name(fs)
         if v is None:

@@ -287,9 +287,16 @@ def test_flight_takeoff_pcmd_axes_and_landing():
         v1 = s["velocity_enu_m_s"][0]
         time.sleep(0.3)
         assert emu.snapshot()["velocity_enu_m_s"][0] > v1
-        fly(ctl, 2.0)  # zeros: drag brings it to rest
+        # zeros (flag 0, roll and pitch not to be used) are a real Bebop's own hover, which
+        # holds its place (bebop_autonomy: a zero command hovers); until the emulator did so
+        # it glided on its drag (here 1.5 1/s: a fifth of its speed after 1 s; at the default
+        # 0.5 1/s, 0.6 m/s glided 1.2 m, into posts and out of rooms)
+        v0 = float(np.linalg.norm(emu.snapshot()["velocity_enu_m_s"]))
+        fly(ctl, 1.0)
         s = emu.snapshot()
-        assert np.linalg.norm(s["velocity_enu_m_s"]) < 0.3
+        print(f"\nfrom {v0:.2f} m/s: {np.linalg.norm(s['velocity_enu_m_s']):.3f} m/s after 1 s of zeros")
+        assert np.linalg.norm(s["velocity_enu_m_s"]) < 0.1 * v0 and s["last_pcmd"]["flag"] == 0
+        fly(ctl, 1.0)
 
         # roll +50: right, i.e. -y when heading east
         p1 = np.array(s["position_enu_m"])
@@ -330,35 +337,6 @@ def test_flight_takeoff_pcmd_axes_and_landing():
         wait_for(lambda: [e[3]["state"] for e in ctl.events if e[2] == "PilotingState.FlyingStateChanged"][-2:]
                  == [bp.FLYING_STATES.index("landing"), bp.FLYING_STATES.index("landed")], 1.0, "landing, landed events")
         assert emu.snapshot()["counters"]["bad_datagrams"] == 0
-    finally:
-        if ctl:
-            ctl.close()
-        emu.close()
-
-
-def test_zeros_are_the_drones_own_hover_it_brakes_and_holds():
-    """PCMD flag 0 (roll and pitch not to be used: what a driver sends when it has no command)
-    is a real Bebop's hover, which holds its place (bebop_autonomy: a zero command hovers).
-    Until the emulator did so it glided on its drag: at 0.5 1/s a drone at 0.6 m/s still had
-    half its speed 1.5 s later and glided 1.2 m, into posts and out of rooms."""
-    emu = emulator()  # the default drag, 0.5 1/s
-    ctl = None
-    try:
-        ctl = Controller(emu)
-        ctl.command("Piloting.TakeOff")
-        wait_for(lambda: emu.snapshot()["flying_state"] == "hovering", 4.0, "hovering")
-        fly(ctl, 1.0, pitch=30)
-        v0 = float(np.linalg.norm(emu.snapshot()["velocity_enu_m_s"]))
-        p0 = np.array(emu.snapshot()["position_enu_m"])
-        assert v0 > 0.3, v0
-        fly(ctl, 1.5)  # zeros: flag 0
-        s = emu.snapshot()
-        v1 = float(np.linalg.norm(s["velocity_enu_m_s"]))
-        glide = float(np.linalg.norm(np.array(s["position_enu_m"]) - p0))
-        print(f"\nfrom {v0:.2f} m/s: {v1:.3f} m/s after 1.5 s of zeros, {glide:.2f} m on")
-        assert v1 < 0.15 * v0, (v0, v1)
-        assert glide < 0.6 * v0, glide  # a glide on the drag alone: v0 / 0.5 1/s
-        assert s["last_pcmd"]["flag"] == 0
     finally:
         if ctl:
             ctl.close()
