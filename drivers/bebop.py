@@ -26,7 +26,7 @@ Threads (daemon threads, stopped by :meth:`BebopDriver.close`):
   absolute schedule. It runs the velocity loop each period, on the time since its last run; a daemon
   command older than ``command_timeout_s`` (the Bebop has no watchdog of its own), a
   landing, or no velocity measurement give zeros. :meth:`BebopDriver.hold` does not time
-  out: the loop flies zero velocity until the next command.
+  out: the loop brakes at its acceleration bound and flies zero velocity until the next command.
 
 The velocity loop (conventions of protocols.md, "PCMD semantics"):
 
@@ -444,8 +444,9 @@ class BebopDriver(Driver):
 
     def hold(self) -> None:
         """Brake to zero velocity and hover where the drone stops, until the next command:
-        the velocity loop keeps flying zero velocity (no command timeout), not the drone's
-        own hover alone, whose drift on optical flow the mocap loop does not have."""
+        the loop's reference brakes at its acceleration bound (REF_ACCEL_FRACTION of the
+        tilt's) and the loop keeps flying zero velocity (no command timeout), not the
+        drone's own hover alone, whose drift on optical flow the mocap loop does not have."""
         with self._lock:
             self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, self._clock()
             self._holding = True
@@ -724,7 +725,10 @@ class BebopDriver(Driver):
             self._v_ref = v_xy.astype(float).copy()  # the loop starts from where the drone is
             self._v_seen = self._v_ref.copy()
         a_tilt = G_M_S2 * math.tan(math.radians(s.max_tilt_deg))
-        a_ref = (cmd_xy - self._v_ref) / s.response_tau_s
+        # a hold stops as short as the bound lets it (the daemon's plan at rest is where the
+        # vehicle was): the reference brakes at its acceleration bound, not with the lag
+        tau = dt if self._holding else s.response_tau_s
+        a_ref = (cmd_xy - self._v_ref) / tau
         n = float(np.linalg.norm(a_ref))
         a_lim = REF_ACCEL_FRACTION * a_tilt
         if n > a_lim:

@@ -182,13 +182,17 @@ def test_velocity_follows_a_step_as_the_lag_it_is_set_to_and_holds_whatever_the_
     # hold() (the daemon's hold, said once) keeps the loop on zero velocity until the next
     # command, past command_timeout_s: the drone stops and stays. Before, the command timed
     # out after 0.2 s, the driver sent zeros and the emulated drone glided on its drag.
+    p_hold = np.array(r.emu.snapshot()["position_enu_m"])
     r.drv.hold()
     time.sleep(1.5)
     s1 = r.emu.snapshot()
+    stop_m = float(np.linalg.norm(np.array(s1["position_enu_m"]) - p_hold))
     time.sleep(0.5)
     s2 = r.emu.snapshot()
     moved = float(np.linalg.norm(np.array(s2["position_enu_m"]) - np.array(s1["position_enu_m"])))
-    print(f"held: {np.linalg.norm(s1['velocity_enu_m_s']):.3f} m/s 1.5 s on, then {moved * 1e3:.1f} mm in 0.5 s")
+    print(f"held: stopped from 0.3 m/s in {stop_m:.3f} m, {np.linalg.norm(s1['velocity_enu_m_s']):.3f} m/s "
+          f"1.5 s on, then {moved * 1e3:.1f} mm in 0.5 s")
+    assert stop_m < 0.12  # braking at the bound, 1 m/s^2: 0.05 m and the attitude's lag; a glide: 0.3 m
     assert np.linalg.norm(s1["velocity_enu_m_s"]) < 0.03
     assert moved < 0.015  # creeping to rest
 

@@ -133,6 +133,8 @@ def test_bebop_driver_defaults():
     assert b.pcmd_rate_hz == 40.0  # PCMD stream (Hz)
     assert b.max_tilt_deg == 10.0  # set on the drone at start: caps its acceleration
     assert b.max_vertical_speed_m_s == 0.7  # set on the drone at start (m/s)
+    assert b.response_tau_s == 0.5  # the velocity loop makes the drone's velocity follow the command with this lag (s)
+    assert b.velocity_gain == 2.0  # the loop's gain on the velocity error from its reference (1/s)
 
 
 def test_emulated_vehicles_blind_flight():
