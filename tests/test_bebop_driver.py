@@ -135,11 +135,11 @@ def test_start_hovers_at_the_mission_altitude_and_tracks_east_and_north(rig_fact
                 break
         else:
             raise AssertionError(f"not at rest: {r.emu.snapshot()['velocity_enu_m_s']}")
-        # the loop's response is two lags, about 0.1 s and response_tau_s (0.5 s): 98 % at 2 s
-        v = track(r, v_cmd, 2.0)
+        # the loop's response is two lags, about 0.1 s and response_tau_s (0.5 s): 93 % at 1.5 s
+        v = track(r, v_cmd, 1.5)
         err = np.linalg.norm(v - v_cmd) / 0.5
-        print(f"command {v_cmd}: true velocity after 2 s {np.round(v, 3)}, error {100 * err:.1f} % of 0.5 m/s")
-        assert err < 0.06, (v_cmd, v)
+        print(f"command {v_cmd}: true velocity after 1.5 s {np.round(v, 3)}, error {100 * err:.1f} % of 0.5 m/s")
+        assert err < 0.10, (v_cmd, v)
         est = r.drv.state().velocity_m_s
         assert np.linalg.norm(est - v) < 0.1, (est, v)
     r.drv.hold()
