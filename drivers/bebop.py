@@ -23,19 +23,33 @@ Threads (daemon threads, stopped by :meth:`BebopDriver.close`):
   AttitudeChanged, AltitudeChanged, battery). Garbage, truncated frames, impossible
   sizes and unknown commands are counted in :attr:`BebopDriver.counters` and ignored.
 - *pcmd*: every ``1 / pcmd_rate_hz`` (25 ms) one PCMD on buffer 10 (type DATA), on an
-  absolute schedule. It runs the velocity loop each period; a daemon command older than
-  ``command_timeout_s`` (the Bebop has no watchdog of its own), a landing, or no velocity
-  measurement give zeros.
+  absolute schedule. It runs the velocity loop each period, on the time since its last run; a daemon
+  command older than ``command_timeout_s`` (the Bebop has no watchdog of its own), a
+  landing, or no velocity measurement give zeros. :meth:`BebopDriver.hold` does not time
+  out: the loop brakes at its acceleration bound and flies zero velocity until the next command.
 
 The velocity loop (conventions of protocols.md, "PCMD semantics"):
 
-- measured world-ENU velocity ``v``: the least-squares slope of the motion-capture
-  positions of the last :data:`VEL_WINDOW_S` (mocap is world-framed, fast and precise;
-  SpeedChanged comes at navdata rate, and its axes are flagged uncertain in the
-  reference: NED per the XML, bebop_autonomy negates y and z). SpeedChanged, read as
-  world NED, is only the fallback while the mocap pose is stale.
-- desired world acceleration ``a = velocity_gain * (v_cmd - v) + DRAG_FF_1_S * v_cmd``
-  plus a small integral of the error (:data:`INTEGRAL_GAIN_1_S2`, bounded), horizontally.
+- measured world-ENU position and velocity: a least-squares fit of a constant
+  acceleration to the motion-capture positions of the last :data:`VEL_WINDOW_S`,
+  extrapolated from the newest pose to the moment they are read (at most
+  :data:`MAX_EXTRAPOLATION_S`): mocap comes at its own rate, not on the daemon's tick
+  (mocap is world-framed, fast and precise; SpeedChanged comes at navdata rate, and its
+  axes are flagged uncertain in the reference: NED per the XML, bebop_autonomy negates y
+  and z). SpeedChanged, read as world NED, is only the fallback while the mocap pose is stale.
+- horizontally, a reference ``v_ref`` follows the command to first order with
+  ``response_tau_s`` (its acceleration bounded by :data:`REF_ACCEL_FRACTION` of the
+  tilt's); the desired world acceleration is ``a = v_ref' + drag v_ref + velocity_gain
+  (v_seen - v) + integral``, ``v_seen`` being ``v_ref`` delayed by the attitude's response
+  (:data:`RESPONSE_DELAY_S`, first order), the integral that of ``v_seen - v``
+  (:data:`INTEGRAL_GAIN_1_S2`, bounded), and ``drag`` (1/s, from :data:`DRAG_FF_1_S`)
+  learned in steady flight from the same error. The error is the reference's, not the
+  command's: a step does not wind the integral up, and the drone's velocity follows the
+  command as two lags in cascade (about 0.1 s and ``response_tau_s``) with unity gain,
+  which the controller's lag model (agentd/control/lag.py) can fit. The loop it replaced
+  (``a = 1.5 (v_cmd - v) + 0.3 v_cmd`` plus a slow integral of the command's error) gave
+  90 % of the command at first and then, as the integral caught up, overshot by 5 % and
+  crept back over seconds.
 - heading ``psi`` (ENU, counter-clockwise from east) from the mocap yaw, else the drone's
   AttitudeChanged yaw (NED, clockwise from north) converted; body axes forward =
   ``(cos psi, sin psi)``, right = ``(sin psi, -cos psi)``.
@@ -68,7 +82,8 @@ from drivers import bebop_proto as bp
 from drivers.base import Driver, DriverError, VehicleState, finite_velocity
 from drivers.frames import vel_ned_to_enu, wrap_pi, yaw_ned_to_enu
 
-__all__ = ["BebopDriver", "BebopDriverSettings", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "VEL_WINDOW_S", "velocity_to_pcmd"]
+__all__ = ["BebopDriver", "BebopDriverSettings", "DRAG_FF_1_S", "INTEGRAL_GAIN_1_S2", "RESPONSE_DELAY_S", "VEL_WINDOW_S",
+           "velocity_to_pcmd"]
 
 
 @settings("driver.bebop")
@@ -84,7 +99,8 @@ class BebopDriverSettings:
     max_tilt_deg: Float = key(10.0, gt=0, unit="deg", doc="MaxTilt set at start")
     max_vertical_speed_m_s: Float = key(0.7, gt=0, unit="m/s", doc="MaxVerticalSpeed set at start")
     max_rotation_speed_deg_s: Float = key(60.0, gt=0, unit="deg/s", doc="MaxRotationSpeed set at start")
-    velocity_gain: Float = key(1.5, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of velocity error")
+    velocity_gain: Float = key(2.0, gt=0, unit="1/s", doc="velocity loop: commanded acceleration per m/s of the drone's velocity error from the loop's reference")
+    response_tau_s: Float = key(0.5, gt=0, unit="s", doc="velocity loop: the first-order lag (unity gain) with which the drone's velocity is made to follow the command")
     mocap_timeout_s: Float = key(0.3, gt=0, unit="s", doc="no motion-capture pose for this long: unhealthy")
     link_timeout_s: Float = key(1.0, gt=0, unit="s", doc="nothing from the drone for this long: unhealthy")
     takeoff_altitude_m: Float = key(0.0, ge=0, unit="m", doc="hover at this world z after take-off; 0 = the mission start z")
@@ -95,11 +111,17 @@ log = logging.getLogger("agentd.driver.bebop")
 G_M_S2 = 9.81
 ACK_TIMEOUT_S = 0.150  #: buffer 11: resend after this without an ACK
 ACK_RETRIES = 5  #: ... this many times
-VEL_WINDOW_S = 0.06  #: mocap velocity: least-squares slope over the poses of this window
+VEL_WINDOW_S = 0.16  #: mocap position and velocity: a least-squares fit over the poses of this window
+MAX_EXTRAPOLATION_S = 0.1  #: the mocap fit is extrapolated from the newest pose to the read time, at most this far
 POSE_HISTORY_S = 0.5
-DRAG_FF_1_S = 0.3  #: feed-forward acceleration per m/s of commanded velocity (the drone's drag)
-INTEGRAL_GAIN_1_S2 = 0.6  #: integral of the velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
-INTEGRAL_LIMIT_M_S2 = 0.5
+DRAG_FF_1_S = 0.3  #: the drag feed-forward's start (1/s): acceleration per m/s of the reference velocity, a guess the loop learns from
+INTEGRAL_GAIN_1_S2 = 3.0  #: integral of the reference's velocity error (1/s^2); bounded by INTEGRAL_LIMIT_M_S2
+INTEGRAL_LIMIT_M_S2 = 1.0
+RESPONSE_DELAY_S = 0.1  #: the drone's velocity trails the reference's by about this first-order lag (its attitude's response)
+DRAG_LEARN_GAIN = 60.0  #: the drag feed-forward's learning rate (1/s per (m/s)^2 of err . v_ref, per s)
+DRAG_MAX_1_S = 2.0  #: the learned drag stays within [0, this]
+DRAG_LEARN_MAX_ACCEL_M_S2 = 0.1  #: the drag is learned while the reference accelerates less than this
+REF_ACCEL_FRACTION = 0.6  #: the reference's acceleration is bounded by this fraction of the tilt's, g tan(max_tilt)
 CLIMB_TOLERANCE_M = 0.05
 RX_BUFSIZE = 65535
 
@@ -179,7 +201,11 @@ class BebopDriver(Driver):
         self._cmd_yaw_rate = 0.0
         self._cmd_t: float | None = None
         self._integral = np.zeros(2)
+        self._v_ref: np.ndarray | None = None  # the velocity loop's reference (2,), world ENU; None: not running
+        self._v_seen = np.zeros(2)  # the reference as the drone's measured velocity can follow it (2,)
+        self.drag_1_s = DRAG_FF_1_S  #: the velocity loop's drag feed-forward (1/s), learned in flight
         self._landing = False
+        self._holding = False  # hold(): zero velocity until the next command, no timeout
         self._expect_flying = False
         self._closed = False
         self.last_pcmd: tuple[int, int, int, int] = (0, 0, 0, 0)
@@ -229,8 +255,15 @@ class BebopDriver(Driver):
             self._pose_t = t
         self.counters["mocap"] += 1
 
-    def _mocap_velocity(self) -> np.ndarray | None:
-        """Least-squares slope of the positions of the last VEL_WINDOW_S (at least two poses)."""
+    def _mocap_now(self, now: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position, velocity) (3,) each, world ENU, at the wall time ``now``, from the
+        motion-capture poses of the last :data:`VEL_WINDOW_S` (at least two): a least-squares
+        fit of a constant acceleration (a constant velocity with two poses) extrapolated from
+        the newest pose to ``now``, at most :data:`MAX_EXTRAPOLATION_S`. Mocap comes at its
+        own rate (the emulator's at 20 Hz), not on the daemon's tick: the newest pose is
+        0 to one mocap period old when a tick reads it, and at 0.5 m/s a 50 ms old pose is
+        25 mm behind; extrapolated, the position and velocity of every tick are the vehicle's
+        at that tick."""
         with self._lock:
             if not self._poses:
                 return None
@@ -240,13 +273,21 @@ class BebopDriver(Driver):
                 pts = list(self._poses)[-2:]
         if len(pts) < 2:
             return None
-        ts = np.array([t for t, _ in pts])
+        ts = np.array([t for t, _ in pts]) - t_last
         ps = np.array([p for _, p in pts])
-        ts = ts - ts.mean()
-        den = float(ts @ ts)
+        h = min(max(now - t_last, 0.0), MAX_EXTRAPOLATION_S)
+        if len(pts) >= 3 and ts[0] < -1e-6:
+            X = np.stack([np.ones_like(ts), ts, 0.5 * ts * ts], axis=1)  # p = p0 + v t + a t^2 / 2
+            coef, *_ = np.linalg.lstsq(X, ps, rcond=None)
+            if np.all(np.isfinite(coef)):
+                p0, v0, a0 = coef
+                return p0 + v0 * h + 0.5 * a0 * h * h, v0 + a0 * h
+        tc = ts - ts.mean()
+        den = float(tc @ tc)
         if den <= 0:
             return None
-        return (ts @ (ps - ps.mean(axis=0))) / den
+        v = (tc @ (ps - ps.mean(axis=0))) / den
+        return ps.mean(axis=0) + v * (h - ts.mean()), v
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -364,13 +405,16 @@ class BebopDriver(Driver):
     # ----------------------------------------------------------------- the daemon's calls
     def state(self) -> VehicleState:
         now = self._clock()
-        v = self._mocap_velocity()
+        est = self._mocap_now(now)
+        v = None if est is None else est[1]
         with self._lock:
             pose_t = self._pose_t
             p = self._poses[-1][1].copy() if self._poses else np.array([0.0, 0.0, 0.0])
             yaw = self._pose_yaw
             rx_t, fs = self._rx_t, self._flying_state
             speed_ned, att = self._speed_ned, self._attitude
+        if est is not None:
+            p = est[0]  # the fit, at now
         s = self.s
         healthy, detail = True, _state_name(fs)
         if v is None:
@@ -396,9 +440,16 @@ class BebopDriver(Driver):
         u, r = finite_velocity("bebop", velocity_world_m_s, yaw_rate_rad_s)
         with self._lock:
             self._cmd, self._cmd_yaw_rate, self._cmd_t = u, r, self._clock()
+            self._holding = False
 
     def hold(self) -> None:
-        self.send_velocity(np.zeros(3))
+        """Brake to zero velocity and hover where the drone stops, until the next command:
+        the loop's reference brakes at its acceleration bound (REF_ACCEL_FRACTION of the
+        tilt's) and the loop keeps flying zero velocity (no command timeout), not the
+        drone's own hover alone, whose drift on optical flow the mocap loop does not have."""
+        with self._lock:
+            self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, self._clock()
+            self._holding = True
 
     def land(self) -> None:
         """Landing on buffer 11 (acked on a thread); the PCMD stream sends zeros from now on."""
@@ -460,6 +511,7 @@ class BebopDriver(Driver):
         acked buffer from a thread: the caller (the control tick) never waits for the ack."""
         with self._lock:
             self._landing = True
+            self._holding = False
             self._cmd, self._cmd_yaw_rate, self._cmd_t = np.zeros(3), 0.0, None
         if self._sock is None or self._closed:
             return
@@ -603,10 +655,12 @@ class BebopDriver(Driver):
 
     def _pcmd_loop(self) -> None:
         period = 1.0 / self.s.pcmd_rate_hz
-        next_t = time.monotonic()
+        next_t = last_t = time.monotonic()
         while not self._stop.is_set():
+            t = time.monotonic()
+            dt, last_t = min(max(t - last_t, 0.2 * period), 4.0 * period), t  # the loop's own period, as flown
             try:
-                roll, pitch, yaw, gaz = self._loop_step(period)
+                roll, pitch, yaw, gaz = self._loop_step(dt)
                 if not all(math.isfinite(x) for x in (roll, pitch, yaw, gaz)):
                     raise ValueError(f"non-finite PCMD {(roll, pitch, yaw, gaz)}")
             except Exception:  # a bug in the loop must not stop the stream: send zeros
@@ -614,6 +668,7 @@ class BebopDriver(Driver):
                 log.debug("velocity loop failed", exc_info=True)
                 roll = pitch = yaw = gaz = 0.0
                 self._integral[:] = 0.0
+                self._v_ref = None
             try:
                 self._send_pcmd(roll, pitch, yaw, gaz)
                 self.last_pcmd = tuple(int(round(x)) for x in (roll, pitch, yaw, gaz))
@@ -633,22 +688,64 @@ class BebopDriver(Driver):
         s = self.s
         with self._lock:
             cmd, yaw_rate, cmd_t, landing = self._cmd.copy(), self._cmd_yaw_rate, self._cmd_t, self._landing
+            if self._holding and cmd_t is not None:
+                cmd_t = now  # a hold does not time out
             pose_t, yaw = self._pose_t, self._pose_yaw
             speed_ned, att = self._speed_ned, self._attitude
         if landing or cmd_t is None or now - cmd_t > s.command_timeout_s:
             self._integral[:] = 0.0
+            self._v_ref = None
             return 0.0, 0.0, 0.0, 0.0
         mocap_ok = pose_t is not None and now - pose_t <= s.mocap_timeout_s
-        v = self._mocap_velocity() if mocap_ok else None
+        est = self._mocap_now(now) if mocap_ok else None
+        v = None if est is None else est[1]
         if v is None and speed_ned is not None:
             v = vel_ned_to_enu(speed_ned)  # the drone's own estimate, world NED per the XML
         if not mocap_ok and att is not None:
             yaw = yaw_ned_to_enu(att[2])
         if v is None or (not mocap_ok and att is None):
             self._integral[:] = 0.0
+            self._v_ref = None
             return 0.0, 0.0, 0.0, 0.0  # no measurement to close the loop on: hover
-        err = cmd[:2] - v[:2]
-        self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
-                                 -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
-        a = s.velocity_gain * err + DRAG_FF_1_S * cmd[:2] + self._integral
+        a = self._reference_loop(cmd[:2], v[:2], dt)
         return velocity_to_pcmd(a, float(cmd[2]), yaw_rate, wrap_pi(yaw), s)
+
+    def _reference_loop(self, cmd_xy: np.ndarray, v_xy: np.ndarray, dt: float) -> np.ndarray:
+        """The horizontal velocity loop, one period: the desired world acceleration (2,).
+
+        The reference ``v_ref`` follows the command to first order with ``response_tau_s``,
+        its acceleration bounded by REF_ACCEL_FRACTION of the tilt's (``max_tilt_deg``);
+        the drone is flown onto it: ``a = v_ref' + DRAG_FF_1_S v_ref + velocity_gain (v_ref -
+        v) + integral``, the integral of ``v_ref - v`` (INTEGRAL_GAIN_1_S2) taking up the drag
+        and trim the feed-forward does not know. The error is that of the reference, not of
+        the command: a step does not wind the integral up, so the drone's velocity follows
+        the command as the first-order lag ``response_tau_s`` with unity gain, whatever its drag."""
+        s = self.s
+        if self._v_ref is None:
+            self._v_ref = v_xy.astype(float).copy()  # the loop starts from where the drone is
+            self._v_seen = self._v_ref.copy()
+        a_tilt = G_M_S2 * math.tan(math.radians(s.max_tilt_deg))
+        # a hold stops as short as the bound lets it (the daemon's plan at rest is where the
+        # vehicle was): the reference brakes at its acceleration bound, not with the lag
+        tau = dt if self._holding else s.response_tau_s
+        a_ref = (cmd_xy - self._v_ref) / tau
+        n = float(np.linalg.norm(a_ref))
+        a_lim = REF_ACCEL_FRACTION * a_tilt
+        if n > a_lim:
+            a_ref = a_ref * (a_lim / n)
+        self._v_ref = self._v_ref + a_ref * dt
+        # the drone's velocity trails the reference by its attitude's response and the
+        # measurement's delay: the error is taken against the reference so delayed
+        k = 1.0 - math.exp(-dt / RESPONSE_DELAY_S)
+        self._v_seen = self._v_seen + (self._v_ref - self._v_seen) * k
+        err = self._v_seen - v_xy
+        a = a_ref + self.drag_1_s * self._v_ref + s.velocity_gain * err + self._integral
+        if float(np.linalg.norm(a)) < a_tilt:  # no integration nor learning while the tilt saturates (anti-windup)
+            self._integral = np.clip(self._integral + INTEGRAL_GAIN_1_S2 * err * dt,
+                                     -INTEGRAL_LIMIT_M_S2, INTEGRAL_LIMIT_M_S2)
+            # the drag, learned in steady flight (the reference's acceleration small: in a
+            # manoeuvre the error is the attitude's, not the drag's): a drone slower than
+            # the reference has more drag than the feed-forward knows (a gradient step on err . v_ref)
+            if float(np.linalg.norm(a_ref)) < DRAG_LEARN_MAX_ACCEL_M_S2:
+                self.drag_1_s = min(DRAG_MAX_1_S, max(0.0, self.drag_1_s + DRAG_LEARN_GAIN * float(err @ self._v_seen) * dt))
+        return a

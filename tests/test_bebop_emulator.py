@@ -287,9 +287,16 @@ def test_flight_takeoff_pcmd_axes_and_landing():
         v1 = s["velocity_enu_m_s"][0]
         time.sleep(0.3)
         assert emu.snapshot()["velocity_enu_m_s"][0] > v1
-        fly(ctl, 2.0)  # zeros: drag brings it to rest
+        # zeros (flag 0, roll and pitch not to be used) are a real Bebop's own hover, which
+        # holds its place (bebop_autonomy: a zero command hovers); until the emulator did so
+        # it glided on its drag (here 1.5 1/s: a fifth of its speed after 1 s; at the default
+        # 0.5 1/s, 0.6 m/s glided 1.2 m, into posts and out of rooms)
+        v0 = float(np.linalg.norm(emu.snapshot()["velocity_enu_m_s"]))
+        fly(ctl, 1.0)
         s = emu.snapshot()
-        assert np.linalg.norm(s["velocity_enu_m_s"]) < 0.3
+        print(f"\nfrom {v0:.2f} m/s: {np.linalg.norm(s['velocity_enu_m_s']):.3f} m/s after 1 s of zeros")
+        assert np.linalg.norm(s["velocity_enu_m_s"]) < 0.1 * v0 and s["last_pcmd"]["flag"] == 0
+        fly(ctl, 1.0)
 
         # roll +50: right, i.e. -y when heading east
         p1 = np.array(s["position_enu_m"])
