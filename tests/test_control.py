@@ -709,6 +709,17 @@ def test_an_agent_held_within_D_of_its_slot_takes_a_sub_goal_after_3_deadlock_s(
             taken = k
     assert stopped is not None and taken is not None, (stopped, taken)
     assert stopped + 3 * window - 10 <= taken <= stopped + 3 * window + 2, (stopped, taken)
+    # in a moving formation's frame (here a path of one waypoint) a lag within D of a slot is
+    # tracking: no sub-goal, a point at rest, that would leave the frame
+    from agentd.control.path import FormationPath, PathSettings
+
+    ctl = AgentController(s, "a", np.array([-0.3, 0.0, 0.0]), 1)
+    ctl.set_path(FormationPath.from_settings(PathSettings(waypoints_m=((0.0, 0.0, 1.0),)), s.controller.T), tracks=False)
+    x = np.array([-1.5, 0.0, 1.0])
+    for k in range(80):
+        res = ctl.step(k, x, [b])
+        x = x + s.controller.T * res.command_m_s
+    assert ctl.escapes == 0 and 0.25 < float(np.linalg.norm(x[:2] - [-0.3, 0.0])) < s.avoidance.D, x
 
 
 def test_in_a_gate_the_smaller_id_backs_away_and_the_other_keeps_its_way(monkeypatch):

@@ -4,6 +4,8 @@ Everything here runs in the batch simulator (the daemons' side is in test_moving
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import math
 
 import numpy as np
@@ -204,6 +206,12 @@ def test_followers_keep_their_slots_beside_a_leader_told_by_plan_or_at_constant_
         assert f["leader"] == "a3" and f["rms_follower_error_m"] < follow_max, (extra, f)
         assert f["violation_steps"] == 0 and f["workspace_excursion_m"] == 0.0, (extra, f)
         assert f["min_post_clearance_m"] >= m.mpc.avoidance.D, (extra, f)
+    # a recording has no true motion between the ticks: the room is judged at the ticks (it read 0
+    # for a leader recorded 0.13 m through a wall)
+    pos = r.positions_m.copy()
+    pos[len(pos) // 2, 2, 1] = m.mpc.workspace.max_m[1] + 0.13
+    rec = replace(r, positions_m=pos, excursion_between_m=None)
+    assert abs(moving_figures(rec, m)["workspace_excursion_m"] - 0.13) < 1e-9
 
 
 def test_constant_velocity_from_recent_positions():

@@ -1046,8 +1046,12 @@ class AgentController:
         if not math.isfinite(self._best_err):  # the first tick (or after a reset): the error to beat
             self._best_err, self._best_k = err, k
             return
-        if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= max(av.buffer_m, 0.01):
-            # progress, or at the slot as far as the others can tell (within the buffer)
+        # done: at the slot as far as the others can tell (within the buffer); with a moving
+        # reference, anywhere within D of the slot, since a lag behind a slot that moves is
+        # tracking, not a stall, and a sub-goal (a point at rest) would leave the moving frame
+        done_m = av.D if self.moving is not None else max(av.buffer_m, 0.01)
+        if err < self._best_err - max(0.01, 0.05 * self._best_err) or err <= done_m:
+            # progress, or done
             self._best_err, self._best_k = err, k
             self._escape_until = None  # back to the formation
             return

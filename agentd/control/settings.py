@@ -154,7 +154,8 @@ class AvoidanceSettings:
     right_hand_deg: Float = key(20.0, ge=0, lt=90, unit="deg", doc="planes: turn every separating plane this much "
                                                                    "counter-clockwise where the pair has room (pass on the right)")
     deadlock_s: Float = key(1.0, ge=0, unit="s", doc="planes: an agent whose error has not fallen by 5 % (or 1 cm) for this long "
-                                                     "(3 times as long within D of its slot; within the buffer it is done) while a "
+                                                     "(3 times as long within D of its slot; within the buffer it is done, within D in a "
+                                                     "moving formation) while a "
                                                      "plane holds it back steers for a sub-goal on the right of that plane for up "
                                                      "to 3 times as long (0 = never)")
     neighbor_slots: Int = key(0, ge=0, doc="planes: neighbour slots in each agent's QP, filled every step with the nearest "

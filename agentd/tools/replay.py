@@ -472,6 +472,7 @@ def build_trial(rec: Recording):
         E_m=m.mpc.connectivity.E if m.mpc.connectivity.mode != "none" else None, tolerance_m=tol,
         formation_error_m=err, reached_step=formation, fallbacks=fb,
         slack_active=slack, tick_time_s=work, solve_time_s=solve, start_step=start or 0,
+        workspace=m.mpc.workspace if m.mpc.workspace.bounded else None,
     )
     held = {i: G - len(series[i]["tick"]) for i in ids}
     grid = Grid(ids=ids, missing=tuple(a.id for a in m.agents if a.id not in series), first_tick=k0, ticks=G,

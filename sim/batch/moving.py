@@ -82,7 +82,8 @@ def moving_figures(r: TrialResult, mission: Mission) -> dict:
         c = r.min_obstacle_clearance_m()
         out["min_post_clearance_m"] = c if math.isfinite(c) else None
     exc = r.excursion_between_m
-    out["workspace_excursion_m"] = float(np.max(exc)) if exc is not None and len(exc) else 0.0
+    # the true motion between the ticks where the batch simulator judged it; a recording: at the ticks
+    out["workspace_excursion_m"] = float(np.max(exc)) if exc is not None and len(exc) else r.workspace_excursion_m()
     # the lap: from the reference leaving its first waypoint to the formation's centre at the end
     ks = np.flatnonzero(mv)
     path_s = None
