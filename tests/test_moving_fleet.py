@@ -252,3 +252,75 @@ offset = [0.0, 0.0, 0.0]
     # the reference goes on from where it stopped: at most the ticks between the resume and that state away
     assert np.linalg.norm(first.reference_m - at_hold) <= 0.5 * T * (first.tick - k_resume + 1) + 1e-9, (first.reference_m, at_hold)
     assert at_hold[0] > 0.2 and first.reference_m[0] < formation_path(mission).frame(first.tick - k0, 1)[0][0][0] - 0.3
+
+
+class _LoggingDriver(KinematicDriver):
+    """The kinematic plant, logging the commands and holds the daemon sends it."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sent: list[tuple[float, np.ndarray]] = []
+        self.held_at: list[float] = []
+
+    def send_velocity(self, velocity_world_m_s, yaw_rate_rad_s: float = 0.0) -> None:
+        self.sent.append((time.time(), np.array(velocity_world_m_s, float)))
+        super().send_velocity(velocity_world_m_s, yaw_rate_rad_s)
+
+    def hold(self) -> None:
+        self.held_at.append(time.time())
+        super().hold()
+
+
+def test_a_fleet_hold_flies_the_plan_in_force_on_to_its_rest_and_tells_it(tmp_path):
+    """A hold while the path is flown at 0.5 m/s: the vehicle is not braked where it is. The
+    plan in force, which the neighbours know and which ends at rest inside every plane and
+    wall, flies on (its commands, one per grid time), is published tick by tick as kept
+    under mode "hold", and only once it is at rest does the driver hold. Before, the driver
+    held at once, off the plan the neighbours had been told (docs/safety.md)."""
+    f = tmp_path / "one.toml"
+    f.write_text(MISSION.split("[[path.formations]]")[0].replace('agents = ["a1"]', "") + """
+[[agents]]
+id = "a1"
+start = [0.0, 0.0, 1.0]
+offset = [0.0, 0.0, 0.0]
+""")
+    mission = load_mission(f)
+    T = mission.mpc.controller.T
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    session = open_session(z)
+    stop = threading.Event()
+    try:
+        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
+            rec = Recorder(bus)
+            driver = _LoggingDriver(KinematicDriverSettings(), mission.agents[0].start_m)
+            driver.start()
+            daemon = Daemon(MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="command")),
+                            driver, bus)
+            th = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+            th.start()
+            time.sleep(0.3)
+            bus.publish_command(wire.CmdMsg(sender="op", seq=1, stamp_s=time.time(), command="start"))
+            wait_for(lambda: daemon.mode == "flying", 5, "flying")
+            time.sleep(1.5)
+            bus.publish_command(wire.CmdMsg(sender="op", seq=2, stamp_s=time.time(), command="hold"))
+            wait_for(lambda: daemon.mode == "hold", 5, "holding")
+            t_hold = time.time()
+            at_hold = driver.state().position_m.copy()
+            wait_for(lambda: driver.held_at, 5, "the driver's hold")
+            time.sleep(0.3)
+            stop.set()
+            th.join(timeout=10)
+            rest = driver.state().position_m.copy()
+            driver.close()
+    finally:
+        session.close()
+    after = [u for t, u in driver.sent if t >= t_hold]
+    moving = [u for u in after if np.abs(u).max() > 1e-3]
+    assert len(moving) >= 2, [np.round(u, 3).tolist() for u in after]  # the plan flew on ...
+    assert driver.held_at[0] > t_hold + T  # ... and the driver held once it was at rest
+    assert rest[0] > at_hold[0] + 0.02, (at_hold, rest)  # where the plan took it, not where the hold found it
+    kept = [m for m in rec.of(wire.PlanMsg) if m.status == "kept"]
+    held = {m.tick: m for m in rec.of(wire.StateMsg) if m.mode == "hold"}
+    assert kept and all(m.tick in held for m in kept), (sorted(m.tick for m in kept), sorted(held))
+    last = max(kept, key=lambda m: m.tick)
+    assert np.linalg.norm(last.predicted_m[-1][:2] - rest[:2]) < 0.03, (last.predicted_m[-1], rest)

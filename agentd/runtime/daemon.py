@@ -297,6 +297,9 @@ class Daemon:
         #: a path-tracking agent that cannot follow holds the fleet, as the batch simulator's do
         self._watch = BlockedWatch(self.T, lag_limit_m(m)) if self._tracks else None
         self._hold_next: str | None = None  # blocked: the reason this agent holds with from its next tick on
+        #: a fleet hold flies the plan in force on to its rest (the planes' plans end at rest, inside
+        #: the walls and their planes): the grid time from which it is at rest, then the driver holds
+        self._hold_fly_until: int | None = None
         # an anchor and an agent that does not share its plan publish a constant-velocity plan
         # from their recent states instead (as the batch simulator tells its neighbours)
         self._cv = ConstantVelocity(self.T) if (not self.spec.controlled or not self.spec.shares_plan) else None
@@ -461,6 +464,8 @@ class Daemon:
         send the plan in force's input for the grid time under way (``k``, or a later one if
         the watchdog woke late), unless it has its command. True if a command was sent."""
         with self._cmd_lock:
+            if self._hold_fly_until is not None:  # a hold flying the plan in force on to its rest
+                return self._hold_step_locked(max(k, self._grid_index(self.clock())))
             busy = self._busy_tick
             if busy is None or busy >= k:
                 return False
@@ -627,6 +632,11 @@ class Daemon:
                 if result.slack_active:
                     self.stats.slack_ticks += 1
         self._note_reasons(holding)
+        if self._hold_fly_until is not None and fresh:
+            with self._cmd_lock:  # a hold flying the plan in force on: the neighbours are told that plan, kept
+                f = self._in_force
+                if self._hold_fly_until is not None and f is not None and tick >= f[0]:
+                    self._publish_kept(tick, tick - f[0])
         self._publish(tick, vs, start_m, start_v, mode, result, fresh)
 
     def _missing(self, tick: int, start_m: np.ndarray, snap: dict[str, Heard]) -> list[str]:
@@ -903,12 +913,14 @@ class Daemon:
             return
         log.info("mode %s -> %s (%s)", self.mode, mode, why)
         self.mode = mode
+        with self._cmd_lock:
+            self._hold_fly_until = None
         if mode == "land":
             with self._cmd_lock:
                 self._in_force = self._in_force_cmds = None  # the watchdog flies no plan over a landing
                 self.driver.land()
         elif mode == "hold":
-            self._safe_hold()
+            self._hold_on_plan()
 
     def _check_driver(self, vs: VehicleState) -> None:
         ok = bool(vs.healthy)
@@ -953,6 +965,47 @@ class Daemon:
             self._set_mode("land", f"{self._failing} ticks in a row failed (a bug: see the first traceback above)")
         else:
             self._safe_hold()
+
+    def _hold_on_plan(self) -> None:
+        """A fleet hold (commanded, or this agent blocked): with the planes, the plan in force
+        flies on to its rest, then the driver holds (docs/safety.md, "Ticks that miss their
+        deadline": the plan is one the neighbours know, drawn against their planes and the
+        walls, and it ends at rest; a brake where the vehicle is is neither). The thesis's
+        formulations, an unhealthy driver or no plan in force: the driver holds at once."""
+        with self._cmd_lock:
+            f = self._in_force
+            if self._fly_on and self._driver_ok and f is not None and self.controller is not None:
+                k_pub, plan, _start = f
+                cmds = plan if self._in_force_cmds is None else self._in_force_cmds
+                moving = [i for i in range(len(cmds)) if not at_rest(cmds[i])]
+                end = k_pub + (moving[-1] + 1 if moving else 0)  # from this grid time on the commands are at rest
+                if end > self._grid_index(self.clock()):
+                    self._hold_fly_until = end
+                    log.info("hold: flying the plan of tick %d on to its rest at tick %d, then holding", k_pub, end)
+                    return
+        self._safe_hold()
+
+    def _hold_step_locked(self, k: int) -> bool:
+        """Grid time ``k`` of a hold that flies the plan in force on: its command, or, once the
+        plan is at rest, the driver's hold. The caller holds ``_cmd_lock``. True if sent."""
+        f = self._in_force
+        if f is None or k >= self._hold_fly_until or k < f[0]:
+            if f is None or k >= self._hold_fly_until:
+                self._hold_fly_until = None
+                self._in_force = self._in_force_cmds = None
+                try:
+                    self.driver.hold()
+                except Exception:
+                    log.exception("driver hold failed")
+            return False
+        if self._commanded_tick is not None and self._commanded_tick >= k:
+            return False
+        i = k - f[0]
+        u = flown_inputs(f[1] if self._in_force_cmds is None else self._in_force_cmds, i + 1)[i]
+        self.driver.send_velocity(u)
+        self._last_sent_u = np.array(u, dtype=float)
+        self._commanded_tick = k
+        return True
 
     def _safe_hold(self) -> None:
         with self._cmd_lock:
@@ -1043,7 +1096,7 @@ class Daemon:
         then drawn from what this vehicle flies (docs/safety.md, "Ticks that miss their
         deadline"). Only while flying with a fresh state, and once per tick. The caller holds
         ``_cmd_lock``."""
-        if self.mode != "flying" or self._withheld:
+        if (self.mode != "flying" and self._hold_fly_until is None) or self._withheld:
             return False
         k_pub, plan, start = self._in_force
         c = self.mission.mpc.controller
@@ -1056,7 +1109,7 @@ class Daemon:
             cv = uncontrolled_result(pos, c.Hu, c.Hp, self._cv_v, c.T)
             told, predicted = cv.plan_u_m_s, cv.predicted_m
         try:
-            if self._publish_state(k, pos, steps[i - 1] if i > 0 else steps[0], "flying", told, predicted,
+            if self._publish_state(k, pos, steps[i - 1] if i > 0 else steps[0], self.mode, told, predicted,
                                    "kept", 0.0, 0, self.clock()):
                 self.stats.kept_published += 1
                 return True

@@ -229,6 +229,9 @@ class _Trial:
         self.vehicle_timeout_s = vehicle_timeout_s
         self.last_cmd = np.zeros((n, 3))  # (n, 3) m/s world ENU: what each vehicle was last told (its watchdog's view)
         self.last_cmd_k = [0] * n  # and the step it was told at
+        #: each agent's plan in force: (the step it was made for, the commands it flies from
+        #: there, (L, 3) m/s); a fleet hold flies it on to its rest, as the daemons do
+        self.flown: list[tuple[int, np.ndarray] | None] = [None] * n
         self.sub = np.zeros((self.n_sub + 1, n, 3))  # (n_sub+1, N, 3) m world ENU: the true path over one tick
         # agents whose plan is not told (anchors, shares_plan = false): a constant-velocity plan from their states
         self.cv = [ConstantVelocity(c.T) if (not a.controlled or not a.shares_plan) else None for a in agents]
@@ -260,10 +263,16 @@ class _Trial:
             return
         if self.down[i]:  # restarted: a new daemon, no plan of its own yet
             self.down[i] = False
+            self.flown[i] = None
             if ctl is not None:
                 ctl.reset()
-        if self.held is not None and ctl is not None:  # the fleet holds where it is
-            self._told(k, i, 0.0)
+        if self.held is not None and ctl is not None:
+            # the fleet holds: with the planes the plan in force flies on to its rest (it ends
+            # at rest, inside every plane and wall), then the vehicle hovers; else it brakes here
+            f = self.flown[i] if ctl.settings.avoidance.planes else None
+            step = -1 if f is None else k - f[0]
+            u = f[1][step] if 0 <= step < len(f[1]) else 0.0
+            self._told(k, i, u)
             self.links.publish(i, _Message(x_i.copy(), None, k))
             return
         if self.landing[i]:
@@ -285,6 +294,7 @@ class _Trial:
                 self._told(k, i, _land_command(x_i, c.T) if self.landing[i] else 0.0)
                 self.links.publish(i, _Message(x_i.copy(), None, k))
                 ctl.reset()  # as the daemon: it holds where it is, and its old plan is nobody's
+                self.flown[i] = None
                 return
             res = ctl.step(k, x_i, nbrs, self.plants[i].velocity_m_s)
             if self.blocked[i] is not None and self.path is not None and self.path.moving_at(k):
@@ -294,6 +304,8 @@ class _Trial:
                     self.held = (k, why)  # the others hold from their next tick on; this one flies this tick's plan
                     self.stop_at = min(self.stop_at, k + self.settle)
         self._told(k, i, res.command_m_s)
+        if ctl is not None:
+            self.flown[i] = (k, np.asarray(res.flown_m_s, float))
         self.fallbacks[k, i] = res.status is SolveStatus.FALLBACK
         self.slack[k, i] = res.slack_active
         self.tick_t[k, i] = res.tick_time_s
