@@ -1010,6 +1010,7 @@ class Daemon:
     def _safe_hold(self) -> None:
         with self._cmd_lock:
             self._in_force = self._in_force_cmds = None  # the watchdog flies no plan over a hold
+            self._hold_fly_until = None
             try:
                 self.driver.hold()
             except Exception:
