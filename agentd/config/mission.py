@@ -32,7 +32,7 @@ from agentd.config.schema import NAME_RULE, Name, is_valid_name
 from agentd.control.errors import InvalidSettings
 from agentd.control.keys import Bool, Float, Int, Kind, Str, Vec3, key, settings, suggest
 from agentd.control.path import FormationPath, PathSettings, offsets_at, path_problem
-from agentd.control.settings import (AvoidanceSettings, ConnectivitySettings, ControllerSettings, MpcSettings, Obstacle,
+from agentd.control.settings import (HORIZONS_IN_SECONDS, AvoidanceSettings, ConnectivitySettings, ControllerSettings, MpcSettings, Obstacle,
                                      Workspace)
 
 __all__ = ["AgentSpec", "FaultSettings", "Mission", "MissionError", "SimSettings", "apply_overrides", "is_valid_name",
@@ -266,7 +266,7 @@ def mission_to_dict(m: Mission) -> dict[str, Any]:
     p = m.mpc
     out = schema.to_dict(MissionFile(MissionTable(m.name, m.fleet, m.description), c, p.avoidance, p.connectivity, p.workspace,
                                      p.obstacles, m.path, m.sim, m.faults, m.agents))
-    for steps, secs in (("Hp", "horizon_s"), ("Hu", "control_horizon_s")):
+    for steps, secs in HORIZONS_IN_SECONDS:
         out["controller"].pop(steps if getattr(c, secs) > 0 else secs, None)  # one of the two, as a file gives it
     return out
 
@@ -299,7 +299,7 @@ def retime_overrides(m: Mission, period_s: float) -> list[str]:
         return [f"controller.T={num(period_s)}"]
     out = [f"controller.T={num(period_s)}", f"controller.gamma={num(c.gamma * r * r)}",
            f"controller.u_min={vec(c.u_min)}", f"controller.u_max={vec(c.u_max)}"]
-    for secs in ("horizon_s", "control_horizon_s"):  # horizons in seconds: keep their steps
+    for _steps, secs in HORIZONS_IN_SECONDS:  # horizons in seconds: keep their steps
         if getattr(c, secs) > 0:
             out.append(f"controller.{secs}={num(getattr(c, secs) * r)}")
     if c.solver.time_limit_s > 0:

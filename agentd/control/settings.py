@@ -75,6 +75,10 @@ class SolverSettings:
                     "interior point, dense); see agentd.control.qp. Must be installed")
 
 
+#: (the horizon in steps, the same in seconds): a file gives one of each pair (ControllerSettings)
+HORIZONS_IN_SECONDS = (("Hp", "horizon_s"), ("Hu", "control_horizon_s"))
+
+
 @settings("controller")
 class ControllerSettings:
     """The MPC of one agent: model, horizons, cost and input bounds."""
@@ -113,7 +117,7 @@ class ControllerSettings:
                                                         "the controller solves beta again for its share of the consensus reference)")
 
     def __post_init__(self) -> None:
-        for name, secs in (("Hp", "horizon_s"), ("Hu", "control_horizon_s")):
+        for name, secs in HORIZONS_IN_SECONDS:
             if getattr(self, secs) > 0:  # horizons in seconds: the steps follow from T
                 steps = math.floor(getattr(self, secs) / self.T + 0.5)  # the nearest step, halves up
                 if not 1 <= steps <= 100_000:

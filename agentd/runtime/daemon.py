@@ -511,7 +511,7 @@ class Daemon:
             i = 0
         braked = False
         # the vehicle is sent the plan's commands (a model that lags: they lead the velocities told)
-        u = flown_inputs(plan if self._in_force_cmds is None else self._in_force_cmds, i + 1)[i]
+        u = flown_inputs(self._commands_in_force_locked(), i + 1)[i]
         if i >= len(plan):  # the plan ran out: its last input is held only if it is at rest
             last = plan[-1]
             braked = not at_rest(last)
@@ -973,12 +973,10 @@ class Daemon:
         walls, and it ends at rest; a brake where the vehicle is is neither). The thesis's
         formulations, an unhealthy driver or no plan in force: the driver holds at once."""
         with self._cmd_lock:
-            f = self._in_force
-            if self._fly_on and self._driver_ok and f is not None and self.controller is not None:
-                k_pub, plan, _start = f
-                cmds = plan if self._in_force_cmds is None else self._in_force_cmds
-                moving = [i for i in range(len(cmds)) if not at_rest(cmds[i])]
-                end = k_pub + (moving[-1] + 1 if moving else 0)  # from this grid time on the commands are at rest
+            if self._fly_on and self._driver_ok and self._in_force is not None and self.controller is not None:
+                k_pub, cmds = self._in_force[0], self._commands_in_force_locked()
+                last = max((i for i, u in enumerate(cmds) if not at_rest(u)), default=-1)
+                end = k_pub + last + 1  # from this grid time on the commands are at rest
                 if end > self._grid_index(self.clock()):
                     self._hold_fly_until = end
                     log.info("hold: flying the plan of tick %d on to its rest at tick %d, then holding", k_pub, end)
@@ -989,23 +987,22 @@ class Daemon:
         """Grid time ``k`` of a hold that flies the plan in force on: its command, or, once the
         plan is at rest, the driver's hold. The caller holds ``_cmd_lock``. True if sent."""
         f = self._in_force
-        if f is None or k >= self._hold_fly_until or k < f[0]:
-            if f is None or k >= self._hold_fly_until:
-                self._hold_fly_until = None
-                self._in_force = self._in_force_cmds = None
-                try:
-                    self.driver.hold()
-                except Exception:
-                    log.exception("driver hold failed")
+        if f is None or k >= self._hold_fly_until:  # the plan is at rest: the driver holds
+            self._safe_hold()
             return False
-        if self._commanded_tick is not None and self._commanded_tick >= k:
+        if k < f[0] or (self._commanded_tick is not None and self._commanded_tick >= k):
             return False
         i = k - f[0]
-        u = flown_inputs(f[1] if self._in_force_cmds is None else self._in_force_cmds, i + 1)[i]
+        u = flown_inputs(self._commands_in_force_locked(), i + 1)[i]
         self.driver.send_velocity(u)
         self._last_sent_u = np.array(u, dtype=float)
         self._commanded_tick = k
         return True
+
+    def _commands_in_force_locked(self) -> np.ndarray:
+        """(L, 3) m/s: what the plan in force sends the vehicle from its first grid time on (a
+        model that lags: the commands that lead the velocities told). Caller holds ``_cmd_lock``."""
+        return self._in_force[1] if self._in_force_cmds is None else self._in_force_cmds
 
     def _safe_hold(self) -> None:
         with self._cmd_lock:

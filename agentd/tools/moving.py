@@ -55,8 +55,6 @@ def recording_result(path: str) -> tuple[TrialResult, Mission]:
     return r, m
 
 
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agentd.tools.moving", description=__doc__.split("\n\n")[0])
     ap.add_argument("recordings", nargs="+", metavar="FLEET.mcap", help="recordings of agentd launch --record")
