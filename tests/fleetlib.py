@@ -24,6 +24,13 @@ from agentd.bus.transport import open_session, tool_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ROOT / "deploy" / "missions"
+#: formation-4-post on a 0.05 s clock, the T = 0.01 problem per tick (inputs x 1/5, gamma x 25;
+#: a bare T = 0.05 with the T = 0.01 weights lets the fleet drift off after forming), for
+#: tests about something else than the 100 Hz clock: at 100 Hz, 4 daemons with a router, a
+#: recorder and more on 2 cores miss deadlines, and the recordings are five times longer.
+#: The tolerance: emulated vehicles' velocity lag leaves a wobble of a few cm
+POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1",
+            "sim.formation_tolerance_m=0.08")
 #: the PX4 emulator's heartbeat in tests about what follows a start (Hz). PX4 sends HEARTBEAT
 #: at 1 Hz and the drivers confirm arming and OFFBOARD from it, so a start at PX4's rate waits
 #: about 3 s on heartbeats alone; the start tests and the fleet's launches keep PX4's 1 Hz.

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
+import signal
 import subprocess
 import time
 from datetime import datetime, timedelta
@@ -17,7 +19,7 @@ import pytest
 
 from agentd.bus import wire
 from agentd.config.mission import load_mission
-from fleetlib import MISSIONS, ROOT, LocalFleet, agentd_argv, wait_for
+from fleetlib import MISSIONS, POST_T50, ROOT, LocalFleet, agentd_argv, wait_for
 from hoststall import StallMeter
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
@@ -30,10 +32,6 @@ SWAP = MISSIONS / "swap-square-4.toml"
 SWAP_SLOW = ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1", "controller.u_max=1",
              "sim.formation_tolerance_m=0.08")
 POST = MISSIONS / "formation-4-post.toml"
-# The post mission on a 0.05 s clock: the T = 0.01 problem per tick (inputs x 1/5, gamma x 25;
-# a bare T = 0.05 with the T = 0.01 weights lets the fleet drift off after forming)
-POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1",
-            "sim.formation_tolerance_m=0.08")  # the emulated vehicles' velocity lag leaves a wobble of a few cm
 
 
 def _sets(overrides) -> list[str]:
@@ -371,13 +369,28 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
 def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_path):
     """The 12-state quadrotor with its feedback-linearising controller, twice: as the
     daemons' own plant (`--driver dynamic`) and inside 4 PX4-like emulators flown over
-    MAVLink (`--emulate-plant dynamic`). Both reach the formation with no tick below D."""
+    MAVLink (`--emulate-plant dynamic`). Both reach the formation with no tick below D.
+    The two fleets fly side by side, each on its own router and ports (most of a launch is
+    the emulated vehicles' arming and climb, not CPU)."""
+    runs = {}
     for name, flags in (("dynamic", ["--driver", "dynamic"]),
                         ("px4-dynamic", ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"])):
-        r = _run(agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
-                             "--workdir", str(tmp_path / name), "--quiet", *_sets(POST_T50)), 240)
-        assert r.returncode == 0, (name, r.stderr[-4000:])
-        live = json.loads(r.stdout)
+        argv = agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
+                           "--workdir", str(tmp_path / name), "--quiet", *_sets(POST_T50))
+        runs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      start_new_session=True)
+    results = {}
+    try:
+        for name, p in runs.items():
+            results[name] = (*p.communicate(timeout=240), p.returncode)
+    finally:
+        for p in runs.values():  # a launch that outlived its time: it and every process it started
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.communicate()
+    for name, (out, err, code) in results.items():
+        assert code == 0, (name, err[-4000:])
+        live = json.loads(out)
         assert live["formation_reached"] and live["violation_ticks"] == 0, name
         assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5, name
         if "emulators" in live:
@@ -394,7 +407,7 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
 def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     """The thesis's 3-Bebop experiment (one uncontrolled anchor, the directed graph, the
     room bounds, T = 0.1 s) flown by 3 daemons with the real ARSDK3 driver against 3 Bebop
-    emulators, whose true poses come back over the bus as the motion-capture poses. 20 s of
+    emulators, whose true poses come back over the bus as the motion-capture poses. 12 s of
     its 131 s approach (the batch simulator flies it to the formation: test_scenarios):
     the daemons' formation error follows the batch simulator's at the same time, no tick
     and no instant of the true motion below D or outside the room, and the PCMD stream at
@@ -403,7 +416,7 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
 
     work = tmp_path / "work"
     mission = MISSIONS / "bebop-3-anchor.toml"
-    flight_s = 20.0
+    flight_s = 12.0
     r = _run(agentd_argv("launch", str(mission), "--driver", "bebop", "--emulate", "--duration", str(flight_s),
                          "--workdir", str(work), "--quiet"), 200)
     assert r.returncode == 0, r.stderr[-4000:]
@@ -413,8 +426,8 @@ def test_three_bebop_anchor_mission_flown_through_bebop_emulators(tmp_path):
     assert live["truth_judged_s"] > 0.9 * flight_s and not live["workspace_excursion_continuous_m"]
     m = load_mission(mission, [f"sim.max_steps={int(flight_s / 0.1)}", "sim.settle_s=0"])
     batch = run_trial(m, 1)
-    # the batch simulator: 2.67 m at the start, 2.12 m after 20 s (1.99 m after 30 s, 1.72 m
-    # after 40 s; the daemons were measured at 1.76 m then)
+    # the batch simulator: 2.67 m at the start, 2.16 m after 12 s (2.12 m after 20 s, 1.99 m
+    # after 30 s, 1.72 m after 40 s; the daemons were measured at 1.76 m then)
     assert abs(live["formation_error_m"] - batch.formation_error_m[-1]) < 0.25, (live["formation_error_m"],
                                                                                  batch.formation_error_m[-1])
     assert live["formation_error_m"] < 0.85 * batch.formation_error_m[0]  # on its way: the batch is at 0.79

@@ -1,7 +1,7 @@
 """Foxglove from every recording: `agentd export --foxglove`, `agentd record --foxglove`.
 
 One real fleet (4 daemon processes, a Zenoh router, the recorder with --foxglove) flies
-formation-4-post through `agentd launch`; its recording is exported and every derived
+formation-4-post on a 0.05 s clock (fleetlib.POST_T50) through `agentd launch`; its recording is exported and every derived
 message is decoded with the official schemas: the protobuf descriptors the Foxglove SDK
 writes into the file (mcap-protobuf-support's decoder) and the JSON schemas (jsonschema).
 The scene's positions are checked against the state messages recorded beside them, and
@@ -28,6 +28,7 @@ from agentd.tools.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
 from agentd.config.mission import load_mission
 from agentd.runtime.recorder import McapRecorder, RecordingError
 from agentd.bus.wire import SCHEMA_VERSION, ConfigMsg, StateMsg, config_key, encode, state_key
+from fleetlib import POST_T50
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
@@ -43,8 +44,8 @@ def flight(tmp_path_factory):
     """A real launched flight recorded with --foxglove, its launch summary and replay report."""
     d = tmp_path_factory.mktemp("fx")
     rec, rep = d / "fleet.mcap", d / "report"
-    p = _agentd("launch", str(MISSION), "--until-formation", "--timeout", "60", "--record", str(rec), "--foxglove",
-                "--report", str(rep), "--quiet")
+    p = _agentd("launch", str(MISSION), *(a for ov in POST_T50 for a in ("--set", ov)), "--until-formation",
+                "--timeout", "60", "--record", str(rec), "--foxglove", "--report", str(rep), "--quiet")
     assert p.returncode == 0, p.stderr[-2000:]
     summary = json.loads(p.stdout)
     out = d / "export.mcap"
@@ -150,7 +151,7 @@ def test_closest_pair_agrees_with_the_replay_report(flight):
     closest = min(x["closest_pair_m"] for x in fleet if x["closest_pair_m"] is not None)
     assert closest == pytest.approx(flight["report"]["fleet"]["min_distance_m"], abs=1e-9)
     # and the error falls to the formation: the launch formed
-    assert min(x["formation_error_m"] for x in fleet) <= load_mission(MISSION).sim.formation_tolerance_m
+    assert min(x["formation_error_m"] for x in fleet) <= load_mission(MISSION, list(POST_T50)).sim.formation_tolerance_m
 
 
 def test_record_foxglove_keeps_the_raw_channels_and_matches_the_export(flight):

@@ -418,8 +418,11 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     expected = 4 * FLIGHT_S / 0.01
     assert grid_times >= 0.8 * expected, (grid_times, figures, per)
     assert _overloaded(live), (figures, per)
-    # (b) and flew the plan they had published: about one grid time in four or more
-    assert live["plan_steps"] >= 0.25 * grid_times, (figures, per)
+    # (b) and flew the plan they had published at one grid time in ten or more, the same bar
+    # as for the misses (measured: about one in four here; one in six, 896 of 5160, on a CI
+    # machine that missed 679 deadlines; how many depends on the machine, that they are
+    # flown does not)
+    assert live["plan_steps"] >= 0.1 * grid_times, (figures, per)
     assert all(s["plan_steps"] > 0 for s in live["per_agent"].values()), per
 
     # (c) no pair came closer than D on the vehicles' true motion, judged from the recording

@@ -26,16 +26,11 @@ import pytest
 from agentd.tools.launch import free_port
 from agentd.config.mission import load_mission
 from agentd.tools.replay import load_recording
-from fleetlib import MISSIONS, ROOT, agentd_argv
+from fleetlib import MISSIONS, POST_T50, ROOT, agentd_argv
 
 pytestmark = [pytest.mark.timeout(180)]
 
 POST = MISSIONS / "formation-4-post.toml"
-# the post mission on a 0.05 s clock, as in tests/test_fleet.py (the T = 0.01 problem per tick):
-# at its own 100 Hz, 4 daemons, the router, the recorder and the view on 2 cores miss deadlines,
-# and now and then a pair comes below D and the launch exits 1; this test is about the view
-POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1",
-            "sim.formation_tolerance_m=0.08")
 NODE_DIR = ROOT / "tests" / "node"
 CLIENT = NODE_DIR / "ws_client.mjs"
 FLIGHT_S = 4.0  #: the launch's --duration (s of flight after the start command)

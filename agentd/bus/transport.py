@@ -64,6 +64,10 @@ def zenoh_config(z: ZenohSettings, *, router: bool = False, acl: dict[str, Any] 
     put("connect/timeout_ms", int(round(z.connect_timeout_s * 1000)))
     put("connect/exit_on_failure", bool(z.connect) and not router)
     put("timestamping/enabled", router)
+    if router and not z.multicast_scouting:
+        # a router otherwise waits scouting/delay (0.5 s) in zenoh.open for peers to scout,
+        # though it scouts none: it relays for whoever connects, from the moment it listens
+        put("scouting/delay", 0)
     if z.tls:
         put("transport/link/protocols", ["tls"])
         put("transport/link/tls/root_ca_certificate", z.tls_root_ca_file)

@@ -23,8 +23,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from .backends import BACKEND_MODULES, installed_backends
 from .settings import SolverSettings
@@ -77,7 +75,11 @@ class Pattern:
         cols = np.concatenate(self._cols) if self._cols else np.zeros(0, np.int64)
         return rows, cols
 
-    def matrix(self, natural_values: np.ndarray) -> sp.csc_matrix:
+    def matrix(self, natural_values: np.ndarray):
+        """The values as a scipy.sparse.csc_matrix (SciPy is imported here, not with the
+        module: the dense backends never need it, and a daemon starts faster without it)."""
+        import scipy.sparse as sp
+
         indices, indptr, perm = self.csc_structure()
         return sp.csc_matrix((natural_values[perm], indices, indptr), shape=self.shape)
 
@@ -141,7 +143,7 @@ class OsqpQp:
         self.P, self.A = P, A
         self.n, self.m = A.shape[1], A.shape[0]
         self._settings = settings
-        self._solver: osqp.OSQP | None = None
+        self._solver = None  # osqp.OSQP once set up; osqp is imported then (with SciPy, ~0.2 s)
 
     @property
     def is_set_up(self) -> bool:
@@ -166,6 +168,8 @@ class OsqpQp:
             # OSQP would print and silently keep the old bounds: refuse instead.
             return QpSolution(None, -100, "lower bound above upper bound", 0, 0.0)
         if self._solver is None:
+            import osqp
+
             s = self._settings
             self._solver = osqp.OSQP()
             self._solver.setup(

@@ -695,6 +695,8 @@ class _Launch:
             p.start(self.env)
             self.procs.append(p)
             self.daemons[a] = p
+        if self.host is not None:
+            _wait_vehicle_host(work, self.host)
 
     def _start(self) -> None:
         """Wait for every daemon to tick (its driver started), then send start."""
@@ -962,7 +964,9 @@ def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env:
     ``opt.machine_set``) describes: the driver's plant, start and settings, at its own
     ``vehicle_link`` port. The command timeout is ``opt.vehicle_timeout_s`` when set, else
     the driver's ``command_timeout_s``. The ground truth of every vehicle goes out through
-    ``bus_eps``. Returns the host's process once every vehicle is up."""
+    ``bus_eps``. Returns the host's process as soon as it is started: the caller waits for
+    its ready file (:func:`_wait_vehicle_host`) after starting the daemons, whose drivers say
+    hello every 0.1 s until their vehicle answers, so that the two start side by side."""
     from agentd.config.machine import load_machine
 
     spec = []
@@ -987,8 +991,12 @@ def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env:
     p = _Proc(VEHICLE_HOST, argv, work / "vehicles.log")
     p.start(env)
     procs.append(p)
-    _wait_file(flag, [p], 30.0, "the vehicle host")
     return p
+
+
+def _wait_vehicle_host(work: Path, host: _Proc) -> None:
+    """Until the vehicle host has every vehicle up (its ready file)."""
+    _wait_file(work / "vehicles.ready", [host], 30.0, "the vehicle host")
 
 
 def _emulator_figures(procs: list[_Proc], problems: list[str]) -> dict:
