@@ -31,6 +31,13 @@ pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 SWAP = MISSIONS / "swap-square-4.toml"
 SWAP_SLOW = ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1", "controller.u_max=1",
              "sim.formation_tolerance_m=0.08")
+# The swap on the 0.05 s clock in the default formulation (the separating planes, hard rows,
+# the weights from convergence_time_s, move suppression) instead of the thesis's: it forms in
+# about 100 ticks every time (4 of 4 in the batch simulator), where the thesis's soft field
+# now and then stalls short of the formation (issue 13)
+SWAP_DEFAULTS = ("controller.T=0.05", "controller.u_min=-1", "controller.u_max=1", "sim.formation_tolerance_m=0.08",
+                 "avoidance.mode=hard", "avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
+                 "controller.beta=0", "controller.gamma=0", "controller.smoothing_s=0.3")
 POST = MISSIONS / "formation-4-post.toml"
 
 
@@ -261,7 +268,7 @@ def _garbage(fleet: str) -> list[tuple[str, bytes]]:
 
 
 def test_malformed_payloads_are_dropped_and_counted(fleets, tmp_path):
-    f = fleets(SWAP, mission_set=SWAP_SLOW)
+    f = fleets(SWAP, mission_set=SWAP_DEFAULTS)
     junk = _garbage(f.fleet)
     time.sleep(0.5)  # the daemons' subscriptions have reached the router
     for key, payload in junk:  # before the start ...
