@@ -80,6 +80,69 @@ class Recorder:
         return [m for m in list(self.msgs) if isinstance(m, kind)]
 
 
+class _OneAgent:
+    """One daemon of the mission's path alone (a1, no anchor) in a thread of this process, on
+    its own Zenoh session and kinematic plant (``driver_cls``), its publications recorded,
+    flying from a start command once entered. ``stop()`` ends the daemon's thread (the
+    driver stays open, to read where it came to rest); leaving closes the driver, the bus
+    and the session."""
+
+    def __init__(self, tmp_path, driver_cls=KinematicDriver):
+        f = tmp_path / "one.toml"
+        f.write_text(MISSION.split("[[path.formations]]")[0].replace('agents = ["a1"]', "") + """
+[[agents]]
+id = "a1"
+start = [0.0, 0.0, 1.0]
+offset = [0.0, 0.0, 0.0]
+""")
+        self.mission = load_mission(f)
+        self.T = self.mission.mpc.controller.T
+        self._z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+        self._driver_cls = driver_cls
+        self._stop = threading.Event()
+        self._thread = self.bus = self.driver = None
+
+    def __enter__(self) -> "_OneAgent":
+        self._session = open_session(self._z)
+        try:
+            self.bus = FleetBus(self._session, self.mission.fleet, "a1", self.mission.ids).open()
+            self.rec = Recorder(self.bus)
+            self.driver = self._driver_cls(KinematicDriverSettings(), self.mission.agents[0].start_m)
+            self.driver.start()
+            cfg = MachineConfig(agent_id="a1", mission=self.mission, zenoh=self._z, daemon=DaemonSettings(start="command"))
+            self.daemon = Daemon(cfg, self.driver, self.bus)
+            self._thread = threading.Thread(target=self.daemon.run, args=(self._stop,), daemon=True)
+            self._thread.start()
+            time.sleep(0.3)
+            self.command("start", 1)
+            wait_for(lambda: self.daemon.mode == "flying", 5, "flying")
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def command(self, name: str, seq: int) -> wire.CmdMsg:
+        """Publish the fleet command ``name`` as the operator; returns it (with its stamp)."""
+        cmd = wire.CmdMsg(sender="op", seq=seq, stamp_s=time.time(), command=name)
+        self.bus.publish_command(cmd)
+        return cmd
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+        try:
+            if self.driver is not None:
+                self.driver.close()
+            if self.bus is not None:
+                self.bus.close()
+        finally:
+            self._session.close()
+
+
 def test_the_missions_path_and_its_formation_changes_are_flown_and_told(tmp_path):
     path_file = tmp_path / "path-2.toml"
     path_file.write_text(MISSION)
@@ -203,44 +266,15 @@ def test_a_start_after_a_fleet_hold_resumes_the_path_where_its_reference_stopped
     """hold, then start: the path goes on from where its reference was at the hold's tick
     (later by the time the fleet held), not from where it flew on to meanwhile; its new
     number is the start command's (wire.path_seq_of), the same on every daemon."""
-    f = tmp_path / "one.toml"
-    f.write_text(MISSION.split("[[path.formations]]")[0].replace('agents = ["a1"]', "") + """
-[[agents]]
-id = "a1"
-start = [0.0, 0.0, 1.0]
-offset = [0.0, 0.0, 0.0]
-""")
-    mission = load_mission(f)
-    T = mission.mpc.controller.T
-    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
-    session = open_session(z)
-    stop = threading.Event()
-    try:
-        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
-            rec = Recorder(bus)
-            driver = KinematicDriver(KinematicDriverSettings(), mission.agents[0].start_m)
-            driver.start()
-            daemon = Daemon(MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="command")),
-                            driver, bus)
-            th = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
-            th.start()
-            time.sleep(0.3)
-            bus.publish_command(wire.CmdMsg(sender="op", seq=1, stamp_s=time.time(), command="start"))
-            wait_for(lambda: daemon.mode == "flying", 5, "flying")
-            time.sleep(1.0)
-            hold = wire.CmdMsg(sender="op", seq=2, stamp_s=time.time(), command="hold")
-            bus.publish_command(hold)
-            wait_for(lambda: daemon.mode == "hold", 5, "holding")
-            time.sleep(1.0)
-            resume = wire.CmdMsg(sender="op", seq=3, stamp_s=time.time(), command="start")
-            bus.publish_command(resume)
-            wait_for(lambda: daemon.path_seq == wire.path_seq_of(resume), 5, "the path resumed")
-            time.sleep(0.5)
-            stop.set()
-            th.join(timeout=10)
-            driver.close()
-    finally:
-        session.close()
+    with _OneAgent(tmp_path) as one:
+        mission, T, daemon, rec = one.mission, one.T, one.daemon, one.rec
+        time.sleep(1.0)
+        hold = one.command("hold", 2)
+        wait_for(lambda: daemon.mode == "hold", 5, "holding")
+        time.sleep(1.0)
+        resume = one.command("start", 3)
+        wait_for(lambda: daemon.path_seq == wire.path_seq_of(resume), 5, "the path resumed")
+        time.sleep(0.5)
     k0 = daemon.start_tick
     k_hold = int(np.ceil((hold.stamp_s - daemon.offset_s) / T - 1e-9))
     k_resume = int(np.ceil((resume.stamp_s - daemon.offset_s) / T - 1e-9))
@@ -277,43 +311,17 @@ def test_a_fleet_hold_flies_the_plan_in_force_on_to_its_rest_and_tells_it(tmp_pa
     wall, flies on (its commands, one per grid time), is published tick by tick as kept
     under mode "hold", and only once it is at rest does the driver hold. Before, the driver
     held at once, off the plan the neighbours had been told (docs/safety.md)."""
-    f = tmp_path / "one.toml"
-    f.write_text(MISSION.split("[[path.formations]]")[0].replace('agents = ["a1"]', "") + """
-[[agents]]
-id = "a1"
-start = [0.0, 0.0, 1.0]
-offset = [0.0, 0.0, 0.0]
-""")
-    mission = load_mission(f)
-    T = mission.mpc.controller.T
-    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
-    session = open_session(z)
-    stop = threading.Event()
-    try:
-        with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
-            rec = Recorder(bus)
-            driver = _LoggingDriver(KinematicDriverSettings(), mission.agents[0].start_m)
-            driver.start()
-            daemon = Daemon(MachineConfig(agent_id="a1", mission=mission, zenoh=z, daemon=DaemonSettings(start="command")),
-                            driver, bus)
-            th = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
-            th.start()
-            time.sleep(0.3)
-            bus.publish_command(wire.CmdMsg(sender="op", seq=1, stamp_s=time.time(), command="start"))
-            wait_for(lambda: daemon.mode == "flying", 5, "flying")
-            time.sleep(1.5)
-            bus.publish_command(wire.CmdMsg(sender="op", seq=2, stamp_s=time.time(), command="hold"))
-            wait_for(lambda: daemon.mode == "hold", 5, "holding")
-            t_hold = time.time()
-            at_hold = driver.state().position_m.copy()
-            wait_for(lambda: driver.held_at, 5, "the driver's hold")
-            time.sleep(0.3)
-            stop.set()
-            th.join(timeout=10)
-            rest = driver.state().position_m.copy()
-            driver.close()
-    finally:
-        session.close()
+    with _OneAgent(tmp_path, _LoggingDriver) as one:
+        T, driver, rec = one.T, one.driver, one.rec
+        time.sleep(1.5)
+        one.command("hold", 2)
+        wait_for(lambda: one.daemon.mode == "hold", 5, "holding")
+        t_hold = time.time()
+        at_hold = driver.state().position_m.copy()
+        wait_for(lambda: driver.held_at, 5, "the driver's hold")
+        time.sleep(0.3)
+        one.stop()
+        rest = driver.state().position_m.copy()
     after = [u for t, u in driver.sent if t >= t_hold]
     moving = [u for u in after if np.abs(u).max() > 1e-3]
     assert len(moving) >= 2, [np.round(u, 3).tolist() for u in after]  # the plan flew on ...
