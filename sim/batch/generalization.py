@@ -56,6 +56,10 @@ DYNAMIC_MAX_N = 12
 QUICK_N = (4, 8)
 BELOW_D_TOL_M = 1e-4  #: a trial is "below D" when some distance fell under D - this (m)
 PLANTS = ("kinematic", "dynamic")
+#: the ORCA runs beside the MPC: (the row's key, ORCA's speed rule (sim.batch.orca), the key of
+#: the median times over the trials both formed): heading for the goal at the box's reach in
+#: that direction (the MPC's own limit), and at the corners' speed everywhere
+ORCA_RUNS = (("orca", "box", "both_formed"), ("orca_disc", "disc", "both_formed_disc"))
 
 
 def git_state() -> dict:
@@ -132,7 +136,7 @@ def _fly(job: tuple[dict, bool]) -> dict:
     if with_orca:
         from sim.batch.orca import OrcaSetup, fly_orca
 
-        for key, rule in (("orca", "box"), ("orca_disc", "disc")):
+        for key, rule, _both in ORCA_RUNS:
             o = fly_orca(mission, spec, setup=OrcaSetup(mission, rule))
             o["below_D"] = _below(o, D)
             row[key] = _finite(o)
@@ -216,11 +220,11 @@ def summarise(rows: list[dict], families, plants) -> list[dict]:
             if not sel:
                 continue
             row = {"family": fam, "plant": plant, "n": sorted({r["n"] for r in sel}),
-                   "mpc": _group(sel, "mpc", "time_to_formation_s"), "orca": _group(sel, "orca", "time_to_goal_s"),
-                   "orca_disc": _group(sel, "orca_disc", "time_to_goal_s")}
+                   "mpc": _group(sel, "mpc", "time_to_formation_s"),
+                   **{okey: _group(sel, okey, "time_to_goal_s") for okey, _rule, _both in ORCA_RUNS}}
             # the must-reach's comparison: median times over the trials both formed (ORCA
             # heading for its goal at the box's speed; and at the corners' speed everywhere)
-            for key, okey in (("both_formed", "orca"), ("both_formed_disc", "orca_disc")):
+            for okey, _rule, key in ORCA_RUNS:
                 both = [r for r in sel if okey in r and r["mpc"]["success"] and r[okey]["success"]]
                 row[key] = {
                     "trials": len(both),
