@@ -530,3 +530,38 @@ def test_a_hung_shutdown_ends_the_process_after_its_limit():
     fine = subprocess.run([sys.executable, "-c", code.format(limit=2.0, hang=0.1)], cwd=ROOT, capture_output=True,
                           text=True, timeout=15)
     assert fine.returncode == 0 and "finished" in fine.stdout and "stuck" not in fine.stderr, fine.stderr
+
+
+def test_a_daemon_loads_the_lag_models_exponential_before_it_flies():
+    """The first model with a command lag needs scipy.linalg (about 0.24 s to import): left
+    to its first use, that import lands in the tick that learns the lag, measured at
+    0.19-0.57 s in flight (a Bebop's daemon flew 5 grid times on its published plan). A
+    daemon whose controller can learn one loads it on a thread as it is built; in a fresh
+    interpreter, so that nothing imported it before."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys, threading, time
+from agentd.bus.fleet import FleetBus
+from agentd.bus.transport import open_session
+from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+from agentd.config.mission import load_mission
+from agentd.runtime.daemon import Daemon
+from drivers.kinematic import KinematicDriver, KinematicDriverSettings
+m = load_mission({str(MISSIONS / "hexagon-6-path.toml")!r})
+z = ZenohSettings(listen=("tcp/127.0.0.1:{free_port()}",))
+s = open_session(z)
+with FleetBus(s, m.fleet, m.ids[0], m.ids) as bus:
+    before = "scipy.linalg" in sys.modules
+    d = Daemon(MachineConfig(agent_id=m.ids[0], mission=m, zenoh=z, daemon=DaemonSettings(start="command")),
+               KinematicDriver(KinematicDriverSettings(), m.agents[0].start_m), bus)
+    for t in threading.enumerate():
+        if t.name == "preload":
+            t.join(10)
+    print(before, d.controller.may_take_a_command_lag, "scipy.linalg" in sys.modules)
+s.close()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["False", "True", "True"], r.stdout

@@ -449,6 +449,12 @@ class AgentController:
         kinematic point; the vehicle class's rate bound and a post's second buffer apply."""
         return self.tau_s > 0
 
+    @property
+    def may_take_a_command_lag(self) -> bool:
+        """True when the model may come to have a command lag (only the lag fit brings one):
+        :func:`agentd.control.prediction.preload` is then worth calling before flight."""
+        return self._identify
+
     def _set_model(self, tau_cmd_s: float, tau_s: float) -> None:
         """Fly the model with the command's lag ``tau_cmd_s`` and the velocity's ``tau_s`` (s)
         from now on (:func:`agentd.control.prediction.lag_prediction`): M, the free responses

@@ -8,6 +8,7 @@ written without the Kronecker products.
 
 from __future__ import annotations
 
+import importlib
 import math
 from typing import NamedTuple
 
@@ -67,6 +68,14 @@ def rollout_plan(position_m: np.ndarray, U: np.ndarray, T: float, age: int, Hp: 
     steps = hold_plan(U, age + Hp, 0)  # inputs at k-age, ..., k+Hp-1
     path = position_m[None, :] + T * np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
     return path[age:]
+
+
+def preload() -> None:
+    """Import what the first model with a command lag needs (:func:`lag_step`'s matrix
+    exponential, scipy.linalg: about 0.24 s to import). Imported on first use, it lands in
+    the tick that learns the lag: a 0.19-0.57 s tick in flight, measured. A daemon calls
+    this before it flies (agentd.runtime.daemon); the batch simulator need not."""
+    importlib.import_module("scipy.linalg")
 
 
 def lag_step(T: float, tau_cmd: float, tau_vel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

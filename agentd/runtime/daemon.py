@@ -85,6 +85,7 @@ import numpy as np
 from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
 from agentd.agent.build import build_controller, formation_path
+from agentd.control.prediction import preload
 from agentd.agent.moving import BlockedWatch, ConstantVelocity, lag_limit_m
 from agentd.agent.steering import command_tick, continued_path, formation_point, path_check, waypoint_names
 from agentd.control.path import FormationPath
@@ -225,6 +226,10 @@ class Daemon:
         self.controller: AgentController | None = None
         if self.spec.controlled:
             self.controller = build_controller(_with_time_limit(m, cfg.daemon.solve_budget), self.me)
+            if self.controller.may_take_a_command_lag:
+                # off the tick path: on a thread while the daemon starts and idles (a tick that
+                # needs it first waits for the import at most as long as it would have taken)
+                threading.Thread(target=preload, name="preload", daemon=True).start()
         self.offset_m = np.asarray(self.spec.offset_m, float)
         self._index = m.index(self.me)
         self._ids = {a.id: i for i, a in enumerate(m.agents)}
