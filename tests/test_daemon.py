@@ -536,13 +536,13 @@ def test_a_daemon_loads_the_lag_models_exponential_before_it_flies():
     """The first model with a command lag needs scipy.linalg (about 0.24 s to import): left
     to its first use, that import lands in the tick that learns the lag, measured at
     0.19-0.57 s in flight (a Bebop's daemon flew 5 grid times on its published plan). A
-    daemon whose controller can learn one loads it on a thread as it is built; in a fresh
-    interpreter, so that nothing imported it before."""
+    daemon whose controller can learn one loads it as it is built, before its first tick; in
+    a fresh interpreter, so that nothing imported it before."""
     import subprocess
     import sys
 
     code = f"""
-import sys, threading, time
+import sys
 from agentd.bus.fleet import FleetBus
 from agentd.bus.transport import open_session
 from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
@@ -556,9 +556,6 @@ with FleetBus(s, m.fleet, m.ids[0], m.ids) as bus:
     before = "scipy.linalg" in sys.modules
     d = Daemon(MachineConfig(agent_id=m.ids[0], mission=m, zenoh=z, daemon=DaemonSettings(start="command")),
                KinematicDriver(KinematicDriverSettings(), m.agents[0].start_m), bus)
-    for t in threading.enumerate():
-        if t.name == "preload":
-            t.join(10)
     print(before, d.controller.may_take_a_command_lag, "scipy.linalg" in sys.modules)
 s.close()
 """

@@ -227,9 +227,9 @@ class Daemon:
         if self.spec.controlled:
             self.controller = build_controller(_with_time_limit(m, cfg.daemon.solve_budget), self.me)
             if self.controller.may_take_a_command_lag:
-                # off the tick path: on a thread while the daemon starts and idles (a tick that
-                # needs it first waits for the import at most as long as it would have taken)
-                threading.Thread(target=preload, name="preload", daemon=True).start()
+                # now, before the first tick, rather than in the tick that learns the lag (or on
+                # a thread, which on a starved core would compete with the first ticks of flight)
+                preload()
         self.offset_m = np.asarray(self.spec.offset_m, float)
         self._index = m.index(self.me)
         self._ids = {a.id: i for i, a in enumerate(m.agents)}
