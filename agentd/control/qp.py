@@ -21,12 +21,17 @@ import importlib.util
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .backends import BACKEND_MODULES, installed_backends
 from .settings import SolverSettings
 from .types import SolveStatus
+
+if TYPE_CHECKING:  # imported where used: the dense backends never need them (a daemon starts faster)
+    import osqp
+    import scipy.sparse as sp
 
 
 class Pattern:
@@ -75,9 +80,8 @@ class Pattern:
         cols = np.concatenate(self._cols) if self._cols else np.zeros(0, np.int64)
         return rows, cols
 
-    def matrix(self, natural_values: np.ndarray):
-        """The values as a scipy.sparse.csc_matrix (SciPy is imported here, not with the
-        module: the dense backends never need it, and a daemon starts faster without it)."""
+    def matrix(self, natural_values: np.ndarray) -> sp.csc_matrix:
+        """The values as a sparse matrix (SciPy imported here, not with the module)."""
         import scipy.sparse as sp
 
         indices, indptr, perm = self.csc_structure()
@@ -143,7 +147,7 @@ class OsqpQp:
         self.P, self.A = P, A
         self.n, self.m = A.shape[1], A.shape[0]
         self._settings = settings
-        self._solver = None  # osqp.OSQP once set up; osqp is imported then (with SciPy, ~0.2 s)
+        self._solver: osqp.OSQP | None = None  # set up, and osqp imported (with SciPy, ~0.2 s), at the first solve
 
     @property
     def is_set_up(self) -> bool:
