@@ -31,6 +31,11 @@ MISSIONS = ROOT / "deploy" / "missions"
 #: The tolerance: emulated vehicles' velocity lag leaves a wobble of a few cm
 POST_T50 = ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1", "controller.u_max=1",
             "sim.formation_tolerance_m=0.08")
+
+
+def set_args(overrides) -> list[str]:
+    """`--set KEY=VALUE` arguments, one pair per override."""
+    return [a for ov in overrides for a in ("--set", ov)]
 #: the PX4 emulator's heartbeat in tests about what follows a start (Hz). PX4 sends HEARTBEAT
 #: at 1 Hz and the drivers confirm arming and OFFBOARD from it, so a start at PX4's rate waits
 #: about 3 s on heartbeats alone; the start tests and the fleet's launches keep PX4's 1 Hz.

@@ -19,7 +19,8 @@ import pytest
 
 from agentd.bus import wire
 from agentd.config.mission import load_mission
-from fleetlib import MISSIONS, POST_T50, ROOT, LocalFleet, agentd_argv, wait_for
+from sim.batch.table41 import FORMULATIONS
+from fleetlib import MISSIONS, POST_T50, ROOT, LocalFleet, agentd_argv, set_args, wait_for
 from hoststall import StallMeter
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
@@ -36,14 +37,8 @@ SWAP_SLOW = ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1"
 # about 100 ticks every time (4 of 4 in the batch simulator), where the thesis's soft field
 # now and then stalls short of the formation (issue 13)
 SWAP_DEFAULTS = ("controller.T=0.05", "controller.u_min=-1", "controller.u_max=1", "sim.formation_tolerance_m=0.08",
-                 "avoidance.mode=hard", "avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
-                 "controller.beta=0", "controller.gamma=0", "controller.smoothing_s=0.3")
+                 *FORMULATIONS["planes"], "avoidance.mode=hard", "controller.smoothing_s=0.3")  # the mission sets 0
 POST = MISSIONS / "formation-4-post.toml"
-
-
-def _sets(overrides) -> list[str]:
-    """`--set KEY=VALUE` arguments, one pair per override."""
-    return [a for ov in overrides for a in ("--set", ov)]
 
 
 @pytest.fixture
@@ -102,7 +97,7 @@ def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
     # about 1 run in 4 (a daemon-timing finding the fault matrix and the benchmarks measure;
     # this test is about the recording and the replay)
     r = _run(agentd_argv("launch", str(POST), "--record", str(rec), "--report", str(report), "--until-formation",
-                         "--timeout", "60", "--workdir", str(work), "--quiet", *_sets(POST_T50)))
+                         "--timeout", "60", "--workdir", str(work), "--quiet", *set_args(POST_T50)))
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -148,7 +143,7 @@ def test_launch_mesh_needs_no_router(tmp_path):
     rec = tmp_path / "mesh.mcap"
     r = _run(agentd_argv("launch", str(POST), "--zenoh", "mesh", "--until-formation", "--timeout", "60",
                          "--workdir", str(tmp_path), "--record", str(rec), "--quiet",
-                         *_sets(POST_T50)))  # T = 0.05 s: see the recording test
+                         *set_args(POST_T50)))  # T = 0.05 s: see the recording test
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -164,7 +159,7 @@ def test_launch_mesh_needs_no_router(tmp_path):
 def test_launch_reports_a_timeout(tmp_path):
     """A formation that cannot be reached in time: exit status 3, and the summary says so."""
     r = _run(agentd_argv("launch", str(SWAP), "--until-formation", "--timeout", "1", "--quiet",
-                         *_sets(SWAP_SLOW)))
+                         *set_args(SWAP_SLOW)))
     assert r.returncode == 3, r.stderr[-3000:]
     live = json.loads(r.stdout)
     assert not live["formation_reached"]
@@ -361,7 +356,7 @@ def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
     UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D."""
     work = tmp_path / "work"
     r = _run(agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
-                         "--workdir", str(work), "--quiet", *_sets(POST_T50)), 240)
+                         "--workdir", str(work), "--quiet", *set_args(POST_T50)), 240)
     assert r.returncode == 0, r.stderr[-4000:]
     live = json.loads(r.stdout)
     assert live["formation_reached"] and live["violation_ticks"] == 0
@@ -383,7 +378,7 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
     for name, flags in (("dynamic", ["--driver", "dynamic"]),
                         ("px4-dynamic", ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"])):
         argv = agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
-                           "--workdir", str(tmp_path / name), "--quiet", *_sets(POST_T50))
+                           "--workdir", str(tmp_path / name), "--quiet", *set_args(POST_T50))
         runs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                       start_new_session=True)
     results = {}

@@ -28,7 +28,7 @@ from agentd.tools.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
 from agentd.config.mission import load_mission
 from agentd.runtime.recorder import McapRecorder, RecordingError
 from agentd.bus.wire import SCHEMA_VERSION, ConfigMsg, StateMsg, config_key, encode, state_key
-from fleetlib import POST_T50
+from fleetlib import POST_T50, set_args
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
@@ -44,7 +44,7 @@ def flight(tmp_path_factory):
     """A real launched flight recorded with --foxglove, its launch summary and replay report."""
     d = tmp_path_factory.mktemp("fx")
     rec, rep = d / "fleet.mcap", d / "report"
-    p = _agentd("launch", str(MISSION), *(a for ov in POST_T50 for a in ("--set", ov)), "--until-formation",
+    p = _agentd("launch", str(MISSION), *set_args(POST_T50), "--until-formation",
                 "--timeout", "60", "--record", str(rec), "--foxglove", "--report", str(rep), "--quiet")
     assert p.returncode == 0, p.stderr[-2000:]
     summary = json.loads(p.stdout)

@@ -33,13 +33,13 @@ from agentd.config.mission import load_mission
 from agentd.bus.transport import open_session
 from drivers.base import VehicleState
 from drivers.kinematic import KinematicDriver
-from fleetlib import MISSIONS, ROOT, agentd_argv
+from fleetlib import MISSIONS, ROOT, agentd_argv, set_args
+from sim.batch.table41 import FORMULATIONS
 
 
 #: the default formulation (the separating planes, none of the mission's tuning) on the
 #: mission's own clock, T = 0.01 s: 274 ticks to the formation in the batch simulator
-DEFAULT_PLANES = ("avoidance.hard_form=planes", "avoidance.margin=0.0", "avoidance.swirl_deg=0.0",
-                  "controller.beta=0", "controller.gamma=0")
+DEFAULT_PLANES = tuple(FORMULATIONS["planes"])
 
 
 class Clock:
@@ -345,7 +345,7 @@ def _fly_on_one_busy_core(tmp_path, hogs: int):
     rest = set(cpus[:-1]) or core
     work = tmp_path / f"work-{hogs}"
     rec = tmp_path / f"fleet-{hogs}.mcap"
-    sets = [a for ov in DEFAULT_PLANES for a in ("--set", ov)]
+    sets = set_args(DEFAULT_PLANES)
     argv = agentd_argv("launch", str(SWAP), *sets, "--duration", str(FLIGHT_S), "--timeout", "60",
                        "--workdir", str(work), "--record", str(rec))
     burners: list[subprocess.Popen] = []
@@ -380,11 +380,15 @@ def _fly_on_one_busy_core(tmp_path, hogs: int):
     return json.loads(out), rec
 
 
-def _plans_made(rec) -> int:
-    """How many plans the recording's daemons made (solved), not kept."""
-    from agentd.tools.replay import load_recording
-
-    return sum(1 for t in load_recording(str(rec)).agents.values() for s in t.plan_status if s in ("solved", "solved_inaccurate"))
+def _plan_counts(recd) -> tuple[int, int]:
+    """(kept, made): the plans a recording's daemons told again as kept and the ones they
+    solved (solved or solved inaccurately), one per agent and tick."""
+    kept = made = 0
+    for t in recd.agents.values():
+        status = dict(zip(t.plan_ticks, t.plan_status))
+        kept += sum(1 for s in status.values() if s == "kept")
+        made += sum(1 for s in status.values() if s in ("solved", "solved_inaccurate"))
+    return kept, made
 
 
 def _overloaded(live: dict) -> bool:
@@ -414,11 +418,17 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     force (safe, and nothing moves: seen once in a full suite, 4,021 plans kept, none made):
     the flight is then flown again with the four daemons alone on the core, a quarter of a
     core each, which still overloads them, so that plans are made and kept."""
+    from agentd.agent.referee import StreamReferee
+    from agentd.tools.replay import load_recording
+
     live, rec = _fly_on_one_busy_core(tmp_path, hogs=1)
+    recd = load_recording(str(rec))
     if not _overloaded(live):
         live, rec = _fly_on_one_busy_core(tmp_path, hogs=4)
-    elif _plans_made(rec) == 0:
+        recd = load_recording(str(rec))
+    elif _plan_counts(recd)[1] == 0:
         live, rec = _fly_on_one_busy_core(tmp_path, hogs=0)
+        recd = load_recording(str(rec))
 
     # (a) the daemons were overloaded: many deadlines missed, many grid times without a tick of their own
     grid_times = sum(a["ticks"] for a in live["per_agent"].values()) + live["plan_steps"]
@@ -439,10 +449,6 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     assert all(s["plan_steps"] > 0 for s in live["per_agent"].values()), per
 
     # (c) no pair came closer than D on the vehicles' true motion, judged from the recording
-    from agentd.agent.referee import StreamReferee
-    from agentd.tools.replay import load_recording
-
-    recd = load_recording(str(rec))
     m = recd.mission
     D = m.mpc.avoidance.D
     starts = [c["t_s"] for c in recd.commands if c.get("command") == "start"]
@@ -465,17 +471,14 @@ def test_a_fleet_under_twice_the_cpu_it_can_serve_keeps_D(tmp_path):
     # (e) what each vehicle flew is what it published: tick m's start is tick m-1's start
     # moved on by that message's first input (made or kept), to within a command's lateness
     T = m.mpc.controller.T
-    kept = made = 0
     for a in m.ids:
         t = recd.agents[a]
         u0 = dict(zip(t.plan_ticks, t.plan_u0_m_s))
-        status = dict(zip(t.plan_ticks, t.plan_status))
         ks, X = list(t.state_ticks), np.asarray(t.positions_m)
         errs = [float(np.linalg.norm(X[n, :2] - X[n - 1, :2] - T * np.asarray(u0[ks[n - 1]])[:2]))
                 for n in range(1, len(ks)) if ks[n] == ks[n - 1] + 1 and ks[n - 1] in u0 and t.modes[n - 1] == "flying"]
         assert errs and float(np.median(errs)) < 1e-6 and max(errs) < 0.15, (a, np.percentile(errs, [50, 99, 100]))
-        kept += sum(1 for s in status.values() if s == "kept")
-        made += sum(1 for s in status.values() if s in ("solved", "solved_inaccurate"))
+    kept, made = _plan_counts(recd)
     # (f) plans were kept (the plan in force told again) and plans were made; how many of
     # each depends on how starved the core was (measured: 4,017 kept and 720 made with the
     # daemons alone on the core, 4,021 and none once in a full suite with one hog)

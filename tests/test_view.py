@@ -26,7 +26,7 @@ import pytest
 from agentd.tools.launch import free_port
 from agentd.config.mission import load_mission
 from agentd.tools.replay import load_recording
-from fleetlib import MISSIONS, POST_T50, ROOT, agentd_argv
+from fleetlib import MISSIONS, POST_T50, ROOT, agentd_argv, set_args
 
 pytestmark = [pytest.mark.timeout(180)]
 
@@ -176,7 +176,7 @@ def test_a_foxglove_client_decodes_the_live_scene_and_poses_as_recorded(tmp_path
     client_path = tmp_path / "client.jsonl"
     out, client_out = open(tmp_path / "launch.json", "w+"), open(client_path, "w")
     launch = subprocess.Popen(agentd_argv("launch", str(POST), "--duration", str(FLIGHT_S), "--view", "--view-port", "0",
-                                          "--record", str(rec), "--workdir", str(work), *(a for ov in POST_T50 for a in ("--set", ov))),
+                                          "--record", str(rec), "--workdir", str(work), *set_args(POST_T50)),
                               cwd=ROOT, stdout=out, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
                               env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
     err = _Lines(launch.stderr)

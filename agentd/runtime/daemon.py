@@ -85,12 +85,11 @@ import numpy as np
 from agentd.bus import wire
 from agentd.bus.fleet import FleetBus, Heard
 from agentd.agent.build import build_controller, formation_path
-from agentd.control.prediction import preload
 from agentd.agent.moving import BlockedWatch, ConstantVelocity, lag_limit_m
 from agentd.agent.steering import command_tick, continued_path, formation_point, path_check, waypoint_names
 from agentd.control.path import FormationPath
 from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontrolled_result
-from agentd.control.prediction import rollout_plan
+from agentd.control.prediction import preload, rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
 from agentd.config.machine_settings import MachineConfig
 from agentd.runtime.signals import StopSignals
@@ -303,7 +302,8 @@ class Daemon:
         self._watch = BlockedWatch(self.T, lag_limit_m(m)) if self._tracks else None
         self._hold_next: str | None = None  # blocked: the reason this agent holds with from its next tick on
         #: a fleet hold flies the plan in force on to its rest (the planes' plans end at rest, inside
-        #: the walls and their planes): the grid time from which it is at rest, then the driver holds
+        #: the walls and their planes): the grid index (tick) from which it is at rest, when the
+        #: driver holds; None: no such hold under way
         self._hold_fly_until: int | None = None
         # an anchor and an agent that does not share its plan publish a constant-velocity plan
         # from their recent states instead (as the batch simulator tells its neighbours)

@@ -689,14 +689,14 @@ class _Launch:
                 argv += ["--set", ov]
             to_start.append((a, argv))
         if vehicles:
-            self.host = _start_plant_vehicles(opt, self.mission, work, self.env, self.procs, self.bus_eps)
+            self.host, host_ready = _start_plant_vehicles(opt, self.mission, work, self.env, self.procs, self.bus_eps)
         for a, argv in to_start:
             p = _Proc(a, argv, work / f"{a}.log")
             p.start(self.env)
             self.procs.append(p)
             self.daemons[a] = p
-        if self.host is not None:
-            _wait_vehicle_host(work, self.host)
+        if vehicles:  # started beside the daemons, whose drivers say hello until it answers
+            _wait_file(host_ready, [self.host], 30.0, "the vehicle host")
 
     def _start(self) -> None:
         """Wait for every daemon to tick (its driver started), then send start."""
@@ -958,15 +958,15 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
 
 
 def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
-                          bus_eps: list[str]) -> _Proc:
+                          bus_eps: list[str]) -> tuple[_Proc, Path]:
     """One `agentd emulate plants` for all the agents (``work/vehicles.json``): each
     vehicle flies the plant its daemon's machine file (``work/<id>.toml``, with
     ``opt.machine_set``) describes: the driver's plant, start and settings, at its own
     ``vehicle_link`` port. The command timeout is ``opt.vehicle_timeout_s`` when set, else
     the driver's ``command_timeout_s``. The ground truth of every vehicle goes out through
-    ``bus_eps``. Returns the host's process as soon as it is started: the caller waits for
-    its ready file (:func:`_wait_vehicle_host`) after starting the daemons, whose drivers say
-    hello every 0.1 s until their vehicle answers, so that the two start side by side."""
+    ``bus_eps``. Returns the host's process as soon as it is started, and its ready file: the
+    caller waits for that after starting the daemons, whose drivers say hello every 0.1 s
+    until their vehicle answers, so that the two start side by side."""
     from agentd.config.machine import load_machine
 
     spec = []
@@ -991,12 +991,7 @@ def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env:
     p = _Proc(VEHICLE_HOST, argv, work / "vehicles.log")
     p.start(env)
     procs.append(p)
-    return p
-
-
-def _wait_vehicle_host(work: Path, host: _Proc) -> None:
-    """Until the vehicle host has every vehicle up (its ready file)."""
-    _wait_file(work / "vehicles.ready", [host], 30.0, "the vehicle host")
+    return p, flag
 
 
 def _emulator_figures(procs: list[_Proc], problems: list[str]) -> dict:
