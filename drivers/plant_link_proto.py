@@ -160,13 +160,14 @@ def _number(m: dict, key: str, limit: float = math.inf) -> float:
     return x
 
 
+_NUMBER_TYPES = frozenset((int, float))  # what msgpack gives for a number (a bool is a type of its own)
+
+
 def _vec3(m: dict, key: str, limit: float = math.inf) -> np.ndarray:
     v = m.get(key)
-    ok = isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
-    if ok:
-        a = np.array(v, float)
-        if np.all(np.isfinite(a)) and np.all(np.abs(a) <= limit):
-            return a
+    if (type(v) is list and len(v) == 3 and _NUMBER_TYPES.issuperset(map(type, v)) and all(map(math.isfinite, v))
+            and max(map(abs, v)) <= limit):
+        return np.array(v, float)
     raise LinkError(f"bad_{key}", f"{key} = {v!r}")
 
 

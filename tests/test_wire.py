@@ -808,3 +808,88 @@ def test_fuzz_path_command_round_trip(n, data):
     m = make_path(points_m=pts, headings_deg=hd, **{"times_s": (), "speed_m_s": 0.0, **timing})
     back = decode(encode(m), "cmd")
     assert back == m and back.points_m.shape == (n, 3)
+
+
+# --------------------------------------------------------------------------- the fast paths
+
+from agentd.bus import wire as _wire  # noqa: E402  (its internals: the fast paths against the full checks)
+
+_ODD = st.sampled_from([float("nan"), float("inf"), -float("inf"), True, False, None, "1.0", 2**70, 2**64, -1, 0, 3,
+                        1e308, -1e308, [1.0], b"x"])
+
+
+def _full(d: dict, kind: str):
+    """The message the full checks make of a wire map (or the WireError they raise)."""
+    cls, spec = _wire._WIRE[kind]
+    try:
+        return cls(**{attr: d[key] for attr, key in spec})
+    except WireError as e:
+        return e
+
+
+def _same(a, b) -> bool:
+    arrays = [f for f in vars(a) if isinstance(getattr(a, f), np.ndarray)]
+    return a == b and all(getattr(a, f).dtype == getattr(b, f).dtype == np.float64
+                          and getattr(a, f).shape == getattr(b, f).shape
+                          and not getattr(a, f).flags.writeable and not getattr(b, f).flags.writeable for f in arrays)
+
+
+def _agree(d: dict, kind: str) -> None:
+    fast = _wire._FAST[kind](d, d["from"])
+    full = _full(d, kind)
+    if fast is not None:  # the fast path never accepts what the full checks refuse, and builds the same message
+        assert not isinstance(full, WireError), (d, full)
+        assert _same(fast, full)
+
+
+@FUZZ
+@given(st.sampled_from(["state", "plan"]), st.data())
+def test_the_fast_decode_never_accepts_what_the_full_checks_refuse(kind, data):
+    d = raw(MAKERS[kind]())
+    key = data.draw(st.sampled_from(sorted(set(d) - {"type", "v"})))  # decode checks those before any path
+    if isinstance(d[key], list) and data.draw(st.booleans()):  # one number inside an array made odd
+        flat = d[key] if not isinstance(d[key][0], list) else d[key][data.draw(st.integers(0, len(d[key]) - 1))]
+        flat[data.draw(st.integers(0, len(flat) - 1))] = data.draw(_ODD)
+    else:
+        d[key] = data.draw(st.one_of(_ODD, _tree))
+    _agree(d, kind)
+
+
+@pytest.mark.parametrize("kind", ["state", "plan"])
+def test_the_fast_decode_builds_the_message_the_full_checks_build(kind):
+    d = raw(MAKERS[kind]())
+    msg = _wire._FAST[kind](d, d["from"])
+    assert msg is not None and _same(msg, _full(d, kind)) and _same(decode(pack(d), kind, "cf1"), msg)
+    d["seq"] = 2**63  # past the counter's range: refused by both
+    assert _wire._FAST[kind](d, d["from"]) is None and reason_of(pack(d), kind) == "bad_field"
+
+
+def _state_values(p, v, t, **kw):
+    return dict(sender="cf1", seq=3, tick=7, stamp_s=t, position_m=np.asarray(p, float), velocity_m_s=np.asarray(v, float),
+                offset_m=np.array([0.0, 1.0, 0.0]), mode="flying", controlled=True, path_seq=-1, reference_m=None,
+                heading_rad=0.0) | kw
+
+
+@FUZZ
+@given(_vec, _vec, _fin, st.integers(1, 64), st.integers(1, 256), st.data())
+def test_encode_fields_writes_the_bytes_of_encode(p, v, t, L, P, data):
+    values = _state_values(p, v, t)
+    assert _wire.encode_fields("state", **values) == encode(StateMsg(**values))
+    rows = lambda n: data.draw(hnp.arrays(np.float64, (n, 3), elements=_fin))  # noqa: E731
+    plan = dict(sender="cf1", seq=4, tick=7, stamp_s=t, plan_u_m_s=rows(L), predicted_m=rows(P), status="solved",
+                solve_time_s=np.float64(0.004), iterations=np.int64(25), work_s=0.001, slack_max=0.0)
+    assert _wire.encode_fields("plan", **plan) == encode(PlanMsg(**plan))
+
+
+@pytest.mark.parametrize("field,value,reason", [
+    ("position_m", np.array([np.nan, 0.0, 0.0]), "non_finite"),
+    ("velocity_m_s", np.zeros(4), "bad_field"),
+    ("mode", "cruising", "bad_field"),
+    ("seq", -1, "bad_field"),
+    ("stamp_s", float("inf"), "non_finite"),
+])
+def test_encode_fields_refuses_what_the_message_refuses(field, value, reason):
+    values = _state_values([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], 5.0, **{field: value})
+    with pytest.raises(WireError) as e:
+        _wire.encode_fields("state", **values)
+    assert e.value.reason == reason and e.value.field == field

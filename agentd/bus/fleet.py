@@ -154,6 +154,12 @@ class FleetBus:
         self._pubs[kind].put(wire.encode(msg))
         self.published[kind] += 1
 
+    def publish_fields(self, kind: str, **values) -> None:
+        """Put the state or plan message of these field values on its key
+        (:func:`agentd.bus.wire.encode_fields`: checked as the message checks them)."""
+        self._pubs[kind].put(wire.encode_fields(kind, **values))
+        self.published[kind] += 1
+
     def publish_command(self, msg: CmdMsg) -> None:
         """Put a fleet command on its key (a daemon that holds its fleet, with the reason). A
         command must not be lost to congestion: it waits for room (a queue full for long is a

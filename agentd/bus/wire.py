@@ -68,6 +68,7 @@ __all__ = [
     "config_key",
     "decode",
     "encode",
+    "encode_fields",
     "is_valid_name",
     "mocap_key",
     "parse_agent_key",
@@ -308,7 +309,7 @@ def _list_array(v: list, rows: int | None, max_rows: int) -> np.ndarray | None:
         a = np.array(flat, dtype=np.float64)
     except (OverflowError, ValueError):
         return None
-    if not all(map(math.isfinite, flat)):  # every int fits a float here (np.array took them)
+    if not math.isfinite(sum(flat)):  # NaN or inf in it, or finite values whose sum overflows (rare: the full checks then)
         return None
     if rows is not None:
         a = a.reshape(len(v), 3)
@@ -811,6 +812,42 @@ def encode(msg: Msg) -> bytes:
     return out
 
 
+def _wire_value(v: Any) -> Any:
+    """What msgpack is given for a field value: a float64 array as its lists of floats,
+    anything else as it is (the checks then decide)."""
+    t = type(v)
+    if t is np.ndarray:
+        return v.tolist() if v.dtype == np.float64 else v
+    if t is np.float64 or t is np.float32:
+        return float(v)
+    if t is np.int64 or t is np.bool_:
+        return v.item()
+    return v
+
+
+def encode_fields(kind: str, **values: Any) -> bytes:
+    """``encode(cls(**values))`` for a state or plan message (``kind`` "state" or "plan"),
+    the same bytes in fewer steps when the values are plain (float64 arrays, floats, ints):
+    a daemon's own state and plan, every tick. Checked as strictly as the message checks
+    them (:func:`_fast_state`, :func:`_fast_plan`); anything unusual goes through the
+    message itself, which converts it or raises WireError naming the field."""
+    cls, spec = _WIRE[kind]
+    if kind == "state" and values.get("reference_m", ()) is None:
+        values["reference_m"] = values.get("position_m")
+    d: dict[str, Any] = {"type": kind, "v": SCHEMA_VERSION}
+    try:
+        for attr, key in spec[1:]:
+            d[key] = _wire_value(values[attr])
+    except KeyError:  # a field left to its default: the message fills it in
+        return encode(cls(**values))
+    if values.get("v", SCHEMA_VERSION) != SCHEMA_VERSION or _FAST[kind](d, d["from"]) is None:
+        return encode(cls(**values))
+    out = msgpack.packb(d, use_bin_type=True)
+    if len(out) > MAX_PAYLOAD_BYTES:
+        raise WireError("too_large", f"encoded size {len(out)} > {MAX_PAYLOAD_BYTES}")
+    return out
+
+
 _UNPACK_LIMITS = dict(
     max_str_len=MAX_PAYLOAD_BYTES,  # the payload limit bounds every string anyway
     max_bin_len=0,
@@ -871,6 +908,74 @@ def _over_limit(payload: bytes, err: Exception) -> WireError:
     return WireError("too_large", f"{where}: {str(err)[:80]}")
 
 
+_MODE_SET = frozenset(MODES)
+_STATUS_SET = frozenset(PLAN_STATUSES)
+
+
+def _count(v: Any, low: int = 0) -> bool:
+    """Whether ``v`` is what msgpack gives for a valid counter: an int in [low, 2**63)."""
+    return type(v) is int and low <= v <= _MAX_INT
+
+
+def _finite(v: Any) -> bool:
+    """Whether ``v`` is what msgpack gives for a valid float field: a finite float."""
+    return type(v) is float and math.isfinite(v)
+
+
+def _new(cls: type, values: dict[str, Any]) -> Msg:
+    """A message of ``cls`` with these (already valid) field values, without re-checking them."""
+    msg = object.__new__(cls)
+    msg.__dict__.update(values)
+    return msg
+
+
+def _fast_state(d: dict, sender: Any) -> StateMsg | None:
+    """The StateMsg of a map with exactly the state keys, as our own encoder writes it (every
+    float a float, every vector a list of 3 floats), built with the fewest steps; None when
+    anything is unusual, and the full checks of StateMsg then decide (and say what is wrong).
+    Never accepts what the full checks refuse: each check here is as strict or stricter."""
+    seq, tick, t, p, vel, off, ref = d["seq"], d["tick"], d["t"], d["p"], d["vel"], d["off"], d["ref"]
+    if not (_count(seq) and _count(tick) and _finite(t) and _finite(d["hdg"]) and type(d["ctl"]) is bool
+            and _count(d["pseq"], -1) and type(d["mode"]) is str and d["mode"] in _MODE_SET and is_valid_name(sender)):
+        return None
+    if not (type(p) is list and type(vel) is list and type(off) is list and type(ref) is list):
+        return None
+    flat = p + vel + off + ref
+    if len(flat) != 12 or len(p) != 3 or len(vel) != 3 or len(off) != 3 or not _FLOAT_ONLY.issuperset(map(type, flat)):
+        return None
+    if not math.isfinite(sum(flat)):  # as in _list_array
+        return None
+    a = np.array(flat, dtype=np.float64).reshape(4, 3)
+    a.setflags(write=False)  # its rows are read-only views
+    return _new(StateMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=seq, tick=tick, stamp_s=t, position_m=a[0],
+                               velocity_m_s=a[1], offset_m=a[2], mode=d["mode"], controlled=d["ctl"],
+                               path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"]))
+
+
+def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
+    """As :func:`_fast_state`, for a PlanMsg."""
+    seq, tick, t, solve, work, slack = d["seq"], d["tick"], d["t"], d["solve"], d["work"], d["slack"]
+    if not (_count(seq) and _count(tick) and _finite(t) and _finite(solve) and solve >= 0 and _finite(work)
+            and work >= 0 and _finite(slack) and slack >= 0 and _count(d["it"]) and type(d["st"]) is str
+            and d["st"] in _STATUS_SET and is_valid_name(sender)):
+        return None
+    u, pred = d["u"], d["pred"]
+    if type(u) is not list or type(pred) is not list:
+        return None
+    u = _list_array(u, 0, MAX_PLAN_LEN)
+    pred = _list_array(pred, 0, MAX_PREDICTED_LEN) if u is not None else None
+    if pred is None:
+        return None
+    return _new(PlanMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=seq, tick=tick, stamp_s=t, plan_u_m_s=u,
+                              predicted_m=pred, status=d["st"], solve_time_s=solve, iterations=d["it"],
+                              work_s=work, slack_max=slack))
+
+
+_FLOAT_ONLY = frozenset((float,))
+#: the message types with a fast path for the maps our own encoder writes
+_FAST = {"state": _fast_state, "plan": _fast_plan}
+
+
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:
     """msgpack bytes -> StateMsg / PlanMsg / CmdMsg / StatusMsg / ConfigMsg / MocapMsg
     (``expected_type`` "state" / "plan" / "cmd" / "status" / "config" / "mocap"), validated. ``key_sender``: the id in the key the message arrived on; the
@@ -893,6 +998,11 @@ def decode(payload: bytes, expected_type: str, key_sender: str | None = None) ->
     if d["type"] != expected_type:
         raise WireError("wrong_type", f"expected {expected_type!r}, found {d['type']!r:.40}", "type")
     cls, spec = _WIRE[expected_type]
+    fast = _FAST.get(expected_type) if exact else None
+    if fast is not None and (key_sender is None or d["from"] == key_sender):
+        msg = fast(d, d["from"])
+        if msg is not None:
+            return msg
     if not exact:
         unknown = sorted(set(d) - _KEYS[expected_type])
         if unknown:

@@ -1076,19 +1076,15 @@ class Daemon:
             self._pub_stamp = tick
         ref, heading, seq = self.reference(tick, position_m)
         self._own.append((tick, np.array(position_m, float)))
-        self.bus.publish(
-            wire.StateMsg(
-                sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
-                position_m=position_m, velocity_m_s=velocity_m_s, offset_m=self.offset_m,
-                mode=mode, controlled=self.controller is not None, path_seq=seq, reference_m=ref, heading_rad=heading,
-            )
+        self.bus.publish_fields(
+            "state", sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
+            position_m=position_m, velocity_m_s=velocity_m_s, offset_m=self.offset_m,
+            mode=mode, controlled=self.controller is not None, path_seq=seq, reference_m=ref, heading_rad=heading,
         )
-        self.bus.publish(
-            wire.PlanMsg(
-                sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
-                plan_u_m_s=plan_u, predicted_m=predicted, status=status,
-                solve_time_s=solve_time_s, iterations=iterations, work_s=max(0.0, work_s), slack_max=max(0.0, slack_max),
-            )
+        self.bus.publish_fields(
+            "plan", sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
+            plan_u_m_s=plan_u, predicted_m=predicted, status=status,
+            solve_time_s=solve_time_s, iterations=iterations, work_s=max(0.0, work_s), slack_max=max(0.0, slack_max),
         )
         return True
 
