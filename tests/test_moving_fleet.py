@@ -69,12 +69,16 @@ class Recorder:
 
     def __init__(self, bus: FleetBus):
         self.msgs: list = []
-        self._publish = bus.publish
-        bus.publish = self.publish
+        self._publish, self._publish_fields = bus.publish, bus.publish_fields
+        bus.publish, bus.publish_fields = self.publish, self.publish_fields
 
     def publish(self, msg) -> None:
         self.msgs.append(msg)
         self._publish(msg)
+
+    def publish_fields(self, kind: str, **values) -> None:  # the state and plan of every tick
+        self.msgs.append(wire.decode(wire.encode_fields(kind, **values), kind))  # as it goes out
+        self._publish_fields(kind, **values)
 
     def of(self, kind) -> list:
         return [m for m in list(self.msgs) if isinstance(m, kind)]
