@@ -194,6 +194,36 @@ def test_planes_share_a_pairs_room_alike_from_both_sides():
     assert np.allclose(Oc, mid)
 
 
+def test_a_leader_and_its_follower_share_no_room_while_two_followers_do():
+    """A follower behind its leader takes none of the leader's room (the plane through the
+    midpoint of their plans, drawn alike from both sides); two followers listening to each
+    other share it as any two peers on the path do. Before, a follower behind pushed its
+    leader ahead of its reference, and the followers with it (docs/controller/moving.md)."""
+    m = load_mission(MISSIONS / "bebop-3-leader.toml")
+    from agentd.agent.build import build_controller
+    from agentd.control.mpc import _Neighbor
+
+    ctl = {a: build_controller(m, a) for a in ("a1", "a2", "a3")}
+    for c in ctl.values():
+        c._path_dirs = np.tile([1.0, 0.0], (c.Hp, 1))  # the reference moving along +x
+    rng = np.random.default_rng(5)
+    P = {"a3": np.array([0.0, 0.9]), "a1": np.array([-0.6, 1.3]), "a2": np.array([-1.5, 1.1])}  # a2 behind a1
+    P = {a: p + rng.normal(0, 0.02, (ctl["a1"].Hp, 2)) for a, p in P.items()}
+
+    def origin(me: str, other: str):
+        d = P[me] - P[other]
+        n = d / np.linalg.norm(d, axis=1)[:, None]
+        nb = _Neighbor(other, np.zeros(3), np.zeros(3), None, 1, other in m.agents[m.index(me)].listens_to, 0.0)
+        return ctl[me]._plane_origins(P[me][None], P[other][None], n[None], [0], [nb])[0]
+
+    for follower in ("a1", "a2"):  # behind the leader along +x: the midpoint, from both sides
+        mid = 0.5 * (P["a3"] + P[follower])
+        assert np.allclose(origin("a3", follower), mid) and np.allclose(origin(follower, "a3"), mid)
+    O12, O21 = origin("a1", "a2"), origin("a2", "a1")  # peers: the share applies, alike from both sides
+    assert np.allclose(O12, O21)
+    assert (O12 - 0.5 * (P["a1"] + P["a2"]))[:, 0].min() > 0.01  # moved towards a1, ahead: a2 behind takes room
+
+
 # --------------------------------------------------------------------------- leaders and followers
 
 

@@ -49,7 +49,8 @@ def build_controller(mission: Mission, agent_id: str, *, path: ConsensusPath | N
         path = _path(mission)
     return AgentController(mission.mpc, a.id, a.offset_m, len(mission.agents) - 1, path=path, agent_index=i,
                            consensus_neighbors=len(a.listens_to), moving=formation_path(mission),
-                           tracks_path=a.id in mission.path_trackers)
+                           tracks_path=a.id in mission.path_trackers,
+                           followed_by=[b.id for b in mission.agents if a.id in b.listens_to])
 
 
 def build_controllers(mission: Mission) -> list[AgentController | None]:
