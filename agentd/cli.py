@@ -21,7 +21,7 @@ MODULES = (
     "agentd.runtime.cli",  # run
     "agentd.tools.cli_fleet",  # launch, router, certs, cmd
     "agentd.tools.cli_recordings",  # record, recover, replay, export, view
-    "agentd.tools.cli_bench",  # bench, bench-qp, bench-link, fault-matrix
+    "agentd.tools.cli_bench",  # bench, bench-qp, bench-link, bench-wire, fault-matrix
     "sim.batch.cli",  # sim, bench-plant, retime, scenarios
     "sim.emulators.cli",  # emulate
 )
@@ -31,7 +31,7 @@ GROUPS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("fly", "fly a fleet", ("run", "launch")),
     ("simulate", "simulate missions and vehicles", ("sim", "scenarios", "retime", "emulate")),
     ("analyse", "look at flights and measure", ("replay", "export", "recover", "bench", "bench-qp", "bench-link",
-                                                "bench-plant", "fault-matrix")),
+                                                "bench-wire", "bench-plant", "fault-matrix")),
     ("operate", "watch and steer a flying fleet", ("cmd", "record", "view")),
     ("deploy", "put a fleet on machines", ("certs", "router")),
 )

@@ -297,3 +297,14 @@ def test_a_subcommand_missing_from_the_groups_is_a_programming_error(monkeypatch
     monkeypatch.setattr(cli, "GROUPS", tuple((g, w, tuple(n for n in names if n != "bench")) for g, w, names in cli.GROUPS))
     with pytest.raises(RuntimeError, match="GROUPS"):
         cli.build_parser()
+
+
+def test_bench_wire_prints_what_each_message_costs_and_refuses_a_plan_the_wire_cannot_carry():
+    r = agentd("bench-wire", "--calls", "20", "--quiet")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out["per_call"]) == {"decode_state", "decode_plan", "encode_state", "encode_plan", "decode_vehicle_state"}
+    assert all(0 < c["median_us"] <= c["p99_us"] < 1e5 for c in out["per_call"].values()), out
+    assert out["bytes"]["plan"] > out["bytes"]["state"] > 0
+    bad = agentd("bench-wire", "--hu", "65")
+    assert bad.returncode == 2 and "--hu" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -813,11 +813,9 @@ def encode(msg: Msg) -> bytes:
 
 
 def _wire_value(v: Any) -> Any:
-    """What msgpack is given for a field value: a float64 array as its lists of floats,
-    anything else as it is (the checks then decide)."""
+    """What msgpack is given for a scalar field value: numpy's as Python's, anything else as
+    it is (the checks then decide)."""
     t = type(v)
-    if t is np.ndarray:
-        return v.tolist() if v.dtype == np.float64 else v
     if t is np.float64 or t is np.float32:
         return float(v)
     if t is np.int64 or t is np.bool_:
@@ -829,8 +827,9 @@ def encode_fields(kind: str, **values: Any) -> bytes:
     """``encode(cls(**values))`` for a state or plan message (``kind`` "state" or "plan"),
     the same bytes in fewer steps when the values are plain (float64 arrays, floats, ints):
     a daemon's own state and plan, every tick. Checked as strictly as the message checks
-    them (:func:`_fast_state`, :func:`_fast_plan`); anything unusual goes through the
-    message itself, which converts it or raises WireError naming the field."""
+    them (the decode side's scalar checks, float64 arrays of the right shapes, finite
+    values); anything unusual goes through the message itself, which converts it or raises
+    WireError naming the field."""
     cls, spec = _WIRE[kind]
     if kind == "state" and values.get("reference_m", ()) is None:
         values["reference_m"] = values.get("position_m")
@@ -840,7 +839,15 @@ def encode_fields(kind: str, **values: Any) -> bytes:
             d[key] = _wire_value(values[attr])
     except KeyError:  # a field left to its default: the message fills it in
         return encode(cls(**values))
-    if values.get("v", SCHEMA_VERSION) != SCHEMA_VERSION or _FAST[kind](d, d["from"]) is None:
+    scalars, arrays = _OWN[kind]
+    if values.get("v", SCHEMA_VERSION) != SCHEMA_VERSION or not scalars(d, d["from"]) \
+            or not all(_own_array(d[key], rows, most) for key, rows, most in arrays):
+        return encode(cls(**values))
+    total = 0.0
+    for key, rows, _most in arrays:
+        d[key] = x = d[key].tolist()
+        total += sum(x) if rows is None else sum(map(sum, x))
+    if not math.isfinite(total):  # NaN or inf in them, or finite values whose sum overflows (rare)
         return encode(cls(**values))
     out = msgpack.packb(d, use_bin_type=True)
     if len(out) > MAX_PAYLOAD_BYTES:
@@ -934,10 +941,9 @@ def _fast_state(d: dict, sender: Any) -> StateMsg | None:
     float a float, every vector a list of 3 floats), built with the fewest steps; None when
     anything is unusual, and the full checks of StateMsg then decide (and say what is wrong).
     Never accepts what the full checks refuse: each check here is as strict or stricter."""
-    seq, tick, t, p, vel, off, ref = d["seq"], d["tick"], d["t"], d["p"], d["vel"], d["off"], d["ref"]
-    if not (_count(seq) and _count(tick) and _finite(t) and _finite(d["hdg"]) and type(d["ctl"]) is bool
-            and _count(d["pseq"], -1) and type(d["mode"]) is str and d["mode"] in _MODE_SET and is_valid_name(sender)):
+    if not _state_scalars(d, sender):
         return None
+    seq, tick, t, p, vel, off, ref = d["seq"], d["tick"], d["t"], d["p"], d["vel"], d["off"], d["ref"]
     if not (type(p) is list and type(vel) is list and type(off) is list and type(ref) is list):
         return None
     flat = p + vel + off + ref
@@ -954,10 +960,7 @@ def _fast_state(d: dict, sender: Any) -> StateMsg | None:
 
 def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
     """As :func:`_fast_state`, for a PlanMsg."""
-    seq, tick, t, solve, work, slack = d["seq"], d["tick"], d["t"], d["solve"], d["work"], d["slack"]
-    if not (_count(seq) and _count(tick) and _finite(t) and _finite(solve) and solve >= 0 and _finite(work)
-            and work >= 0 and _finite(slack) and slack >= 0 and _count(d["it"]) and type(d["st"]) is str
-            and d["st"] in _STATUS_SET and is_valid_name(sender)):
+    if not _plan_scalars(d, sender):
         return None
     u, pred = d["u"], d["pred"]
     if type(u) is not list or type(pred) is not list:
@@ -966,9 +969,44 @@ def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
     pred = _list_array(pred, 0, MAX_PREDICTED_LEN) if u is not None else None
     if pred is None:
         return None
-    return _new(PlanMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=seq, tick=tick, stamp_s=t, plan_u_m_s=u,
-                              predicted_m=pred, status=d["st"], solve_time_s=solve, iterations=d["it"],
-                              work_s=work, slack_max=slack))
+    return _new(PlanMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], tick=d["tick"], stamp_s=d["t"], plan_u_m_s=u,
+                              predicted_m=pred, status=d["st"], solve_time_s=d["solve"], iterations=d["it"],
+                              work_s=d["work"], slack_max=d["slack"]))
+
+
+def _state_scalars(d: dict, sender: Any) -> bool:
+    """Whether the state map's fields other than its vectors are plainly valid (the fast path)."""
+    return (_count(d["seq"]) and _count(d["tick"]) and _finite(d["t"]) and _finite(d["hdg"]) and type(d["ctl"]) is bool
+            and _count(d["pseq"], -1) and type(d["mode"]) is str and d["mode"] in _MODE_SET and is_valid_name(sender))
+
+
+def _plan_scalars(d: dict, sender: Any) -> bool:
+    """Whether the plan map's fields other than its arrays are plainly valid (the fast path)."""
+    solve, work, slack = d["solve"], d["work"], d["slack"]
+    return (_count(d["seq"]) and _count(d["tick"]) and _finite(d["t"]) and _finite(solve) and solve >= 0
+            and _finite(work) and work >= 0 and _finite(slack) and slack >= 0 and _count(d["it"])
+            and type(d["st"]) is str and d["st"] in _STATUS_SET and is_valid_name(sender))
+
+
+def _own_array(a: Any, rows: int | None, max_rows: int = 0) -> bool:
+    """Whether ``a`` is a float64 array of shape (3,) (rows None) or (L, 3) with
+    1 <= L <= max_rows: what a daemon's own arrays are (the encode side's fast path; the
+    caller checks that its values are finite)."""
+    if type(a) is not np.ndarray or a.dtype != np.float64:
+        return False
+    if rows is None:
+        if a.shape != (3,):
+            return False
+    elif a.ndim != 2 or a.shape[1] != 3 or not 1 <= a.shape[0] <= max_rows:
+        return False
+    return True
+
+
+#: per message type: the scalar checks, and the arrays' keys with their (rows, max_rows)
+_OWN = {
+    "state": (_state_scalars, (("p", None, 0), ("vel", None, 0), ("off", None, 0), ("ref", None, 0))),
+    "plan": (_plan_scalars, (("u", 0, MAX_PLAN_LEN), ("pred", 0, MAX_PREDICTED_LEN))),
+}
 
 
 _FLOAT_ONLY = frozenset((float,))

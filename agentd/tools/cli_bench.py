@@ -121,6 +121,19 @@ def cmd_bench_link(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_wire(args: argparse.Namespace) -> int:
+    from agentd.tools.bench_wire import run_bench_wire
+
+    if not (1 <= args.hu <= 64 and 1 <= args.hp <= 256):
+        raise UsageError("--hu must be in [1, 64] and --hp in [1, 256] (the wire's limits)")
+    out = run_bench_wire(args.hu, args.hp, calls=args.calls)
+    if not args.quiet:
+        for name, r in out["per_call"].items():
+            print(f"  {name:22s}: median {r['median_us']:6.1f} us, p99 {r['p99_us']:6.1f} us", file=sys.stderr)
+    print(_dump(out))
+    return 0
+
+
 def cmd_fault_matrix(args: argparse.Namespace) -> int:
     from agentd.tools.fault_matrix import CASES, MISSIONS, run_matrix, table
 
@@ -185,6 +198,13 @@ def add_parsers(sub) -> None:
     bl.add_argument("--period", type=float, default=0.05, help="seconds between commands, like the daemon's T (default 0.05)")
     bl.add_argument("--quiet", action="store_true", help="no progress lines")
     bl.set_defaults(func=cmd_bench_link)
+
+    bw = sub.add_parser("bench-wire", help="what decoding and encoding one bus message costs (in process, no network)")
+    bw.add_argument("--hu", type=int, default=10, help="plan inputs per message (default 10)")
+    bw.add_argument("--hp", type=int, default=15, help="predicted positions per message (default 15)")
+    bw.add_argument("--calls", type=int, default=2000, help="calls per round, 20 rounds (default 2000)")
+    bw.add_argument("--quiet", action="store_true", help="no summary lines on stderr")
+    bw.set_defaults(func=cmd_bench_wire)
 
     fm = sub.add_parser("fault-matrix", help="fly missions through injected faults with real daemons; print the table of what they survived")
     fm.add_argument("--mission", action="append", metavar="NAME", help="post or swap (repeatable; default both)")
