@@ -28,6 +28,7 @@ from agentd.bus.wire import (
     PlanMsg,
     StateMsg,
     StatusMsg,
+    TruthMsg,
     WireError,
     alive_key,
     cmd_key,
@@ -842,10 +843,19 @@ def _agree(d: dict, kind: str) -> None:
         assert _same(fast, full)
 
 
+def make_truth(**kw) -> TruthMsg:
+    d = dict(sender="cf1", seq=8, stamp_s=1712.5, position_m=[1.0, 2.0, 0.5], velocity_m_s=[0.1, -0.2, 0.0], yaw_rad=0.3)
+    d.update(kw)
+    return TruthMsg(**d)
+
+
+FAST_MAKERS = {"state": make_state, "plan": make_plan, "truth": make_truth}
+
+
 @FUZZ
-@given(st.sampled_from(["state", "plan"]), st.data())
+@given(st.sampled_from(sorted(FAST_MAKERS)), st.data())
 def test_the_fast_decode_never_accepts_what_the_full_checks_refuse(kind, data):
-    d = raw(MAKERS[kind]())
+    d = raw(FAST_MAKERS[kind]())
     key = data.draw(st.sampled_from(sorted(set(d) - {"type", "v"})))  # decode checks those before any path
     if isinstance(d[key], list) and data.draw(st.booleans()):  # one number inside an array made odd
         flat = d[key] if not isinstance(d[key][0], list) else d[key][data.draw(st.integers(0, len(d[key]) - 1))]
@@ -855,9 +865,9 @@ def test_the_fast_decode_never_accepts_what_the_full_checks_refuse(kind, data):
     _agree(d, kind)
 
 
-@pytest.mark.parametrize("kind", ["state", "plan"])
+@pytest.mark.parametrize("kind", sorted(FAST_MAKERS))
 def test_the_fast_decode_builds_the_message_the_full_checks_build(kind):
-    d = raw(MAKERS[kind]())
+    d = raw(FAST_MAKERS[kind]())
     msg = _wire._FAST[kind](d, d["from"])
     assert msg is not None and _same(msg, _full(d, kind)) and _same(decode(pack(d), kind, "cf1"), msg)
     d["seq"] = 2**63  # past the counter's range: refused by both
@@ -879,6 +889,9 @@ def test_encode_fields_writes_the_bytes_of_encode(p, v, t, L, P, data):
     plan = dict(sender="cf1", seq=4, tick=7, stamp_s=t, plan_u_m_s=rows(L), predicted_m=rows(P), status="solved",
                 solve_time_s=np.float64(0.004), iterations=np.int64(25), work_s=0.001, slack_max=0.0)
     assert _wire.encode_fields("plan", **plan) == encode(PlanMsg(**plan))
+    truth = dict(sender="cf1", seq=9, stamp_s=t, position_m=np.asarray(p, float), velocity_m_s=np.asarray(v, float),
+                 yaw_rad=data.draw(_fin))
+    assert _wire.encode_fields("truth", **truth) == encode(TruthMsg(**truth))
 
 
 @pytest.mark.parametrize("field,value,reason", [

@@ -824,7 +824,7 @@ def _wire_value(v: Any) -> Any:
 
 
 def encode_fields(kind: str, **values: Any) -> bytes:
-    """``encode(cls(**values))`` for a state or plan message (``kind`` "state" or "plan"),
+    """``encode(cls(**values))`` for a state, plan or truth message (``kind``),
     the same bytes in fewer steps when the values are plain (float64 arrays, floats, ints):
     a daemon's own state and plan, every tick. Checked as strictly as the message checks
     them (the decode side's scalar checks, float64 arrays of the right shapes, finite
@@ -974,6 +974,26 @@ def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
                               work_s=d["work"], slack_max=d["slack"]))
 
 
+def _fast_truth(d: dict, sender: Any) -> TruthMsg | None:
+    """As :func:`_fast_state`, for a TruthMsg (a vehicle's true pose, 100 Hz per vehicle)."""
+    if not _truth_scalars(d, sender):
+        return None
+    p, vel = d["p"], d["vel"]
+    if not (type(p) is list and type(vel) is list and len(p) == 3 and len(vel) == 3):
+        return None
+    flat = p + vel
+    if not _FLOAT_ONLY.issuperset(map(type, flat)) or not math.isfinite(sum(flat)):
+        return None
+    a = np.array(flat, dtype=np.float64).reshape(2, 3)
+    a.setflags(write=False)
+    return _new(TruthMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], stamp_s=d["t"], position_m=a[0],
+                               velocity_m_s=a[1], yaw_rad=d["yaw"]))
+
+
+def _truth_scalars(d: dict, sender: Any) -> bool:
+    return _count(d["seq"]) and _finite(d["t"]) and _finite(d["yaw"]) and is_valid_name(sender)
+
+
 def _state_scalars(d: dict, sender: Any) -> bool:
     """Whether the state map's fields other than its vectors are plainly valid (the fast path)."""
     return (_count(d["seq"]) and _count(d["tick"]) and _finite(d["t"]) and _finite(d["hdg"]) and type(d["ctl"]) is bool
@@ -1006,12 +1026,13 @@ def _own_array(a: Any, rows: int | None, max_rows: int = 0) -> bool:
 _OWN = {
     "state": (_state_scalars, (("p", None, 0), ("vel", None, 0), ("off", None, 0), ("ref", None, 0))),
     "plan": (_plan_scalars, (("u", 0, MAX_PLAN_LEN), ("pred", 0, MAX_PREDICTED_LEN))),
+    "truth": (_truth_scalars, (("p", None, 0), ("vel", None, 0))),
 }
 
 
 _FLOAT_ONLY = frozenset((float,))
 #: the message types with a fast path for the maps our own encoder writes
-_FAST = {"state": _fast_state, "plan": _fast_plan}
+_FAST = {"state": _fast_state, "plan": _fast_plan, "truth": _fast_truth}
 
 
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:

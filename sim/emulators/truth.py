@@ -46,13 +46,12 @@ class ZenohTruth:
         self._seq = 0
 
     def __call__(self, position_m, velocity_m_s, yaw_rad: float, stamp_s: float) -> None:
-        from agentd.bus.wire import TruthMsg, encode
+        from agentd.bus.wire import encode_fields
 
         self._seq += 1
-        msg = TruthMsg(sender=self.agent_id, seq=self._seq, stamp_s=float(stamp_s),
-                       position_m=np.asarray(position_m, float), velocity_m_s=np.asarray(velocity_m_s, float),
-                       yaw_rad=float(yaw_rad))
-        self._pub.put(encode(msg))
+        self._pub.put(encode_fields("truth", sender=self.agent_id, seq=self._seq, stamp_s=float(stamp_s),
+                                    position_m=np.asarray(position_m, float), velocity_m_s=np.asarray(velocity_m_s, float),
+                                    yaw_rad=float(yaw_rad)))
 
     def close(self) -> None:
         try:
