@@ -809,10 +809,14 @@ class _Launch:
             p.terminate()
         for p in self.daemons.values():
             p.stop(15.0)
-        time.sleep(0.3)  # the last status messages reach the recorder
-        for p in self.procs:
-            if p.name not in self.daemons:
-                p.stop(15.0)
+        others = [p for p in self.procs if p.name not in self.daemons]
+        # the daemons' last messages reach the recorder and the live view (written and sent
+        # on their threads), and this watcher (on loopback, well under a millisecond)
+        time.sleep(0.3 if any(p.name in ("recorder", "view") for p in others) else 0.05)
+        for p in others:  # all at once: each takes its own time to close its session
+            p.terminate()
+        for p in others:
+            p.stop(15.0)
         if watch is not None:
             watch.flush()  # the daemons have stopped: the ticks still open close now
             summary.update(watch.snapshot())  # the figures include the last ticks before the stop
