@@ -569,3 +569,13 @@ def test_launch_flies_separate_vehicles_and_a_killed_daemon_takes_its_vehicle_ov
     assert host["vehicles"]["a2"]["counters"]["driver_changes"] == 0
     assert "vehicle a1: a new driver session" in (work / "vehicles.log").read_text()
     assert live["vehicle_host_cpu_percent"] is not None
+
+
+def test_a_launch_has_its_vehicles_send_their_state_five_times_a_tick_within_50_to_200_hz():
+    """A daemon reads its vehicle's newest state once per tick; every datagram beyond a few
+    per tick is work for the vehicle host and the daemon's link thread (12 daemons of
+    reshape-12-moving at T = 0.1 s missed 330 deadlines with 200 Hz, 1 with 50 Hz)."""
+    from agentd.tools.launch import vehicle_state_rate_hz
+
+    assert [vehicle_state_rate_hz(T) for T in (0.01, 0.02, 0.05, 0.1, 0.5)] == [200.0, 200.0, 100.0, 50.0, 50.0]
+    assert all(T * vehicle_state_rate_hz(T) >= 2.0 for T in (0.01, 0.015, 0.02, 0.05, 0.1))  # at least two per tick

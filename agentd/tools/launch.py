@@ -961,13 +961,27 @@ def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict
     return tables
 
 
+#: a launch's simulated vehicles send their state this many times per control period, within
+#: the vehicle process's 50-200 Hz: a daemon reads the newest once per tick, and each
+#: datagram costs the vehicle host and the daemon's link thread as much at T = 0.1 s as at 0.01
+STATE_SAMPLES_PER_TICK = 5.0
+
+
+def vehicle_state_rate_hz(T_s: float) -> float:
+    """The state rate of a launch's simulated vehicles for the control period ``T_s``: at
+    least STATE_SAMPLES_PER_TICK per tick (a measurement at most T / 5 old when a tick reads
+    it), within the vehicle process's bounds."""
+    return float(min(200.0, max(50.0, STATE_SAMPLES_PER_TICK / T_s)))
+
+
 def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
                           bus_eps: list[str]) -> tuple[_Proc, Path]:
     """One `agentd emulate plants` for all the agents (``work/vehicles.json``): each
     vehicle flies the plant its daemon's machine file (``work/<id>.toml``, with
     ``opt.machine_set``) describes: the driver's plant, start and settings, at its own
     ``vehicle_link`` port. The command timeout is ``opt.vehicle_timeout_s`` when set, else
-    the driver's ``command_timeout_s``. The ground truth of every vehicle goes out through
+    the driver's ``command_timeout_s``, the state rate :func:`vehicle_state_rate_hz` of the
+    mission's T. The ground truth of every vehicle goes out through
     ``bus_eps``. Returns the host's process as soon as it is started, and its ready file: the
     caller waits for that after starting the daemons, whose drivers say hello every 0.1 s
     until their vehicle answers, so that the two start side by side."""
@@ -980,7 +994,8 @@ def _start_plant_vehicles(opt: LaunchOptions, mission: Mission, work: Path, env:
         start = st.start_m if st.start_m is not None else cfg.mission.agents[cfg.mission.index(a)].start_m
         timeout_s = opt.vehicle_timeout_s if opt.vehicle_timeout_s is not None else st.command_timeout_s
         v = {"id": a, "plant": opt.driver, "port": int(st.vehicle_link.rpartition(":")[2]),
-             "start_enu_m": [float(c) for c in start], "command_timeout_s": float(timeout_s)}
+             "start_enu_m": [float(c) for c in start], "command_timeout_s": float(timeout_s),
+             "state_rate_hz": vehicle_state_rate_hz(mission.mpc.controller.T)}
         if opt.driver == "kinematic":
             v["tau_s"] = float(st.tau_s)
         elif opt.driver == "dynamic":
