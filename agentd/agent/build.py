@@ -50,7 +50,15 @@ def build_controller(mission: Mission, agent_id: str, *, path: ConsensusPath | N
     return AgentController(mission.mpc, a.id, a.offset_m, len(mission.agents) - 1, path=path, agent_index=i,
                            consensus_neighbors=len(a.listens_to), moving=formation_path(mission),
                            tracks_path=a.id in mission.path_trackers,
-                           followed_by=[b.id for b in mission.agents if a.id in b.listens_to])
+                           one_way=one_way_neighbours(mission, a.id))
+
+
+def one_way_neighbours(mission: Mission, agent_id: str) -> frozenset[str]:
+    """The agents joined to ``agent_id`` by a one-way edge of the mission's graph: it listens
+    to them and they not to it, or the other way round (a leader and its followers)."""
+    me = mission.agents[mission.index(agent_id)]
+    return frozenset(b.id for b in mission.agents
+                     if b.id != agent_id and (b.id in me.listens_to) != (agent_id in b.listens_to))
 
 
 def build_controllers(mission: Mission) -> list[AgentController | None]:

@@ -943,19 +943,27 @@ def _fast_state(d: dict, sender: Any) -> StateMsg | None:
     Never accepts what the full checks refuse: each check here is as strict or stricter."""
     if not _state_scalars(d, sender):
         return None
-    seq, tick, t, p, vel, off, ref = d["seq"], d["tick"], d["t"], d["p"], d["vel"], d["off"], d["ref"]
-    if not (type(p) is list and type(vel) is list and type(off) is list and type(ref) is list):
+    a = _vectors(d, ("p", "vel", "off", "ref"))
+    if a is None:
         return None
-    flat = p + vel + off + ref
-    if len(flat) != 12 or len(p) != 3 or len(vel) != 3 or len(off) != 3 or not _FLOAT_ONLY.issuperset(map(type, flat)):
-        return None
-    if not math.isfinite(sum(flat)):  # as in _list_array
-        return None
-    a = np.array(flat, dtype=np.float64).reshape(4, 3)
-    a.setflags(write=False)  # its rows are read-only views
-    return _new(StateMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=seq, tick=tick, stamp_s=t, position_m=a[0],
-                               velocity_m_s=a[1], offset_m=a[2], mode=d["mode"], controlled=d["ctl"],
+    return _new(StateMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], tick=d["tick"], stamp_s=d["t"],
+                               position_m=a[0], velocity_m_s=a[1], offset_m=a[2], mode=d["mode"], controlled=d["ctl"],
                                path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"]))
+
+
+def _vectors(d: dict, keys: tuple[str, ...]) -> np.ndarray | None:
+    """The (len(keys), 3) read-only float64 array of the map's 3-vectors under ``keys`` (each
+    a list of 3 finite floats, as our encoder writes them; its rows are read-only views), or
+    None when any is not."""
+    vs = [d[k] for k in keys]
+    if not all(type(v) is list and len(v) == 3 for v in vs):
+        return None
+    flat = list(itertools.chain.from_iterable(vs))
+    if not _FLOAT_ONLY.issuperset(map(type, flat)) or not math.isfinite(sum(flat)):  # as in _list_array
+        return None
+    a = np.array(flat, dtype=np.float64).reshape(len(keys), 3)
+    a.setflags(write=False)
+    return a
 
 
 def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
@@ -978,14 +986,9 @@ def _fast_truth(d: dict, sender: Any) -> TruthMsg | None:
     """As :func:`_fast_state`, for a TruthMsg (a vehicle's true pose, 100 Hz per vehicle)."""
     if not _truth_scalars(d, sender):
         return None
-    p, vel = d["p"], d["vel"]
-    if not (type(p) is list and type(vel) is list and len(p) == 3 and len(vel) == 3):
+    a = _vectors(d, ("p", "vel"))
+    if a is None:
         return None
-    flat = p + vel
-    if not _FLOAT_ONLY.issuperset(map(type, flat)) or not math.isfinite(sum(flat)):
-        return None
-    a = np.array(flat, dtype=np.float64).reshape(2, 3)
-    a.setflags(write=False)
     return _new(TruthMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], stamp_s=d["t"], position_m=a[0],
                                velocity_m_s=a[1], yaw_rad=d["yaw"]))
 

@@ -189,15 +189,14 @@ class AgentController:
         consensus_neighbors: int | None = None,
         moving: FormationPath | None = None,
         tracks_path: bool = False,
-        followed_by: Sequence[str] = (),
+        one_way: Sequence[str] = (),
     ):
         self.settings = settings
         self.id = agent_id
-        #: the agents that listen to this one (in the mission's graph): with a neighbour that
-        #: listens to it while it does not listen back, or the other way round, the pair is a
-        #: leader and its follower, and a moving formation's plane share does not apply
-        #: between them (_plane_origins)
-        self.followed_by = frozenset(followed_by)
+        #: the agents joined to this one by a one-way edge of the mission's graph (a leader and
+        #: its followers, agentd.agent.build.one_way_neighbours): a moving formation's plane
+        #: share does not apply between them (_plane_origins)
+        self.one_way = frozenset(one_way)
         self.offset_m = _finite_vec(offset_m, (3,), f"agent {agent_id}", "offset_m")
         c = settings.controller
         if c.reference == "predefined_path" and path is None:
@@ -1358,8 +1357,8 @@ class AgentController:
         # peers on the same path share it; a leader and its follower (one listens to the
         # other, not back) keep the midpoint: the follower behind takes no room from its
         # leader, whose reference it follows, and a leader behind none from its follower
-        same = np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].consensus == (nbrs[i].id in self.followed_by)
-                         for i in avoid_idx], float)  # (J,)
+        same = np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].id not in self.one_way for i in avoid_idx],
+                        float)  # (J,)
         room = np.maximum(0.0, (N * (Pi - Pj)).sum(axis=2) - 2.0 * self._w0_m)  # (J, Hp) m
         share = -PLANE_SHARE_MOVING * (N * self._path_dirs[None]).sum(axis=2) * room * same[:, None]  # (J, Hp) m
         return mid - share[:, :, None] * N

@@ -812,7 +812,7 @@ class _Launch:
         others = [p for p in self.procs if p.name not in self.daemons]
         # the daemons' last messages reach the recorder and the live view (written and sent
         # on their threads), and this watcher (on loopback, well under a millisecond)
-        time.sleep(0.3 if any(p.name in ("recorder", "view") for p in others) else 0.05)
+        time.sleep(0.3 if self.opt.record or self.opt.view else 0.05)
         for p in others:  # all at once: each takes its own time to close its session
             p.terminate()
         for p in others:
