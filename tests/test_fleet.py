@@ -85,21 +85,19 @@ def test_log_time_reads_lines_across_midnight():
 # --------------------------------------------------------------------------- launch
 
 
-def test_launch_post_mission_records_and_the_replay_agrees(tmp_path):
+def test_launch_post_mission_records_and_the_replay_agrees(post_t50_flight):
     """`agentd launch` flies formation-4-post as 4 daemons through a router, records the
     bus, and the replay report made from the recording alone agrees with the live summary;
     every message a daemon published is in the recording."""
-    rec = tmp_path / "post.mcap"
-    report = tmp_path / "report"
-    work = tmp_path / "work"
     # at T = 0.05 s (the mission retimed): at its own 100 Hz, 4 daemons and the router on 2
     # cores miss about 1 deadline in 10, and the thesis's per_step rows then come below D in
     # about 1 run in 4 (a daemon-timing finding the fault matrix and the benchmarks measure;
-    # this test is about the recording and the replay)
-    r = _run(agentd_argv("launch", str(POST), "--record", str(rec), "--report", str(report), "--until-formation",
-                         "--timeout", "60", "--workdir", str(work), "--quiet", *set_args(POST_T50)))
-    assert r.returncode == 0, r.stderr[-4000:]
-    live = json.loads(r.stdout)
+    # this test is about the recording and the replay). The flight is the session's, shared
+    # with the Foxglove export's tests (tests/conftest.py).
+    f = post_t50_flight
+    rec, report, work = f["recording"], f["report_dir"], f["work"]
+    assert f["returncode"] == 0, f["stderr"][-4000:]
+    live = f["launch"]
     assert live["formation_reached"] and live["violation_ticks"] == 0
     assert live["min_distance_m"] >= 0.5  # D of the mission
     assert live["min_obstacle_clearance_m"] >= 0.5

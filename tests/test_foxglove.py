@@ -1,7 +1,8 @@
 """Foxglove from every recording: `agentd export --foxglove`, `agentd record --foxglove`.
 
 One real fleet (4 daemon processes, a Zenoh router, the recorder with --foxglove) flies
-formation-4-post on a 0.05 s clock (fleetlib.POST_T50) through `agentd launch`; its recording is exported and every derived
+formation-4-post on a 0.05 s clock (fleetlib.POST_T50) through `agentd launch` (the session fixture
+post_t50_flight of tests/conftest.py, shared with tests/test_fleet.py); its recording is exported and every derived
 message is decoded with the official schemas: the protobuf descriptors the Foxglove SDK
 writes into the file (mcap-protobuf-support's decoder) and the JSON schemas (jsonschema).
 The scene's positions are checked against the state messages recorded beside them, and
@@ -28,7 +29,7 @@ from agentd.tools.foxglove_scene import EDGE_ALERT, FleetScene, _quat_x_to
 from agentd.config.mission import load_mission
 from agentd.runtime.recorder import McapRecorder, RecordingError
 from agentd.bus.wire import SCHEMA_VERSION, ConfigMsg, StateMsg, config_key, encode, state_key
-from fleetlib import POST_T50, set_args
+from fleetlib import POST_T50
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "deploy" / "missions" / "formation-4-post.toml"
@@ -40,18 +41,16 @@ def _agentd(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory):
-    """A real launched flight recorded with --foxglove, its launch summary and replay report."""
-    d = tmp_path_factory.mktemp("fx")
-    rec, rep = d / "fleet.mcap", d / "report"
-    p = _agentd("launch", str(MISSION), *set_args(POST_T50), "--until-formation",
-                "--timeout", "60", "--record", str(rec), "--foxglove", "--report", str(rep), "--quiet")
-    assert p.returncode == 0, p.stderr[-2000:]
-    summary = json.loads(p.stdout)
+def flight(post_t50_flight):
+    """A real launched flight recorded with --foxglove (the session's post_t50_flight,
+    tests/conftest.py), its launch summary, its replay report and its export."""
+    f = post_t50_flight
+    assert f["returncode"] == 0, f["stderr"][-2000:]
+    d = f["dir"]
     out = d / "export.mcap"
-    exp = export_foxglove(rec, out)
-    return {"dir": d, "recording": rec, "launch": summary, "export": out, "export_summary": exp,
-            "report": json.loads((rep / "metrics.json").read_text())}
+    exp = export_foxglove(f["recording"], out)
+    return {"dir": d, "recording": f["recording"], "launch": f["launch"], "export": out, "export_summary": exp,
+            "report": json.loads((f["report_dir"] / "metrics.json").read_text())}
 
 
 def _read(path: Path, topics=None):
