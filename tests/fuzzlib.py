@@ -59,7 +59,6 @@ from agentd.bus.wire import (  # noqa: E402
     CmdMsg,
     ConfigMsg,
     MocapMsg,
-    PlanMsg,
     StateMsg,
     StatusMsg,
     TruthMsg,
@@ -184,8 +183,7 @@ def _path_cmds(draw) -> CmdMsg:
 wire_messages = st.one_of(
     st.builds(StateMsg, sender=_ids, seq=_u63, tick=_u63, stamp_s=_fin, position_m=_vec3, velocity_m_s=_vec3,
               offset_m=_vec3, mode=st.sampled_from(MODES), controlled=st.booleans(), path_seq=_path_seqs,
-              reference_m=_vec3, heading_rad=_fin),
-    st.builds(PlanMsg, sender=_ids, seq=_u63, tick=_u63, stamp_s=_fin, plan_u_m_s=_rows(MAX_PLAN_LEN),
+              reference_m=_vec3, heading_rad=_fin, plan_u_m_s=_rows(MAX_PLAN_LEN),
               predicted_m=_rows(MAX_PREDICTED_LEN), status=st.sampled_from(PLAN_STATUSES),
               solve_time_s=_nonneg, iterations=_u63),
     st.builds(CmdMsg, sender=_ids, seq=_u63, stamp_s=_fin, command=st.just("formation"),
@@ -362,12 +360,12 @@ def check_wire_round_trip(msg, _wd: Path) -> str | None:
 
 wire_keys = st.one_of(
     st.tuples(st.just("build"), _ids | st.text(max_size=70) | st.sampled_from(_WORDS), _ids | st.text(max_size=70),
-              st.sampled_from(["state", "plan", "status", "config", "alive", "mocap"])),
+              st.sampled_from(["state", "status", "config", "alive", "mocap"])),
     st.tuples(st.just("parse"), st.builds(lambda parts: "/".join(parts), st.lists(
         st.sampled_from(["dmpc", "agent", "mocap", "cmd", "f", "cf1", "", "*", "**", "a b", "-x", "state", "alive"])
         | _ids | st.text(max_size=6), max_size=6)) | st.text(max_size=40), st.none(), st.none()),
 )
-_BUILDERS = {"state": wire.state_key, "plan": wire.plan_key, "status": wire.status_key, "config": wire.config_key,
+_BUILDERS = {"state": wire.state_key, "status": wire.status_key, "config": wire.config_key,
              "alive": wire.alive_key, "mocap": wire.mocap_key}
 
 
@@ -419,7 +417,7 @@ class _Errors(logging.Handler):
 
 _BUS_REASONS = set(REASONS) | {"bad_key", "own_id", "unknown_sender", "old_tick"}
 bus_samples = st.tuples(
-    st.sampled_from(["state", "plan", "cmd"]),
+    st.sampled_from(["state", "cmd"]),
     st.sampled_from(["cf1", "cf2", "me", "stranger", "bad id", ""]),
     wire_mutations() | wire_messages.map(lambda m: (m.TYPE, m.sender, msgpack.unpackb(encode(m), raw=False), "valid", ""))
     | st.binary(max_size=200),
@@ -440,14 +438,14 @@ def check_bus_sample(case, _wd: Path) -> str | None:
     log = logging.getLogger("agentd.bus")
     log.addHandler(errors)
     try:
-        {"state": bus._on_state, "plan": bus._on_plan, "cmd": bus._on_cmd}[kind](_Sample(key, payload))
+        {"state": bus._on_state, "cmd": bus._on_cmd}[kind](_Sample(key, payload))
     finally:
         log.removeHandler(errors)
     if errors.records:
         rec = errors.records[0]
         raise AssertionError(f"the bus callback failed: {rec.getMessage()} {rec.exc_info[1]!r}" if rec.exc_info else rec.getMessage())
     drops = bus.drops.snapshot()
-    kept = sum(len(h.states) + len(h.plans) for h in bus.snapshot().values()) + len(bus.take_commands())
+    kept = sum(len(h.states) for h in bus.snapshot().values()) + len(bus.take_commands())
     assert drops["total"] + kept <= 1, (drops, kept)
     if kept:
         return None

@@ -137,14 +137,13 @@ def test_the_wait_for_a_neighbours_data_is_bounded_and_ends_when_it_comes():
                 time.sleep(delay_s)
                 now = time.time()
                 other.publish(wire.StateMsg(sender="a2", seq=tick, tick=tick, stamp_s=now, position_m=np.zeros(3),
-                                            velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True))
-                other.publish(wire.PlanMsg(sender="a2", seq=tick, tick=tick, stamp_s=now, plan_u_m_s=np.zeros((3, 3)),
-                                           predicted_m=np.zeros((3, 3)), status="kept", solve_time_s=0.0, iterations=0))
+                                            velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True,
+                                            plan_u_m_s=np.zeros((3, 3)), predicted_m=np.zeros((3, 3)), status="kept"))
 
             th = threading.Thread(target=publish, args=(6, 0.15))
             th.start()
             t0 = time.time()
-            assert bus.wait_for(["a2"], 6, t0 + 3.0)  # the state and the plan of tick 6 came
+            assert bus.wait_for(["a2"], 6, t0 + 3.0)  # the state of tick 6, with its plan, came
             took = time.time() - t0
             th.join()
             assert 0.1 <= took < 1.5, took

@@ -303,8 +303,8 @@ def test_bench_wire_prints_what_each_message_costs_and_refuses_a_plan_the_wire_c
     r = agentd("bench-wire", "--calls", "20", "--quiet")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out["per_call"]) == {"decode_state", "decode_plan", "encode_state", "encode_plan", "decode_vehicle_state"}
+    assert set(out["per_call"]) == {"decode_state", "encode_state", "decode_vehicle_state"}
     assert all(0 < c["median_us"] <= c["p99_us"] < 1e5 for c in out["per_call"].values()), out
-    assert out["bytes"]["plan"] > out["bytes"]["state"] > 0
+    assert out["bytes"]["state"] > 8 * 3 * (10 + 15)  # the state carries its plan (Hu = 10, Hp = 15 rows of 3 floats)
     bad = agentd("bench-wire", "--hu", "65")
     assert bad.returncode == 2 and "--hu" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

@@ -262,7 +262,8 @@ def test_the_tick_loop_counts_deadline_misses_and_stays_on_the_grid():
     assert stats.late_results >= stalled.sum()
     # ... and a grid time with no plan of its own publishes the plan in force, kept
     assert stats.kept_published > 0
-    assert bus.published["state"] == bus.published["plan"] == 20 - stats.late_results + stats.kept_published
+    assert bus.published["state"] == 20 - stats.late_results + stats.kept_published  # each carries its plan
+    assert "plan" not in bus.published
     assert bus.published["config"] == 1
 
 

@@ -235,9 +235,10 @@ def test_sigkill_one_daemon_then_restart_it(fleets, tmp_path):
 def _garbage(fleet: str) -> list[tuple[str, bytes]]:
     now = time.time()
     good = dict(type="state", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, p=[0.0, 0.0, 1.0], vel=[0.0, 0.0, 0.0], off=[0.0, 0.0, 0.0],
-                mode="flying", ctl=True, pseq=-1, ref=[0.0, 0.0, 1.0], hdg=0.0)
+                mode="flying", ctl=True, pseq=-1, ref=[0.0, 0.0, 1.0], hdg=0.0, u=[[0.0, 0.0, 0.0]], pred=[[0.0, 0.0, 1.0]],
+                st="solved", solve=0.0, it=1, work=0.0, slack=0.0)
     k2 = wire.state_key(fleet, "a2")
-    plan = wire.plan_key(fleet, "a3")
+    k3 = wire.state_key(fleet, "a3")
     out = [
         (k2, b"\xff\x00garbage\x93"),
         (k2, b""),
@@ -248,10 +249,8 @@ def _garbage(fleet: str) -> list[tuple[str, bytes]]:
         (k2, msgpack.packb({**good, "from": "a3"})),  # the id does not match the key
         (k2, msgpack.packb({**good, "from": "a2", "v": 99})),
         (k2, b"\x00" * (wire.MAX_PAYLOAD_BYTES + 10)),
-        (plan, msgpack.packb(dict(type="plan", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0, 0.0]] * 5000,
-                                  pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
-        (plan, msgpack.packb(dict(type="plan", v=wire.SCHEMA_VERSION, seq=10**6, tick=1, t=now, **{"from": "a3"}, u=[[0.0, 0.0]],
-                                  pred=[[0.0, 0.0, 0.0]], st="solved", solve=0.0, it=1))),
+        (k3, msgpack.packb({**good, "from": "a3", "u": [[0.0, 0.0, 0.0]] * 5000})),  # a plan too long
+        (k3, msgpack.packb({**good, "from": "a3", "u": [[0.0, 0.0]]})),  # a plan's input of 2 axes
         (wire.state_key(fleet, "zz"), msgpack.packb({**good, "from": "zz"})),  # not an agent of the mission
         (wire.cmd_key(fleet, "land"), b"\x01\x02"),  # a broken command must not land anybody
         (wire.cmd_key(fleet, "land"), msgpack.packb(dict(type="cmd", v=wire.SCHEMA_VERSION, seq=1, t=now, cmd="start", offs={}, pts=[], speed=0.0,

@@ -76,11 +76,14 @@ class Recorder:
         self.msgs.append(msg)
         self._publish(msg)
 
-    def publish_fields(self, kind: str, **values) -> None:  # the state and plan of every tick
+    def publish_fields(self, kind: str, **values) -> None:  # the state (with its plan) of every tick
         self.msgs.append(wire.decode(wire.encode_fields(kind, **values), kind))  # as it goes out
         self._publish_fields(kind, **values)
 
     def of(self, kind) -> list:
+        """The messages of ``kind``; PlanMsg: the plans the states carried."""
+        if kind is wire.PlanMsg:
+            return [m.plan for m in list(self.msgs) if isinstance(m, wire.StateMsg)]
         return [m for m in list(self.msgs) if isinstance(m, kind)]
 
 

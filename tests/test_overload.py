@@ -70,9 +70,13 @@ def test_every_grid_time_gets_one_command_from_the_plan_the_neighbours_know(capl
     session = open_session(z)
     caplog.set_level(logging.WARNING, logger="agentd.daemon")
     heard: dict[str, list] = {"state": [], "plan": []}
-    subs = [session.declare_subscriber(key(mission.fleet, "a1"),
-                                       lambda s, kind=kind: heard[kind].append(wire.decode(s.payload.to_bytes(), kind, "a1")))
-            for kind, key in (("state", wire.state_key), ("plan", wire.plan_key))]
+
+    def _heard(s) -> None:  # a state and the plan it carries
+        m = wire.decode(s.payload.to_bytes(), "state", "a1")
+        heard["state"].append(m)
+        heard["plan"].append(m.plan)
+
+    subs = [session.declare_subscriber(wire.state_key(mission.fleet, "a1"), _heard)]
     try:
         with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
             driver.start()
@@ -190,8 +194,8 @@ def test_in_the_thesis_formulation_a_grid_time_without_a_plan_brakes_and_says_so
     driver = KinematicDriver(KinematicDriverSettings(command_timeout_s=0.0), mission.agents[0].start_m, clock=clk)
     session = open_session(z)
     heard: list = []
-    sub = session.declare_subscriber(wire.plan_key(mission.fleet, "a1"),
-                                     lambda s: heard.append(wire.decode(s.payload.to_bytes(), "plan", "a1")))
+    sub = session.declare_subscriber(wire.state_key(mission.fleet, "a1"),
+                                     lambda s: heard.append(wire.decode(s.payload.to_bytes(), "state", "a1").plan))
     try:
         with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
             driver.start()
@@ -263,8 +267,8 @@ def test_overrunning_ticks_fly_the_published_plan_one_command_per_grid_time():
     session = open_session(z)
     plans: list[wire.PlanMsg] = []
     try:
-        sub = session.declare_subscriber(wire.plan_key(mission.fleet, "a1"),
-                                         lambda s: plans.append(wire.decode(s.payload.to_bytes(), "plan", "a1")))
+        sub = session.declare_subscriber(wire.state_key(mission.fleet, "a1"),
+                                         lambda s: plans.append(wire.decode(s.payload.to_bytes(), "state", "a1").plan))
         with FleetBus(session, mission.fleet, "a1", mission.ids) as bus:
             driver.start()
             daemon = Daemon(cfg, driver, bus)

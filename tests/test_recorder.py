@@ -30,14 +30,12 @@ from agentd.bus.transport import open_session, tool_settings
 from agentd.bus.wire import (
     CmdMsg,
     ConfigMsg,
-    PlanMsg,
     StateMsg,
     StatusMsg,
     cmd_key,
     config_key,
     encode,
     mocap_key,
-    plan_key,
     state_key,
     status_key,
 )
@@ -116,7 +114,9 @@ class Recorder:
 
 def state(agent: str, seq: int, t_s: float) -> StateMsg:
     return StateMsg(sender=agent, seq=seq, tick=100 + seq, stamp_s=t_s, position_m=[seq * 0.01, 0.0, 1.0],
-                    velocity_m_s=[1.0, 0.0, 0.0], offset_m=[1.0, 0.0, 0.0], mode="flying", controlled=True)
+                    velocity_m_s=[1.0, 0.0, 0.0], offset_m=[1.0, 0.0, 0.0], mode="flying", controlled=True,
+                    plan_u_m_s=np.ones((10, 3)), predicted_m=np.ones((15, 3)), status="solved", solve_time_s=1e-4,
+                    iterations=7)
 
 
 def sample_messages(t0_s: float) -> dict[str, list[bytes]]:
@@ -125,9 +125,6 @@ def sample_messages(t0_s: float) -> dict[str, list[bytes]]:
     n = 5
     out: dict[str, list[bytes]] = {}
     out[state_key(FLEET, "a1")] = [encode(state("a1", k, t0_s + k * 0.01)) for k in range(n)]
-    out[plan_key(FLEET, "a1")] = [encode(PlanMsg(sender="a1", seq=k, tick=100 + k, stamp_s=t0_s + k * 0.01,
-                                                 plan_u_m_s=np.ones((10, 3)), predicted_m=np.ones((15, 3)),
-                                                 status="solved", solve_time_s=1e-4, iterations=7)) for k in range(n)]
     out[status_key(FLEET, "a2")] = [encode(StatusMsg(sender="a2", seq=k, stamp_s=t0_s + k, mode="idle", driver="kinematic",
                                                      driver_healthy=True, ticks=k, deadline_misses=0, fallbacks=0,
                                                      lag99_s=0.0, age50_s=0.0, age99_s=0.0, links={"a1": (k, 0, k)})) for k in range(n)]
@@ -211,7 +208,7 @@ def test_record_every_message_type_exactly(bus, tmp_path):
                 assert m.publish_time == m.log_time and m.sequence == 0
     # one schema per type, JSON Schema text, msgpack channels
     expected_kinds = {message_kind(k) for k in counts}
-    assert expected_kinds == {"state", "plan", "status", "config", "cmd", "mocap", "truth", "alive", "unknown"} == set(KINDS)
+    assert expected_kinds == {"state", "status", "config", "cmd", "mocap", "truth", "alive", "unknown"} == set(KINDS)
     assert set(schemas) == {f"agentd.{k}" for k in expected_kinds}
     for s in schemas.values():
         assert s.encoding == "jsonschema"

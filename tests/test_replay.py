@@ -29,7 +29,7 @@ from agentd.config.mission import load_mission, mission_to_dict
 from agentd.runtime.recorder import McapRecorder, RecordingError
 from agentd.tools.replay import load_recording, report
 from agentd.bus.transport import open_session, tool_settings
-from agentd.bus.wire import CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, cmd_key, config_key, encode, plan_key, state_key, status_key
+from agentd.bus.wire import CmdMsg, ConfigMsg, StateMsg, StatusMsg, cmd_key, config_key, encode, state_key, status_key
 from hoststall import StallMeter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,16 +111,15 @@ def fake_flight(mission, t0_s: float = 1.7e9, with_config: bool = True) -> tuple
             if i == "a2":
                 nxt[i] += A2_SEQ_GAPS.get(k, 0)
             t_s = t0_s + k * T
-            if not (i == "a3" and k in A3_MISSING):
-                seqs[i].append(nxt[i])
-                out.append((state_key(fleet, i), encode(StateMsg(sender=i, seq=nxt[i], tick=K0 + k, stamp_s=t_s, position_m=x,
-                                                                 velocity_m_s=-e * vel, offset_m=offs[i], mode=mode, controlled=True))))
-                nxt[i] += 1
             status = "fallback" if (i == "a2" and k in A2_FALLBACKS) else "solved"
             u = np.tile(-e * vel, (10, 1))
-            out.append((plan_key(fleet, i), encode(PlanMsg(sender=i, seq=k, tick=K0 + k, stamp_s=t_s, plan_u_m_s=u,
-                                                           predicted_m=np.tile(x, (15, 1)), status=status,
-                                                           solve_time_s=1e-4 * (1 + n), iterations=10 + n))))
+            if not (i == "a3" and k in A3_MISSING):
+                seqs[i].append(nxt[i])
+                out.append((state_key(fleet, i), encode(StateMsg(
+                    sender=i, seq=nxt[i], tick=K0 + k, stamp_s=t_s, position_m=x, velocity_m_s=-e * vel, offset_m=offs[i],
+                    mode=mode, controlled=True, plan_u_m_s=u, predicted_m=np.tile(x, (15, 1)), status=status,
+                    solve_time_s=1e-4 * (1 + n), iterations=10 + n))))
+                nxt[i] += 1
             if k == STEPS // 2:  # an early status: the report must use the last one
                 out.append((status_key(fleet, i), _status(i, 0, t_s, misses=0, links={})))
     for i in ids:

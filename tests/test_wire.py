@@ -39,7 +39,6 @@ from agentd.bus.wire import (
     mocap_key,
     parse_agent_key,
     path_seq_of,
-    plan_key,
     state_key,
     status_key,
 )
@@ -54,11 +53,12 @@ def make_state(**kw) -> StateMsg:
     return StateMsg(**d)
 
 
-def make_plan(**kw) -> PlanMsg:
-    d = dict(sender="cf1", seq=4, tick=7, stamp_s=1712.5, plan_u_m_s=np.arange(30.0).reshape(10, 3) / 7,
-             predicted_m=np.ones((20, 3)), status="solved", solve_time_s=0.004, iterations=25)
+def make_plan(**kw) -> StateMsg:
+    """A state carrying a plan of 10 inputs and 20 predicted positions (wire version 4)."""
+    d = dict(plan_u_m_s=np.arange(30.0).reshape(10, 3) / 7, predicted_m=np.ones((20, 3)), status="solved",
+             solve_time_s=0.004, iterations=25)
     d.update(kw)
-    return PlanMsg(**d)
+    return make_state(**d)
 
 
 def make_cmd(**kw) -> CmdMsg:
@@ -100,7 +100,7 @@ def make_path(**kw) -> CmdMsg:
     return CmdMsg(**d)
 
 
-MAKERS = {"state": make_state, "plan": make_plan, "cmd": make_cmd, "status": make_status, "config": make_config}
+MAKERS = {"state": make_state, "cmd": make_cmd, "status": make_status, "config": make_config}
 
 
 def raw(msg) -> dict:
@@ -122,7 +122,6 @@ def reason_of(payload, expected="state", key_sender=None) -> str:
 
 def test_key_builders():
     assert state_key("f1", "cf1") == "dmpc/f1/agent/cf1/state"
-    assert plan_key("f1", "cf1") == "dmpc/f1/agent/cf1/plan"
     assert alive_key("f1", "cf_1.a-b") == "dmpc/f1/agent/cf_1.a-b/alive"
     assert cmd_key("f1", "formation") == "dmpc/f1/cmd/formation"
     assert mocap_key("f1", "cf1") == "dmpc/f1/mocap/cf1"
@@ -135,7 +134,7 @@ def test_key_builders():
 
 
 def test_parse_agent_key():
-    for kind, fn in [("state", state_key), ("plan", plan_key), ("alive", alive_key), ("mocap", mocap_key)]:
+    for kind, fn in [("state", state_key), ("alive", alive_key), ("mocap", mocap_key)]:
         assert parse_agent_key(fn("fleet.A", "cf-9")) == ("fleet.A", "cf-9", kind)
     for bad in ["dmpc/f/agent/cf1/other", "dmpc/f/agent/cf1", "dmpc/f/agent/cf1/state/x", "x/f/agent/a/state",
                 "dmpc/-f/agent/a/state", "dmpc/f/agent/*/state", "dmpc/f/cmd/start", "dmpc/f/mocap/.a", "", None]:
@@ -169,7 +168,7 @@ def test_arrays_are_nested_float_lists_and_ints_accepted():
     assert isinstance(d["u"], list) and all(isinstance(x, float) for row in d["u"] for x in row)
     d["u"] = [[1, 2, 3]]  # ints where floats go
     d["t"] = 5
-    m = decode(pack(d), "plan")
+    m = decode(pack(d), "state")
     assert m.plan_u_m_s.shape == (1, 3) and m.plan_u_m_s.dtype == np.float64 and m.stamp_s == 5.0
 
 
@@ -208,7 +207,7 @@ def test_bad_version():
 
 
 def test_wrong_type_and_missing_type():
-    assert reason_of(encode(make_plan()), "state") == "wrong_type"
+    assert reason_of(encode(make_truth()), "state") == "wrong_type"
     assert reason_of(encode(make_state()), "cmd") == "wrong_type"
     d = raw(make_state())
     del d["type"]
@@ -252,8 +251,8 @@ def test_missing_and_unknown_fields():
     ],
 )
 def test_bad_field(kind, field, value):
-    msg = {"state": make_state, "plan": make_plan, "cmd": make_cmd}[kind]()
-    assert reason_of(pack({**raw(msg), field: value}), kind) == "bad_field"
+    msg = {"state": make_state, "plan": make_plan, "cmd": make_cmd}[kind]()  # "plan": a state's plan fields
+    assert reason_of(pack({**raw(msg), field: value}), msg.TYPE) == "bad_field"
 
 
 def test_cmd_offsets_only_for_formation():
@@ -271,16 +270,16 @@ def test_cmd_offsets_only_for_formation():
     ("cmd", "offs", {"cf1": [float("nan"), 0, 0]}),
 ])
 def test_non_finite(kind, field, value):
-    msg = {"state": make_state, "plan": make_plan, "cmd": make_cmd}[kind]()
-    assert reason_of(pack({**raw(msg), field: value}), kind) == "non_finite"
+    msg = {"state": make_state, "plan": make_plan, "cmd": make_cmd}[kind]()  # "plan": a state's plan fields
+    assert reason_of(pack({**raw(msg), field: value}), msg.TYPE) == "non_finite"
 
 
 def test_too_large():
     big = pack({**raw(make_state()), "pad": "x" * (100 * 1024)})
     assert len(big) > MAX_PAYLOAD_BYTES and reason_of(big) == "too_large"
     assert reason_of(b"\x00" * (MAX_PAYLOAD_BYTES + 1)) == "too_large"
-    assert reason_of(pack({**raw(make_plan()), "u": [[0.0, 0.0, 0.0]] * 65}), "plan") == "too_large"
-    assert reason_of(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257}), "plan") == "too_large"  # unpack limit
+    assert reason_of(pack({**raw(make_plan()), "u": [[0.0, 0.0, 0.0]] * 65})) == "too_large"
+    assert reason_of(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257})) == "too_large"  # unpack limit
     assert reason_of(pack({**raw(make_state()), "from": "a" * 5000})) == "bad_field"  # a string within limits, not an id
     assert reason_of(pack({**raw(make_state()), "mode": "a" * (MAX_PAYLOAD_BYTES + 1)})) == "too_large"
     assert reason_of(pack({**raw(make_state()), "p": b"\x00" * 24})) == "too_large"  # no bin allowed
@@ -403,7 +402,7 @@ def test_fuzz_plan_round_trip(L, P, data):
     rows = lambda n: data.draw(hnp.arrays(np.float64, (n, 3), elements=_fin))  # noqa: E731
     m = make_plan(plan_u_m_s=rows(L), predicted_m=rows(P), stamp_s=data.draw(_fin),
                   solve_time_s=data.draw(st.floats(0, 1e9)), iterations=data.draw(_u64))
-    back = decode(encode(m), "plan", "cf1")
+    back = decode(encode(m), "state", "cf1")
     assert back == m and back.plan_u_m_s.shape == (L, 3) and back.predicted_m.shape == (P, 3)
 
 
@@ -619,7 +618,7 @@ def test_fuzz_config_round_trip(sender, drv, mission):
 
 def test_an_unpack_limit_names_the_key_holding_the_value():
     with pytest.raises(WireError) as e:
-        decode(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257}), "plan")
+        decode(pack({**raw(make_plan()), "pred": [[0.0, 0.0, 0.0]] * 257}), "state")
     assert (e.value.reason, e.value.detail.split(":")[0]) == ("too_large", "pred")
     with pytest.raises(WireError) as e:
         decode(pack({**raw(make_state()), "mode": b"flying"}), "state")
@@ -791,7 +790,7 @@ def test_every_wire_key_is_in_the_recordings_schema():
     from agentd.bus import wire
     from agentd.runtime.recorder import schema_text
 
-    for kind in ("state", "plan", "cmd", "status", "config", "truth"):
+    for kind in ("state", "cmd", "status", "config", "truth"):
         doc = json.loads(schema_text(kind))
         assert set(doc["properties"]) == wire._KEYS[kind] == set(doc["required"]), kind
 
@@ -849,7 +848,7 @@ def make_truth(**kw) -> TruthMsg:
     return TruthMsg(**d)
 
 
-FAST_MAKERS = {"state": make_state, "plan": make_plan, "truth": make_truth}
+FAST_MAKERS = {"state": make_plan, "truth": make_truth}
 
 
 @FUZZ
@@ -886,9 +885,9 @@ def test_encode_fields_writes_the_bytes_of_encode(p, v, t, L, P, data):
     values = _state_values(p, v, t)
     assert _wire.encode_fields("state", **values) == encode(StateMsg(**values))
     rows = lambda n: data.draw(hnp.arrays(np.float64, (n, 3), elements=_fin))  # noqa: E731
-    plan = dict(sender="cf1", seq=4, tick=7, stamp_s=t, plan_u_m_s=rows(L), predicted_m=rows(P), status="solved",
-                solve_time_s=np.float64(0.004), iterations=np.int64(25), work_s=0.001, slack_max=0.0)
-    assert _wire.encode_fields("plan", **plan) == encode(PlanMsg(**plan))
+    planned = values | dict(plan_u_m_s=rows(L), predicted_m=rows(P), status="solved", solve_time_s=np.float64(0.004),
+                            iterations=np.int64(25), work_s=0.001, slack_max=0.0)
+    assert _wire.encode_fields("state", **planned) == encode(StateMsg(**planned))
     truth = dict(sender="cf1", seq=9, stamp_s=t, position_m=np.asarray(p, float), velocity_m_s=np.asarray(v, float),
                  yaw_rad=data.draw(_fin))
     assert _wire.encode_fields("truth", **truth) == encode(TruthMsg(**truth))

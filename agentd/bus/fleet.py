@@ -58,9 +58,9 @@ class Heard:
         return self.plans[-1] if self.plans else None
 
     def pair(self, before_tick: int | None = None) -> tuple[StateMsg | None, PlanMsg | None]:
-        """The newest state (of a tick before ``before_tick``, when given) and the plan
-        published with it, if it arrived (else None: the neighbour is then predicted to
-        stay where it is)."""
+        """The newest state (of a tick before ``before_tick``, when given) and the plan it
+        carries (None for a bus that keeps no plans: the neighbour is then predicted to stay
+        where it is)."""
         states = self.states if before_tick is None else [m for m in self.states if m.tick < before_tick]
         if not states:
             return None, None
@@ -85,7 +85,7 @@ class FleetBus:
         self.peers = frozenset(peers) - {me}
         self.drops = DropCounter()
         self._clock = clock
-        self._want_plans = plans  # the decentralized architecture never uses them
+        self._want_plans = plans  # the decentralized architecture never uses them (states carry them)
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)  # notified on every state or plan kept
         self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
@@ -95,7 +95,7 @@ class FleetBus:
         self._entities: list = []
         self._pubs: dict[str, object] = {}
         self._token = None
-        self.published = {"state": 0, "plan": 0, "status": 0, "config": 0}
+        self.published = {"state": 0, "status": 0, "config": 0}
         self._faults = None  # agentd.config.faults.LinkFaults, with the daemon's flight clock
         self._flight_time = None
         self._held: list = []  # delayed messages: (release wall time, n, kind, sender, msg, key)
@@ -115,15 +115,12 @@ class FleetBus:
         cc = zenoh.CongestionControl.DROP  # the tick never blocks on a congested link
         for kind, key in (
             ("state", wire.state_key(f, self.me)),
-            ("plan", wire.plan_key(f, self.me)),
             ("status", wire.status_key(f, self.me)),
             ("config", wire.config_key(f, self.me)),
         ):
             self._pubs[kind] = s.declare_publisher(key, congestion_control=cc)
         remote = zenoh.Locality.REMOTE
         self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/state", self._on_state, allowed_origin=remote))
-        if self._want_plans:
-            self._entities.append(s.declare_subscriber(f"dmpc/{f}/agent/*/plan", self._on_plan, allowed_origin=remote))
         self._entities.append(s.declare_subscriber(f"dmpc/{f}/cmd/**", self._on_cmd))
         self._entities.append(s.liveliness().declare_subscriber(f"dmpc/{f}/agent/*/alive", self._on_alive, history=True))
         self._token = s.liveliness().declare_token(wire.alive_key(f, self.me))
@@ -155,7 +152,7 @@ class FleetBus:
         self.published[kind] += 1
 
     def publish_fields(self, kind: str, **values) -> None:
-        """Put the state or plan message of these field values on its key
+        """Put the state message (with its plan) of these field values on its key
         (:func:`agentd.bus.wire.encode_fields`: checked as the message checks them)."""
         self._pubs[kind].put(wire.encode_fields(kind, **values))
         self.published[kind] += 1
@@ -202,7 +199,7 @@ class FleetBus:
     @staticmethod
     def _has(sl: "_Slot", tick: int) -> bool:
         for st in reversed(sl.states):
-            if st.tick >= tick and any(pl.tick == st.tick for pl in sl.plans):
+            if st.tick >= tick:  # a state carries its plan
                 return True
         return False
 
@@ -278,16 +275,19 @@ class FleetBus:
     def _release(self, now: float) -> None:
         """Deliver the held-back messages that are due (lock held)."""
         while self._held and self._held[0][0] <= now:
-            t, _, kind, sender, msg, key = heapq.heappop(self._held)
-            if kind == "state":
-                self._accept_state(sender, msg, key, t)
-            elif self._keep(self._heard[sender].plans, msg, key):
-                self._arrived.notify_all()
+            t, _, _kind, sender, msg, key = heapq.heappop(self._held)
+            self._accept_state(sender, msg, key, t)
 
     def _accept_state(self, sender: str, msg, key: str, now: float) -> None:
         sl = self._heard[sender]
         if not self._keep(sl.states, msg, key):
             return
+        if self._want_plans:  # the state's own plan, kept beside it (a restarted sender's history starts anew)
+            if len(sl.states) == 1:
+                sl.plans.clear()
+            sl.plans.append(msg.plan)
+            if len(sl.plans) > _KEEP_STATES:
+                sl.plans.popleft()
         self._arrived.notify_all()
         sl.state_rx_s = now
         ls = self._links[sender]
@@ -311,21 +311,6 @@ class FleetBus:
                 self._accept_state(sender, msg, key, now)
         except Exception:  # never let a bad sample kill Zenoh's callback thread
             log.exception("state callback")
-
-    def _on_plan(self, sample) -> None:
-        try:
-            got = self._decoded(sample, "plan")
-            if got is None:
-                return
-            sender, msg = got
-            key = str(sample.key_expr)
-            with self._lock:
-                if self._faults is not None and self._injected("plan", sender, msg, key, self._clock()):
-                    return
-                if self._keep(self._heard[sender].plans, msg, key):
-                    self._arrived.notify_all()
-        except Exception:
-            log.exception("plan callback")
 
     def _on_cmd(self, sample) -> None:
         try:

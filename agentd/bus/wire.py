@@ -6,14 +6,18 @@ drop counter. Everything is world ENU, SI units (the unit is in each field name)
 A payload is a msgpack map with short string keys::
 
     state: {"type": "state", "v", "from", "seq", "tick", "t", "p", "vel", "off", "mode", "ctl",
-            "pseq", "ref", "hdg"}
-    plan:  {"type": "plan",  "v", "from", "seq", "tick", "t", "u", "pred", "st", "solve", "it", "work", "slack"}
+            "pseq", "ref", "hdg", "u", "pred", "st", "solve", "it", "work", "slack"}
     cmd:   {"type": "cmd",   "v", "from", "seq", "t", "cmd", "offs", "pts", "speed", "times", "hdgs", "why"}
     status: {"type": "status", "v", "from", "seq", "t", "mode", "drv", "drv_ok", "ticks",
              "miss", "fb", "lag99", "age50", "age99", "links", "drops", "alive"}
     config: {"type": "config", "v", "from", "seq", "t", "drv", "mission"}
     mocap: {"type": "mocap", "v", "from", "seq", "t", "p", "yaw"}
     truth: {"type": "truth", "v", "from", "seq", "t", "p", "vel", "yaw"}
+
+A state carries the plan made with it (``u`` to ``slack``): one message per agent and
+tick, as a neighbour needs them together (version 3 and older sent the plan apart, on
+``dmpc/<fleet>/agent/<id>/plan``; a receiver's cost is mostly per message).
+:class:`PlanMsg` is that plan as an object of its own (:attr:`StateMsg.plan`).
 
 Arrays are nested lists of floats. Every key of a message type is required, also those a
 command does not use (they are then empty or zero), and no other key is accepted. A change
@@ -73,7 +77,6 @@ __all__ = [
     "mocap_key",
     "parse_agent_key",
     "path_seq_of",
-    "plan_key",
     "state_key",
     "status_key",
     "truth_key",
@@ -82,11 +85,12 @@ __all__ = [
 #: 2: a plan carries its tick's work and the largest slack it used (``work``, ``slack``);
 #: 3: a state carries the formation path in force (``pseq``, ``ref``, ``hdg``), a command the
 #: "goto" and "path" commands' waypoints and timing (``pts``, ``speed``, ``times``, ``hdgs``)
-#: and a reason (``why``)
-SCHEMA_VERSION = 3
+#: and a reason (``why``); 4: a state carries its plan (``u``, ``pred``, ``st``, ``solve``,
+#: ``it``, ``work``, ``slack``), and there is no plan message on the wire any more
+SCHEMA_VERSION = 4
 MAX_PAYLOAD_BYTES = 64 * 1024
-MAX_PLAN_LEN = 64  #: rows of PlanMsg.plan_u_m_s (Hu)
-MAX_PREDICTED_LEN = 256  #: rows of PlanMsg.predicted_m (Hp)
+MAX_PLAN_LEN = 64  #: rows of StateMsg.plan_u_m_s (Hu)
+MAX_PREDICTED_LEN = 256  #: rows of StateMsg.predicted_m (Hp)
 MAX_AGENTS = 256  #: entries of CmdMsg.offsets
 MAX_WAYPOINTS = 64  #: rows of CmdMsg.points_m (and entries of its times_s, headings_deg)
 MAX_REASON_LEN = 400  #: characters of CmdMsg.reason
@@ -153,10 +157,6 @@ def state_key(fleet: str, agent_id: str) -> str:
     return _agent_key(fleet, agent_id, "state")
 
 
-def plan_key(fleet: str, agent_id: str) -> str:
-    return _agent_key(fleet, agent_id, "plan")
-
-
 def status_key(fleet: str, agent_id: str) -> str:
     return _agent_key(fleet, agent_id, "status")
 
@@ -183,7 +183,7 @@ def truth_key(fleet: str, agent_id: str) -> str:
     return f"dmpc/{_name('fleet', fleet)}/truth/{_name('agent id', agent_id)}"
 
 
-_AGENT_KINDS = ("state", "plan", "status", "config", "alive")
+_AGENT_KINDS = ("state", "status", "config", "alive")
 
 
 def parse_agent_key(key: Any) -> tuple[str, str, str] | None:
@@ -405,7 +405,9 @@ class _Msg:
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class StateMsg(_Msg):
-    """An agent's own state at one tick (``dmpc/<fleet>/agent/<id>/state``)."""
+    """An agent's own state at one tick and the plan made with it
+    (``dmpc/<fleet>/agent/<id>/state``). The plan's fields left out (None) are an agent at
+    rest: one zero input, its position held, status "uncontrolled" (what an anchor tells)."""
 
     v: int = SCHEMA_VERSION
     sender: str
@@ -424,6 +426,15 @@ class StateMsg(_Msg):
     #: there is no path (None: the position)
     reference_m: np.ndarray | None = None
     heading_rad: float = 0.0  #: the path's heading theta at this tick (0 without a path)
+    #: (L, 3) the plan's inputs from this tick on (m/s), 1 <= L <= MAX_PLAN_LEN (None: one zero input)
+    plan_u_m_s: np.ndarray | None = None
+    #: (P, 3) the positions the plan predicts at steps 1..P, 1 <= P <= MAX_PREDICTED_LEN (None: the position)
+    predicted_m: np.ndarray | None = None
+    status: str = SolveStatus.UNCONTROLLED.value  #: a SolveStatus value
+    solve_time_s: float = 0.0  #: >= 0
+    iterations: int = 0  #: >= 0
+    work_s: float = 0.0  #: the daemon's work on this tick up to publishing it (s); 0 for a kept plan
+    slack_max: float = 0.0  #: the largest slack the solve used on a safety row (0: every hard row held)
 
     TYPE = "state"
 
@@ -439,11 +450,29 @@ class StateMsg(_Msg):
         ref = self.position_m if self.reference_m is None else _array("reference_m", self.reference_m, None)
         _set(self, "reference_m", ref)
         _set(self, "heading_rad", _float("heading_rad", self.heading_rad))
+        u = _freeze(np.zeros((1, 3))) if self.plan_u_m_s is None else self.plan_u_m_s
+        _set(self, "plan_u_m_s", _array("plan_u_m_s", u, 0, MAX_PLAN_LEN))
+        pred = self.position_m[None, :] if self.predicted_m is None else self.predicted_m
+        _set(self, "predicted_m", _array("predicted_m", pred, 0, MAX_PREDICTED_LEN))
+        _choice("status", self.status, PLAN_STATUSES)
+        _set(self, "solve_time_s", _float("solve_time_s", self.solve_time_s, nonneg=True))
+        _set(self, "iterations", _int("iterations", self.iterations))
+        _set(self, "work_s", _float("work_s", self.work_s, nonneg=True))
+        _set(self, "slack_max", _float("slack_max", self.slack_max, nonneg=True))
+
+    @property
+    def plan(self) -> "PlanMsg":
+        """The plan this state carries, as an object of its own (its arrays shared)."""
+        return _new(PlanMsg, dict(v=self.v, sender=self.sender, seq=self.seq, tick=self.tick, stamp_s=self.stamp_s,
+                                  plan_u_m_s=self.plan_u_m_s, predicted_m=self.predicted_m, status=self.status,
+                                  solve_time_s=self.solve_time_s, iterations=self.iterations, work_s=self.work_s,
+                                  slack_max=self.slack_max))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class PlanMsg(_Msg):
-    """An agent's plan at one tick (``dmpc/<fleet>/agent/<id>/plan``)."""
+    """An agent's plan at one tick: the plan a state message carries (:attr:`StateMsg.plan`),
+    as a neighbour holds it. Not a message of its own on the wire since version 4."""
 
     v: int = SCHEMA_VERSION
     sender: str
@@ -745,7 +774,7 @@ class TruthMsg(_Msg):
         _set(self, "yaw_rad", _float("yaw_rad", self.yaw_rad))
 
 
-Msg = StateMsg | PlanMsg | CmdMsg | StatusMsg | ConfigMsg | MocapMsg | TruthMsg
+Msg = StateMsg | CmdMsg | StatusMsg | ConfigMsg | MocapMsg | TruthMsg
 
 # dataclass field -> wire key, per message type (the header first)
 _HEADER = (("v", "v"), ("sender", "from"), ("seq", "seq"))
@@ -755,13 +784,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
         _HEADER
         + (("tick", "tick"), ("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"),
            ("offset_m", "off"), ("mode", "mode"), ("controlled", "ctl"), ("path_seq", "pseq"), ("reference_m", "ref"),
-           ("heading_rad", "hdg")),
-    ),
-    "plan": (
-        PlanMsg,
-        _HEADER
-        + (("tick", "tick"), ("stamp_s", "t"), ("plan_u_m_s", "u"), ("predicted_m", "pred"),
-           ("status", "st"), ("solve_time_s", "solve"), ("iterations", "it"), ("work_s", "work"), ("slack_max", "slack")),
+           ("heading_rad", "hdg"), ("plan_u_m_s", "u"), ("predicted_m", "pred"), ("status", "st"),
+           ("solve_time_s", "solve"), ("iterations", "it"), ("work_s", "work"), ("slack_max", "slack")),
     ),
     "cmd": (CmdMsg, _HEADER + (("stamp_s", "t"), ("command", "cmd"), ("offsets", "offs"), ("points_m", "pts"),
                                ("speed_m_s", "speed"), ("times_s", "times"), ("headings_deg", "hdgs"), ("reason", "why"))),
@@ -778,7 +802,8 @@ _WIRE: dict[str, tuple[type, tuple[tuple[str, str], ...]]] = {
     "truth": (TruthMsg, _HEADER + (("stamp_s", "t"), ("position_m", "p"), ("velocity_m_s", "vel"), ("yaw_rad", "yaw"))),
 }
 #: fields whose default in code is None (filled in by the message): never None on the wire
-_NONE_IS_DEFAULT = {"state": (("reference_m", "ref"),), "cmd": (("points_m", "pts"),)}
+_NONE_IS_DEFAULT = {"state": (("reference_m", "ref"), ("plan_u_m_s", "u"), ("predicted_m", "pred")),
+                    "cmd": (("points_m", "pts"),)}
 #: the keys of each message type on the wire ("type" included)
 _KEYS: dict[str, frozenset[str]] = {t: frozenset(key for _, key in spec) | {"type"} for t, (_cls, spec) in _WIRE.items()}
 
@@ -802,7 +827,7 @@ def encode(msg: Msg) -> bytes:
         if type(msg) is cls:
             break
     else:
-        raise TypeError(f"encode: expected StateMsg, PlanMsg, CmdMsg, StatusMsg, ConfigMsg or MocapMsg, found {type(msg).__name__}")
+        raise TypeError(f"encode: expected StateMsg, CmdMsg, StatusMsg, ConfigMsg, MocapMsg or TruthMsg, found {type(msg).__name__}")
     d: dict[str, Any] = {"type": name}
     for attr, key in spec:
         d[key] = _plain(getattr(msg, attr))
@@ -824,15 +849,17 @@ def _wire_value(v: Any) -> Any:
 
 
 def encode_fields(kind: str, **values: Any) -> bytes:
-    """``encode(cls(**values))`` for a state, plan or truth message (``kind``),
-    the same bytes in fewer steps when the values are plain (float64 arrays, floats, ints):
-    a daemon's own state and plan, every tick. Checked as strictly as the message checks
+    """``encode(cls(**values))`` for a state or truth message (``kind``), the same bytes
+    in fewer steps when the values are plain (float64 arrays, floats, ints): a daemon's own
+    state and plan, every tick. Checked as strictly as the message checks
     them (the decode side's scalar checks, float64 arrays of the right shapes, finite
     values); anything unusual goes through the message itself, which converts it or raises
     WireError naming the field."""
     cls, spec = _WIRE[kind]
     if kind == "state" and values.get("reference_m", ()) is None:
         values["reference_m"] = values.get("position_m")
+    if kind == "state" and (values.get("plan_u_m_s") is None or values.get("predicted_m") is None):
+        return encode(cls(**values))  # a plan left to its default: the message fills it in
     d: dict[str, Any] = {"type": kind, "v": SCHEMA_VERSION}
     try:
         for attr, key in spec[1:]:
@@ -941,14 +968,23 @@ def _fast_state(d: dict, sender: Any) -> StateMsg | None:
     float a float, every vector a list of 3 floats), built with the fewest steps; None when
     anything is unusual, and the full checks of StateMsg then decide (and say what is wrong).
     Never accepts what the full checks refuse: each check here is as strict or stricter."""
-    if not _state_scalars(d, sender):
+    if not (_state_scalars(d, sender) and _plan_scalars(d)):
         return None
     a = _vectors(d, ("p", "vel", "off", "ref"))
     if a is None:
         return None
+    u, pred = d["u"], d["pred"]
+    if type(u) is not list or type(pred) is not list:
+        return None
+    u = _list_array(u, 0, MAX_PLAN_LEN)
+    pred = _list_array(pred, 0, MAX_PREDICTED_LEN) if u is not None else None
+    if pred is None:
+        return None
     return _new(StateMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], tick=d["tick"], stamp_s=d["t"],
                                position_m=a[0], velocity_m_s=a[1], offset_m=a[2], mode=d["mode"], controlled=d["ctl"],
-                               path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"]))
+                               path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"], plan_u_m_s=u,
+                               predicted_m=pred, status=d["st"], solve_time_s=d["solve"], iterations=d["it"],
+                               work_s=d["work"], slack_max=d["slack"]))
 
 
 def _vectors(d: dict, keys: tuple[str, ...]) -> np.ndarray | None:
@@ -964,22 +1000,6 @@ def _vectors(d: dict, keys: tuple[str, ...]) -> np.ndarray | None:
     a = np.array(flat, dtype=np.float64).reshape(len(keys), 3)
     a.setflags(write=False)
     return a
-
-
-def _fast_plan(d: dict, sender: Any) -> PlanMsg | None:
-    """As :func:`_fast_state`, for a PlanMsg."""
-    if not _plan_scalars(d, sender):
-        return None
-    u, pred = d["u"], d["pred"]
-    if type(u) is not list or type(pred) is not list:
-        return None
-    u = _list_array(u, 0, MAX_PLAN_LEN)
-    pred = _list_array(pred, 0, MAX_PREDICTED_LEN) if u is not None else None
-    if pred is None:
-        return None
-    return _new(PlanMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], tick=d["tick"], stamp_s=d["t"], plan_u_m_s=u,
-                              predicted_m=pred, status=d["st"], solve_time_s=d["solve"], iterations=d["it"],
-                              work_s=d["work"], slack_max=d["slack"]))
 
 
 def _fast_truth(d: dict, sender: Any) -> TruthMsg | None:
@@ -1003,12 +1023,15 @@ def _state_scalars(d: dict, sender: Any) -> bool:
             and _count(d["pseq"], -1) and type(d["mode"]) is str and d["mode"] in _MODE_SET and is_valid_name(sender))
 
 
-def _plan_scalars(d: dict, sender: Any) -> bool:
-    """Whether the plan map's fields other than its arrays are plainly valid (the fast path)."""
+def _plan_scalars(d: dict) -> bool:
+    """Whether the state map's plan fields other than its arrays are plainly valid (the fast path)."""
     solve, work, slack = d["solve"], d["work"], d["slack"]
-    return (_count(d["seq"]) and _count(d["tick"]) and _finite(d["t"]) and _finite(solve) and solve >= 0
-            and _finite(work) and work >= 0 and _finite(slack) and slack >= 0 and _count(d["it"])
-            and type(d["st"]) is str and d["st"] in _STATUS_SET and is_valid_name(sender))
+    return (_finite(solve) and solve >= 0 and _finite(work) and work >= 0 and _finite(slack) and slack >= 0
+            and _count(d["it"]) and type(d["st"]) is str and d["st"] in _STATUS_SET)
+
+
+def _own_state_scalars(d: dict, sender: Any) -> bool:
+    return _state_scalars(d, sender) and _plan_scalars(d)
 
 
 def _own_array(a: Any, rows: int | None, max_rows: int = 0) -> bool:
@@ -1027,20 +1050,20 @@ def _own_array(a: Any, rows: int | None, max_rows: int = 0) -> bool:
 
 #: per message type: the scalar checks, and the arrays' keys with their (rows, max_rows)
 _OWN = {
-    "state": (_state_scalars, (("p", None, 0), ("vel", None, 0), ("off", None, 0), ("ref", None, 0))),
-    "plan": (_plan_scalars, (("u", 0, MAX_PLAN_LEN), ("pred", 0, MAX_PREDICTED_LEN))),
+    "state": (_own_state_scalars, (("p", None, 0), ("vel", None, 0), ("off", None, 0), ("ref", None, 0),
+                                   ("u", 0, MAX_PLAN_LEN), ("pred", 0, MAX_PREDICTED_LEN))),
     "truth": (_truth_scalars, (("p", None, 0), ("vel", None, 0))),
 }
 
 
 _FLOAT_ONLY = frozenset((float,))
 #: the message types with a fast path for the maps our own encoder writes
-_FAST = {"state": _fast_state, "plan": _fast_plan, "truth": _fast_truth}
+_FAST = {"state": _fast_state, "truth": _fast_truth}
 
 
 def decode(payload: bytes, expected_type: str, key_sender: str | None = None) -> Msg:
-    """msgpack bytes -> StateMsg / PlanMsg / CmdMsg / StatusMsg / ConfigMsg / MocapMsg
-    (``expected_type`` "state" / "plan" / "cmd" / "status" / "config" / "mocap"), validated. ``key_sender``: the id in the key the message arrived on; the
+    """msgpack bytes -> StateMsg / CmdMsg / StatusMsg / ConfigMsg / MocapMsg / TruthMsg
+    (``expected_type`` "state" / "cmd" / "status" / "config" / "mocap" / "truth"), validated. ``key_sender``: the id in the key the message arrived on; the
     message's sender must equal it. Raises WireError on anything wrong, nothing else."""
     if expected_type not in _WIRE:
         raise ValueError(f"expected_type must be one of {', '.join(_WIRE)}, not {expected_type!r}")

@@ -4,7 +4,7 @@ dropouts and crashes can be flown on purpose and measured.
 
 Times are seconds of flight: from the moment the fleet is started (the daemon's first
 flying tick; step 0 in the batch simulator). The network faults act on the receiving
-side, per message of the neighbours' ``state`` and ``plan`` streams: each receiver drops
+side, per message of the neighbours' ``state`` streams (each state carries its plan): each receiver drops
 a message with probability ``drop_rate`` (its own seeded generator, so runs repeat), holds
 it back ``delay_s`` plus a uniform jitter in [-``jitter_s``, ``jitter_s``], and drops
 every message of a partitioned link. Liveliness and fleet commands are left alone (a
@@ -71,7 +71,7 @@ class Outage:
 class FaultSettings:
     """Table ``[faults]`` of a mission; all off by default."""
 
-    drop_rate: Float = key(0.0, ge=0, le=1, doc="probability that a received state or plan message is dropped")
+    drop_rate: Float = key(0.0, ge=0, le=1, doc="probability that a received state message (with its plan) is dropped")
     delay_s: Float = key(0.0, ge=0, le=60, unit="s", doc="added delay of every received state and plan message")
     jitter_s: Float = key(0.0, ge=0, le=60, unit="s", doc="the delay varies uniformly by +- this; never below 0")
     start_s: Float = key(0.0, ge=0, unit="s", doc="loss and delay begin at this flight time")

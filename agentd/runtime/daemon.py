@@ -25,14 +25,14 @@ from the same data: every agent's tick-(m - 1) message. The loop, at grid time m
    and each is handled by its configured policy;
 4. solves this agent's MPC for grid time m (:class:`agentd.control.mpc.AgentController`);
 5. puts the plan in force for grid time m and publishes it as tick m's state (the plan's
-   start) and plan, if that is still before ``daemon.publish_lead`` T ahead of grid time m
+   start), which carries the plan, if that is still before ``daemon.publish_lead`` T ahead of grid time m
    (the publication deadline). A later answer is late: neither flown nor published, and
    the controller is rolled back to before it (:meth:`AgentController.restore`).
 
 One publication per tick
 ------------------------
-Every tick m has exactly one state and one plan message while flying: the plan made for
-it, or, when none was made by the publication deadline, the plan in force rolled on to m
+Every tick m has exactly one state message while flying, which carries the plan: the
+plan made for it, or, when none was made by the publication deadline, the plan in force rolled on to m
 (status "kept"; :meth:`Daemon._publish_kept`). A watchdog thread (:meth:`Daemon._watchdog`)
 wakes at every publication deadline to publish the kept plan when the loop has not
 (:meth:`Daemon.on_deadline`), and at every grid time to send the plan in force's input
@@ -239,7 +239,7 @@ class Daemon:
         self.start_tick: int | None = None
         self.stats = TickStats()
         # the loop and the watchdog (a kept plan) both publish: next() of a count is atomic
-        self._seq = {k: itertools.count() for k in ("state", "plan", "status", "config")}
+        self._seq = {k: itertools.count() for k in ("state", "status", "config")}
         self._next_status_s = 0.0
         self._next_config_s = 0.0
         self._last_miss_log_s = -1e9
@@ -1068,8 +1068,8 @@ class Daemon:
 
     def _publish_state(self, tick: int, position_m, velocity_m_s, mode: str, plan_u, predicted, status: str,
                        solve_time_s: float, iterations: int, now: float, work_s: float = 0.0, slack_max: float = 0.0) -> bool:
-        """The state (the plan's start) and the plan of ``tick``; False if that tick was
-        published already (kept, by the watchdog): one publication per tick."""
+        """The state of ``tick`` (the plan's start) with its plan, in one message; False if
+        that tick was published already (kept, by the watchdog): one publication per tick."""
         with self._cmd_lock:
             if self._pub_stamp is not None and self._pub_stamp >= tick:
                 return False
@@ -1080,9 +1080,6 @@ class Daemon:
             "state", sender=self.me, seq=self._next_seq("state"), tick=tick, stamp_s=now,
             position_m=position_m, velocity_m_s=velocity_m_s, offset_m=self.offset_m,
             mode=mode, controlled=self.controller is not None, path_seq=seq, reference_m=ref, heading_rad=heading,
-        )
-        self.bus.publish_fields(
-            "plan", sender=self.me, seq=self._next_seq("plan"), tick=tick, stamp_s=now,
             plan_u_m_s=plan_u, predicted_m=predicted, status=status,
             solve_time_s=solve_time_s, iterations=iterations, work_s=max(0.0, work_s), slack_max=max(0.0, slack_max),
         )

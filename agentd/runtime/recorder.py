@@ -5,7 +5,7 @@ Layout of a recording (one file per run):
 
 - one MCAP channel per Zenoh key, topic = the key (``dmpc/<fleet>/agent/<id>/state``),
   message encoding ``msgpack``, the payload exactly as it was on the bus (garbage too);
-- one schema per message type (state, plan, status, config, cmd, mocap, truth, alive and
+- one schema per message type (state (with its plan), status, config, cmd, mocap, truth, alive and
   unknown), schema encoding ``jsonschema``: a JSON Schema text of the msgpack map;
 - log_time = the recorder's wall clock when the sample arrived (ns since the Unix
   epoch), publish_time = the payload's ``"t"`` in ns when it is a finite number (else the
@@ -51,7 +51,7 @@ __all__ = [
 log = logging.getLogger("agentd.recorder")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_QUEUED = 200_000  #: messages waiting for the writer thread; more are counted as dropped
-KINDS = ("state", "plan", "status", "config", "cmd", "mocap", "truth", "alive", "unknown")
+KINDS = ("state", "status", "config", "cmd", "mocap", "truth", "alive", "unknown")
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "agentd-record"
@@ -123,9 +123,6 @@ _FIELDS: dict[str, dict[str, dict]] = {
                  "description": "the formation path in force: -1 none, 0 the mission's, else the number of the goto/path command"},
         "ref": _vec3("the path's reference point at this tick, world ENU (m); the position without a path"),
         "hdg": _num("the path's heading at this tick (rad, counter-clockwise from east)"),
-    },
-    "plan": {
-        "tick": _int("global tick index"),
         "u": _rows3("planned inputs (Hu, 3), m/s; row 0 was sent this tick"),
         "pred": _rows3("predicted positions (Hp, 3), m"),
         "st": {"enum": list(PLAN_STATUSES)},

@@ -68,7 +68,7 @@ class Deriver:
             if kind == "config":
                 self._learn(key, payload)
             if self.scene is None:
-                if kind in ("state", "plan", "cmd", "alive"):
+                if kind in ("state", "cmd", "alive"):
                     if len(self._pending) >= PENDING_MAX:
                         self._pending.popleft()
                         self.pending_dropped += 1
@@ -118,8 +118,6 @@ class Deriver:
         try:
             if kind == "state":
                 return self.scene.take_state(decode(payload, "state", sender), log_ns)
-            if kind == "plan":
-                return self.scene.take_plan(decode(payload, "plan", sender), log_ns)
             if kind == "cmd":
                 return self.scene.take_cmd(decode(payload, "cmd"), log_ns)
             if kind == "alive" and sender is not None:

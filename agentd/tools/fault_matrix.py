@@ -94,8 +94,8 @@ class CaseResult:
 
 
 def recording_gaps(path: str | Path, ids) -> tuple[int, int, dict[str, int]]:
-    """(messages, missing, missing per stream) of every agent's state and plan streams in
-    an MCAP recording. A daemon numbers each stream 0, 1, 2, ...; a drop to a lower
+    """(messages, missing, missing per stream) of every agent's state stream (each state
+    carries its plan) in an MCAP recording. A daemon numbers each stream 0, 1, 2, ...; a drop to a lower
     number is a restarted daemon (a new run from 0). Missing: the numbers absent from
     each run, counted from 0 to its last."""
     from mcap.reader import make_reader
@@ -106,7 +106,7 @@ def recording_gaps(path: str | Path, ids) -> tuple[int, int, dict[str, int]]:
     with open(path, "rb") as f:
         for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
             parsed = wire.parse_agent_key(channel.topic)
-            if parsed is None or parsed[1] not in ids or parsed[2] not in ("state", "plan"):
+            if parsed is None or parsed[1] not in ids or parsed[2] != "state":
                 continue
             try:
                 m = wire.decode(msg.data, parsed[2], parsed[1])
@@ -163,7 +163,7 @@ def run_case(mission_key: str, case: Case, workdir: str | Path, *, timeout_s: fl
     else:
         problems.append("no recording")
     if gaps:
-        problems.append(f"{gaps} state/plan messages missing from the recording")
+        problems.append(f"{gaps} state messages missing from the recording")
     judged_s = float(s.get("truth_judged_s") or 0.0)
     if judged_s < 0.5 * float(s.get("flight_s") or 0.0):
         problems.append(f"the referee judged only {judged_s:.1f} s of the vehicles' true motion "

@@ -273,7 +273,8 @@ class FleetScene:
         return t
 
     def take_state(self, msg: StateMsg, log_ns: int) -> list[Derived]:
-        """A valid state message; returns the frame it completes (empty, or one frame's messages)."""
+        """A valid state message and the plan it carries; returns the frame it completes
+        (empty, or one frame's messages) and the plan's log lines."""
         out: list[Derived] = []
         if self._frame_tick is not None and msg.tick > self._frame_tick:
             out = self._frame()
@@ -289,9 +290,9 @@ class FleetScene:
             if self._first_tick is None:
                 self._first_tick = msg.tick
         self._frame_ns = max(self._frame_ns, log_ns)
-        return out
+        return out + self._take_plan(msg.plan, log_ns)
 
-    def take_plan(self, msg: PlanMsg, log_ns: int) -> list[Derived]:
+    def _take_plan(self, msg: PlanMsg, log_ns: int) -> list[Derived]:
         a = self._agents.setdefault(msg.sender, _Agent())
         out = []
         if msg.status != a.status and (msg.status in ("fallback", "kept") or a.status in ("fallback", "kept")):

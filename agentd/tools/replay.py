@@ -189,7 +189,12 @@ class _Loader:
         parsed = parse_agent_key(key)
         agent_id = parsed[1] if parsed else None
         try:
-            if kind in ("state", "plan", "status", "config"):
+            if kind == "state":
+                t = self.track(agent_id)  # heard, even when what it sent does not decode
+                m = decode(data, "state", agent_id)
+                self._state(t, m)
+                self._plan(t, m.plan)
+            elif kind in ("status", "config"):
                 getattr(self, "_" + kind)(self.track(agent_id), decode(data, kind, agent_id))
             elif kind == "cmd":
                 self._cmd(decode(data, "cmd", None), log_ns)
