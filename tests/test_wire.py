@@ -905,3 +905,28 @@ def test_encode_fields_refuses_what_the_message_refuses(field, value, reason):
     with pytest.raises(WireError) as e:
         _wire.encode_fields("state", **values)
     assert e.value.reason == reason and e.value.field == field
+
+
+def test_a_state_carries_its_plan_and_one_left_out_is_the_plan_at_rest():
+    """Wire v4: one message per agent and tick. The plan a state carries is StateMsg.plan (a
+    PlanMsg of the same sender, seq and tick, its arrays shared); a state built without a
+    plan carries the plan at rest, as an anchor tells it: one zero input, its position held."""
+    m = make_plan(status="kept", work_s=0.002, slack_max=0.25)
+    d = raw(m)
+    assert d["type"] == "state" and {"u", "pred", "st", "solve", "it", "work", "slack"} <= set(d)
+    back = decode(encode(m), "state", "cf1")
+    p = back.plan
+    assert isinstance(p, PlanMsg) and (p.sender, p.seq, p.tick, p.stamp_s) == (m.sender, m.seq, m.tick, m.stamp_s)
+    assert p.plan_u_m_s is back.plan_u_m_s and p.predicted_m is back.predicted_m
+    assert (p.status, p.work_s, p.slack_max, p.iterations) == ("kept", 0.002, 0.25, 25)
+    np.testing.assert_array_equal(p.plan_u_m_s, np.arange(30.0).reshape(10, 3) / 7)
+    rest = make_state()
+    np.testing.assert_array_equal(rest.plan_u_m_s, np.zeros((1, 3)))
+    np.testing.assert_array_equal(rest.predicted_m, rest.position_m[None, :])
+    assert rest.status == "uncontrolled" and rest.solve_time_s == rest.work_s == 0.0 and rest.iterations == 0
+    assert decode(encode(rest), "state") == rest
+    for key in ("u", "pred", "st"):  # on the wire every key is given: none stands for a default there
+        assert reason_of(pack({**raw(rest), key: None})) == "bad_field", key
+        short = raw(rest)
+        del short[key]
+        assert reason_of(pack(short)) == "missing_field", key

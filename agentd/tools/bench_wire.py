@@ -48,3 +48,98 @@ def run_bench_wire(Hu: int = 10, Hp: int = 15, calls: int = 2000, rounds: int = 
     }
     return {"Hu": Hu, "Hp": Hp, "bytes": {"state": len(s_bytes), "vehicle_state": len(d_bytes)},
             "per_call": {name: _per_call_us(fn, calls, rounds) for name, fn in cases.items()}}
+
+
+# --------------------------------------------------------------------------- through the bus
+
+
+def _loopback_session(port: int, listen: bool):
+    import json
+
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return zenoh.open(c)
+
+
+def _publish_peers(port: int, peers: int, rate_hz: float, seconds: float, Hu: int, Hp: int) -> None:
+    """The publisher's side (a process of its own): ``peers`` agents' states with their plans
+    at ``rate_hz`` each, for ``seconds``, as the daemons encode them."""
+    from agentd.bus import wire
+
+    rng = np.random.default_rng(1)
+    s = _loopback_session(port, listen=False)
+    try:
+        ids = [f"p{i:02d}" for i in range(1, peers + 1)]
+        pubs = {a: s.declare_publisher(wire.state_key("bench", a)) for a in ids}
+        t0, tick = time.time(), 0
+        while time.time() < t0 + seconds:
+            tick += 1
+            for a, pub in pubs.items():
+                p = rng.normal(size=3)
+                pub.put(wire.encode_fields(
+                    "state", sender=a, seq=tick, tick=tick, stamp_s=time.time(), position_m=p, velocity_m_s=p, offset_m=p,
+                    mode="flying", controlled=True, path_seq=0, reference_m=p, heading_rad=0.0,
+                    plan_u_m_s=rng.normal(size=(Hu, 3)), predicted_m=rng.normal(size=(Hp, 3)), status="solved",
+                    solve_time_s=1e-4, iterations=3, work_s=1e-3, slack_max=0.0))
+            left = t0 + tick / rate_hz - time.time()
+            if left > 0:
+                time.sleep(left)
+    finally:
+        s.close()
+
+
+def run_bench_bus(peers: int = 29, rate_hz: float = 10.0, seconds: float = 8.0, Hu: int = 10, Hp: int = 15) -> dict:
+    """What hearing its neighbours costs a daemon: ``peers`` neighbours publishing at
+    ``rate_hz`` over Zenoh on 127.0.0.1 (a publisher process of its own) into one
+    :class:`agentd.bus.fleet.FleetBus` of this process, as a daemon subscribes. The CPU of
+    this whole process (Zenoh's threads, the callbacks, the decode) over ``seconds``, minus
+    nothing: per neighbour and tick, and as a share of one core; and the callbacks' own
+    thread CPU per message."""
+    import resource
+    import subprocess
+    import sys
+
+    from agentd.bus.fleet import FleetBus
+    from agentd.tools.launch import free_port
+
+    port = free_port()
+    s = _loopback_session(port, listen=True)
+    ids = ["me"] + [f"p{i:02d}" for i in range(1, peers + 1)]
+    bus = FleetBus(s, "bench", "me", ids)
+    own = [0.0, 0]
+    on_state = bus._on_state
+
+    def timed(sample) -> None:
+        t = time.thread_time()
+        on_state(sample)
+        own[0] += time.thread_time() - t
+        own[1] += 1
+
+    bus._on_state = timed
+    settle_s = 1.5
+    pub = None
+    try:
+        bus.open()
+        pub = subprocess.Popen([sys.executable, "-c", "import sys; from agentd.tools.bench_wire import _publish_peers as p; "
+                                f"p({port}, {peers}, {rate_hz!r}, {seconds + 2 * settle_s!r}, {Hu}, {Hp})"])
+        time.sleep(settle_s)
+        r0, n0, c0 = resource.getrusage(resource.RUSAGE_SELF), sum(l.received for l in bus._links.values()), list(own)
+        time.sleep(seconds)
+        r1, n1, c1 = resource.getrusage(resource.RUSAGE_SELF), sum(l.received for l in bus._links.values()), list(own)
+        pub.wait(timeout=seconds + 30)
+    finally:
+        if pub is not None and pub.poll() is None:
+            pub.kill()
+            pub.wait()
+        bus.close()
+        s.close()
+    cpu = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    n = n1 - n0
+    return {"peers": peers, "rate_hz": rate_hz, "seconds": seconds, "Hu": Hu, "Hp": Hp, "messages": n,
+            "expected": int(peers * rate_hz * seconds), "drops": bus.drops.snapshot()["total"],
+            "cpu_percent_of_a_core": 100.0 * cpu / seconds, "us_per_neighbour_tick": 1e6 * cpu / max(n, 1),
+            "callback_us_per_message": 1e6 * (c1[0] - c0[0]) / max(c1[1] - c0[1], 1)}

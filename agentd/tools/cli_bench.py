@@ -126,6 +126,18 @@ def cmd_bench_wire(args: argparse.Namespace) -> int:
 
     if not (1 <= args.hu <= 64 and 1 <= args.hp <= 256):
         raise UsageError("--hu must be in [1, 64] and --hp in [1, 256] (the wire's limits)")
+    if args.bus:
+        from agentd.tools.bench_wire import run_bench_bus
+
+        if not (1 <= args.bus <= 255 and 0 < args.rate <= 1000 and 0 < args.seconds <= 600):
+            raise UsageError("--bus must be in [1, 255], --rate in (0, 1000] and --seconds in (0, 600]")
+        out = run_bench_bus(args.bus, args.rate, args.seconds, args.hu, args.hp)
+        if not args.quiet:
+            print(f"  {args.bus} neighbours at {args.rate:g} Hz: {out['cpu_percent_of_a_core']:.2f} % of a core, "
+                  f"{out['us_per_neighbour_tick']:.1f} us per neighbour and tick (callback {out['callback_us_per_message']:.1f} us), "
+                  f"{out['messages']} of {out['expected']} messages", file=sys.stderr)
+        print(_dump(out))
+        return 0
     out = run_bench_wire(args.hu, args.hp, calls=args.calls)
     if not args.quiet:
         for name, r in out["per_call"].items():
@@ -199,10 +211,14 @@ def add_parsers(sub) -> None:
     bl.add_argument("--quiet", action="store_true", help="no progress lines")
     bl.set_defaults(func=cmd_bench_link)
 
-    bw = sub.add_parser("bench-wire", help="what decoding and encoding one bus message costs (in process, no network)")
+    bw = sub.add_parser("bench-wire", help="what decoding and encoding one bus message costs (in process; --bus: through Zenoh)")
     bw.add_argument("--hu", type=int, default=10, help="plan inputs per message (default 10)")
     bw.add_argument("--hp", type=int, default=15, help="predicted positions per message (default 15)")
     bw.add_argument("--calls", type=int, default=2000, help="calls per round, 20 rounds (default 2000)")
+    bw.add_argument("--bus", type=int, default=0, metavar="PEERS",
+                    help="instead: what hearing PEERS neighbours costs a daemon's process, through Zenoh on 127.0.0.1")
+    bw.add_argument("--rate", type=float, default=10.0, help="with --bus: each neighbour's messages per second (default 10)")
+    bw.add_argument("--seconds", type=float, default=8.0, help="with --bus: how long to measure (default 8)")
     bw.add_argument("--quiet", action="store_true", help="no summary lines on stderr")
     bw.set_defaults(func=cmd_bench_wire)
 
