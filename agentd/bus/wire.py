@@ -965,25 +965,31 @@ def _new(cls: type, values: dict[str, Any]) -> Msg:
 
 def _fast_state(d: dict, sender: Any) -> StateMsg | None:
     """The StateMsg of a map with exactly the state keys, as our own encoder writes it (every
-    float a float, every vector a list of 3 floats), built with the fewest steps; None when
-    anything is unusual, and the full checks of StateMsg then decide (and say what is wrong).
-    Never accepts what the full checks refuse: each check here is as strict or stricter."""
+    float a float, every vector and row a list of 3 floats), built with the fewest steps:
+    the 4 vectors and the plan's rows go into one array, and the message's arrays are
+    read-only views of it. None when anything is unusual, and the full checks of StateMsg
+    then decide (and say what is wrong). Never accepts what the full checks refuse: each
+    check here is as strict or stricter."""
     if not (_state_scalars(d, sender) and _plan_scalars(d)):
-        return None
-    a = _vectors(d, ("p", "vel", "off", "ref"))
-    if a is None:
         return None
     u, pred = d["u"], d["pred"]
     if type(u) is not list or type(pred) is not list:
         return None
-    u = _list_array(u, 0, MAX_PLAN_LEN)
-    pred = _list_array(pred, 0, MAX_PREDICTED_LEN) if u is not None else None
-    if pred is None:
+    nu, npred = len(u), len(pred)
+    if not (1 <= nu <= MAX_PLAN_LEN and 1 <= npred <= MAX_PREDICTED_LEN):
         return None
+    rows = [d["p"], d["vel"], d["off"], d["ref"], *u, *pred]
+    if not _LIST_ONLY.issuperset(map(type, rows)) or set(map(len, rows)) != _THREE:
+        return None
+    flat = list(itertools.chain.from_iterable(rows))
+    if not _FLOAT_ONLY.issuperset(map(type, flat)) or not math.isfinite(sum(flat)):  # as in _list_array
+        return None
+    a = np.array(flat, dtype=np.float64).reshape(len(rows), 3)
+    a.setflags(write=False)  # and so are its views
     return _new(StateMsg, dict(v=SCHEMA_VERSION, sender=sender, seq=d["seq"], tick=d["tick"], stamp_s=d["t"],
                                position_m=a[0], velocity_m_s=a[1], offset_m=a[2], mode=d["mode"], controlled=d["ctl"],
-                               path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"], plan_u_m_s=u,
-                               predicted_m=pred, status=d["st"], solve_time_s=d["solve"], iterations=d["it"],
+                               path_seq=d["pseq"], reference_m=a[3], heading_rad=d["hdg"], plan_u_m_s=a[4 : 4 + nu],
+                               predicted_m=a[4 + nu :], status=d["st"], solve_time_s=d["solve"], iterations=d["it"],
                                work_s=d["work"], slack_max=d["slack"]))
 
 
@@ -1057,6 +1063,7 @@ _OWN = {
 
 
 _FLOAT_ONLY = frozenset((float,))
+_LIST_ONLY = frozenset((list,))
 #: the message types with a fast path for the maps our own encoder writes
 _FAST = {"state": _fast_state, "truth": _fast_truth}
 
