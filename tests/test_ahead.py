@@ -160,3 +160,57 @@ def test_the_wait_and_the_publication_lead_must_leave_time_to_plan(wait, lead):
     with pytest.raises(InvalidSettings) as e:
         DaemonSettings(neighbor_wait=wait, publish_lead=lead)
     assert "daemon.neighbor_wait" in str(e.value) or "daemon.publish_lead" in str(e.value)
+
+
+def test_the_bus_judges_what_came_when_it_is_read_and_a_full_inbox_is_judged_by_the_callback():
+    """FleetBus's callbacks only keep what came (with its arrival time); reading the bus (a
+    snapshot, a wait, its drops or links) decodes and judges it, in order. Real Zenoh
+    sessions on loopback: valid states are kept with their plans, a broken payload and a
+    stranger's state are counted once each, and a bus nobody reads never holds more than
+    its inbox's bound undecoded (the callback judges them itself)."""
+    from agentd.bus import fleet as fleet_mod
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(ZenohSettings(listen=(ep,)))
+    peer = open_session(ZenohSettings(connect=(ep,)))
+    try:
+        with FleetBus(session, "f", "a1", ["a1", "a2"]) as bus, FleetBus(peer, "f", "a2", ["a1", "a2"]) as other:
+            time.sleep(0.5)  # the subscriptions have reached the other session
+
+            def state(tick: int) -> wire.StateMsg:
+                return wire.StateMsg(sender="a2", seq=tick, tick=tick, stamp_s=time.time(), position_m=[float(tick), 0.0, 1.0],
+                                     velocity_m_s=np.zeros(3), offset_m=np.zeros(3), mode="flying", controlled=True,
+                                     plan_u_m_s=np.full((2, 3), 0.1 * tick), predicted_m=np.zeros((3, 3)), status="solved")
+
+            t_sent = time.time()
+            other.publish(state(1))
+            peer.put(wire.state_key("f", "a2"), b"\xc1 not msgpack")
+            peer.put(wire.state_key("f", "zz"), wire.encode(state(2)))
+            other.publish(state(2))
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and len(bus._inbox) < 4:
+                time.sleep(0.01)
+            assert len(bus._inbox) == 4, "the callback kept what came, undecoded"
+            heard = bus.snapshot()["a2"]
+            assert not bus._inbox and [m.tick for m in heard.states] == [1, 2]
+            st, pl = heard.pair()
+            assert st.tick == pl.tick == 2 and np.allclose(pl.plan_u_m_s, 0.2)
+            assert heard.state_rx_s >= t_sent  # its arrival, not when it was read
+            by = bus.drops.snapshot()["by_reason"]
+            assert by == {"not_msgpack": 1, "unknown_sender": 1}, by
+
+            bound = fleet_mod._INBOX_PER_PEER * 1  # one peer
+            most = 0
+            for k in range(3, 3 + 5 * bound):  # nobody reads the bus meanwhile
+                other.publish(state(k))
+                most = max(most, len(bus._inbox))
+                time.sleep(0.001)
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:
+                most = max(most, len(bus._inbox))
+                time.sleep(0.001)
+            assert 0 < most <= bound
+            assert bus.links()["a2"][0] == 2 + 5 * bound, bus.links()  # none lost, all judged
+    finally:
+        peer.close()
+        session.close()

@@ -1,9 +1,14 @@
 """The daemon's view of its fleet on Zenoh: what it publishes, and the latest of what it hears.
 
-Zenoh callbacks run on Zenoh's threads and stay small: decode and validate the payload
-(:func:`agentd.bus.wire.decode`), keep the newest message per neighbour under a lock, count
-what is dropped. The control tick never waits on the network: it takes a
-:meth:`FleetBus.snapshot` of what has arrived.
+Zenoh callbacks run on Zenoh's threads and stay small: a neighbour's state is put in an
+inbox with its arrival time, as it came. Whoever reads the bus next (the tick's
+:meth:`FleetBus.snapshot` or :meth:`FleetBus.wait_for`, the status) decodes and validates
+what is in the inbox (:func:`agentd.bus.wire.decode`), keeps the newest messages per
+neighbour and counts what is dropped, all in one loop under the lock. Zenoh's threads
+then hold the interpreter's lock for a few microseconds per message instead of a whole
+decode, out of the tick's way (docs/results/realtime.md measures both). A full inbox
+(nobody reading) is decoded by the callback itself, so nothing waits unbounded. The
+control tick never waits on the network: it takes a snapshot of what has arrived.
 
 Membership comes from liveliness tokens (``dmpc/<fleet>/agent/<id>/alive``): a neighbour
 whose token vanishes (its process died, or its link lease expired) is *lost* until the
@@ -28,6 +33,7 @@ __all__ = ["FleetBus", "Heard", "LinkStats"]
 log = logging.getLogger("agentd.bus")
 
 _KEEP_STATES = 4  #: states (and plans) kept per neighbour, to pair a plan with the state of its tick
+_INBOX_PER_PEER = 8  #: states waiting undecoded per peer, at most, before the callback decodes them itself
 
 
 @dataclass
@@ -83,7 +89,7 @@ class FleetBus:
         self.fleet = fleet
         self.me = me
         self.peers = frozenset(peers) - {me}
-        self.drops = DropCounter()
+        self._drops = DropCounter()
         self._clock = clock
         self._want_plans = plans  # the decentralized architecture never uses them (states carry them)
         self._lock = threading.Lock()
@@ -100,6 +106,16 @@ class FleetBus:
         self._flight_time = None
         self._held: list = []  # delayed messages: (release wall time, n, kind, sender, msg, key)
         self._held_n = itertools.count()
+        self._inbox: list[tuple[str, bytes, float]] = []  # states not decoded yet: (key, payload, arrival time)
+        self._inbox_max = _INBOX_PER_PEER * max(1, len(self.peers))
+        self._senders: dict[str, str] = {}  # key -> the peer it belongs to, for the keys seen valid
+
+    @property
+    def drops(self) -> DropCounter:
+        """The messages dropped so far, by reason and key (what is in the inbox is judged first)."""
+        with self._lock:
+            self._drain()
+        return self._drops
 
     def inject(self, faults, flight_time) -> None:
         """Apply the mission's network faults (:class:`agentd.config.faults.LinkFaults`) to the
@@ -171,6 +187,7 @@ class FleetBus:
     def snapshot(self) -> dict[str, Heard]:
         """A consistent copy of what is known of every peer (all peers of the mission)."""
         with self._lock:
+            self._drain()
             if self._held:
                 self._release(self._clock())
             return {
@@ -185,6 +202,7 @@ class FleetBus:
         peers = [p for p in peers if p in self._heard]
         with self._arrived:
             while True:
+                self._drain()
                 now = self._clock()
                 if self._held:
                     self._release(now)
@@ -205,6 +223,7 @@ class FleetBus:
 
     def links(self) -> dict[str, tuple[int, int, int]]:
         with self._lock:
+            self._drain()
             return {p: (ls.received, max(ls.first_seq, 0), max(ls.last_seq, 0)) for p, ls in self._links.items() if ls.received}
 
     def take_commands(self) -> list[CmdMsg]:
@@ -217,31 +236,45 @@ class FleetBus:
         return out
 
     # ----------------------------------------------------------------- callbacks
-    def _sender(self, sample, kind: str) -> str | None:
-        key = str(sample.key_expr)
+    def _sender(self, key: str, kind: str) -> str | None:
+        """The peer a key of ``kind`` belongs to, else None (counted; lock held)."""
+        sender = self._senders.get(key)
+        if sender is not None:
+            return sender
         parsed = wire.parse_agent_key(key)
         if parsed is None or parsed[0] != self.fleet or parsed[2] != kind:
-            self.drops.add(key[:120], "bad_key")
+            self._drops.add(key[:120], "bad_key")
             return None
         sender = parsed[1]
         if sender == self.me:
-            self.drops.add(key, "own_id")
+            self._drops.add(key, "own_id")
             return None
         if sender not in self.peers:
-            self.drops.add(key, "unknown_sender")
+            self._drops.add(key, "unknown_sender")
             return None
+        self._senders[key] = sender  # one key per peer: bounded by the mission
         return sender
 
-    def _decoded(self, sample, kind: str):
-        """(sender, message) of a valid sample from a peer, else None (counted)."""
-        sender = self._sender(sample, kind)
-        if sender is None:
-            return None
-        try:
-            return sender, wire.decode(sample.payload.to_bytes(), kind, sender)
-        except WireError as e:
-            self.drops.add(str(sample.key_expr), e)
-            return None
+    def _drain(self) -> None:
+        """Decode, judge and keep the states in the inbox, in their order of arrival (lock held)."""
+        if not self._inbox:
+            return
+        box, self._inbox = self._inbox, []
+        for key, payload, rx_s in box:
+            try:
+                sender = self._sender(key, "state")
+                if sender is None:
+                    continue
+                try:
+                    msg = wire.decode(payload, "state", sender)
+                except WireError as e:
+                    self._drops.add(key, e)
+                    continue
+                if self._faults is not None and self._injected("state", sender, msg, key, rx_s):
+                    continue
+                self._accept_state(sender, msg, key, rx_s)
+            except Exception:  # never let one bad message stop the others
+                log.exception("state message on %.120s", key)
 
     def _keep(self, history: deque, msg, key: str) -> bool:
         """Append ``msg`` to a neighbour's short history (under the lock). A lower seq at
@@ -249,7 +282,7 @@ class FleetBus:
         a lower seq at a newer tick means the sender restarted (the history starts anew)."""
         if history and msg.seq <= history[-1].seq:
             if msg.tick <= history[-1].tick:
-                self.drops.add(key, "old_tick")
+                self._drops.add(key, "old_tick")
                 return False
             history.clear()
         history.append(msg)
@@ -265,7 +298,7 @@ class FleetBus:
             return False
         verdict, x = self._faults.admit(sender, t)
         if verdict == "drop":
-            self.drops.add(key, x)
+            self._drops.add(key, x)
             return True
         if x > 0:
             heapq.heappush(self._held, (now + x, next(self._held_n), kind, sender, msg, key))
@@ -299,16 +332,12 @@ class FleetBus:
 
     def _on_state(self, sample) -> None:
         try:
-            got = self._decoded(sample, "state")
-            if got is None:
-                return
-            sender, msg = got
-            now = self._clock()
-            key = str(sample.key_expr)
+            item = (str(sample.key_expr), sample.payload.to_bytes(), self._clock())
             with self._lock:
-                if self._faults is not None and self._injected("state", sender, msg, key, now):
-                    return
-                self._accept_state(sender, msg, key, now)
+                self._inbox.append(item)
+                if len(self._inbox) >= self._inbox_max:  # nobody is reading: judge them here
+                    self._drain()
+                self._arrived.notify_all()
         except Exception:  # never let a bad sample kill Zenoh's callback thread
             log.exception("state callback")
 
@@ -318,10 +347,10 @@ class FleetBus:
             try:
                 msg = wire.decode(sample.payload.to_bytes(), "cmd")
             except WireError as e:
-                self.drops.add(key, e)
+                self._drops.add(key, e)
                 return
             if key.rsplit("/", 1)[-1] != msg.command:
-                self.drops.add(key, "bad_key")
+                self._drops.add(key, "bad_key")
                 return
             last = self._cmd_seen.get(msg.sender)
             if last is not None and msg.seq == last:

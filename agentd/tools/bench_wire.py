@@ -95,10 +95,11 @@ def _publish_peers(port: int, peers: int, rate_hz: float, seconds: float, Hu: in
 def run_bench_bus(peers: int = 29, rate_hz: float = 10.0, seconds: float = 8.0, Hu: int = 10, Hp: int = 15) -> dict:
     """What hearing its neighbours costs a daemon: ``peers`` neighbours publishing at
     ``rate_hz`` over Zenoh on 127.0.0.1 (a publisher process of its own) into one
-    :class:`agentd.bus.fleet.FleetBus` of this process, as a daemon subscribes. The CPU of
-    this whole process (Zenoh's threads, the callbacks, the decode) over ``seconds``, minus
-    nothing: per neighbour and tick, and as a share of one core; and the callbacks' own
-    thread CPU per message."""
+    :class:`agentd.bus.fleet.FleetBus` of this process, as a daemon subscribes, its main
+    thread taking a snapshot at ``rate_hz`` as a daemon's tick does. The CPU of this whole
+    process (Zenoh's threads, the callbacks, the decode) over ``seconds``, minus nothing:
+    per neighbour and tick, and as a share of one core; and the callbacks' own thread CPU
+    per message."""
     import resource
     import subprocess
     import sys
@@ -127,9 +128,12 @@ def run_bench_bus(peers: int = 29, rate_hz: float = 10.0, seconds: float = 8.0, 
         pub = subprocess.Popen([sys.executable, "-c", "import sys; from agentd.tools.bench_wire import _publish_peers as p; "
                                 f"p({port}, {peers}, {rate_hz!r}, {seconds + 2 * settle_s!r}, {Hu}, {Hp})"])
         time.sleep(settle_s)
-        r0, n0, c0 = resource.getrusage(resource.RUSAGE_SELF), sum(l.received for l in bus._links.values()), list(own)
-        time.sleep(seconds)
-        r1, n1, c1 = resource.getrusage(resource.RUSAGE_SELF), sum(l.received for l in bus._links.values()), list(own)
+        r0, n0, c0 = resource.getrusage(resource.RUSAGE_SELF), sum(v[0] for v in bus.links().values()), list(own)
+        t_end = time.time() + seconds
+        while time.time() < t_end:  # a daemon's tick takes what has arrived, at the neighbours' rate
+            time.sleep(max(0.0, min(1.0 / rate_hz, t_end - time.time())))
+            bus.snapshot()
+        r1, n1, c1 = resource.getrusage(resource.RUSAGE_SELF), sum(v[0] for v in bus.links().values()), list(own)
         pub.wait(timeout=seconds + 30)
     finally:
         if pub is not None and pub.poll() is None:
