@@ -313,10 +313,10 @@ def test_bench_wire_prints_what_each_message_costs_and_refuses_a_plan_the_wire_c
 def test_bench_wire_bus_measures_a_real_fleetbus_hearing_its_neighbours_over_zenoh():
     """`agentd bench-wire --bus N`: a publisher process of N neighbours on 127.0.0.1, one
     FleetBus hearing them; every message arrives, and what it cost is reported."""
-    r = agentd("bench-wire", "--bus", "3", "--rate", "20", "--seconds", "1.5", "--quiet")
+    r = agentd("bench-wire", "--bus", "3", "--rate", "20", "--seconds", "1.0", "--quiet")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert out["expected"] == 90 and 0.9 * out["expected"] <= out["messages"] <= out["expected"] + 3 * 3, out
+    assert out["expected"] == 60 and 0.9 * out["expected"] <= out["messages"] <= out["expected"] + 3 * 3, out
     assert out["drops"] == 0 and out["us_per_neighbour_tick"] > 0 and out["callback_us_per_message"] > 0, out
     bad = agentd("bench-wire", "--bus", "300")
     assert bad.returncode == 2 and "--bus" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr

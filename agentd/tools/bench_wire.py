@@ -134,11 +134,14 @@ def run_bench_bus(peers: int = 29, rate_hz: float = 10.0, seconds: float = 8.0, 
             time.sleep(max(0.0, min(1.0 / rate_hz, t_end - time.time())))
             bus.snapshot()
         r1, n1, c1 = resource.getrusage(resource.RUSAGE_SELF), sum(v[0] for v in bus.links().values()), list(own)
-        pub.wait(timeout=seconds + 30)
     finally:
-        if pub is not None and pub.poll() is None:
-            pub.kill()
-            pub.wait()
+        if pub is not None and pub.poll() is None:  # measured: the rest of its course is not needed
+            pub.terminate()
+            try:
+                pub.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pub.kill()
+                pub.wait()
         bus.close()
         s.close()
     cpu = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
