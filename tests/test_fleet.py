@@ -347,22 +347,38 @@ def _setpoint_gap_bound_s(live: dict, agent: str) -> float:
     return min(0.5, 0.1 + (live["host_stall_max_ms"] + work_ms) / 1e3)
 
 
-@pytest.mark.parametrize("driver", ["mavlink", "mavsdk"])
-def test_post_mission_flown_through_px4_emulators(tmp_path, driver):
+def test_post_mission_flown_through_px4_emulators(tmp_path):
     """4 daemons with the real MAVLink driver against 4 PX4-like emulators (one per agent,
-    UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D."""
-    work = tmp_path / "work"
-    r = _run(agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
-                         "--workdir", str(work), "--quiet", *set_args(POST_T50)), 240)
-    assert r.returncode == 0, r.stderr[-4000:]
-    live = json.loads(r.stdout)
-    assert live["formation_reached"] and live["violation_ticks"] == 0
-    assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5
-    assert all(a["exit_status"] == 0 for a in live["per_agent"].values())
-    for a in ("a1", "a2", "a3", "a4"):
-        emu = live["emulators"][a]
-        assert emu["setpoints"] > 0 and emu["failsafes"] == 0  # the offboard stream was never lost
-        assert emu["max_setpoint_gap_s"] < _setpoint_gap_bound_s(live, a), (a, emu, live["per_agent"][a])
+    UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D; and the same
+    with the MAVSDK driver (a mavsdk_server per daemon). The two fleets fly side by side,
+    each on its own router and ports, as the dynamic fleets below: most of a launch is the
+    emulated vehicles' arming and climb, and the setpoint gaps are judged against the
+    host's own stalls."""
+    runs = {}
+    for driver in ("mavlink", "mavsdk"):
+        argv = agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
+                           "--workdir", str(tmp_path / driver), "--quiet", *set_args(POST_T50))
+        runs[driver] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                        start_new_session=True)
+    results = {}
+    try:
+        for driver, p in runs.items():
+            results[driver] = (*p.communicate(timeout=240), p.returncode)
+    finally:
+        for p in runs.values():  # a launch that outlived its time: it and every process it started
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.communicate()
+    for driver, (out, err, code) in results.items():
+        assert code == 0, (driver, err[-4000:])
+        live = json.loads(out)
+        assert live["formation_reached"] and live["violation_ticks"] == 0, driver
+        assert live["min_distance_m"] >= 0.5 and live["min_obstacle_clearance_m"] >= 0.5, driver
+        assert all(a["exit_status"] == 0 for a in live["per_agent"].values()), driver
+        for a in ("a1", "a2", "a3", "a4"):
+            emu = live["emulators"][a]
+            assert emu["setpoints"] > 0 and emu["failsafes"] == 0, (driver, a, emu)  # the offboard stream was never lost
+            assert emu["max_setpoint_gap_s"] < _setpoint_gap_bound_s(live, a), (driver, a, emu, live["per_agent"][a])
 
 
 def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_path):
