@@ -347,6 +347,29 @@ def _setpoint_gap_bound_s(live: dict, agent: str) -> float:
     return min(0.5, 0.1 + (live["host_stall_max_ms"] + work_ms) / 1e3)
 
 
+def _side_by_side(tmp_path, fleets: dict[str, list[str]]) -> dict[str, tuple[str, str, int]]:
+    """Launch formation-4-post (at T = 0.05 s) once per entry of ``fleets`` (name -> launch
+    flags), all at once, each on its own router and ports, to the formation; (stdout,
+    stderr, exit status) per name. A launch that outlives its time is killed with every
+    process it started."""
+    runs = {}
+    for name, flags in fleets.items():
+        argv = agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
+                           "--workdir", str(tmp_path / name), "--quiet", *set_args(POST_T50))
+        runs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      start_new_session=True)
+    results = {}
+    try:
+        for name, p in runs.items():
+            results[name] = (*p.communicate(timeout=240), p.returncode)
+    finally:
+        for p in runs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.communicate()
+    return results
+
+
 def test_post_mission_flown_through_px4_emulators(tmp_path):
     """4 daemons with the real MAVLink driver against 4 PX4-like emulators (one per agent,
     UDP on 127.0.0.1): take-off, offboard, the formation, no tick below D; and the same
@@ -354,21 +377,7 @@ def test_post_mission_flown_through_px4_emulators(tmp_path):
     each on its own router and ports, as the dynamic fleets below: most of a launch is the
     emulated vehicles' arming and climb, and the setpoint gaps are judged against the
     host's own stalls."""
-    runs = {}
-    for driver in ("mavlink", "mavsdk"):
-        argv = agentd_argv("launch", str(POST), "--driver", driver, "--emulate", "--until-formation", "--timeout", "90",
-                           "--workdir", str(tmp_path / driver), "--quiet", *set_args(POST_T50))
-        runs[driver] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                        start_new_session=True)
-    results = {}
-    try:
-        for driver, p in runs.items():
-            results[driver] = (*p.communicate(timeout=240), p.returncode)
-    finally:
-        for p in runs.values():  # a launch that outlived its time: it and every process it started
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.communicate()
+    results = _side_by_side(tmp_path, {d: ["--driver", d, "--emulate"] for d in ("mavlink", "mavsdk")})
     for driver, (out, err, code) in results.items():
         assert code == 0, (driver, err[-4000:])
         live = json.loads(out)
@@ -387,22 +396,8 @@ def test_post_mission_with_dynamics_in_the_daemons_and_in_the_px4_emulators(tmp_
     MAVLink (`--emulate-plant dynamic`). Both reach the formation with no tick below D.
     The two fleets fly side by side, each on its own router and ports (most of a launch is
     the emulated vehicles' arming and climb, not CPU)."""
-    runs = {}
-    for name, flags in (("dynamic", ["--driver", "dynamic"]),
-                        ("px4-dynamic", ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"])):
-        argv = agentd_argv("launch", str(POST), *flags, "--until-formation", "--timeout", "90",
-                           "--workdir", str(tmp_path / name), "--quiet", *set_args(POST_T50))
-        runs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                      start_new_session=True)
-    results = {}
-    try:
-        for name, p in runs.items():
-            results[name] = (*p.communicate(timeout=240), p.returncode)
-    finally:
-        for p in runs.values():  # a launch that outlived its time: it and every process it started
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.communicate()
+    results = _side_by_side(tmp_path, {"dynamic": ["--driver", "dynamic"],
+                                       "px4-dynamic": ["--driver", "mavlink", "--emulate", "--emulate-plant", "dynamic"]})
     for name, (out, err, code) in results.items():
         assert code == 0, (name, err[-4000:])
         live = json.loads(out)
