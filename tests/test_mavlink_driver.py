@@ -26,9 +26,11 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
+    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
+    from agentd.tools.launch import free_udp_ports
+
+    return free_udp_ports(1)[0]
 
 
 ORIGIN = (2.0, -1.0, 0.0)  # the vehicle powers on here (world ENU)

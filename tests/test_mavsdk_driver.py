@@ -39,10 +39,11 @@ CLIMB_M_S = 1.0
 
 
 def udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
+    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
+    from agentd.tools.launch import free_udp_ports
+
+    return free_udp_ports(1)[0]
 
 
 def wait_for(cond, timeout_s: float, period_s: float = 0.02) -> bool:

@@ -579,3 +579,28 @@ def test_a_launch_has_its_vehicles_send_their_state_five_times_a_tick_within_50_
 
     assert [vehicle_state_rate_hz(T) for T in (0.01, 0.02, 0.05, 0.1, 0.5)] == [200.0, 200.0, 100.0, 50.0, 50.0]
     assert all(T * vehicle_state_rate_hz(T) >= 2.0 for T in (0.01, 0.015, 0.02, 0.05, 0.1))  # at least two per tick
+
+
+def test_a_launch_hands_out_ports_below_the_ephemeral_range():
+    """The vehicle host binds the UDP ports its launch picked while the daemons' drivers open
+    sockets of their own (on ports the kernel picks from its ephemeral range): ports picked
+    there and released were once taken by such a socket first ("cannot bind ... Address
+    already in use"). free_udp_ports and free_port pick below that range, distinct, bindable."""
+    import socket
+
+    from agentd.tools.launch import _ephemeral_low, free_port, free_udp_ports
+
+    low = _ephemeral_low()
+    ports = free_udp_ports(40)
+    assert len(set(ports)) == 40 and all(1024 <= p < low for p in ports), (low, ports)
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in ports]
+    try:
+        for s, p in zip(socks, ports):
+            s.bind(("127.0.0.1", p))
+    finally:
+        for s in socks:
+            s.close()
+    tcp = free_port()
+    assert 1024 <= tcp < low
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", tcp))

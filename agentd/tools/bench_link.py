@@ -10,7 +10,6 @@ COM_OF_LOSS_T without one).
 
 from __future__ import annotations
 
-import socket
 import sys
 import time
 
@@ -20,9 +19,11 @@ __all__ = ["run_bench_link"]
 
 
 def _udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
+    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
+    from agentd.tools.launch import free_udp_ports
+
+    return free_udp_ports(1)[0]
 
 
 def _driver(name: str, port: int):

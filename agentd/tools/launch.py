@@ -41,11 +41,57 @@ EXIT_OK, EXIT_FAILED, EXIT_TIMEOUT = 0, 1, 3
 WORKSPACE_SLACK_M = 0.001  #: a vehicle this far outside the workspace is still in (rounding, not a breach)
 
 
+#: where the ports a launch hands out come from: below the system's ephemeral range, from
+#: which the kernel picks the local port of every socket bound to port 0 or connecting out.
+#: A port picked from that range and released could be taken by one of the fleet's own
+#: sockets (a daemon's vehicle link, a Zenoh session's connection) before the process it
+#: was meant for binds it: seen once in a test run ("cannot bind ... Address already in use").
+_POOL_LOW = 20000
+
+
+def _ephemeral_low() -> int:
+    """The first port of the kernel's ephemeral range (Linux's default when unknown)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def _free_ports(kind: int, n: int) -> list[int]:
+    """``n`` distinct ports of socket ``kind`` on 127.0.0.1, free a moment ago, all bound at
+    once (one at a time, the system may hand out a port twice), taken below the ephemeral
+    range when it leaves room there, else from it."""
+    import random
+
+    low, high = _POOL_LOW, _ephemeral_low() - 1
+    rng = random.SystemRandom()
+    for _ in range(50 if high - low >= 10 * n else 0):
+        socks = []
+        try:
+            for port in rng.sample(range(low, high + 1), n):
+                s = socket.socket(socket.AF_INET, kind)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return [s.getsockname()[1] for s in socks]
+        except OSError:  # in use: draw again
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    socks = [socket.socket(socket.AF_INET, kind) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that was free a moment ago, outside the ephemeral range
+    (:data:`_POOL_LOW`)."""
+    return _free_ports(socket.SOCK_STREAM, 1)[0]
 
 
 # --------------------------------------------------------------------------- the watcher
@@ -906,16 +952,10 @@ def free_udp_port() -> int:
 
 
 def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago (all bound at once:
-    one at a time, the system may hand out a port twice)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+    """``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago, outside the
+    ephemeral range (:data:`_POOL_LOW`): the vehicle host binds them while the daemons'
+    drivers open their own sockets."""
+    return _free_ports(socket.SOCK_DGRAM, n)
 
 
 def _start_emulators(opt: LaunchOptions, mission: Mission, work: Path, env: dict, procs: list,
