@@ -104,7 +104,7 @@ class FleetBus:
         self.published = {"state": 0, "status": 0, "config": 0}
         self._faults = None  # agentd.config.faults.LinkFaults, with the daemon's flight clock
         self._flight_time = None
-        self._held: list = []  # delayed messages: (release wall time, n, kind, sender, msg, key)
+        self._held: list = []  # delayed states: (release wall time, n, sender, msg, key)
         self._held_n = itertools.count()
         self._inbox: list[tuple[str, bytes, float]] = []  # states not decoded yet: (key, payload, arrival time)
         self._inbox_max = _INBOX_PER_PEER * max(1, len(self.peers))
@@ -270,7 +270,7 @@ class FleetBus:
                 except WireError as e:
                     self._drops.add(key, e)
                     continue
-                if self._faults is not None and self._injected("state", sender, msg, key, rx_s):
+                if self._faults is not None and self._injected(sender, msg, key, rx_s):
                     continue
                 self._accept_state(sender, msg, key, rx_s)
             except Exception:  # never let one bad message stop the others
@@ -290,7 +290,7 @@ class FleetBus:
             history.popleft()
         return True
 
-    def _injected(self, kind: str, sender: str, msg, key: str, now: float) -> bool:
+    def _injected(self, sender: str, msg, key: str, now: float) -> bool:
         """Apply the injected network faults (lock held): True when the message was dropped
         or held back for later."""
         t = self._flight_time() if self._flight_time is not None else None
@@ -301,14 +301,14 @@ class FleetBus:
             self._drops.add(key, x)
             return True
         if x > 0:
-            heapq.heappush(self._held, (now + x, next(self._held_n), kind, sender, msg, key))
+            heapq.heappush(self._held, (now + x, next(self._held_n), sender, msg, key))
             return True
         return False
 
     def _release(self, now: float) -> None:
         """Deliver the held-back messages that are due (lock held)."""
         while self._held and self._held[0][0] <= now:
-            t, _, _kind, sender, msg, key = heapq.heappop(self._held)
+            t, _, sender, msg, key = heapq.heappop(self._held)
             self._accept_state(sender, msg, key, t)
 
     def _accept_state(self, sender: str, msg, key: str, now: float) -> None:

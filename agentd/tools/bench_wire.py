@@ -54,15 +54,12 @@ def run_bench_wire(Hu: int = 10, Hp: int = 15, calls: int = 2000, rounds: int = 
 
 
 def _loopback_session(port: int, listen: bool):
-    import json
+    """A peer session listening on, or connecting to, tcp/127.0.0.1:``port``."""
+    from agentd.bus.transport import open_session
+    from agentd.config.machine_settings import ZenohSettings
 
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return zenoh.open(c)
+    ep = (f"tcp/127.0.0.1:{port}",)
+    return open_session(ZenohSettings(listen=ep) if listen else ZenohSettings(connect=ep), what="bench-wire --bus")
 
 
 def _publish_peers(port: int, peers: int, rate_hz: float, seconds: float, Hu: int, Hp: int) -> None:
