@@ -141,3 +141,85 @@ def test_launch_summary_and_replay_report_agree(tmp_path):
         assert abs(fleet["min_distance_continuous_m"] - live["min_distance_continuous_m"]) <= 1e-4 + 1e-12
         assert fleet["closest_pair_continuous"] == live["closest_pair_continuous"]
         assert abs(fleet["truth_judged_s"] - live["truth_judged_s"]) <= 0.005 + 1e-9  # one referee step
+
+
+# --------------------------------------------------------------------------- a silent agent
+
+
+def _silent_agent_flight(mission, t0_s: float):
+    """States of swap-square-3's agents: a2 at the origin publishes ticks 0..9 with a plan
+    that takes it 0.2 m north a step, then is silent; a1 flies east along y = 0 through the
+    origin (at tick 15); a3 stays far away. Returns the messages (config first) and the
+    closest a1-a2 distance with a2 where its plan puts it (held at the plan's end)."""
+    from agentd.bus.wire import ConfigMsg, StateMsg, config_key, encode, state_key
+    from agentd.config.mission import mission_to_dict
+
+    fleet, T, Hp, K0 = mission.fleet, mission.mpc.controller.T, 15, 5_000
+    plan_a2 = np.array([[0.0, 0.2 * s, 1.0] for s in range(1, Hp + 1)])  # steps 1..Hp after tick 9
+    msgs = [(config_key(fleet, "a1"), encode(ConfigMsg(sender="a1", seq=0, stamp_s=t0_s, driver="kinematic",
+                                                      mission=mission_to_dict(mission))))]
+    closest = math.inf
+    for k in range(40):
+        a1 = np.array([-1.5 + 0.1 * k, 0.0, 1.0])
+        at = {"a1": a1, "a3": np.array([5.0, 5.0, 1.0])}
+        if k <= 9:
+            at["a2"] = np.array([0.0, 0.0, 1.0])
+        for i, p in at.items():
+            pred = plan_a2 if i == "a2" else np.tile(p, (Hp, 1))
+            msgs.append((state_key(fleet, i), encode(StateMsg(
+                sender=i, seq=k + 1, tick=K0 + k, stamp_s=t0_s + k * T, position_m=p, velocity_m_s=[0, 0, 0],
+                offset_m=[0, 0, 0], mode="flying", controlled=True, plan_u_m_s=np.zeros((10, 3)), predicted_m=pred,
+                status="solved"))))
+        a2 = np.zeros(3) if k <= 9 else plan_a2[min(k - 9, Hp) - 1]
+        closest = min(closest, float(np.hypot(*(a1[:2] - a2[:2]))))
+    return msgs, closest
+
+
+def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alike(tmp_path):
+    """A silent agent is where its last plan puts it (what its daemon flies without a new
+    plan), not where it last was: a1 flies through the spot a2 left, and neither the
+    launch's watcher (over real Zenoh) nor the replay report counts a tick below D. Held
+    in place, a2 would be 0 m from a1 at tick 15."""
+    import time
+
+    import zenoh
+
+    from agentd.bus.transport import open_session, tool_settings
+    from agentd.config.mission import load_mission
+    from agentd.tools.launch import FleetWatch, free_port
+    from agentd.tools.replay import load_recording, report
+    from agentd.runtime.recorder import McapRecorder
+
+    mission = load_mission(MISSIONS / "swap-square-3.toml")
+    msgs, closest = _silent_agent_flight(mission, time.time())
+    assert 0.5 < closest < 0.75  # D = 0.5 m kept only with a2 on its plan
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    watcher_s = open_session(tool_settings((), (ep,)), what="test watcher")
+    pub_s = open_session(tool_settings((ep,)), what="test publisher")
+    try:
+        watch = FleetWatch(watcher_s, mission)
+        probe = pub_s.declare_publisher(f"dmpc/{mission.fleet}/agent/a1/state")
+        deadline = time.monotonic() + 10
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        probe.undeclare()
+        pubs = {}
+        for key, payload in msgs:
+            if "/state" in key:
+                pubs.setdefault(key, pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)).put(payload)
+        deadline = time.monotonic() + 10
+        while watch.snapshot()["ticks_watched"] < 37 and time.monotonic() < deadline:  # 40 ticks, the last 3 open
+            time.sleep(0.02)
+        watch.flush()
+        live = watch.snapshot()
+        watch.close()
+    finally:
+        pub_s.close()
+        watcher_s.close()
+    assert live["ticks_watched"] == 40 and live["stale_agent_ticks"] == 30, live
+    assert live["min_distance_m"] == pytest.approx(closest, abs=ROUNDED_M) and live["violation_ticks"] == 0, live
+    with McapRecorder(str(tmp_path / "silent.mcap")) as rec:
+        for n, (key, payload) in enumerate(msgs):
+            rec.add(key, payload, 1_700_000_000 * 10**9 + n * 1_000_000)
+    fleet = report(load_recording(str(tmp_path / "silent.mcap")), tmp_path / "report")["fleet"]
+    assert fleet["min_distance_m"] == pytest.approx(closest, abs=1e-9) and fleet["steps_below_D"] == 0, fleet

@@ -39,6 +39,7 @@ from agentd.bus.wire import (
     mocap_key,
     parse_agent_key,
     path_seq_of,
+    planned_position,
     state_key,
     status_key,
 )
@@ -905,6 +906,23 @@ def test_encode_fields_refuses_what_the_message_refuses(field, value, reason):
     with pytest.raises(WireError) as e:
         _wire.encode_fields("state", **values)
     assert e.value.reason == reason and e.value.field == field
+
+
+def test_a_state_places_its_agent_on_its_plan_after_its_tick():
+    """StateMsg.position_at: the position at the state's own tick, the plan's predicted
+    positions at steps 1..P after it, the last one past the plan's end; the vectorised
+    planned_position (the replay's) gives the same, and a plan at rest holds the position."""
+    pred = np.arange(60.0).reshape(20, 3)
+    m = make_plan(predicted_m=pred, tick=100)
+    np.testing.assert_array_equal(m.position_at(100), m.position_m)
+    for k in (1, 7, 20):
+        np.testing.assert_array_equal(m.position_at(100 + k), pred[k - 1])
+    np.testing.assert_array_equal(m.position_at(100 + 500), pred[-1])
+    steps = np.array([0, 1, 7, 20, 500])
+    many = planned_position(np.tile(m.position_m, (5, 1)), np.tile(pred, (5, 1, 1)), steps)
+    np.testing.assert_array_equal(many, [m.position_at(100 + k) for k in steps])
+    rest = make_state(tick=3)
+    np.testing.assert_array_equal(rest.position_at(40), rest.position_m)
 
 
 def test_a_state_carries_its_plan_and_one_left_out_is_the_plan_at_rest():

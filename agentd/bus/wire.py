@@ -77,6 +77,7 @@ __all__ = [
     "mocap_key",
     "parse_agent_key",
     "path_seq_of",
+    "planned_position",
     "state_key",
     "status_key",
     "truth_key",
@@ -400,6 +401,21 @@ class _Msg:
         _set(self, "stamp_s", _float("stamp_s", getattr(self, "stamp_s")))
 
 
+def planned_position(position_m: np.ndarray, predicted_m: np.ndarray, steps) -> np.ndarray:
+    """Where a state at position ``position_m`` ((3,), or (S, 3) for S states) with the plan's
+    predicted positions ``predicted_m`` ((P, 3) at steps 1..P, or (S, P, 3)) puts its agent
+    ``steps`` ticks after the state's tick (an int, or (S,) ints >= 0): the position at step
+    0, the plan's point at steps 1..P, its last point after that."""
+    steps = np.asarray(steps, dtype=np.int64)
+    pos, pred = np.asarray(position_m, float), np.asarray(predicted_m, float)
+    if steps.ndim == 0:
+        k = int(steps)
+        return pos.copy() if k <= 0 else pred[min(k, len(pred)) - 1].copy()
+    rows = np.arange(len(steps))
+    on = pred[rows, np.clip(steps, 1, pred.shape[1]) - 1]
+    return np.where((steps > 0)[:, None], on, pos)
+
+
 # --------------------------------------------------------------------------- messages
 
 
@@ -459,6 +475,14 @@ class StateMsg(_Msg):
         _set(self, "iterations", _int("iterations", self.iterations))
         _set(self, "work_s", _float("work_s", self.work_s, nonneg=True))
         _set(self, "slack_max", _float("slack_max", self.slack_max, nonneg=True))
+
+    def position_at(self, tick: int) -> np.ndarray:
+        """Where this state and its plan put the agent at ``tick`` (>= its own tick), without a
+        newer state: its position at its own tick, the plan's predicted position at the
+        steps after, the plan's last point past its end (a daemon that makes no new plan
+        flies the plan in force and brakes at its end; docs/safety.md, "Ticks that miss
+        their deadline"). (3,) m, a new array."""
+        return planned_position(self.position_m, self.predicted_m, tick - self.tick)
 
     @property
     def plan(self) -> "PlanMsg":

@@ -101,7 +101,7 @@ class FleetWatch:
     """Follows a fleet on the bus, tick by tick, from its state messages.
 
     A tick is *closed* once a state of a tick 3 or more ahead has arrived; a closed tick's
-    positions (the last known position for an agent whose message is missing) enter the
+    positions (for an agent whose message is missing, where its last state's plan puts it) enter the
     figures: minimum horizontal pair distance (and its pair), minimum obstacle clearance,
     ticks below D, formation error (largest pairwise ||z_i - z_j||, offsets as the agents
     publish them). Ticks close from the first one at which every agent has published a
@@ -115,8 +115,11 @@ class FleetWatch:
     (agentd/tools/replay.py), so the two agree on the same flight.
 
     An agent that publishes no state for a tick is taken where a motion-capture pose
-    (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else at its last
-    published position. Poses come from the room's motion capture, or, in a simulated
+    (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else where the plan
+    of its last published state puts it at that tick (the plan its daemon flies on
+    without a new one, held at its end). A position held where the agent last was instead
+    counted ticks "below D" in starved fleets while the true motion kept D: the others
+    had flown through the place a silent agent had left. Poses come from the room's motion capture, or, in a simulated
     driver dropout, from the fault injection (drivers/faulty.py): the daemons withhold
     their state while their vehicle flies blind, and the referee must still see it.
 
@@ -257,7 +260,9 @@ class FleetWatch:
 
     def _position(self, agent: str, t: int) -> np.ndarray:
         """Where ``agent`` was at closed tick ``t``: its state of that tick, else a newer
-        motion-capture pose than its last state (the newest up to tick t), else its last state."""
+        motion-capture pose than its last state (the newest up to tick t), else where its
+        last state's plan puts it at t (:meth:`agentd.bus.wire.StateMsg.position_at`: what
+        a daemon that publishes nothing new flies, up to the plan's end)."""
         last = self._last[agent]
         if last.tick < t:
             best, best_tick = None, last.tick
@@ -269,6 +274,7 @@ class FleetWatch:
             if best is not None:
                 self.pose_ticks += 1
                 return best
+            return last.position_at(t)
         return np.asarray(last.position_m, float)
 
     def mark_start(self, start_s: float | None = None) -> None:

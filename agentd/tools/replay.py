@@ -54,7 +54,8 @@ import numpy as np
 from agentd.config.machine_settings import ZenohSettings
 from agentd.config.mission import Mission, MissionError, mission_to_dict, parse_mission
 from agentd.runtime.recorder import MCAP_MAGIC, RecordingError, check_mcap_magic, is_derived_topic, message_kind
-from agentd.bus.wire import FLIGHT_MODES, SCHEMA_VERSION, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode, parse_agent_key
+from agentd.bus.wire import (FLIGHT_MODES, SCHEMA_VERSION, CmdMsg, ConfigMsg, PlanMsg, StateMsg, StatusMsg, WireError, decode,
+                             parse_agent_key, planned_position)
 
 __all__ = ["AgentTrack", "Recording", "build_trial", "load_recording", "report", "republish"]
 
@@ -77,6 +78,7 @@ class AgentTrack:
     positions_m: list[np.ndarray] = field(default_factory=list)  #: each (3,)
     velocities_m_s: list[np.ndarray] = field(default_factory=list)  #: each (3,)
     offsets_m: list[np.ndarray] = field(default_factory=list)  #: each (3,)
+    predicted_m: list[np.ndarray] = field(default_factory=list)  #: each (P, 3): the state's plan, steps 1..P
     modes: list[str] = field(default_factory=list)
     controlled: list[bool] = field(default_factory=list)
     plan_ticks: list[int] = field(default_factory=list)
@@ -97,7 +99,9 @@ class AgentTrack:
     def states(self) -> dict[str, np.ndarray]:
         """The state series sorted by tick, one entry per tick (the first message of a
         repeated tick): ``tick`` (S,), ``stamp_s`` (S,), ``position_m`` (S, 3),
-        ``velocity_m_s`` (S, 3), ``offset_m`` (S, 3)."""
+        ``velocity_m_s`` (S, 3), ``offset_m`` (S, 3), and ``predicted_m`` (S, P, 3), the
+        plans' predicted positions at steps 1..P (a shorter plan padded with its last point,
+        where it holds)."""
         n = len(self.state_ticks)
         ticks = np.asarray(self.state_ticks, dtype=np.int64)
         uniq, first = np.unique(ticks, return_index=True)
@@ -105,8 +109,13 @@ class AgentTrack:
         def rows(xs: list[np.ndarray]) -> np.ndarray:
             return np.asarray(xs, dtype=float).reshape(n, 3)[first]
 
+        plans = [self.predicted_m[i] for i in first]
+        P = max((len(p) for p in plans), default=1)
+        pred = np.array([p if len(p) == P else np.concatenate([p, np.repeat(p[-1:], P - len(p), axis=0)]) for p in plans],
+                        dtype=float).reshape(len(first), P, 3)
         return {"tick": uniq, "stamp_s": np.asarray(self.state_stamps_s, dtype=float)[first],
-                "position_m": rows(self.positions_m), "velocity_m_s": rows(self.velocities_m_s), "offset_m": rows(self.offsets_m)}
+                "position_m": rows(self.positions_m), "velocity_m_s": rows(self.velocities_m_s), "offset_m": rows(self.offsets_m),
+                "predicted_m": pred}
 
 
 @dataclass
@@ -217,6 +226,7 @@ class _Loader:
         t.positions_m.append(m.position_m)
         t.velocities_m_s.append(m.velocity_m_s)
         t.offsets_m.append(m.offset_m)
+        t.predicted_m.append(m.predicted_m)
         t.modes.append(m.mode)
         t.controlled.append(m.controlled)
 
@@ -393,6 +403,19 @@ def _hold(n: int, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     return values[src]
 
 
+def _on_plan(n: int, idx: np.ndarray, positions: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """(n, 3) positions at each grid index: the state's position where there is one, else
+    where the last state's plan puts the agent (:func:`agentd.bus.wire.planned_position`,
+    as the launch's watcher places a silent agent); before the first state, its position.
+    idx: (S,) sorted unique; positions (S, 3); predicted (S, P, 3)."""
+    src = np.full(n, -1, dtype=np.int64)
+    src[idx] = np.arange(len(idx))
+    src = np.maximum.accumulate(src)
+    steps = np.where(src < 0, 0, np.arange(n) - idx[np.maximum(src, 0)])
+    src[src < 0] = 0
+    return planned_position(positions[src], predicted[src], steps)
+
+
 def _plan_arrays(rec: Recording, ids: tuple[str, ...], k0: int, steps: int):
     """commands (K, N, 3) m/s (NaN where no plan), fallbacks (K, N) bool, solve time (K, N) s,
     the daemon's work (K, N) s (NaN where no plan or a kept one) and slack in use (K, N) bool."""
@@ -427,7 +450,7 @@ def flight_start_tick(rec: Recording, ids) -> int | None:
 
 def build_trial(rec: Recording):
     """The recording on the common tick grid as a :class:`sim.batch.result.TrialResult`
-    (positions (G, N, 3) with the last known position held over a missing tick) and its
+    (positions (G, N, 3); over a missing tick, where the last state's plan puts the agent) and its
     :class:`Grid`. The formation error uses each tick's offsets from the state messages;
     ``offsets_m`` of the result are the last tick's. The result's ``reached_step`` is the
     grid index of the formation tick counted as the module docstring says, and its
@@ -450,7 +473,7 @@ def build_trial(rec: Recording):
     offs = np.zeros((G, len(ids), 3))
     for n, i in enumerate(ids):
         idx = series[i]["tick"] - k0
-        pos[:, n] = _hold(G, idx, series[i]["position_m"])
+        pos[:, n] = _on_plan(G, idx, series[i]["position_m"], series[i]["predicted_m"])
         offs[:, n] = _hold(G, idx, series[i]["offset_m"])
     z = pos - offs
     err = pairwise_distances_3d(z).max(axis=(1, 2)) if len(ids) > 1 else np.zeros(G)
@@ -531,7 +554,7 @@ def _agent_metrics(rec: Recording, result, grid: Grid, n: int, pair_m: np.ndarra
     if grid.held_ticks[i]:
         lead = grid.lead_ticks[i]
         first = f" ({lead} of them before its first message, where its first known position is used)" if lead else ""
-        notes.append(f"agent {i}: {grid.held_ticks[i]} of {grid.ticks} grid ticks had no state message; its last known position and offset were held there{first}")
+        notes.append(f"agent {i}: {grid.held_ticks[i]} of {grid.ticks} grid ticks had no state message; there it was placed where its last state's plan put it, its offset held{first}")
     return {
         "controlled": result.controlled[n], "driver": t.driver, "mode": t.modes[-1],
         "state_messages": len(t.state_ticks), "plan_messages": len(t.plan_ticks), "status_messages": t.status_messages,
