@@ -11,7 +11,9 @@ NODE_STAMP := $(NODE_DIR)/node_modules/.installed
 
 # the node packages are an order-only prerequisite: installed when missing or older than the
 # lockfile, without making the Python install out of date
-$(STAMP): pyproject.toml | $(NODE_STAMP)
+# setup.py builds the one C extension (agentd/control/_planes.c, the plane rows of a tick):
+# a change to either installs again, which compiles it again
+$(STAMP): pyproject.toml setup.py agentd/control/_planes.c | $(NODE_STAMP)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev,rotorpy,bench]'

@@ -37,6 +37,11 @@ from .settings import MpcSettings
 from .tuning import consensus_share_weight, still_target_share_weight
 from .types import ControlResult, NeighborInfo, SolveStatus
 
+try:  # the plane rows compiled (agentd/control/_planes.c, built by the install when a C compiler is there)
+    from . import _planes
+except ImportError:  # the numpy code below gives the same rows
+    _planes = None
+
 _XY = slice(0, 2)
 TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fraction of D
 PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives up), normalised cost units
@@ -249,6 +254,9 @@ class AgentController:
         self.window[c.Hw - 1 :] = 1.0
         self.max_neighbors = max(0, int(max_neighbors))
         self.obstacles = settings.obstacles
+        #: the plane rows from the compiled kernel (agentd/control/_planes.c) where it is built;
+        #: False: from the numpy code, the reference (the same rows bitwise)
+        self.compiled_rows = _planes is not None
         # the soft repulsion from a target we close on, turned counter-clockwise by swirl_deg:
         # everyone passes on the right
         th = math.radians(settings.avoidance.swirl_deg)
@@ -1244,6 +1252,8 @@ class AgentController:
         self._slot_nbr.fill(-1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
         J = len(avoid_idx)
+        if self.compiled_rows and all(nbrs[i].known for i in avoid_idx):
+            return self._compiled_plane_rows(base, nbrs, avoid_idx, futures, own_shifted, mine, still, dev)
         if J and K:
             Pj = futures[np.asarray(avoid_idx, dtype=np.int64), 1:, _XY]  # (J, Hp, 2)
             # with the neighbour's plan and ours: the planes between the plans; otherwise
@@ -1342,6 +1352,33 @@ class AgentController:
         self._u[c0 : c0 + self._n_av_slack] = S
         self._q[c0 : c0 + self._n_av_slack] = PLANE_SLACK_WEIGHT * coef.sum(axis=1)
         return dropped
+
+    def _compiled_plane_rows(self, base: np.ndarray, nbrs: list[_Neighbor], avoid_idx: list[int], futures: np.ndarray,
+                             own_shifted: np.ndarray, mine: np.ndarray | None, still: np.ndarray, dev: np.ndarray) -> int:
+        """:meth:`_fill_plane_rows` where every neighbour's plan in force is known, in C
+        (agentd/control/_planes.c): the same operations in the same order, so the same rows
+        bitwise (tests/test_planes_kernel.py); the numpy code is the reference."""
+        Hp, Hu, K = self.Hp, self.Hu, self._k
+        J = len(avoid_idx) if K else 0
+        idx = np.asarray(avoid_idx[:J], dtype=np.int64)
+        Pj = futures[idx, 1:, _XY]  # (J, Hp, 2), a copy
+        with_plan = np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx[:J]], bool) & (mine is not None)
+        Pi = np.where(with_plan[:, None, None], mine if mine is not None else still, still[None])  # (J, Hp, 2)
+        w = self._w0_m + np.array([nbrs[i].clearance_m for i in avoid_idx[:J]], float) + self.tracking_error_m  # (J,)
+        tie = np.array([1.0 if self.id > nbrs[i].id else -1.0 for i in avoid_idx[:J]])
+        sharing = self.moving is not None and self._path_dirs.any()
+        same = (np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].id not in self.one_way for i in avoid_idx[:J]], float)
+                if sharing else np.zeros(J))
+        dirs = self._path_dirs if sharing else np.zeros((Hp, 2))
+        post_w = self._post_keep_m() if self.obstacles else np.zeros(0)
+        r0, c0, n_av, n_sl = self._row_av, self._col_av, self._n_av, self._n_av_slack
+        return _planes.fill(
+            J, K, len(self.obstacles), Hp, Hu, Pi, Pj, w, tie, same, np.ascontiguousarray(dirs, float), self._post_xy,
+            mine if mine is not None else still, post_w, dev, np.ascontiguousarray(own_shifted[:, _XY]),
+            np.ascontiguousarray(np.broadcast_to(base[:, _XY], (Hp, 2))), self._M_unit, self._M_norm,
+            self._rh_cos, self._rh_sin, PLANE_SHARE_MOVING, 2.0 * self._w0_m, float(self._restore_m), PLANE_SLACK_WEIGHT,
+            self._A_vals[self._A_av], self._l[r0 : r0 + n_av], self._u[r0 : r0 + n_av], self._plane_short_scaled,
+            self._plane_below_m, self._slot_nbr, self._u[c0 : c0 + n_sl], self._q[c0 : c0 + n_sl])
 
     def _plane_origins(self, Pi: np.ndarray, Pj: np.ndarray, N: np.ndarray, avoid_idx: list[int],
                        nbrs: list[_Neighbor]) -> np.ndarray:
