@@ -298,6 +298,25 @@ def test_a_slack_keeps_an_agent_inside_D_feasible_and_it_backs_off():
     assert res.command_m_s[0] < -0.1  # it moves away from b (b is at +x)
 
 
+def test_the_thesis_rows_have_a_slack_each_so_a_row_one_step_needs_relaxes_no_other():
+    """The thesis's rows at every step, started 0.3 m from a neighbour (D = 0.5): only the
+    first step cannot keep D (the inputs are bounded), and only its row may give way. With
+    one slack shared by the slot's rows at coefficient 1 (ee8f6c3 to 5633dc6) every row got
+    what the first one needed, and the plan flew to 3 mm of the neighbour; swap-polygon-30
+    then came below D in every seed (0.036-0.094 m in the batch simulator)."""
+    s = MpcSettings(controller=ControllerSettings(),
+                    avoidance=AvoidanceSettings(mode="hard", D=0.5, hard_form="per_step", hard_steps=0))
+    ctl = AgentController(s, "a", np.zeros(3), 1)
+    other = NeighborInfo("b", np.array([0.3, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
+    res = ctl.step(0, np.array([0.0, 0.0, 1.0]), [other])
+    assert res.status is SolveStatus.SOLVED, res.solver_status
+    d = np.hypot(*(res.predicted_m[:, :2] - other.position_m[:2]).T)  # (Hp,) m at steps 1..Hp
+    reach = 0.3 + np.arange(1, ctl.Hp + 1) * ctl.T * s.controller.u_max[0]  # the farthest step t can be
+    can = reach >= 0.5
+    assert can[-1] and not can[0]
+    assert (d[can] >= 0.5 - 1e-6).all(), np.round(d, 3)  # every row that can hold, holds
+
+
 def test_planes_inside_D_need_no_slack_and_never_close_in():
     """Separating planes, a pair already inside D (a bad start): a row may give up what
     standing still falls short of, and no more, so the QP is feasible without a safety
