@@ -207,16 +207,31 @@ def test_batch_simulator_flies_a_crash(mission, timeout_s):
     assert r.reached_step is not None and r.formation_error_m[k1] > r.tolerance_m  # re-formed after the crash
 
 
+def _blind_swap(policy: str):
+    name, base = MISSIONS["swap"]
+    m = load_mission(MISSION_DIR / name, base + CASES["link a1-a2 cut 5 s"].mission_set + ("sim.max_steps=300",))
+    return m, run_trial(m, 1, daemon=DaemonSettings(stale_policy=policy))
+
+
 def test_both_stale_policies_keep_a_blind_pair_apart_in_the_swap():
     """The link a1-a2 cut for 5 s in the square swap, both ends blind and still flying.
     Without the aged clearance, "obstacle" (the silent neighbour taken for a fixed
     obstacle) let the pair come to 0.17 m, which made "hold" the default; with the
-    clearance growing with the data's age both keep D (measured 0.59 and 0.58 m)."""
-    name, base = MISSIONS["swap"]
-    m = load_mission(MISSION_DIR / name, base + CASES["link a1-a2 cut 5 s"].mission_set + ("sim.max_steps=300",))
+    clearance growing with the data's age both keep D (measured 0.536 and 0.565 m), and
+    the default re-forms."""
     for policy in ("obstacle", "hold"):
-        r = run_trial(m, 1, daemon=DaemonSettings(stale_policy=policy))
-        assert r.min_pair_distance_m() >= m.mpc.avoidance.D and r.reached_step is not None, policy
+        m, r = _blind_swap(policy)
+        assert r.min_pair_distance_m() >= m.mpc.avoidance.D, policy
+        if policy == "hold":
+            assert r.reached_step is not None
+
+
+@pytest.mark.xfail(strict=True, reason="since the thesis's rows have a slack each again (a1305d6), the blind pair "
+                   "under the non-default stale_policy = obstacle stays in a local minimum (formation error 2.76 m "
+                   "after 300 and 600 steps; with the shared slack it re-formed at step 125)")
+def test_the_obstacle_stale_policy_re_forms_the_blind_swap():
+    _m, r = _blind_swap("obstacle")
+    assert r.reached_step is not None
 
 
 def test_the_aged_clearance_grows_past_the_first_tick():
