@@ -27,10 +27,12 @@ pytestmark = pytest.mark.skipif(mpc._planes is None, reason="needs the compiled 
                                 "Python's headers when the project is installed (setup.py builds agentd/control/_planes.c)")
 
 
-def _fly(mission, compiled: bool) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(a hash of the QP's data at each solve, positions, commands) of one trial."""
+def _fly(mission, compiled: bool) -> tuple[list[str], np.ndarray, np.ndarray, int]:
+    """(a hash of the QP's data at each solve, positions, commands, ticks whose rows the
+    kernel wrote) of one trial."""
     hashes: list[str] = []
-    init, solve = mpc.AgentController.__init__, mpc.AgentController._solve
+    kernel = [0]
+    init, solve, rows = mpc.AgentController.__init__, mpc.AgentController._solve, mpc.AgentController._compiled_plane_rows
 
     def _init(self, *a, **kw):
         init(self, *a, **kw)
@@ -43,12 +45,16 @@ def _fly(mission, compiled: bool) -> tuple[list[str], np.ndarray, np.ndarray]:
         hashes.append(h.hexdigest())
         return solve(self, shifted, update_P)
 
-    mpc.AgentController.__init__, mpc.AgentController._solve = _init, _solve
+    def _rows(self, *a):
+        kernel[0] += 1
+        return rows(self, *a)
+
+    mpc.AgentController.__init__, mpc.AgentController._solve, mpc.AgentController._compiled_plane_rows = _init, _solve, _rows
     try:
         r = run_trial(mission, seed=0)
     finally:
-        mpc.AgentController.__init__, mpc.AgentController._solve = init, solve
-    return hashes, r.positions_m, r.commands_m_s
+        mpc.AgentController.__init__, mpc.AgentController._solve, mpc.AgentController._compiled_plane_rows = init, solve, rows
+    return hashes, r.positions_m, r.commands_m_s, kernel[0]
 
 
 def _same(mission) -> int:
@@ -57,14 +63,18 @@ def _same(mission) -> int:
     first = next((k for k, (x, y) in enumerate(zip(a[0], b[0])) if x != y), None)
     assert first is None, f"{mission.name}: the QP differs first at solve {first} of {len(a[0])}"
     assert a[1].tobytes() == b[1].tobytes() and np.array_equal(a[2], b[2], equal_nan=True)
+    assert a[3] == 0 and b[3] >= 0.9 * len(b[0]), (a[3], b[3], len(b[0]))  # the kernel wrote (nearly) every tick's rows
     return len(a[0])
 
 
+PLANES = ["avoidance.hard_form=planes", "avoidance.margin=0.0"]  # these missions fly the thesis's rows otherwise
+
+
 @pytest.mark.parametrize("name, sets", [
-    ("formation-4-post.toml", ["sim.max_steps=120"]),  # a post
+    ("formation-4-post.toml", ["sim.max_steps=120", *PLANES]),  # a post
     ("reshape-12-moving.toml", ["sim.max_steps=80"]),  # a moving formation: the shared room, posts
-    ("swap-square-4.toml", ["sim.max_steps=120", "avoidance.right_hand_deg=0"]),  # no right-hand turn
-    ("swap-square-4.toml", ["sim.max_steps=120", "controller.velocity_tau_s=0.2"]),  # a lagging model
+    ("swap-square-4.toml", ["sim.max_steps=120", *PLANES, "avoidance.right_hand_deg=0"]),  # no right-hand turn
+    ("swap-square-4.toml", ["sim.max_steps=120", *PLANES, "controller.velocity_tau_s=0.2"]),  # a lagging model
 ])
 def test_the_compiled_rows_are_the_numpy_rows_bitwise(name, sets):
     assert _same(load_mission(MISSIONS / name, sets)) >= 100

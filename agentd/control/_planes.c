@@ -9,8 +9,8 @@
  * _fill_plane_rows.
  *
  * One function, fill(): the arrays are float64 (slot_nbr int64), C-contiguous, passed
- * through the buffer protocol; the caller (agentd/control/mpc.py) checks nothing here is
- * ever called with other shapes.
+ * through the buffer protocol. Each buffer's length is checked against the sizes given
+ * (a ValueError naming it otherwise); their shapes are those documented at fill().
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

@@ -330,10 +330,9 @@ class AgentController:
         self._av_per = 1 if av.hard_form == "average" else len(self._av_steps)
         self._n_av = self._n_targets * self._av_per if av.hard else 0  # avoidance rows
         # the planes: one slack per target slot, in all its rows, each row's coefficient its
-        # own shortfall (_fill_plane_rows); the thesis's rows: one slack per row. A slot's one
-        # slack at coefficient 1 would give every row of the slot what its worst row needs:
-        # swap-polygon-30 (seed 1) then came to 0.036 m, 57 steps below D, where one slack
-        # per row keeps 0.55 m (docs/safety.md, "One slack per slot")
+        # own shortfall (_fill_plane_rows); the thesis's rows: one slack per row, since a
+        # slot's one slack at coefficient 1 would give every row of the slot what its worst
+        # row needs (docs/safety.md, "The thesis's formulation")
         self._n_av_slack = (self._n_targets if av.planes else self._n_av) if av.hard else 0
         self._n_cn = self.max_neighbors if cn.hard else 0
         # input-rate rows |u(s) - u(s-1)| <= a_max T, s = 1..Hu-1 (s = 0 is in the box bounds):
@@ -403,7 +402,7 @@ class AgentController:
         self._row_av = r
         xy_cols = np.array([3 * sidx + a for sidx in range(Hu) for a in (0, 1)])
         av_r = np.repeat(r + np.arange(self._n_av), 2 * Hu + 1)
-        # every row of a slot shares the slot's slack: row (slot j, step) holds column col_av + j
+        # the planes: every row of slot j holds column col_av + j; the thesis's rows: row k, col_av + k
         per_slack = self._av_per if av.planes else 1  # rows sharing one slack
         av_c = np.concatenate([np.r_[xy_cols, self._col_av + k // per_slack] for k in range(self._n_av)]) if self._n_av else np.zeros(0, np.int64)
         self._A_av = A.add(av_r, av_c)
