@@ -21,16 +21,15 @@ from drivers.mavlink import MavlinkDriver  # noqa: E402
 from fleetlib import PX4_TEST_HEARTBEAT_HZ, wait_for  # noqa: E402
 from hoststall import StallMeter  # noqa: E402
 from sim.emulators.px4 import EmulatorSettings, PX4Emulator, mav  # noqa: E402
+from agentd.tools.launch import free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
 
 def udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
-    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
-    from agentd.tools.launch import free_udp_ports
-
-    return free_udp_ports(1)[0]
+    """A UDP port on 127.0.0.1, free a moment ago, below the ephemeral range (the driver's own
+    socket cannot take it first)."""
+    return free_udp_port()
 
 
 ORIGIN = (2.0, -1.0, 0.0)  # the vehicle powers on here (world ENU)

@@ -26,6 +26,7 @@ from drivers.mavsdk_driver import MavsdkDriver
 from fleetlib import PX4_TEST_HEARTBEAT_HZ
 from hoststall import StallMeter
 from sim.emulators.px4 import MODE_OFFBOARD, EmulatorSettings, PX4Emulator
+from agentd.tools.launch import free_udp_port
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
@@ -39,11 +40,9 @@ CLIMB_M_S = 1.0
 
 
 def udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
-    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
-    from agentd.tools.launch import free_udp_ports
-
-    return free_udp_ports(1)[0]
+    """A UDP port on 127.0.0.1, free a moment ago, below the ephemeral range (the driver's own
+    socket cannot take it first)."""
+    return free_udp_port()
 
 
 def wait_for(cond, timeout_s: float, period_s: float = 0.02) -> bool:

@@ -23,7 +23,7 @@ from sim.batch.trial import run_trial
 
 MISSIONS = Path(__file__).resolve().parents[1] / "deploy" / "missions"
 
-pytestmark = pytest.mark.skipif(mpc._planes is None, reason="needs the compiled plane rows: a C compiler and "
+pytestmark = pytest.mark.skipif(not mpc.PLANE_ROWS_COMPILED, reason="needs the compiled plane rows: a C compiler and "
                                 "Python's headers when the project is installed (setup.py builds agentd/control/_planes.c)")
 
 

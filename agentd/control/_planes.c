@@ -85,7 +85,8 @@ static int get(PyObject *o, Buf *buf, int writable, Py_ssize_t want_bytes, const
  *      m_unit, m_norm, rh_cos, rh_sin, share, two_w0, restore_m, slack_weight,
  *      vals, lo, hi, short_scaled, below, slot_nbr, u_slack, q_slack) -> dropped
  *
- * Inputs (J neighbours in reach of the avoidance, K slots, P posts, horizon Hp, Hu inputs):
+ * Inputs (J neighbours in reach of the avoidance, K slots, P posts, horizon Hp, Hu inputs;
+ * positions and widths in m, horizontal x, y of world ENU):
  *   Pi (J, Hp, 2)  this agent's side of each pair (its plan in force, or where it is)
  *   Pj (J, Hp, 2)  the neighbours' plans
  *   w (J,)         each pair's half-width; tie (J,) the side of a coincident pair (+-1)

@@ -41,6 +41,8 @@ try:  # the plane rows compiled (agentd/control/_planes.c, built by the install 
     from . import _planes
 except ImportError:  # the numpy code below gives the same rows
     _planes = None
+#: the compiled plane rows are built (else every controller computes them in numpy)
+PLANE_ROWS_COMPILED = _planes is not None
 
 _XY = slice(0, 2)
 TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fraction of D
@@ -256,7 +258,7 @@ class AgentController:
         self.obstacles = settings.obstacles
         #: the plane rows from the compiled kernel (agentd/control/_planes.c) where it is built;
         #: False: from the numpy code, the reference (the same rows bitwise)
-        self.compiled_rows = _planes is not None
+        self.compiled_rows = PLANE_ROWS_COMPILED
         # the soft repulsion from a target we close on, turned counter-clockwise by swirl_deg:
         # everyone passes on the right
         th = math.radians(settings.avoidance.swirl_deg)
@@ -1257,20 +1259,14 @@ class AgentController:
         self._slot_nbr.fill(-1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
         J = len(avoid_idx)
-        if self.compiled_rows and all(nbrs[i].known for i in avoid_idx):
+        any_unknown = not all(nbrs[i].known for i in avoid_idx)
+        if self.compiled_rows and not any_unknown:
             return self._compiled_plane_rows(base, nbrs, avoid_idx, futures, own_shifted, mine, still, dev)
         if J and K:
-            Pj = futures[np.asarray(avoid_idx, dtype=np.int64), 1:, _XY]  # (J, Hp, 2)
-            # with the neighbour's plan and ours: the planes between the plans; otherwise
-            # between where we both are (a buffered Voronoi cell, held over the horizon)
-            with_plan = np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx]) & (mine is not None)
-            Pi = np.where(with_plan[:, None, None], mine if mine is not None else still, still[None])  # (J, Hp, 2)
-            clear = np.array([nbrs[i].clearance_m for i in avoid_idx])
-            w = self._w0_m + clear + self.tracking_error_m  # (J,)
+            Pj, Pi, w = self._pair_sides(nbrs, avoid_idx, futures, mine, still)
             d = Pi - Pj
             dist = np.sqrt((d * d).sum(axis=2))  # (J, Hp)
             reach = 2.0 * w[:, None] + 2.0 * dev[None, :]  # (J, Hp)
-            any_unknown = not all(nbrs[i].known for i in avoid_idx)
             if any_unknown:
                 unknown = ~np.array([nbrs[i].known for i in avoid_idx])  # (J,) plan in force not heard of
                 # what it may fly since its last plan heard: any input in the box, from the
@@ -1289,9 +1285,8 @@ class AgentController:
             sel = (order, self._steps_row)
             taken = np.isfinite(key[sel])  # (K', Hp)
             dropped = 0 if k_used == J else int(np.isfinite(key).sum() - taken.sum())  # every one has a slot when K >= J
-            tie = np.array([1.0 if self.id > nbrs[i].id else -1.0 for i in avoid_idx])  # (J,) coincident plans
             coincident = np.zeros((J, 1, 2))
-            coincident[:, 0, 0] = tie
+            coincident[:, 0, 0] = self._ties(nbrs, avoid_idx)
             n = np.where(dist[:, :, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, :, None], coincident)
             N = self._right_hand(n, dist, 2.0 * w[:, None])
             if any_unknown:  # the plane at the box's far side, not the pair's shared one
@@ -1364,21 +1359,16 @@ class AgentController:
         (agentd/control/_planes.c): the same operations in the same order, so the same rows
         bitwise (tests/test_planes_kernel.py); the numpy code is the reference."""
         Hp, Hu, K = self.Hp, self.Hu, self._k
-        J = len(avoid_idx) if K else 0
-        idx = np.asarray(avoid_idx[:J], dtype=np.int64)
-        Pj = futures[idx, 1:, _XY]  # (J, Hp, 2), a copy
-        with_plan = np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx[:J]], bool) & (mine is not None)
-        Pi = np.where(with_plan[:, None, None], mine if mine is not None else still, still[None])  # (J, Hp, 2)
-        w = self._w0_m + np.array([nbrs[i].clearance_m for i in avoid_idx[:J]], float) + self.tracking_error_m  # (J,)
-        tie = np.array([1.0 if self.id > nbrs[i].id else -1.0 for i in avoid_idx[:J]])
-        sharing = self.moving is not None and self._path_dirs.any()
-        same = (np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].id not in self.one_way for i in avoid_idx[:J]], float)
-                if sharing else np.zeros(J))
+        pairs = avoid_idx if K else []  # no slot: no neighbour rows
+        J = len(pairs)
+        Pj, Pi, w = self._pair_sides(nbrs, pairs, futures, mine, still)
+        sharing = self._shares_room()
+        same = self._same_path(nbrs, pairs) if sharing else np.zeros(J)
         dirs = self._path_dirs if sharing else np.zeros((Hp, 2))
         post_w = self._post_keep_m() if self.obstacles else np.zeros(0)
         r0, c0, n_av, n_sl = self._row_av, self._col_av, self._n_av, self._n_av_slack
         return _planes.fill(
-            J, K, len(self.obstacles), Hp, Hu, Pi, Pj, w, tie, same, np.ascontiguousarray(dirs, float), self._post_xy,
+            J, K, len(self.obstacles), Hp, Hu, Pi, Pj, w, self._ties(nbrs, pairs), same, dirs, self._post_xy,
             mine if mine is not None else still, post_w, dev, np.ascontiguousarray(own_shifted[:, _XY]),
             np.ascontiguousarray(np.broadcast_to(base[:, _XY], (Hp, 2))), self._M_unit, self._M_norm,
             self._rh_cos, self._rh_sin, PLANE_SHARE_MOVING, 2.0 * self._w0_m, float(self._restore_m), PLANE_SLACK_WEIGHT,
@@ -1394,16 +1384,40 @@ class AgentController:
         (gap / 2 - w) / T (docs/controller/moving.md). Both agents draw the same plane: the
         same published plans, the same path (``path_seq``), w0 the mission's."""
         mid = 0.5 * (Pi + Pj)
-        if self.moving is None or not self._path_dirs.any():
+        if not self._shares_room():
             return mid
-        # peers on the same path share it; a leader and its follower (one listens to the
-        # other, not back) keep the midpoint: the follower behind takes no room from its
-        # leader, whose reference it follows, and a leader behind none from its follower
-        same = np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].id not in self.one_way for i in avoid_idx],
-                        float)  # (J,)
+        same = self._same_path(nbrs, avoid_idx)
         room = np.maximum(0.0, (N * (Pi - Pj)).sum(axis=2) - 2.0 * self._w0_m)  # (J, Hp) m
         share = -PLANE_SHARE_MOVING * (N * self._path_dirs[None]).sum(axis=2) * room * same[:, None]  # (J, Hp) m
         return mid - share[:, :, None] * N
+
+    def _pair_sides(self, nbrs: list[_Neighbor], avoid_idx: list[int], futures: np.ndarray, mine: np.ndarray | None,
+                    still: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Pj, Pi, w) for the pairs with the neighbours ``avoid_idx``: their plans' positions
+        at steps 1..Hp (J, Hp, 2) m, world ENU; this agent's side of each pair (J, Hp, 2) m:
+        its plan in force where both have a plan (the planes between the plans), else where
+        it is (a buffered Voronoi cell, held over the horizon); and each pair's half-width
+        w (J,) m. ``mine``: this agent's plan in force (Hp, 2) m or None; ``still``: (Hp, 2) m."""
+        Pj = futures[np.asarray(avoid_idx, dtype=np.int64), 1:, _XY]
+        with_plan = np.array([nbrs[i].plan_u_m_s is not None for i in avoid_idx], bool) & (mine is not None)
+        Pi = np.where(with_plan[:, None, None], mine if mine is not None else still, still[None])
+        w = self._w0_m + np.array([nbrs[i].clearance_m for i in avoid_idx], float) + self.tracking_error_m
+        return Pj, Pi, w
+
+    def _ties(self, nbrs: list[_Neighbor], avoid_idx: list[int]) -> np.ndarray:
+        """(J,): the side (+1 or -1 along x) of each pair whose plans coincide, by id."""
+        return np.array([1.0 if self.id > nbrs[i].id else -1.0 for i in avoid_idx])
+
+    def _shares_room(self) -> bool:
+        """A moving formation's reference moves within the horizon: its pairs share the spare room."""
+        return self.moving is not None and bool(self._path_dirs.any())
+
+    def _same_path(self, nbrs: list[_Neighbor], avoid_idx: list[int]) -> np.ndarray:
+        """(J,) 1.0 where the pair shares the moving formation's spare room: peers on the same
+        path; a leader and its follower (one listens to the other, not back) keep the
+        midpoint: the follower behind takes no room from its leader, whose reference it
+        follows, and a leader behind none from its follower."""
+        return np.array([nbrs[i].path_seq == self.path_seq and nbrs[i].id not in self.one_way for i in avoid_idx], float)
 
     def _right_hand(self, n: np.ndarray, dist: np.ndarray, need: float) -> np.ndarray:
         """Normals (..., 2) turned counter-clockwise by the right-hand angle, or by less

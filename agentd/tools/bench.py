@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from agentd.control.mpc import PLANE_ROWS_COMPILED
 from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings, SolverSettings
 from agentd.config.mission import AgentSpec, Mission, SimSettings
 
@@ -49,12 +50,6 @@ def bench_mission(neighbors: int, ticks: int, hard_form: str = "planes", backend
     return Mission("bench", "bench", "agentd bench scene", mpc, tuple(agents), sim, "<bench>")
 
 
-def _planes_built() -> bool:
-    from agentd.control import mpc
-
-    return mpc._planes is not None
-
-
 def run_bench(neighbors: int, ticks: int, hard_form: str = "planes", backend: str = "osqp", slots: int = 0) -> dict:
     from sim.batch.trial import run_trial
 
@@ -77,7 +72,7 @@ def run_bench(neighbors: int, ticks: int, hard_form: str = "planes", backend: st
         "setup": {
             "backend": backend,
             "neighbor_slots": slots,
-            "plane_rows": "compiled" if _planes_built() else "numpy",  # agentd/control/_planes.c, or its numpy reference
+            "plane_rows": "compiled" if PLANE_ROWS_COMPILED else "numpy",  # agentd/control/_planes.c, or its numpy reference
             "Hp": 15,
             "Hu": 10,
             "architecture": "distributed",

@@ -18,14 +18,6 @@ import numpy as np
 __all__ = ["run_bench_link"]
 
 
-def _udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago, below the ephemeral range (the
-    driver's own socket cannot take it first: agentd.tools.launch.free_udp_ports)."""
-    from agentd.tools.launch import free_udp_ports
-
-    return free_udp_ports(1)[0]
-
-
 def _driver(name: str, port: int):
     from drivers.mavlink import MavlinkDriverSettings
     from drivers.mavsdk_driver import MavsdkDriverSettings
@@ -44,7 +36,9 @@ def run_bench_link(driver: str, *, commands: int = 600, period_s: float = 0.05, 
     and return latency median/p99/max, setpoint gaps, and the setpoint rate."""
     from sim.emulators.px4 import EmulatorSettings, PX4Emulator
 
-    port = _udp_port()
+    from agentd.tools.launch import free_udp_port
+
+    port = free_udp_port()
     emu = PX4Emulator(EmulatorSettings(port=port))
     emu.start()
     drv = _driver(driver, port)

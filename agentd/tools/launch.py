@@ -952,9 +952,8 @@ VEHICLE_HOST = "vehicle host"  #: the name of the `agentd emulate plants` proces
 
 
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that was free a moment ago, outside the ephemeral range (:func:`free_udp_ports`)."""
+    return free_udp_ports(1)[0]
 
 
 def free_udp_ports(n: int) -> list[int]:

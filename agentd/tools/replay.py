@@ -393,27 +393,31 @@ class Grid:
         return None if index is None else self.first_tick + index
 
 
+def _last_known(n: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(src, age), each (n,): at each grid index the row of the last known index at or
+    before it (before the first known index, the first) and how many ticks after that
+    index it lies (0 before the first). idx: (S,) sorted unique grid indices."""
+    src = np.full(n, -1, dtype=np.int64)
+    src[idx] = np.arange(len(idx))
+    src = np.maximum.accumulate(src)
+    age = np.where(src < 0, 0, np.arange(n) - idx[np.maximum(src, 0)])
+    return np.maximum(src, 0), age
+
+
 def _hold(n: int, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     """(n, ...) rows: at each grid index the value of the last known index at or before
     it; before the first known index, the first value. idx: (S,) sorted unique."""
-    src = np.full(n, -1, dtype=np.int64)
-    src[idx] = np.arange(len(idx))
-    src = np.maximum.accumulate(src)
-    src[src < 0] = 0
-    return values[src]
+    return values[_last_known(n, idx)[0]]
 
 
 def _on_plan(n: int, idx: np.ndarray, positions: np.ndarray, predicted: np.ndarray) -> np.ndarray:
-    """(n, 3) positions at each grid index: the state's position where there is one, else
-    where the last state's plan puts the agent (:func:`agentd.bus.wire.planned_position`,
-    as the launch's watcher places a silent agent); before the first state, its position.
-    idx: (S,) sorted unique; positions (S, 3); predicted (S, P, 3)."""
-    src = np.full(n, -1, dtype=np.int64)
-    src[idx] = np.arange(len(idx))
-    src = np.maximum.accumulate(src)
-    steps = np.where(src < 0, 0, np.arange(n) - idx[np.maximum(src, 0)])
-    src[src < 0] = 0
-    return planned_position(positions[src], predicted[src], steps)
+    """(n, 3) positions (m, world ENU) at each grid index: the state's position where there
+    is one, else where the last state's plan puts the agent
+    (:func:`agentd.bus.wire.planned_position`, as the launch's watcher places a silent
+    agent); before the first state, its position. idx: (S,) sorted unique; positions
+    (S, 3); predicted (S, P, 3)."""
+    src, age = _last_known(n, idx)
+    return planned_position(positions[src], predicted[src], age)
 
 
 def _plan_arrays(rec: Recording, ids: tuple[str, ...], k0: int, steps: int):
