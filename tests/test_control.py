@@ -816,3 +816,4 @@ def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
         times = {T: _time_to_close(T, n, smoothing_s=smoothing) for T in (0.1, 0.05, 0.02, 0.01)}
         assert all(t is not None and 0.45 <= t <= 0.56 for t in times.values()), (smoothing, times)
 
+

@@ -411,3 +411,114 @@ def test_compare_and_the_command_line(captured, tmp_path, capsys):
     assert out["qps"] == len(few) and list(out["backends"]) == ["osqp"]
     assert main(["bench-qp", "--backends", "nope"]) == 2
     assert "unknown backend 'nope'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- DAQP's slack set
+
+
+def elastic(q_slack: float) -> tuple[Pattern, Pattern, dict]:
+    """min 1/2 x^2 - 10 x + q s1 + 1/2 s1^2 + q s2 + 1/2 s2^2 over x in [-100, 100], s >= 0,
+    rows -x + s1 >= -1 (x <= 1 + s1) and x + s2 >= -50: the controller's slack structure
+    (a slack column in one row, its own simple bound at 0, a linear cost and curvature 1)."""
+    P = Pattern(3, 3)
+    P.add([0, 1, 2], [0, 1, 2])
+    A = Pattern(5, 3)
+    A.add([0, 1, 2], [0, 1, 2])
+    A.add([3, 3, 4, 4], [0, 1, 0, 2])
+    data = {
+        "P_vals": np.ones(3),
+        "q": np.array([-10.0, q_slack, q_slack]),
+        "A_vals": np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0]),
+        "l": np.array([-100.0, 0.0, 0.0, -1.0, -50.0]),
+        "u": np.array([100.0, np.inf, np.inf, np.inf, np.inf]),
+    }
+    return P, A, data
+
+
+needs_daqp = pytest.mark.skipif("daqp" not in INSTALLED, reason="daqp not installed")
+
+
+@needs_daqp
+def test_the_slack_set_refuses_a_hard_answer_whose_row_costs_more_than_its_slack():
+    """With the row hard, x = 1 and the row's multiplier is 9. A slack weight of 20 pays for
+    that (the hard answer is the whole QP's, stage 1); a weight of 2 does not: the whole QP
+    gives way, x - 10 + 2 + (x - 1) = 0, x = 4.5, s1 = 3.5, and so must the slack set (stage 2)."""
+    for q_slack, x, s1, stage in ((20.0, 1.0, 0.0, 1), (2.0, 4.5, 3.5, 2)):
+        P, A, d = elastic(q_slack)
+        qp = make_qp(P, A, settings_for("daqp"), slacks=np.array([1, 2]))
+        assert qp.slack_set is not None
+        sol = qp.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+        assert sol.stage == stage and sol.x is not None, sol
+        np.testing.assert_allclose(sol.x, [x, s1, 0.0], atol=1e-9)
+        whole = make_qp(P, A, settings_for("daqp", slack_set=False), slacks=np.array([1, 2]))
+        ref = whole.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+        assert whole.slack_set is None and ref.stage == 0
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-9)
+
+
+@needs_daqp
+def test_the_slack_set_gives_way_where_the_rows_cannot_all_hold():
+    """x <= 1 + s1 and x >= 3 - s2: no x meets both hard rows. From a start that violates a
+    row, stage 2 takes that row's slack; with no start, nothing points at a slack and the
+    whole QP is solved (stage 3). Either way the whole QP's optimum: with q = 1, x - 10 +
+    (x - 1) + 1 = 0 where only s1 gives way, x = 5."""
+    P, A, d = elastic(1.0)
+    d["l"][4] = 3.0
+    ref = make_qp(P, A, settings_for("daqp", slack_set=False)).solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+    np.testing.assert_allclose(ref.x, [5.0, 4.0, 0.0], atol=1e-9)
+    for x0, stage in ((np.array([2.0, 0.0, 0.0]), 2), (None, 3)):
+        qp = make_qp(P, A, settings_for("daqp"), slacks=np.array([1, 2]))
+        sol = qp.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"], x0)
+        assert sol.stage == stage, sol
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-9)
+
+
+@needs_daqp
+def test_the_slack_set_needs_the_controllers_slack_structure():
+    P, A, d = elastic(1.0)
+    coupled = Pattern(3, 3)
+    coupled.add([0, 0, 1, 2], [0, 1, 1, 2])  # x and s1 coupled in P
+    with pytest.raises(ValueError, match="coupled"):
+        make_qp(coupled, A, settings_for("daqp"), slacks=np.array([1, 2]))
+    rows = Pattern(2, 3)
+    rows.add([0, 0, 1, 1], [0, 1, 0, 2])  # no simple bounds
+    with pytest.raises(ValueError, match="simple bounds"):
+        make_qp(P, rows, settings_for("daqp"), slacks=np.array([1, 2]))
+    # a slack whose lower bound is not 0 this tick: the whole QP (stage 3), the same answer
+    qp = make_qp(P, A, settings_for("daqp"), slacks=np.array([1, 2]))
+    l = d["l"].copy()
+    l[2] = -1.0
+    assert qp.solve(d["P_vals"], d["q"], d["A_vals"], l, d["u"]).stage == 3
+
+
+@needs_daqp
+def test_the_slack_set_gives_the_whole_qps_answers_in_a_crowd():
+    """Ten agents through the centre of a polygon with the thesis's rows at every step (one
+    slack per row: over 99 slack columns against 30 inputs): every QP three of them solve, solved
+    again tick by tick with the slack set as the controller does and each with a fresh solver
+    on the whole QP. Every stage but the last answers at some tick, and every answer is the
+    whole QP's optimum to DAQP's tolerance. (The flights themselves part after some 50
+    ticks: differences of 1e-16 grow tenfold every few ticks in a crowd, as any rounding
+    change does.) A 3-neighbour controller of the planes, with 3 slacks against 30 inputs,
+    solves the whole QP."""
+    from agentd.tools import bench_qp as qpbench
+    from agentd.tools.bench import bench_mission
+
+    m = bench_mission(9, 80, "per_step", "daqp")
+    m = replace(m, mpc=replace(m.mpc, avoidance=replace(m.mpc.avoidance, hard_steps=0)))  # rows at every step
+    qps = qpbench.capture(m, 80, agents=3)
+    stages, worst = np.zeros(4, np.int64), 0.0
+    solvers: dict = {}
+    for r in qps:
+        slacks = np.arange(r.nU, r.n)
+        assert slacks.size >= 9 * 11  # 9 neighbours' rows at every step
+        qp = solvers.setdefault(r.stream, make_qp(r.P, r.A, r.settings, slacks=slacks))
+        got = qp.solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0, update_P=r.update_P)
+        ref = make_qp(r.P, r.A, replace(r.settings, slack_set=False)).solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0)
+        assert got.x is not None and ref.x is not None
+        stages[got.stage] += 1
+        worst = max(worst, float(np.abs(got.x - ref.x).max()))
+    assert stages[1] > 0 and stages[2] > 0 and stages[0] == 0, stages
+    assert worst < 1e-6, worst
+    few = qpbench.capture(bench_mission(3, 2, "planes", "daqp"), 2, agents=1)[0]
+    assert make_qp(few.P, few.A, few.settings, slacks=np.arange(few.nU, few.n)).slack_set is None

@@ -460,7 +460,7 @@ class AgentController:
         if av.planes:  # taking width back: an exact penalty still (the tracking pull's multipliers
             # on unit rows of the normalised cost stay well below it), and ADMM converges far faster
             self._q[self._col_av : self._col_av + self._n_av_slack] = 0.0  # W times the slot's summed shortfall, per tick
-        self._qp = make_qp(P, A, self.settings.controller.solver)
+        self._qp = make_qp(P, A, self.settings.controller.solver, slacks=np.arange(nU, n))
         self._scale = 1.0
 
     @property

@@ -99,6 +99,8 @@ class QpSolution:
     iterations: int
     run_time_s: float
     primal_residual: float = float("nan")
+    #: which stage of a :class:`SlackSet` answered (1 no slack, 2 some, 3 the whole QP); 0 without one
+    stage: int = 0
 
     @property
     def solve_status(self) -> SolveStatus:
@@ -116,6 +118,7 @@ class QpSolution:
 
 
 _LIMITS = {7: "maximum iterations reached", 8: "run time limit reached"}
+SLACK_SET_ROUNDS = 8  #: stage-2 rounds of a SlackSet before the whole QP is solved
 
 # OSQP's status codes (OSQP 1.x), which every backend reports; a failure OSQP has no code
 # for is negative (as -100, "lower bound above upper bound")
@@ -390,6 +393,30 @@ class DaqpQp(_DenseQp):
         -8: (SOLVER_ERROR, "unsupported problem"),
     }
 
+    def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
+        super().__init__(P, A, settings)
+        #: the exact-penalty slack columns solved a few at a time, else None: with settings.slack_set,
+        #: when they are at least half as many as the other columns (DAQP's update grows with the
+        #: square of the width, so leaving them out then saves more than half of it; with fewer
+        #: the stages' own bookkeeping, some 20 us, costs about what they save)
+        many = slacks is not None and 2 * len(slacks) >= self.n - len(slacks)
+        self.slack_set = SlackSet(P, A, slacks, settings) if many and len(slacks) and settings.slack_set else None
+
+    def solve(self, P_vals, q, A_vals, l, u, x0=None, *, update_P=True, update_A=True) -> QpSolution:
+        """As :meth:`_DenseQp.solve`; with a :class:`SlackSet`, its stages first, the whole
+        QP only when they cannot answer."""
+        if self.slack_set is None:
+            return super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
+        t0 = time.perf_counter()
+        sol, iters = self.slack_set.solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
+        if sol is not None:
+            return sol
+        whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
+        if whole.x is not None:
+            self.slack_set.remember(whole.x)
+        return QpSolution(whole.x, whole.status_val, whole.status, whole.iterations + iters,
+                          time.perf_counter() - t0, whole.primal_residual, stage=3)
+
     def _allocate(self, *, simple_bounds: bool) -> None:
         super()._allocate(simple_bounds=simple_bounds)
         self._sense = np.zeros(self.m, dtype=np.intc)
@@ -446,6 +473,166 @@ class DaqpQp(_DenseQp):
         run_time = time.perf_counter() - t0  # update (the factorisations) and solve
         self._lam = info["lam"] if flag > 0 else None
         return (x, *self._status(flag), int(info["iterations"]), run_time)
+
+
+class SlackSet:
+    """A QP's exact-penalty slacks, solved as few at a time as the answer needs (DAQP).
+
+    The controller's QP (agentd/control/mpc.py) carries slack columns s >= 0, each with a
+    linear cost q_c > 0 and a small curvature eps, that let its safety rows give way when
+    nothing else can (an exact L1 penalty). Most ticks need none of them, yet a dense
+    solver pays for every one: DAQP's update of the constraint matrix costs O(m n^2), and
+    the thesis's rows carry one slack each (n = 349 for 29 neighbours over 15 steps,
+    against 30 inputs). So the QP is solved in stages, and a stage's answer is taken only
+    when it meets the optimality (KKT) conditions of the whole QP:
+
+    1. with no slack column (every row hard): a persistent, warm-started DAQP on the
+       reduced problem;
+    2. with the slack columns of a set S: those of rows the shifted plan x0 violates,
+       those whose condition failed in stage 1 and those positive in the last answer; S
+       grows by the columns whose condition fails, for at most :data:`SLACK_SET_ROUNDS`
+       rounds, each a fresh DAQP on the n - |C| + |S| columns;
+    3. else the whole QP (:class:`DaqpQp`'s own persistent solver), as without a slack set.
+
+    Why an answer so checked is the whole QP's. A stage solves the whole QP with the
+    slacks of C \\ S fixed at 0, exactly (an active-set method, to DAQP's 1e-6 primal
+    tolerance), with multipliers y (y < 0 where a lower bound holds, as OSQP's). Its x
+    then meets the whole QP's primal feasibility (s_c = 0 meets s_c's bound row, since
+    l_c = 0 <= u_c, checked at every solve) and its stationarity in every variable but
+    the left-out slacks. For a left-out s_c stationarity reads eps 0 + q_c + sum_r A[r, c]
+    y_r + y_c = 0, y_c being the multiplier of s_c's own bound row, which must be <= 0
+    (a lower bound, active): so the condition is the reduced cost q_c + sum_r A[r, c] y_r
+    >= 0. With it every KKT condition of the whole QP holds; the whole QP is strictly
+    convex (P positive definite on the other columns, eps > 0 on the slacks), so its
+    optimum is unique and is this answer. Stage 2 adds columns only, so it ends within |C|
+    rounds even without the round limit. The slack columns must be simple bounds (A's
+    rows 0..n-1 the identity) and touch no other column in P; otherwise a ValueError.
+    """
+
+    def __init__(self, P: Pattern, A: Pattern, slacks: np.ndarray, settings: SolverSettings):
+        n, m = A.shape[1], A.shape[0]
+        C = np.unique(np.asarray(slacks, dtype=np.int64))
+        if C.size == 0 or C[0] < 0 or C[-1] >= n:
+            raise ValueError("slack columns must be columns of the QP")
+        is_slack = np.zeros(n, bool)
+        is_slack[C] = True
+        K = np.flatnonzero(~is_slack)
+        pr, pc = P.entries()
+        if np.any((is_slack[pr] | is_slack[pc]) & (pr != pc)):
+            raise ValueError("a slack column is coupled to another column in P")
+        ar, ac = A.entries()
+        if not _identity_block(ar, ac, n):
+            raise ValueError("the slack set needs A's rows 0..n-1 to be simple bounds")
+        self.n, self.m, self.C, self.K = n, m, C, K
+        self._settings = settings
+        col_of = np.full(n, -1, np.int64)
+        col_of[K] = np.arange(K.size)
+        # stage 1: the columns K, the bound rows of K and every general row
+        self._keep_P = ~(is_slack[pr] | is_slack[pc])
+        self._keep_A = ~is_slack[ac] & ((ar >= n) | ~is_slack[np.minimum(ar, n - 1)])
+        self._rows1 = np.r_[K, np.arange(n, m)]
+        row_of = np.full(m, -1, np.int64)
+        row_of[self._rows1] = np.arange(self._rows1.size)
+        P1, A1 = Pattern(K.size, K.size), Pattern(self._rows1.size, K.size)
+        P1.add(col_of[pr[self._keep_P]], col_of[pc[self._keep_P]])
+        A1.add(row_of[ar[self._keep_A]], col_of[ac[self._keep_A]])
+        self.hard = DaqpQp(P1, A1, settings)
+        assert self.hard.simple_bounds  # (rows 0..|K|-1 of A1 are the identity on K)
+        # the general rows' entries in slack columns: the reduced costs' sums
+        e = np.flatnonzero((ar >= n) & is_slack[ac])
+        self._B_e, self._B_row = e, ar[e] - n  # (general row index)
+        slot_of = np.full(n, -1, np.int64)
+        slot_of[C] = np.arange(C.size)
+        self._B_slot = slot_of[ac[e]]
+        self._rows_with = np.unique(self._B_row)  # general rows holding a slack
+        # stage 2 works on dense copies of the whole QP
+        self._lay = _DenseLayout(P, A, simple_bounds=True)
+        self._H = np.zeros((n, n))
+        self._G = np.zeros((m - n, n))
+        self._last_positive = np.zeros(C.size, bool)
+        self.stages = np.zeros(4, np.int64)  #: answers per stage (index 1..3)
+
+    def remember(self, x: np.ndarray) -> None:
+        """The slacks positive in the answer flown: stage 2 starts from them next time."""
+        self._last_positive = x[self.C] > 0
+
+    def _reduced_costs(self, q, A_vals, y_general: np.ndarray) -> np.ndarray:
+        """q_c + sum_r A[r, c] y_r for every slack column c (y over the general rows)."""
+        w = A_vals[self._B_e] * y_general[self._B_row]
+        return q[self.C] + np.bincount(self._B_slot, weights=w, minlength=self.C.size)
+
+    def _failing(self, q, A_vals, y_general, u, left_out: np.ndarray) -> np.ndarray:
+        """The left-out slack columns (mask over C) whose reduced cost is negative."""
+        g = self._reduced_costs(q, A_vals, y_general)
+        tol = 1e-9 * (1.0 + np.abs(q[self.C]))
+        return left_out & (g < -tol) & (u[self.C] > 0)
+
+    def solve(self, P_vals, q, A_vals, l, u, x0, *, update_P: bool, update_A: bool) -> tuple[QpSolution | None, int]:
+        """Stages 1 and 2: (the answer, its iterations) or (None, iterations spent) for stage 3."""
+        t0 = time.perf_counter()
+        n, C, K = self.n, self.C, self.K
+        if np.any(l[C] != 0.0) or np.any(u[C] < 0.0):
+            return None, 0
+        sol = self.hard.solve(P_vals[self._keep_P], q[K], A_vals[self._keep_A], l[self._rows1], u[self._rows1],
+                              None if x0 is None else x0[K], update_P=update_P, update_A=update_A)
+        iters = sol.iterations
+        left_out = np.ones(C.size, bool)
+        S = self._last_positive & (u[C] > 0)
+        if sol.x is not None and sol.status_val == SOLVED:
+            bad = self._failing(q, A_vals, self.hard._lam[K.size :], u, left_out)
+            if not bad.any():
+                x = np.zeros(n)
+                x[K] = sol.x
+                self._last_positive[:] = False
+                self.stages[1] += 1
+                return QpSolution(x, SOLVED, "solved", iters, time.perf_counter() - t0, sol.primal_residual, stage=1), iters
+            S |= bad
+        # stage 2
+        lay = self._lay
+        np.put(self._H, lay.P_upper, P_vals)
+        np.put(self._H, lay.P_lower, P_vals)
+        np.put(self._G, lay.G_flat, A_vals[lay.gen_sel])
+        lo_g, hi_g = l[n:], u[n:]
+        if x0 is not None:  # rows the shifted plan violates with no slack
+            r = self._rows_with
+            act = self._G[np.ix_(r, K)] @ x0[K]
+            viol = r[(act < lo_g[r] - 1e-9) | (act > hi_g[r] + 1e-9)]
+            if viol.size:
+                S[self._B_slot[np.isin(self._B_row, viol)]] = True
+        S &= u[C] > 0
+        if not S.any():  # stage 2 would be stage 1 again: nothing points at a slack
+            return None, iters
+        inf = DaqpQp.infinity
+        eq_g = (lo_g == hi_g) & (np.abs(lo_g) < inf)
+        s = self._settings
+        for _ in range(SLACK_SET_ROUNDS):
+            J = np.r_[K, C[S]]
+            H = self._H[np.ix_(J, J)]
+            G = self._G[:, J]
+            lo = np.clip(np.r_[l[J], lo_g], -inf, inf)
+            hi = np.clip(np.r_[u[J], hi_g], -inf, inf)
+            sense = np.zeros(lo.size, dtype=np.intc)
+            sense[J.size :][eq_g] = 5
+            sense[: J.size][(l[J] == u[J])] = 5
+            xs, _f, flag, info = self.hard._lib.solve(H, q[J], G, hi, lo, sense, iter_limit=int(s.max_iter),
+                                            time_limit=float(s.time_limit_s))
+            iters += int(info["iterations"])
+            if flag != 1:
+                return None, iters
+            left_out = ~S
+            bad = self._failing(q, A_vals, info["lam"][J.size :], u, left_out)
+            if not bad.any():
+                x = np.zeros(n)
+                x[J] = xs
+                Gx = G @ xs
+                pri = max(0.0, float(np.maximum(l[J] - xs, xs - u[J]).max()),
+                          float(np.maximum(lo_g - Gx, Gx - hi_g).max()) if Gx.size else 0.0)
+                self._last_positive = x[C] > 0
+                self.stages[2] += 1
+                sol = QpSolution(x, SOLVED, "solved", iters, time.perf_counter() - t0, pri, stage=2)
+                return (sol if usable(SOLVED, pri, s) else None), iters
+            S |= bad
+        return None, iters
 
 
 class ProxsuiteQp(_DenseQp):
@@ -569,11 +756,15 @@ BACKENDS: dict[str, tuple[str, type]] = {
 }
 
 
-def make_qp(P: Pattern, A: Pattern, settings: SolverSettings):
-    """The solver ``settings.backend`` names, for the patterns P (upper triangle) and A."""
+def make_qp(P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
+    """The solver ``settings.backend`` names, for the patterns P (upper triangle) and A.
+    ``slacks``: the exact-penalty slack columns, which DAQP solves as a :class:`SlackSet`
+    (when ``settings.slack_set``); the other backends take the whole QP."""
     name = settings.backend
     if name not in BACKENDS:
         raise ValueError(f"unknown QP backend {name!r}; known: {', '.join(BACKENDS)}")
     if name not in installed_backends():
         raise ValueError(f"QP backend {name!r} is not installed (pip install {BACKENDS[name][0]}); installed: {', '.join(installed_backends())}")
+    if name == "daqp":
+        return DaqpQp(P, A, settings, slacks)
     return BACKENDS[name][1](P, A, settings)

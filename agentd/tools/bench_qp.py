@@ -23,13 +23,13 @@ well), the CPU time of this thread over the same call (the wall time a machine w
 nothing else running would show: the machine's load average is in the result), the
 solver's own time, iterations, and the QPs whose answer may not be flown (x is
 None: the controller would brake). Every answer is held against a reference solution,
-DAQP's with a fresh solver (an active-set method solves exactly, up to its 1e-6 primal
+DAQP's with a fresh solver on the whole QP (no slack set; an active-set method solves exactly, up to its 1e-6 primal
 tolerance; OSQP at 1e-9 where DAQP is missing or fails), itself checked against OSQP at
 1e-9 on a sample (OSQP that tight is too slow to run on every QP: seconds on a few): by
 the objective difference (relative to max(1, |J_ref|)), the largest difference of the
 inputs (the first 3 Hu entries of x, m/s) and the largest constraint violation
 max(l - Ax, Ax - u, 0) (normalised rows, about metres), computed here the same way for
-every backend. DAQP's own cold row is then zero by construction; its sequence row shows
+every backend. DAQP (with its slack set where the controller would use one) is then held against its own whole-QP answer; its sequence row shows
 what its warm start changes.
 """
 
@@ -84,6 +84,12 @@ class CapturedQp:
     @property
     def n(self) -> int:
         return self.A.shape[1]
+
+    @property
+    def slacks(self) -> np.ndarray:
+        """The slack columns (every column after the inputs), as the controller hands them to
+        :func:`~agentd.control.qp.make_qp`: DAQP solves them as its slack set."""
+        return np.arange(self.nU, self.n)
 
     @property
     def m(self) -> int:
@@ -270,7 +276,7 @@ def _reference(qps: Sequence[CapturedQp], progress, checks: int) -> tuple[list[n
     for r in qps:
         x = None
         if "daqp" in have:
-            d = make_qp(r.P, r.A, replace(r.settings, backend="daqp")).solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0)
+            d = make_qp(r.P, r.A, replace(r.settings, backend="daqp", slack_set=False)).solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0)
             x = d.x if d.status_val == 1 else None
         if x is None:
             x = tight(r)
@@ -306,7 +312,7 @@ def _solve_all(qps: Sequence[CapturedQp], backend: str, mode: str, progress) -> 
     if mode == "cold":
         for i, r in enumerate(qps):
             t0, c0 = time.perf_counter(), time.thread_time()
-            sol = make_qp(r.P, r.A, replace(r.settings, backend=backend)).solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0)
+            sol = make_qp(r.P, r.A, replace(r.settings, backend=backend), slacks=r.slacks).solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0)
             out[i] = (sol, time.perf_counter() - t0, time.thread_time() - c0)
             if progress:
                 progress()
@@ -317,7 +323,7 @@ def _solve_all(qps: Sequence[CapturedQp], backend: str, mode: str, progress) -> 
         r = qps[i]
         qp = solvers.get(r.stream)
         if qp is None:
-            qp = solvers[r.stream] = make_qp(r.P, r.A, replace(r.settings, backend=backend))
+            qp = solvers[r.stream] = make_qp(r.P, r.A, replace(r.settings, backend=backend), slacks=r.slacks)
         t0, c0 = time.perf_counter(), time.thread_time()
         sol = qp.solve(r.P_vals, r.q, r.A_vals, r.l, r.u, r.x0, update_P=r.update_P)
         out[i] = (sol, time.perf_counter() - t0, time.thread_time() - c0)
