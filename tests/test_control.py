@@ -817,3 +817,22 @@ def test_the_formation_closes_at_the_convergence_time_on_any_clock(n):
         assert all(t is not None and 0.45 <= t <= 0.56 for t in times.values()), (smoothing, times)
 
 
+
+def test_per_step_rows_sit_at_as_many_distinct_steps_as_asked():
+    """avoidance.hard_steps = n puts the thesis's rows at n distinct horizon steps, the
+    first and the last among them, and 0 at every step. (Rounding the geometric spacing
+    used to repeat steps near the start and drop the copies: 0 gave 11 of 15 steps, with
+    no rows at steps 9, 11, 13 and 14, though the mission files asked for every step.)"""
+    from agentd.control.mpc import row_steps
+
+    for Hp in (1, 2, 5, 15, 30):
+        assert row_steps(0, Hp).tolist() == list(range(Hp))
+        for n in range(1, Hp + 3):
+            steps = row_steps(n, Hp)
+            assert steps.size == min(n, Hp) and np.all(np.diff(steps) > 0)
+            assert steps[0] == 0 and (n == 1 or steps[-1] == Hp - 1)
+    assert (row_steps(3, 15) + 1).tolist() == [1, 4, 15]  # the spacing the docs give
+    assert (row_steps(5, 15) + 1).tolist() == [1, 2, 4, 8, 15]
+    s = MpcSettings(controller=ControllerSettings(), avoidance=AvoidanceSettings(mode="hard", D=0.5, hard_form="per_step", hard_steps=0))
+    ctl = AgentController(s, "a", np.zeros(3), 2)
+    assert ctl._av_steps.tolist() == list(range(15)) and ctl._n_av == 2 * 15

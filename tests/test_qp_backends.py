@@ -499,8 +499,8 @@ def test_the_slack_set_gives_the_whole_qps_answers_in_a_crowd():
     on the whole QP. Every stage but the last answers at some tick, and every answer is the
     whole QP's optimum to DAQP's tolerance. (The flights themselves part after some 50
     ticks: differences of 1e-16 grow tenfold every few ticks in a crowd, as any rounding
-    change does.) A 3-neighbour controller of the planes, with 3 slacks against 30 inputs,
-    solves the whole QP."""
+    change does.) A QP with 3 slacks against 30 inputs is solved whole, and so are the
+    planes, whatever their number of slacks."""
     from agentd.tools import bench_qp as qpbench
     from agentd.tools.bench import bench_mission
 
@@ -522,3 +522,8 @@ def test_the_slack_set_gives_the_whole_qps_answers_in_a_crowd():
     assert worst < 1e-6, worst
     few = qpbench.capture(bench_mission(3, 2, "planes", "daqp"), 2, agents=1)[0]
     assert make_qp(few.P, few.A, few.settings, slacks=np.arange(few.nU, few.n)).slack_set is None
+    from agentd.control.mpc import AgentController
+
+    planes = bench_mission(29, 2, "planes", "daqp")  # 29 slots and 15 workspace slacks, yet solved whole
+    assert AgentController(planes.mpc, "a", np.zeros(3), 29)._qp.slack_set is None
+    assert AgentController(m.mpc, "a", np.zeros(3), 9)._qp.slack_set is not None

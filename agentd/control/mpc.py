@@ -107,6 +107,23 @@ class _AvoidanceTerm(NamedTuple):
     kept_why: str | None = None  #: no plan may be drawn this tick: the plan in force flies on
 
 
+def row_steps(count: int, Hp: int) -> np.ndarray:
+    """The horizon steps (0-based) that carry the thesis's per-step rows: ``count`` distinct
+    steps (0 or ``count >= Hp``: all ``Hp``), geometrically spaced from the first to the last
+    and always including both; where rounding the geometric sequence repeats a step (at the
+    near end, for counts above 6 of 15) the next one is taken instead (8 of 15: steps 1, 2, 3,
+    4, 5, 7, 10, 15, in 1-based steps)."""
+    n = Hp if count <= 0 else min(count, Hp)
+    if n == 1:
+        return np.array([0])
+    wanted = np.round(np.geomspace(1, Hp, n)).astype(int)
+    steps = np.empty(n, np.int64)
+    for i, w in enumerate(wanted):  # strictly increasing, leaving room for the steps still to come
+        lo = steps[i - 1] + 1 if i else 1
+        steps[i] = min(max(int(w), lo), Hp - (n - 1 - i))
+    return steps - 1
+
+
 def reference_term(z: np.ndarray, Zc: np.ndarray | None, Hp: int, distributed: bool,
                    path: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, float, float]:
     """The tracking reference of one tick: (cvec (Hp, 3), alpha, err).
@@ -324,9 +341,7 @@ class AgentController:
         av, cn, ws = s.avoidance, s.connectivity, s.workspace
         self._n_targets = self._k + len(self.obstacles)
         if av.hard_form == "per_step":
-            n = Hp if av.hard_steps == 0 else min(av.hard_steps, Hp)
-            # geometrically spaced steps, always including the first and the last
-            self._av_steps = np.unique(np.round(np.geomspace(1, Hp, n)).astype(int) - 1)
+            self._av_steps = row_steps(av.hard_steps, Hp)
         else:
             self._av_steps = np.arange(Hp)
         self._av_per = 1 if av.hard_form == "average" else len(self._av_steps)
@@ -460,7 +475,11 @@ class AgentController:
         if av.planes:  # taking width back: an exact penalty still (the tracking pull's multipliers
             # on unit rows of the normalised cost stay well below it), and ADMM converges far faster
             self._q[self._col_av : self._col_av + self._n_av_slack] = 0.0  # W times the slot's summed shortfall, per tick
-        self._qp = make_qp(P, A, self.settings.controller.solver, slacks=np.arange(nU, n))
+        # DAQP solves the thesis's per-row slacks a few at a time (qp.SlackSet: the same optimum).
+        # Not the planes': they are few, one per slot, and in use on many ticks by design (a
+        # plan short of a plane starts with its shortfall as slack); the same answers (to 4e-9
+        # on grid-shape-n20-s0) but a different flight in a crowd, for little speed
+        self._qp = make_qp(P, A, self.settings.controller.solver, slacks=None if av.planes else np.arange(nU, n))
         self._scale = 1.0
 
     @property

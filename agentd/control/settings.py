@@ -70,7 +70,7 @@ class SolverSettings:
     accept_inaccurate: Bool = key(True, doc='use a "solved inaccurate" result instead of braking')
     accept_residual: Float = key(1e-2, ge=0, doc="use an iteration/time-limited iterate whose primal residual is below this "
                                                   "(normalised rows, ~m); else brake")
-    slack_set: Bool = key(True, doc="DAQP: solve without the slacks first, then with those the shifted plan or the multipliers "
+    slack_set: Bool = key(True, doc="DAQP, the thesis's rows: solve without the slacks first, then with those the shifted plan or the multipliers "
                                     "call for; an answer is taken only when it meets the whole QP's optimality conditions, "
                                     "else the whole QP is solved (the same optimum, see agentd.control.qp.SlackSet). "
                                     "false: the whole QP every tick")
