@@ -396,10 +396,10 @@ class DaqpQp(_DenseQp):
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
         super().__init__(P, A, settings)
         #: the exact-penalty slack columns solved a few at a time, else None: with settings.slack_set,
-        #: when they are at least half as many as the other columns (DAQP's update grows with the
-        #: square of the width, so leaving them out then saves more than half of it; with fewer
-        #: the stages' own bookkeeping, some 20 us, costs about what they save)
-        many = slacks is not None and 2 * len(slacks) >= self.n - len(slacks)
+        #: when they are at least as many as the other columns (DAQP's update grows with the square
+        #: of the width, so leaving them out then saves three quarters of it or more; with fewer,
+        #: the stages' own bookkeeping and the cold solves of stage 2 cost about what they save)
+        many = slacks is not None and len(slacks) >= self.n - len(slacks)
         self.slack_set = SlackSet(P, A, slacks, settings) if many and len(slacks) and settings.slack_set else None
 
     def solve(self, P_vals, q, A_vals, l, u, x0=None, *, update_P=True, update_A=True) -> QpSolution:
