@@ -527,3 +527,25 @@ def test_the_slack_set_gives_the_whole_qps_answers_in_a_crowd():
     planes = bench_mission(29, 2, "planes", "daqp")  # 29 slots and 15 workspace slacks, yet solved whole
     assert AgentController(planes.mpc, "a", np.zeros(3), 29)._qp.slack_set is None
     assert AgentController(m.mpc, "a", np.zeros(3), 9)._qp.slack_set is not None
+
+
+@needs_daqp
+def test_the_slack_sets_stages_share_the_solves_time_limit():
+    """The stages run within one solve's time limit (the daemon's budget): past it, no stage
+    starts, and the answer is the time limit's (x None: the controller falls back) rather
+    than a whole-QP solve begun late. Within it, the same optimum as without a limit."""
+    P, A, d = elastic(2.0)  # stage 1's answer is refused: stage 2 must run
+    tight = make_qp(P, A, settings_for("daqp", time_limit_s=1e-9), slacks=np.array([1, 2]))
+    sol = tight.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+    assert sol.x is None and sol.status_val == 8, sol  # OSQP's "run time limit reached"
+    roomy = make_qp(P, A, settings_for("daqp", time_limit_s=1.0), slacks=np.array([1, 2]))
+    for _ in range(2):  # the second solve from a set-up model, whose limit the first left as it was
+        sol = roomy.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+        assert sol.stage == 2
+        np.testing.assert_allclose(sol.x, [4.5, 3.5, 0.0], atol=1e-9)
+    d["l"][4] = 3.0  # rows that cannot all hold, no start: the whole QP, within what is left
+    whole = make_qp(P, A, settings_for("daqp", time_limit_s=1.0), slacks=np.array([1, 2]))
+    for stage in (3, 2):  # the second time from the slack the first answer used
+        sol = whole.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"])
+        assert sol.stage == stage
+        np.testing.assert_allclose(sol.x, [4.5, 3.5, 0.0], atol=1e-9)  # (q = 2: row 2 holds at x = 4.5)

@@ -395,6 +395,8 @@ class DaqpQp(_DenseQp):
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
         super().__init__(P, A, settings)
+        self._time_limit_now: float | None = None  # this solve's time limit, when less than the setting's
+        self._limited = False  # the model holds a time limit other than the setting's
         #: the exact-penalty slack columns solved a few at a time, else None: with settings.slack_set,
         #: when they are at least as many as the other columns (DAQP's update grows with the square
         #: of the width, so leaving them out then saves three quarters of it or more; with fewer,
@@ -411,6 +413,12 @@ class DaqpQp(_DenseQp):
         sol, iters = self.slack_set.solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
         if sol is not None:
             return sol
+        limit = self._settings.time_limit_s
+        if limit > 0:  # the stages share the solve's time limit: the whole QP gets what is left
+            left = limit - (time.perf_counter() - t0)
+            if left <= 0:
+                return QpSolution(None, TIME_LIMIT, "run time limit reached", iters, time.perf_counter() - t0, stage=3)
+            self._time_limit_now = left
         whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
         if whole.x is not None:
             self.slack_set.remember(whole.x)
@@ -449,16 +457,22 @@ class DaqpQp(_DenseQp):
 
     def _solve_daqp(self, new_P, new_A, new_sense, x0):
         t0 = time.perf_counter()
+        s = self._settings
+        left, self._time_limit_now = self._time_limit_now, None  # (a slack set's stages took the rest)
+        limits = {"iter_limit": int(s.max_iter), "time_limit": float(s.time_limit_s if left is None else left)}
         if self._solver is None:
             model = self._lib.Model()
             flag, _setup_s = model.setup(self._H, self._f, self._G, self._hi, self._lo, self._sense,
                                          primal_start=None if x0 is None else np.ascontiguousarray(x0, dtype=float))
             if flag < 0:
                 return (None, *self._status(flag), 0, time.perf_counter() - t0)
-            s = self._settings
-            model.settings = {"iter_limit": int(s.max_iter), "time_limit": float(s.time_limit_s)}
+            model.settings = limits
+            self._limited = left is not None
             self._solver = model
         else:
+            if left is not None or self._limited:  # this solve's own limit, or back to the setting's
+                self._solver.settings = limits
+                self._limited = left is not None
             flag = self._solver.update(
                 H=self._H if new_P else None,
                 f=self._f,
@@ -606,6 +620,9 @@ class SlackSet:
         eq_g = (lo_g == hi_g) & (np.abs(lo_g) < inf)
         s = self._settings
         for _ in range(SLACK_SET_ROUNDS):
+            left = s.time_limit_s - (time.perf_counter() - t0) if s.time_limit_s > 0 else 0.0
+            if s.time_limit_s > 0 and left <= 0:
+                return None, iters
             J = np.r_[K, C[S]]
             H = self._H[np.ix_(J, J)]
             G = self._G[:, J]
@@ -615,7 +632,7 @@ class SlackSet:
             sense[J.size :][eq_g] = 5
             sense[: J.size][(l[J] == u[J])] = 5
             xs, _f, flag, info = self.hard._lib.solve(H, q[J], G, hi, lo, sense, iter_limit=int(s.max_iter),
-                                            time_limit=float(s.time_limit_s))
+                                                      time_limit=float(left))
             iters += int(info["iterations"])
             if flag != 1:
                 return None, iters
