@@ -93,7 +93,8 @@ class FleetBus:
         self._clock = clock
         self._want_plans = plans  # the decentralized architecture never uses them (states carry them)
         self._lock = threading.Lock()
-        self._arrived = threading.Condition(self._lock)  # notified on every state or plan kept
+        self._arrived = threading.Condition(self._lock)  # notified on a state's arrival while wait_for waits
+        self._waiting = 0  # threads in wait_for (under the lock): arrivals notify only then
         self._heard: dict[str, _Slot] = {p: _Slot() for p in self.peers}
         self._links: dict[str, LinkStats] = {p: LinkStats() for p in self.peers}
         self._cmds: deque[CmdMsg] = deque(maxlen=64)
@@ -212,7 +213,11 @@ class FleetBus:
                 if left <= 0:
                     return False
                 # held-back (fault-injected) messages are released by time, not by an arrival
-                self._arrived.wait(min(left, 0.002) if self._held else left)
+                self._waiting += 1
+                try:
+                    self._arrived.wait(min(left, 0.002) if self._held else left)
+                finally:
+                    self._waiting -= 1
 
     @staticmethod
     def _has(sl: "_Slot", tick: int) -> bool:
@@ -321,7 +326,6 @@ class FleetBus:
             sl.plans.append(msg.plan)
             if len(sl.plans) > _KEEP_STATES:
                 sl.plans.popleft()
-        self._arrived.notify_all()
         sl.state_rx_s = now
         ls = self._links[sender]
         if ls.received == 0 or msg.seq < ls.last_seq:  # the first, or a restarted sender's first
@@ -337,7 +341,8 @@ class FleetBus:
                 self._inbox.append(item)
                 if len(self._inbox) >= self._inbox_max:  # nobody is reading: judge them here
                     self._drain()
-                self._arrived.notify_all()
+                if self._waiting:  # (a Condition's notify costs microseconds even with no one waiting)
+                    self._arrived.notify_all()
         except Exception:  # never let a bad sample kill Zenoh's callback thread
             log.exception("state callback")
 
