@@ -470,6 +470,7 @@ def test_the_slack_set_gives_way_where_the_rows_cannot_all_hold():
         qp = make_qp(P, A, settings_for("daqp"), slacks=np.array([1, 2]))
         sol = qp.solve(d["P_vals"], d["q"], d["A_vals"], d["l"], d["u"], x0)
         assert sol.stage == stage, sol
+        assert qp.slack_set.stages[stage] == 1 and qp.slack_set.stages.sum() == 1
         np.testing.assert_allclose(sol.x, ref.x, atol=1e-9)
 
 

@@ -420,6 +420,7 @@ class DaqpQp(_DenseQp):
                 return QpSolution(None, TIME_LIMIT, "run time limit reached", iters, time.perf_counter() - t0, stage=3)
             self._time_limit_now = left
         whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
+        self.slack_set.stages[3] += 1
         if whole.x is not None:
             self.slack_set.remember(whole.x)
         return QpSolution(whole.x, whole.status_val, whole.status, whole.iterations + iters,
