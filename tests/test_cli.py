@@ -258,6 +258,16 @@ def test_bench_prints_latency_figures():
     assert is_number(r) and r > 0
     assert r == pytest.approx(out["tick_ms"]["median"] / out["solver_run_time_ms"]["median"])
     assert out["fallbacks"] == 0
+    assert out["slack_set_stages"] is None  # the planes: DAQP solves the whole QP
+
+
+def test_bench_tells_which_stage_of_the_slack_set_answered():
+    """The thesis's rows with more slacks than inputs (29 neighbours at 3 steps: 87): every
+    tick of every agent is counted under the stage that answered it."""
+    out = ok_json(agentd("bench", "--neighbors", "29", "--ticks", "3", "--backend", "daqp", "--hard-form", "per_step"))
+    st = out["slack_set_stages"]
+    assert set(st) == {"no_slack", "some_slacks", "whole_qp"} and all(type(v) is int and v >= 0 for v in st.values())
+    assert sum(st.values()) == out["samples"] == 30 * 3
 
 
 def test_bench_runs_every_count_and_backend_and_refuses_an_unknown_one():

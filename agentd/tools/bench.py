@@ -54,9 +54,14 @@ def run_bench(neighbors: int, ticks: int, hard_form: str = "planes", backend: st
     from sim.batch.trial import run_trial
 
     mission = bench_mission(neighbors, ticks, hard_form, backend, slots)
+    ctls: list = []
     t0 = time.perf_counter()
-    r = run_trial(mission, seed=0)
+    r = run_trial(mission, seed=0, on_controllers=lambda cs: ctls.extend(c for c in cs if c is not None))
     wall = time.perf_counter() - t0
+    sets = [c._qp.slack_set for c in ctls if getattr(c._qp, "slack_set", None) is not None]
+    # DAQP's slack set (agentd.control.qp.SlackSet): the ticks each stage answered, or None when the whole QP is solved
+    stages = None if not sets else {k: int(sum(st.stages[i] for st in sets)) for i, k in
+                                    ((1, "no_slack"), (2, "some_slacks"), (3, "whole_qp"))}
     tick = r.tick_time_s.ravel() * 1e3
     solve = r.solve_time_s.ravel() * 1e3
     med_tick, med_solve = float(np.median(tick)), float(np.median(solve))
@@ -69,6 +74,7 @@ def run_bench(neighbors: int, ticks: int, hard_form: str = "planes", backend: st
         "solver_run_time_ms": {"median": med_solve, "p99": float(np.percentile(solve, 99))},
         "tick_to_solve_ratio": med_tick / med_solve if med_solve > 0 else None,
         "fallbacks": int(r.fallbacks.sum()),
+        "slack_set_stages": stages,
         "setup": {
             "backend": backend,
             "neighbor_slots": slots,
