@@ -526,8 +526,8 @@ def test_the_slack_set_gives_the_whole_qps_answers_in_a_crowd():
     from agentd.control.mpc import AgentController
 
     planes = bench_mission(29, 2, "planes", "daqp")  # 29 slots and 15 workspace slacks, yet solved whole
-    assert AgentController(planes.mpc, "a", np.zeros(3), 29)._qp.slack_set is None
-    assert AgentController(m.mpc, "a", np.zeros(3), 9)._qp.slack_set is not None
+    assert AgentController(planes.mpc, "a", np.zeros(3), 29).slack_set_stages is None
+    assert AgentController(m.mpc, "a", np.zeros(3), 9).slack_set_stages == {"no_slack": 0, "some_slacks": 0, "whole_qp": 0}
 
 
 @needs_daqp

@@ -483,6 +483,15 @@ class AgentController:
         self._scale = 1.0
 
     @property
+    def slack_set_stages(self) -> dict[str, int] | None:
+        """The solves each stage of DAQP's slack set answered so far (qp.SlackSet), or None
+        where the whole QP is solved every tick."""
+        ss = self._qp.slack_set
+        if ss is None:
+            return None
+        return {"no_slack": int(ss.stages[1]), "some_slacks": int(ss.stages[2]), "whole_qp": int(ss.stages[3])}
+
+    @property
     def _model_lags(self) -> bool:
         """The prediction model has a velocity lag now (set, or learned): a vehicle, not the
         kinematic point; the vehicle class's rate bound and a post's second buffer apply."""
@@ -1278,7 +1287,8 @@ class AgentController:
         self._slot_nbr.fill(-1)  # the neighbour (index into self._slot_ids) in slot s at step t
         self._slot_ids = [nbrs[i].id for i in avoid_idx]
         J = len(avoid_idx)
-        any_unknown = not all(nbrs[i].known for i in avoid_idx)
+        known = np.array([nbrs[i].known for i in avoid_idx], bool)  # (J,) the plan in force heard of
+        any_unknown = not known.all()
         if self.compiled_rows and not any_unknown:
             return self._compiled_plane_rows(base, nbrs, avoid_idx, futures, own_shifted, mine, still, dev)
         if J and K:
@@ -1287,7 +1297,7 @@ class AgentController:
             dist = np.sqrt((d * d).sum(axis=2))  # (J, Hp)
             reach = 2.0 * w[:, None] + 2.0 * dev[None, :]  # (J, Hp)
             if any_unknown:
-                unknown = ~np.array([nbrs[i].known for i in avoid_idx])  # (J,) plan in force not heard of
+                unknown = ~known  # (J,)
                 # what it may fly since its last plan heard: any input in the box, from the
                 # tick after that plan's (from its position, without a plan), so at step t it
                 # is within r_t per axis of that plan's rollout (docs/safety.md, "Ticks that

@@ -143,6 +143,7 @@ class OsqpQp:
     """min 1/2 x'Px + q'x  s.t.  l <= Ax <= u, with fixed patterns of P (upper) and A."""
 
     backend = "osqp"
+    slack_set = None  #: the whole QP every solve (only DAQP has a SlackSet)
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings):
         if P.shape[0] != P.shape[1] or P.shape[1] != A.shape[1]:
@@ -218,6 +219,16 @@ class OsqpQp:
 # --------------------------------------------------------------------------- dense backends
 
 
+def _violation(*parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> float:
+    """max(l - v, v - u, 0) over the parts (v, l, u) given (None: a part without rows)."""
+    out = 0.0
+    for part in parts:
+        if part is not None and part[0].size:
+            v, lo, hi = part
+            out = max(out, float(np.maximum(lo - v, v - hi).max()))
+    return out
+
+
 def _identity_block(rows: np.ndarray, cols: np.ndarray, n: int) -> bool:
     """The entries of rows 0..n-1 are exactly the diagonal (i, i), i = 0..n-1: those rows
     are simple bounds on every variable (duplicates are rejected by the pattern)."""
@@ -268,6 +279,7 @@ class _DenseQp:
     symmetric = True  #: the solver reads both triangles of P (else the upper one)
     order = "C"  #: memory order the solver takes its matrices in
     infinity = np.inf  #: what an infinite bound is given as
+    slack_set = None  #: the whole QP every solve (DaqpQp may hold a SlackSet instead)
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings):
         if P.shape[0] != P.shape[1] or P.shape[1] != A.shape[1]:
@@ -347,13 +359,9 @@ class _DenseQp:
     def _violation(self, x: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
         """max(l - Ax, Ax - u, 0) over every row of A."""
         lay, n = self._lay, self.n
-        v = 0.0
-        if lay.box:
-            v = max(v, float(np.maximum(l[:n] - x, x - u[:n]).max()))
-        if lay.mg:
-            Gx = self._G @ x
-            v = max(v, float(np.maximum(l[lay.r0 :] - Gx, Gx - u[lay.r0 :]).max()))
-        return v
+        box = (x, l[:n], u[:n]) if lay.box else None
+        rows = (self._G @ x, l[lay.r0 :], u[lay.r0 :]) if lay.mg else None
+        return _violation(box, rows)
 
     def _run(self, new_P: bool, new_A: bool, x0: np.ndarray | None):
         """Hand the solver the new data and solve: (x, status_val, status, iterations,
@@ -395,14 +403,14 @@ class DaqpQp(_DenseQp):
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
         super().__init__(P, A, settings)
-        self._time_limit_now: float | None = None  # this solve's time limit, when less than the setting's
+        self._time_limit_now: float | None = None  # s: the next solve's time limit, when less than the setting's
         self._limited = False  # the model holds a time limit other than the setting's
         #: the exact-penalty slack columns solved a few at a time, else None: with settings.slack_set,
         #: when they are at least as many as the other columns (DAQP's update grows with the square
         #: of the width, so leaving them out then saves three quarters of it or more; with fewer,
         #: the stages' own bookkeeping and the cold solves of stage 2 cost about what they save)
         many = slacks is not None and len(slacks) >= self.n - len(slacks)
-        self.slack_set = SlackSet(P, A, slacks, settings) if many and len(slacks) and settings.slack_set else None
+        self.slack_set = SlackSet(P, A, slacks, settings) if many and settings.slack_set else None
 
     def solve(self, P_vals, q, A_vals, l, u, x0=None, *, update_P=True, update_A=True) -> QpSolution:
         """As :meth:`_DenseQp.solve`; with a :class:`SlackSet`, its stages first, the whole
@@ -413,12 +421,12 @@ class DaqpQp(_DenseQp):
         sol, iters = self.slack_set.solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
         if sol is not None:
             return sol
-        limit = self._settings.time_limit_s
-        if limit > 0:  # the stages share the solve's time limit: the whole QP gets what is left
-            left = limit - (time.perf_counter() - t0)
-            if left <= 0:
+        limit_s = self._settings.time_limit_s
+        if limit_s > 0:  # the stages share the solve's time limit: the whole QP gets what is left
+            left_s = limit_s - (time.perf_counter() - t0)
+            if left_s <= 0:
                 return QpSolution(None, TIME_LIMIT, "run time limit reached", iters, time.perf_counter() - t0, stage=3)
-            self._time_limit_now = left
+            self._time_limit_now = left_s
         whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
         self.slack_set.stages[3] += 1
         if whole.x is not None:
@@ -432,6 +440,12 @@ class DaqpQp(_DenseQp):
         self._eq = np.zeros(self.m, dtype=bool)
         self._eq_now = np.zeros(self.m, dtype=bool)
         self._lam: np.ndarray | None = None  # the last solve's multipliers (> 0 upper, < 0 lower bound active)
+
+    @property
+    def multipliers(self) -> np.ndarray | None:
+        """The last solve's multipliers, simple bounds first then the general rows (> 0 where
+        an upper bound holds, < 0 a lower one, OSQP's convention); None after a failed solve."""
+        return self._lam
 
     def _status(self, flag: int) -> tuple[int, str]:
         return self._STATUS.get(int(flag), (SOLVER_ERROR, f"DAQP exit flag {int(flag)}"))
@@ -448,19 +462,20 @@ class DaqpQp(_DenseQp):
                 self._sense[self._lam != 0] = 1
                 self._sense[self._lam < 0] += 2
             self._sense[self._eq] = 5  # active + immutable: an equality
-        out = self._solve_daqp(new_P, new_A, new_sense, x0)
+        limit_s, self._time_limit_now = self._time_limit_now, None  # (a slack set's stages took the rest)
+        out = self._solve_daqp(new_P, new_A, new_sense, x0, limit_s)
         if warm and out[1] not in (SOLVED, SOLVED_INACCURATE):  # refused that working set: from the equalities alone
             self._sense.fill(0)
             self._sense[self._eq] = 5
-            again = self._solve_daqp(False, False, True, x0)
+            again = self._solve_daqp(False, False, True, x0, limit_s)
             out = (*again[:4], out[4] + again[4])
         return out
 
-    def _solve_daqp(self, new_P, new_A, new_sense, x0):
+    def _solve_daqp(self, new_P, new_A, new_sense, x0, limit_s: float | None = None):
+        """One update and solve; ``limit_s``: this solve's time limit (s) instead of the setting's."""
         t0 = time.perf_counter()
         s = self._settings
-        left, self._time_limit_now = self._time_limit_now, None  # (a slack set's stages took the rest)
-        limits = {"iter_limit": int(s.max_iter), "time_limit": float(s.time_limit_s if left is None else left)}
+        limits = {"iter_limit": int(s.max_iter), "time_limit": float(s.time_limit_s if limit_s is None else limit_s)}
         if self._solver is None:
             model = self._lib.Model()
             flag, _setup_s = model.setup(self._H, self._f, self._G, self._hi, self._lo, self._sense,
@@ -468,12 +483,12 @@ class DaqpQp(_DenseQp):
             if flag < 0:
                 return (None, *self._status(flag), 0, time.perf_counter() - t0)
             model.settings = limits
-            self._limited = left is not None
+            self._limited = limit_s is not None
             self._solver = model
         else:
-            if left is not None or self._limited:  # this solve's own limit, or back to the setting's
+            if limit_s is not None or self._limited:  # this solve's own limit, or back to the setting's
                 self._solver.settings = limits
-                self._limited = left is not None
+                self._limited = limit_s is not None
             flag = self._solver.update(
                 H=self._H if new_P else None,
                 f=self._f,
@@ -538,8 +553,9 @@ class SlackSet:
         ar, ac = A.entries()
         if not _identity_block(ar, ac, n):
             raise ValueError("the slack set needs A's rows 0..n-1 to be simple bounds")
-        self.n, self.m, self.C, self.K = n, m, C, K
+        self.n, self.C, self.K = n, C, K  #: columns; slack columns (|C|,), the others (|K|,)
         self._settings = settings
+        self._daqp = importlib.import_module("daqp")  # stage 2's one-shot solves
         col_of = np.full(n, -1, np.int64)
         col_of[K] = np.arange(K.size)
         # stage 1: the columns K, the bound rows of K and every general row
@@ -594,7 +610,7 @@ class SlackSet:
         left_out = np.ones(C.size, bool)
         S = self._last_positive & (u[C] > 0)
         if sol.x is not None and sol.status_val == SOLVED:
-            bad = self._failing(q, A_vals, self.hard._lam[K.size :], u, left_out)
+            bad = self._failing(q, A_vals, self.hard.multipliers[K.size :], u, left_out)
             if not bad.any():
                 x = np.zeros(n)
                 x[K] = sol.x
@@ -621,8 +637,8 @@ class SlackSet:
         eq_g = (lo_g == hi_g) & (np.abs(lo_g) < inf)
         s = self._settings
         for _ in range(SLACK_SET_ROUNDS):
-            left = s.time_limit_s - (time.perf_counter() - t0) if s.time_limit_s > 0 else 0.0
-            if s.time_limit_s > 0 and left <= 0:
+            left_s = s.time_limit_s - (time.perf_counter() - t0) if s.time_limit_s > 0 else 0.0  # (0: none)
+            if s.time_limit_s > 0 and left_s <= 0:
                 return None, iters
             J = np.r_[K, C[S]]
             H = self._H[np.ix_(J, J)]
@@ -632,8 +648,8 @@ class SlackSet:
             sense = np.zeros(lo.size, dtype=np.intc)
             sense[J.size :][eq_g] = 5
             sense[: J.size][(l[J] == u[J])] = 5
-            xs, _f, flag, info = self.hard._lib.solve(H, q[J], G, hi, lo, sense, iter_limit=int(s.max_iter),
-                                                      time_limit=float(left))
+            xs, _f, flag, info = self._daqp.solve(H, q[J], G, hi, lo, sense, iter_limit=int(s.max_iter),
+                                                  time_limit=float(left_s))
             iters += int(info["iterations"])
             if flag != 1:
                 return None, iters
@@ -642,9 +658,7 @@ class SlackSet:
             if not bad.any():
                 x = np.zeros(n)
                 x[J] = xs
-                Gx = G @ xs
-                pri = max(0.0, float(np.maximum(l[J] - xs, xs - u[J]).max()),
-                          float(np.maximum(lo_g - Gx, Gx - hi_g).max()) if Gx.size else 0.0)
+                pri = _violation((xs, l[J], u[J]), (G @ xs, lo_g, hi_g))
                 self._last_positive = x[C] > 0
                 self.stages[2] += 1
                 sol = QpSolution(x, SOLVED, "solved", iters, time.perf_counter() - t0, pri, stage=2)

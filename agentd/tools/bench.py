@@ -58,10 +58,10 @@ def run_bench(neighbors: int, ticks: int, hard_form: str = "planes", backend: st
     t0 = time.perf_counter()
     r = run_trial(mission, seed=0, on_controllers=lambda cs: ctls.extend(c for c in cs if c is not None))
     wall = time.perf_counter() - t0
-    sets = [c._qp.slack_set for c in ctls if getattr(c._qp, "slack_set", None) is not None]
-    # DAQP's slack set (agentd.control.qp.SlackSet): the ticks each stage answered, or None when the whole QP is solved
-    stages = None if not sets else {k: int(sum(st.stages[i] for st in sets)) for i, k in
-                                    ((1, "no_slack"), (2, "some_slacks"), (3, "whole_qp"))}
+    # DAQP's slack set (agentd.control.qp.SlackSet): the solves each stage answered, over every
+    # agent, or None when the whole QP is solved
+    counts = [st for st in (c.slack_set_stages for c in ctls) if st is not None]
+    stages = {k: sum(st[k] for st in counts) for k in counts[0]} if counts else None
     tick = r.tick_time_s.ravel() * 1e3
     solve = r.solve_time_s.ravel() * 1e3
     med_tick, med_solve = float(np.median(tick)), float(np.median(solve))
