@@ -43,8 +43,15 @@ demo: bytecode
 	$(BIN)/agentd launch deploy/missions/formation-4-post.toml --until-formation --timeout 60 \
 	  --record out/formation-4-post/fleet.mcap --report out/formation-4-post/report
 
+# the suite in two parts: first every test that needs no quiet host, on two workers (a
+# module stays on one worker, so its fixtures are made once); then, one at a time, the tests
+# that fly fleets in real time or load the CPU on purpose (marked alone: tests/conftest.py).
+# Both parts always run; the status is the first failure's.
 test: bytecode
-	$(BIN)/python -m pytest -q -rs --durations=25
+	@status=0; \
+	$(BIN)/python -m pytest -q -rs --durations=15 -m "not alone" -n 2 --dist loadfile || status=$$?; \
+	$(BIN)/python -m pytest -q -rs --durations=15 -m alone || status=$$?; \
+	exit $$status
 
 # the documentation site: mkdocs (Material theme) from docs/ into out/site, strict (a warning
 # fails the build); the CLI reference page is generated from the argument parser as it builds

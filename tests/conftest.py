@@ -10,6 +10,29 @@ import pytest
 from fleetlib import MISSIONS, POST_T50, ROOT, agentd_argv, set_args
 
 
+#: The test modules that run alone (`make test` runs them after the rest, one test at a time):
+#: they start fleets of daemon processes, routers and vehicles in real time, or load the CPU
+#: on purpose, and judge deadlines, gaps and safety on a host that nothing else loads. The
+#: rest of the suite (the maths, the batch simulator, one driver against one emulator) runs
+#: on two workers (pytest-xdist) first. `pytest` alone runs everything one test at a time.
+ALONE = {
+    "test_ahead.py", "test_cmd_path.py", "test_daemon.py", "test_deploy.py", "test_faults.py", "test_fleet.py",
+    "test_foxglove.py", "test_lagging_daemons.py", "test_launch_signals.py", "test_moving_fleet.py",
+    "test_overload.py", "test_plant_vehicle.py", "test_replay.py", "test_report_agrees.py", "test_security.py",
+    "test_view.py",
+}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "alone: runs with no other test beside it (tests/conftest.py ALONE)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in ALONE or "post_t50_flight" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.alone)
+
+
 @pytest.fixture(scope="session")
 def post_t50_flight(tmp_path_factory):
     """One real `agentd launch` of formation-4-post on a 0.05 s clock (fleetlib.POST_T50), to

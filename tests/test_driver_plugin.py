@@ -109,6 +109,7 @@ class WarpFleet(LocalFleet):
         return path
 
 
+@pytest.mark.alone  # two daemon processes and a router (tests/conftest.py)
 @pytest.mark.timeout(60)
 def test_a_new_driver_is_flown_by_real_daemons(plugin, tmp_path):
     fleet = WarpFleet(tmp_path, MISSIONS / "swap-square-2.toml", record=False)
