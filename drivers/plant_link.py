@@ -10,12 +10,19 @@ dynamics of its own.
 
 - ``start()`` sends ``hello`` (again every 0.1 s) and waits for the first state up to
   ``connect_timeout_s``; else DriverError naming the endpoint.
-- A receive thread caches the newest valid state; ``state()`` never blocks, and is
-  unhealthy once no state has come for :data:`LINK_TIMEOUT_S`.
+- ``state()`` takes what has queued on the socket since it was last read (never
+  blocking) and answers the newest valid state; unhealthy once no state has come for
+  :data:`LINK_TIMEOUT_S`, judged by the kernel's arrival time of the datagram (Linux's
+  ``SO_TIMESTAMPNS``; elsewhere the time it was read). The vehicle sends its state at
+  200 Hz, the daemon reads it once a tick: a thread woken by every datagram cost the
+  daemon about 60-160 us of CPU a datagram, more than the controller at 10 Hz
+  (docs/results/realtime.md).
 - ``send_velocity`` / ``hold`` / ``land`` send one datagram each from the caller's thread
   (a non-blocking socket: a full buffer drops the datagram and counts it). The thread
   sends a ``ping`` every 0.1 s, so the vehicle keeps sending its state here while the
-  daemon commands nothing, and repeats ``land`` until the vehicle says it is landing.
+  daemon commands nothing, repeats ``land`` until the vehicle says it is landing, and
+  reads the socket as ``state()`` does, so the counters and the health stay current while
+  nobody asks.
 """
 
 from __future__ import annotations
@@ -23,8 +30,9 @@ from __future__ import annotations
 import logging
 import math
 import secrets
-import select
 import socket
+import struct
+import sys
 import threading
 import time
 
@@ -38,6 +46,11 @@ __all__ = ["KEEPALIVE_S", "LINK_TIMEOUT_S", "PlantLink", "parse_link"]
 LINK_TIMEOUT_S = 0.5  #: no state for this long: unhealthy (s)
 KEEPALIVE_S = 0.1  #: hello (before the first state) / ping period, and land repeat period (s)
 _RX_BYTES = 2048
+_DRAIN_MAX = 4096  #: datagrams taken by one read at most (a full default receive buffer holds a few hundred)
+# Linux's SO_TIMESTAMPNS (asm-generic, which x86, ARM and RISC-V use; the socket module does
+# not name it): every datagram comes with its arrival time, a struct timespec of CLOCK_REALTIME
+_SO_TIMESTAMPNS = 35 if sys.platform == "linux" else None
+_TIMESPEC = struct.Struct("@ll")
 
 
 def parse_link(endpoint: str) -> tuple[str, int]:
@@ -68,6 +81,8 @@ class PlantLink(Driver):
         self._sid = secrets.randbits(62)
         self._seq = 0
         self._lock = threading.Lock()
+        self._rx_lock = threading.Lock()  # one reader of the socket at a time (state() and the thread)
+        self._stamped = False  # the kernel stamps arrivals (SO_TIMESTAMPNS)
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -91,11 +106,18 @@ class PlantLink(Driver):
             sock.close()
             raise DriverError(f"{self.name}: cannot reach the vehicle process at {self.endpoint}: {e.strerror or e}") from None
         sock.setblocking(False)
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except OSError:  # another kernel: the time of reading stands for the arrival
+                pass
         self._sock = sock
         self._thread = threading.Thread(target=self._loop, name=f"{self.name}-link", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.connect_timeout_s
-        while not self._first.wait(0.05):
+        while not self._first.wait(0.02):
+            self._drain()
             if self._cancel.is_set():
                 self.close()
                 raise StartCancelled(f"{self.name}: start cancelled while waiting for the vehicle process at {self.endpoint}")
@@ -124,6 +146,7 @@ class PlantLink(Driver):
 
     # ----------------------------------------------------------------- commands
     def state(self) -> VehicleState:
+        self._drain()
         with self._lock:
             s, rx = self._last, self._last_rx_s
         if s is None:
@@ -168,36 +191,47 @@ class PlantLink(Driver):
                 self.counters["send_errors"] += 1
 
     def _loop(self) -> None:
-        sock = self._sock
-        next_ping = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now >= next_ping:
-                self._send("ping" if self._first.is_set() else "hello")
-                last = self._last
-                if self._land_wanted and (last is None or not (last.landing or last.landed)):
-                    self._send("land")
-                next_ping = now + KEEPALIVE_S
-            try:
-                ready, _, _ = select.select([sock], [], [], max(0.0, min(0.05, next_ping - now)))
-            except (OSError, ValueError):  # the socket was closed under us
+        """Every :data:`KEEPALIVE_S`: hello or ping (and land, while wanted), and a read."""
+        while True:
+            self._send("ping" if self._first.is_set() else "hello")
+            last = self._last
+            if self._land_wanted and (last is None or not (last.landing or last.landed)):
+                self._send("land")
+            self._drain()
+            if self._stop.wait(KEEPALIVE_S):
                 return
-            if not ready:
-                continue
-            for _ in range(64):  # drain what has queued, then look at the clock again
+
+    def _drain(self) -> None:
+        """Take every datagram queued on the socket, without blocking; the newest valid
+        state is kept with its arrival time (monotonic)."""
+        with self._rx_lock:
+            sock = self._sock
+            if sock is None or self._closed:
+                return
+            anc = socket.CMSG_SPACE(_TIMESPEC.size) if self._stamped else 0
+            for _ in range(_DRAIN_MAX):
                 try:
-                    data = sock.recv(_RX_BYTES)
+                    data, ancdata, _, _ = sock.recvmsg(_RX_BYTES, anc)
                 except BlockingIOError:
-                    break
+                    return
                 except ConnectionRefusedError:
                     with self._lock:
                         self.counters["refused"] += 1
-                    break
-                except OSError:
                     return
-                self._on_datagram(data)
+                except OSError:  # closed under us
+                    return
+                self._on_datagram(data, self._arrival(ancdata))
 
-    def _on_datagram(self, data: bytes) -> None:
+    def _arrival(self, ancdata: list) -> float:
+        """The monotonic time a datagram arrived: the kernel's stamp when there is one."""
+        now = time.monotonic()
+        for level, kind, raw in ancdata:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(raw)
+                return min(now, now - (time.time() - (sec + nsec * 1e-9)))
+        return now
+
+    def _on_datagram(self, data: bytes, rx_s: float) -> None:
         try:
             s = proto.decode_state(data)
         except proto.LinkError as e:
@@ -212,6 +246,6 @@ class PlantLink(Driver):
             elif last is not None and s.seq <= last.seq:
                 self.drops["old_seq"] = self.drops.get("old_seq", 0) + 1
                 return
-            self._last, self._last_rx_s = s, time.monotonic()
+            self._last, self._last_rx_s = s, rx_s
             self.counters["states"] += 1
         self._first.set()

@@ -251,6 +251,58 @@ def test_vehicle_follows_commands_then_flies_on_until_its_timeout_then_brakes(tm
     assert "no velocity command for 0.50 s: braking" in p.text()
 
 
+def test_the_link_reads_what_queued_keeps_the_newest_and_ages_it_from_its_arrival():
+    """The driver reads its socket when asked (and every KEEPALIVE_S), not on every datagram:
+    a burst of states, with a bad datagram in it, is read at once, the newest counts and the
+    bad one is counted. A state's age runs from its arrival, not from its reading: a state
+    that arrived 0.7 s before the socket could be read is already too old (Linux's kernel
+    stamps; a vehicle here is a plain UDP socket on 127.0.0.1)."""
+    from drivers.plant_link import LINK_TIMEOUT_S
+
+    veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    veh.bind(("127.0.0.1", 0))
+    veh.settimeout(5.0)
+    link = PlantLink("kinematic", f"udp/127.0.0.1:{veh.getsockname()[1]}", connect_timeout_s=5.0)
+    starter = threading.Thread(target=link.start)
+    starter.start()
+    try:
+        hello, addr = veh.recvfrom(2048)
+        assert proto.decode_command(hello).kind == "hello"
+
+        def send(seq: int, x: float) -> None:
+            veh.sendto(proto.encode_state(seq, time.time(), [x, 0.0, 1.0], [0.0, 0.0, 0.0], 0.0, landed=False,
+                                          landing=False, ack=-1, vid=7, plant="kinematic", command_timeout_s=0.5,
+                                          timeouts=0), addr)
+
+        send(1, 0.0)
+        starter.join(5.0)
+        assert not starter.is_alive()
+        for k in range(2, 52):
+            send(k, 0.01 * k)
+            if k == 30:
+                veh.sendto(b"\xc1 not msgpack", addr)
+        time.sleep(0.05)
+        st = link.state()
+        assert st.healthy and st.position_m[0] == pytest.approx(0.51)
+        assert link.counters["states"] == 51 and link.drops == {"not_msgpack": 1}
+        if sys.platform == "linux":
+            with link._rx_lock:  # white-box: no read for 0.7 s, as in a process starved of the CPU
+                send(52, 0.6)
+                time.sleep(LINK_TIMEOUT_S + 0.2)
+            st = link.state()
+            assert st.position_m[0] == pytest.approx(0.6) and not st.healthy, st.detail
+        t_last = time.monotonic()
+        send(53, 0.7)
+        wait_for(lambda: link.state().position_m[0] == pytest.approx(0.7), 1.0, "the newest state")
+        assert link.state().healthy
+        wait_for(lambda: not link.state().healthy, 2.0, "the link timeout")
+        assert time.monotonic() - t_last == pytest.approx(LINK_TIMEOUT_S, abs=0.15)
+    finally:
+        link.close()
+        starter.join(5.0)
+        veh.close()
+
+
 def test_land_descends_at_the_landing_speed_and_stays_landed(tmp_path, procs):
     from drivers.plant_driver import LAND_SPEED_M_S
 
