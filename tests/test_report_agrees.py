@@ -109,8 +109,9 @@ def test_launch_summary_and_replay_report_agree(tmp_path):
     # the tick figures: the same state messages give the same positions, so the same
     # figures (the launch rounds to 4 decimals) -- as long as the launch's watcher had every
     # state in time (it closes a tick a few ticks behind the newest state; a later state is
-    # in the recording but not in its figures) and placed no agent at a motion-capture pose
-    if live["late_states"] == 0 and live["pose_ticks"] == 0:
+    # in the recording but not in its figures) and placed no agent at a motion-capture or
+    # true pose (the report places a silent agent on its plan)
+    if live["late_states"] == 0 and live["pose_ticks"] == 0 and live["truth_ticks"] == 0:
         assert fleet["ticks_to_formation"] == live["ticks_to_formation"]
         assert grid["formation_tick"] == live["formation_grid_tick"]
         assert fleet["time_to_formation_s"] == pytest.approx(live["time_to_formation_s"], abs=1e-9)
@@ -223,3 +224,66 @@ def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alik
             rec.add(key, payload, 1_700_000_000 * 10**9 + n * 1_000_000)
     fleet = report(load_recording(str(tmp_path / "silent.mcap")), tmp_path / "report")["fleet"]
     assert fleet["min_distance_m"] == pytest.approx(closest, abs=1e-9) and fleet["steps_below_D"] == 0, fleet
+
+
+def test_a_silent_agent_whose_vehicle_streams_its_truth_is_placed_at_its_true_pose(tmp_path):
+    """The same silent a2, whose vehicle process streams its true pose: the watcher places
+    it there (the plan is only the guess for a vehicle nobody sees), as it would a
+    motion-capture pose. Here the vehicle flew north faster than its plan: the closest pair
+    is the true one, and every silent tick is counted in truth_ticks."""
+    import time
+
+    import zenoh
+
+    from agentd.bus.transport import open_session, tool_settings
+    from agentd.bus.wire import TruthMsg, encode, truth_key
+    from agentd.config.mission import load_mission
+    from agentd.tools.launch import FleetWatch, free_port
+
+    mission = load_mission(MISSIONS / "swap-square-3.toml")
+    T, K0 = mission.mpc.controller.T, 5_000
+    msgs, plan_closest = _silent_agent_flight(mission, time.time())
+    true_closest, with_truth, n = math.inf, [], 0
+    for key, payload in msgs:
+        if key.endswith("/a1/state") and key != msgs[0][0]:
+            k = n
+            n += 1
+            if k > 9:  # a2's vehicle, twice within the tick's period, flying north 0.5 m a tick (its plan: 0.2)
+                for frac in (0.2, 0.7):
+                    p = np.array([0.0, 0.5 * (k - 9 - 1 + frac), 1.0])
+                    with_truth.append((truth_key(mission.fleet, "a2"), encode(TruthMsg(
+                        sender="a2", seq=2 * k + int(frac > 0.5), stamp_s=(K0 + k + frac) * T, position_m=p,
+                        velocity_m_s=np.zeros(3), yaw_rad=0.0))))
+            else:
+                p = np.zeros(3)  # its own states: at the origin
+            a1 = np.array([-1.5 + 0.1 * k, 0.0, 1.0])
+            true_closest = min(true_closest, float(np.hypot(*(a1[:2] - p[:2]))))
+        with_truth.append((key, payload))
+    assert abs(true_closest - plan_closest) > 0.05
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    watcher_s = open_session(tool_settings((), (ep,)), what="test watcher")
+    pub_s = open_session(tool_settings((ep,)), what="test publisher")
+    try:
+        watch = FleetWatch(watcher_s, mission)
+        probe = pub_s.declare_publisher(f"dmpc/{mission.fleet}/agent/a1/state")
+        deadline = time.monotonic() + 10
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        probe.undeclare()
+        pubs = {}
+        for key, payload in with_truth:  # paced: the truth and the states come to two callbacks
+            if "/state" in key or "/truth/" in key:
+                pubs.setdefault(key, pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)).put(payload)
+                time.sleep(0.003)
+        deadline = time.monotonic() + 10
+        while watch.snapshot()["ticks_watched"] < 37 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        watch.flush()
+        live = watch.snapshot()
+        watch.close()
+    finally:
+        pub_s.close()
+        watcher_s.close()
+    assert live["ticks_watched"] == 40 and live["stale_agent_ticks"] == 30 and live["truth_ticks"] == 30, live
+    # a1's closest to a2's newest true pose of each tick (frac 0.7), not to its plan
+    assert live["min_distance_m"] == pytest.approx(true_closest, abs=ROUNDED_M), (live["min_distance_m"], plan_closest)

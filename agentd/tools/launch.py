@@ -115,9 +115,11 @@ class FleetWatch:
     (agentd/tools/replay.py), so the two agree on the same flight.
 
     An agent that publishes no state for a tick is taken where a motion-capture pose
-    (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else where the plan
-    of its last published state puts it at that tick (the plan its daemon flies on
-    without a new one, held at its end). A position held where the agent last was instead
+    (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else where its
+    vehicle's true pose of that tick puts it (below), else where the plan of its last
+    published state puts it at that tick (the plan its daemon flies on without a new one,
+    held at its end). The plan alone counted ticks "below D" on hosts that starve the
+    daemons, whose vehicles had braked on their command timeout off the plan. A position held where the agent last was instead
     counted ticks "below D" in starved fleets while the true motion kept D: the others
     had flown through the place a silent agent had left. Poses come from the room's motion capture, or, in a simulated
     driver dropout, from the fault injection (drivers/faulty.py): the daemons withhold
@@ -158,6 +160,9 @@ class FleetWatch:
         # per agent, its newest motion-capture poses: (tick, position (3,) m world ENU)
         self._poses: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=64) for a in self.ids}
         self.pose_ticks = 0  #: agent-ticks placed by a motion-capture pose instead of a state
+        # per agent, its newest true poses: (wall time s, position (3,) m world ENU)
+        self._true: dict[str, deque[tuple[float, np.ndarray]]] = {a: deque(maxlen=512) for a in self.ids}
+        self.truth_ticks = 0  #: agent-ticks placed by the vehicle's true pose instead of a state
         #: agent-ticks closed without that agent's state of the tick (placed at an older state
         #: or pose: its state came later than LAG ticks, or never), and the oldest such placement
         self.stale_agent_ticks = 0
@@ -257,12 +262,16 @@ class FleetWatch:
             return
         with self._lock:  # judged later, in snapshot(): the callback stays tiny
             self.truth.add(msg.sender, msg.stamp_s, msg.position_m)
+            q = self._true.get(msg.sender)
+            if q is not None:
+                q.append((msg.stamp_s, msg.position_m))
 
     def _position(self, agent: str, t: int) -> np.ndarray:
         """Where ``agent`` was at closed tick ``t``: its state of that tick, else a newer
-        motion-capture pose than its last state (the newest up to tick t), else where its
-        last state's plan puts it at t (:meth:`agentd.bus.wire.StateMsg.position_at`: what
-        a daemon that publishes nothing new flies, up to the plan's end)."""
+        motion-capture pose than its last state (the newest up to tick t), else its
+        vehicle's newest true pose within tick t's period, else where its last state's plan
+        puts it at t (:meth:`agentd.bus.wire.StateMsg.position_at`: what a daemon that
+        publishes nothing new flies, up to the plan's end)."""
         last = self._last[agent]
         if last.tick < t:
             best, best_tick = None, last.tick
@@ -274,6 +283,13 @@ class FleetWatch:
             if best is not None:
                 self.pose_ticks += 1
                 return best
+            lo, hi = t * self.T_s, (t + 1) * self.T_s  # the period of tick t, as the poses' (_on_pose)
+            for stamp, pos in reversed(self._true[agent]):
+                if stamp < lo:
+                    break
+                if stamp < hi:
+                    self.truth_ticks += 1
+                    return np.asarray(pos, float)
             return last.position_at(t)
         return np.asarray(last.position_m, float)
 
@@ -377,6 +393,7 @@ class FleetWatch:
                 "lost_events": [a for a, _ in self.lost_events],
                 "watch_drops": self.drops.snapshot()["total"],
                 "pose_ticks": self.pose_ticks,
+                "truth_ticks": self.truth_ticks,
                 "stale_agent_ticks": self.stale_agent_ticks,
                 "max_stale_ticks": self.max_stale_ticks,
                 "late_states": self.late_states,
