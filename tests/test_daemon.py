@@ -563,3 +563,35 @@ s.close()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["False", "True", "True"], r.stdout
+
+
+def test_a_daemon_says_at_start_when_its_avoidance_carries_no_guarantee(caplog):
+    """The thesis's rows (swap-square-2 as shipped) and the soft field alone keep no proven
+    distance (docs/safety.md): the daemon says so once at start, naming the key; the
+    default planes say nothing. avoidance_caveat is what it logs."""
+    import logging
+
+    from agentd.bus.transport import open_session
+    from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+    from agentd.config.mission import load_mission
+    from agentd.runtime.daemon import avoidance_caveat
+    from drivers.kinematic import KinematicDriver, KinematicDriverSettings
+
+    thesis = load_mission(MISSIONS / "swap-square-2.toml")
+    planes = load_mission(MISSIONS / "swap-square-2.toml", ["avoidance.hard_form=planes", "avoidance.mode=hard"])
+    soft = load_mission(MISSIONS / "swap-square-2.toml", ["avoidance.mode=soft"])
+    assert avoidance_caveat(planes) is None
+    assert "avoidance.hard_form = per_step" in avoidance_caveat(thesis)
+    assert "avoidance.mode = soft" in avoidance_caveat(soft) and "no guarantee" in avoidance_caveat(soft)
+    for m, says in ((thesis, True), (planes, False)):
+        z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+        s = open_session(z)
+        caplog.clear()
+        try:
+            with caplog.at_level(logging.WARNING, logger="agentd.daemon"), FleetBus(s, m.fleet, m.ids[0], m.ids) as bus:
+                Daemon(MachineConfig(agent_id=m.ids[0], mission=m, zenoh=z, daemon=DaemonSettings(start="command")),
+                       KinematicDriver(KinematicDriverSettings(), m.agents[0].start_m), bus)
+        finally:
+            s.close()
+        said = [r.getMessage() for r in caplog.records if "no guarantee" in r.getMessage()]
+        assert len(said) == (1 if says else 0), said

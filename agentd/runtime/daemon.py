@@ -278,6 +278,9 @@ class Daemon:
         self._last_step_log_s = -1e9
         self._last_runout_log_s = -1e9
         self._last_watch_error_s = -1e9
+        caveat = avoidance_caveat(m)
+        if caveat is not None and len(m.ids) > 1:
+            log.warning("%s", caveat)
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.config.faults import LinkFaults
 
@@ -1205,6 +1208,20 @@ class _OffsetClock:
 
     def __call__(self) -> float:
         return time.time() + self.offset_s
+
+
+def avoidance_caveat(mission) -> str | None:
+    """What a daemon says at start when its mission's avoidance has no safety argument
+    (docs/safety.md): the thesis's rows or the soft field alone, instead of the planes."""
+    av = mission.mpc.avoidance
+    if av.planes:
+        return None
+    what = {"none": "avoidance.mode = none: nothing keeps the agents D apart",
+            "soft": "avoidance.mode = soft: the potential field alone"}.get(
+        av.mode, f"avoidance.hard_form = {av.hard_form}: the thesis's linearised rows, with a slack each")
+    return (f"{what}; no guarantee that agents stay D = {av.D:g} m apart (docs/safety.md, \"The thesis's formulation\"; "
+            "measured: the thesis's rows collide head-on at a longer clock period). The default, "
+            "avoidance.mode = hard with hard_form = planes, carries one")
 
 
 def _describe_network_faults(f) -> str:
