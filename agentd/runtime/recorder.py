@@ -414,11 +414,12 @@ class McapRecorder:
 # --------------------------------------------------------------------------- subscribing
 
 
-def subscribe_fleet(session, fleet: str, rec) -> list:
-    """Declare the bus subscriber and the liveliness subscriber of ``dmpc/<fleet>``; returns
-    both. ``rec`` is a :class:`McapRecorder`, or anything with its ``add(key, payload,
-    log_time_ns)`` (the live view): each sample and each token change (as the synthetic
-    alive payload) is handed to it with its arrival time."""
+def subscribe_fleet(session, fleet: str, rec, keys: tuple[str, ...] = ("**",)) -> list:
+    """Declare the bus subscribers of ``dmpc/<fleet>/<key>`` for each of ``keys`` (every
+    key of the fleet by default) and the liveliness subscriber; returns them. ``rec`` is a
+    :class:`McapRecorder`, or anything with its ``add(key, payload, log_time_ns)`` (the
+    live view): each sample and each token change (as the synthetic alive payload) is
+    handed to it with its arrival time."""
     import zenoh
 
     def on_sample(sample) -> None:
@@ -432,7 +433,7 @@ def subscribe_fleet(session, fleet: str, rec) -> list:
         rec.add(key, alive_payload(agent_id, sample.kind == zenoh.SampleKind.PUT, now_ns / 1e9), now_ns)
 
     return [
-        session.declare_subscriber(f"dmpc/{fleet}/**", on_sample),
+        *(session.declare_subscriber(f"dmpc/{fleet}/{k}", on_sample) for k in keys),
         session.liveliness().declare_subscriber(f"dmpc/{fleet}/agent/*/alive", on_token, history=True),
     ]
 

@@ -1,7 +1,8 @@
 """`agentd view --fleet F --connect EP`: the fleet in Foxglove while it flies.
 
-A Zenoh session subscribes to ``dmpc/<fleet>/**`` and the liveliness tokens, as
-`agentd record` does; a worker thread turns the messages into the derived channels of
+A Zenoh session subscribes to what the scene is made of (:data:`SCENE_KEYS`: the agents'
+states and configs, the fleet commands) and the liveliness tokens, as `agentd record`
+does for every key; a worker thread turns the messages into the derived channels of
 :mod:`agentd.tools.foxglove_scene` (the same scene, poses, metrics and log as `agentd export`)
 and logs them to a Foxglove WebSocket server (foxglove-sdk ``start_server``). Open
 ``ws://HOST:PORT`` in Foxglove (Open connection -> Foxglove WebSocket) and import
@@ -33,6 +34,10 @@ from agentd.bus.wire import is_valid_name
 __all__ = ["FleetView", "ViewError", "run_view"]
 
 MAX_QUEUED = 50_000
+#: the keys below ``dmpc/<fleet>/`` the scene is made of (agentd.tools.export.Deriver). Not
+#: the vehicles' truth streams (100 Hz each: 3,000 messages a second for 30 vehicles, ten
+#: times the states) nor the status and motion-capture messages, which it never draws
+SCENE_KEYS = ("agent/*/state", "agent/*/config", "cmd/**")
 
 
 class ViewError(TransportError):
@@ -165,7 +170,7 @@ def run_view(fleet: str, zenoh, *, host: str = "127.0.0.1", port: int = 8765, mi
     try:
         session = open_session(zenoh, what="agentd view")
         try:
-            subs = subscribe_fleet(session, fleet, view)
+            subs = subscribe_fleet(session, fleet, view, SCENE_KEYS)
             if progress:
                 print(f"agentd view: serving fleet {fleet} on ws://{host}:{view.port} (Foxglove: Open connection -> "
                       "Foxglove WebSocket; layout deploy/foxglove/fleet.json)", file=sys.stderr, flush=True)
