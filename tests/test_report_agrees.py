@@ -176,24 +176,17 @@ def _silent_agent_flight(mission, t0_s: float):
     return msgs, closest
 
 
-def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alike(tmp_path):
-    """A silent agent is where its last plan puts it (what its daemon flies without a new
-    plan), not where it last was: a1 flies through the spot a2 left, and neither the
-    launch's watcher (over real Zenoh) nor the replay report counts a tick below D. Held
-    in place, a2 would be 0 m from a1 at tick 15."""
+def _watched(mission, msgs, pace_s: float = 0.0) -> dict:
+    """Publish the state (and truth) messages of ``msgs`` in order over real Zenoh on
+    127.0.0.1 to a launch's FleetWatch, ``pace_s`` apart; its snapshot once every tick
+    closed (40 ticks, the last 3 closed by the flush)."""
     import time
 
     import zenoh
 
     from agentd.bus.transport import open_session, tool_settings
-    from agentd.config.mission import load_mission
     from agentd.tools.launch import FleetWatch, free_port
-    from agentd.tools.replay import load_recording, report
-    from agentd.runtime.recorder import McapRecorder
 
-    mission = load_mission(MISSIONS / "swap-square-3.toml")
-    msgs, closest = _silent_agent_flight(mission, time.time())
-    assert 0.5 < closest < 0.75  # D = 0.5 m kept only with a2 on its plan
     ep = f"tcp/127.0.0.1:{free_port()}"
     watcher_s = open_session(tool_settings((), (ep,)), what="test watcher")
     pub_s = open_session(tool_settings((ep,)), what="test publisher")
@@ -206,10 +199,12 @@ def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alik
         probe.undeclare()
         pubs = {}
         for key, payload in msgs:
-            if "/state" in key:
+            if "/state" in key or "/truth/" in key:
                 pubs.setdefault(key, pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)).put(payload)
+                if pace_s:
+                    time.sleep(pace_s)
         deadline = time.monotonic() + 10
-        while watch.snapshot()["ticks_watched"] < 37 and time.monotonic() < deadline:  # 40 ticks, the last 3 open
+        while watch.snapshot()["ticks_watched"] < 37 and time.monotonic() < deadline:
             time.sleep(0.02)
         watch.flush()
         live = watch.snapshot()
@@ -217,6 +212,24 @@ def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alik
     finally:
         pub_s.close()
         watcher_s.close()
+    return live
+
+
+def test_a_silent_agent_is_placed_on_its_plan_by_the_watcher_and_the_report_alike(tmp_path):
+    """A silent agent is where its last plan puts it (what its daemon flies without a new
+    plan), not where it last was: a1 flies through the spot a2 left, and neither the
+    launch's watcher (over real Zenoh) nor the replay report counts a tick below D. Held
+    in place, a2 would be 0 m from a1 at tick 15."""
+    import time
+
+    from agentd.config.mission import load_mission
+    from agentd.tools.replay import load_recording, report
+    from agentd.runtime.recorder import McapRecorder
+
+    mission = load_mission(MISSIONS / "swap-square-3.toml")
+    msgs, closest = _silent_agent_flight(mission, time.time())
+    assert 0.5 < closest < 0.75  # D = 0.5 m kept only with a2 on its plan
+    live = _watched(mission, msgs)
     assert live["ticks_watched"] == 40 and live["stale_agent_ticks"] == 30, live
     assert live["min_distance_m"] == pytest.approx(closest, abs=ROUNDED_M) and live["violation_ticks"] == 0, live
     with McapRecorder(str(tmp_path / "silent.mcap")) as rec:
@@ -233,12 +246,8 @@ def test_a_silent_agent_whose_vehicle_streams_its_truth_is_placed_at_its_true_po
     is the true one, and every silent tick is counted in truth_ticks."""
     import time
 
-    import zenoh
-
-    from agentd.bus.transport import open_session, tool_settings
     from agentd.bus.wire import TruthMsg, encode, truth_key
     from agentd.config.mission import load_mission
-    from agentd.tools.launch import FleetWatch, free_port
 
     mission = load_mission(MISSIONS / "swap-square-3.toml")
     T, K0 = mission.mpc.controller.T, 5_000
@@ -260,30 +269,7 @@ def test_a_silent_agent_whose_vehicle_streams_its_truth_is_placed_at_its_true_po
             true_closest = min(true_closest, float(np.hypot(*(a1[:2] - p[:2]))))
         with_truth.append((key, payload))
     assert abs(true_closest - plan_closest) > 0.05
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    watcher_s = open_session(tool_settings((), (ep,)), what="test watcher")
-    pub_s = open_session(tool_settings((ep,)), what="test publisher")
-    try:
-        watch = FleetWatch(watcher_s, mission)
-        probe = pub_s.declare_publisher(f"dmpc/{mission.fleet}/agent/a1/state")
-        deadline = time.monotonic() + 10
-        while not probe.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.01)
-        probe.undeclare()
-        pubs = {}
-        for key, payload in with_truth:  # paced: the truth and the states come to two callbacks
-            if "/state" in key or "/truth/" in key:
-                pubs.setdefault(key, pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)).put(payload)
-                time.sleep(0.003)
-        deadline = time.monotonic() + 10
-        while watch.snapshot()["ticks_watched"] < 37 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        watch.flush()
-        live = watch.snapshot()
-        watch.close()
-    finally:
-        pub_s.close()
-        watcher_s.close()
+    live = _watched(mission, with_truth, pace_s=0.003)  # paced: the truth and the states come to two callbacks
     assert live["ticks_watched"] == 40 and live["stale_agent_ticks"] == 30 and live["truth_ticks"] == 30, live
     # a1's closest to a2's newest true pose of each tick (frac 0.7), not to its plan
     assert live["min_distance_m"] == pytest.approx(true_closest, abs=ROUNDED_M), (live["min_distance_m"], plan_closest)
