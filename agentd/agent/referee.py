@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agentd.control.geometry import closest_on_segments
+from agentd.control.geometry import closest_on_segments, pair_indices
 
 __all__ = ["Referee", "StreamReferee", "closest_on_segments", "path_minima", "workspace_excursion_m"]
 
@@ -51,7 +51,7 @@ def path_minima(path_m: np.ndarray, obstacles=()) -> tuple[np.ndarray, np.ndarra
     worst = np.full(a.shape[0], np.inf)
     pair = np.full((n, n), np.inf)
     if n >= 2:
-        iu, ju = np.triu_indices(n, 1)
+        iu, ju = pair_indices(n)
         seg = closest_on_segments(a[:, iu] - a[:, ju], b[:, iu] - b[:, ju])  # (S, P)
         worst = np.minimum(worst, seg.min(axis=1))
         m = seg.min(axis=0)

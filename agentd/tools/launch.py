@@ -31,6 +31,7 @@ import numpy as np
 
 from agentd.bus import wire
 from agentd.config.mission import Mission
+from agentd.control.geometry import pair_indices
 from sim.batch.result import formation_errors, obstacle_clearances, pairwise_horizontal_distances
 
 __all__ = ["FleetWatch", "LaunchOptions", "free_port", "launch"]
@@ -342,7 +343,7 @@ class FleetWatch:
             self.fallback_ticks += 1
         # the batch simulator's own metrics (sim.batch.result), on this one tick
         d = pairwise_horizontal_distances(pos[None])[0]
-        iu = np.triu_indices(len(st), 1)
+        iu = pair_indices(len(st))
         dmin = float(d[iu].min()) if iu[0].size else float("inf")
         clear = obstacle_clearances(pos[None], self._obstacles)[0]
         cmin = float(clear.min()) if clear.size else float("inf")
