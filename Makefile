@@ -46,7 +46,7 @@ demo: bytecode
 # the suite in two parts: first every test that needs no quiet host, on two workers (a
 # module stays on one worker, so its fixtures are made once); then, one at a time, the tests
 # that fly fleets in real time or load the CPU on purpose (marked alone: tests/conftest.py).
-# Both parts always run; the status is the first failure's.
+# Both parts always run; make fails if either does.
 test: bytecode
 	@status=0; \
 	$(BIN)/python -m pytest -q -rs --durations=15 -m "not alone" -n 2 --dist loadfile || status=$$?; \
