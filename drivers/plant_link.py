@@ -13,10 +13,9 @@ dynamics of its own.
 - ``state()`` takes what has queued on the socket since it was last read (never
   blocking) and answers the newest valid state; unhealthy once no state has come for
   :data:`LINK_TIMEOUT_S`, judged by the kernel's arrival time of the datagram (Linux's
-  ``SO_TIMESTAMPNS``; elsewhere the time it was read). The vehicle sends its state at
-  200 Hz, the daemon reads it once a tick: a thread woken by every datagram cost the
-  daemon about 60-160 us of CPU a datagram, more than the controller at 10 Hz
-  (docs/results/realtime.md).
+  ``SO_TIMESTAMPNS``; elsewhere the time it was read). The vehicle sends its state
+  several times a tick and the daemon needs the newest once a tick: a thread woken by
+  every datagram cost the daemon more than its ticks (docs/results/realtime.md).
 - ``send_velocity`` / ``hold`` / ``land`` send one datagram each from the caller's thread
   (a non-blocking socket: a full buffer drops the datagram and counts it). The thread
   sends a ``ping`` every 0.1 s, so the vehicle keeps sending its state here while the
