@@ -210,7 +210,10 @@ class PlantLink(Driver):
             anc = socket.CMSG_SPACE(_TIMESPEC.size) if self._stamped else 0
             for _ in range(_DRAIN_MAX):
                 try:
-                    data, ancdata, _, _ = sock.recvmsg(_RX_BYTES, anc)
+                    if anc:
+                        data, ancdata, _, _ = sock.recvmsg(_RX_BYTES, anc)
+                    else:  # no stamps (and no recvmsg on some systems)
+                        data, ancdata = sock.recv(_RX_BYTES), ()
                 except BlockingIOError:
                     return
                 except ConnectionRefusedError:
@@ -221,7 +224,7 @@ class PlantLink(Driver):
                     return
                 self._on_datagram(data, self._arrival(ancdata))
 
-    def _arrival(self, ancdata: list) -> float:
+    def _arrival(self, ancdata) -> float:
         """The monotonic time a datagram arrived: the kernel's stamp when there is one."""
         now = time.monotonic()
         for level, kind, raw in ancdata:
