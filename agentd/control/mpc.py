@@ -487,9 +487,7 @@ class AgentController:
         """The solves each stage of DAQP's slack set answered so far (qp.SlackSet), or None
         where the whole QP is solved every tick."""
         ss = self._qp.slack_set
-        if ss is None:
-            return None
-        return {"no_slack": int(ss.stages[1]), "some_slacks": int(ss.stages[2]), "whole_qp": int(ss.stages[3])}
+        return None if ss is None else ss.counts()
 
     @property
     def _model_lags(self) -> bool:

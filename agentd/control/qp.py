@@ -219,6 +219,12 @@ class OsqpQp:
 # --------------------------------------------------------------------------- dense backends
 
 
+def _time_left_s(limit_s: float, t0: float) -> float | None:
+    """Seconds left of a time limit of ``limit_s`` started at ``t0`` (time.perf_counter);
+    None when there is no limit (``limit_s`` <= 0), <= 0 once it has run out."""
+    return limit_s - (time.perf_counter() - t0) if limit_s > 0 else None
+
+
 def _violation(*parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> float:
     """max(l - v, v - u, 0) over the parts (v, l, u) given (None: a part without rows)."""
     out = 0.0
@@ -323,8 +329,10 @@ class _DenseQp:
         *,
         update_P: bool = True,
         update_A: bool = True,
+        limit_s: float | None = None,
     ) -> QpSolution:
-        """Solve with the given values (natural order), as :meth:`OsqpQp.solve`."""
+        """Solve with the given values (natural order), as :meth:`OsqpQp.solve`; ``limit_s``:
+        this solve's time limit (s) instead of the setting's, where the backend has one."""
         t0 = time.perf_counter()
         if np.any(l > u):
             return QpSolution(None, -100, "lower bound above upper bound", 0, 0.0)
@@ -347,7 +355,7 @@ class _DenseQp:
         np.copyto(self._f, q)
         np.clip(l, -self.infinity, self.infinity, out=self._lo)
         np.clip(u, -self.infinity, self.infinity, out=self._hi)
-        x, status_val, status, iters, run_time = self._run(new_P, new_A, x0)
+        x, status_val, status, iters, run_time = self._run(new_P, new_A, x0, limit_s)
         if run_time is None:
             run_time = time.perf_counter() - t0
         finite = x is not None and math.isfinite(float(x.sum()))  # (a sum that overflows is no usable plan either)
@@ -363,9 +371,10 @@ class _DenseQp:
         rows = (self._G @ x, l[lay.r0 :], u[lay.r0 :]) if lay.mg else None
         return _violation(box, rows)
 
-    def _run(self, new_P: bool, new_A: bool, x0: np.ndarray | None):
+    def _run(self, new_P: bool, new_A: bool, x0: np.ndarray | None, limit_s: float | None):
         """Hand the solver the new data and solve: (x, status_val, status, iterations,
-        run_time_s or None for the wall time of the whole solve call)."""
+        run_time_s or None for the wall time of the whole solve call). ``limit_s``: this
+        solve's time limit (s), None for the setting's."""
         raise NotImplementedError
 
 
@@ -403,7 +412,6 @@ class DaqpQp(_DenseQp):
 
     def __init__(self, P: Pattern, A: Pattern, settings: SolverSettings, slacks: np.ndarray | None = None):
         super().__init__(P, A, settings)
-        self._time_limit_now: float | None = None  # s: the next solve's time limit, when less than the setting's
         self._limited = False  # the model holds a time limit other than the setting's
         #: the exact-penalty slack columns solved a few at a time, else None: with settings.slack_set,
         #: when they are at least as many as the other columns (DAQP's update grows with the square
@@ -421,16 +429,11 @@ class DaqpQp(_DenseQp):
         sol, iters = self.slack_set.solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
         if sol is not None:
             return sol
-        limit_s = self._settings.time_limit_s
-        if limit_s > 0:  # the stages share the solve's time limit: the whole QP gets what is left
-            left_s = limit_s - (time.perf_counter() - t0)
-            if left_s <= 0:
-                return QpSolution(None, TIME_LIMIT, "run time limit reached", iters, time.perf_counter() - t0, stage=3)
-            self._time_limit_now = left_s
-        whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A)
-        self.slack_set.stages[3] += 1
-        if whole.x is not None:
-            self.slack_set.remember(whole.x)
+        left_s = _time_left_s(self._settings.time_limit_s, t0)  # the stages share the solve's time limit
+        if left_s is not None and left_s <= 0:
+            return QpSolution(None, TIME_LIMIT, "run time limit reached", iters, time.perf_counter() - t0, stage=3)
+        whole = super().solve(P_vals, q, A_vals, l, u, x0, update_P=update_P, update_A=update_A, limit_s=left_s)
+        self.slack_set.answered_whole(whole.x)
         return QpSolution(whole.x, whole.status_val, whole.status, whole.iterations + iters,
                           time.perf_counter() - t0, whole.primal_residual, stage=3)
 
@@ -450,7 +453,7 @@ class DaqpQp(_DenseQp):
     def _status(self, flag: int) -> tuple[int, str]:
         return self._STATUS.get(int(flag), (SOLVER_ERROR, f"DAQP exit flag {int(flag)}"))
 
-    def _run(self, new_P, new_A, x0):
+    def _run(self, new_P, new_A, x0, limit_s):
         np.equal(self._lo, self._hi, out=self._eq_now)
         self._eq_now &= np.abs(self._lo) < self.infinity
         new_sense = self._solver is None or not np.array_equal(self._eq_now, self._eq)
@@ -462,7 +465,6 @@ class DaqpQp(_DenseQp):
                 self._sense[self._lam != 0] = 1
                 self._sense[self._lam < 0] += 2
             self._sense[self._eq] = 5  # active + immutable: an equality
-        limit_s, self._time_limit_now = self._time_limit_now, None  # (a slack set's stages took the rest)
         out = self._solve_daqp(new_P, new_A, new_sense, x0, limit_s)
         if warm and out[1] not in (SOLVED, SOLVED_INACCURATE):  # refused that working set: from the equalities alone
             self._sense.fill(0)
@@ -583,9 +585,16 @@ class SlackSet:
         self._last_positive = np.zeros(C.size, bool)
         self.stages = np.zeros(4, np.int64)  #: answers per stage (index 1..3)
 
-    def remember(self, x: np.ndarray) -> None:
-        """The slacks positive in the answer flown: stage 2 starts from them next time."""
-        self._last_positive = x[self.C] > 0
+    def answered_whole(self, x: np.ndarray | None) -> None:
+        """Stage 3 (the whole QP) answered ``x`` (None: no answer): counted, and the slacks
+        positive in it are where stage 2 starts next time."""
+        self.stages[3] += 1
+        if x is not None:
+            self._last_positive = x[self.C] > 0
+
+    def counts(self) -> dict[str, int]:
+        """The solves each stage answered so far."""
+        return {"no_slack": int(self.stages[1]), "some_slacks": int(self.stages[2]), "whole_qp": int(self.stages[3])}
 
     def _reduced_costs(self, q, A_vals, y_general: np.ndarray) -> np.ndarray:
         """q_c + sum_r A[r, c] y_r for every slack column c (y over the general rows)."""
@@ -637,8 +646,8 @@ class SlackSet:
         eq_g = (lo_g == hi_g) & (np.abs(lo_g) < inf)
         s = self._settings
         for _ in range(SLACK_SET_ROUNDS):
-            left_s = s.time_limit_s - (time.perf_counter() - t0) if s.time_limit_s > 0 else 0.0  # (0: none)
-            if s.time_limit_s > 0 and left_s <= 0:
+            left_s = _time_left_s(s.time_limit_s, t0)
+            if left_s is not None and left_s <= 0:
                 return None, iters
             J = np.r_[K, C[S]]
             H = self._H[np.ix_(J, J)]
@@ -649,7 +658,7 @@ class SlackSet:
             sense[J.size :][eq_g] = 5
             sense[: J.size][(l[J] == u[J])] = 5
             xs, _f, flag, info = self._daqp.solve(H, q[J], G, hi, lo, sense, iter_limit=int(s.max_iter),
-                                                  time_limit=float(left_s))
+                                                  time_limit=0.0 if left_s is None else float(left_s))  # (0: none)
             iters += int(info["iterations"])
             if flag != 1:
                 return None, iters
@@ -678,7 +687,7 @@ class ProxsuiteQp(_DenseQp):
 
     backend = module = "proxsuite"
 
-    def _run(self, new_P, new_A, x0):
+    def _run(self, new_P, new_A, x0, limit_s):  # (no time limit: limit_s unused)
         px = self._lib.proxqp
         lay, n = self._lay, self.n
         lo_g, hi_g = self._lo[lay.r0 :], self._hi[lay.r0 :]
@@ -747,7 +756,7 @@ class PiqpQp(_DenseQp):
         self._off_now = np.zeros(self._lay.mg, dtype=bool)
         self._status_map = {getattr(self._lib.Status, k): v for k, v in self._STATUS_NAMES.items()}
 
-    def _run(self, new_P, new_A, x0):
+    def _run(self, new_P, new_A, x0, limit_s):  # (no time limit: limit_s unused)
         lay, n = self._lay, self.n
         lo_g, hi_g = self._lo[lay.r0 :], self._hi[lay.r0 :]
         np.logical_and(np.isinf(lo_g), np.isinf(hi_g), out=self._off_now)
