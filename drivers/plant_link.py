@@ -62,6 +62,17 @@ def parse_link(endpoint: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+def _arrival_s(ancdata) -> float:
+    """The monotonic time (s) a datagram arrived: the kernel's stamp among ``ancdata``
+    (recvmsg's) when there is one, else now."""
+    now = time.monotonic()
+    for level, kind, raw in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(raw)
+            return min(now, now - (time.time() - (sec + nsec * 1e-9)))
+    return now
+
+
 class PlantLink(Driver):
     """A simulated plant flown by a vehicle process at ``endpoint`` ("udp/HOST:PORT");
     ``name`` is the driver it stands for (kinematic, dynamic, rotorpy)."""
@@ -81,7 +92,7 @@ class PlantLink(Driver):
         self._seq = 0
         self._lock = threading.Lock()
         self._rx_lock = threading.Lock()  # one reader of the socket at a time (state() and the thread)
-        self._stamped = False  # the kernel stamps arrivals (SO_TIMESTAMPNS)
+        self._anc_bytes = 0  # room for the kernel's arrival stamp per datagram (0: not stamped)
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -108,7 +119,7 @@ class PlantLink(Driver):
         if _SO_TIMESTAMPNS is not None:
             try:
                 sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-                self._stamped = True
+                self._anc_bytes = socket.CMSG_SPACE(_TIMESPEC.size)
             except OSError:  # another kernel: the time of reading stands for the arrival
                 pass
         self._sock = sock
@@ -207,7 +218,7 @@ class PlantLink(Driver):
             sock = self._sock
             if sock is None or self._closed:
                 return
-            anc = socket.CMSG_SPACE(_TIMESPEC.size) if self._stamped else 0
+            anc = self._anc_bytes
             for _ in range(_DRAIN_MAX):
                 try:
                     if anc:
@@ -222,16 +233,7 @@ class PlantLink(Driver):
                     return
                 except OSError:  # closed under us
                     return
-                self._on_datagram(data, self._arrival(ancdata))
-
-    def _arrival(self, ancdata) -> float:
-        """The monotonic time a datagram arrived: the kernel's stamp when there is one."""
-        now = time.monotonic()
-        for level, kind, raw in ancdata:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
-                sec, nsec = _TIMESPEC.unpack_from(raw)
-                return min(now, now - (time.time() - (sec + nsec * 1e-9)))
-        return now
+                self._on_datagram(data, _arrival_s(ancdata))
 
     def _on_datagram(self, data: bytes, rx_s: float) -> None:
         try:

@@ -10,7 +10,8 @@ import numpy as np
 @functools.lru_cache(maxsize=64)
 def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
     """``np.triu_indices(n, 1)``, read-only and made once per ``n``: the (i < j) pairs of a
-    fleet of n, which the watcher and the referee index every tick."""
+    fleet of n, each of shape (n (n - 1) / 2,), which the watcher and the referee index
+    every tick."""
     iu, ju = np.triu_indices(n, 1)
     iu.setflags(write=False)
     ju.setflags(write=False)

@@ -279,7 +279,7 @@ class Daemon:
         self._last_runout_log_s = -1e9
         self._last_watch_error_s = -1e9
         caveat = avoidance_caveat(m)
-        if caveat is not None and len(m.ids) > 1:
+        if caveat is not None:
             log.warning("%s", caveat)
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.config.faults import LinkFaults
@@ -1212,16 +1212,16 @@ class _OffsetClock:
 
 def avoidance_caveat(mission) -> str | None:
     """What a daemon says at start when its mission's avoidance has no safety argument
-    (docs/safety.md): the thesis's rows or the soft field alone, instead of the planes."""
+    (docs/safety.md): the thesis's rows or the soft field alone, instead of the planes.
+    None for the planes, and for a fleet of one (nothing to keep apart)."""
     av = mission.mpc.avoidance
-    if av.planes:
+    if av.planes or len(mission.ids) < 2:
         return None
     what = {"none": "avoidance.mode = none: nothing keeps the agents D apart",
             "soft": "avoidance.mode = soft: the potential field alone"}.get(
         av.mode, f"avoidance.hard_form = {av.hard_form}: the thesis's linearised rows, with a slack each")
-    return (f"{what}; no guarantee that agents stay D = {av.D:g} m apart (docs/safety.md, \"The thesis's formulation\"; "
-            "measured: the thesis's rows collide head-on at a longer clock period). The default, "
-            "avoidance.mode = hard with hard_form = planes, carries one")
+    return (f"{what}; no guarantee that agents stay D = {av.D:g} m apart (docs/safety.md, \"The thesis's "
+            "formulation\"). The default, avoidance.mode = hard with hard_form = planes, carries one")
 
 
 def _describe_network_faults(f) -> str:

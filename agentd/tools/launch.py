@@ -119,12 +119,11 @@ class FleetWatch:
     (``dmpc/<fleet>/mocap/<id>``) of that tick puts it, if one came, else where its
     vehicle's true pose of that tick puts it (below), else where the plan of its last
     published state puts it at that tick (the plan its daemon flies on without a new one,
-    held at its end). The plan alone counted ticks "below D" on hosts that starve the
-    daemons, whose vehicles had braked on their command timeout off the plan. A position held where the agent last was instead
-    counted ticks "below D" in starved fleets while the true motion kept D: the others
-    had flown through the place a silent agent had left. Poses come from the room's motion capture, or, in a simulated
-    driver dropout, from the fault injection (drivers/faulty.py): the daemons withhold
-    their state while their vehicle flies blind, and the referee must still see it.
+    held at its end). Neither the place it was last seen nor the plan alone is where a
+    vehicle of a starved daemon is: it may have braked on its command timeout, off the
+    plan. Poses come from the room's motion capture, or, in a simulated driver dropout,
+    from the fault injection (drivers/faulty.py): the daemons withhold their state while
+    their vehicle flies blind, and the referee must still see it.
 
     The ground truth: every simulated vehicle process publishes its true pose at >= 100 Hz
     on ``dmpc/<fleet>/truth/<id>`` (whatever its daemon does, dead or alive). Those
@@ -161,8 +160,8 @@ class FleetWatch:
         # per agent, its newest motion-capture poses: (tick, position (3,) m world ENU)
         self._poses: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=64) for a in self.ids}
         self.pose_ticks = 0  #: agent-ticks placed by a motion-capture pose instead of a state
-        # per agent, its newest true poses: (wall time s, position (3,) m world ENU)
-        self._true: dict[str, deque[tuple[float, np.ndarray]]] = {a: deque(maxlen=512) for a in self.ids}
+        # per agent, its newest true poses: (tick, position (3,) m world ENU), as the poses
+        self._truths: dict[str, deque[tuple[int, np.ndarray]]] = {a: deque(maxlen=512) for a in self.ids}
         self.truth_ticks = 0  #: agent-ticks placed by the vehicle's true pose instead of a state
         #: agent-ticks closed without that agent's state of the tick (placed at an older state
         #: or pose: its state came later than LAG ticks, or never), and the oldest such placement
@@ -253,9 +252,12 @@ class FleetWatch:
         msg = self._decode(sample, "mocap")
         if msg is None:
             return
-        tick = int(math.floor(msg.stamp_s / self.T_s))  # the tick whose period holds the pose (phase offsets ignored)
         with self._lock:
-            self._poses[msg.sender].append((tick, np.asarray(msg.position_m, float)))
+            self._poses[msg.sender].append((self._tick_of(msg.stamp_s), np.asarray(msg.position_m, float)))
+
+    def _tick_of(self, stamp_s: float) -> int:
+        """The tick whose period holds wall time ``stamp_s`` (phase offsets ignored)."""
+        return int(math.floor(stamp_s / self.T_s))
 
     def _on_truth(self, sample) -> None:
         msg = self._decode(sample, "truth")
@@ -263,9 +265,9 @@ class FleetWatch:
             return
         with self._lock:  # judged later, in snapshot(): the callback stays tiny
             self.truth.add(msg.sender, msg.stamp_s, msg.position_m)
-            q = self._true.get(msg.sender)
+            q = self._truths.get(msg.sender)
             if q is not None:
-                q.append((msg.stamp_s, msg.position_m))
+                q.append((self._tick_of(msg.stamp_s), msg.position_m))
 
     def _position(self, agent: str, t: int) -> np.ndarray:
         """Where ``agent`` was at closed tick ``t``: its state of that tick, else a newer
@@ -284,11 +286,10 @@ class FleetWatch:
             if best is not None:
                 self.pose_ticks += 1
                 return best
-            lo, hi = t * self.T_s, (t + 1) * self.T_s  # the period of tick t, as the poses' (_on_pose)
-            for stamp, pos in reversed(self._true[agent]):
-                if stamp < lo:
+            for k, pos in reversed(self._truths[agent]):  # the newest of tick t
+                if k < t:
                     break
-                if stamp < hi:
+                if k == t:
                     self.truth_ticks += 1
                     return np.asarray(pos, float)
             return last.position_at(t)
