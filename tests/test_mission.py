@@ -243,6 +243,9 @@ BAD = [
     # (case id, text, key named, a word of the message)
     ("unknown top-level table", BASE + "[controler]\nT = 1\n", "controler", "controller"),
     ("unknown key", edit("Hp = 15", "Hp = 15\nHpp = 3"), "controller.Hpp", "'Hp'"),
+    # the typo of a required key is named as the typo, not as the key it left missing
+    ("misspelt required key", edit("Hp = 15", "Hpp = 15"), "controller.Hpp", "did you mean 'Hp'?"),
+    ("misspelt required table", BASE.replace("[controller]", "[controler]"), "controler", "did you mean 'controller'?"),
     ("unknown nested table key", BASE + "[controller.solver]\nmax_iters = 3\n", "controller.solver.max_iters", "max_iter"),
     ("unknown nested table", BASE + "[controller.solvers]\nmax_iter = 3\n", "controller.solvers", "solver"),
     ("key in the wrong table", edit("Hu = 10", "Hu = 10\nD = 0.5"), "controller.D", "[avoidance]"),
@@ -485,7 +488,7 @@ def test_override_of_an_unknown_key_names_it(tmp_path, override, key):
         load_mission(path, [override])
     assert info.value.key == key
     assert str(info.value).startswith(f"{path}: {key}: ")
-    assert override in str(info.value)
+    assert str(info.value).count(repr(override)) == 1  # quoted once: not "(set by override ...)" after it too
 
 
 def test_override_of_a_missing_entry_or_malformed(tmp_path):

@@ -29,7 +29,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
-from agentd.control.keys import Kind, dotted, entries, found, problem, show, suggest, unknown
+from agentd.control.keys import UNKNOWN_KEY_ERRORS, Kind, dotted, entries, found, problem, show, suggest, unknown
 
 __all__ = ["ConfigError", "Name", "Path", "apply_overrides", "known_keys", "read_toml", "to_dict", "toml_text", "validate"]
 
@@ -138,13 +138,19 @@ def validate(cls: type, data: Any, source: str, error: type[ConfigError], *, con
         raise error(source, "", f"expected a table of tables, {found(data)}")
     hints = root or (lambda: cls)
     try:
+        try:
+            built, failed = cls.__pydantic_validator__.validate_python(data, context=context), None
+        except ValidationError as e:
+            built, failed = None, e
+        # an unknown key first: a misspelt required key is the typo, not a missing key
+        if failed is not None and any(x["type"] in UNKNOWN_KEY_ERRORS for x in failed.errors(include_url=False)):
+            raise error(source, *problem(hints(), data, failed))
         hit = _required(cls, data, [], hints)
         if hit:
             raise error(source, dotted(hit[0]), hit[1])
-        return cls.__pydantic_validator__.validate_python(data, context=context)
-    except ValidationError as e:
-        unknown_key = any(x["type"] in ("unexpected_keyword_argument", "extra_forbidden") for x in e.errors(include_url=False))
-        raise error(source, *problem(hints() if unknown_key else cls, data, e)) from None
+        if failed is not None:
+            raise error(source, *problem(cls, data, failed))
+        return built
     except RecursionError:
         raise error(source, "", "data nested too deeply") from None
 
@@ -240,6 +246,8 @@ def override_keys(overrides: Sequence[str] | str) -> list[tuple[str, str]]:
 def annotate(e: ConfigError, overrides: Sequence[str] | str) -> ConfigError:
     """``e`` with ``(set by override '...')`` when an override set its key."""
     for k, ov in override_keys(overrides):
+        if f"override {ov!r}" in e.message:  # the message quotes it already
+            return e
         if e.key == k or e.key.startswith((k + ".", k + "[")):
             return type(e)(e.source, e.key, f"{e.message} (set by override {ov!r})")
     return e

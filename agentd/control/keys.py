@@ -260,7 +260,7 @@ def suggest(word: Any, options: Any) -> str:
     return f"; did you mean {lowered[hit[0]]!r}?" if hit else ""
 
 
-_UNKNOWN = ("unexpected_keyword_argument", "extra_forbidden")
+UNKNOWN_KEY_ERRORS = ("unexpected_keyword_argument", "extra_forbidden")
 _MISSING = object()
 
 
@@ -280,12 +280,12 @@ def problem(root: type, data: Any, error: ValidationError | list) -> tuple[str, 
     """The first of pydantic's errors (unknown keys first) of validating ``data`` as ``root``:
     (dotted key, message)."""
     errs = error.errors(include_url=False) if isinstance(error, ValidationError) else error
-    e = sorted(errs, key=lambda x: x["type"] not in _UNKNOWN)[0]
+    e = sorted(errs, key=lambda x: x["type"] not in UNKNOWN_KEY_ERRORS)[0]
     t, loc, ctx = e["type"], list(e["loc"]), e.get("ctx") or {}
     cls, path, entry, v = root, [], None, data
     while loc and cls is not None:
         part = loc.pop(0)
-        if t in _UNKNOWN and not loc:
+        if t in UNKNOWN_KEY_ERRORS and not loc:
             return dotted([*path, part]), unknown(cls, part, _get(v, part), root)
         entry = _entry(cls, part)
         if entry is None:  # not a key: pydantic's own loc parts
