@@ -92,6 +92,7 @@ from agentd.control.mpc import TUBE_MAX_FRACTION_OF_D, AgentController, uncontro
 from agentd.control.prediction import preload, rollout_plan
 from agentd.control.types import ControlResult, NeighborInfo, SolveStatus
 from agentd.config.machine_settings import MachineConfig
+from agentd.runtime.collector import IdleCollector
 from agentd.runtime.signals import StopSignals
 from agentd.agent.neighbors import aged_m_per_tick, judge_neighbour, neighbour_input, plan_known
 from agentd.config.mission import mission_to_dict
@@ -238,6 +239,7 @@ class Daemon:
         self.mode = "flying" if cfg.daemon.start == "now" else "idle"
         self.start_tick: int | None = None
         self.stats = TickStats()
+        self.collector = IdleCollector(self.T)  # the cyclic GC between ticks, not inside them
         # the loop and the watchdog (a kept plan) both publish: next() of a count is atomic
         self._seq = {k: itertools.count() for k in ("state", "status", "config")}
         self._next_status_s = 0.0
@@ -346,9 +348,11 @@ class Daemon:
         if self.controller is not None:  # an anchor never commands its vehicle
             watchdog = threading.Thread(target=self._watchdog, args=(stop, done), name="plan-watchdog", daemon=True)
             watchdog.start()
+        self.collector.start()
         try:
             self._loop(stop, max_ticks)
         finally:
+            self.collector.stop()
             done.set()
             if watchdog is not None:
                 watchdog.join(timeout=2.0)
@@ -403,6 +407,7 @@ class Daemon:
                     )
                     self._last_miss_log_s = t1
                 nxt = later
+            self.collector.collect(nxt - self.clock())  # the tick has published: its spare time, if any
             grid = nxt
             if max_ticks is not None and self.stats.ticks >= max_ticks:
                 break
@@ -1162,6 +1167,7 @@ class Daemon:
         out["published"] = dict(self.bus.published)
         out["drops"] = self.bus.drops.snapshot()
         out["links"] = {k: list(v) for k, v in self.bus.links().items()}
+        out["gc"] = self.collector.summary()
         return out
 
 
