@@ -289,6 +289,7 @@ BAD = [
     ("seed float", BASE + "[sim]\nseed = 1.5\n", "sim.seed", "integer"),
     ("unknown listens_to id", edit('id = "a1"', 'id = "a1"\nlistens_to = ["a9"]'), "agents[0].listens_to", "a9"),
     ("listens to itself", edit('id = "a1"', 'id = "a1"\nlistens_to = ["a1", "a2"]'), "agents[0].listens_to", "itself"),
+    ("a number among the ids", edit('id = "a1"', 'id = "a1"\nlistens_to = [2]'), "agents[0].listens_to", "element 0 is an integer"),
     ("listens twice", edit('id = "a1"', 'id = "a1"\nlistens_to = ["a2", "a2"]'), "agents[0].listens_to", "twice"),
     ("listens_to not ids", edit('id = "a1"', 'id = "a1"\nlistens_to = [2]'), "agents[0].listens_to", "element 0"),
     ("controlled listens to nobody", edit('id = "a1"', 'id = "a1"\nlistens_to = []'), "agents[0].listens_to", "anchor"),

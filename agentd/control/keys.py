@@ -246,6 +246,11 @@ def show(v: Any, limit: int = 60) -> str:
     return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
+def _a(noun: str) -> str:
+    """``noun`` with its indefinite article: "an integer", "a string"."""
+    return f"{'an' if noun[:1] in 'aeiou' else 'a'} {noun}"
+
+
 def found(v: Any) -> str:
     t = type_name(v)
     return "found a table" if t == "table" else "found null" if t == "null" else f"found {t} {show(v)}"
@@ -332,7 +337,8 @@ def _leaf(entry: Entry, t: str, ctx: dict, v: Any, rest: list) -> str:
             if t == "value_error":  # the element's own check says what it expected and found
                 return f"element {i}: {_error_text(ctx['error'])}"
             why = ("is not finite" if t == "finite_number" else f": {_error_text(ctx['error'])}" if t == "value_error"
-                   else "is out of float range" if type_name(el) == "integer" else f"is a {type_name(el)}")
+                   else "is out of float range" if type_name(el) == "integer" and not t.startswith("string")
+                   else f"is {_a(type_name(el))}")
             return f"expected {expect}, found {show(v)}: element {i}{'' if why.startswith(':') else ' '}{why}"
         return f"expected {expect}, found an array of {len(v)} elements {show(v)}"
     if t == "value_error":
