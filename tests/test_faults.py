@@ -164,9 +164,18 @@ def test_faulty_driver_drops_commands_and_reports_unhealthy():
 # --------------------------------------------------------------------------- the batch simulator
 
 
+_PLANES_UNDER_DELAY = pytest.mark.xfail(
+    strict=True, reason="measured: the separating planes keep the plan in force while a neighbour's plan in force is "
+    "unknown and the shifted plan does not keep clear of all it may fly (docs/safety.md, 'Ticks that miss their "
+    "deadline'); with every message 1-3 ticks late that is every tick, and the swap never leaves its start (2.0 m "
+    "apart after 60 s with real daemons too). Safe, not live: the planes' argument needs messages within a tick")
+
+
 @pytest.mark.parametrize("mission", sorted(MISSIONS))
 @pytest.mark.parametrize("case", [c for c in CASES if "SIGKILL" not in c])
-def test_batch_simulator_flies_the_faults(mission, case):
+def test_batch_simulator_flies_the_faults(mission, case, request):
+    if (mission, case) == ("swap-planes", "delay 100 +- 50 ms"):
+        request.applymarker(_PLANES_UNDER_DELAY)
     name, base = MISSIONS[mission]
     c = CASES[case]
     m = load_mission(MISSION_DIR / name, base + c.mission_set + ("sim.max_steps=600",))
@@ -222,6 +231,32 @@ def test_the_default_planes_keep_d_through_the_crash_the_thesis_rows_do_not(cras
     r = run_trial(load_mission(MISSION_DIR / name, base + crash + planes), 1, vehicle_timeout_s=1.0, daemon=daemon)
     assert r.violation_steps() == 0 and r.violation_steps_continuous() == 0, r.min_pair_distance_continuous_m()
     assert r.reached_step is not None and r.reached_step * r.T_s > crash_s + 1.5  # re-formed after the crash
+
+
+def test_hold_waits_until_a_silent_neighbours_blind_flight_can_be_over():
+    """stale_policy / lost_policy = hold: a neighbour gone silent is kept clear of as an
+    obstacle (with the silent clearance) while its vehicle may still fly on, blind, on its
+    last setpoint (blind_flight_s after its last message); only then does the agent hover.
+    (Found by the fault matrix's driver dropout in the default formulation: hovering
+    agents let a2's blind vehicle come to 0.481 m.)"""
+    from agentd.agent.neighbors import blind_flight_ticks, judge_neighbour, silent_clearance_m
+
+    d = DaemonSettings(stale_policy="hold", lost_policy="hold", blind_flight_s=0.5, stale_limit_ticks=5)
+    T, mpt = 0.05, 0.05
+    blind = blind_flight_ticks(d, T)
+    assert blind == 11
+    for lost, age in ((False, 6), (False, blind), (True, 1), (True, blind)):
+        v = judge_neighbour(lost, age, d, mpt, T)
+        assert (v.policy, v.reason) == ("obstacle", "lost" if lost else "stale"), (lost, age)
+        assert v.avoid and not v.use_plan and v.clearance_m == pytest.approx(silent_clearance_m(age, mpt, d, T))
+    for lost in (False, True):
+        v = judge_neighbour(lost, blind + 1, d, mpt, T)
+        assert v.policy == "hold" and not v.avoid
+    assert judge_neighbour(False, 5, d, mpt, T).policy is None  # not stale yet: its plan is used
+    # the other policies are as they were
+    other = DaemonSettings(stale_policy="obstacle", lost_policy="land", blind_flight_s=0.5)
+    assert judge_neighbour(True, 1, other, mpt, T).policy == "land"
+    assert judge_neighbour(False, 6, other, mpt, T).policy == "obstacle"
 
 
 def _blind_swap(policy: str):
@@ -303,7 +338,8 @@ _KNOWN_UNSAFE = {
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize("mission,case", [
     pytest.param(m, c, marks=pytest.mark.xfail(strict=False, reason=_KNOWN_UNSAFE[(m, c)])) if (m, c) in _KNOWN_UNSAFE
-    else (m, c) for c in CASES for m in sorted(MISSIONS)])
+    else (m, c) for c in CASES for m in sorted(MISSIONS)
+    if m != "swap-planes" or c == "a2 SIGKILLed 1 s"])  # the default formulation: the case the thesis's rows fail
 def test_fault_matrix(tmp_path, mission, case):
     """One case of the matrix with real daemons, router and recorder on loopback."""
     r = run_case(mission, CASES[case], tmp_path, timeout_s=30.0)  # once: nothing is retried

@@ -244,8 +244,10 @@ def test_a_hold_for_a_lost_or_stale_neighbour_or_from_a_blocked_one_says_why_in_
         with FleetBus(session, mission.fleet, "a1", mission.ids) as bus, caplog.at_level("INFO", logger="agentd.daemon"):
             driver.start()
             daemon = Daemon(cfg, driver, bus)
-            snap = {"a2": Heard(states=[state("a2", 99)], alive=False, lost_at_s=time.time()),
-                    "a3": Heard(states=[state("a3", 50)], alive=True), "a4": Heard(states=[state("a4", 99)], alive=True)}
+            # silent past their vehicles' blind flight (blind_flight_s 0.5 s = 51 ticks at T = 0.01 s):
+            # until then a hold policy keeps clear of them instead (tests/test_faults.py)
+            snap = {"a2": Heard(states=[state("a2", 40)], alive=False, lost_at_s=time.time()),
+                    "a3": Heard(states=[state("a3", 40)], alive=True), "a4": Heard(states=[state("a4", 99)], alive=True)}
             for _ in range(3):  # the same reasons tick after tick: logged once
                 holding: list[str] = []
                 daemon._neighbors(100, time.time(), snap, holding)

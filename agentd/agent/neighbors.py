@@ -13,6 +13,11 @@ The policies (``[daemon]`` keys, :class:`agentd.config.machine_settings.DaemonSe
 - ``lost_policy`` / ``stale_policy`` = "obstacle": keep avoiding it at its last position,
   with the silent clearance (below), and stop using its plan; "hold": hover in place until
   every neighbour is fresh again; "land" (lost only): land where you are, for good.
+
+A silent neighbour's vehicle may still be flying, blind, on its last setpoint, until its
+own timeout (``blind_flight_s`` after its last message): a hovering agent cannot get out
+of its way. So "hold" holds only once that flight can be over; until then the neighbour
+is kept clear of as an obstacle (:func:`judge_neighbour`).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 
 from agentd.control.types import NeighborInfo
 
-__all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "judge_neighbour", "neighbor_clearance_m",
+__all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "blind_flight_ticks", "judge_neighbour", "neighbor_clearance_m",
            "neighbour_input", "plan_known", "silent_clearance_m"]
 
 
@@ -54,7 +59,17 @@ def judge_neighbour(lost: bool, age_ticks: int, daemon, m_per_tick: float, T_s: 
     stale = age_ticks > daemon.stale_limit_ticks
     reason = "lost" if lost else "stale" if stale else ""
     policy = daemon.lost_policy if lost else daemon.stale_policy if stale else None
+    if policy == "hold" and age_ticks <= blind_flight_ticks(daemon, T_s):
+        # its vehicle may still fly on, blind, on its last setpoint: keep clear of where it can
+        # be (the silent clearance) until that flight is over, then hover
+        policy = "obstacle"
     return NeighbourVerdict(policy, reason, neighbor_clearance_m(policy, age_ticks, m_per_tick, T_s, daemon))
+
+
+def blind_flight_ticks(daemon, T_s: float) -> int:
+    """Ticks after a neighbour's last message during which its vehicle may still be flying
+    on its last setpoint: ``blind_flight_s``, and the tick that message is late anyway."""
+    return int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
 
 
 def plan_known(verdict: NeighbourVerdict, distributed: bool, age_ticks: int, plan_heard: bool) -> bool:
@@ -144,5 +159,4 @@ def silent_clearance_m(age_ticks: int, m_per_tick: float, daemon, T_s: float) ->
     or lost its link, leaves its vehicle on its last setpoint until the vehicle's own
     timeout (``blind_flight_s``) brakes it; until then it may be anywhere within
     |u|max times that of where it was last heard of (docs/controller/measurements.md)."""
-    cap = int(math.ceil(daemon.blind_flight_s / T_s - 1e-9)) + 1
-    return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, cap), m_per_tick)
+    return daemon.stale_clearance_m + aged_clearance_m(min(age_ticks, blind_flight_ticks(daemon, T_s)), m_per_tick)

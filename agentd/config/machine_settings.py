@@ -124,11 +124,12 @@ class DaemonSettings:
 
     start: Literal["command", "now"] = key("command", doc='"command": idle until `agentd cmd start`; "now": fly at once')
     stale_limit_ticks: Int = key(5, ge=1, unit="ticks", doc="a neighbour whose newest state is older than this is stale")
-    stale_policy: Literal[STALE_POLICIES] = key("hold", doc="stale neighbour: hover until it is fresh again, or keep clear of its last position")
+    stale_policy: Literal[STALE_POLICIES] = key("hold", doc="stale neighbour: hover until it is fresh again (once its vehicle's blind "
+                                                                  "flight, blind_flight_s, can be over; until then keep clear of it), or keep clear of its last position")
     stale_clearance_m: Float = key(0.2, ge=0, unit="m", doc="extra distance kept from a stale or lost neighbour, on top of D")
     blind_flight_s: Float = key(0.5, ge=0, unit="s", doc="how long a silent neighbour's vehicle may fly on, blind, on its last "
                                                          "setpoint (its own setpoint timeout)")
-    lost_policy: Literal[LOST_POLICIES] = key("obstacle", doc="a neighbour whose liveliness token vanished")
+    lost_policy: Literal[LOST_POLICIES] = key("obstacle", doc="a neighbour whose liveliness token vanished (hold: as for stale_policy)")
     unhealthy_policy: Literal[UNHEALTHY_POLICIES] = key("land", doc="the driver reports unhealthy")
     status_period_s: Float = key(1.0, gt=0, unit="s", doc="period of the status message")
     tick_offset_s: Float = key(0.0, ge=0, unit="s", doc="phase of this daemon's ticks within the period (0 <= offset < T)")

@@ -41,6 +41,10 @@ MISSIONS: dict[str, tuple[str, tuple[str, ...]]] = {
     "swap": ("swap-square-4.toml", ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1",
                                     "controller.u_max=1", "sim.formation_tolerance_m=0.08")),
 }
+#: the same swap in the default formulation (separating planes), which the mission files above
+#: leave for the thesis's tuned rows: what a mission written today flies through the same faults
+MISSIONS["swap-planes"] = (MISSIONS["swap"][0], MISSIONS["swap"][1] + ("avoidance.mode=hard", "avoidance.hard_form=planes",
+                                                                       "avoidance.margin=0.0"))
 
 
 @dataclass(frozen=True)
