@@ -430,3 +430,32 @@ def _state_stamps(path, agent):
             if p is not None and p[1] == agent and p[2] == "state":
                 out.append(wire.decode(msg.data, "state", agent).stamp_s)
     return np.sort(np.asarray(out))
+
+
+def test_a_fleet_stalled_by_a_late_link_says_why_and_what_to_do(tmp_path):
+    """The default formulation over a link that delivers every message 2-3 ticks late keeps
+    its plans in force (safe, not live: docs/safety.md, "An unknown neighbour"): real
+    daemons, the mission's delay fault, and each daemon's log says that most ticks kept
+    their plan, how late the neighbours' data is, and what would let the fleet move."""
+    from agentd.runtime.daemon import kept_hint
+    from fleetlib import LocalFleet
+
+    assert kept_hint(10, 100, [2, 3], 0.05) == ""  # kept now and then: no hint
+    assert "90 of the last 100 ticks" in kept_hint(90, 100, [2, 3], 0.05)
+    name, base = MISSIONS["swap-planes"]
+    fleet = LocalFleet(tmp_path, MISSION_DIR / name, mission_set=base + ("faults.delay_s=0.12", "faults.jitter_s=0.02"),
+                       record=False)
+    try:
+        fleet.start()
+        fleet.fly()
+        time.sleep(7.0)  # the first report of kept ticks comes at once, the next 5 s later with the hint
+        fleet.assert_running()
+        snap = fleet.watch.snapshot()
+    finally:
+        fleet.close()
+    assert not snap["formation_reached"]
+    logs = {a: p.text() for a, p in fleet.daemons.items()}
+    hinted = [a for a, t in logs.items() if "ticks kept their plan: the neighbours' data comes" in t]
+    assert len(hinted) >= 3, {a: t[-1500:] for a, t in logs.items()}
+    line = next(ln for ln in logs[hinted[0]].splitlines() if "ticks kept their plan" in ln)
+    assert "agentd retime" in line and "T = 50 ms" in line, line

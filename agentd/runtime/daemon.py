@@ -98,7 +98,7 @@ from agentd.agent.neighbors import aged_m_per_tick, judge_neighbour, neighbour_i
 from agentd.config.mission import mission_to_dict
 from drivers.base import Driver, StartCancelled, VehicleState
 
-__all__ = ["REST_M_S", "Daemon", "TickStats", "at_rest", "flown_inputs", "grid_after"]
+__all__ = ["REST_M_S", "Daemon", "TickStats", "at_rest", "flown_inputs", "grid_after", "kept_hint"]
 
 log = logging.getLogger("agentd.daemon")
 
@@ -112,6 +112,18 @@ FAILED_TICKS_LAND_S = 1.0
 REST_M_S = 1e-3
 #: grid index of a time that far (in ticks) before a grid time counts as that grid time (float rounding)
 _GRID_EPS = 1e-4
+
+
+def kept_hint(kept: int, ticks: int, ages: list[int], T_s: float) -> str:
+    """What to say when most ticks keep their plan because neighbours' plans come late:
+    ``kept`` of the last ``ticks`` did, the late neighbours' data being ``ages`` ticks old.
+    "" while it is the exception."""
+    if ticks <= 0 or kept < 0.5 * ticks or not ages:
+        return ""
+    return (f"; {kept} of the last {ticks} ticks kept their plan: the neighbours' data comes {min(ages)}-{max(ages)} "
+            f"ticks late, and a new plan needs their plans of the tick before (docs/safety.md, \"An unknown neighbour\"). "
+            f"the fleet may not move at all over this link: it needs one that delivers within T = {T_s * 1e3:.0f} ms, or a longer T "
+            "(agentd retime)")
 
 
 def grid_after(t_s: float, T_s: float, offset_s: float = 0.0) -> float:
@@ -258,6 +270,7 @@ class Daemon:
         av = m.mpc.avoidance
         self._reach_m = av.D * (1.0 + 2.0 * TUBE_MAX_FRACTION_OF_D) + 2.0 * av.buffer_m + 2.0 * c.Hp * self._aged_m_per_tick
         self._last_unknown_log_s = -1e9
+        self._unknown_since_log = (0, 0)  # (ticks, unknown_ticks) at the last such log line
         #: a grid time without a plan of its own flies the plan in force on (the planes: their
         #: argument covers it), or brakes (the thesis's formulations: nothing does)
         self._fly_on = bool(m.mpc.avoidance.planes)
@@ -636,9 +649,13 @@ class Daemon:
                     now = self.clock()
                     if now - self._last_unknown_log_s > _MISS_LOG_EVERY_S:
                         self._last_unknown_log_s = now
-                        log.warning("tick %d: %s; %d such ticks so far (waited up to %.0f ms for the data of tick %d)",
+                        t0_, u0_ = self._unknown_since_log
+                        self._unknown_since_log = (self.stats.ticks, self.stats.unknown_ticks)
+                        log.warning("tick %d: %s; %d such ticks so far (waited up to %.0f ms for the data of tick %d)%s",
                                     tick, result.solver_status, self.stats.unknown_ticks,
-                                    self.cfg.daemon.neighbor_wait * self.T * 1e3, tick - 1)
+                                    self.cfg.daemon.neighbor_wait * self.T * 1e3, tick - 1,
+                                    kept_hint(self.stats.unknown_ticks - u0_, self.stats.ticks - t0_,
+                                              [n.age_ticks for n in nbrs if not n.known], self.T))
                 if result.fallback:
                     self.stats.fallbacks += 1
                     mode = "fallback"
