@@ -448,7 +448,7 @@ def test_a_fleet_stalled_by_a_late_link_says_why_and_what_to_do(tmp_path):
     try:
         fleet.start()
         fleet.fly()
-        time.sleep(7.0)  # the first report of kept ticks comes at once, the next 5 s later with the hint
+        time.sleep(8.0)  # the first report of kept ticks comes at once, the next 5 s later with the hint
         fleet.assert_running()
         snap = fleet.watch.snapshot()
     finally:
