@@ -222,13 +222,15 @@ def test_the_default_planes_keep_d_through_the_crash_the_thesis_rows_do_not(cras
     default formulation: the separating planes keep D on the true motion where the
     mission's own thesis rows come to 0.36 and 0.30 m. Measured, not guaranteed: a lost
     neighbour is outside the planes' argument (docs/safety.md, condition 5)."""
-    name, base = MISSIONS["swap"]
     crash = (f'faults.crashes=[{{agent="a2", start_s={crash_s}, duration_s=1.5}}]', "sim.max_steps=600")
-    planes = ("avoidance.mode=hard", "avoidance.hard_form=planes", "avoidance.margin=0.0")
     daemon = DaemonSettings(blind_flight_s=1.0)
-    thesis = run_trial(load_mission(MISSION_DIR / name, base + crash), 1, vehicle_timeout_s=1.0, daemon=daemon)
-    assert thesis.violation_steps_continuous() > 0  # the case is the open one (else this test shows nothing)
-    r = run_trial(load_mission(MISSION_DIR / name, base + crash + planes), 1, vehicle_timeout_s=1.0, daemon=daemon)
+
+    def fly(mission: str):
+        name, base = MISSIONS[mission]
+        return run_trial(load_mission(MISSION_DIR / name, base + crash), 1, vehicle_timeout_s=1.0, daemon=daemon)
+
+    assert fly("swap").violation_steps_continuous() > 0  # the case is the open one (else this test shows nothing)
+    r = fly("swap-planes")
     assert r.violation_steps() == 0 and r.violation_steps_continuous() == 0, r.min_pair_distance_continuous_m()
     assert r.reached_step is not None and r.reached_step * r.T_s > crash_s + 1.5  # re-formed after the crash
 

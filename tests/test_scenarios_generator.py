@@ -216,3 +216,20 @@ def test_a_generated_gate_crossing_that_stalled_near_its_slots_forms():
     assert s["success"], s["final_formation_error_m"]
     assert s["min_distance_continuous_m"] >= m.mpc.avoidance.D - 1e-4
     assert s["min_obstacle_clearance_continuous_m"] >= m.mpc.avoidance.D - 1e-4
+
+
+def test_another_clock_flies_the_same_budget_in_seconds(tmp_path):
+    """`--set controller.T=...` keeps each generated file's budget in seconds: the steps of
+    [sim] max_steps were written for the file's own T (sim.batch.scenarios.T_S)."""
+    from sim.batch.generalization import _fly, budget_steps
+    from sim.batch.scenarios import T_S, generate
+
+    assert budget_steps(300, 0.1, 0.05) == 600 and budget_steps(429, 0.1, 0.2) == 215 and budget_steps(300, 0.1, 0.1) == 300
+    sc = generate("grid-line", 4, 0, D=0.5)
+    path = tmp_path / f"{sc.name}.toml"
+    path.write_text(sc.toml())
+    job = {"path": str(path), "name": sc.name, "family": "grid-line", "n": 4, "seed": 0, "plant": "kinematic",
+           "max_steps": sc.max_steps, "posts": 0, "longest_m": sc.longest_m}
+    row = _fly(({**job, "overrides": ["controller.T=0.05"]}, False))
+    assert row["T_s"] == 0.05 and row["max_steps"] == budget_steps(sc.max_steps, T_S, 0.05) == 2 * sc.max_steps
+    assert _fly(({**job, "overrides": ["controller.T=0.05", "sim.max_steps=50"]}, False))["max_steps"] == sc.max_steps  # asked: not rescaled

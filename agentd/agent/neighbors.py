@@ -29,8 +29,8 @@ import numpy as np
 
 from agentd.control.types import NeighborInfo
 
-__all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "blind_flight_ticks", "judge_neighbour", "neighbor_clearance_m",
-           "neighbour_input", "plan_known", "silent_clearance_m"]
+__all__ = ["NeighbourVerdict", "aged_clearance_m", "aged_m_per_tick", "blind_flight_ticks", "judge_neighbour",
+           "neighbor_clearance_m", "neighbour_input", "plan_known", "silent_clearance_m"]
 
 
 @dataclass(frozen=True)

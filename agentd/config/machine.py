@@ -63,7 +63,8 @@ class AgentTable:
 
 
 MissionPath = Annotated[str, Strict(), Field(min_length=1), AfterValidator(schema.resolve),
-                        Kind("path", "the path of the mission file (a non-empty string), like mission = \"../missions/formation-4-post.toml\"")]
+                        Kind("path", "the path of the mission file (a non-empty string), "
+                                     "like mission = \"../missions/formation-4-post.toml\"")]
 
 
 @functools.lru_cache(maxsize=None)

@@ -124,8 +124,9 @@ class DaemonSettings:
 
     start: Literal["command", "now"] = key("command", doc='"command": idle until `agentd cmd start`; "now": fly at once')
     stale_limit_ticks: Int = key(5, ge=1, unit="ticks", doc="a neighbour whose newest state is older than this is stale")
-    stale_policy: Literal[STALE_POLICIES] = key("hold", doc="stale neighbour: hover until it is fresh again (once its vehicle's blind "
-                                                                  "flight, blind_flight_s, can be over; until then keep clear of it), or keep clear of its last position")
+    stale_policy: Literal[STALE_POLICIES] = key("hold", doc="stale neighbour: hover until it is fresh again (once its vehicle's "
+                                                            "blind flight, blind_flight_s, can be over; until then keep clear of "
+                                                            "it), or keep clear of its last position")
     stale_clearance_m: Float = key(0.2, ge=0, unit="m", doc="extra distance kept from a stale or lost neighbour, on top of D")
     blind_flight_s: Float = key(0.5, ge=0, unit="s", doc="how long a silent neighbour's vehicle may fly on, blind, on its last "
                                                          "setpoint (its own setpoint timeout)")

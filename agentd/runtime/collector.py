@@ -38,7 +38,7 @@ class IdleCollector:
         self.collections = [0, 0, 0]
         self.overdue = 0
         self.max_s = 0.0
-        self._was_enabled = gc.isenabled()
+        self._was_enabled = False  #: the automatic collector was on at start(): stop() turns it on again
 
     def start(self) -> None:
         self._was_enabled = gc.isenabled()
@@ -48,12 +48,12 @@ class IdleCollector:
         if self._was_enabled:
             gc.enable()
 
-    def due(self) -> int | None:
-        """The generation the automatic collector would collect now (None: none is due).
+    def due(self, counts: tuple[int, int, int] | None = None) -> int | None:
+        """The generation the automatic collector would collect at ``counts`` (default
         ``gc.get_count()``: the young generation's new objects, and how many collections of
-        each younger generation ran since the older one's last."""
+        each younger generation ran since the older one's last); None: none is due."""
         t0, t1, t2 = self.thresholds
-        c0, c1, c2 = gc.get_count()
+        c0, c1, c2 = gc.get_count() if counts is None else counts
         if t0 <= 0 or c0 < t0:
             return None
         return 2 if c2 >= t2 and c1 >= t1 else 1 if c1 >= t1 else 0
@@ -61,11 +61,11 @@ class IdleCollector:
     def collect(self, room_s: float) -> int | None:
         """Run the due generation if ``room_s`` (the time left before the next tick) allows,
         or if it is overdue. The generation run, or None."""
-        gen = self.due()
+        counts = gc.get_count()
+        gen = self.due(counts)
         if gen is None:
             return None
-        overdue = gc.get_count()[0] >= OVERDUE_FACTOR * self.thresholds[0]
-        if room_s < self.room_s and not overdue:
+        if room_s < self.room_s and counts[0] < OVERDUE_FACTOR * self.thresholds[0]:
             return None
         t = time.perf_counter()
         gc.collect(gen)

@@ -120,9 +120,10 @@ def kept_hint(kept: int, ticks: int, ages: list[int], T_s: float) -> str:
     "" while it is the exception."""
     if ticks <= 0 or kept < 0.5 * ticks or not ages:
         return ""
-    return (f"; {kept} of the last {ticks} ticks kept their plan: the neighbours' data comes {min(ages)}-{max(ages)} "
+    late = f"{min(ages)}" if min(ages) == max(ages) else f"{min(ages)}-{max(ages)}"
+    return (f"; {kept} of the last {ticks} ticks kept their plan: the neighbours' data comes {late} "
             f"ticks late, and a new plan needs their plans of the tick before (docs/safety.md, \"An unknown neighbour\"). "
-            f"the fleet may not move at all over this link: it needs one that delivers within T = {T_s * 1e3:.0f} ms, or a longer T "
+            f"The fleet may not move at all over this link: it needs one that delivers within T = {T_s * 1e3:.0f} ms, or a longer T "
             "(agentd retime)")
 
 
@@ -270,7 +271,7 @@ class Daemon:
         av = m.mpc.avoidance
         self._reach_m = av.D * (1.0 + 2.0 * TUBE_MAX_FRACTION_OF_D) + 2.0 * av.buffer_m + 2.0 * c.Hp * self._aged_m_per_tick
         self._last_unknown_log_s = -1e9
-        self._unknown_since_log = (0, 0)  # (ticks, unknown_ticks) at the last such log line
+        self._kept_log_mark = (0, 0)  # (stats.ticks, stats.unknown_ticks) at the last line about kept ticks
         #: a grid time without a plan of its own flies the plan in force on (the planes: their
         #: argument covers it), or brakes (the thesis's formulations: nothing does)
         self._fly_on = bool(m.mpc.avoidance.planes)
@@ -649,12 +650,12 @@ class Daemon:
                     now = self.clock()
                     if now - self._last_unknown_log_s > _MISS_LOG_EVERY_S:
                         self._last_unknown_log_s = now
-                        t0_, u0_ = self._unknown_since_log
-                        self._unknown_since_log = (self.stats.ticks, self.stats.unknown_ticks)
+                        ticks_then, kept_then = self._kept_log_mark
+                        self._kept_log_mark = (self.stats.ticks, self.stats.unknown_ticks)
                         log.warning("tick %d: %s; %d such ticks so far (waited up to %.0f ms for the data of tick %d)%s",
                                     tick, result.solver_status, self.stats.unknown_ticks,
                                     self.cfg.daemon.neighbor_wait * self.T * 1e3, tick - 1,
-                                    kept_hint(self.stats.unknown_ticks - u0_, self.stats.ticks - t0_,
+                                    kept_hint(self.stats.unknown_ticks - kept_then, self.stats.ticks - ticks_then,
                                               [n.age_ticks for n in nbrs if not n.known], self.T))
                 if result.fallback:
                     self.stats.fallbacks += 1

@@ -223,7 +223,8 @@ def add_parsers(sub) -> None:
     bw.set_defaults(func=cmd_bench_wire)
 
     fm = sub.add_parser("fault-matrix", help="fly missions through injected faults with real daemons; print the table of what they survived")
-    fm.add_argument("--mission", action="append", metavar="NAME", help="post, swap or swap-planes (the swap in the default formulation); repeatable; default all three")
+    fm.add_argument("--mission", action="append", metavar="NAME", help="post, swap or swap-planes (the swap in the default formulation); "
+                                                                          "repeatable; default all three")
     fm.add_argument("--case", action="append", metavar="NAME", help="one fault case by name (repeatable; default all six)")
     fm.add_argument("--out", type=Path, default=None, help="keep every case's recording, logs and result.json under this directory")
     fm.add_argument("--repeat", type=int, default=1, metavar="N",

@@ -33,18 +33,20 @@ __all__ = ["CASES", "MISSIONS", "Case", "recording_gaps", "run_case", "run_matri
 _ROOT = Path(__file__).resolve().parents[2]
 MISSION_DIR = _ROOT / "deploy" / "missions"
 
-#: the two missions of the matrix on a 0.05 s clock, retimed as `agentd retime --period
-#: 0.05` prints (the same per-tick problem as the committed T = 0.01)
+#: back to the default formulation (separating planes) from a mission file's thesis rows
+DEFAULT_AVOIDANCE = ("avoidance.mode=hard", "avoidance.hard_form=planes", "avoidance.margin=0.0")
+_SWAP = ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1", "controller.u_max=1",
+         "sim.formation_tolerance_m=0.08")
+#: the missions of the matrix on a 0.05 s clock, retimed as `agentd retime --period 0.05`
+#: prints (the same per-tick problem as the committed T = 0.01)
 MISSIONS: dict[str, tuple[str, tuple[str, ...]]] = {
     "post": ("formation-4-post.toml", ("controller.T=0.05", "controller.gamma=75", "controller.u_min=-1",
                                        "controller.u_max=1", "sim.formation_tolerance_m=0.08")),
-    "swap": ("swap-square-4.toml", ("controller.T=0.05", "controller.gamma=22.5", "controller.u_min=-1",
-                                    "controller.u_max=1", "sim.formation_tolerance_m=0.08")),
+    "swap": ("swap-square-4.toml", _SWAP),
+    # the same swap in the default formulation, which the mission files leave for the
+    # thesis's tuned rows: what a mission written today flies through the same faults
+    "swap-planes": ("swap-square-4.toml", _SWAP + DEFAULT_AVOIDANCE),
 }
-#: the same swap in the default formulation (separating planes), which the mission files above
-#: leave for the thesis's tuned rows: what a mission written today flies through the same faults
-MISSIONS["swap-planes"] = (MISSIONS["swap"][0], MISSIONS["swap"][1] + ("avoidance.mode=hard", "avoidance.hard_form=planes",
-                                                                       "avoidance.margin=0.0"))
 
 
 @dataclass(frozen=True)

@@ -107,17 +107,31 @@ def build_work(families, ns, seeds_for, plants, out: Path) -> tuple[list[dict], 
     return work, paths
 
 
+def budget_steps(file_steps: int, file_T_s: float, T_s: float) -> int:
+    """A generated file's step budget (``[sim] max_steps``, written for its own T) for a
+    flight at ``T_s`` instead: the budget is a time (sim/batch/scenarios.py), so the same
+    seconds, in steps of the clock flown."""
+    return int(math.ceil(file_steps * file_T_s / T_s - 1e-9))
+
+
 def _fly(job: tuple[dict, bool]) -> dict:
     """One generated mission, one plant: the MPC's figures and ORCA's (worker process)."""
     w, with_orca = job
+    from dataclasses import replace
+
     from agentd.config.mission import load_mission
 
+    from sim.batch.scenarios import T_S
     from sim.batch.trial import run_trial, trial_summary
     from sim.plants import PlantSpec
 
-    mission = load_mission(w["path"], overrides=w.get("overrides") or [])
+    overrides = w.get("overrides") or []
+    mission = load_mission(w["path"], overrides=overrides)
     spec = PlantSpec(kind=w["plant"])
     T = mission.mpc.controller.T
+    if T != T_S and not any(o.strip().startswith("sim.max_steps") for o in overrides):  # another clock: the same seconds
+        mission = replace(mission, sim=replace(mission.sim, max_steps=budget_steps(mission.sim.max_steps, T_S, T)))
+        w = {**w, "max_steps": mission.sim.max_steps}
     t0 = time.perf_counter()
     s = trial_summary(run_trial(mission, mission.sim.seed, plant=spec), mission.sim.seed)
     wall = time.perf_counter() - t0
