@@ -46,7 +46,7 @@ def test_every_family_loads_and_keeps_its_guarantees(tmp_path):
         # only what a new user writes: no avoidance or controller tuning
         assert set(raw) <= {"mission", "controller", "obstacles", "sim", "agents"}, p
         assert raw["mission"] == {"name": p.stem}
-        assert raw["controller"] == {"T": 0.1, "Hp": 15, "Hu": 10}
+        assert raw["controller"] == {"T": 0.1, "horizon_s": 1.5, "control_horizon_s": 1.0}
         assert set(raw["sim"]) == {"max_steps", "seed"} and raw["sim"]["seed"] == seed
         assert all(set(a) == {"id", "start", "offset"} for a in raw["agents"])
         assert all(set(o) == {"center", "radius"} for o in raw.get("obstacles", []))

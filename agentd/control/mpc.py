@@ -50,6 +50,7 @@ PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives 
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
 SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
+HORIZON_LAGS = 2.0  #: a plan's window before it must rest, in the model's mean velocity delays, below which the operator is told (horizon_caveat)
 ESCAPE_HOLD = 3  #: a sub-goal is held at most this many deadlock_s (and an agent within D of its slot waits as long before one)
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 #: a moving formation: the share of a pair's spare room (beyond 2 w0) that moves from the
@@ -579,6 +580,29 @@ class AgentController:
         self._w_est = self._fit.w(self.tau_cmd_s)
 
     # ------------------------------------------------------------------ public
+    def horizon_caveat(self) -> str | None:
+        """What to tell the operator when the model lags and the plans are too short for it,
+        else None. With the planes every plan ends at rest, its velocity 0 at step Hu - 1: a
+        plan has (Hu - 1) T seconds to gather speed and brake again, and the model's velocity
+        follows its command with a mean delay of tau_cmd + tau (the centroid of the two
+        lags' impulse response). A window under twice that delay leaves a plan no time to do
+        both; on the 12-state quadrotor such fleets stalled or crawled, and from twice on
+        they formed (docs/results/generalization.md, "On another clock": measured, not
+        derived). The kinematic point is not judged: it brakes at once."""
+        if not (self.settings.avoidance.planes and self._model_lags):
+            return None
+        c = self.settings.controller
+        delay = self.tau_cmd_s + self.tau_s
+        window = (self.Hu - 1) * c.T
+        if window >= HORIZON_LAGS * delay - 1e-9:
+            return None
+        hu = math.ceil(HORIZON_LAGS * delay / c.T - 1e-9) + 1
+        lag = f"{self.tau_s:.2f} s" + (f" after {self.tau_cmd_s:.2f} s on the command" if self.tau_cmd_s > 0 else "")
+        return (f"controller.Hu = {self.Hu} steps at T = {c.T:g} s: every plan ends at rest {window:.2f} s ahead, less "
+                f"than twice the vehicle's mean delay of {delay:.2f} s (its velocity lags {lag}), so a plan has no "
+                f"time to gather speed and brake again and fleets stall or crawl; give a control horizon of at least "
+                f"{hu * c.T:.2f} s (controller.control_horizon_s = {hu * c.T:.2f} in place of Hu, or Hu = {hu} with Hp >= Hu)")
+
     def reset(self) -> None:
         """Forget the previous plan (after a fallback, a restart or a formation change)."""
         self._prev_plan = np.zeros((self.Hu, 3))

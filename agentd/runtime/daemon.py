@@ -297,6 +297,8 @@ class Daemon:
         caveat = avoidance_caveat(m)
         if caveat is not None:
             log.warning("%s", caveat)
+        self._horizon_model: tuple[float, float] = (0.0, 0.0)  # the model the plans' length was last judged for
+        self._horizon_told = False  # said once: its plans are too short for the vehicle
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.config.faults import LinkFaults
 
@@ -422,9 +424,23 @@ class Daemon:
                     self._last_miss_log_s = t1
                 nxt = later
             self.collector.collect(nxt - self.clock())  # the tick has published: its spare time, if any
+            self._check_horizon()
             grid = nxt
             if max_ticks is not None and self.stats.ticks >= max_ticks:
                 break
+
+    def _check_horizon(self) -> None:
+        """Once the model lags (set, or learned in flight), say once whether the plans are too
+        short for it (AgentController.horizon_caveat). After the tick, and only when the model
+        changed: a few microseconds."""
+        ctl = self.controller
+        if ctl is None or self._horizon_told or (ctl.tau_cmd_s, ctl.tau_s) == self._horizon_model:
+            return
+        self._horizon_model = (ctl.tau_cmd_s, ctl.tau_s)
+        caveat = ctl.horizon_caveat()
+        if caveat is not None:
+            log.warning("%s", caveat)
+            self._horizon_told = True
 
     # ----------------------------------------------------------------- one command per grid time
     def _grid_index(self, t_s: float) -> int:
@@ -1186,6 +1202,9 @@ class Daemon:
         out["drops"] = self.bus.drops.snapshot()
         out["links"] = {k: list(v) for k, v in self.bus.links().items()}
         out["gc"] = self.collector.summary()
+        if self.controller is not None:  # the model flown at the end, and whether its plans were too short for it
+            out["model"] = {"tau_cmd_s": self.controller.tau_cmd_s, "tau_s": self.controller.tau_s,
+                            "horizon_caveat": self.controller.horizon_caveat()}
         return out
 
 

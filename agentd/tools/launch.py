@@ -914,13 +914,18 @@ class _Launch:
                 "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
                 **({k: st[k] for k in ("ticks", "deadline_misses", "failed_ticks", "plan_steps", "plan_brakes", "late_results",
                                        "unknown_ticks", "waits", "kept_published", "starved_grid_times", "fallbacks",
-                                       "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms", "drops", "gc")
+                                       "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms", "drops", "gc",
+                                       "model")
                     if k in st} if st else {}),
             }
             if p.returncode not in (0, None) and self.status == EXIT_OK:
                 self.status = EXIT_FAILED
                 self.problems.append(f"{a} exited with status {p.returncode}:\n{p.tail(80 if p.returncode == -9 else 15)}")
         self.summary["per_agent"] = per_agent
+        caveat = next((m["horizon_caveat"] for m in (f.get("model") or {} for f in per_agent.values())
+                       if m.get("horizon_caveat")), None)
+        if caveat:  # the daemons logged it; the operator reads the summary
+            self.summary["horizon_caveat"] = caveat
         emus = _emulator_figures(self.procs, self.problems)
         if emus:
             self.summary["emulators"] = emus

@@ -87,6 +87,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         }
         out["steps"] = result.steps
     out["parameters"] = mission_to_dict(mission)
+    if out.get("horizon_caveat"):
+        print(f"agentd sim: warning: {out['horizon_caveat']}", file=sys.stderr)
     text = _dump(out)
     if args.out:
         d = Path(args.out)

@@ -142,7 +142,7 @@ def _fly(job: tuple[dict, bool]) -> dict:
     mpc = {k: s[k] for k in ("success", "iterations_to_formation", "steps", "min_distance_m", "min_obstacle_clearance_m",
                              "violation_steps", "min_distance_continuous_m", "min_obstacle_clearance_continuous_m",
                              "violation_steps_continuous", "violation_steps_after_formation", "fallbacks", "slack_steps",
-                             "final_formation_error_m")}
+                             "final_formation_error_m", "horizon_caveat")}
     mpc["time_to_formation_s"] = None if s["iterations_to_formation"] is None else s["iterations_to_formation"] * T
     mpc["below_D"] = _below(mpc, D)
     mpc["wall_s"] = round(wall, 2)

@@ -83,4 +83,6 @@ def aggregate(summaries: Sequence[dict]) -> dict:
         "seeds_not_formed": [s["seed"] for s in summaries if not s["success"]],
         "seeds_below_D": [s["seed"] for s in summaries
                           if s["violation_steps"] > 0 or (s["violation_steps_continuous"] or 0) > 0],
+        # the controllers' plans too short for the vehicle's lag (the first trial's that says so)
+        "horizon_caveat": next((s["horizon_caveat"] for s in summaries if s.get("horizon_caveat")), None),
     }

@@ -93,6 +93,9 @@ class TrialResult:
     offsets_by_step_m: np.ndarray | None = None
     held_step: int | None = None  #: a path-tracking agent could not follow: the fleet held from this step on
     held_reason: str | None = None  #: and why
+    #: what a controller told at the end: its plans too short for the model it learned
+    #: (agentd.control.mpc.AgentController.horizon_caveat; the first agent's that has one)
+    horizon_caveat: str | None = None
 
     def slots_m(self) -> np.ndarray | None:
         """(K+1, N, 3): each agent's slot p(k) + R(theta(k)) d_i on the moving reference (None: no path)."""

@@ -401,6 +401,8 @@ class _Trial:
             offsets_by_step_m=None if self.turned.ndim == 2 else self.turned[: steps + 1],
             held_step=None if self.held is None else self.held[0],
             held_reason=None if self.held is None else self.held[1],
+            horizon_caveat=next((w for w in (c.horizon_caveat() for c in self.controllers if c is not None)
+                                 if w is not None), None),
         )
 
 
@@ -436,4 +438,5 @@ def trial_summary(r: TrialResult, seed: int) -> dict:
         "violation_steps_after_formation": r.violation_steps_after_formation(),
         "settle_max_formation_error_m": (None if r.reached_step is None
                                          else float(r.formation_error_m[r.reached_step:].max())),
+        "horizon_caveat": r.horizon_caveat,
     }

@@ -1,0 +1,104 @@
+"""Plans too short for the vehicle: the controller says so (AgentController.horizon_caveat),
+and so do the batch simulator, `agentd sim` and a real daemon over Zenoh."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from agentd.bus.fleet import FleetBus
+from agentd.bus.transport import open_session
+from agentd.config.machine_settings import DaemonSettings, MachineConfig, ZenohSettings
+from agentd.config.mission import load_mission
+from agentd.control.mpc import HORIZON_LAGS, AgentController
+from agentd.control.settings import AvoidanceSettings, ControllerSettings, MpcSettings
+from agentd.runtime.daemon import Daemon
+from agentd.tools.launch import free_port
+from drivers.kinematic import KinematicDriver, KinematicDriverSettings
+from fleetlib import MISSIONS
+from sim.batch.trial import run_trial, trial_summary
+from sim.plants import PlantSpec
+
+
+def _controller(T: float, Hu: int, tau_s: float, **avoidance) -> AgentController:
+    c = ControllerSettings(T=T, Hp=max(15, Hu), Hu=Hu, velocity_tau_s=tau_s, identify_velocity_lag=False)
+    return AgentController(MpcSettings(controller=c, avoidance=AvoidanceSettings(**avoidance)), "a1", np.zeros(3), 0)
+
+
+def test_plans_that_must_rest_before_twice_the_lag_are_named_with_the_horizon_that_is_enough():
+    T, tau = 0.05, 0.3
+    short = _controller(T, 10, tau).horizon_caveat()
+    assert short is not None
+    assert "controller.Hu = 10 steps at T = 0.05 s" in short and "0.45 s ahead" in short and "0.30 s" in short
+    # the horizon it asks for: the first whose window (Hu - 1) T is HORIZON_LAGS lags
+    need = math.ceil(HORIZON_LAGS * tau / T - 1e-9) + 1
+    assert f"Hu = {need} with Hp >= Hu" in short and f"control_horizon_s = {need * T:.2f}" in short
+    assert _controller(T, need, tau).horizon_caveat() is None  # and it is enough
+    assert _controller(T, need - 1, tau).horizon_caveat() is not None  # one step less is not
+    # the kinematic point brakes at once; the thesis's rows do not make plans end at rest
+    assert _controller(T, 10, 0.0).horizon_caveat() is None
+    assert _controller(T, 10, tau, hard_form="per_step").horizon_caveat() is None
+
+
+def _two_agents(tmp_path, T: float) -> str:
+    p = tmp_path / "two.toml"
+    p.write_text(f"""
+[mission]
+name = "two"
+[controller]
+T = {T}
+Hp = 15
+Hu = 10
+[sim]
+max_steps = {int(round(3.0 / T))}
+[[agents]]
+id = "a1"
+start = [0.0, 0.0, 1.0]
+offset = [-1.0, 0.0, 0.0]
+[[agents]]
+id = "a2"
+start = [0.0, 1.5, 1.0]
+offset = [1.0, 0.0, 0.0]
+""")
+    return str(p)
+
+
+@pytest.mark.parametrize("T, says", [(0.05, True), (0.1, False)])
+def test_the_batch_simulator_reports_a_learned_lag_that_the_plans_are_too_short_for(tmp_path, T, says):
+    """The 12-state quadrotor: its lag is learned in flight (the default identify_velocity_lag).
+    Hu = 10 steps is 0.45 s of plan at T = 0.05 s, too short for it; at T = 0.1 s it is
+    not (the generated missions' figures: docs/results/generalization.md)."""
+    m = load_mission(_two_agents(tmp_path, T))
+    r = run_trial(m, 0, plant=PlantSpec(kind="dynamic"))
+    s = trial_summary(r, 0)
+    assert (s["horizon_caveat"] is not None) is says, s["horizon_caveat"]
+    if says:
+        assert s["horizon_caveat"].startswith("controller.Hu = 10 steps at T = 0.05 s")
+
+
+def test_a_daemon_says_once_when_its_plans_are_too_short_for_its_model(caplog):
+    """A real daemon over Zenoh on loopback, with a lag set in the mission: one warning
+    after its first tick, not one per tick, and the figure in its summary."""
+    m = load_mission(MISSIONS / "swap-square-4.toml",
+                     ["avoidance.mode=hard", "avoidance.hard_form=planes", "avoidance.margin=0", "controller.T=0.05",
+                      "controller.velocity_tau_s=0.3", "controller.identify_velocity_lag=false"])
+    z = ZenohSettings(listen=(f"tcp/127.0.0.1:{free_port()}",))
+    session = open_session(z)
+    try:
+        with caplog.at_level(logging.WARNING, logger="agentd.daemon"), \
+                FleetBus(session, m.fleet, m.ids[0], m.ids) as bus:
+            driver = KinematicDriver(KinematicDriverSettings(), m.agents[0].start_m)
+            driver.start()
+            d = Daemon(MachineConfig(agent_id=m.ids[0], mission=m, zenoh=z, daemon=DaemonSettings(start="now")), driver, bus)
+            d.run(threading.Event(), max_ticks=6)
+            summary = d.summary()
+    finally:
+        session.close()
+    said = [r.getMessage() for r in caplog.records if "every plan ends at rest" in r.getMessage()]
+    assert len(said) == 1, said
+    assert said[0].startswith(f"controller.Hu = {m.mpc.controller.Hu} steps at T = 0.05 s")
+    assert summary["model"]["tau_s"] == 0.3 and summary["model"]["horizon_caveat"] == said[0]
