@@ -586,9 +586,10 @@ class AgentController:
         plan has (Hu - 1) T seconds to gather speed and brake again, and the model's velocity
         follows its command with a mean delay of tau_cmd + tau (the centroid of the two
         lags' impulse response). A window under twice that delay leaves a plan no time to do
-        both; on the 12-state quadrotor such fleets stalled or crawled, and from twice on
-        they formed (docs/results/generalization.md, "On another clock": measured, not
-        derived). The kinematic point is not judged: it brakes at once."""
+        both. On the 12-state quadrotor such fleets formed in 7 of 18 runs, and from twice
+        on in 14 of 15 (docs/results/generalization.md, "On another clock": a rule of thumb
+        measured on those runs, not a bound). The kinematic point is not judged: it brakes
+        at once."""
         if not (self.settings.avoidance.planes and self._model_lags):
             return None
         c = self.settings.controller

@@ -9,8 +9,9 @@ writes ``DIR/<family>-n<N>-s<seed>.toml`` (seeds 0 .. 2) and prints one line per
 
 Every file holds only what a new user writes: ``[mission] name``, ``[controller] T = 0.1,
 horizon_s = 1.5, control_horizon_s = 1.0`` (Hp = 15 and Hu = 10 at T = 0.1, in seconds so
-that a flight on another clock keeps the horizons' length), the family's posts (``[[obstacles]]``), ``[sim] max_steps`` and
-``seed``, and the ``[[agents]]`` with ``id``, ``start`` and ``offset``. No avoidance or
+that a flight on another clock keeps the horizons' length), the family's posts
+(``[[obstacles]]``), ``[sim] max_steps`` and ``seed``, and the ``[[agents]]`` with ``id``,
+``start`` and ``offset``. No avoidance or
 controller tuning: whoever flies these files judges the defaults. Every agent is at
 z = 1.0 m.
 
