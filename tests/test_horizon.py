@@ -102,3 +102,26 @@ def test_a_daemon_says_once_when_its_plans_are_too_short_for_its_model(caplog):
     assert len(said) == 1, said
     assert said[0].startswith(f"controller.Hu = {m.mpc.controller.Hu} steps at T = 0.05 s")
     assert summary["model"]["tau_s"] == 0.3 and summary["model"]["horizon_caveat"] == said[0]
+
+
+def test_agentd_launch_puts_the_caveat_in_its_summary(tmp_path):
+    """`agentd launch` with real daemons, a router and the simulated plants as separate
+    processes on loopback: the daemons' stats carry their model and its caveat, and the
+    launch summary repeats it for the operator."""
+    import json
+    import subprocess
+
+    from fleetlib import ROOT, agentd_argv, set_args
+
+    mission = _two_agents(tmp_path, 0.05)
+    over = ("controller.velocity_tau_s=0.3", "controller.identify_velocity_lag=false")
+    r = subprocess.run(agentd_argv("launch", mission, "--duration", "1", "--quiet", "--workdir", str(tmp_path / "work"),
+                                   *set_args(over)), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout)
+    assert summary["horizon_caveat"].startswith("controller.Hu = 10 steps at T = 0.05 s"), summary.get("horizon_caveat")
+    for a in ("a1", "a2"):
+        assert summary["per_agent"][a]["model"] == {"tau_cmd_s": 0.0, "tau_s": 0.3,
+                                                    "horizon_caveat": summary["horizon_caveat"]}
+    log = (tmp_path / "work" / "a1.log").read_text()
+    assert log.count("every plan ends at rest") == 1, log[-2000:]
