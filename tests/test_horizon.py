@@ -123,5 +123,6 @@ def test_agentd_launch_puts_the_caveat_in_its_summary(tmp_path):
     for a in ("a1", "a2"):
         assert summary["per_agent"][a]["model"] == {"tau_cmd_s": 0.0, "tau_s": 0.3,
                                                     "horizon_caveat": summary["horizon_caveat"]}
+    assert "agentd launch: warning: controller.Hu = 10 steps" in r.stderr, r.stderr[-2000:]
     log = (tmp_path / "work" / "a1.log").read_text()
     assert log.count("every plan ends at rest") == 1, log[-2000:]

@@ -82,6 +82,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     print(_dump(summary))
     for p in summary.get("problems", []):
         print(f"agentd launch: {p}", file=sys.stderr)
+    if summary.get("horizon_caveat"):  # the daemons logged it in their own logs
+        print(f"agentd launch: warning: {summary['horizon_caveat']}", file=sys.stderr)
     return status
 
 
