@@ -576,22 +576,32 @@ def test_the_vehicle_class_rate_bound_holds_once_the_model_lags():
     once the model has a lag (set, or learned) the command changes by at most
     vehicle_a_max T per tick (within the solver's tolerance); a_max > 0 always wins."""
 
-    def largest_change(**kw):
+    def largest_change(follows: bool = True, **kw):
+        """The largest change of the command over 8 ticks; the vehicle flies its model's
+        response to the commands (follows), or 1 m/s east whatever it is told."""
+        from agentd.control.prediction import lag_step
+
         ctl = AgentController(MpcSettings(controller=ControllerSettings(identify_velocity_lag=False, **kw)), "a", np.zeros(3), 1)
+        A, B, C, Dd = lag_step(0.1, 0.0, ctl.tau_s)
+        x, s = np.array([0.0, 0.0, 1.0]), np.zeros((2, 3))
         last = np.zeros(3)
         worst = 0.0
         for k, goal_x in enumerate([30.0] * 4 + [-30.0] * 4):  # east at full speed, then the consensus jumps west
             nb = NeighborInfo("b", np.array([goal_x, 0.0, 1.0]), np.zeros(3), None, age_ticks=0)
-            res = ctl.step(k, np.array([0.1 * k, 0.0, 1.0]), [nb], last)
+            res = ctl.step(k, x if follows else np.array([0.1 * k, 0.0, 1.0]), [nb], s[0] if follows else last)
             assert res.status is SolveStatus.SOLVED, res.solver_status
             if k:
                 worst = max(worst, float(np.abs(res.command_m_s - last).max()))
             last = res.command_m_s
-        return worst, ctl.tau_s
+            x, s = x + C @ s + Dd * last, A @ s + np.outer(B, last)
+        return worst, ctl.tau_s, ctl.a_scale
 
-    assert largest_change() == (pytest.approx(2.0, abs=1e-3), 0.0)  # the point: +1 to -1 m/s in one tick
-    worst, tau = largest_change(velocity_tau_s=0.3)
-    assert tau == 0.3 and 0.4 < worst <= 5.0 * 0.1 * (1 + 1e-3)  # vehicle_a_max = 5 m/s^2 at T = 0.1 s
+    assert largest_change()[:2] == (pytest.approx(2.0, abs=1e-3), 0.0)  # the point: +1 to -1 m/s in one tick
+    worst, tau, scale = largest_change(velocity_tau_s=0.3)
+    assert tau == 0.3 and scale == 1.0 and 0.4 < worst <= 5.0 * 0.1 * (1 + 1e-3)  # vehicle_a_max = 5 m/s^2 at T = 0.1 s
+    # a vehicle that does not follow its model: the class's bound falls (_adapt_acceleration), never above 5 m/s^2
+    worst, tau, scale = largest_change(False, velocity_tau_s=0.3)
+    assert scale < 1.0 and worst <= 5.0 * 0.1 * (1 + 1e-3)
     assert largest_change(velocity_tau_s=0.3, a_max=2.0)[0] <= 2.0 * 0.1 * (1 + 1e-3)
     assert largest_change(velocity_tau_s=0.3, vehicle_a_max=0.0)[0] > 1.0
 

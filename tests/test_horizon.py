@@ -121,8 +121,56 @@ def test_agentd_launch_puts_the_caveat_in_its_summary(tmp_path):
     summary = json.loads(r.stdout)
     assert summary["horizon_caveat"].startswith("controller.Hu = 10 steps at T = 0.05 s"), summary.get("horizon_caveat")
     for a in ("a1", "a2"):
-        assert summary["per_agent"][a]["model"] == {"tau_cmd_s": 0.0, "tau_s": 0.3,
-                                                    "horizon_caveat": summary["horizon_caveat"]}
+        model = summary["per_agent"][a]["model"]
+        assert model["tau_cmd_s"] == 0.0 and model["tau_s"] == 0.3 and model["horizon_caveat"] == summary["horizon_caveat"]
+        assert 0.2 <= model["a_scale"] <= 1.0
     assert "agentd launch: warning: controller.Hu = 10 steps" in r.stderr, r.stderr[-2000:]
     log = (tmp_path / "work" / "a1.log").read_text()
     assert log.count("every plan ends at rest") == 1, log[-2000:]
+
+
+def test_the_acceleration_bound_falls_while_the_vehicle_strays_and_comes_back_after():
+    """AgentController._adapt_acceleration: while the tube exceeds the buffer the rate rows'
+    bound halves every A_HALVING_S down to A_SCALE_MIN of vehicle_a_max; within half the
+    buffer it comes back over A_RECOVERY_S. A mission's own a_max and the kinematic point
+    are left alone. The bound reaches the QP: a plan from rest starts no faster."""
+    from agentd.control.mpc import A_HALVING_S, A_RECOVERY_S, A_SCALE_MIN
+
+    T = 0.1
+    ctl = _controller(T, 10, 0.3)
+    b = ctl.settings.avoidance.buffer_m
+    ctl.tracking_error_m = 2 * b
+    for _ in range(int(round(A_HALVING_S / T))):
+        ctl._adapt_acceleration()
+    assert ctl.a_scale == pytest.approx(0.5)
+    for _ in range(100):
+        ctl._adapt_acceleration()
+    assert ctl.a_scale == pytest.approx(A_SCALE_MIN)
+    ctl.tracking_error_m = 0.75 * b  # between half the buffer and the buffer: held
+    ctl._adapt_acceleration()
+    assert ctl.a_scale == pytest.approx(A_SCALE_MIN)
+    ctl.tracking_error_m = 0.0
+    for _ in range(int(round(A_RECOVERY_S / T)) - 1):
+        ctl._adapt_acceleration()
+    assert A_SCALE_MIN < ctl.a_scale < 1.0
+    ctl._adapt_acceleration()
+    assert ctl.a_scale == pytest.approx(1.0)
+    # the first input of a plan from rest, a neighbour 6 m away to meet, with the bound at its floor and at full
+    from agentd.control.types import NeighborInfo
+
+    first = []
+    for scale in (A_SCALE_MIN, 1.0):
+        c = _controller(T, 10, 0.3)
+        c.a_scale = scale
+        b_at = NeighborInfo("a2", np.array([3.0, 0.0, 1.0]), np.zeros(3), np.zeros((10, 3)))
+        res = c.step(0, np.array([-3.0, 0.0, 1.0]), [b_at], velocity_m_s=np.zeros(3))
+        first.append(float(np.abs(res.commands_m_s[0, :2]).max()))
+    a = c.settings.controller.vehicle_a_max
+    assert first[0] <= (A_SCALE_MIN + (1 - A_SCALE_MIN) * T / A_RECOVERY_S) * a * T + 1e-6, first
+    assert first[1] > 2 * first[0], first
+    # not adapted: the kinematic point, and a mission that sets its own a_max
+    for c in (_controller(T, 10, 0.0), AgentController(MpcSettings(controller=ControllerSettings(
+            T=T, Hp=15, Hu=10, velocity_tau_s=0.3, identify_velocity_lag=False, a_max=2.0)), "a1", np.zeros(3), 0)):
+        c.tracking_error_m = 1.0
+        c._adapt_acceleration()
+        assert c.a_scale == 1.0

@@ -46,6 +46,10 @@ PLANE_ROWS_COMPILED = _planes is not None
 
 _XY = slice(0, 2)
 TUBE_MAX_FRACTION_OF_D = 0.5  #: the tube (tracking_error_m) is at most this fraction of D
+#: the vehicle's acceleration bound (vehicle_a_max) falls to this fraction of itself at least
+#: while the tube exceeds the buffer (a vehicle that does not follow its model), halving every
+#: A_HALVING_S, and comes back over A_RECOVERY_S once the tube is within half the buffer
+A_SCALE_MIN, A_HALVING_S, A_RECOVERY_S = 0.2, 0.2, 4.0
 PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives up), normalised cost units
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
@@ -260,6 +264,9 @@ class AgentController:
         self._stray_m = 0.0  # the largest summed one-tick stray, remembered (m)
         self._new_model = False  # the model changed this tick: its one-tick stray is the old model's
         self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
+        self.a_scale = 1.0  #: the share of vehicle_a_max the rate rows allow now (_adapt_acceleration)
+        self._a_down = 0.5 ** (c.T / A_HALVING_S)
+        self._a_up = (1.0 - A_SCALE_MIN) * c.T / A_RECOVERY_S
         # move suppression (controller.smoothing_s): the first differences of U, u(-1) = last command
         if c.smoothing_s > 0:
             Dm = np.eye(c.Hu) - np.eye(c.Hu, k=-1)
@@ -612,7 +619,7 @@ class AgentController:
 
     _TICK_STATE = ("_prev_plan", "_pub", "_last_cmd", "_expect", "_v_est", "_w_est", "_w_step", "_last_k",
                    "_stray_m", "_new_model", "tracking_error_m", "_best_err", "_best_k", "_escape_until",
-                   "_escape_goal", "escapes")
+                   "_escape_goal", "escapes", "a_scale")
 
     def checkpoint(self) -> dict:
         """What a tick changes in this controller, to :meth:`restore` if its answer is never
@@ -883,6 +890,25 @@ class AgentController:
         # capped: a vehicle that strays further from its plan (a position fix that jumps) is
         # beyond what a tube can cover (docs/safety.md), and a wider one only stalls the fleet
         self.tracking_error_m = min(TUBE_MAX_FRACTION_OF_D * self.settings.avoidance.D, max(self._stray_m, gap_m))
+        self._adapt_acceleration()
+
+    def _adapt_acceleration(self) -> None:
+        """A vehicle whose stray from the model (the tube) exceeds the buffer does not follow
+        its commands as the model says, most often because its own loop saturates (a tilt
+        limit) on changes the model takes in its stride; the commands then change more
+        slowly, down to A_SCALE_MIN of vehicle_a_max, until it follows again (the tube within
+        half the buffer). Only the vehicle class's bound adapts: a mission's own a_max is
+        kept. Private to this agent: the rate rows are not part of what the planes share,
+        and a tick whose shifted plan changes faster than the new bound is solved as when
+        the model changes (docs/safety.md, "Vehicles that lag")."""
+        c = self.settings.controller
+        if not (self._model_lags and c.a_max <= 0 < c.vehicle_a_max):
+            return
+        b = max(self.settings.avoidance.buffer_m, 0.01)
+        if self.tracking_error_m > b:
+            self.a_scale = max(A_SCALE_MIN, self.a_scale * self._a_down)
+        elif self.tracking_error_m < 0.5 * b:
+            self.a_scale = min(1.0, self.a_scale + self._a_up)
 
     def _tracking_cost(self, cvec: np.ndarray, alpha: float, err: float, n_cons: int) -> tuple[float, np.ndarray, np.ndarray]:
         """(beta, H_axis, f): the tracking weight, the tracking Hessian per axis (Hu, Hu) and
@@ -1055,7 +1081,7 @@ class AgentController:
         around the shifted plan."""
         c, Hu = self.settings.controller, self.Hu
         if self._rate:  # u(k) within a_max T of the last command, every change after it too
-            a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max if self._model_lags else math.inf)  # m/s^2
+            a_now = c.a_max if c.a_max > 0 else (c.vehicle_a_max * self.a_scale if self._model_lags else math.inf)  # m/s^2
             step = np.full(3, a_now * c.T)  # (3,) m/s per tick, per axis (inf: no bound this tick)
             if self.settings.avoidance.planes:  # widened where the plan could not come to rest in time
                 step = np.maximum(step, np.abs(self._last_cmd) / (Hu - 1) + 1e-9)

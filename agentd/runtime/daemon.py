@@ -1204,7 +1204,7 @@ class Daemon:
         out["gc"] = self.collector.summary()
         if self.controller is not None:  # the model flown at the end, and whether its plans were too short for it
             out["model"] = {"tau_cmd_s": self.controller.tau_cmd_s, "tau_s": self.controller.tau_s,
-                            "horizon_caveat": self.controller.horizon_caveat()}
+                            "a_scale": self.controller.a_scale, "horizon_caveat": self.controller.horizon_caveat()}
         return out
 
 

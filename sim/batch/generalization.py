@@ -55,7 +55,23 @@ DYNAMIC_SEEDS = {4: 10, 6: 6, 8: 3, 12: 1}
 DYNAMIC_MAX_N = 12
 QUICK_N = (4, 8)
 BELOW_D_TOL_M = 1e-4  #: a trial is "below D" when some distance fell under D - this (m)
-PLANTS = ("kinematic", "dynamic")
+#: what the generated missions are flown with: the thesis's point; the 12-state quadrotor with
+#: its feedback-linearising velocity loop, as a generic 1 kg vehicle and with the Bebop 2's
+#: parameter set (sim/plants/quadrotor.py, plausible values for the class, not an identified
+#: vehicle); and rotorpy's multirotor (the [rotorpy] extra). All but the point fly the
+#: dynamic plant's seeds, N <= 12.
+PLANTS = ("kinematic", "dynamic", "bebop2", "rotorpy")
+
+
+def plant_spec(plant: str):
+    """The :class:`sim.plants.PlantSpec` of one of :data:`PLANTS`."""
+    from sim.plants import PlantSpec
+
+    if plant == "bebop2":
+        return PlantSpec(kind="dynamic", vehicle="bebop2")
+    if plant == "rotorpy":
+        return PlantSpec(kind="rotorpy", rate_hz=200.0)  # its own default rate (`agentd sim --plant rotorpy`)
+    return PlantSpec(kind=plant)
 #: the ORCA runs beside the MPC: (the row's key, ORCA's speed rule (sim.batch.orca), the key of
 #: the median times over the trials both formed): heading for the goal at the box's reach in
 #: that direction (the MPC's own limit), and at the corners' speed everywhere
@@ -77,7 +93,7 @@ def git_state() -> dict:
 
 
 def _estimated_cost(n: int, max_steps: int, plant: str) -> float:
-    return max_steps * n ** 2.5 * (1.3 if plant == "dynamic" else 1.0)
+    return max_steps * n ** 2.5 * {"kinematic": 1.0, "rotorpy": 4.0}.get(plant, 1.3)
 
 
 def build_work(families, ns, seeds_for, plants, out: Path) -> tuple[list[dict], list[Path]]:
@@ -92,15 +108,14 @@ def build_work(families, ns, seeds_for, plants, out: Path) -> tuple[list[dict], 
     work, paths = [], []
     for fam in families:
         for n in ns:
-            kin = seeds_for("kinematic", n)
-            dyn = seeds_for("dynamic", n)
-            for seed in range(max(kin, dyn)):
+            seeds = {plant: seeds_for(plant, n) for plant in plants}
+            for seed in range(max(seeds.values(), default=0)):
                 sc = generate(fam, n, seed, D=D)
                 p = mdir / f"{sc.name}.toml"
                 p.write_text(sc.toml())
                 paths.append(p)
                 for plant in plants:
-                    if seed < (kin if plant == "kinematic" else dyn):
+                    if seed < seeds[plant]:
                         work.append({"path": str(p), "name": sc.name, "family": fam, "n": n, "seed": seed, "plant": plant,
                                      "max_steps": sc.max_steps, "posts": len(sc.posts), "longest_m": round(sc.longest_m, 3)})
     work.sort(key=lambda w: -_estimated_cost(w["n"], w["max_steps"], w["plant"]))
@@ -123,11 +138,10 @@ def _fly(job: tuple[dict, bool]) -> dict:
 
     from sim.batch.scenarios import T_S
     from sim.batch.trial import run_trial, trial_summary
-    from sim.plants import PlantSpec
 
     overrides = w.get("overrides") or []
     mission = load_mission(w["path"], overrides=overrides)
-    spec = PlantSpec(kind=w["plant"])
+    spec = plant_spec(w["plant"])
     T = mission.mpc.controller.T
     if T != T_S and not any(o.strip().startswith("sim.max_steps") for o in overrides):  # another clock: the same seconds
         mission = replace(mission, sim=replace(mission.sim, max_steps=budget_steps(mission.sim.max_steps, T_S, T)))
@@ -302,7 +316,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=None,
                    help="seeds per family and N, for every plant (default: the schedule KINEMATIC_SEEDS / DYNAMIC_SEEDS, "
                         "most seeds at small N)")
-    p.add_argument("--plants", default="kinematic,dynamic", help="kinematic,dynamic (default both; dynamic only N <= 12)")
+    p.add_argument("--plants", default="kinematic,dynamic", help=f"of {','.join(PLANTS)} (default kinematic,dynamic; "
+                                                                 "all but kinematic only N <= 12; rotorpy needs the [rotorpy] extra)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--no-orca", action="store_true", help="do not fly ORCA (no need for the [bench] extra)")
     p.add_argument("--quick", action="store_true", help="smoke run: N in 4, 8 and one seed (2-3 minutes on 2 cores)")
@@ -345,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     def seeds_for(plant: str, n: int) -> int:
-        if plant not in plants or (plant == "dynamic" and n > DYNAMIC_MAX_N):
+        if plant not in plants or (plant != "kinematic" and n > DYNAMIC_MAX_N):
             return 0
         if args.seeds is not None:
             return args.seeds
@@ -369,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         for w in work:
             w["overrides"] = list(args.overrides)
     if not work:
-        print("sim.batch.generalization: error: nothing to fly (--plants dynamic flies only N <= 12)", file=sys.stderr)
+        print("sim.batch.generalization: error: nothing to fly (the plants other than kinematic fly only N <= 12)", file=sys.stderr)
         return 2
     first = load_mission(paths[0], overrides=args.overrides)
     c = first.mpc.controller
