@@ -126,6 +126,29 @@ def test_module_entry_point_bad_input(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--family" in r.stderr
 
 
+def test_generalization_flies_the_other_vehicles_on_the_dynamic_seeds(tmp_path):
+    """--plants bebop2 (the 12-state plant with the Bebop 2's parameters) and rotorpy: their
+    plant specs, and a real run of one generated mission with the Bebop's, which flies only
+    the dynamic plant's seeds and sizes (N <= 12)."""
+    from sim.batch.generalization import plant_spec
+
+    assert (plant_spec("bebop2").kind, plant_spec("bebop2").vehicle) == ("dynamic", "bebop2")
+    assert (plant_spec("rotorpy").kind, plant_spec("rotorpy").rate_hz) == ("rotorpy", 200.0)
+    assert plant_spec("dynamic").vehicle == "generic_1kg"
+    out = tmp_path / "gen"
+    r = subprocess.run([sys.executable, "-m", "sim.batch.generalization", "--quick", "--families", "grid-line", "--n", "4,16",
+                        "--plants", "bebop2", "--no-orca", "--out", str(out)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "generalization.json").read_text())
+    assert doc["settings"]["trials"] == {"bebop2": 1}  # N = 16 is beyond the dynamic plants' sizes
+    (row,) = doc["trials"]
+    assert (row["plant"], row["n"]) == ("bebop2", 4) and row["mpc"]["success"] and not row["mpc"]["below_D"]
+    bad = subprocess.run([sys.executable, "-m", "sim.batch.generalization", "--plants", "bebop3", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert bad.returncode == 2 and "bebop3" in bad.stderr and "rotorpy" in bad.stderr
+
+
 def test_generalization_quick_smoke_run(tmp_path):
     """A real run: one generated grid-line mission of 4 agents, the MPC and ORCA."""
     pytest.importorskip("pyrvo")
