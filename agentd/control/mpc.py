@@ -54,7 +54,9 @@ PLANE_SLACK_WEIGHT = 100.0  #: L1 weight on a plane's slack (the width it gives 
 PLANE_TOL_M = 2e-3  #: a solution this far (m) across a plane, beyond its allowed shortfall, is refused (the buffer is 5 cm)
 ESCAPE_REACH = 2.0  #: a deadlock's sub-goal lies this many D + 2 buffer to the right of the plane that holds the agent
 SMOOTHING_MAX_HORIZON_FRACTION = 0.2  #: controller.smoothing_s acts up to this fraction of the horizon Hp T
-HORIZON_LAGS = 2.0  #: a plan's window before it must rest, in the model's mean velocity delays, below which the operator is told (horizon_caveat)
+#: a plan's window before it must rest, in the model's mean velocity delays, below which
+#: the operator is told (horizon_caveat)
+HORIZON_LAGS = 2.0
 ESCAPE_HOLD = 3  #: a sub-goal is held at most this many deadlock_s (and an agent within D of its slot waits as long before one)
 ESCAPE_DONE = 0.25  #: a sub-goal is reached within this many D + 2 buffer (horizontally)
 #: a moving formation: the share of a pair's spare room (beyond 2 w0) that moves from the

@@ -109,9 +109,9 @@ class ControllerSettings:
                                                       "error times (smoothing_s^2 / T)^2 per step (the same at any T); 0 = none")
     a_max: Float = key(0.0, ge=0, unit="m/s^2", doc="largest change of the input per second on every axis; 0 = none (a kinematic point)")
     vehicle_a_max: Float = key(5.0, ge=0, unit="m/s^2", doc="with a_max = 0: the bound used once the prediction model has a "
-                                                             "velocity lag (set in velocity_tau_s or learned), the quadrotor class's; down to a "
-                                                             "fifth of it while the vehicle strays from its model beyond the "
-                                                             "buffer; 0 = none")
+                                                             "velocity lag (set in velocity_tau_s or learned), the quadrotor "
+                                                             "class's; down to a fifth of it while the vehicle strays from its "
+                                                             "model beyond the buffer; 0 = none")
     velocity_tau_s: Float = key(0.0, ge=0, unit="s", doc="the vehicle's velocity follows the command as a first-order lag of this "
                                                           "time constant in the prediction model; 0 = at once (the thesis's single integrator)")
     identify_velocity_lag: Bool = key(True, doc="learn the vehicle's velocity response online from the measured velocity: two lags "

@@ -914,8 +914,8 @@ class _Launch:
                 "rss_peak_mb": None if p.rss_peak_mb is None else round(p.rss_peak_mb, 1),
                 **({k: st[k] for k in ("ticks", "deadline_misses", "failed_ticks", "plan_steps", "plan_brakes", "late_results",
                                        "unknown_ticks", "waits", "kept_published", "starved_grid_times", "fallbacks",
-                                       "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms", "drops", "gc",
-                                       "model")
+                                       "tick_lag_ms", "tick_work_ms", "controller_ms", "plan_step_lag_ms", "state_age_ms",
+                                       "drops", "gc", "model")
                     if k in st} if st else {}),
             }
             if p.returncode not in (0, None) and self.status == EXIT_OK:

@@ -316,8 +316,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=None,
                    help="seeds per family and N, for every plant (default: the schedule KINEMATIC_SEEDS / DYNAMIC_SEEDS, "
                         "most seeds at small N)")
-    p.add_argument("--plants", default="kinematic,dynamic", help=f"of {','.join(PLANTS)} (default kinematic,dynamic; "
-                                                                 "all but kinematic only N <= 12; rotorpy needs the [rotorpy] extra)")
+    p.add_argument("--plants", default="kinematic,dynamic",
+                   help=f"of {','.join(PLANTS)} (default kinematic,dynamic; all but kinematic only N <= 12; rotorpy needs "
+                        "the [rotorpy] extra)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--no-orca", action="store_true", help="do not fly ORCA (no need for the [bench] extra)")
     p.add_argument("--quick", action="store_true", help="smoke run: N in 4, 8 and one seed (2-3 minutes on 2 cores)")
@@ -384,7 +385,8 @@ def main(argv: list[str] | None = None) -> int:
         for w in work:
             w["overrides"] = list(args.overrides)
     if not work:
-        print("sim.batch.generalization: error: nothing to fly (the plants other than kinematic fly only N <= 12)", file=sys.stderr)
+        print("sim.batch.generalization: error: nothing to fly (the plants other than kinematic fly only N <= 12)",
+              file=sys.stderr)
         return 2
     first = load_mission(paths[0], overrides=args.overrides)
     c = first.mpc.controller
