@@ -44,27 +44,14 @@ def test_plans_that_must_rest_before_twice_the_lag_are_named_with_the_horizon_th
     assert _controller(T, 10, tau, hard_form="per_step").horizon_caveat() is None
 
 
-def _two_agents(tmp_path, T: float) -> str:
-    p = tmp_path / "two.toml"
-    p.write_text(f"""
-[mission]
-name = "two"
-[controller]
-T = {T}
-Hp = 15
-Hu = 10
-[sim]
-max_steps = {int(round(3.0 / T))}
-[[agents]]
-id = "a1"
-start = [0.0, 0.0, 1.0]
-offset = [-1.0, 0.0, 0.0]
-[[agents]]
-id = "a2"
-start = [0.0, 1.5, 1.0]
-offset = [1.0, 0.0, 0.0]
-""")
-    return str(p)
+def _generated(tmp_path, T: float) -> tuple[str, list[str]]:
+    """A generated mission nobody tuned (sim.batch.scenarios: grid-line, 2 agents) and the
+    overrides that fly it at ``T`` with the thesis's horizons in steps, Hp = 15 and Hu = 10."""
+    from sim.batch.scenarios import generate
+
+    p = tmp_path / "grid-line-n2.toml"
+    p.write_text(generate("grid-line", 2, 0).toml())
+    return str(p), [f"controller.T={T}", f"controller.horizon_s={15 * T:g}", f"controller.control_horizon_s={10 * T:g}"]
 
 
 @pytest.mark.parametrize("T, says", [(0.05, True), (0.1, False)])
@@ -72,7 +59,8 @@ def test_the_batch_simulator_reports_a_learned_lag_that_the_plans_are_too_short_
     """The 12-state quadrotor: its lag is learned in flight (the default identify_velocity_lag).
     Hu = 10 steps is 0.45 s of plan at T = 0.05 s, too short for it; at T = 0.1 s it is
     not (the generated missions' figures: docs/results/generalization.md)."""
-    m = load_mission(_two_agents(tmp_path, T))
+    m = load_mission(*_generated(tmp_path, T))
+    assert (m.mpc.controller.Hp, m.mpc.controller.Hu) == (15, 10)
     r = run_trial(m, 0, plant=PlantSpec(kind="dynamic"))
     s = trial_summary(r, 0)
     assert (s["horizon_caveat"] is not None) is says, s["horizon_caveat"]
@@ -113,8 +101,8 @@ def test_agentd_launch_puts_the_caveat_in_its_summary(tmp_path):
 
     from fleetlib import ROOT, agentd_argv, set_args
 
-    mission = _two_agents(tmp_path, 0.05)
-    over = ("controller.velocity_tau_s=0.3", "controller.identify_velocity_lag=false")
+    mission, over = _generated(tmp_path, 0.05)
+    over += ["controller.velocity_tau_s=0.3", "controller.identify_velocity_lag=false"]
     r = subprocess.run(agentd_argv("launch", mission, "--duration", "1", "--quiet", "--workdir", str(tmp_path / "work"),
                                    *set_args(over)), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]

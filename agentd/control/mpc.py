@@ -266,9 +266,9 @@ class AgentController:
         self._stray_m = 0.0  # the largest summed one-tick stray, remembered (m)
         self._new_model = False  # the model changed this tick: its one-tick stray is the old model's
         self._err_decay = math.exp(-c.T / 2.0)  # forgets over about 2 s
-        self.a_scale = 1.0  #: the share of vehicle_a_max the rate rows allow now (_adapt_acceleration)
-        self._a_down = 0.5 ** (c.T / A_HALVING_S)
-        self._a_up = (1.0 - A_SCALE_MIN) * c.T / A_RECOVERY_S
+        self.a_scale = 1.0  #: the share (0-1) of vehicle_a_max the rate rows allow now (_adapt_acceleration)
+        self._a_down = 0.5 ** (c.T / A_HALVING_S)  # a_scale's factor per tick while the vehicle strays
+        self._a_up = (1.0 - A_SCALE_MIN) * c.T / A_RECOVERY_S  # and its increment per tick once it follows
         # move suppression (controller.smoothing_s): the first differences of U, u(-1) = last command
         if c.smoothing_s > 0:
             Dm = np.eye(c.Hu) - np.eye(c.Hu, k=-1)
@@ -529,6 +529,7 @@ class AgentController:
         self._H_key = None
         if hasattr(self, "_A_vals"):
             self._write_model_rows()
+        self._horizon_caveat = self._judge_horizon()
 
     def _tracking_hessian(self, alpha: float, beta: float, lam: float) -> np.ndarray:
         """H_U per axis, 2 (alpha^2 beta M'WM + gamma I + lam D'D) (Hu, Hu), the same while
@@ -591,8 +592,12 @@ class AgentController:
     # ------------------------------------------------------------------ public
     def horizon_caveat(self) -> str | None:
         """What to tell the operator when the model lags and the plans are too short for it,
-        else None. With the planes every plan ends at rest, its velocity 0 at step Hu - 1: a
-        plan has (Hu - 1) T seconds to gather speed and brake again, and the model's velocity
+        else None (:meth:`_judge_horizon`, once per model)."""
+        return self._horizon_caveat
+
+    def _judge_horizon(self) -> str | None:
+        """The caveat of :meth:`horizon_caveat` for the model flown now. With the planes
+        every plan ends at rest, its velocity 0 at step Hu - 1: a plan has (Hu - 1) T seconds to gather speed and brake again, and the model's velocity
         follows its command with a mean delay of tau_cmd + tau (the centroid of the two
         lags' impulse response). A window under twice that delay leaves a plan no time to do
         both. On the 12-state quadrotor such fleets formed in 7 of 18 runs, and from twice

@@ -297,7 +297,6 @@ class Daemon:
         caveat = avoidance_caveat(m)
         if caveat is not None:
             log.warning("%s", caveat)
-        self._horizon_model: tuple[float, float] = (0.0, 0.0)  # the model the plans' length was last judged for
         self._horizon_told = False  # said once: its plans are too short for the vehicle
         if m.faults.network:  # fault injection: this daemon's receiving side of the links
             from agentd.config.faults import LinkFaults
@@ -430,13 +429,12 @@ class Daemon:
                 break
 
     def _check_horizon(self) -> None:
-        """Once the model lags (set, or learned in flight), say once whether the plans are too
-        short for it (AgentController.horizon_caveat). After the tick, and only when the model
-        changed: a few microseconds."""
+        """Say once, after a tick, that the plans are too short for the model (set, or learned
+        in flight): AgentController.horizon_caveat, judged by the controller when its model
+        changes."""
         ctl = self.controller
-        if ctl is None or self._horizon_told or (ctl.tau_cmd_s, ctl.tau_s) == self._horizon_model:
+        if ctl is None or self._horizon_told:
             return
-        self._horizon_model = (ctl.tau_cmd_s, ctl.tau_s)
         caveat = ctl.horizon_caveat()
         if caveat is not None:
             log.warning("%s", caveat)

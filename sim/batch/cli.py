@@ -16,9 +16,9 @@ __all__ = ["add_parsers"]
 
 def _plant_spec(args: argparse.Namespace):
     from agentd.control.errors import InvalidSettings
-    from sim.plants import PlantSpec
+    from sim.plants import DEFAULT_RATE_HZ, PlantSpec
 
-    rate = args.plant_rate if args.plant_rate is not None else (1000.0 if args.plant == "dynamic" else 200.0)
+    rate = args.plant_rate if args.plant_rate is not None else DEFAULT_RATE_HZ.get(args.plant, DEFAULT_RATE_HZ["dynamic"])
     if not (rate > 0):
         raise UsageError("--plant-rate must be > 0")
     try:

@@ -65,12 +65,12 @@ PLANTS = ("kinematic", "dynamic", "bebop2", "rotorpy")
 
 def plant_spec(plant: str):
     """The :class:`sim.plants.PlantSpec` of one of :data:`PLANTS`."""
-    from sim.plants import PlantSpec
+    from sim.plants import DEFAULT_RATE_HZ, PlantSpec
 
     if plant == "bebop2":
         return PlantSpec(kind="dynamic", vehicle="bebop2")
     if plant == "rotorpy":
-        return PlantSpec(kind="rotorpy", rate_hz=200.0)  # its own default rate (`agentd sim --plant rotorpy`)
+        return PlantSpec(kind="rotorpy", rate_hz=DEFAULT_RATE_HZ["rotorpy"])
     return PlantSpec(kind=plant)
 #: the ORCA runs beside the MPC: (the row's key, ORCA's speed rule (sim.batch.orca), the key of
 #: the median times over the trials both formed): heading for the goal at the box's reach in

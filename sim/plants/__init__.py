@@ -11,9 +11,9 @@ Pure models: nothing here touches the bus, a driver or the batch simulator.
 
 from __future__ import annotations
 
-from sim.plants.base import PLANTS, FixedSteps, Plant, PlantSpec
+from sim.plants.base import DEFAULT_RATE_HZ, PLANTS, FixedSteps, Plant, PlantSpec
 
-__all__ = ["PLANTS", "FixedSteps", "Plant", "PlantSpec", "make_plant"]
+__all__ = ["DEFAULT_RATE_HZ", "PLANTS", "FixedSteps", "Plant", "PlantSpec", "make_plant"]
 
 
 def make_plant(spec: PlantSpec, start_m) -> Plant:

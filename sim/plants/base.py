@@ -16,9 +16,13 @@ import numpy as np
 
 from agentd.control.errors import InvalidSettings
 
-__all__ = ["PLANTS", "FixedSteps", "Plant", "PlantSpec"]
+__all__ = ["DEFAULT_RATE_HZ", "PLANTS", "FixedSteps", "Plant", "PlantSpec"]
 
 PLANTS = ("kinematic", "dynamic", "rotorpy")
+#: the internal step rate (Hz) of the plants that have one, unless asked otherwise: the
+#: dynamic plant's RK4 at 1 kHz; rotorpy's adaptive solver and low-level controller at 200 Hz
+#: (0.9 ms of CPU per step: sim/plants/rotorpy_plant.py)
+DEFAULT_RATE_HZ = {"dynamic": 1000.0, "rotorpy": 200.0}
 
 
 class Plant(Protocol):
